@@ -1,0 +1,1 @@
+"""jaxcdpr: state estimation of cable-driven parallel robots in JAX."""

@@ -1,0 +1,478 @@
+"""The robot description: a pytree of arrays (SPEC section 1).
+
+A robot has ``n`` cables and a point-mass end-effector in ``d`` dimensions (``d = 3`` spatial,
+``d = 2`` planar). Every number a user may sweep or tune (masses, radii, exit points, ...) is an
+array leaf, so ``jax.vmap`` and ``jax.grad`` reach it; only the name is static.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import math
+import numbers
+import os
+import pathlib
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = [
+    "Robot",
+    "make_robot",
+    "paper_robot",
+    "mass_diagonal",
+    "generalized_force",
+    "scale_masses",
+    "PAPER_START",
+    "PAPER_END",
+    "RobotFileError",
+    "robot_from_dict",
+    "load_robot",
+]
+
+#: Start and end of the paper's rest-to-rest motion, m (Section 4.1).
+PAPER_START = (0.8875, 0.8425, 0.9450)
+PAPER_END = (1.0, 1.0, 1.5)
+
+
+@dataclasses.dataclass(frozen=True)
+class Robot:
+    """A cable-driven parallel robot with a point-mass end-effector.
+
+    Attributes:
+      exit_points: ``(n, d)`` exit points ``a_i`` of the cables on the frame, m.
+      winch_radius: ``(n,)`` winch radii ``r_i``, m.
+      l0: ``(n,)`` cable lengths when encoder ``i`` reads zero, m.
+      motor_inertia: ``(n,)`` motor + winch inertias ``Jm_i`` at the winch shaft, kg m^2.
+      mass: ``()`` end-effector mass ``m``, kg.
+      gravity: ``(d,)`` gravity vector ``g``, m/s^2.
+      home: ``(d,)`` a configuration inside the workspace (where the encoders read zero unless
+        ``l0`` was given per cable); used as the starting guess of forward kinematics.
+      counts_per_rev: ``(n,)`` encoder counts per revolution ``N = ppr * mult``.
+      name: a label (static metadata).
+    """
+
+    exit_points: Array
+    winch_radius: Array
+    l0: Array
+    motor_inertia: Array
+    mass: Array
+    gravity: Array
+    home: Array
+    counts_per_rev: Array
+    name: str = "robot"
+
+    @property
+    def n(self) -> int:
+        """Number of cables (static: read from the array shapes)."""
+        return self.exit_points.shape[-2]
+
+    @property
+    def d(self) -> int:
+        """Dimension of the end-effector's workspace, 2 or 3 (static)."""
+        return self.exit_points.shape[-1]
+
+    @property
+    def num_coordinates(self) -> int:
+        """Size ``d + n`` of the redundant coordinates ``q = [p; theta]``."""
+        return self.d + self.n
+
+
+jax.tree_util.register_dataclass(
+    Robot,
+    data_fields=[
+        "exit_points",
+        "winch_radius",
+        "l0",
+        "motor_inertia",
+        "mass",
+        "gravity",
+        "home",
+        "counts_per_rev",
+    ],
+    meta_fields=["name"],
+)
+
+
+def _float_array(x) -> Array:
+    return jnp.asarray(x, dtype=jnp.result_type(float))
+
+
+def make_robot(
+    exit_points,
+    winch_radius,
+    motor_inertia,
+    mass,
+    home,
+    *,
+    gravity=None,
+    l0=None,
+    encoder_ppr=150,
+    encoder_mult=4,
+    name: str = "robot",
+) -> Robot:
+    """Build and validate a :class:`Robot` from plain numbers.
+
+    Args:
+      exit_points: ``(n, d)`` exit points, m; ``d`` is 2 or 3 and ``n >= d``.
+      winch_radius: scalar or ``(n,)`` winch radii, m, positive.
+      motor_inertia: scalar or ``(n,)`` inertias at the winch shaft, kg m^2, non-negative (zero
+        models a massless winch: use the Udwadia-Kalaba-Phohomsiri formulation then).
+      mass: end-effector mass, kg, positive.
+      home: ``(d,)`` where every encoder reads zero; defines ``l0 = ||home - a_i||``.
+      gravity: ``(d,)`` gravity; default ``[0, 0, -9.81]`` (spatial) or ``[0, -9.81]`` (planar).
+      l0: optional ``(n,)`` lengths at zero reading, overriding ``home`` cable by cable
+        (``nan`` entries fall back to ``home``).
+      encoder_ppr, encoder_mult: scalars or ``(n,)``; ``N = ppr * mult`` counts per revolution.
+      name: a label.
+
+    Raises:
+      ValueError: with a message naming the offending argument and what was expected.
+    """
+    a = np.asarray(exit_points, dtype=float)
+    if a.ndim != 2 or a.shape[1] not in (2, 3):
+        raise ValueError(f"exit_points: expected an (n, 2) or (n, 3) array, got shape {a.shape}")
+    n, d = a.shape
+    if n < d:
+        raise ValueError(f"exit_points: a robot in {d}D needs at least {d} cables, got {n}")
+
+    def per_cable(value, key):
+        v = (
+            np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
+            if np.ndim(value) == 0
+            else np.asarray(value, dtype=float)
+        )
+        if v.shape != (n,):
+            raise ValueError(f"{key}: expected {n} values (one per cable), got shape {v.shape}")
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{key}: expected finite numbers, got {v.tolist()}")
+        return v
+
+    r = per_cable(winch_radius, "winch_radius")
+    if np.any(r <= 0):
+        raise ValueError(f"winch_radius: expected positive radii (m), got {r.tolist()}")
+    jm = per_cable(motor_inertia, "motor_inertia")
+    if np.any(jm < 0):
+        raise ValueError(
+            f"motor_inertia: expected non-negative inertias (kg m^2), got {jm.tolist()}"
+        )
+    m = float(mass)
+    if not (math.isfinite(m) and m > 0):
+        raise ValueError(f"mass: expected a positive end-effector mass (kg), got {mass!r}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("exit_points: expected finite coordinates")
+    dist = np.linalg.norm(a[:, None, :] - a[None, :, :], axis=-1) + np.eye(n)
+    i, j = np.unravel_index(np.argmin(dist), dist.shape)
+    if dist[i, j] < 1e-9:
+        raise ValueError(f"exit_points: cables {i + 1} and {j + 1} have coincident exit points")
+    g = np.asarray(gravity if gravity is not None else [0.0] * (d - 1) + [-9.81], dtype=float)
+    if g.shape != (d,) or not np.all(np.isfinite(g)):
+        raise ValueError(
+            f"gravity: expected {d} finite numbers, got {np.asarray(gravity).tolist()}"
+        )
+    h = np.asarray(home, dtype=float)
+    if h.shape != (d,) or not np.all(np.isfinite(h)):
+        raise ValueError(f"home: expected {d} finite coordinates, got {np.asarray(home).tolist()}")
+    lengths = np.linalg.norm(h[None, :] - a, axis=-1)
+    if np.any(lengths < 1e-9):
+        raise ValueError("home: coincides with an exit point (a cable of zero length)")
+    if l0 is None:
+        l0v = lengths
+    else:
+        l0v = np.asarray(l0, dtype=float)
+        if l0v.shape != (n,):
+            raise ValueError(f"l0: expected {n} values, got shape {l0v.shape}")
+        l0v = np.where(np.isnan(l0v), lengths, l0v)
+        if np.any(~np.isfinite(l0v)) or np.any(l0v <= 0):
+            raise ValueError(f"l0: expected positive cable lengths (m), got {l0v.tolist()}")
+    ppr = per_cable(encoder_ppr, "encoder_ppr")
+    mult = per_cable(encoder_mult, "encoder_mult")
+    if np.any(ppr <= 0) or np.any(mult <= 0):
+        raise ValueError("encoder_ppr, encoder_mult: expected positive counts")
+    return Robot(
+        exit_points=_float_array(a),
+        winch_radius=_float_array(r),
+        l0=_float_array(l0v),
+        motor_inertia=_float_array(jm),
+        mass=_float_array(m),
+        gravity=_float_array(g),
+        home=_float_array(h),
+        counts_per_rev=_float_array(ppr * mult),
+        name=name,
+    )
+
+
+def paper_robot() -> Robot:
+    """The paper's 4-cable suspended robot with SPEC section 2's calibrated numbers.
+
+    Frame ``l x w x h = 1.775 x 1.69 x 1.89`` m (``l`` along x), exit points at the upper
+    vertices, ``m = 3`` kg, ``Jm = 5.12e-4`` kg m^2, ``r = 0.05`` m, 150 ppr encoders in 4x mode,
+    reading zero at the start of the paper's motion. The same robot ships as
+    ``jaxcdpr/robots/paper_cspr.toml``.
+    """
+    length, width, height = 1.775, 1.69, 1.89
+    exit_points = [
+        (0.0, 0.0, height),
+        (length, 0.0, height),
+        (length, width, height),
+        (0.0, width, height),
+    ]
+    return make_robot(
+        exit_points,
+        winch_radius=0.05,
+        motor_inertia=5.12e-4,
+        mass=3.0,
+        home=PAPER_START,
+        gravity=(0.0, 0.0, -9.81),
+        name="paper-cspr",
+    )
+
+
+def mass_diagonal(robot: Robot) -> Array:
+    """Diagonal of ``M = diag(m I_d, Jm_1 .. Jm_n)``, shape ``(d + n,)`` (eq. 1)."""
+    m = jnp.broadcast_to(robot.mass, (robot.d,))
+    return jnp.concatenate([m, robot.motor_inertia])
+
+
+def generalized_force(robot: Robot, tau: Array) -> Array:
+    """Generalized force ``f = [m g; tau]``, shape ``(d + n,)`` (eq. 1; SPEC section 1).
+
+    Args:
+      tau: ``(n,)`` motor torques, N m, positive in the direction of ``theta`` (pay-out).
+    """
+    return jnp.concatenate([robot.mass * robot.gravity, tau])
+
+
+def scale_masses(robot: Robot, mass_scale, inertia_scale, *, keep_weight: bool = True) -> Robot:
+    """A robot whose ``m`` and ``Jm`` are scaled, e.g. an observer's perturbed model (Table 3).
+
+    Args:
+      mass_scale: scalar factor on ``m``.
+      inertia_scale: scalar or ``(n,)`` factors on ``Jm``.
+      keep_weight: if true (the paper's reading of Table 3: "the entries of M"), only the
+        inertia of ``m`` changes and the gravity load ``m g`` stays nominal; this is done by
+        scaling ``gravity`` by ``1 / mass_scale``. If false, the weight scales too (an unknown
+        payload).
+    """
+    mass_scale = jnp.asarray(mass_scale)
+    gravity = robot.gravity / mass_scale if keep_weight else robot.gravity
+    return dataclasses.replace(
+        robot,
+        mass=robot.mass * mass_scale,
+        motor_inertia=robot.motor_inertia * inertia_scale,
+        gravity=gravity,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Robot description files (SPEC section 3).
+
+_TOP_KEYS = ("name", "gravity", "mass", "home", "cables")
+_CABLE_KEYS = (
+    "exit_point",
+    "winch_radius",
+    "motor_inertia",
+    "encoder_ppr",
+    "encoder_mult",
+    "l0",
+)
+#: Shipped robot files by special name (``load_robot("paper")``).
+_SHIPPED = {"paper": "paper_cspr.toml"}
+
+
+class RobotFileError(ValueError):
+    """A robot description that cannot be used.
+
+    The message is one line, ``"<file>: <key>: <what was expected>, got <value>"``, e.g.
+    ``robot.toml: cables[2].winch_radius: expected a positive number (m), got -0.05``. Cables
+    are numbered from 1 in the order of their ``[[cables]]`` tables, like ``theta_1 .. theta_n``.
+    ``source`` and ``key`` hold the file and the key (``None`` where there is none).
+    """
+
+    def __init__(self, message: str, source: str | None = None, key: str | None = None):
+        super().__init__(" ".join(str(message).splitlines()))
+        self.source, self.key = source, key
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
+
+
+def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
+    """Build a :class:`Robot` from a parsed robot description (the TOML of SPEC section 3).
+
+    Args:
+      data: the table: ``name`` (str, optional), ``gravity`` (optional, ``d`` numbers), ``mass``,
+        ``home`` (``d`` numbers, ``d`` = 2 or 3) and ``cables``, a list of at least ``d`` tables
+        with ``exit_point`` (``d`` numbers), ``winch_radius``, ``motor_inertia`` and optionally
+        ``encoder_ppr``, ``encoder_mult`` (positive integers, default 150 and 4) and ``l0``
+        (a positive length overriding ``home`` for that cable).
+      source: the file name used in error messages.
+
+    Raises:
+      RobotFileError: naming ``source``, the key and what was expected.
+    """
+
+    def fail(key, message):
+        raise RobotFileError(f"{source}: {key}: {message}", source, key)
+
+    def number(table, key, where, expected, check=lambda v: True, required=True):
+        if key not in table:
+            if required:
+                fail(where, f"missing required key; expected {expected}")
+            return None
+        v = table[key]
+        if not (_is_number(v) and math.isfinite(v) and check(v)):
+            fail(where, f"expected {expected}, got {v!r}")
+        return float(v)
+
+    def integer(table, key, where, default):
+        v = table.get(key, default)
+        if not (isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_)) and v > 0):
+            fail(where, f"expected a positive integer, got {v!r}")
+        return int(v)
+
+    def vector(v, where, d, unit="m"):
+        if not (
+            isinstance(v, (list, tuple))
+            and len(v) == d
+            and all(_is_number(x) and math.isfinite(x) for x in v)
+        ):
+            fail(where, f"expected a list of {d} finite numbers ({unit}), got {v!r}")
+        return [float(x) for x in v]
+
+    def check_keys(table, allowed, prefix, what):
+        for key in table:
+            if key not in allowed:
+                fail(
+                    f"{prefix}{key}",
+                    f"unknown key; the keys allowed {what} are " + ", ".join(allowed),
+                )
+
+    if not isinstance(data, dict):
+        raise RobotFileError(
+            f"{source}: expected a table of keys, got {type(data).__name__}", source
+        )
+    check_keys(data, _TOP_KEYS, "", "at the top level")
+    for key in ("mass", "home", "cables"):
+        if key not in data:
+            fail(key, "missing required key")
+    name = data.get("name", "robot")
+    if not isinstance(name, str):
+        fail("name", f"expected a string, got {name!r}")
+    home = data["home"]
+    if not (isinstance(home, (list, tuple)) and len(home) in (2, 3)):
+        fail("home", f"expected a list of 2 (planar) or 3 (spatial) coordinates (m), got {home!r}")
+    d = len(home)
+    home = vector(home, "home", d)
+    gravity = vector(data["gravity"], "gravity", d, "m/s^2") if "gravity" in data else None
+    mass = number(data, "mass", "mass", "a positive number (kg)", lambda v: v > 0)
+    cables = data["cables"]
+    if not (isinstance(cables, (list, tuple)) and all(isinstance(c, dict) for c in cables)):
+        fail("cables", f"expected an array of [[cables]] tables, got {cables!r}")
+    if len(cables) < d:
+        fail(
+            "cables",
+            f"expected at least {d} [[cables]] tables for a {d}D robot "
+            f"(d = len(home)), got {len(cables)}",
+        )
+    cols = {k: [] for k in _CABLE_KEYS}
+    for i, cable in enumerate(cables, start=1):
+        at = f"cables[{i}]."
+        check_keys(cable, _CABLE_KEYS, at, "in a cable")
+        if "exit_point" not in cable:
+            fail(at + "exit_point", f"missing required key; expected a list of {d} numbers (m)")
+        cols["exit_point"].append(vector(cable["exit_point"], at + "exit_point", d))
+        cols["winch_radius"].append(
+            number(
+                cable, "winch_radius", at + "winch_radius", "a positive number (m)", lambda v: v > 0
+            )
+        )
+        cols["motor_inertia"].append(
+            number(
+                cable,
+                "motor_inertia",
+                at + "motor_inertia",
+                "a non-negative number (kg m^2)",
+                lambda v: v >= 0,
+            )
+        )
+        cols["encoder_ppr"].append(integer(cable, "encoder_ppr", at + "encoder_ppr", 150))
+        cols["encoder_mult"].append(integer(cable, "encoder_mult", at + "encoder_mult", 4))
+        l0 = number(cable, "l0", at + "l0", "a positive length (m)", lambda v: v > 0, False)
+        cols["l0"].append(math.nan if l0 is None else l0)
+    a = np.asarray(cols["exit_point"])
+    for i in range(len(a)):
+        for j in range(i + 1, len(a)):
+            if np.linalg.norm(a[i] - a[j]) < 1e-9:
+                fail(
+                    f"cables[{i + 1}].exit_point and cables[{j + 1}].exit_point",
+                    f"expected distinct exit points, both are {a[i].tolist()}",
+                )
+        if np.linalg.norm(a[i] - np.asarray(home)) < 1e-9:
+            fail(
+                "home",
+                f"expected a point off the exit points, coincides with "
+                f"cables[{i + 1}].exit_point {a[i].tolist()}",
+            )
+    l0 = None if all(math.isnan(x) for x in cols["l0"]) else cols["l0"]
+    try:
+        return make_robot(
+            a,
+            cols["winch_radius"],
+            cols["motor_inertia"],
+            mass,
+            home,
+            gravity=gravity,
+            l0=l0,
+            encoder_ppr=cols["encoder_ppr"],
+            encoder_mult=cols["encoder_mult"],
+            name=name,
+        )
+    except ValueError as e:
+        raise RobotFileError(f"{source}: {e}", source) from e
+
+
+def load_robot(path: str | os.PathLike) -> Robot:
+    """Load a robot description file (TOML, SPEC section 3).
+
+    Args:
+      path: the file; the special name ``"paper"`` loads the shipped
+        ``jaxcdpr/robots/paper_cspr.toml`` (the robot of :func:`paper_robot`).
+
+    Raises:
+      RobotFileError: for a missing or unreadable file, a TOML syntax error (with the parser's
+        line and column) or a bad description (see :func:`robot_from_dict`).
+    """
+    if isinstance(path, str) and path in _SHIPPED:
+        resource = importlib.resources.files("jaxcdpr.robots") / _SHIPPED[path]
+        source, read = _SHIPPED[path], resource.read_bytes
+    else:
+        source = os.fspath(path)
+        read = pathlib.Path(path).read_bytes
+        if not os.path.isfile(path):
+            raise RobotFileError(
+                f"{source}: no such robot file (expected a TOML file, or "
+                f"one of the shipped names {', '.join(_SHIPPED)})",
+                source,
+            )
+    try:
+        data = tomllib.loads(read().decode("utf-8"))
+    except OSError as e:
+        raise RobotFileError(
+            f"{source}: cannot read the robot file: {e.strerror or e}", source
+        ) from e
+    except UnicodeDecodeError as e:
+        raise RobotFileError(f"{source}: expected UTF-8 text (TOML): {e}", source) from e
+    except tomllib.TOMLDecodeError as e:
+        raise RobotFileError(f"{source}: TOML syntax error: {e}", source) from e
+    return robot_from_dict(data, source)

@@ -42,5 +42,5 @@ def nees(errors: Array, covariances: Array) -> Array:
 
 
 def nis(innovations: Array, innovation_covariances: Array) -> Array:
-    """Normalised innovation squared ``v^T S^-1 v`` ``(T,)``; mean ``n_y`` if consistent."""
+    """Normalised innovation squared ``v^T S^-1 v``, ``(T,)``; mean ``n_y`` if consistent."""
     return nees(innovations, innovation_covariances)

@@ -8,6 +8,7 @@ sample time (eqs. 21-24), observed through the encoder angles, and run by the ge
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
 
@@ -41,6 +42,9 @@ __all__ = [
     "ekf_p",
     "ekf_uk",
     "udwadia_kalaba_cholesky_accel",
+    "OBSERVER_NAMES",
+    "ObserverConfig",
+    "estimate_states",
 ]
 
 #: Udwadia-Kalaba with ``B^+ = B^T (B B^T)^-1`` instead of the SVD pseudoinverse.
@@ -201,3 +205,87 @@ def ekf_uk(
     if accel is None:
         raise ValueError(f"method: expected 'pinv' or 'cholesky', got {method!r}")
     return run_observer(accel, robot, params, Q, R, thetas, taus, dt, x0, P0, **kwargs)
+
+
+#: The observers by the names the paper and the command line use.
+OBSERVER_NAMES = ("EKF-P", "EKF-UK")
+
+
+@dataclasses.dataclass(frozen=True)
+class ObserverConfig:
+    """Everything an observer needs besides the robot model and the data (hashable, static).
+
+    The defaults are SPEC section 2's starting point.
+
+    Attributes:
+      penalty: EKF-P's ``(alpha, xi, omega)``.
+      baumgarte: EKF-UK's ``(chi, phi)``.
+      q_velocity, q_motor_speed, q_position: diagonal of ``Q`` per step, see
+        :func:`default_noise`.
+      p0: initial covariance ``P0 = p0 I``.
+      encoders: motors that carry an encoder (0-based indices; ``None``: all).
+      linearization: ``"exact"`` (``jax.jacfwd``) or ``"approximate"`` (eq. 21).
+      uk_method: ``"pinv"`` (the paper's SVD pseudoinverse) or ``"cholesky"``.
+    """
+
+    penalty: PenaltyParams = PenaltyParams(1e5, 1.0, 50.0)
+    baumgarte: BaumgarteParams = BaumgarteParams(50.0, 50.0)
+    q_velocity: float = 5e-7
+    q_motor_speed: float = 5e-9
+    q_position: float = 1e-12
+    p0: float = 1e-12
+    encoders: tuple[int, ...] | None = None
+    linearization: str = "exact"
+    uk_method: str = "pinv"
+
+    def noise(self, robot: Robot) -> tuple[Array, Array]:
+        """``(Q, R)`` for ``robot`` (see :func:`default_noise`)."""
+        return default_noise(
+            robot,
+            self.encoders,
+            q_velocity=self.q_velocity,
+            q_motor_speed=self.q_motor_speed,
+            q_position=self.q_position,
+        )
+
+    def select(self, thetas: Array) -> Array:
+        """The columns of ``(T, n)`` angles read by this observer's encoders."""
+        return thetas if self.encoders is None else thetas[:, jnp.asarray(self.encoders)]
+
+
+def estimate_states(
+    name: str,
+    model: Robot,
+    config: ObserverConfig,
+    thetas: Array,
+    taus: Array,
+    dt,
+    p_start: Array,
+    *,
+    return_covariances: bool = False,
+) -> FilterResult:
+    """Run observer ``name`` (``"EKF-P"`` or ``"EKF-UK"``) from rest at ``p_start``.
+
+    Args:
+      model: the observer's robot model.
+      config: parameters, noise and options of the observer.
+      thetas: ``(T, n)`` angles of all motors as the encoders report them (the observer reads
+        only ``config.encoders``), rad.
+      taus: ``(T, n)`` measured torques, N m.
+      dt: sample time, s.
+      p_start: ``(d,)`` position where the robot starts at rest, m.
+    """
+    Q, R = config.noise(model)
+    x0 = rest_state(model, jnp.asarray(p_start, dtype=model.mass.dtype))
+    P0 = config.p0 * jnp.eye(x0.shape[0], dtype=x0.dtype)
+    args = (Q, R, config.select(thetas), taus, dt, x0, P0)
+    kwargs = dict(
+        encoders=config.encoders,
+        linearization=config.linearization,
+        return_covariances=return_covariances,
+    )
+    if name == "EKF-P":
+        return ekf_p(model, config.penalty, *args, **kwargs)
+    if name == "EKF-UK":
+        return ekf_uk(model, config.baumgarte, *args, method=config.uk_method, **kwargs)
+    raise ValueError(f"observer: expected one of {OBSERVER_NAMES}, got {name!r}")

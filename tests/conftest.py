@@ -1,5 +1,26 @@
 """Test configuration: float64 everywhere, chosen once at the entry point (not on import)."""
 
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(scope="session")
+def paper_robot():
+    from jaxcdpr.robot import paper_robot
+
+    return paper_robot()
+
+
+@pytest.fixture(scope="session")
+def paper_run(paper_robot):
+    """The paper's motion simulated once: ``(robot, plan, result, dt)`` (2 s at 1 kHz)."""
+    from jaxcdpr.motion import plan_motion
+    from jaxcdpr.robot import PAPER_END, PAPER_START
+    from jaxcdpr.simulate import simulate
+
+    dt = 1e-3
+    plan = plan_motion(paper_robot, PAPER_START, PAPER_END, 2.0, dt)
+    result = jax.jit(simulate, static_argnames=("dt", "substeps"))(paper_robot, plan, dt=dt)
+    return paper_robot, plan, result, dt

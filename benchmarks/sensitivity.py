@@ -1,0 +1,154 @@
+"""Sensitivity study: RMS estimation error vs model mismatch and vs encoder resolution.
+
+    python benchmarks/sensitivity.py [--draws 128] [--out benchmarks/out]
+
+Two axes, both EKFs, Monte-Carlo over mass draws (vmapped and sharded, :mod:`jaxcdpr.sweep`):
+1. the spread of the observers' mass error, ``m, Jm x 1 + U[0, spread]`` (inertia only, as the
+   paper's Table 3), for spread in 0, 2.5, 5, 10, 20, 40 %;
+2. the encoder resolution (pulses per revolution, 4x mode) at the paper's 10 % spread; each
+   resolution is a new "real system" run (the quantization changes) and its own ``R``.
+It also measures the throughput of the vmapped sweep against a Python loop over the same draws
+(side by side, in one run) and writes ``sensitivity.json`` and ``sensitivity.png`` to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count()}")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxcdpr.observers import OBSERVER_NAMES, ObserverConfig, estimate_states  # noqa: E402
+from jaxcdpr.paper import StudyConfig, simulate_paper_motion  # noqa: E402
+from jaxcdpr.robot import PAPER_START, paper_robot  # noqa: E402
+from jaxcdpr.sweep import draw_models, sweep  # noqa: E402
+
+SPREADS = (0.0, 0.025, 0.05, 0.1, 0.2, 0.4)
+PPRS = (50, 100, 150, 300, 600, 1200)
+VELOCITY = slice(3, 6)
+
+
+def bands(rms: np.ndarray) -> dict:
+    """Median and 5-95 % band of the velocity RMS norm ``sqrt(vx^2 + vy^2 + vz^2)``."""
+    speed = np.linalg.norm(rms[:, VELOCITY], axis=1)
+    return {
+        "median": float(np.median(speed)),
+        "p5": float(np.percentile(speed, 5)),
+        "p95": float(np.percentile(speed, 95)),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--draws", type=int, default=128)
+    parser.add_argument("--loop-draws", type=int, default=16)
+    parser.add_argument("--out", default="benchmarks/out")
+    args = parser.parse_args()
+    jax.config.update("jax_enable_x64", True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    robot = paper_robot()
+    study = StudyConfig()
+    config = ObserverConfig(uk_method="cholesky")
+    p_start = jnp.asarray(PAPER_START)
+    truth = simulate_paper_motion(robot, study)
+    key = jax.random.PRNGKey(0)
+    results = {"spread": {}, "ppr": {}, "draws": args.draws}
+
+    for spread in SPREADS:
+        models = draw_models(robot, key, args.draws, spread)
+        rms = sweep(models, truth, study.dt, p_start, config)
+        results["spread"][str(spread)] = {name: bands(rms[name]) for name in OBSERVER_NAMES}
+        print(f"spread {spread:5.3f}: " + ", ".join(
+            f"{n} median |v| RMS {results['spread'][str(spread)][n]['median']:.3e}"
+            for n in OBSERVER_NAMES), file=sys.stderr)
+
+    for ppr in PPRS:
+        counts = jnp.full_like(robot.counts_per_rev, 4.0 * ppr)
+        true_robot = dataclasses.replace(robot, counts_per_rev=counts)
+        truth_ppr = simulate_paper_motion(true_robot, study)
+        models = draw_models(true_robot, key, args.draws, 0.1)
+        rms = sweep(models, truth_ppr, study.dt, p_start, config)
+        results["ppr"][str(ppr)] = {name: bands(rms[name]) for name in OBSERVER_NAMES}
+        print(f"ppr {ppr:5d}: " + ", ".join(
+            f"{n} median |v| RMS {results['ppr'][str(ppr)][n]['median']:.3e}"
+            for n in OBSERVER_NAMES), file=sys.stderr)
+
+    # Throughput, side by side: the vmapped + sharded sweep vs a Python loop of jitted runs.
+    n = args.loop_draws
+    models = draw_models(robot, jax.random.PRNGKey(1), args.draws, 0.1)
+    sweep(models, truth, study.dt, p_start, config, observers=("EKF-P",))  # compiled above
+    t0 = time.perf_counter()
+    sweep(models, truth, study.dt, p_start, config, observers=("EKF-P",))
+    t_sweep = time.perf_counter() - t0
+    one = [jax.tree.map(lambda x, i=i: x[i], models) for i in range(n)]
+
+    def run(m):
+        return estimate_states("EKF-P", m, config, truth.theta_measured, truth.tau,
+                               study.dt, p_start).means.block_until_ready()
+
+    run(one[0])
+    t0 = time.perf_counter()
+    for m in one:
+        run(m)
+    t_loop = time.perf_counter() - t0
+    steps = truth.t.shape[0]
+    results["throughput"] = {
+        "machine": f"{platform.machine()} {platform.processor() or ''}, {os.cpu_count()} cores, "
+        f"{len(jax.devices())} {jax.devices()[0].platform} device(s)",
+        "sweep_draws_per_s": args.draws / t_sweep,
+        "sweep_filter_steps_per_s": args.draws * steps / t_sweep,
+        "loop_draws_per_s": n / t_loop,
+        "loop_filter_steps_per_s": n * steps / t_loop,
+        "speedup": (args.draws / t_sweep) / (n / t_loop),
+    }
+    print(json.dumps(results["throughput"], indent=2), file=sys.stderr)
+    (out / "sensitivity.json").write_text(json.dumps(results, indent=2) + "\n")
+    plot(results, out / "sensitivity.png")
+    print(f"wrote {out / 'sensitivity.json'} and {out / 'sensitivity.png'}", file=sys.stderr)
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, axis, xlabel, scale in (
+        (axes[0], "spread", "mass-model error spread [%] (m, Jm x 1+U[0, s])", 100.0),
+        (axes[1], "ppr", "encoder resolution [pulses/rev, 4x], spread 10 %", 1.0),
+    ):
+        xs = np.array([float(k) for k in results[axis]]) * scale
+        for i, name in enumerate(OBSERVER_NAMES):
+            rows = [results[axis][k][name] for k in results[axis]]
+            med = [r["median"] for r in rows]
+            ax.fill_between(xs, [r["p5"] for r in rows], [r["p95"] for r in rows],
+                            color=f"C{i}", alpha=0.2, lw=0)
+            ax.plot(xs, med, f"C{i}o-" if i == 0 else f"C{i}s--", label=f"{name} median")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("velocity RMS norm [m/s]")
+        ax.grid(alpha=0.3)
+        if axis == "ppr":
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+    axes[0].legend()
+    fig.suptitle(f"Sensitivity of EKF-P and EKF-UK ({results['draws']} draws; 5-95 % bands)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

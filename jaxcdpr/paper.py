@@ -1,0 +1,283 @@
+"""The paper's study (Section 4): Table 2, Table 3 and the data of Figures 3-9.
+
+One function, :func:`reproduce`, simulates the "real system" along the paper's motion with the
+calibrated numbers of SPEC section 2, runs EKF-P, EKF-UK and the forward-kinematics baseline,
+and repeats the EKFs with a mass-perturbed model (Table 3). Everything it uses is public API;
+this module only wires it together.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxcdpr.baselines import forward_kinematics_baseline
+from jaxcdpr.formulations.base import split_state
+from jaxcdpr.metrics import rms_errors
+from jaxcdpr.motion import plan_motion
+from jaxcdpr.observers import OBSERVER_NAMES, ObserverConfig, estimate_states
+from jaxcdpr.robot import PAPER_END, PAPER_START, Robot, paper_robot
+from jaxcdpr.simulate import SimulationResult, check_taut, simulate
+from jaxcdpr.sweep import perturb_masses
+
+__all__ = [
+    "PAPER_TABLE2",
+    "PAPER_TABLE3",
+    "StudyConfig",
+    "Estimate",
+    "StudyResult",
+    "simulate_paper_motion",
+    "measured_torques",
+    "run_estimators",
+    "reproduce",
+    "format_tables",
+]
+
+#: Table 2 of the paper: RMS errors against the "real system" (m, m/s).
+PAPER_TABLE2 = {
+    "EKF-P": {
+        "x": 1.13e-4,
+        "y": 1.32e-4,
+        "z": 2.04e-4,
+        "vx": 2.13e-3,
+        "vy": 2.24e-3,
+        "vz": 2.53e-3,
+    },
+    "EKF-UK": {
+        "x": 1.08e-4,
+        "y": 1.28e-4,
+        "z": 1.99e-4,
+        "vx": 2.18e-3,
+        "vy": 2.29e-3,
+        "vz": 2.55e-3,
+    },
+    "FK": {"x": 1.20e-4, "y": 1.26e-4, "z": 2.43e-4, "vx": 0.064, "vy": 0.059, "vz": 0.055},
+}
+#: Table 3 of the paper: RMS errors with the observers' masses perturbed in [0, +10 %].
+PAPER_TABLE3 = {
+    "EKF-P": {
+        "x": 1.13e-4,
+        "y": 1.30e-4,
+        "z": 2.04e-4,
+        "vx": 2.16e-3,
+        "vy": 2.23e-3,
+        "vz": 2.58e-3,
+    },
+    "EKF-UK": {
+        "x": 1.08e-4,
+        "y": 1.27e-4,
+        "z": 1.99e-4,
+        "vx": 2.21e-3,
+        "vy": 2.28e-3,
+        "vz": 2.60e-3,
+    },
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """Settings of the paper's study; the defaults are SPEC section 2's calibrated numbers.
+
+    Attributes:
+      dt: sample time of encoders, torques and observers, s.
+      duration: motion time of the quintic line, s.
+      substeps: RK4 substeps per sample of the "real system".
+      observer: parameters, noise and options of EKF-P and EKF-UK.
+      fk_cutoff_hz: low-pass bandwidth of the forward-kinematics baseline, Hz.
+      spread: Table 3's perturbation: ``m`` and each ``Jm`` scaled by ``1 + U[0, spread]``.
+      perturb: ``"inertia"`` (the paper: weight stays nominal) or ``"mass"`` (weight too).
+      seed: PRNG seed of the Table 3 draw (and of torque noise).
+      torque_noise: standard deviation of noise added to the torques the observers get, N m.
+    """
+
+    dt: float = 1e-3
+    duration: float = 2.0
+    substeps: int = 10
+    observer: ObserverConfig = ObserverConfig()
+    fk_cutoff_hz: float = 15.0
+    spread: float = 0.1
+    perturb: str = "inertia"
+    seed: int = 0
+    torque_noise: float = 0.0
+
+
+class Estimate(NamedTuple):
+    """Position and velocity estimates of one estimator, ``(T, d)`` each, m and m/s."""
+
+    p: Any
+    pd: Any
+    sd_p: Any = None
+    sd_pd: Any = None
+
+
+class StudyResult(NamedTuple):
+    """Everything :func:`reproduce` computed.
+
+    Attributes:
+      config: the :class:`StudyConfig` used.
+      robot: the true robot.
+      truth: the simulated "real system" (:class:`jaxcdpr.simulate.SimulationResult`).
+      estimates: ``{"EKF-P", "EKF-UK", "FK"}`` -> :class:`Estimate` (Table 2's runs).
+      perturbed_estimates: ``{"EKF-P", "EKF-UK"}`` -> :class:`Estimate` (Table 3's runs).
+      table2, table3: RMS objects per estimator (SPEC section 4).
+      perturbation: ``{"mass_scale": .., "inertia_scale": [..], "perturb": ..}`` of Table 3.
+      min_tension: lowest true cable tension along the motion, N.
+      seconds: wall time of the study, s.
+    """
+
+    config: StudyConfig
+    robot: Robot
+    truth: SimulationResult
+    estimates: dict
+    perturbed_estimates: dict
+    table2: dict
+    table3: dict
+    perturbation: dict
+    min_tension: float
+    seconds: float
+
+
+def simulate_paper_motion(robot: Robot, config: StudyConfig) -> SimulationResult:
+    """Plan the paper's motion, simulate the "real system" and refuse a slack cable."""
+    plan = plan_motion(robot, PAPER_START, PAPER_END, config.duration, config.dt)
+    sim = jax.jit(simulate, static_argnames=("dt", "substeps"))
+    return sim(robot, plan, dt=config.dt, substeps=config.substeps)
+
+
+def _ekf_estimate(result, d: int) -> Estimate:
+    qd, q = split_state(result.means)
+    vqd, vq = split_state(result.variances)
+    return Estimate(q[:, :d], qd[:, :d], jnp.sqrt(vq[:, :d]), jnp.sqrt(vqd[:, :d]))
+
+
+def measured_torques(truth: SimulationResult, config: StudyConfig):
+    """The torques the observers are given: the applied ones, plus noise if configured."""
+    if config.torque_noise <= 0:
+        return truth.tau
+    key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 1)
+    noise = jax.random.normal(key, truth.tau.shape, truth.tau.dtype)
+    return truth.tau + config.torque_noise * noise
+
+
+def run_estimators(
+    model: Robot, truth: SimulationResult, config: StudyConfig, *, fk: bool = True
+) -> dict[str, Estimate]:
+    """Run EKF-P, EKF-UK (and the FK baseline) with the observer's ``model`` on ``truth``."""
+    taus = measured_torques(truth, config)
+    out = {
+        name: _ekf_estimate(
+            estimate_states(
+                name, model, config.observer, truth.theta_measured, taus, config.dt, PAPER_START
+            ),
+            model.d,
+        )
+        for name in OBSERVER_NAMES
+    }
+    if fk:
+        enc = config.observer.encoders
+        thetas = config.observer.select(truth.theta_measured)
+        base = forward_kinematics_baseline(
+            model, thetas, config.dt, config.fk_cutoff_hz, encoders=enc
+        )
+        out["FK"] = Estimate(base.p, base.pd)
+    return out
+
+
+def _rms_table(estimates: dict[str, Estimate], truth: SimulationResult, d: int) -> dict:
+    p, pd = truth.q[:, :d], truth.qd[:, :d]
+    return {name: rms_errors(e.p, e.pd, p, pd) for name, e in estimates.items()}
+
+
+def reproduce(
+    config: StudyConfig | None = None,
+    robot: Robot | None = None,
+    *,
+    progress: Callable[[str], None] = lambda _: None,
+) -> StudyResult:
+    """Run the paper's study: Table 2, Table 3 (one draw) and the data of Figures 3-9.
+
+    Args:
+      config: study settings (default :class:`StudyConfig`, SPEC section 2).
+      robot: the true robot (default :func:`jaxcdpr.robot.paper_robot`).
+      progress: called with a short line at the start of each stage (the CLI prints them).
+
+    Raises:
+      jaxcdpr.simulate.SlackCableError: if a true cable tension goes negative.
+    """
+    start = time.perf_counter()
+    config = StudyConfig() if config is None else config
+    robot = paper_robot() if robot is None else robot
+    d = robot.d
+
+    progress("simulating the real system (projection model, RK4)")
+    truth = simulate_paper_motion(robot, config)
+    min_tension = check_taut(truth)
+
+    progress("running EKF-P, EKF-UK and forward kinematics (Table 2)")
+    estimates = run_estimators(robot, truth, config)
+    table2 = _rms_table(estimates, truth, d)
+
+    progress(f"running EKF-P and EKF-UK with perturbed masses, +U[0, {config.spread:g}] (Table 3)")
+    key = jax.random.PRNGKey(config.seed)
+    model = perturb_masses(robot, key, config.spread, perturb=config.perturb)
+    perturbed = run_estimators(model, truth, config, fk=False)
+    table3 = _rms_table(perturbed, truth, d)
+    perturbation = {
+        "perturb": config.perturb,
+        "spread": config.spread,
+        "seed": config.seed,
+        "mass_scale": float(model.mass / robot.mass),
+        "inertia_scale": [float(s) for s in model.motor_inertia / robot.motor_inertia],
+    }
+    return StudyResult(
+        config,
+        robot,
+        truth,
+        estimates,
+        perturbed,
+        table2,
+        table3,
+        perturbation,
+        min_tension,
+        time.perf_counter() - start,
+    )
+
+
+def format_tables(result: StudyResult) -> str:
+    """Tables 2 and 3 as text, each value beside the paper's (in parentheses)."""
+    keys = list(next(iter(result.table2.values())).keys())
+
+    def table(title, ours, paper):
+        names = list(ours)
+        lines = [title, f"{'':<10}" + "".join(f"{n + ' (paper)':>24}" for n in names)]
+        for k in keys:
+            unit = "m/s" if k.startswith("v") else "m"
+            cells = "".join(
+                f"{ours[n][k]:>11.3e} ({paper[n][k]:.2e})" if n in paper else f"{ours[n][k]:>24.3e}"
+                for n in names
+            )
+            lines.append(f"{k + ' [' + unit + ']':<10}{cells}")
+        return "\n".join(lines)
+
+    pert = result.perturbation
+    scales = ", ".join(f"{s:.4f}" for s in pert["inertia_scale"])
+    return "\n\n".join(
+        [
+            table("Table 2. RMS errors against the real system", result.table2, PAPER_TABLE2),
+            table(
+                f"Table 3. RMS errors with model mismatch (one draw, seed {pert['seed']}: "
+                f"m x {pert['mass_scale']:.4f}, Jm x [{scales}], {pert['perturb']} only)",
+                result.table3,
+                PAPER_TABLE3,
+            ),
+            "Note: the forward-kinematics velocity RMS is ~0.01-0.02 m/s, not the paper's ~0.06: a "
+            "first-order 15 Hz low-pass after numerical differentiation gives that for any sample "
+            "time from 0.1 to 10 ms (SPEC section 2); the paper's value needs a raw difference at "
+            "dt ~ 3.5 ms or a ~100 Hz cutoff.",
+        ]
+    )

@@ -1,0 +1,214 @@
+"""Vectorised Monte-Carlo sensitivity sweeps over the observers' mass model (Table 3, extended).
+
+Each draw is a perturbed robot pytree; one compiled program runs ``jax.vmap`` over a chunk of
+draws, and the chunk is split over every device JAX sees with ``jax.shard_map`` (one CPU, several
+host devices, several GPUs). Only the RMS errors leave the program: no state or covariance
+history is kept for a sweep, so memory is bounded by the chunk size.
+
+On a CPU, XLA runs a vmapped program on one core. To use every core, create one host device per
+core *before JAX initialises its backend*::
+
+    import os
+    os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count()}")
+    import jax
+
+The ``jaxcdpr`` command line does this for you unless ``XLA_FLAGS`` is already set.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jax.sharding import PartitionSpec
+
+from jaxcdpr.formulations.base import split_state
+from jaxcdpr.metrics import coordinate_names, rms
+from jaxcdpr.observers import OBSERVER_NAMES, ObserverConfig, estimate_states
+from jaxcdpr.robot import Robot, scale_masses
+from jaxcdpr.simulate import SimulationResult
+
+__all__ = [
+    "perturb_masses",
+    "draw_models",
+    "stack_robots",
+    "concat_robots",
+    "sweep",
+    "summarize",
+]
+
+
+def perturb_masses(
+    robot: Robot, key: Array, spread, *, law: str = "uniform", perturb: str = "inertia"
+) -> Robot:
+    """One draw of the observer's model: ``m`` and each ``Jm`` scaled independently.
+
+    Args:
+      key: a PRNG key.
+      spread: relative size of the perturbation.
+      law: ``"uniform"`` scales by ``1 + U[0, spread]`` (the paper's Table 3);
+        ``"symmetric"`` by ``1 + U[-spread, +spread]``.
+      perturb: ``"inertia"`` keeps the weight ``m g`` nominal (the paper's "entries of M");
+        ``"mass"`` scales the weight as well (an unknown payload).
+    """
+    if law not in ("uniform", "symmetric"):
+        raise ValueError(f"law: expected 'uniform' or 'symmetric', got {law!r}")
+    if perturb not in ("inertia", "mass"):
+        raise ValueError(f"perturb: expected 'inertia' or 'mass', got {perturb!r}")
+    u = jax.random.uniform(key, (robot.n + 1,), dtype=robot.mass.dtype)
+    if law == "symmetric":
+        u = 2.0 * u - 1.0
+    scales = 1.0 + spread * u
+    return scale_masses(robot, scales[0], scales[1:], keep_weight=perturb == "inertia")
+
+
+def draw_models(
+    robot: Robot,
+    key: Array,
+    draws: int,
+    spread,
+    *,
+    law: str = "uniform",
+    perturb: str = "inertia",
+) -> Robot:
+    """``draws`` perturbed models as one batched robot (every leaf has a leading ``draws`` axis).
+
+    Draw ``i`` uses ``jax.random.split(key, draws)[i]``, so a sweep is reproducible by seed.
+    """
+    if draws < 1:
+        raise ValueError(f"draws: expected a positive number of draws, got {draws}")
+    keys = jax.random.split(key, draws)
+    return jax.vmap(lambda k: perturb_masses(robot, k, spread, law=law, perturb=perturb))(keys)
+
+
+def stack_robots(robots: Sequence[Robot]) -> Robot:
+    """Stack same-shaped robots into one batched robot (user-supplied model arrays)."""
+    if not robots:
+        raise ValueError("stack_robots: expected at least one robot")
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *robots)
+
+
+def concat_robots(a: Robot, b: Robot) -> Robot:
+    """Concatenate two batched robots along the draw axis."""
+    return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, b)
+
+
+def _batch_size(models: Robot) -> int:
+    return int(jax.tree.leaves(models)[0].shape[0])
+
+
+def _gather(x: Array) -> np.ndarray:
+    if jax.process_count() > 1:  # pragma: no cover - multi-host only
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+@functools.lru_cache(maxsize=32)
+def _program(name: str, config: ObserverConfig, devices: tuple):
+    """The compiled sweep of one observer: vmap over draws, shard_map over devices (cached)."""
+
+    def per_draw(model, thetas, taus, p_true, v_true, p_start, dt):
+        result = estimate_states(name, model, config, thetas, taus, dt, p_start)
+        qd, q = split_state(result.means)
+        d = p_true.shape[-1]
+        return jnp.concatenate([rms(q[:, :d] - p_true), rms(qd[:, :d] - v_true)])
+
+    batched = jax.vmap(per_draw, in_axes=(0,) + (None,) * 6)
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("draws",))
+    specs = (PartitionSpec("draws"),) + (PartitionSpec(),) * 6
+    return jax.jit(
+        jax.shard_map(
+            batched, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("draws"), check_vma=False
+        )
+    )
+
+
+def sweep(
+    models: Robot,
+    truth: SimulationResult,
+    dt,
+    p_start: Array,
+    config: ObserverConfig | None = None,
+    *,
+    taus: Array | None = None,
+    observers: Sequence[str] = OBSERVER_NAMES,
+    chunk_size: int = 256,
+    devices: Sequence | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, np.ndarray]:
+    """RMS errors of each observer for each model in a batch of robots.
+
+    Args:
+      models: a batched :class:`~jaxcdpr.robot.Robot` (leading draw axis), e.g. from
+        :func:`draw_models` or :func:`stack_robots`.
+      truth: the simulated "real system": its encoder readings are the measurements (each
+        observer reads its own encoders), its applied torques the inputs, its states the
+        reference of the RMS errors.
+      dt: sample time, s.
+      p_start: ``(d,)`` where the robot starts at rest.
+      config: the observers' parameters (default :class:`ObserverConfig`; its
+        ``uk_method="cholesky"`` is about 2.5x faster batched than the SVD pseudoinverse and
+        equal while ``J M^-1/2`` has full row rank).
+      taus: ``(T, n)`` torques given to the observers instead of ``truth.tau`` (e.g. noisy).
+      observers: which of ``"EKF-P"``, ``"EKF-UK"`` to run.
+      chunk_size: draws per compiled call (rounded up to a multiple of the device count);
+        memory grows with it, speed saturates around a few hundred on a CPU.
+      devices: devices to split the draws over; default ``jax.devices()``.
+      progress: called as ``progress(done, total)`` after each chunk (chunks of all observers).
+
+    Returns:
+      ``{name: (draws, 2 d) array}`` of RMS errors per coordinate (``x, y, z, vx, vy, vz``).
+    """
+    for name in observers:
+        if name not in OBSERVER_NAMES:
+            raise ValueError(f"observers: expected names in {OBSERVER_NAMES}, got {name!r}")
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size: expected a positive integer, got {chunk_size}")
+    config = ObserverConfig() if config is None else config
+    thetas = truth.theta_measured
+    taus = truth.tau if taus is None else taus
+    devices = list(jax.devices() if devices is None else devices)
+    ndev = len(devices)
+    chunk = -(-min(chunk_size, _batch_size(models)) // ndev) * ndev
+    total = _batch_size(models)
+    n_chunks = -(-total // chunk)
+    d = truth.q.shape[-1] - thetas.shape[-1]
+    data = (thetas, taus, truth.q[:, :d], truth.qd[:, :d], jnp.asarray(p_start), jnp.asarray(dt))
+
+    results = {}
+    done = 0
+    for name in observers:
+        run = _program(name, config, tuple(devices))
+        parts = []
+        for c in range(n_chunks):
+            lo, hi = c * chunk, min((c + 1) * chunk, total)
+            idx = np.minimum(np.arange(lo, lo + chunk), hi - 1)  # pad with the last draw
+            batch = jax.tree.map(lambda x, i=idx: x[i], models)
+            parts.append(_gather(run(batch, *data))[: hi - lo])
+            done += 1
+            if progress is not None:
+                progress(done, n_chunks * len(observers))
+        results[name] = np.concatenate(parts)
+    return results
+
+
+def summarize(rms_draws: np.ndarray, d: int = 3) -> dict[str, dict[str, float]]:
+    """Mean, median, 95th percentile and worst RMS per coordinate over the draws.
+
+    Returns:
+      ``{"mean": RMS, "median": RMS, "p95": RMS, "max": RMS}`` with SPEC's RMS objects.
+    """
+    keys = coordinate_names(d)
+    stats = {
+        "mean": np.mean(rms_draws, axis=0),
+        "median": np.median(rms_draws, axis=0),
+        "p95": np.percentile(rms_draws, 95, axis=0),
+        "max": np.max(rms_draws, axis=0),
+    }
+    return {s: {k: float(v) for k, v in zip(keys, vals, strict=True)} for s, vals in stats.items()}

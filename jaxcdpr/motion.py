@@ -162,9 +162,11 @@ def plan_motion(
     bad = ~np.isfinite(tensions) | (tensions < t_min - tol) | (tensions > t_max + tol)
     if bad.any():
         k, i = np.argwhere(bad)[0]
+        # .tolist(): plain floats in the message (a list of NumPy scalars prints np.float64(..)).
+        start_m = np.round(np.asarray(start, dtype=float), 4).tolist()
+        end_m = np.round(np.asarray(end, dtype=float), 4).tolist()
         raise MotionInfeasibleError(
-            f"motion from {list(np.round(np.asarray(start), 4))} to "
-            f"{list(np.round(np.asarray(end), 4))} in {duration} s is not feasible: at "
+            f"motion from {start_m} to {end_m} in {duration} s is not feasible: at "
             f"t = {float(plan.trajectory.t[k]):.3f} s cable {i + 1} needs a tension of "
             f"{tensions[k, i]:.3g} N, outside [{t_min}, {t_max}] N (try a slower motion or "
             f"an end point inside the workspace)"

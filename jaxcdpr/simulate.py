@@ -61,7 +61,8 @@ def pd_gains(robot: Robot, controller: Controller) -> tuple[Array, Array]:
     """
     w = 2.0 * jnp.pi * controller.bandwidth_hz
     j_eff = robot.motor_inertia + 2.0 * robot.mass * robot.winch_radius**2 / robot.n
-    scale = 1.0 if controller.enabled else 0.0
+    # ``enabled`` may be a tracer when ``simulate`` is jitted with the controller as an argument.
+    scale = jnp.where(jnp.asarray(controller.enabled), 1.0, 0.0)
     return scale * j_eff * w**2, scale * 2.0 * controller.damping * j_eff * w
 
 

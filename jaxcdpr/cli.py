@@ -13,13 +13,27 @@ from pathlib import Path
 __all__ = ["main"]
 
 
+class UsageError(ValueError):
+    """A command-line value that cannot be used (exit status 2)."""
+
+
 def _progress(message: str) -> None:
     print(f"[jaxcdpr] {message}", file=sys.stderr, flush=True)
 
 
-def _fail(message: str) -> int:
-    print(f"jaxcdpr: error: {message}", file=sys.stderr)
-    return 2
+def _bar(label: str):
+    """A progress bar on stderr: ``show(done, total, loss=None)``."""
+
+    def show(done: int, total: int, loss: float | None = None) -> None:
+        width = 30
+        filled = int(width * done / max(total, 1))
+        tail = "" if loss is None else f"  loss {loss:.4f}"
+        end = "\n" if done == total else ""
+        bar = "#" * filled + "." * (width - filled)
+        print(f"\r[jaxcdpr] {label} [{bar}] {done}/{total}{tail}", end=end, file=sys.stderr,
+              flush=True)  # fmt: skip
+
+    return show
 
 
 def _write_json(path: str, payload: dict) -> None:
@@ -37,30 +51,46 @@ def _write_json(path: str, payload: dict) -> None:
     Path(path).write_text(text + "\n")
 
 
-def _reproduce(args) -> int:
+def _observer_names(choice: str) -> tuple[str, ...]:
+    from jaxcdpr.observers import OBSERVER_NAMES
+
+    return OBSERVER_NAMES if choice == "both" else (choice.upper(),)
+
+
+def _study_config(args, **overrides):
+    """A :class:`StudyConfig` from the options shared by the study commands."""
     from jaxcdpr.observers import ObserverConfig
-    from jaxcdpr.paper import PAPER_TABLE2, PAPER_TABLE3, StudyConfig, format_tables, reproduce
-    from jaxcdpr.plotting import plot_study
+    from jaxcdpr.paper import StudyConfig
+    from jaxcdpr.tuning import load_params
 
     encoders = None
-    if args.encoders:
-        if (
-            len(set(args.encoders)) != len(args.encoders)
-            or not all(1 <= i <= 4 for i in args.encoders)
-            or len(args.encoders) < 3
-        ):
-            return _fail(
-                f"--encoders: expected at least 3 distinct motors in 1..4, got {args.encoders}"
-            )
-        encoders = tuple(sorted(i - 1 for i in args.encoders))
-    config = StudyConfig(
-        seed=args.seed,
-        spread=args.spread,
-        perturb=args.perturb,
-        observer=ObserverConfig(
-            linearization=args.linearization, uk_method=args.uk_method, encoders=encoders
-        ),
+    if getattr(args, "encoders", None):
+        enc = args.encoders
+        if len(set(enc)) != len(enc) or not all(1 <= i <= 4 for i in enc) or len(enc) < 3:
+            raise UsageError(f"--encoders: expected at least 3 distinct motors in 1..4, got {enc}")
+        encoders = tuple(sorted(i - 1 for i in enc))
+    observer = ObserverConfig(
+        linearization=getattr(args, "linearization", "exact"),
+        uk_method=args.uk_method,
+        encoders=encoders,
     )
+    tuned = ()
+    if getattr(args, "params", None):
+        from jaxcdpr.robot import paper_robot
+
+        tuned = tuple(load_params(args.params, observer, robot=paper_robot()).items())
+    return StudyConfig(observer=observer, tuned=tuned, **overrides)
+
+
+def _rms_line(label: str, values: list[float]) -> str:
+    return f"{label:<9}" + "".join(f"{v:>11.3e}" for v in values)
+
+
+def _reproduce(args) -> int:
+    from jaxcdpr.paper import PAPER_TABLE2, PAPER_TABLE3, format_tables, reproduce
+    from jaxcdpr.plotting import plot_study
+
+    config = _study_config(args, seed=args.seed, spread=args.spread, perturb=args.perturb)
     result = reproduce(config, progress=_progress)
     print(format_tables(result))
     figures = []
@@ -72,9 +102,7 @@ def _reproduce(args) -> int:
         f"Done in {result.seconds:.1f} s (minimum true cable tension {result.min_tension:.2f} N)."
     )
     if args.json:
-        cfg = dataclasses.asdict(config)
-        cfg["observer"]["penalty"] = dict(config.observer.penalty._asdict())
-        cfg["observer"]["baumgarte"] = dict(config.observer.baumgarte._asdict())
+        cfg = dataclasses.asdict(dataclasses.replace(config, tuned=()))
         _write_json(
             args.json,
             {
@@ -86,105 +114,103 @@ def _reproduce(args) -> int:
                 "min_tension": result.min_tension,
                 "figures": figures,
                 "config": cfg,
+                "params": args.params,
             },
         )
     return 0
 
 
-def _progress_bar(label: str):
-    def show(done: int, total: int) -> None:
-        width = 30
-        filled = int(width * done / total)
-        end = "\n" if done == total else ""
-        bar = "#" * filled + "." * (width - filled)
-        print(f"\r[jaxcdpr] {label} [{bar}] {done}/{total}", end=end, file=sys.stderr, flush=True)
-
-    return show
-
-
 def _sweep(args) -> int:
-    import jax
-    import jax.numpy as jnp
-
-    from jaxcdpr.observers import OBSERVER_NAMES, ObserverConfig
-    from jaxcdpr.paper import PAPER_TABLE3, StudyConfig, simulate_paper_motion
-    from jaxcdpr.robot import PAPER_START, paper_robot
-    from jaxcdpr.simulate import check_taut
-    from jaxcdpr.sweep import concat_robots, draw_models, stack_robots, summarize, sweep
+    from jaxcdpr.metrics import coordinate_names
+    from jaxcdpr.paper import sweep_study
 
     if args.draws < 1:
-        return _fail(f"--draws: expected a positive number, got {args.draws}")
+        raise UsageError(f"--draws: expected a positive number, got {args.draws}")
     if args.spread < 0:
-        return _fail(f"--spread: expected a non-negative fraction, got {args.spread}")
+        raise UsageError(f"--spread: expected a non-negative fraction, got {args.spread}")
     if args.chunk_size < 1:
-        return _fail(f"--chunk-size: expected a positive number, got {args.chunk_size}")
-    import time
-
-    start = time.perf_counter()
-    names = OBSERVER_NAMES if args.filter == "both" else (args.filter.upper(),)
-    robot = paper_robot()
-    study = StudyConfig()
-    _progress("simulating the real system (projection model, RK4)")
-    truth = simulate_paper_motion(robot, study)
-    check_taut(truth)
-    draws = draw_models(
-        robot,
-        jax.random.PRNGKey(args.seed),
-        args.draws,
-        args.spread,
+        raise UsageError(f"--chunk-size: expected a positive number, got {args.chunk_size}")
+    names = _observer_names(args.filter)
+    out = sweep_study(
+        _study_config(args),
+        draws=args.draws,
+        spread=args.spread,
         law=args.law,
         perturb=args.perturb,
-    )
-    models = concat_robots(stack_robots([robot]), draws)  # draw 0 is the nominal model
-    config = ObserverConfig(uk_method=args.uk_method)
-    devices = jax.devices()
-    _progress(
-        f"{args.draws} draws x {len(names)} observer(s) over {len(devices)} "
-        f"{devices[0].platform} device(s), chunks of {args.chunk_size}"
-    )
-    rms = sweep(
-        models,
-        truth,
-        study.dt,
-        jnp.asarray(PAPER_START),
-        config,
+        seed=args.seed,
         observers=names,
         chunk_size=args.chunk_size,
-        progress=_progress_bar("sweep"),
+        progress=_progress,
+        chunk_progress=_bar("sweep"),
     )
-    seconds = time.perf_counter() - start
-    keys = list(PAPER_TABLE3["EKF-P"])
-    payload = {
-        "draws": args.draws,
-        "perturb": args.perturb,
-        "spread": args.spread,
-        "law": args.law,
-        "seed": args.seed,
-        "nominal": {},
-        "seconds": seconds,
-        "devices": [str(d) for d in devices],
-        "paper_table3": PAPER_TABLE3,
-    }
+    low = "-" if args.law == "symmetric" else "0"
+    which = "inertia only" if args.perturb == "inertia" else "weight too"
     for name in names:
-        nominal = dict(zip(keys, map(float, rms[name][0]), strict=True))
-        stats = summarize(rms[name][1:], robot.d)
-        payload["nominal"][name] = nominal
-        payload[name] = stats
-        print(
-            f"\n{name}: RMS over {args.draws} draws, m and Jm x 1+{args.law} "
-            f"[{'-' if args.law == 'symmetric' else '0'}, {args.spread:g}] ({args.perturb})"
-        )
-        print(
-            f"{'':<9}{'nominal':>11}{'mean':>11}{'median':>11}{'p95':>11}{'max':>11}"
-            f"{'paper T3':>11}"
-        )
-        for k in keys:
+        law = f"m and Jm x 1+U[{low}, {args.spread:g}] ({which})"
+        print(f"\n{name}: RMS over {args.draws} draws, {law}")
+        heads = ("nominal", "mean", "median", "p95", "max", "paper T3")
+        print(f"{'':<9}" + "".join(f"{h:>11}" for h in heads))
+        for k in coordinate_names(3):
             unit = "m/s" if k.startswith("v") else "m"
-            row = [nominal[k]] + [stats[s][k] for s in ("mean", "median", "p95", "max")]
-            cells = "".join(f"{v:>11.3e}" for v in row)
-            print(f"{k + ' [' + unit + ']':<9}{cells}{PAPER_TABLE3[name][k]:>11.2e}")
-    print(f"\nDone in {seconds:.1f} s.")
+            stats = [out[name][s][k] for s in ("mean", "median", "p95", "max")]
+            row = [out["nominal"][name][k], *stats, out["paper_table3"][name][k]]
+            print(_rms_line(f"{k} [{unit}]", row))
+    print(f"\nDone in {out['seconds']:.1f} s.")
     if args.json:
+        _write_json(args.json, out)
+    return 0
+
+
+def _tune(args) -> int:
+    from jaxcdpr.metrics import coordinate_names
+    from jaxcdpr.paper import PAPER_TABLE2, tuning_study
+    from jaxcdpr.plotting import plot_tuning
+    from jaxcdpr.tuning import save_params
+
+    if args.steps < 0:
+        raise UsageError(f"--steps: expected a non-negative number, got {args.steps}")
+    if args.draws < 1:
+        raise UsageError(f"--draws: expected a positive number, got {args.draws}")
+    if not args.learning_rate > 0:
+        raise UsageError(f"--learning-rate: expected a positive number, got {args.learning_rate}")
+    names = _observer_names(args.filter)
+    out = tuning_study(
+        _study_config(args),
+        observers=names,
+        steps=args.steps,
+        learning_rate=args.learning_rate,
+        draws=args.draws,
+        perturb=args.perturb,
+        seed=args.seed,
+        loss=args.loss,
+        progress=_progress,
+        step_progress=lambda name: _bar(f"tune {name}"),
+    )
+    for name in names:
+        res = out[name]
+        print(f"\n{name}: RMS before and after tuning (mean over {args.draws} perturbed models)")
+        heads = ("train", "-> after", "valid.", "-> after", "paper mot.", "paper T2")
+        print(f"{'':<9}" + "".join(f"{h:>11}" for h in heads))
+        for k in coordinate_names(3):
+            unit = "m/s" if k.startswith("v") else "m"
+            row = [res["before"]["train"][k], res["after"]["train"][k],
+                   res["before"]["validation"][k], res["after"]["validation"][k],
+                   res["paper_motion_after"][k], PAPER_TABLE2[name][k]]  # fmt: skip
+            print(_rms_line(f"{k} [{unit}]", row))
+        params = ", ".join(f"{k} = {v:.4g}" for k, v in res["params"].items() if k[-4:] != "diag")
+        print(f"tuned: {params}; loss {res['losses'][0]:.4f} -> {res['losses'][-1]:.4f}")
+    print(f"\nDone in {out['seconds']:.1f} s.")
+    if args.save:
+        save_params(args.save, {name: out[name]["config"] for name in names})
+        print(f"Parameters saved to {args.save} (use with --params).")
+    if not args.no_figures:
+        paths = plot_tuning({name: out[name] for name in names}, args.out)
+        print(f"Figures written to {', '.join(str(p) for p in paths)}")
+    if args.json:
+        payload = {
+            name: {k: v for k, v in out[name].items() if k != "config"} for name in names
+        }  # fmt: skip
+        payload["seconds"] = out["seconds"]
         _write_json(args.json, payload)
     return 0
 
@@ -194,28 +220,33 @@ def _parser() -> argparse.ArgumentParser:
         prog="jaxcdpr", description="State estimation of cable-driven parallel robots in JAX."
     )
     sub = parser.add_subparsers(dest="command", required=True)
+
+    def common(p, uk_default: str):
+        p.add_argument("--json", metavar="FILE", help="write machine-readable results here")
+        p.add_argument("--params", metavar="P.json", help="tuned parameters (from tune --save)")
+        p.add_argument(
+            "--uk-method",
+            choices=("pinv", "cholesky"),
+            default=uk_default,
+            help="EKF-UK: SVD pseudoinverse (paper) or Cholesky solve (equal here)",
+        )
+        p.add_argument("--seed", type=int, default=0, help="seed of the mass draws")
+        p.add_argument(
+            "--perturb",
+            choices=("inertia", "mass"),
+            default="inertia",
+            help="perturb the inertia only (the paper's Table 3) or the weight too",
+        )
+
     rep = sub.add_parser("reproduce", help="run the paper's study: Tables 2 and 3, Figures 3-9")
+    common(rep, "pinv")
     rep.add_argument("--out", default="jaxcdpr-out", help="folder for the figures (PNG)")
-    rep.add_argument("--json", metavar="FILE", help="write machine-readable results here")
-    rep.add_argument("--seed", type=int, default=0, help="seed of Table 3's mass draw")
     rep.add_argument("--spread", type=float, default=0.1, help="Table 3: masses x 1+U[0,spread]")
-    rep.add_argument(
-        "--perturb",
-        choices=("inertia", "mass"),
-        default="inertia",
-        help="Table 3: perturb the inertia only (paper) or the weight too",
-    )
     rep.add_argument(
         "--linearization",
         choices=("exact", "approximate"),
         default="exact",
         help="EKF transition Jacobian: jax.jacfwd, or the paper's eq. 21",
-    )
-    rep.add_argument(
-        "--uk-method",
-        choices=("pinv", "cholesky"),
-        default="pinv",
-        help="EKF-UK: SVD pseudoinverse (paper) or Cholesky solve",
     )
     rep.add_argument(
         "--encoders",
@@ -228,31 +259,35 @@ def _parser() -> argparse.ArgumentParser:
     rep.set_defaults(run=_reproduce)
 
     swp = sub.add_parser("sweep", help="Monte-Carlo mass-perturbation study (vmapped, sharded)")
+    common(swp, "cholesky")
     swp.add_argument("--filter", choices=("ekf-p", "ekf-uk", "both"), default="both")
     swp.add_argument("--draws", type=int, default=1000, help="number of random models")
     swp.add_argument("--spread", type=float, default=0.1, help="masses x 1+U[0,spread]")
     swp.add_argument(
-        "--perturb",
-        choices=("inertia", "mass"),
-        default="inertia",
-        help="perturb the inertia only (paper) or the weight too",
-    )
-    swp.add_argument(
         "--law",
         choices=("uniform", "symmetric"),
         default="uniform",
-        help="U[0, spread] (paper) or U[-spread, spread]",
+        help="U[0, spread] (the paper) or U[-spread, spread]",
     )
-    swp.add_argument("--seed", type=int, default=0)
     swp.add_argument("--chunk-size", type=int, default=256, help="draws per compiled call")
-    swp.add_argument(
-        "--uk-method",
-        choices=("pinv", "cholesky"),
-        default="cholesky",
-        help="EKF-UK solve (equal here; cholesky is ~2.5x faster batched)",
-    )
-    swp.add_argument("--json", metavar="FILE", help="write machine-readable results here")
     swp.set_defaults(run=_sweep)
+
+    tun = sub.add_parser("tune", help="tune the observers' parameters by gradient (optax)")
+    common(tun, "cholesky")
+    tun.add_argument("--filter", choices=("ekf-p", "ekf-uk", "both"), default="both")
+    tun.add_argument("--steps", type=int, default=60, help="Adam steps per observer")
+    tun.add_argument("--learning-rate", type=float, default=0.05, help="on the log parameters")
+    tun.add_argument("--draws", type=int, default=8, help="perturbed models per loss")
+    tun.add_argument(
+        "--loss",
+        choices=("rms", "nll"),
+        default="rms",
+        help="RMS error (needs truth) or innovations' negative log-likelihood",
+    )
+    tun.add_argument("--save", metavar="P.json", help="write the tuned parameters here")
+    tun.add_argument("--out", default="jaxcdpr-out", help="folder for the tuning figures")
+    tun.add_argument("--no-figures", action="store_true", help="skip writing the figures")
+    tun.set_defaults(run=_tune)
     return parser
 
 
@@ -270,11 +305,19 @@ def main(argv: list[str] | None = None) -> int:
     from jaxcdpr.motion import MotionInfeasibleError
     from jaxcdpr.robot import RobotFileError
     from jaxcdpr.simulate import SlackCableError
+    from jaxcdpr.tuning import ParamsFileError
 
     try:
         return args.run(args)
-    except (RobotFileError, MotionInfeasibleError, SlackCableError) as err:
-        return _fail(str(err))
+    except (
+        UsageError,
+        RobotFileError,
+        ParamsFileError,
+        MotionInfeasibleError,
+        SlackCableError,
+    ) as err:
+        print(f"jaxcdpr: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -31,6 +31,10 @@ class FilterResult(NamedTuple):
       innovations: ``(T, ny)`` ``y_k - h(x_{k|k-1})`` (zero where a measurement is missing).
       innovation_covariances: ``(T, ny, ny)`` ``S_k = H P_{k|k-1} H^T + R``, or ``None``.
       log_likelihood: ``()`` sum of the Gaussian log-densities of the observed innovations.
+      nis: ``(T,)`` normalised innovation squared ``v^T S^-1 v`` over the observed components
+        (zero at a step without measurement).
+      final_mean, final_covariance: the prediction for the step after the last, i.e. the
+        prior to continue filtering the next chunk of a long log.
     """
 
     means: Array
@@ -39,6 +43,9 @@ class FilterResult(NamedTuple):
     innovations: Array
     innovation_covariances: Array | None
     log_likelihood: Array
+    nis: Array
+    final_mean: Array
+    final_covariance: Array
 
 
 def symmetrize(a: Array) -> Array:
@@ -58,6 +65,7 @@ def extended_kalman_filter(
     *,
     f_jacobian: Callable[[Array, Array], Array] | None = None,
     return_covariances: bool = False,
+    checkpoint: bool = False,
 ) -> FilterResult:
     """Run an EKF over a measurement sequence.
 
@@ -71,6 +79,9 @@ def extended_kalman_filter(
       us: ``(T, nu)`` inputs; ``u_k`` drives the transition from ``k`` to ``k + 1``.
       f_jacobian: ``F(x, u) = df/dx``; default ``jax.jacfwd(f)``.
       return_covariances: also return the full covariance histories (memory ``T nx^2``).
+      checkpoint: wrap the step in ``jax.checkpoint``: reverse-mode gradients then store only
+        the carry ``(x, P)`` per step and recompute the step's internals on the way back
+        (about one more forward pass of compute for a memory of ``T (nx + nx^2)`` numbers).
 
     Returns:
       :class:`FilterResult`.
@@ -99,24 +110,25 @@ def extended_kalman_filter(
         logdet_missing = jnp.sum(jnp.where(observed, 0.0, jnp.log(jnp.diagonal(R))))
         quad = innovation @ jsl.cho_solve(chol, innovation)
         ll = -0.5 * (quad + logdet - logdet_missing + jnp.sum(observed) * log2pi)
-        return new_mean, new_cov, innovation, S, ll
+        return new_mean, new_cov, innovation, S, ll, quad
 
     def body(carry, inputs):
         mean, cov, ll = carry
         y, u = inputs
-        mean, cov, innovation, S, ll_k = update(mean, cov, y)
+        mean, cov, innovation, S, ll_k, nis = update(mean, cov, y)
         F = jac_f(mean, u)
         pred_mean = f(mean, u)
         pred_cov = symmetrize(F @ cov @ F.T + Q)
-        out = (mean, jnp.diagonal(cov), innovation)
+        out = (mean, jnp.diagonal(cov), innovation, nis)
         if return_covariances:
             out = out + (cov, S)
         return (pred_mean, pred_cov, ll + ll_k), out
 
     init = (x0, P0, jnp.zeros((), dtype=x0.dtype))
-    (_, _, ll), out = jax.lax.scan(body, init, (ys, us))
+    step = jax.checkpoint(body) if checkpoint else body
+    (last_mean, last_cov, ll), out = jax.lax.scan(step, init, (ys, us))
     if return_covariances:
-        means, variances, innovations, covs, S = out
+        means, variances, innovations, nis, covs, S = out
     else:
-        (means, variances, innovations), covs, S = out, None, None
-    return FilterResult(means, variances, covs, innovations, S, ll)
+        (means, variances, innovations, nis), covs, S = out, None, None
+    return FilterResult(means, variances, covs, innovations, S, ll, nis, last_mean, last_cov)

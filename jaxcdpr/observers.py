@@ -119,7 +119,8 @@ def approximate_transition_jacobian(accel: Accel, robot: Robot, params, dt):
 
 
 @functools.partial(
-    jax.jit, static_argnames=("accel", "encoders", "linearization", "return_covariances")
+    jax.jit,
+    static_argnames=("accel", "encoders", "linearization", "return_covariances", "checkpoint"),
 )
 def run_observer(
     accel: Accel,
@@ -136,6 +137,7 @@ def run_observer(
     encoders: tuple[int, ...] | None = None,
     linearization: str = "exact",
     return_covariances: bool = False,
+    checkpoint: bool = False,
 ) -> FilterResult:
     """Run a CDPR EKF built on any formulation over encoder angles and torques.
 
@@ -152,6 +154,7 @@ def run_observer(
       linearization: ``"exact"`` (``jax.jacfwd`` of the transition) or ``"approximate"``
         (eq. 21, :func:`approximate_transition_jacobian`).
       return_covariances: keep the full covariance histories.
+      checkpoint: ``jax.checkpoint`` each filter step (bounded memory for long gradients).
 
     Returns:
       :class:`jaxcdpr.ekf.FilterResult` whose means are ``x_{k|k} = [qd; q]``.
@@ -174,6 +177,7 @@ def run_observer(
         taus,
         f_jacobian=f_jac,
         return_covariances=return_covariances,
+        checkpoint=checkpoint,
     )
 
 
@@ -226,6 +230,9 @@ class ObserverConfig:
       encoders: motors that carry an encoder (0-based indices; ``None``: all).
       linearization: ``"exact"`` (``jax.jacfwd``) or ``"approximate"`` (eq. 21).
       uk_method: ``"pinv"`` (the paper's SVD pseudoinverse) or ``"cholesky"``.
+      q_diag: the full diagonal of ``Q`` (``2 (d + n)`` values, e.g. tuned); overrides the
+        three ``q_*`` numbers.
+      r_diag: the diagonal of ``R`` (one value per encoder used); default ``Delta^2 / 12``.
     """
 
     penalty: PenaltyParams = PenaltyParams(1e5, 1.0, 50.0)
@@ -237,16 +244,29 @@ class ObserverConfig:
     encoders: tuple[int, ...] | None = None
     linearization: str = "exact"
     uk_method: str = "pinv"
+    q_diag: tuple[float, ...] | None = None
+    r_diag: tuple[float, ...] | None = None
 
     def noise(self, robot: Robot) -> tuple[Array, Array]:
         """``(Q, R)`` for ``robot`` (see :func:`default_noise`)."""
-        return default_noise(
+        Q, R = default_noise(
             robot,
             self.encoders,
             q_velocity=self.q_velocity,
             q_motor_speed=self.q_motor_speed,
             q_position=self.q_position,
         )
+        for key, value, default in (("q_diag", self.q_diag, Q), ("r_diag", self.r_diag, R)):
+            if value is not None and len(value) != default.shape[0]:
+                raise ValueError(
+                    f"{key}: expected {default.shape[0]} values for this robot and encoder "
+                    f"set, got {len(value)}"
+                )
+        if self.q_diag is not None:
+            Q = jnp.diag(jnp.asarray(self.q_diag, dtype=Q.dtype))
+        if self.r_diag is not None:
+            R = jnp.diag(jnp.asarray(self.r_diag, dtype=R.dtype))
+        return Q, R
 
     def select(self, thetas: Array) -> Array:
         """The columns of ``(T, n)`` angles read by this observer's encoders."""

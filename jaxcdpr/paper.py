@@ -1,4 +1,4 @@
-"""The paper's study (Section 4): Table 2, Table 3 and the data of Figures 3-9.
+"""The paper's study (Section 4): Table 2, Table 3 and the data of Figures 3-9, and its extensions.
 
 One function, :func:`reproduce`, simulates the "real system" along the paper's motion with the
 calibrated numbers of SPEC section 2, runs EKF-P, EKF-UK and the forward-kinematics baseline,
@@ -10,20 +10,37 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxcdpr.baselines import forward_kinematics_baseline
 from jaxcdpr.formulations.base import split_state
-from jaxcdpr.metrics import rms_errors
+from jaxcdpr.metrics import coordinate_names, rms_errors
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.observers import OBSERVER_NAMES, ObserverConfig, estimate_states
 from jaxcdpr.robot import PAPER_END, PAPER_START, Robot, paper_robot
 from jaxcdpr.simulate import SimulationResult, check_taut, simulate
-from jaxcdpr.sweep import perturb_masses
+from jaxcdpr.sweep import (
+    concat_robots,
+    draw_models,
+    perturb_masses,
+    stack_robots,
+    summarize,
+    sweep,
+)
+from jaxcdpr.tuning import (
+    init_params,
+    motion_data,
+    natural_history,
+    natural_params,
+    rms_per_coordinate,
+    tune,
+    tuned_config,
+)
 
 __all__ = [
     "PAPER_TABLE2",
@@ -36,6 +53,9 @@ __all__ = [
     "run_estimators",
     "reproduce",
     "format_tables",
+    "sweep_study",
+    "tuning_study",
+    "VALIDATION_END",
 ]
 
 #: Table 2 of the paper: RMS errors against the "real system" (m, m/s).
@@ -88,6 +108,8 @@ class StudyConfig:
       duration: motion time of the quintic line, s.
       substeps: RK4 substeps per sample of the "real system".
       observer: parameters, noise and options of EKF-P and EKF-UK.
+      tuned: ``((name, ObserverConfig), ...)`` replacing ``observer`` for the named observers
+        (e.g. from :func:`jaxcdpr.tuning.load_params`).
       fk_cutoff_hz: low-pass bandwidth of the forward-kinematics baseline, Hz.
       spread: Table 3's perturbation: ``m`` and each ``Jm`` scaled by ``1 + U[0, spread]``.
       perturb: ``"inertia"`` (the paper: weight stays nominal) or ``"mass"`` (weight too).
@@ -99,11 +121,16 @@ class StudyConfig:
     duration: float = 2.0
     substeps: int = 10
     observer: ObserverConfig = ObserverConfig()
+    tuned: tuple[tuple[str, ObserverConfig], ...] = ()
     fk_cutoff_hz: float = 15.0
     spread: float = 0.1
     perturb: str = "inertia"
     seed: int = 0
     torque_noise: float = 0.0
+
+    def observer_config(self, name: str) -> ObserverConfig:
+        """The configuration of observer ``name``: its tuned one if given, else ``observer``."""
+        return dict(self.tuned).get(name, self.observer)
 
 
 class Estimate(NamedTuple):
@@ -172,7 +199,13 @@ def run_estimators(
     out = {
         name: _ekf_estimate(
             estimate_states(
-                name, model, config.observer, truth.theta_measured, taus, config.dt, PAPER_START
+                name,
+                model,
+                config.observer_config(name),
+                truth.theta_measured,
+                taus,
+                config.dt,
+                PAPER_START,
             ),
             model.d,
         )
@@ -281,3 +314,151 @@ def format_tables(result: StudyResult) -> str:
             "dt ~ 3.5 ms or a ~100 Hz cutoff.",
         ]
     )
+
+
+def _nominal_and_draws(robot: Robot, key, draws: int, spread, law: str, perturb: str) -> Robot:
+    models = draw_models(robot, key, draws, spread, law=law, perturb=perturb)
+    return concat_robots(stack_robots([robot]), models)
+
+
+def sweep_study(
+    config: StudyConfig | None = None,
+    *,
+    draws: int = 1000,
+    spread: float = 0.1,
+    law: str = "uniform",
+    perturb: str = "inertia",
+    seed: int = 0,
+    observers: Sequence[str] = OBSERVER_NAMES,
+    chunk_size: int = 256,
+    progress: Callable[[str], None] = lambda _: None,
+    chunk_progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Table 3 as a distribution: RMS statistics over ``draws`` perturbed observer models.
+
+    The nominal model runs in the same compiled program (as draw 0). Returns SPEC section 4's
+    sweep object: ``{"draws", "perturb", "spread", "nominal": {name: RMS}, name: {"mean",
+    "median", "p95", "max"}, "seconds", ...}``.
+    """
+    start = time.perf_counter()
+    config = StudyConfig() if config is None else config
+    robot = paper_robot()
+    progress("simulating the real system (projection model, RK4)")
+    truth = simulate_paper_motion(robot, config)
+    check_taut(truth)
+    models = _nominal_and_draws(robot, jax.random.PRNGKey(seed), draws, spread, law, perturb)
+    devices = jax.devices()
+    progress(
+        f"{draws} draws x {len(observers)} observer(s) over {len(devices)} "
+        f"{devices[0].platform} device(s), chunks of {chunk_size}"
+    )
+    rms = sweep(
+        models,
+        truth,
+        config.dt,
+        jnp.asarray(PAPER_START),
+        {name: config.observer_config(name) for name in observers},
+        taus=measured_torques(truth, config),
+        observers=observers,
+        chunk_size=chunk_size,
+        progress=chunk_progress,
+    )
+    keys = coordinate_names(robot.d)
+    out = {
+        "draws": draws,
+        "perturb": perturb,
+        "spread": spread,
+        "law": law,
+        "seed": seed,
+        "nominal": {n: dict(zip(keys, map(float, rms[n][0]), strict=True)) for n in observers},
+    }
+    for name in observers:
+        out[name] = summarize(rms[name][1:], robot.d)
+    out["devices"] = [str(d) for d in devices]
+    out["paper_table3"] = PAPER_TABLE3
+    out["seconds"] = time.perf_counter() - start
+    return out
+
+
+#: End of the held-out validation motion of :func:`tuning_study` (start: the paper's ``P_i``).
+VALIDATION_END = (0.7, 1.05, 1.3)
+
+
+def tuning_study(
+    config: StudyConfig | None = None,
+    *,
+    observers: Sequence[str] = OBSERVER_NAMES,
+    steps: int = 60,
+    learning_rate: float = 0.05,
+    draws: int = 8,
+    perturb: str = "inertia",
+    seed: int = 0,
+    loss: str = "rms",
+    trainable: Sequence[str] | None = None,
+    progress: Callable[[str], None] = lambda _: None,
+    step_progress: Callable[[str], Callable[[int, int, float], None]] | None = None,
+) -> dict:
+    """Tune EKF-P and EKF-UK on the paper's motion and check them on a held-out one.
+
+    Training: the paper's motion, ``draws`` observer models with Table 3's law (seed ``seed``).
+    Validation: a different motion (to :data:`VALIDATION_END`) and different draws
+    (seed ``seed + 1``). Also reported: Table 2's case (nominal model, paper's motion) with the
+    tuned parameters.
+
+    Returns:
+      ``{name: {"before": {"train": RMS, "validation": RMS}, "after": {...},
+      "paper_motion_after": RMS, "params": {...}, "losses": [...], "history": {...},
+      "config": ObserverConfig}, "seconds": ..}``; RMS objects average over the draws.
+    """
+    start = time.perf_counter()
+    config = StudyConfig() if config is None else config
+    robot = paper_robot()
+    keys = coordinate_names(robot.d)
+    progress("simulating the training (paper) and validation motions")
+    train_truth = simulate_paper_motion(robot, config)
+    check_taut(train_truth)
+    plan = plan_motion(robot, PAPER_START, VALIDATION_END, config.duration, config.dt)
+    sim = jax.jit(simulate, static_argnames=("dt", "substeps"))
+    val_truth = sim(robot, plan, dt=config.dt, substeps=config.substeps)
+    check_taut(val_truth)
+    train = motion_data(train_truth, robot.d, PAPER_START)
+    val = motion_data(val_truth, robot.d, PAPER_START)
+    key = jax.random.PRNGKey(seed)
+    train_models = draw_models(robot, key, draws, config.spread, perturb=perturb)
+    val_models = draw_models(robot, jax.random.fold_in(key, 1), draws, config.spread,
+                             perturb=perturb)  # fmt: skip
+    nominal = stack_robots([robot])
+
+    def table(name, params, models, data, cfg):
+        values = np.mean(np.asarray(rms_per_coordinate(name, params, models, data, cfg, config.dt)),
+                         axis=0)  # fmt: skip
+        return dict(zip(keys, map(float, values), strict=True))
+
+    out = {}
+    for name in observers:
+        cfg = config.observer_config(name)
+        p0 = init_params(robot, cfg)
+        before = {"train": table(name, p0, train_models, train, cfg),
+                  "validation": table(name, p0, val_models, val, cfg)}  # fmt: skip
+        progress(f"tuning {name}: {steps} Adam steps on {draws} perturbed models ({perturb})")
+        result = tune(
+            name, train_models, train, cfg, config.dt, init=p0, steps=steps,
+            learning_rate=learning_rate, trainable=trainable, loss=loss,
+            progress=None if step_progress is None else step_progress(name),
+        )  # fmt: skip
+        after = {"train": table(name, result.params, train_models, train, cfg),
+                 "validation": table(name, result.params, val_models, val, cfg)}  # fmt: skip
+        tuned = tuned_config(result.params, cfg)
+        out[name] = {
+            "before": before,
+            "after": after,
+            "paper_motion_after": table(name, result.params, nominal, train, cfg),
+            "params": natural_params(name, result.params),
+            "losses": result.losses.tolist(),
+            "history": {
+                k: np.asarray(v).tolist() for k, v in natural_history(name, result.history).items()
+            },
+            "config": tuned,
+        }
+    out["seconds"] = time.perf_counter() - start
+    return out

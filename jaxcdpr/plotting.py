@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_study"]
+__all__ = ["plot_study", "plot_tuning"]
 
 _AXES = ("x", "y", "z")
 
@@ -76,4 +76,40 @@ def plot_study(result, out_dir) -> list[Path]:
             slug = name.lower().replace("-", "_")
             paths.append(_save(plt, fig, out / f"fig{number}_{slug}_{kind}_errors.png"))
             number += 1
+    return paths
+
+
+def plot_tuning(results: dict, out_dir) -> list[Path]:
+    """Loss vs iteration and parameter trajectories of a tuning run; return the PNG paths.
+
+    Args:
+      results: ``{name: {"losses": [...], "history": {param: (steps + 1, ...)}}}`` as
+        returned by :func:`jaxcdpr.paper.tuning_study`.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    plt, fig, (ax,) = _figure(1)
+    for name, res in results.items():
+        ax.plot(np.asarray(res["losses"]), label=name)
+    ax.set_xlabel("Adam step")
+    ax.set_ylabel("loss (normalised RMS)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.suptitle("Tuning: training loss")
+    paths = [_save(plt, fig, out / "tune_loss.png")]
+
+    plt, fig, axes = _figure(len(results))
+    for ax, (name, res) in zip(axes, results.items(), strict=True):
+        for i, (key, values) in enumerate(res["history"].items()):
+            v = np.asarray(values).reshape(len(values), -1)
+            ratio = v / v[:1]
+            lines = ax.plot(ratio, color=f"C{i}", lw=1.2 if ratio.shape[1] == 1 else 0.7)
+            lines[0].set_label(key)
+        ax.set_yscale("log")
+        ax.set_ylabel(f"{name}: value / start")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=3)
+    axes[-1].set_xlabel("Adam step")
+    fig.suptitle("Tuning: parameter trajectories (each Q and R entry a thin line)")
+    paths.append(_save(plt, fig, out / "tune_params.png"))
     return paths

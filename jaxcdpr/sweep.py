@@ -18,7 +18,7 @@ The ``jaxcdpr`` command line does this for you unless ``XLA_FLAGS`` is already s
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -134,7 +134,7 @@ def sweep(
     truth: SimulationResult,
     dt,
     p_start: Array,
-    config: ObserverConfig | None = None,
+    config: ObserverConfig | Mapping[str, ObserverConfig] | None = None,
     *,
     taus: Array | None = None,
     observers: Sequence[str] = OBSERVER_NAMES,
@@ -152,7 +152,8 @@ def sweep(
         reference of the RMS errors.
       dt: sample time, s.
       p_start: ``(d,)`` where the robot starts at rest.
-      config: the observers' parameters (default :class:`ObserverConfig`; its
+      config: the observers' parameters, one for all or ``{name: config}`` (default
+        :class:`ObserverConfig`; its
         ``uk_method="cholesky"`` is about 2.5x faster batched than the SVD pseudoinverse and
         equal while ``J M^-1/2`` has full row rank).
       taus: ``(T, n)`` torques given to the observers instead of ``truth.tau`` (e.g. noisy).
@@ -170,7 +171,9 @@ def sweep(
             raise ValueError(f"observers: expected names in {OBSERVER_NAMES}, got {name!r}")
     if chunk_size < 1:
         raise ValueError(f"chunk_size: expected a positive integer, got {chunk_size}")
-    config = ObserverConfig() if config is None else config
+    configs = {n: ObserverConfig() if config is None else config for n in observers}
+    if isinstance(config, Mapping):
+        configs = {n: config.get(n, ObserverConfig()) for n in observers}
     thetas = truth.theta_measured
     taus = truth.tau if taus is None else taus
     devices = list(jax.devices() if devices is None else devices)
@@ -184,7 +187,7 @@ def sweep(
     results = {}
     done = 0
     for name in observers:
-        run = _program(name, config, tuple(devices))
+        run = _program(name, configs[name], tuple(devices))
         parts = []
         for c in range(n_chunks):
             lo, hi = c * chunk, min((c + 1) * chunk, total)

@@ -215,6 +215,114 @@ def _tune(args) -> int:
     return 0
 
 
+def _simulate(args) -> int:
+    import jax
+    import numpy as np
+
+    from jaxcdpr.logs import EstimateWriter, write_log
+    from jaxcdpr.motion import plan_motion
+    from jaxcdpr.robot import load_robot
+    from jaxcdpr.simulate import check_taut, simulate
+
+    robot = load_robot(args.robot)
+    if not (args.dt > 0 and args.duration > 0):
+        raise UsageError(f"--dt and --duration: expected positive seconds, got {args.dt}, "
+                         f"{args.duration}")  # fmt: skip
+    start = np.asarray(robot.home)
+    end = start + 0.1 if args.to is None else np.asarray(args.to, dtype=float)
+    if end.shape != start.shape:
+        raise UsageError(f"--to: expected {robot.d} coordinates for this robot, got {len(end)}")
+    encoders = _encoders(args.encoders, robot)
+    _progress(f"planning {robot.name}: {start.tolist()} -> {end.tolist()} in {args.duration} s")
+    plan = plan_motion(robot, start, end, args.duration, args.dt, hold=args.hold,
+                       t_min=args.t_min)  # fmt: skip
+    _progress("simulating the real system (projection model, RK4)")
+    truth = jax.jit(simulate, static_argnames=("dt",))(robot, plan, dt=args.dt)
+    lowest = float(np.min(np.asarray(truth.tensions)))
+    if not args.allow_slack:
+        lowest = check_taut(truth)
+    idx = list(encoders)
+    write_log(args.log, robot, np.asarray(truth.t), np.asarray(truth.theta_measured)[:, idx],
+              np.asarray(truth.tau), encoders=encoders, counts=args.counts)  # fmt: skip
+    print(f"wrote {len(truth.t)} samples to {args.log} (lowest true tension {lowest:.2f} N)")
+    if args.truth:
+        d = robot.d
+        q, qd = np.asarray(truth.q), np.asarray(truth.qd)
+        zeros = np.zeros((len(truth.t), d))
+        with EstimateWriter(args.truth, robot) as out:
+            out.write(truth.t, q[:, :d], qd[:, :d], q[:, d:], qd[:, d:], truth.tensions,
+                      zeros, zeros)  # fmt: skip
+            out.commit()
+        print(f"wrote the true states to {args.truth}")
+    return 0
+
+
+def _encoders(chosen, robot) -> tuple[int, ...]:
+    if not chosen:
+        return tuple(range(robot.n))
+    if len(set(chosen)) != len(chosen) or not all(1 <= i <= robot.n for i in chosen):
+        raise UsageError(f"--encoders: expected distinct motors in 1..{robot.n}, got {chosen}")
+    if len(chosen) < robot.d:
+        raise UsageError(f"--encoders: expected at least {robot.d} motors, got {chosen}")
+    return tuple(sorted(i - 1 for i in chosen))
+
+
+def _estimate(args) -> int:
+    import itertools
+
+    from jaxcdpr.estimation import EstimationDivergedError, estimate_log, robot_observer_config
+    from jaxcdpr.logs import EstimateWriter, iter_log
+    from jaxcdpr.robot import load_robot
+    from jaxcdpr.tuning import ParamsFileError, load_params
+
+    robot = load_robot(args.robot)
+    name = args.filter.upper()
+    chunks = iter_log(args.log, robot, chunk_rows=args.chunk_rows)
+    first = next(chunks)  # validates the header and the first chunk before anything runs
+    config = robot_observer_config(robot, first.dt, first.encoders)
+    if args.params:
+        tuned = load_params(args.params, config)
+        if name not in tuned:
+            raise ParamsFileError(f"{args.params}: has no parameters for {name}")
+        config = tuned[name]
+        try:
+            config.noise(robot)
+        except ValueError as err:
+            raise ParamsFileError(f"{args.params}: {name}.{err}") from None
+    _progress(f"estimating with {name} on {robot.name} ({robot.n} cables, encoders "
+              f"{[i + 1 for i in first.encoders]}, dt = {first.dt:g} s)")  # fmt: skip
+    try:
+        with EstimateWriter(args.out, robot, extra=("nis",)) as writer:
+            report = estimate_log(
+                robot, itertools.chain([first], chunks), observer=name, config=config,
+                writer=writer, slack_threshold=args.slack_threshold,
+                progress=lambda rows: _progress(f"{rows} rows"),
+            )  # fmt: skip
+            writer.commit()
+    except EstimationDivergedError as err:
+        print(f"jaxcdpr: error: {err}", file=sys.stderr)
+        return 1
+    for event in report.warnings:
+        if event["kind"] == "slack":
+            what = (f"cable {event['cable']} tension below {args.slack_threshold:g} N "
+                    f"(lowest {event['value']:.3g} N): slack risk")  # fmt: skip
+        else:
+            what = f"innovations inconsistent (windowed NIS up to {event['value']:.3g})"
+        print(f"jaxcdpr: warning: {what}, t = {event['t_start']:.3f} .. {event['t_end']:.3f} s",
+              file=sys.stderr)  # fmt: skip
+    print(f"wrote {report.rows} estimates to {args.out} ({report.duration:.3f} s of log; "
+          f"lowest estimated tension {report.min_tension:.2f} N; mean NIS {report.mean_nis:.2f} "
+          f"for {len(report.encoders)} encoders; {len(report.warnings)} warning(s))")  # fmt: skip
+    if args.json:
+        _write_json(args.json, {
+            "observer": name, "rows": report.rows, "duration": report.duration,
+            "dt": report.dt, "encoders": [i + 1 for i in report.encoders],
+            "min_tension": report.min_tension, "mean_nis": report.mean_nis,
+            "warnings": report.warnings, "out": args.out,
+        })  # fmt: skip
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxcdpr", description="State estimation of cable-driven parallel robots in JAX."
@@ -288,6 +396,57 @@ def _parser() -> argparse.ArgumentParser:
     tun.add_argument("--out", default="jaxcdpr-out", help="folder for the tuning figures")
     tun.add_argument("--no-figures", action="store_true", help="skip writing the figures")
     tun.set_defaults(run=_tune)
+
+    sim = sub.add_parser("simulate", help="simulate a robot file and write an encoder/torque log")
+    sim.add_argument("--robot", required=True, metavar="ROBOT.toml", help="robot file or 'paper'")
+    sim.add_argument(
+        "--to",
+        type=float,
+        nargs="+",
+        metavar="X",
+        help="end point (default: home + 0.1 m on every axis)",
+    )
+    sim.add_argument("--duration", type=float, default=2.0, help="motion time, s")
+    sim.add_argument("--hold", type=float, default=0.0, help="time at rest at the end, s")
+    sim.add_argument("--dt", type=float, default=1e-3, help="sample time, s")
+    sim.add_argument("--log", required=True, metavar="LOG.csv", help="where the log goes")
+    sim.add_argument("--truth", metavar="TRUTH.csv", help="also write the true states")
+    sim.add_argument("--counts", action="store_true", help="log integer counts, not angles")
+    sim.add_argument(
+        "--encoders",
+        type=int,
+        nargs="+",
+        metavar="I",
+        help="motors (1-based) with an encoder; default all",
+    )
+    sim.add_argument("--t-min", type=float, default=5.0, help="lowest planned tension, N")
+    sim.add_argument(
+        "--allow-slack",
+        action="store_true",
+        help="write the log even if a true tension goes negative",
+    )
+    sim.set_defaults(run=_simulate)
+
+    est = sub.add_parser("estimate", help="run an observer over a log (CSV in, CSV out)")
+    est.add_argument("--robot", required=True, metavar="ROBOT.toml", help="robot file or 'paper'")
+    est.add_argument("--log", required=True, metavar="LOG.csv")
+    est.add_argument("--filter", choices=("ekf-p", "ekf-uk"), default="ekf-p")
+    est.add_argument("--params", metavar="P.json", help="tuned parameters (from tune --save)")
+    est.add_argument("--out", required=True, metavar="EST.csv", help="where the estimates go")
+    est.add_argument("--json", metavar="FILE", help="write a summary with the warnings here")
+    est.add_argument(
+        "--slack-threshold",
+        type=float,
+        default=1.0,
+        help="warn when an estimated tension drops below this, N",
+    )
+    est.add_argument(
+        "--chunk-rows",
+        type=int,
+        default=100_000,
+        help="rows filtered per compiled call (bounds memory on long logs)",
+    )
+    est.set_defaults(run=_estimate)
     return parser
 
 
@@ -302,6 +461,7 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    from jaxcdpr.logs import LogFileError
     from jaxcdpr.motion import MotionInfeasibleError
     from jaxcdpr.robot import RobotFileError
     from jaxcdpr.simulate import SlackCableError
@@ -312,6 +472,7 @@ def main(argv: list[str] | None = None) -> int:
     except (
         UsageError,
         RobotFileError,
+        LogFileError,
         ParamsFileError,
         MotionInfeasibleError,
         SlackCableError,

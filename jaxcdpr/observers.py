@@ -21,6 +21,7 @@ from jaxcdpr.formulations.base import (
     Accel,
     BaumgarteParams,
     PenaltyParams,
+    cable_tensions,
     join_state,
     split_state,
     vector_field,
@@ -45,6 +46,9 @@ __all__ = [
     "OBSERVER_NAMES",
     "ObserverConfig",
     "estimate_states",
+    "filter_from",
+    "observer_model",
+    "observer_tensions",
 ]
 
 #: Udwadia-Kalaba with ``B^+ = B^T (B B^T)^-1`` instead of the SVD pseudoinverse.
@@ -295,17 +299,66 @@ def estimate_states(
       dt: sample time, s.
       p_start: ``(d,)`` position where the robot starts at rest, m.
     """
-    Q, R = config.noise(model)
     x0 = rest_state(model, jnp.asarray(p_start, dtype=model.mass.dtype))
     P0 = config.p0 * jnp.eye(x0.shape[0], dtype=x0.dtype)
-    args = (Q, R, config.select(thetas), taus, dt, x0, P0)
-    kwargs = dict(
-        encoders=config.encoders,
-        linearization=config.linearization,
+    return filter_from(
+        name, model, config, config.select(thetas), taus, dt, x0, P0,
         return_covariances=return_covariances,
-    )
+    )  # fmt: skip
+
+
+def observer_model(name: str, config: ObserverConfig) -> tuple[Accel, object]:
+    """The formulation and its parameters behind observer ``name``: ``(accel, params)``."""
     if name == "EKF-P":
-        return ekf_p(model, config.penalty, *args, **kwargs)
+        return penalty_accel, config.penalty
     if name == "EKF-UK":
-        return ekf_uk(model, config.baumgarte, *args, method=config.uk_method, **kwargs)
+        if config.uk_method not in ("pinv", "cholesky"):
+            raise ValueError(f"uk_method: expected 'pinv' or 'cholesky', got {config.uk_method!r}")
+        cholesky = config.uk_method == "cholesky"
+        return (udwadia_kalaba_cholesky_accel if cholesky else udwadia_kalaba_accel), (
+            config.baumgarte
+        )
     raise ValueError(f"observer: expected one of {OBSERVER_NAMES}, got {name!r}")
+
+
+def filter_from(
+    name: str,
+    model: Robot,
+    config: ObserverConfig,
+    thetas: Array,
+    taus: Array,
+    dt,
+    x0: Array,
+    P0: Array,
+    *,
+    return_covariances: bool = False,
+) -> FilterResult:
+    """Run observer ``name`` from a given prior ``(x0, P0)`` (e.g. to continue a long log).
+
+    Args:
+      thetas: ``(T, n_e)`` angles of ``config.encoders`` only (already selected), rad.
+    """
+    accel, params = observer_model(name, config)
+    Q, R = config.noise(model)
+    return run_observer(
+        accel, model, params, Q, R, thetas, taus, dt, x0, P0,
+        encoders=config.encoders, linearization=config.linearization,
+        return_covariances=return_covariances,
+    )  # fmt: skip
+
+
+def observer_tensions(
+    name: str, model: Robot, config: ObserverConfig, means: Array, taus: Array
+) -> Array:
+    """Cable tensions ``(T, n)`` (N) implied by estimated states and measured torques.
+
+    From the observer model's multipliers at each estimated state ``x_k`` under ``tau_k``
+    (SPEC section 3: the torques of row ``k``, acting until row ``k + 1``).
+    """
+    accel, params = observer_model(name, config)
+
+    def one(x, tau):
+        qd, q = split_state(x)
+        return cable_tensions(model, q, qd, accel(model, params, q, qd, tau), tau)
+
+    return jax.vmap(one)(means, taus)

@@ -31,15 +31,13 @@ import optax
 from jax import Array
 
 from jaxcdpr.formulations.base import BaumgarteParams, PenaltyParams, split_state
-from jaxcdpr.formulations.penalty import penalty_accel
 from jaxcdpr.metrics import rms
 from jaxcdpr.observers import (
     OBSERVER_NAMES,
     ObserverConfig,
+    observer_model,
     rest_state,
     run_observer,
-    udwadia_kalaba_accel,
-    udwadia_kalaba_cholesky_accel,
 )
 from jaxcdpr.robot import Robot
 from jaxcdpr.simulate import SimulationResult
@@ -149,14 +147,8 @@ def tuned_config(params: TuningParams, config: ObserverConfig) -> ObserverConfig
 
 def _run(name, params, model, data, config, dt):
     pen, bg, Q, R = observer_parameters(params)
-    if name == "EKF-P":
-        accel, form = penalty_accel, pen
-    elif name == "EKF-UK":
-        cholesky = config.uk_method == "cholesky"
-        accel = udwadia_kalaba_cholesky_accel if cholesky else udwadia_kalaba_accel
-        form = bg
-    else:
-        raise ValueError(f"observer: expected one of {OBSERVER_NAMES}, got {name!r}")
+    accel, _ = observer_model(name, config)
+    form = pen if name == "EKF-P" else bg
     x0 = rest_state(model, data.p_start)
     P0 = config.p0 * jnp.eye(x0.shape[0], dtype=x0.dtype)
     return run_observer(

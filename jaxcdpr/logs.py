@@ -1,0 +1,284 @@
+"""Measurement logs and estimate files in CSV (SPEC section 3).
+
+A log has a header row, then one row per sample: ``t`` (s, uniform steps), the encoder
+readings of any subset of the motors as ``theta_i`` (rad) or ``count_i`` (integer counts), and
+``tau_1 .. tau_n`` (N m). Extra columns are ignored. An empty or non-finite reading means "no
+measurement at that step"; an empty or non-finite torque is an error. Logs are read in chunks
+(:func:`iter_log`), so a log of millions of rows is processed in bounded memory.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from jaxcdpr.robot import Robot
+
+__all__ = [
+    "LogFileError",
+    "Log",
+    "read_log",
+    "iter_log",
+    "log_columns",
+    "write_log",
+    "estimate_columns",
+    "EstimateWriter",
+]
+
+_SENSOR = re.compile(r"^(theta|count|tau)_(\d+)$")
+
+
+class LogFileError(ValueError):
+    """A log that cannot be used; the message names the file, the line or column, and why."""
+
+
+class Log(NamedTuple):
+    """A chunk of a measurement log.
+
+    Attributes:
+      t: ``(T,)`` sample times, s.
+      thetas: ``(T, n_e)`` encoder angles of the motors in ``encoders``, rad (NaN: missing).
+      taus: ``(T, n)`` motor torques, N m.
+      encoders: 0-based indices of the motors whose readings the log carries.
+      dt: the (uniform) sample time, s.
+      first_line: file line number of the chunk's first row (for messages).
+    """
+
+    t: np.ndarray
+    thetas: np.ndarray
+    taus: np.ndarray
+    encoders: tuple[int, ...]
+    dt: float
+    first_line: int
+
+
+def log_columns(robot: Robot, encoders: Sequence[int] | None = None, counts=False) -> list[str]:
+    """Header of a log for ``robot``: ``t``, the readings of ``encoders``, ``tau_1 .. tau_n``."""
+    enc = range(robot.n) if encoders is None else encoders
+    kind = "count" if counts else "theta"
+    return ["t"] + [f"{kind}_{i + 1}" for i in enc] + [f"tau_{i + 1}" for i in range(robot.n)]
+
+
+def _parse_header(src: str, header: list[str], robot: Robot):
+    if not header or header[0].strip() != "t":
+        first = header[0] if header else ""
+        raise LogFileError(f"{src}: line 1: expected a header whose first column is 't', "
+                           f"got {first!r}")  # fmt: skip
+    seen: dict[str, int] = {}
+    readings: dict[int, tuple[str, int]] = {}
+    torques: dict[int, int] = {}
+    for col, raw in enumerate(header):
+        name = raw.strip()
+        if name in seen:
+            raise LogFileError(f"{src}: line 1: column {name!r} appears twice")
+        seen[name] = col
+        match = _SENSOR.match(name)
+        if not match:
+            continue  # extra columns are ignored
+        kind, index = match.group(1), int(match.group(2))
+        if not 1 <= index <= robot.n:
+            raise LogFileError(f"{src}: line 1: column {name!r} does not match the robot, "
+                               f"which has cables 1..{robot.n}")  # fmt: skip
+        if kind == "tau":
+            torques[index - 1] = col
+        else:
+            readings[index - 1] = (kind, col)
+    missing = [f"tau_{i + 1}" for i in range(robot.n) if i not in torques]
+    if missing:
+        raise LogFileError(f"{src}: line 1: missing torque column(s) {', '.join(missing)} "
+                           f"(the robot has {robot.n} cables)")  # fmt: skip
+    kinds = {kind for kind, _ in readings.values()}
+    if len(kinds) > 1:
+        raise LogFileError(f"{src}: line 1: mixes theta_i and count_i columns; use one kind")
+    if len(readings) < robot.d:
+        raise LogFileError(f"{src}: line 1: expected at least {robot.d} encoder columns "
+                           f"(theta_i or count_i), got {len(readings)}")  # fmt: skip
+    encoders = tuple(sorted(readings))
+    return seen["t"], [readings[i][1] for i in encoders], [torques[i] for i in range(robot.n)], \
+        encoders, kinds.pop() == "count"  # fmt: skip
+
+
+def _number(src: str, line: int, column: str, text: str, *, required: bool) -> float:
+    text = text.strip()
+    if text == "":
+        if required:
+            raise LogFileError(f"{src}: line {line}: column {column}: expected a number, got "
+                               f"an empty cell")  # fmt: skip
+        return math.nan
+    try:
+        value = float(text)
+    except ValueError:
+        raise LogFileError(f"{src}: line {line}: column {column}: expected a number, got "
+                           f"{text!r}") from None  # fmt: skip
+    if required and not math.isfinite(value):
+        raise LogFileError(f"{src}: line {line}: column {column}: expected a finite number, "
+                           f"got {text!r}")  # fmt: skip
+    return value
+
+
+def iter_log(path, robot: Robot, chunk_rows: int = 100_000) -> Iterator[Log]:
+    """Read and validate a log in chunks of ``chunk_rows`` rows.
+
+    Raises:
+      LogFileError: on the first problem, naming the file, the line and the column.
+    """
+    if chunk_rows < 2:
+        raise ValueError(f"chunk_rows: expected at least 2, got {chunk_rows}")
+    src = str(path)
+    quantum = 2.0 * np.pi / np.asarray(robot.counts_per_rev, dtype=float)
+    try:
+        handle = open(path, newline="")  # noqa: SIM115 - closed in the finally below
+    except (FileNotFoundError, IsADirectoryError):
+        raise LogFileError(f"{src}: no such log file") from None
+    try:
+        reader = csv.reader(handle)
+        header = next(reader, None)
+        if header is None:
+            raise LogFileError(f"{src}: the file is empty (expected a header row and samples)")
+        t_col, enc_cols, tau_cols, encoders, counts = _parse_header(src, header, robot)
+        names = [h.strip() for h in header]
+        scale = quantum[list(encoders)]
+        t_prev, dt, line, rows, total = None, None, 1, [], 0
+
+        def chunk(first_line):
+            data = np.asarray(rows, dtype=float)
+            thetas = data[:, 1 : 1 + len(encoders)]
+            if counts:
+                thetas = thetas * scale
+            return Log(data[:, 0], thetas, data[:, 1 + len(encoders) :], encoders, dt, first_line)
+
+        first = 2
+        for fields in reader:
+            line += 1
+            if not fields or all(f.strip() == "" for f in fields):
+                continue
+            if len(fields) != len(header):
+                raise LogFileError(f"{src}: line {line}: expected {len(header)} fields (as the "
+                                   f"header), got {len(fields)}")  # fmt: skip
+            t = _number(src, line, "t", fields[t_col], required=True)
+            if t_prev is not None:
+                step = t - t_prev
+                if dt is None:
+                    if not step > 0:
+                        raise LogFileError(f"{src}: line {line}: column t: expected increasing "
+                                           f"times, got {t} after {t_prev}")  # fmt: skip
+                    dt = step
+                elif abs(step - dt) > 1e-6 * dt:
+                    raise LogFileError(f"{src}: line {line}: column t: expected uniform steps "
+                                       f"of {dt:.6g} s, got {step:.6g} s")  # fmt: skip
+            t_prev = t
+            row = [t]
+            for col in enc_cols:
+                value = _number(src, line, names[col], fields[col], required=False)
+                if counts and math.isfinite(value) and not float(value).is_integer():
+                    raise LogFileError(f"{src}: line {line}: column {names[col]}: expected an "
+                                       f"integer count, got {fields[col].strip()!r}")  # fmt: skip
+                row.append(value if math.isfinite(value) else math.nan)
+            row += [_number(src, line, names[c], fields[c], required=True) for c in tau_cols]
+            rows.append(row)
+            total += 1
+            if len(rows) == chunk_rows:
+                yield chunk(first)
+                rows, first = [], line + 1
+        if total < 2:
+            raise LogFileError(f"{src}: expected at least 2 samples, got {total}")
+        if rows:
+            yield chunk(first)
+    finally:
+        handle.close()
+
+
+def read_log(path, robot: Robot) -> Log:
+    """Read a whole log into memory (see :func:`iter_log` for long logs)."""
+    chunks = list(iter_log(path, robot, chunk_rows=1_000_000_000))
+    return chunks[0]
+
+
+def _fmt(value: float) -> str:
+    return "" if not math.isfinite(value) else repr(float(value))
+
+
+def write_log(path, robot: Robot, t, thetas, taus, *, encoders=None, counts=False) -> None:
+    """Write a measurement log (the format :func:`iter_log` reads).
+
+    Args:
+      t: ``(T,)`` times, s. thetas: ``(T, n_e)`` angles of ``encoders`` (rad; NaN: missing).
+      taus: ``(T, n)`` torques, N m. counts: write integer counts instead of angles.
+    """
+    enc = tuple(range(robot.n)) if encoders is None else tuple(encoders)
+    thetas = np.asarray(thetas, dtype=float)
+    if counts:
+        quantum = 2.0 * np.pi / np.asarray(robot.counts_per_rev, dtype=float)[list(enc)]
+        thetas = np.round(thetas / quantum)
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(log_columns(robot, enc, counts))
+        for k in range(len(t)):
+            cells = [_fmt(t[k])]
+            cells += [("" if not math.isfinite(v) else str(int(v))) if counts else _fmt(v)
+                      for v in thetas[k]]  # fmt: skip
+            cells += [_fmt(v) for v in np.asarray(taus[k], dtype=float)]
+            writer.writerow(cells)
+
+
+def estimate_columns(robot: Robot, extra: Sequence[str] = ()) -> list[str]:
+    """Header of an estimate file (SPEC section 3), planar robots without ``z, vz``."""
+    axes = ("x", "y", "z")[: robot.d]
+    n = range(1, robot.n + 1)
+    return (
+        ["t", *axes, *("v" + a for a in axes)]
+        + [f"theta_{i}" for i in n]
+        + [f"omega_{i}" for i in n]
+        + [f"tension_{i}" for i in n]
+        + [f"sd_{a}" for a in axes]
+        + [f"sd_v{a}" for a in axes]
+        + list(extra)
+    )
+
+
+class EstimateWriter:
+    """Writes an estimate CSV chunk by chunk, atomically: nothing appears at ``path`` unless
+    :meth:`commit` is called (a failed run leaves no partial file).
+
+    Use as a context manager; ``write(t, p, pd, theta, omega, tension, sd_p, sd_pd, *extra)``
+    takes arrays stacked over time.
+    """
+
+    def __init__(self, path, robot: Robot, extra: Sequence[str] = ()):
+        self.path = Path(path)
+        self.tmp = self.path.with_name(self.path.name + ".partial")
+        self.columns = estimate_columns(robot, extra)
+        self._handle = None
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._handle = open(self.tmp, "w", newline="")  # noqa: SIM115 - closed in __exit__
+        self._writer = csv.writer(self._handle)
+        self._writer.writerow(self.columns)
+        return self
+
+    def write(self, *columns) -> None:
+        """Append rows; each argument is ``(T,)`` or ``(T, k)``, in the header's order."""
+        block = np.column_stack([np.asarray(c, dtype=float).reshape(len(columns[0]), -1)
+                                 for c in columns])  # fmt: skip
+        if block.shape[1] != len(self.columns):
+            raise ValueError(f"expected {len(self.columns)} columns, got {block.shape[1]}")
+        self._writer.writerows([[_fmt(v) for v in row] for row in block])
+
+    def commit(self) -> None:
+        """Move the finished file into place."""
+        self._handle.close()
+        self.tmp.replace(self.path)
+
+    def __exit__(self, exc_type, exc, tb):
+        if not self._handle.closed:
+            self._handle.close()
+        if self.tmp.exists():
+            self.tmp.unlink()
+        return False

@@ -13,6 +13,7 @@ from jaxcdpr.estimation import (
     EstimationDivergedError,
     EstimationReport,
     estimate_log,
+    extra_columns,
     initial_covariance,
     robot_observer_config,
 )
@@ -80,6 +81,9 @@ from jaxcdpr.observers import (
     run_observer,
 )
 from jaxcdpr.paper import (
+    PAPER_TABLE2,
+    PAPER_TABLE3,
+    VALIDATION_END,
     StudyConfig,
     StudyResult,
     format_tables,
@@ -159,6 +163,8 @@ __all__ = [
     "ObserverConfig",
     "PAPER_END",
     "PAPER_START",
+    "PAPER_TABLE2",
+    "PAPER_TABLE3",
     "ParamsFileError",
     "PenaltyParams",
     "Robot",
@@ -172,6 +178,7 @@ __all__ = [
     "Trajectory",
     "TuneResult",
     "TuningParams",
+    "VALIDATION_END",
     "approximate_transition_jacobian",
     "baumgarte_rhs",
     "cable_lengths",
@@ -195,6 +202,7 @@ __all__ = [
     "estimate_states",
     "explicit_euler",
     "extended_kalman_filter",
+    "extra_columns",
     "filter_from",
     "format_tables",
     "forward_kinematics",

@@ -73,12 +73,15 @@ def _study_config(args, **overrides):
         linearization=getattr(args, "linearization", "exact"),
         uk_method=args.uk_method,
         encoders=encoders,
+        estimate="none" if args.command == "sweep" else getattr(args, "estimate", "none"),
     )
     tuned = ()
     if getattr(args, "params", None):
         from jaxcdpr.robot import paper_robot
 
-        tuned = tuple(load_params(args.params, observer, robot=paper_robot()).items())
+        tuned = load_params(args.params, observer, robot=dataclasses.replace(paper_robot()))
+        tuned = tuple((k, dataclasses.replace(v, estimate=observer.estimate))
+                      for k, v in tuned.items())  # fmt: skip
     return StudyConfig(observer=observer, tuned=tuned, **overrides)
 
 
@@ -115,6 +118,7 @@ def _reproduce(args) -> int:
                 "figures": figures,
                 "config": cfg,
                 "params": args.params,
+                "augmented": result.augmented,
             },
         )
     return 0
@@ -140,21 +144,26 @@ def _sweep(args) -> int:
         seed=args.seed,
         observers=names,
         chunk_size=args.chunk_size,
+        estimate=args.estimate,
         progress=_progress,
         chunk_progress=_bar("sweep"),
     )
     low = "-" if args.law == "symmetric" else "0"
     which = "inertia only" if args.perturb == "inertia" else "weight too"
+    tables = [("", out)]
+    if "augmented" in out:
+        tables.append((f" + {args.estimate} estimation", out["augmented"]))
     for name in names:
-        law = f"m and Jm x 1+U[{low}, {args.spread:g}] ({which})"
-        print(f"\n{name}: RMS over {args.draws} draws, {law}")
-        heads = ("nominal", "mean", "median", "p95", "max", "paper T3")
-        print(f"{'':<9}" + "".join(f"{h:>11}" for h in heads))
-        for k in coordinate_names(3):
-            unit = "m/s" if k.startswith("v") else "m"
-            stats = [out[name][s][k] for s in ("mean", "median", "p95", "max")]
-            row = [out["nominal"][name][k], *stats, out["paper_table3"][name][k]]
-            print(_rms_line(f"{k} [{unit}]", row))
+        for label, table in tables:
+            law = f"m and Jm x 1+U[{low}, {args.spread:g}] ({which})"
+            print(f"\n{name}{label}: RMS over {args.draws} draws, {law}")
+            heads = ("nominal", "mean", "median", "p95", "max", "paper T3")
+            print(f"{'':<9}" + "".join(f"{h:>11}" for h in heads))
+            for k in coordinate_names(3):
+                unit = "m/s" if k.startswith("v") else "m"
+                stats = [table[name][s][k] for s in ("mean", "median", "p95", "max")]
+                row = [table["nominal"][name][k], *stats, out["paper_table3"][name][k]]
+                print(_rms_line(f"{k} [{unit}]", row))
     print(f"\nDone in {out['seconds']:.1f} s.")
     if args.json:
         _write_json(args.json, out)
@@ -270,7 +279,12 @@ def _encoders(chosen, robot) -> tuple[int, ...]:
 def _estimate(args) -> int:
     import itertools
 
-    from jaxcdpr.estimation import EstimationDivergedError, estimate_log, robot_observer_config
+    from jaxcdpr.estimation import (
+        EstimationDivergedError,
+        estimate_log,
+        extra_columns,
+        robot_observer_config,
+    )
     from jaxcdpr.logs import EstimateWriter, iter_log
     from jaxcdpr.robot import load_robot
     from jaxcdpr.tuning import ParamsFileError, load_params
@@ -289,10 +303,12 @@ def _estimate(args) -> int:
             config.noise(robot)
         except ValueError as err:
             raise ParamsFileError(f"{args.params}: {name}.{err}") from None
+    config = dataclasses.replace(config, estimate=args.estimate)
     _progress(f"estimating with {name} on {robot.name} ({robot.n} cables, encoders "
               f"{[i + 1 for i in first.encoders]}, dt = {first.dt:g} s)")  # fmt: skip
     try:
-        with EstimateWriter(args.out, robot, extra=("nis",)) as writer:
+        columns = extra_columns(robot, args.estimate)
+        with EstimateWriter(args.out, robot, extra=columns) as writer:
             report = estimate_log(
                 robot, itertools.chain([first], chunks), observer=name, config=config,
                 writer=writer, slack_threshold=args.slack_threshold,
@@ -313,12 +329,20 @@ def _estimate(args) -> int:
     print(f"wrote {report.rows} estimates to {args.out} ({report.duration:.3f} s of log; "
           f"lowest estimated tension {report.min_tension:.2f} N; mean NIS {report.mean_nis:.2f} "
           f"for {len(report.encoders)} encoders; {len(report.warnings)} warning(s))")  # fmt: skip
+    if args.estimate != "none":
+        unit = "kg" if args.estimate == "payload" else "N"
+        values = ", ".join(
+            f"{v:.4g} +- {sd:.2g}"
+            for v, sd in zip(report.final_extra, report.final_extra_sd, strict=True)
+        )
+        print(f"estimated {args.estimate} at the end of the log: {values} {unit}")
     if args.json:
         _write_json(args.json, {
             "observer": name, "rows": report.rows, "duration": report.duration,
             "dt": report.dt, "encoders": [i + 1 for i in report.encoders],
             "min_tension": report.min_tension, "mean_nis": report.mean_nis,
-            "warnings": report.warnings, "out": args.out,
+            "warnings": report.warnings, "out": args.out, "estimate": args.estimate,
+            "final": report.final_extra, "final_sd": report.final_extra_sd,
         })  # fmt: skip
     return 0
 
@@ -346,9 +370,24 @@ def _parser() -> argparse.ArgumentParser:
             help="perturb the inertia only (the paper's Table 3) or the weight too",
         )
 
+    def figures(p):
+        p.add_argument("--out", default="jaxcdpr-out", help="folder for the figures (PNG)")
+        p.add_argument("--no-figures", action="store_true", help="skip writing the figures")
+
+    def which(p):
+        p.add_argument("--filter", choices=("ekf-p", "ekf-uk", "both"), default="both")
+
+    def augment(p):
+        p.add_argument(
+            "--estimate",
+            choices=("none", "payload", "force"),
+            default="none",
+            help="also estimate a payload mass offset or an external force",
+        )
+
     rep = sub.add_parser("reproduce", help="run the paper's study: Tables 2 and 3, Figures 3-9")
     common(rep, "pinv")
-    rep.add_argument("--out", default="jaxcdpr-out", help="folder for the figures (PNG)")
+    figures(rep)
     rep.add_argument("--spread", type=float, default=0.1, help="Table 3: masses x 1+U[0,spread]")
     rep.add_argument(
         "--linearization",
@@ -363,12 +402,12 @@ def _parser() -> argparse.ArgumentParser:
         metavar="I",
         help="motors (1-based) that carry an encoder; default all",
     )
-    rep.add_argument("--no-figures", action="store_true", help="skip writing the figures")
+    augment(rep)
     rep.set_defaults(run=_reproduce)
 
     swp = sub.add_parser("sweep", help="Monte-Carlo mass-perturbation study (vmapped, sharded)")
     common(swp, "cholesky")
-    swp.add_argument("--filter", choices=("ekf-p", "ekf-uk", "both"), default="both")
+    which(swp)
     swp.add_argument("--draws", type=int, default=1000, help="number of random models")
     swp.add_argument("--spread", type=float, default=0.1, help="masses x 1+U[0,spread]")
     swp.add_argument(
@@ -378,11 +417,13 @@ def _parser() -> argparse.ArgumentParser:
         help="U[0, spread] (the paper) or U[-spread, spread]",
     )
     swp.add_argument("--chunk-size", type=int, default=256, help="draws per compiled call")
+    augment(swp)
     swp.set_defaults(run=_sweep)
 
     tun = sub.add_parser("tune", help="tune the observers' parameters by gradient (optax)")
     common(tun, "cholesky")
-    tun.add_argument("--filter", choices=("ekf-p", "ekf-uk", "both"), default="both")
+    which(tun)
+    figures(tun)
     tun.add_argument("--steps", type=int, default=60, help="Adam steps per observer")
     tun.add_argument("--learning-rate", type=float, default=0.05, help="on the log parameters")
     tun.add_argument("--draws", type=int, default=8, help="perturbed models per loss")
@@ -393,8 +434,6 @@ def _parser() -> argparse.ArgumentParser:
         help="RMS error (needs truth) or innovations' negative log-likelihood",
     )
     tun.add_argument("--save", metavar="P.json", help="write the tuned parameters here")
-    tun.add_argument("--out", default="jaxcdpr-out", help="folder for the tuning figures")
-    tun.add_argument("--no-figures", action="store_true", help="skip writing the figures")
     tun.set_defaults(run=_tune)
 
     sim = sub.add_parser("simulate", help="simulate a robot file and write an encoder/torque log")
@@ -446,6 +485,7 @@ def _parser() -> argparse.ArgumentParser:
         default=100_000,
         help="rows filtered per compiled call (bounds memory on long logs)",
     )
+    augment(est)
     est.set_defaults(run=_estimate)
     return parser
 

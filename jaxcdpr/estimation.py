@@ -20,7 +20,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcdpr.formulations.base import split_state
 from jaxcdpr.kinematics import forward_kinematics
 from jaxcdpr.logs import EstimateWriter, Log
 from jaxcdpr.observers import (
@@ -28,6 +27,7 @@ from jaxcdpr.observers import (
     filter_from,
     observer_tensions,
     rest_state,
+    split_estimate,
 )
 from jaxcdpr.robot import Robot
 from jaxcdpr.sensors import encoder_quantum
@@ -37,6 +37,7 @@ __all__ = [
     "EstimationReport",
     "robot_observer_config",
     "initial_covariance",
+    "extra_columns",
     "estimate_log",
 ]
 
@@ -62,6 +63,8 @@ class EstimationReport(NamedTuple):
       warnings: events ``{"kind": "slack" | "inconsistent", "t_start", "t_end", ...}``.
       min_tension: lowest estimated tension, N. mean_nis: mean NIS over measured steps.
       config: the :class:`ObserverConfig` used.
+      final_extra, final_extra_sd: the last estimate of the augmented entries (payload kg or
+        force N, see ``config.estimate``) and its standard deviation; empty if none.
     """
 
     rows: int
@@ -72,6 +75,8 @@ class EstimationReport(NamedTuple):
     min_tension: float
     mean_nis: float
     config: ObserverConfig
+    final_extra: list
+    final_extra_sd: list
 
 
 def robot_observer_config(
@@ -97,6 +102,18 @@ def robot_observer_config(
     ])  # fmt: skip
     enc = None if encoders is None else tuple(int(i) for i in encoders)
     return dataclasses.replace(base, q_diag=tuple(float(v) for v in q), encoders=enc)
+
+
+def extra_columns(robot: Robot, estimate: str = "none") -> tuple[str, ...]:
+    """Columns an estimate file has beyond SPEC's: ``nis``, then the augmented estimates and
+    their standard deviations (``payload, sd_payload`` in kg or ``force_x .. sd_force_z`` in N)."""
+    if estimate == "payload":
+        names = ("payload",)
+    elif estimate == "force":
+        names = tuple(f"force_{a}" for a in ("x", "y", "z")[: robot.d])
+    else:
+        names = ()
+    return ("nis", *names, *(f"sd_{n}" for n in names))
 
 
 def initial_covariance(robot: Robot) -> jnp.ndarray:
@@ -170,8 +187,8 @@ def estimate_log(
       observer: ``"EKF-P"`` or ``"EKF-UK"``.
       config: observer settings; default :func:`robot_observer_config` for this robot and the
         log's sample time. Its encoders are set to those the log carries.
-      writer: where the estimates go (an open :class:`~jaxcdpr.logs.EstimateWriter` with one
-        extra column, ``nis``); ``None`` to only summarise.
+      writer: where the estimates go (an open :class:`~jaxcdpr.logs.EstimateWriter` whose
+        extra columns are :func:`extra_columns`); ``None`` to only summarise.
       slack_threshold: warn while an estimated tension is below this, N.
       nis_window: warn while the NIS averaged over this long (s) exceeds ``nis_factor`` times
         the number of encoders (far outside its chi-square band).
@@ -204,8 +221,7 @@ def estimate_log(
                 )
             theta0 = jnp.asarray(log.thetas[complete[0]])
             p0 = forward_kinematics(robot, theta0, robot.home, iterations=30, encoders=enc)
-            x_prior = rest_state(robot, p0)
-            P_prior = initial_covariance(robot)
+            x_prior, P_prior = config.prior(robot, rest_state(robot, p0), initial_covariance(robot))
             size = len(log.t)
             t_first = float(log.t[0])
             window = max(1, int(round(nis_window / dt)))
@@ -229,12 +245,13 @@ def estimate_log(
                 f"pays cable out), the robot file (radii, inertias, exit points), and try a "
                 f"larger Q (--params) or a shorter sample time."
             )
-        qd, q = split_state(means)
-        vqd, vq = split_state(variances)
+        qd, q, extra = split_estimate(robot, means)
+        vqd, vq, vextra = split_estimate(robot, variances)
         d = robot.d
         if writer is not None:
             writer.write(log.t, q[:, :d], qd[:, :d], q[:, d:], qd[:, d:], tensions,
-                         np.sqrt(vq[:, :d]), np.sqrt(vqd[:, :d]), nis)  # fmt: skip
+                         np.sqrt(vq[:, :d]), np.sqrt(vqd[:, :d]), nis, extra,
+                         np.sqrt(vextra))  # fmt: skip
         for i in range(robot.n):
             slack[i].feed(log.t, tensions[:, i] < slack_threshold, tensions[:, i])
         observed = np.all(np.isfinite(log.thetas), axis=1).astype(float)
@@ -262,4 +279,5 @@ def estimate_log(
     events = [e for tracker in slack for e in tracker.close()] + inconsistent.close()
     events.sort(key=lambda e: e["t_start"])
     return EstimationReport(rows, t_last - t_first, dt, enc, events, min_tension,
-                            nis_sum / max(nis_count, 1), config)  # fmt: skip
+                            nis_sum / max(nis_count, 1), config, extra[-1].tolist(),
+                            np.sqrt(vextra[-1]).tolist())  # fmt: skip

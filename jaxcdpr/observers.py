@@ -49,6 +49,12 @@ __all__ = [
     "filter_from",
     "observer_model",
     "observer_tensions",
+    "AUGMENTATIONS",
+    "augmentation_size",
+    "augmented_robot",
+    "run_augmented_observer",
+    "split_estimate",
+    "run_any_observer",
 ]
 
 #: Udwadia-Kalaba with ``B^+ = B^T (B B^T)^-1`` instead of the SVD pseudoinverse.
@@ -124,8 +130,10 @@ def approximate_transition_jacobian(accel: Accel, robot: Robot, params, dt):
 
 @functools.partial(
     jax.jit,
-    static_argnames=("accel", "encoders", "linearization", "return_covariances", "checkpoint"),
-)
+    static_argnames=(
+        "accel", "encoders", "linearization", "return_covariances", "checkpoint", "fast"
+    ),
+)  # fmt: skip
 def run_observer(
     accel: Accel,
     robot: Robot,
@@ -142,6 +150,7 @@ def run_observer(
     linearization: str = "exact",
     return_covariances: bool = False,
     checkpoint: bool = False,
+    fast: bool = True,
 ) -> FilterResult:
     """Run a CDPR EKF built on any formulation over encoder angles and torques.
 
@@ -159,30 +168,49 @@ def run_observer(
         (eq. 21, :func:`approximate_transition_jacobian`).
       return_covariances: keep the full covariance histories.
       checkpoint: ``jax.checkpoint`` each filter step (bounded memory for long gradients).
+      fast: use the model's structure (static; equal to ``fast=False`` to rounding): the
+        encoders are a selection of the state (``measurement_indices``), the transition
+        Jacobian is ``I + dt [[d qdd/d[qd, q]], [I, 0]]`` kept in that form
+        (:class:`jaxcdpr.ekf.EulerJacobian`), and ``d qdd/d[qd, q]`` is analytic for the
+        penalty and Cholesky Udwadia-Kalaba formulations (one ``jax.jacfwd`` of the
+        accelerations for any other). ``False``: the generic EKF on ``jax.jacfwd`` of the
+        whole transition.
 
     Returns:
       :class:`jaxcdpr.ekf.FilterResult` whose means are ``x_{k|k} = [qd; q]``.
     """
-    f = observer_transition(accel, robot, params, dt)
-    if linearization == "exact":
-        f_jac = None
-    elif linearization == "approximate":
-        f_jac = approximate_transition_jacobian(accel, robot, params, dt)
-    else:
+    from jaxcdpr.ekf import EulerJacobian
+    from jaxcdpr.formulations.base import accel_jacobian
+
+    if linearization not in ("exact", "approximate"):
         raise ValueError(f"linearization: expected 'exact' or 'approximate', got {linearization!r}")
+    f = observer_transition(accel, robot, params, dt)
+    h = encoder_measurement(robot, encoders)
+    common = dict(return_covariances=return_covariances, checkpoint=checkpoint)
+    if not fast:
+        f_jac = None
+        if linearization == "approximate":
+            f_jac = approximate_transition_jacobian(accel, robot, params, dt)
+        return extended_kalman_filter(
+            f, h, Q, R, x0, P0, thetas, taus, f_jacobian=f_jac, **common
+        )  # fmt: skip
+
+    linearize = accel_jacobian(accel)
+    k = robot.num_coordinates
+    chosen = range(robot.n) if encoders is None else encoders
+    indices = tuple(k + robot.d + int(i) for i in chosen)
+
+    def transition(x: Array, u: Array):
+        qd, q = split_state(x)
+        qdd, jac = linearize(robot, params, q, qd, u)
+        if linearization == "approximate":  # eq. 21: the q columns are dropped
+            jac = jnp.concatenate([jac[:, :k], jnp.zeros_like(jac[:, k:])], axis=1)
+        return x + dt * join_state(qdd, qd), EulerJacobian(jac, dt)
+
     return extended_kalman_filter(
-        f,
-        encoder_measurement(robot, encoders),
-        Q,
-        R,
-        x0,
-        P0,
-        thetas,
-        taus,
-        f_jacobian=f_jac,
-        return_covariances=return_covariances,
-        checkpoint=checkpoint,
-    )
+        f, h, Q, R, x0, P0, thetas, taus,
+        f_value_and_jacobian=transition, measurement_indices=indices, **common,
+    )  # fmt: skip
 
 
 def ekf_p(robot: Robot, params: PenaltyParams, Q, R, thetas, taus, dt, x0, P0, **kwargs):
@@ -215,6 +243,81 @@ def ekf_uk(
     return run_observer(accel, robot, params, Q, R, thetas, taus, dt, x0, P0, **kwargs)
 
 
+#: What an observer may estimate besides ``[qd; q]`` (issue: payload and external force).
+AUGMENTATIONS = ("none", "payload", "force")
+
+
+def augmentation_size(robot: Robot, augment: str) -> int:
+    """Extra state entries: 0 (``"none"``), 1 (``"payload"``, kg) or ``d`` (``"force"``, N)."""
+    sizes = {"none": 0, "payload": 1, "force": robot.d}
+    if augment not in sizes:
+        raise ValueError(f"estimate: expected one of {AUGMENTATIONS}, got {augment!r}")
+    return sizes[augment]
+
+
+def split_estimate(robot: Robot, x: Array) -> tuple[Array, Array, Array]:
+    """Split (stacked) observer states ``[qd; q; a]`` into ``qd``, ``q`` and the augmented ``a``
+    (empty for a plain observer)."""
+    k = robot.num_coordinates
+    return x[..., :k], x[..., k : 2 * k], x[..., 2 * k :]
+
+
+def augmented_robot(robot: Robot, augment: str, extra: Array) -> Robot:
+    """The model robot with the augmented parameters applied (the formulations are reused).
+
+    ``"payload"``: the end-effector mass becomes ``m + dm`` (inertia and weight);
+    ``"force"``: a constant external force ``F`` on the end-effector, entered as the gravity
+    ``g + F / m`` so that the generalized force is ``[m g + F; tau]``.
+    """
+    if augment == "payload":
+        return dataclasses.replace(robot, mass=robot.mass + extra[0])
+    if augment == "force":
+        return dataclasses.replace(robot, gravity=robot.gravity + extra / robot.mass)
+    return robot
+
+
+@functools.partial(
+    jax.jit, static_argnames=("accel", "augment", "encoders", "return_covariances", "checkpoint")
+)
+def run_augmented_observer(
+    accel: Accel,
+    robot: Robot,
+    params,
+    Q: Array,
+    R: Array,
+    thetas: Array,
+    taus: Array,
+    dt,
+    x0: Array,
+    P0: Array,
+    *,
+    augment: str,
+    encoders: tuple[int, ...] | None = None,
+    return_covariances: bool = False,
+    checkpoint: bool = False,
+) -> FilterResult:
+    """An EKF whose state ``[qd; q; a]`` also carries a payload offset or an external force.
+
+    ``a`` follows a random walk (its intensity is the corresponding block of ``Q``) and acts
+    through :func:`augmented_robot` on the same formulation ``accel``. Arguments as
+    :func:`run_observer`, with ``Q, P0`` of size ``2 (d + n) + k`` (``k`` from
+    :func:`augmentation_size`); only the exact (``jax.jacfwd``) linearisation is offered, since
+    the payload is observable only through the Jacobian's ``a`` columns.
+    """
+    base = 2 * robot.num_coordinates
+
+    def f(x, u):
+        a = x[base:]
+        step = observer_transition(accel, augmented_robot(robot, augment, a), params, dt)
+        return jnp.concatenate([step(x[:base], u), a])
+
+    h_base = encoder_measurement(robot, encoders)
+    return extended_kalman_filter(
+        f, lambda x: h_base(x[:base]), Q, R, x0, P0, thetas, taus,
+        return_covariances=return_covariances, checkpoint=checkpoint,
+    )  # fmt: skip
+
+
 #: The observers by the names the paper and the command line use.
 OBSERVER_NAMES = ("EKF-P", "EKF-UK")
 
@@ -237,6 +340,11 @@ class ObserverConfig:
       q_diag: the full diagonal of ``Q`` (``2 (d + n)`` values, e.g. tuned); overrides the
         three ``q_*`` numbers.
       r_diag: the diagonal of ``R`` (one value per encoder used); default ``Delta^2 / 12``.
+      estimate: also estimate ``"payload"`` (a mass offset ``dm``, kg, on inertia and weight)
+        or ``"force"`` (a constant external force, N); ``"none"`` is the plain observer.
+      q_payload, q_force: random-walk variance per step of ``dm`` (kg^2) and of each force
+        component (N^2).
+      p0_payload, p0_force: their prior variances (the prior mean is zero).
     """
 
     penalty: PenaltyParams = PenaltyParams(1e5, 1.0, 50.0)
@@ -250,6 +358,19 @@ class ObserverConfig:
     uk_method: str = "pinv"
     q_diag: tuple[float, ...] | None = None
     r_diag: tuple[float, ...] | None = None
+    estimate: str = "none"
+    q_payload: float = 1e-8
+    q_force: float = 1e-6
+    p0_payload: float = 0.25
+    p0_force: float = 4.0
+
+    def augmentation(self, robot: Robot) -> tuple[Array, Array]:
+        """Random-walk variances and prior variances of the augmented entries, ``(k,)`` each."""
+        k = augmentation_size(robot, self.estimate)
+        q = self.q_payload if self.estimate == "payload" else self.q_force
+        p = self.p0_payload if self.estimate == "payload" else self.p0_force
+        dtype = robot.mass.dtype
+        return jnp.full((k,), q, dtype), jnp.full((k,), p, dtype)
 
     def noise(self, robot: Robot) -> tuple[Array, Array]:
         """``(Q, R)`` for ``robot`` (see :func:`default_noise`)."""
@@ -270,7 +391,18 @@ class ObserverConfig:
             Q = jnp.diag(jnp.asarray(self.q_diag, dtype=Q.dtype))
         if self.r_diag is not None:
             R = jnp.diag(jnp.asarray(self.r_diag, dtype=R.dtype))
+        q_aug, _ = self.augmentation(robot)
+        if q_aug.shape[0]:
+            Q = jax.scipy.linalg.block_diag(Q, jnp.diag(q_aug))
         return Q, R
+
+    def prior(self, robot: Robot, x0: Array, P0: Array) -> tuple[Array, Array]:
+        """Extend a prior on ``[qd; q]`` with the augmented entries (zero mean)."""
+        _, p_aug = self.augmentation(robot)
+        if not p_aug.shape[0]:
+            return x0, P0
+        return (jnp.concatenate([x0, jnp.zeros_like(p_aug)]),
+                jax.scipy.linalg.block_diag(P0, jnp.diag(p_aug)))  # fmt: skip
 
     def select(self, thetas: Array) -> Array:
         """The columns of ``(T, n)`` angles read by this observer's encoders."""
@@ -300,7 +432,7 @@ def estimate_states(
       p_start: ``(d,)`` position where the robot starts at rest, m.
     """
     x0 = rest_state(model, jnp.asarray(p_start, dtype=model.mass.dtype))
-    P0 = config.p0 * jnp.eye(x0.shape[0], dtype=x0.dtype)
+    x0, P0 = config.prior(model, x0, config.p0 * jnp.eye(x0.shape[0], dtype=x0.dtype))
     return filter_from(
         name, model, config, config.select(thetas), taus, dt, x0, P0,
         return_covariances=return_covariances,
@@ -337,13 +469,48 @@ def filter_from(
 
     Args:
       thetas: ``(T, n_e)`` angles of ``config.encoders`` only (already selected), rad.
+      x0, P0: prior of the full (augmented, if ``config.estimate``) state.
     """
     accel, params = observer_model(name, config)
     Q, R = config.noise(model)
-    return run_observer(
-        accel, model, params, Q, R, thetas, taus, dt, x0, P0,
+    return run_any_observer(
+        accel, model, params, Q, R, thetas, taus, dt, x0, P0, augment=config.estimate,
         encoders=config.encoders, linearization=config.linearization,
         return_covariances=return_covariances,
+    )  # fmt: skip
+
+
+def run_any_observer(
+    accel: Accel,
+    model: Robot,
+    params,
+    Q: Array,
+    R: Array,
+    thetas: Array,
+    taus: Array,
+    dt,
+    x0: Array,
+    P0: Array,
+    *,
+    augment: str = "none",
+    encoders: tuple[int, ...] | None = None,
+    linearization: str = "exact",
+    return_covariances: bool = False,
+    checkpoint: bool = False,
+) -> FilterResult:
+    """:func:`run_observer` or, if ``augment`` is not ``"none"``, :func:`run_augmented_observer`
+    (the parameters may be traced, e.g. under ``jax.grad``)."""
+    if augment == "none":
+        return run_observer(
+            accel, model, params, Q, R, thetas, taus, dt, x0, P0, encoders=encoders,
+            linearization=linearization, return_covariances=return_covariances,
+            checkpoint=checkpoint,
+        )  # fmt: skip
+    if linearization != "exact":
+        raise ValueError("estimate: augmented observers use the exact linearization")
+    return run_augmented_observer(
+        accel, model, params, Q, R, thetas, taus, dt, x0, P0, augment=augment,
+        encoders=encoders, return_covariances=return_covariances, checkpoint=checkpoint,
     )  # fmt: skip
 
 
@@ -356,9 +523,11 @@ def observer_tensions(
     (SPEC section 3: the torques of row ``k``, acting until row ``k + 1``).
     """
     accel, params = observer_model(name, config)
+    base = 2 * model.num_coordinates
 
     def one(x, tau):
-        qd, q = split_state(x)
-        return cable_tensions(model, q, qd, accel(model, params, q, qd, tau), tau)
+        robot = augmented_robot(model, config.estimate, x[base:])
+        qd, q = split_state(x[:base])
+        return cable_tensions(robot, q, qd, accel(robot, params, q, qd, tau), tau)
 
     return jax.vmap(one)(means, taus)

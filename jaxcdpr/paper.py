@@ -18,10 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcdpr.baselines import forward_kinematics_baseline
-from jaxcdpr.formulations.base import split_state
 from jaxcdpr.metrics import coordinate_names, rms_errors
 from jaxcdpr.motion import plan_motion
-from jaxcdpr.observers import OBSERVER_NAMES, ObserverConfig, estimate_states
+from jaxcdpr.observers import OBSERVER_NAMES, ObserverConfig, estimate_states, split_estimate
 from jaxcdpr.robot import PAPER_END, PAPER_START, Robot, paper_robot
 from jaxcdpr.simulate import SimulationResult, check_taut, simulate
 from jaxcdpr.sweep import (
@@ -134,12 +133,15 @@ class StudyConfig:
 
 
 class Estimate(NamedTuple):
-    """Position and velocity estimates of one estimator, ``(T, d)`` each, m and m/s."""
+    """Estimates of one estimator over time: position and velocity ``(T, d)`` (m, m/s), their
+    standard deviations, and the augmented entries ``(T, k)`` (payload kg or force N)."""
 
     p: Any
     pd: Any
     sd_p: Any = None
     sd_pd: Any = None
+    extra: Any = None
+    sd_extra: Any = None
 
 
 class StudyResult(NamedTuple):
@@ -155,6 +157,8 @@ class StudyResult(NamedTuple):
       perturbation: ``{"mass_scale": .., "inertia_scale": [..], "perturb": ..}`` of Table 3.
       min_tension: lowest true cable tension along the motion, N.
       seconds: wall time of the study, s.
+      augmented: for augmented observers (``observer.estimate``), per observer the last
+        estimate of the payload (kg) or force (N) and its standard deviation; else ``None``.
     """
 
     config: StudyConfig
@@ -167,6 +171,7 @@ class StudyResult(NamedTuple):
     perturbation: dict
     min_tension: float
     seconds: float
+    augmented: dict | None = None
 
 
 def simulate_paper_motion(robot: Robot, config: StudyConfig) -> SimulationResult:
@@ -176,10 +181,12 @@ def simulate_paper_motion(robot: Robot, config: StudyConfig) -> SimulationResult
     return sim(robot, plan, dt=config.dt, substeps=config.substeps)
 
 
-def _ekf_estimate(result, d: int) -> Estimate:
-    qd, q = split_state(result.means)
-    vqd, vq = split_state(result.variances)
-    return Estimate(q[:, :d], qd[:, :d], jnp.sqrt(vq[:, :d]), jnp.sqrt(vqd[:, :d]))
+def _ekf_estimate(result, model: Robot) -> Estimate:
+    d = model.d
+    qd, q, extra = split_estimate(model, result.means)
+    vqd, vq, vextra = split_estimate(model, result.variances)
+    return Estimate(q[:, :d], qd[:, :d], jnp.sqrt(vq[:, :d]), jnp.sqrt(vqd[:, :d]), extra,
+                    jnp.sqrt(vextra))  # fmt: skip
 
 
 def measured_torques(truth: SimulationResult, config: StudyConfig):
@@ -207,7 +214,7 @@ def run_estimators(
                 config.dt,
                 PAPER_START,
             ),
-            model.d,
+            model,
         )
         for name in OBSERVER_NAMES
     }
@@ -267,6 +274,16 @@ def reproduce(
         "mass_scale": float(model.mass / robot.mass),
         "inertia_scale": [float(s) for s in model.motor_inertia / robot.motor_inertia],
     }
+    augmented = None
+    kind = config.observer.estimate
+    if kind != "none":
+        unit = "kg" if kind == "payload" else "N"
+        augmented = {
+            name: {"estimate": kind, "unit": unit,
+                   "final": np.asarray(estimates[name].extra[-1]).tolist(),
+                   "final_sd": np.asarray(estimates[name].sd_extra[-1]).tolist()}
+            for name in OBSERVER_NAMES
+        }  # fmt: skip
     return StudyResult(
         config,
         robot,
@@ -278,6 +295,7 @@ def reproduce(
         perturbation,
         min_tension,
         time.perf_counter() - start,
+        augmented,
     )
 
 
@@ -331,14 +349,17 @@ def sweep_study(
     seed: int = 0,
     observers: Sequence[str] = OBSERVER_NAMES,
     chunk_size: int = 256,
+    estimate: str | None = None,
     progress: Callable[[str], None] = lambda _: None,
     chunk_progress: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Table 3 as a distribution: RMS statistics over ``draws`` perturbed observer models.
 
-    The nominal model runs in the same compiled program (as draw 0). Returns SPEC section 4's
-    sweep object: ``{"draws", "perturb", "spread", "nominal": {name: RMS}, name: {"mean",
-    "median", "p95", "max"}, "seconds", ...}``.
+    The nominal model runs in the same compiled program (as draw 0). With ``estimate``
+    (``"payload"`` or ``"force"``) the same draws also run through the augmented observers,
+    reported under ``"augmented"`` beside the plain ones. Returns SPEC section 4's sweep object:
+    ``{"draws", "perturb", "spread", "nominal": {name: RMS}, name: {"mean", "median", "p95",
+    "max"}, "seconds", ...}``.
     """
     start = time.perf_counter()
     config = StudyConfig() if config is None else config
@@ -352,28 +373,28 @@ def sweep_study(
         f"{draws} draws x {len(observers)} observer(s) over {len(devices)} "
         f"{devices[0].platform} device(s), chunks of {chunk_size}"
     )
-    rms = sweep(
-        models,
-        truth,
-        config.dt,
-        jnp.asarray(PAPER_START),
-        {name: config.observer_config(name) for name in observers},
-        taus=measured_torques(truth, config),
-        observers=observers,
-        chunk_size=chunk_size,
-        progress=chunk_progress,
-    )
     keys = coordinate_names(robot.d)
-    out = {
-        "draws": draws,
-        "perturb": perturb,
-        "spread": spread,
-        "law": law,
-        "seed": seed,
-        "nominal": {n: dict(zip(keys, map(float, rms[n][0]), strict=True)) for n in observers},
-    }
-    for name in observers:
-        out[name] = summarize(rms[name][1:], robot.d)
+
+    def run(augment: str) -> dict:
+        configs = {
+            name: dataclasses.replace(config.observer_config(name), estimate=augment)
+            for name in observers
+        }
+        rms = sweep(
+            models, truth, config.dt, jnp.asarray(PAPER_START), configs,
+            taus=measured_torques(truth, config), observers=observers, chunk_size=chunk_size,
+            progress=chunk_progress,
+        )  # fmt: skip
+        table = {"nominal": {n: dict(zip(keys, map(float, rms[n][0]), strict=True))
+                             for n in observers}}  # fmt: skip
+        table.update({name: summarize(rms[name][1:], robot.d) for name in observers})
+        return table
+
+    out = {"draws": draws, "perturb": perturb, "spread": spread, "law": law, "seed": seed}
+    out.update(run(config.observer.estimate if estimate is None else "none"))
+    if estimate not in (None, "none"):
+        progress(f"the same draws with the augmented observers (estimate {estimate})")
+        out["augmented"] = {"estimate": estimate, **run(estimate)}
     out["devices"] = [str(d) for d in devices]
     out["paper_table3"] = PAPER_TABLE3
     out["seconds"] = time.perf_counter() - start
@@ -448,7 +469,7 @@ def tuning_study(
         )  # fmt: skip
         after = {"train": table(name, result.params, train_models, train, cfg),
                  "validation": table(name, result.params, val_models, val, cfg)}  # fmt: skip
-        tuned = tuned_config(result.params, cfg)
+        tuned = tuned_config(result.params, cfg, robot, name)
         out[name] = {
             "before": before,
             "after": after,

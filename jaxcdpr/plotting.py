@@ -76,7 +76,28 @@ def plot_study(result, out_dir) -> list[Path]:
             slug = name.lower().replace("-", "_")
             paths.append(_save(plt, fig, out / f"fig{number}_{slug}_{kind}_errors.png"))
             number += 1
+    kind = result.config.observer.estimate
+    if kind != "none":
+        paths.append(_plot_augmented(result, kind, t, out))
     return paths
+
+
+def _plot_augmented(result, kind: str, t: np.ndarray, out: Path) -> Path:
+    """Figure 10: the augmented estimates (payload or force) with their 2-sigma bands."""
+    labels = ["dm [kg]"] if kind == "payload" else [f"F_{a} [N]" for a in _AXES[: result.robot.d]]
+    plt, fig, axes = _figure(len(labels))
+    for i, (ax, label) in enumerate(zip(axes, labels, strict=True)):
+        for j, name in enumerate(("EKF-P", "EKF-UK")):
+            est = result.estimates[name]
+            value, sd = np.asarray(est.extra)[:, i], np.asarray(est.sd_extra)[:, i]
+            ax.plot(t, value, f"C{j}", lw=1.0, ls="-" if j == 0 else "--", label=name)
+            ax.fill_between(t, value - 2 * sd, value + 2 * sd, color=f"C{j}", alpha=0.15, lw=0)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(f"Figure 10. Estimated {kind} (2-sigma bands)")
+    return _save(plt, fig, out / f"fig10_{kind}.png")
 
 
 def plot_tuning(results: dict, out_dir) -> list[Path]:

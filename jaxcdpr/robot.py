@@ -286,7 +286,13 @@ _CABLE_KEYS = (
     "l0",
 )
 #: Shipped robot files by special name (``load_robot("paper")``).
-_SHIPPED = {"paper": "paper_cspr.toml"}
+#: Robots shipped in ``jaxcdpr/robots/``, loadable by name with :func:`load_robot`.
+_SHIPPED = {
+    "paper": "paper_cspr.toml",
+    "paper_cspr": "paper_cspr.toml",
+    "planar_3cable": "planar_3cable.toml",
+    "spatial_8cable": "spatial_8cable.toml",
+}
 
 
 class RobotFileError(ValueError):
@@ -446,8 +452,9 @@ def load_robot(path: str | os.PathLike) -> Robot:
     """Load a robot description file (TOML, SPEC section 3).
 
     Args:
-      path: the file; the special name ``"paper"`` loads the shipped
-        ``jaxcdpr/robots/paper_cspr.toml`` (the robot of :func:`paper_robot`).
+      path: the file, or the name of a shipped robot: ``"paper"`` (the robot of
+        :func:`paper_robot`, ``jaxcdpr/robots/paper_cspr.toml``), ``"planar_3cable"`` or
+        ``"spatial_8cable"``.
 
     Raises:
       RobotFileError: for a missing or unreadable file, a TOML syntax error (with the parser's

@@ -26,9 +26,8 @@ import numpy as np
 from jax import Array
 from jax.sharding import PartitionSpec
 
-from jaxcdpr.formulations.base import split_state
 from jaxcdpr.metrics import coordinate_names, rms
-from jaxcdpr.observers import OBSERVER_NAMES, ObserverConfig, estimate_states
+from jaxcdpr.observers import OBSERVER_NAMES, ObserverConfig, estimate_states, split_estimate
 from jaxcdpr.robot import Robot, scale_masses
 from jaxcdpr.simulate import SimulationResult
 
@@ -115,7 +114,7 @@ def _program(name: str, config: ObserverConfig, devices: tuple):
 
     def per_draw(model, thetas, taus, p_true, v_true, p_start, dt):
         result = estimate_states(name, model, config, thetas, taus, dt, p_start)
-        qd, q = split_state(result.means)
+        qd, q, _ = split_estimate(model, result.means)
         d = p_true.shape[-1]
         return jnp.concatenate([rms(q[:, :d] - p_true), rms(qd[:, :d] - v_true)])
 

@@ -30,14 +30,15 @@ import numpy as np
 import optax
 from jax import Array
 
-from jaxcdpr.formulations.base import BaumgarteParams, PenaltyParams, split_state
+from jaxcdpr.formulations.base import BaumgarteParams, PenaltyParams
 from jaxcdpr.metrics import rms
 from jaxcdpr.observers import (
     OBSERVER_NAMES,
     ObserverConfig,
     observer_model,
     rest_state,
-    run_observer,
+    run_any_observer,
+    split_estimate,
 )
 from jaxcdpr.robot import Robot
 from jaxcdpr.simulate import SimulationResult
@@ -133,16 +134,29 @@ def observer_parameters(params: TuningParams):
     )
 
 
-def tuned_config(params: TuningParams, config: ObserverConfig) -> ObserverConfig:
-    """An :class:`ObserverConfig` carrying tuned parameters (plain floats, hashable)."""
+def tuned_config(
+    params: TuningParams, config: ObserverConfig, robot: Robot, name: str | None = None
+) -> ObserverConfig:
+    """An :class:`ObserverConfig` carrying tuned parameters (plain floats, hashable).
+
+    With ``name``, only that observer's formulation parameters are taken from ``params`` (the
+    other's stay exactly as in ``config``). The entries of ``Q`` beyond ``[qd; q]`` (augmented
+    observers) become ``q_payload`` or ``q_force`` (their mean, if several).
+    """
     pen, bg = jax.tree.map(float, observer_parameters(params)[:2])
-    return dataclasses.replace(
+    q = np.exp(np.asarray(params.log_q))
+    base = 2 * robot.num_coordinates
+    tuned = dataclasses.replace(
         config,
-        penalty=PenaltyParams(*pen),
-        baumgarte=BaumgarteParams(*bg),
-        q_diag=tuple(float(v) for v in np.exp(np.asarray(params.log_q))),
+        penalty=config.penalty if name == "EKF-UK" else PenaltyParams(*pen),
+        baumgarte=config.baumgarte if name == "EKF-P" else BaumgarteParams(*bg),
+        q_diag=tuple(float(v) for v in q[:base]),
         r_diag=tuple(float(v) for v in np.exp(np.asarray(params.log_r))),
     )
+    if q.shape[0] > base:
+        key = "q_payload" if config.estimate == "payload" else "q_force"
+        tuned = dataclasses.replace(tuned, **{key: float(np.mean(q[base:]))})
+    return tuned
 
 
 def _run(name, params, model, data, config, dt):
@@ -150,10 +164,11 @@ def _run(name, params, model, data, config, dt):
     accel, _ = observer_model(name, config)
     form = pen if name == "EKF-P" else bg
     x0 = rest_state(model, data.p_start)
-    P0 = config.p0 * jnp.eye(x0.shape[0], dtype=x0.dtype)
-    return run_observer(
+    x0, P0 = config.prior(model, x0, config.p0 * jnp.eye(x0.shape[0], dtype=x0.dtype))
+    return run_any_observer(
         accel, model, form, Q, R, config.select(data.thetas), data.taus, dt, x0, P0,
-        encoders=config.encoders, linearization=config.linearization, checkpoint=True,
+        augment=config.estimate, encoders=config.encoders, linearization=config.linearization,
+        checkpoint=True,
     )  # fmt: skip
 
 
@@ -166,7 +181,7 @@ def rms_per_coordinate(name, params, models, data, config, dt) -> Array:
     d = data.p_true.shape[-1]
 
     def one(model):
-        qd, q = split_state(_run(name, params, model, data, config, dt).means)
+        qd, q, _ = split_estimate(model, _run(name, params, model, data, config, dt).means)
         return jnp.concatenate([rms(q[:, :d] - data.p_true), rms(qd[:, :d] - data.v_true)])
 
     return jax.vmap(one)(models)

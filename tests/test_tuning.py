@@ -114,7 +114,7 @@ def test_trainable_mask_freezes_the_other_parameters(setup):
 def test_save_and_load_round_trip_exactly(tmp_path, paper_robot):
     params = init_params(paper_robot, CONFIG)
     params = params._replace(log_q=params.log_q + jnp.linspace(-1, 1, 14), log_omega=jnp.log(77.7))
-    configs = {name: tuned_config(params, CONFIG) for name in ("EKF-P", "EKF-UK")}
+    configs = {name: tuned_config(params, CONFIG, paper_robot) for name in ("EKF-P", "EKF-UK")}
     path = tmp_path / "p.json"
     save_params(path, configs)
     loaded = load_params(path, CONFIG, robot=paper_robot)

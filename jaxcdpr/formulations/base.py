@@ -6,16 +6,27 @@ Every formulation is a pure function with the one signature
 
 so the simulator, the observers and the tests can take any of them. ``params`` is the
 formulation's own NamedTuple of array leaves (``None`` for the projection model).
+
+A formulation may also register an analytic linearisation, ``accel_and_jacobian(robot, params,
+q, qd, tau) -> (qdd, d qdd / d [qd, q])`` (:func:`register_accel_jacobian`);
+:func:`accel_jacobian` returns it, or one ``jax.jacfwd`` of the accelerations for any other
+formulation. The penalty and Udwadia-Kalaba models share one: both are
+``M qdd + J^T lambda = f`` with ``lambda`` from an ``n x n`` system
+(:func:`multiplier_accel_and_jacobian`).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 
+from jaxcdpr._linalg import small_matmul as _outer_sum
+from jaxcdpr._linalg import spd_inverse
 from jaxcdpr.kinematics import cable_lengths, constraint_jacobian, split_coordinates
 from jaxcdpr.robot import Robot, generalized_force, mass_diagonal
 
@@ -28,10 +39,16 @@ __all__ = [
     "vector_field",
     "multipliers",
     "cable_tensions",
+    "AccelJacobian",
+    "accel_jacobian",
+    "register_accel_jacobian",
+    "multiplier_accel_and_jacobian",
 ]
 
 #: ``accel(robot, params, q, qd, tau) -> qdd``.
 Accel = Callable[[Robot, Any, Array, Array, Array], Array]
+#: ``accel_and_jacobian(robot, params, q, qd, tau) -> (qdd, [d qdd/d qd, d qdd/d q])``.
+AccelJacobian = Callable[[Robot, Any, Array, Array, Array], tuple[Array, Array]]
 
 
 class PenaltyParams(NamedTuple):
@@ -107,3 +124,134 @@ def cable_tensions(robot: Robot, q: Array, qd: Array, qdd: Array, tau: Array) ->
     """
     p, _ = split_coordinates(robot, q)
     return 2.0 * multipliers(robot, q, qd, qdd, tau) * cable_lengths(robot, p)
+
+
+def multiplier_accel_and_jacobian(
+    robot: Robot, q: Array, qd: Array, tau: Array, damping, stiffness, compliance
+) -> tuple[Array, Array]:
+    """Accelerations and their analytic Jacobian for the multiplier models (eqs. 6-14).
+
+    ``qdd = M^-1 (f - J^T lambda)`` with ``lambda`` from the ``n x n`` system
+    ``A lambda = J M^-1 f + Jdot qd + b J qd + k Phi``, ``A = J M^-1 J^T + c I``
+    (``b = damping``, ``k = stiffness``, ``c = compliance``). The penalty formulation is
+    ``(b, k, c) = (2 xi omega, omega^2, 1 / alpha)`` (its Woodbury form, eq. 8); Udwadia-Kalaba
+    with Baumgarte terms is ``(2 chi, phi^2, 0)`` (eqs. 10-14 with ``B^+ = B^T (B B^T)^-1``).
+
+    The Jacobian uses that ``J`` is affine in ``q``: with ``D_x(v) = d(J v)/dq`` for a fixed
+    ``v`` (rows ``[2 v_p^T, -2 r_i^2 v_theta_i e_i^T]``) and the diagonal
+    ``D_lambda = d(J^T lambda)/dq`` for a fixed ``lambda``
+    (``diag(2 sum(lambda) 1_d, -2 r^2 lambda)``), differentiating the system gives
+
+        d lambda/d qd = A^-1 (d(Jdot qd)/d qd + b J),
+        d lambda/d q  = A^-1 (D_x(qdd + b qd) + k J - J M^-1 D_lambda),
+        d qdd/d qd = -M^-1 J^T d lambda/d qd,   d qdd/d q = -M^-1 (J^T d lambda/d q + D_lambda).
+
+    ``J = [2 V, -2 diag(r w)]`` (``V`` the cable vectors ``p - a_i``, ``w`` the winch lengths)
+    is never formed: every product with it is a ``d``-term sum and a diagonal scaling, and
+    ``A^-1`` comes once from a Cholesky factor of the ``n x n`` matrix ``A``
+    (:func:`jaxcdpr._linalg.spd_inverse`).
+
+    Args:
+      q, qd: ``(d + n,)`` coordinates ``[p; theta]`` (m, rad) and their rates.
+      tau: ``(n,)`` motor torques, N m.
+      damping, stiffness, compliance: ``b`` (1/s), ``k`` (1/s^2) and ``c`` as above.
+
+    Returns:
+      ``qdd (d + n,)`` and ``d qdd / d [qd, q]``, ``(d + n, 2 (d + n))`` (the state order
+      ``x = [qd; q]`` of the observers). Needs positive inertias and, for ``c = 0``, a ``J``
+      of full row rank (every cable of positive length).
+    """
+    d, n = robot.d, robot.n
+    p, theta = split_coordinates(robot, q)
+    pd, thetad = split_coordinates(robot, qd)
+    r = robot.winch_radius
+    # Reciprocals once: every division is its own kernel on XLA:CPU, a product fuses.
+    inv_m, inv_jm = 1.0 / robot.mass, 1.0 / robot.motor_inertia
+    v = p[None, :] - robot.exit_points  # (n, d): J = [2 v, -2 diag(r w)]
+    w = robot.l0 + r * theta  # winch lengths l0 + r theta, (n,)
+    rw = r * w
+    free_p, free_t = robot.gravity, tau * inv_jm  # M^-1 f, f = [m g; tau]
+
+    def jx(xp, xt):  # J x
+        return 2.0 * _outer_sum(v, xp[:, None])[:, 0] - 2.0 * rw * xt
+
+    def jtx(y):  # J^T y for y (n, c): ([2 V^T y], [-2 r w y])
+        return 2.0 * _outer_sum(v.T, y), -2.0 * rw[:, None] * y
+
+    phi = jnp.sum(v * v, axis=-1) - w * w
+    jdot_qd = 2.0 * jnp.sum(pd * pd) - 2.0 * (r * thetad) ** 2
+    rhs = jx(free_p + damping * pd, free_t + damping * thetad) + jdot_qd + stiffness * phi
+    lhs = (4.0 * inv_m) * _outer_sum(v, v.T) + jnp.diag(4.0 * rw * rw * inv_jm + compliance)
+    a_inv, _ = spd_inverse(lhs)
+    lam = _outer_sum(a_inv, rhs[:, None])[:, 0]
+    jtl_p, jtl_t = jtx(lam[:, None])
+    qdd_p = free_p - jtl_p[:, 0] * inv_m
+    qdd_t = free_t - jtl_t[:, 0] * inv_jm
+
+    # d rhs / d x and d(A lambda)/dq at fixed lambda, in the four column blocks of x = [qd; q]:
+    # a dense n x d block for each p and a diagonal for each theta.
+    eye = jnp.eye(n, dtype=lhs.dtype)
+    sum_lam = jnp.sum(lam)
+    rhs_vp = 4.0 * pd[None, :] + 2.0 * damping * v
+    rhs_vt = eye * (-4.0 * r * r * thetad - 2.0 * damping * rw)
+    rhs_qp = 2.0 * (qdd_p + damping * pd)[None, :] + 2.0 * (stiffness - 2.0 * sum_lam * inv_m) * v
+    rhs_qt = eye * (
+        -2.0 * r * r * (qdd_t + damping * thetad)
+        - 2.0 * stiffness * rw
+        - 4.0 * r**3 * w * lam * inv_jm
+    )
+    dlam = _outer_sum(a_inv, jnp.concatenate([rhs_vp, rhs_vt, rhs_qp, rhs_qt], axis=1))
+    dj_p, dj_t = jtx(dlam)  # J^T d lambda: (d, 2k) and (n, 2k)
+    k = d + n
+    # -M^-1 D_lambda on the q columns: 2 sum(lam) / m on p, -2 r^2 lam / Jm on theta.
+    d_lam = jnp.concatenate([jnp.full((d,), 2.0 * sum_lam * inv_m), -2.0 * r * r * lam * inv_jm])
+    jac = jnp.concatenate([-inv_m * dj_p, -inv_jm[:, None] * dj_t], axis=0)
+    jac = jac - jnp.concatenate([jnp.zeros((k, k), lhs.dtype), jnp.diag(d_lam)], axis=1)
+    return jnp.concatenate([qdd_p, qdd_t]), jac
+
+
+_ACCEL_JACOBIANS: dict[Any, AccelJacobian] = {}
+
+
+def _key(accel: Accel):
+    """A hashable identity of a formulation: the function, or a partial's function and keywords."""
+    if isinstance(accel, functools.partial) and not accel.args:
+        return accel.func, tuple(sorted(accel.keywords.items()))
+    return accel, ()
+
+
+def register_accel_jacobian(accel: Accel, accel_and_jacobian: AccelJacobian, **keywords) -> None:
+    """Register the analytic linearisation of a formulation for :func:`accel_jacobian`.
+
+    Args:
+      accel: the formulation, ``accel(robot, params, q, qd, tau) -> qdd``.
+      accel_and_jacobian: ``(robot, params, q, qd, tau) -> (qdd, d qdd / d [qd, q])``; it must
+        equal ``accel`` and its ``jax.jacfwd`` to rounding.
+      keywords: the keyword arguments of a ``functools.partial(accel, **keywords)`` that this
+        linearisation is for (e.g. ``method="cholesky"``).
+    """
+    _ACCEL_JACOBIANS[(accel, tuple(sorted(keywords.items())))] = accel_and_jacobian
+
+
+def accel_jacobian(accel: Accel) -> AccelJacobian:
+    """``(robot, params, q, qd, tau) -> (qdd, d qdd / d [qd, q])`` for any formulation.
+
+    The analytic linearisation registered for ``accel`` if there is one, else one
+    ``jax.jacfwd`` of the accelerations alone (``d + n`` outputs over ``2 (d + n)`` inputs)
+    whose primal output is the value.
+    """
+    known = _ACCEL_JACOBIANS.get(_key(accel))
+    if known is not None:
+        return known
+
+    def generic(robot: Robot, params, q: Array, qd: Array, tau: Array) -> tuple[Array, Array]:
+        k = q.shape[-1]
+
+        def acc(x):
+            value = accel(robot, params, x[k:], x[:k], tau)
+            return value, value
+
+        jac, value = jax.jacfwd(acc, has_aux=True)(jnp.concatenate([qd, q]))
+        return value, jac
+
+    return generic

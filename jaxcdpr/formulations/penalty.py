@@ -18,11 +18,15 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import Array
 
-from jaxcdpr.formulations.base import PenaltyParams
+from jaxcdpr.formulations.base import (
+    PenaltyParams,
+    multiplier_accel_and_jacobian,
+    register_accel_jacobian,
+)
 from jaxcdpr.kinematics import constraint_jacobian, constraint_velocity_term, constraints
 from jaxcdpr.robot import Robot, generalized_force, mass_diagonal
 
-__all__ = ["penalty_multipliers", "penalty_accel"]
+__all__ = ["penalty_multipliers", "penalty_accel", "penalty_accel_and_jacobian"]
 
 
 def penalty_multipliers(
@@ -54,3 +58,19 @@ def penalty_accel(robot: Robot, params: PenaltyParams, q: Array, qd: Array, tau:
     lam = penalty_multipliers(robot, params, q, qd, tau)
     jac = constraint_jacobian(robot, q)
     return (generalized_force(robot, tau) - jac.T @ lam) / mass_diagonal(robot)
+
+
+def penalty_accel_and_jacobian(
+    robot: Robot, params: PenaltyParams, q: Array, qd: Array, tau: Array
+) -> tuple[Array, Array]:
+    """:func:`penalty_accel` and its analytic Jacobian ``d qdd / d [qd, q]``, ``(d+n, 2(d+n))``.
+
+    Equal to ``penalty_accel`` and its ``jax.jacfwd`` to rounding, at about a tenth of the
+    work (one Cholesky factor of the ``n x n`` multiplier system serves the value and all
+    ``2 (d + n)`` columns); see :func:`jaxcdpr.formulations.base.multiplier_accel_and_jacobian`.
+    """
+    alpha, xi, omega = params
+    return multiplier_accel_and_jacobian(robot, q, qd, tau, 2.0 * xi * omega, omega**2, 1.0 / alpha)
+
+
+register_accel_jacobian(penalty_accel, penalty_accel_and_jacobian)

@@ -22,11 +22,20 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import Array
 
-from jaxcdpr.formulations.base import BaumgarteParams
+from jaxcdpr.formulations.base import (
+    BaumgarteParams,
+    multiplier_accel_and_jacobian,
+    register_accel_jacobian,
+)
 from jaxcdpr.kinematics import constraint_jacobian, constraint_velocity_term, constraints
 from jaxcdpr.robot import Robot, generalized_force, mass_diagonal
 
-__all__ = ["baumgarte_rhs", "udwadia_kalaba_accel", "udwadia_kalaba_phohomsiri_accel"]
+__all__ = [
+    "baumgarte_rhs",
+    "udwadia_kalaba_accel",
+    "udwadia_kalaba_accel_and_jacobian",
+    "udwadia_kalaba_phohomsiri_accel",
+]
 
 
 def baumgarte_rhs(robot: Robot, params: BaumgarteParams, q: Array, qd: Array) -> Array:
@@ -98,3 +107,24 @@ def udwadia_kalaba_phohomsiri_accel(
         [null_proj @ generalized_force(robot, tau), baumgarte_rhs(robot, params, q, qd)]
     )
     return jnp.linalg.pinv(stacked) @ rhs
+
+
+def udwadia_kalaba_accel_and_jacobian(
+    robot: Robot, params: BaumgarteParams, q: Array, qd: Array, tau: Array
+) -> tuple[Array, Array]:
+    """:func:`udwadia_kalaba_accel` and its analytic Jacobian ``d qdd / d [qd, q]``.
+
+    ``qdd = M^-1 f + M^-1 J^T (J M^-1 J^T)^-1 (b - J M^-1 f)`` is the multiplier model with
+    ``lambda = (J M^-1 J^T)^-1 (J M^-1 f - b)``, i.e. damping ``2 chi``, stiffness ``phi^2`` and
+    no compliance (:func:`jaxcdpr.formulations.base.multiplier_accel_and_jacobian`). Equal to
+    either ``method`` of :func:`udwadia_kalaba_accel` (and its ``jax.jacfwd``) to rounding while
+    ``B = J M^-1/2`` has full row rank, which holds whenever every cable has a positive length.
+
+    Returns:
+      ``qdd (d + n,)`` and ``(d + n, 2 (d + n))``.
+    """
+    chi, phi = params
+    return multiplier_accel_and_jacobian(robot, q, qd, tau, 2.0 * chi, phi**2, 0.0)
+
+
+register_accel_jacobian(udwadia_kalaba_accel, udwadia_kalaba_accel_and_jacobian, method="cholesky")

@@ -105,7 +105,7 @@ def main() -> None:
     t_loop = time.perf_counter() - t0
     steps = truth.t.shape[0]
     results["throughput"] = {
-        "machine": f"{platform.machine()} {platform.processor() or ''}, {os.cpu_count()} cores, "
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, "
         f"{len(jax.devices())} {jax.devices()[0].platform} device(s)",
         "sweep_draws_per_s": args.draws / t_sweep,
         "sweep_filter_steps_per_s": args.draws * steps / t_sweep,

@@ -70,9 +70,14 @@ def main() -> None:
         models = draw_models(robot, key, args.draws, spread)
         rms = sweep(models, truth, study.dt, p_start, config)
         results["spread"][str(spread)] = {name: bands(rms[name]) for name in OBSERVER_NAMES}
-        print(f"spread {spread:5.3f}: " + ", ".join(
-            f"{n} median |v| RMS {results['spread'][str(spread)][n]['median']:.3e}"
-            for n in OBSERVER_NAMES), file=sys.stderr)
+        print(
+            f"spread {spread:5.3f}: "
+            + ", ".join(
+                f"{n} median |v| RMS {results['spread'][str(spread)][n]['median']:.3e}"
+                for n in OBSERVER_NAMES
+            ),
+            file=sys.stderr,
+        )
 
     for ppr in PPRS:
         counts = jnp.full_like(robot.counts_per_rev, 4.0 * ppr)
@@ -81,9 +86,14 @@ def main() -> None:
         models = draw_models(true_robot, key, args.draws, 0.1)
         rms = sweep(models, truth_ppr, study.dt, p_start, config)
         results["ppr"][str(ppr)] = {name: bands(rms[name]) for name in OBSERVER_NAMES}
-        print(f"ppr {ppr:5d}: " + ", ".join(
-            f"{n} median |v| RMS {results['ppr'][str(ppr)][n]['median']:.3e}"
-            for n in OBSERVER_NAMES), file=sys.stderr)
+        print(
+            f"ppr {ppr:5d}: "
+            + ", ".join(
+                f"{n} median |v| RMS {results['ppr'][str(ppr)][n]['median']:.3e}"
+                for n in OBSERVER_NAMES
+            ),
+            file=sys.stderr,
+        )
 
     # Throughput, side by side: the vmapped + sharded sweep vs a Python loop of jitted runs.
     n = args.loop_draws
@@ -95,8 +105,9 @@ def main() -> None:
     one = [jax.tree.map(lambda x, i=i: x[i], models) for i in range(n)]
 
     def run(m):
-        return estimate_states("EKF-P", m, config, truth.theta_measured, truth.tau,
-                               study.dt, p_start).means.block_until_ready()
+        return estimate_states(
+            "EKF-P", m, config, truth.theta_measured, truth.tau, study.dt, p_start
+        ).means.block_until_ready()
 
     run(one[0])
     t0 = time.perf_counter()
@@ -134,8 +145,14 @@ def plot(results: dict, path: Path) -> None:
         for i, name in enumerate(OBSERVER_NAMES):
             rows = [results[axis][k][name] for k in results[axis]]
             med = [r["median"] for r in rows]
-            ax.fill_between(xs, [r["p5"] for r in rows], [r["p95"] for r in rows],
-                            color=f"C{i}", alpha=0.2, lw=0)
+            ax.fill_between(
+                xs,
+                [r["p5"] for r in rows],
+                [r["p95"] for r in rows],
+                color=f"C{i}",
+                alpha=0.2,
+                lw=0,
+            )
             ax.plot(xs, med, f"C{i}o-" if i == 0 else f"C{i}s--", label=f"{name} median")
         ax.set_xlabel(xlabel)
         ax.set_ylabel("velocity RMS norm [m/s]")

@@ -17,6 +17,31 @@ class UsageError(ValueError):
     """A command-line value that cannot be used (exit status 2)."""
 
 
+def _number(kind: type, what: str, *, zero_ok: bool = False):
+    """An argparse ``type`` accepting a finite ``kind`` above zero (or at zero if ``zero_ok``).
+
+    argparse turns the ``ArgumentTypeError`` into ``jaxcdpr <cmd>: error: argument --x: ...``
+    and exit status 2, the same contract as :class:`UsageError`.
+    """
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not math.isfinite(value) or value < 0 or (value == 0 and not zero_ok):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return value
+
+    return parse
+
+
+POSITIVE_INT = _number(int, "a positive whole number")
+NON_NEGATIVE_INT = _number(int, "a non-negative whole number", zero_ok=True)
+POSITIVE = _number(float, "a positive number")
+NON_NEGATIVE = _number(float, "a non-negative number", zero_ok=True)
+
+
 def _progress(message: str) -> None:
     print(f"[jaxcdpr] {message}", file=sys.stderr, flush=True)
 
@@ -128,12 +153,6 @@ def _sweep(args) -> int:
     from jaxcdpr.metrics import coordinate_names
     from jaxcdpr.paper import sweep_study
 
-    if args.draws < 1:
-        raise UsageError(f"--draws: expected a positive number, got {args.draws}")
-    if args.spread < 0:
-        raise UsageError(f"--spread: expected a non-negative fraction, got {args.spread}")
-    if args.chunk_size < 1:
-        raise UsageError(f"--chunk-size: expected a positive number, got {args.chunk_size}")
     names = _observer_names(args.filter)
     out = sweep_study(
         _study_config(args),
@@ -176,12 +195,6 @@ def _tune(args) -> int:
     from jaxcdpr.plotting import plot_tuning
     from jaxcdpr.tuning import save_params
 
-    if args.steps < 0:
-        raise UsageError(f"--steps: expected a non-negative number, got {args.steps}")
-    if args.draws < 1:
-        raise UsageError(f"--draws: expected a positive number, got {args.draws}")
-    if not args.learning_rate > 0:
-        raise UsageError(f"--learning-rate: expected a positive number, got {args.learning_rate}")
     names = _observer_names(args.filter)
     out = tuning_study(
         _study_config(args),
@@ -234,9 +247,6 @@ def _simulate(args) -> int:
     from jaxcdpr.simulate import check_taut, simulate
 
     robot = load_robot(args.robot)
-    if not (args.dt > 0 and args.duration > 0):
-        raise UsageError(f"--dt and --duration: expected positive seconds, got {args.dt}, "
-                         f"{args.duration}")  # fmt: skip
     start = np.asarray(robot.home)
     end = start + 0.1 if args.to is None else np.asarray(args.to, dtype=float)
     if end.shape != start.shape:
@@ -388,7 +398,9 @@ def _parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("reproduce", help="run the paper's study: Tables 2 and 3, Figures 3-9")
     common(rep, "pinv")
     figures(rep)
-    rep.add_argument("--spread", type=float, default=0.1, help="Table 3: masses x 1+U[0,spread]")
+    rep.add_argument(
+        "--spread", type=NON_NEGATIVE, default=0.1, help="Table 3: masses x 1+U[0,spread]"
+    )
     rep.add_argument(
         "--linearization",
         choices=("exact", "approximate"),
@@ -408,15 +420,15 @@ def _parser() -> argparse.ArgumentParser:
     swp = sub.add_parser("sweep", help="Monte-Carlo mass-perturbation study (vmapped, sharded)")
     common(swp, "cholesky")
     which(swp)
-    swp.add_argument("--draws", type=int, default=1000, help="number of random models")
-    swp.add_argument("--spread", type=float, default=0.1, help="masses x 1+U[0,spread]")
+    swp.add_argument("--draws", type=POSITIVE_INT, default=1000, help="number of random models")
+    swp.add_argument("--spread", type=NON_NEGATIVE, default=0.1, help="masses x 1+U[0,spread]")
     swp.add_argument(
         "--law",
         choices=("uniform", "symmetric"),
         default="uniform",
         help="U[0, spread] (the paper) or U[-spread, spread]",
     )
-    swp.add_argument("--chunk-size", type=int, default=256, help="draws per compiled call")
+    swp.add_argument("--chunk-size", type=POSITIVE_INT, default=256, help="draws per compiled call")
     augment(swp)
     swp.set_defaults(run=_sweep)
 
@@ -424,9 +436,9 @@ def _parser() -> argparse.ArgumentParser:
     common(tun, "cholesky")
     which(tun)
     figures(tun)
-    tun.add_argument("--steps", type=int, default=60, help="Adam steps per observer")
-    tun.add_argument("--learning-rate", type=float, default=0.05, help="on the log parameters")
-    tun.add_argument("--draws", type=int, default=8, help="perturbed models per loss")
+    tun.add_argument("--steps", type=NON_NEGATIVE_INT, default=60, help="Adam steps per observer")
+    tun.add_argument("--learning-rate", type=POSITIVE, default=0.05, help="on the log parameters")
+    tun.add_argument("--draws", type=POSITIVE_INT, default=8, help="perturbed models per loss")
     tun.add_argument(
         "--loss",
         choices=("rms", "nll"),
@@ -445,9 +457,9 @@ def _parser() -> argparse.ArgumentParser:
         metavar="X",
         help="end point (default: home + 0.1 m on every axis)",
     )
-    sim.add_argument("--duration", type=float, default=2.0, help="motion time, s")
-    sim.add_argument("--hold", type=float, default=0.0, help="time at rest at the end, s")
-    sim.add_argument("--dt", type=float, default=1e-3, help="sample time, s")
+    sim.add_argument("--duration", type=POSITIVE, default=2.0, help="motion time, s")
+    sim.add_argument("--hold", type=NON_NEGATIVE, default=0.0, help="time at rest at the end, s")
+    sim.add_argument("--dt", type=POSITIVE, default=1e-3, help="sample time, s")
     sim.add_argument("--log", required=True, metavar="LOG.csv", help="where the log goes")
     sim.add_argument("--truth", metavar="TRUTH.csv", help="also write the true states")
     sim.add_argument("--counts", action="store_true", help="log integer counts, not angles")
@@ -458,7 +470,7 @@ def _parser() -> argparse.ArgumentParser:
         metavar="I",
         help="motors (1-based) with an encoder; default all",
     )
-    sim.add_argument("--t-min", type=float, default=5.0, help="lowest planned tension, N")
+    sim.add_argument("--t-min", type=NON_NEGATIVE, default=5.0, help="lowest planned tension, N")
     sim.add_argument(
         "--allow-slack",
         action="store_true",
@@ -475,13 +487,13 @@ def _parser() -> argparse.ArgumentParser:
     est.add_argument("--json", metavar="FILE", help="write a summary with the warnings here")
     est.add_argument(
         "--slack-threshold",
-        type=float,
+        type=NON_NEGATIVE,
         default=1.0,
         help="warn when an estimated tension drops below this, N",
     )
     est.add_argument(
         "--chunk-rows",
-        type=int,
+        type=POSITIVE_INT,
         default=100_000,
         help="rows filtered per compiled call (bounds memory on long logs)",
     )

@@ -63,6 +63,31 @@ def test_bad_encoder_choice_exits_with_status_2(capsys):
     assert "--encoders" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["sweep", "--draws", "0"],
+        ["sweep", "--spread", "-0.1"],
+        ["sweep", "--chunk-size", "many"],
+        ["tune", "--learning-rate", "nan"],
+        ["tune", "--steps", "-1"],
+        ["reproduce", "--spread", "inf"],
+        ["simulate", "--robot", "paper", "--log", "l.csv", "--dt", "0"],
+        ["estimate", "--robot", "paper", "--log", "l.csv", "--out", "e.csv", "--chunk-rows", "0"],
+    ],
+)
+def test_bad_numeric_options_exit_with_status_2_naming_the_option(
+    argv, capsys, tmp_path, monkeypatch
+):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as err:
+        main(argv)
+    assert err.value.code == 2
+    message = capsys.readouterr().err
+    assert f"argument {argv[-2]}: expected" in message
+    assert not any(tmp_path.iterdir())
+
+
 def test_module_entry_point_prints_help():
     out = subprocess.run(
         [sys.executable, "-m", "jaxcdpr", "--help"], capture_output=True, text=True, check=True

@@ -285,6 +285,19 @@ def _short(paper_run):
     return robot, dt, Q, R, x0, P0, data
 
 
+def _assert_central_differences(loss, grads, point, indices):
+    """``grads[i]`` against central differences of ``loss`` at ``point`` (relative step 1e-4;
+    observed agreement better than 1e-5)."""
+    f = jax.jit(loss)
+    for i in indices:
+        h = 1e-4 * point[i]
+        up, dn = list(point), list(point)
+        up[i] += h
+        dn[i] -= h
+        fd = (f(*up) - f(*dn)) / (2 * h)
+        np.testing.assert_allclose(grads[i], fd, rtol=1e-3)
+
+
 def test_grad_through_ekf_p(paper_run):
     robot, dt, Q, R, x0, P0, (ys, us, v_true) = _short(paper_run)
     # Missing rows and components too: the masked branches must not leak NaN into gradients.
@@ -297,17 +310,8 @@ def test_grad_through_ekf_p(paper_run):
     point = (1e5, 1.0, 50.0, 1.0)
     grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*point)
     assert all(np.isfinite(g) for g in grads), grads
-    # Against central differences (relative step 1e-4; observed agreement better than 1e-5).
     # alpha's gradient is ~1e-14 (saturated penalty) and is only checked finite.
-    f = jax.jit(loss)
-    for i in (1, 2, 3):
-        h = 1e-4 * point[i]
-        up = list(point)
-        dn = list(point)
-        up[i] += h
-        dn[i] -= h
-        fd = (f(*up) - f(*dn)) / (2 * h)
-        np.testing.assert_allclose(grads[i], fd, rtol=1e-3)
+    _assert_central_differences(loss, grads, point, (1, 2, 3))
 
 
 def test_grad_through_ekf_uk(paper_run):
@@ -320,15 +324,7 @@ def test_grad_through_ekf_uk(paper_run):
     point = (50.0, 50.0, 1.0)
     grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(*point)
     assert all(np.isfinite(g) for g in grads), grads
-    f = jax.jit(loss)
-    for i in range(3):
-        h = 1e-4 * point[i]
-        up = list(point)
-        dn = list(point)
-        up[i] += h
-        dn[i] -= h
-        fd = (f(*up) - f(*dn)) / (2 * h)
-        np.testing.assert_allclose(grads[i], fd, rtol=1e-3)
+    _assert_central_differences(loss, grads, point, (0, 1, 2))
 
 
 def test_new_data_of_same_shape_does_not_recompile(paper_run):

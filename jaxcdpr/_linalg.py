@@ -1,12 +1,22 @@
-"""Small dense products that fuse on XLA:CPU (private; imports nothing of ours).
+"""Small dense linear algebra for the filter's hot path (private; imports nothing of ours).
 
-A filter step on a 14-state model is a few dozen products of matrices with a few dozen
-entries. XLA:CPU runs every ``dot`` as its own kernel, with a dispatch cost (about 0.2 us) larger
-than the arithmetic; a product with a short contraction written as a sum of outer products is
-elementwise work that XLA fuses with its neighbours (and, under ``vmap``, plain vector arithmetic
-over the batch). Differentiating that sum, though, gives one reduction per term in reverse mode,
-so the derivative is defined with ordinary dots (a ``custom_jvp``): JAX transposes those into
-dots again.
+A filter step on a 14-state model is a few dozen products of matrices with a few dozen entries
+and two 4 x 4 inverses. On XLA:CPU every ``dot`` and every LAPACK call is its own kernel, with a
+fixed cost larger than the arithmetic, so the best form depends on whether the code runs for one
+trajectory or under ``vmap``:
+
+- :func:`small_matmul`: one product with a short contraction is a broadcast product summed over
+  the contraction (``sum(a[:, :, None] * b[None], 1)``): XLA fuses the product into the
+  reduction and its neighbours' elementwise work into it, and materialises the result once.
+  (Written as a sum of outer products it would be plain elementwise work, which XLA fuses into
+  every consumer, recomputing each entry once per consumer element that reads it: on the EKF's
+  update and predict about 1.5x slower.) Batched (``custom_vmap``), it is one batched dot.
+- :func:`spd_inverse`: up to ``UNROLL_SOLVE`` rows the Cholesky factorisation is unrolled into
+  scalar (or, under ``vmap``, vector) arithmetic that XLA fuses into a few kernels; one LAPACK
+  factor and two triangular solves per matrix cost more (about 1.2 us of the 5 us EKF step).
+
+Derivatives are defined with ordinary dots (``custom_jvp``): differentiating the unrolled forms
+would give one small reduction per term in reverse mode.
 """
 
 from __future__ import annotations
@@ -18,42 +28,36 @@ from jax import Array
 
 __all__ = ["UNROLL", "UNROLL_SOLVE", "small_matmul", "small_matvec", "spd_inverse"]
 
-#: Longest contraction written as a sum of outer products rather than a dot.
+#: Longest contraction written as a fused broadcast product and reduction rather than a dot.
 UNROLL = 32
-#: Largest symmetric positive-definite matrix inverted by unrolled Cholesky under ``vmap``.
+#: Largest symmetric positive-definite matrix inverted by unrolled Cholesky (else LAPACK).
 UNROLL_SOLVE = 8
 
 
 @jax.custom_batching.custom_vmap
-def _outer_products(a: Array, b: Array) -> Array:
-    n = a.shape[-1]
-    if n > UNROLL:
+def _product_sum(a: Array, b: Array) -> Array:
+    if a.shape[-1] > UNROLL:
         return a @ b
-    out = a[:, 0, None] * b[None, 0, :]
-    for i in range(1, n):
-        out = out + a[:, i, None] * b[None, i, :]
-    return out
+    # A reduction, not a chain of outer-product additions: XLA:CPU keeps a reduction's result
+    # in its own buffer, where a loop fusion would be duplicated into each consumer.
+    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
 
 
-@_outer_products.def_vmap
-def _outer_products_vmap(axis_size, in_batched, a, b):
-    # Batched, a dot is the better kernel: one call for the whole batch.
-    a_batched, b_batched = in_batched
-    if a_batched and b_batched:
-        return jnp.matmul(a, b), True
-    if a_batched:
-        return jnp.matmul(a, b), True
-    return jnp.einsum("ij,bjk->bik", a, b), True
+@_product_sum.def_vmap
+def _product_sum_vmap(axis_size, in_batched, a, b):
+    # Batched, a dot is the better kernel: one call for the whole batch (matmul broadcasts
+    # whichever operand is not batched).
+    del axis_size, in_batched
+    return jnp.matmul(a, b), True
 
 
 @jax.custom_jvp
 def small_matmul(a: Array, b: Array) -> Array:
-    """``a @ b`` for ``(m, n) @ (n, p)``, as ``n`` outer products when ``n <= UNROLL``.
+    """``a @ b`` for ``(m, n) @ (n, p)``, as a fused product and reduction when ``n <= UNROLL``.
 
-    Equal to ``a @ b`` to rounding (the terms are added in order). Under ``vmap`` it is a
-    batched dot.
+    Equal to ``a @ b`` to rounding. Under ``vmap`` it is a batched dot.
     """
-    return _outer_products(a, b)
+    return _product_sum(a, b)
 
 
 @small_matmul.defjvp
@@ -109,13 +113,21 @@ def _spd_inverse_lapack(a: Array) -> tuple[Array, Array]:
     return inv, 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol[0])))
 
 
-_spd_inverse = jax.custom_batching.custom_vmap(_spd_inverse_lapack)
+@jax.custom_batching.custom_vmap
+def _spd_inverse(a: Array) -> tuple[Array, Array]:
+    # One matrix: unrolled too, as LAPACK's factor and two solves are three kernels that the
+    # rest of the step cannot fuse with (about 1.2 us of a 5 us EKF step here).
+    if a.shape[-1] <= UNROLL_SOLVE:
+        return _spd_inverse_unrolled(a)
+    return _spd_inverse_lapack(a)
 
 
 @_spd_inverse.def_vmap
 def _spd_inverse_vmap(axis_size, in_batched, a):
     # Batched, LAPACK factors one small matrix per call; unrolled, the factorisation is
-    # vector arithmetic over the whole batch (about 3x faster at n = 4).
+    # vector arithmetic over the whole batch (about 3x faster at n = 4). The unrolled code is
+    # applied to the batch directly (vmapping the one-matrix form measured ~10% slower).
+    del axis_size, in_batched
     if a.shape[-1] <= UNROLL_SOLVE:
         return _spd_inverse_unrolled(a), (True, True)
     return jax.vmap(_spd_inverse_lapack)(a), (True, True)
@@ -125,11 +137,10 @@ def _spd_inverse_vmap(axis_size, in_batched, a):
 def spd_inverse(a: Array) -> tuple[Array, Array]:
     """``(a^-1, log det a)`` of a symmetric positive-definite ``(n, n)`` matrix, by Cholesky.
 
-    One matrix goes to LAPACK (a factor and two triangular solves); under ``vmap`` matrices of
-    up to ``UNROLL_SOLVE`` rows are factored by unrolled elementwise arithmetic over the batch,
-    where a LAPACK call per matrix would cost more than the arithmetic. Equal to
-    ``cho_solve(cho_factor(a), I)`` to rounding; NaN where ``a`` is not positive definite.
-    Only the lower triangle of ``a`` is read.
+    Matrices of up to ``UNROLL_SOLVE`` rows are factored by unrolled elementwise arithmetic
+    (over the batch under ``vmap``), larger ones by LAPACK (a factor and two triangular
+    solves). Equal to ``cho_solve(cho_factor(a), I)`` to rounding; NaN where ``a`` is not
+    positive definite. Only the lower triangle of ``a`` is read.
     """
     return _spd_inverse(a)
 

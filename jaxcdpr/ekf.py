@@ -263,16 +263,16 @@ def extended_kalman_filter(
         mean, cov, innovation, S, ll_k, nis = update(mean, cov, y)
         pred_mean, F = transition(mean, u)
         pred_cov = _predict_covariance(F, cov, Q)
-        out = (mean, jnp.diagonal(cov), innovation, nis)
-        if return_covariances:
-            out = out + (cov, S)
+        # One row per step (one write into the stacked outputs, not four), split after.
+        row = jnp.concatenate([mean, jnp.diagonal(cov), innovation, nis[None]])
+        out = (row, cov, S) if return_covariances else (row,)
         return (pred_mean, pred_cov, ll + ll_k), out
 
     init = (x0, P0, jnp.zeros((), dtype=x0.dtype))
     step = jax.checkpoint(body) if checkpoint else body
     (last_mean, last_cov, ll), out = jax.lax.scan(step, init, (ys, us))
-    if return_covariances:
-        means, variances, innovations, nis, covs, S = out
-    else:
-        (means, variances, innovations, nis), covs, S = out, None, None
+    rows = out[0]
+    means, variances = rows[:, :nx], rows[:, nx : 2 * nx]
+    innovations, nis = rows[:, 2 * nx : 2 * nx + ny], rows[:, -1]
+    covs, S = out[1:] if return_covariances else (None, None)
     return FilterResult(means, variances, covs, innovations, S, ll, nis, last_mean, last_cov)

@@ -50,7 +50,7 @@ VAR_TOL = {"rtol": 1e-7, "atol": 0}
 
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 7, UNROLL_SOLVE, UNROLL_SOLVE + 1])
 def test_spd_inverse_equals_numpy(n):
-    """One matrix (LAPACK) and a vmapped batch (unrolled up to UNROLL_SOLVE rows)."""
+    """One matrix and a vmapped batch (unrolled up to UNROLL_SOLVE rows, LAPACK beyond)."""
     rng = np.random.default_rng(n)
     m = rng.standard_normal((5, n, n))
     a = m @ m.transpose(0, 2, 1) + 0.5 * np.eye(n)

@@ -175,7 +175,6 @@ class Scenario:
 def _ladder(sc: Scenario, accel, params) -> dict:
     """The hot path, one optimisation at a time: ``{name: jitted (robot, ys, us) -> means}``."""
     dt, Q, R, x0, P0 = sc.dt, sc.Q, sc.R, sc.x0, sc.P0
-    k = sc.robot.num_coordinates
 
     def generic_accel(robot, params, q, qd, tau):  # an unregistered twin: jacfwd of qdd only
         return accel(robot, params, q, qd, tau)
@@ -212,7 +211,6 @@ def _ladder(sc: Scenario, accel, params) -> dict:
     def fast(robot, ys, us):  # the library default (run_observer(fast=True))
         return run_observer(accel, robot, params, Q, R, ys, us, dt, x0, P0).means
 
-    del k
     return {
         "generic: jacfwd(f) and f separately": (jax.jit(original), True),
         "one jacfwd gives f and F": (jax.jit(one_jacfwd), True),
@@ -543,7 +541,7 @@ def peers(sc: Scenario, reference: np.ndarray, jax_step_us: float, repeats: int)
         record("filterpy", lambda: filterpy_ekf(model, Q, R, x0, P0, ys, us, idx),
                max(2, repeats // 4), "filterpy.kalman.ExtendedKalmanFilter, predict_x "
                "overridden with the NumPy model, analytic NumPy Jacobian")  # fmt: skip
-    dyn = _dynamax(sc)
+    dyn = _dynamax(sc, reference)
     if isinstance(dyn, str):
         out["peers_step_us"]["dynamax"] = None
         out["peers_notes"]["dynamax"] = dyn
@@ -564,8 +562,8 @@ def _wall(fn) -> float:
     return time.perf_counter() - t0
 
 
-def _dynamax(sc: Scenario):
-    """dynamax's EKF on the same model, or a string saying why not."""
+def _dynamax(sc: Scenario, reference: np.ndarray):
+    """dynamax's EKF on the same model, or a string saying why not (``reference``: ours)."""
     precision = jax.config.jax_default_matmul_precision
     try:
         from dynamax.nonlinear_gaussian_ssm import ParamsNLGSSM
@@ -591,8 +589,7 @@ def _dynamax(sc: Scenario):
 
     compiled, compile_s = aot(jax.jit(functools.partial(run, scale=1e3)), sc.ys, sc.us)
     raw_units = jax.jit(functools.partial(run, scale=1.0))
-    ours = np.asarray(run_observer(penalty_accel, *_obs_args(sc, PENALTY)).means)
-    raw = float(np.max(np.abs(np.asarray(raw_units(sc.ys, sc.us)) - ours)))
+    raw = float(np.max(np.abs(np.asarray(raw_units(sc.ys, sc.us)) - reference)))
     return (lambda: compiled(sc.ys, sc.us)), compile_s, raw
 
 

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jax import Array
 
-__all__ = ["UNROLL", "UNROLL_SOLVE", "small_matmul", "small_matvec", "spd_inverse"]
+__all__ = ["UNROLL", "UNROLL_SOLVE", "small_matmul", "small_matvec", "spd_inverse", "spd_solve"]
 
 #: Longest contraction written as a fused broadcast product and reduction rather than a dot.
 UNROLL = 32
@@ -151,3 +151,15 @@ def _spd_inverse_jvp(primals, tangents):
     inv, logdet = spd_inverse(a)
     da = 0.5 * (da + da.T)  # the primal reads a symmetric matrix
     return (inv, logdet), (-(inv @ da @ inv), jnp.sum(inv * da))
+
+
+def spd_solve(a: Array, b: Array) -> Array:
+    """``a^-1 b`` for a symmetric positive-definite ``(n, n)`` ``a`` and ``b`` of ``(n,)`` or
+    ``(n, k)``, through :func:`spd_inverse`.
+
+    Up to ``UNROLL_SOLVE`` rows no LAPACK kernel is called. That matters beyond speed: on
+    XLA:CPU a LAPACK kernel waits for helper tasks on the same thread pool that runs the
+    program's other kernels, so two of them running side by side can block every thread of a
+    small pool for ever (see :mod:`jaxcdpr.estimation`).
+    """
+    return spd_inverse(a)[0] @ b

@@ -286,6 +286,48 @@ def _encoders(chosen, robot) -> tuple[int, ...]:
     return tuple(sorted(i - 1 for i in chosen))
 
 
+class _Watchdog:
+    """Ends the process (status 1, with a message) if it is not fed for ``timeout`` seconds.
+
+    A guard for a computation that never returns: a blocked XLA computation cannot be
+    interrupted from Python, so the watchdog's thread removes ``cleanup`` (the partial output)
+    and calls ``os._exit``. ``timeout = 0`` disables it.
+    """
+
+    def __init__(self, timeout: float, what: str, cleanup=()):
+        import threading
+
+        self.timeout, self.what, self.cleanup = timeout, what, cleanup
+        self._fed = threading.Event()
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+
+    def _watch(self) -> None:
+        while not self._done.is_set():
+            if not self._fed.wait(self.timeout):
+                for path in self.cleanup:
+                    Path(path).unlink(missing_ok=True)
+                print(f"jaxcdpr: error: {self.what} made no progress for {self.timeout:g} s; "
+                      "stopped (nothing written). Rerun it; if it stalls again, report it with "
+                      "the robot file and the log (--stall-timeout sets this limit, 0 turns it "
+                      "off).", file=sys.stderr, flush=True)  # fmt: skip
+                os._exit(1)
+            self._fed.clear()
+
+    def feed(self, *_) -> None:
+        self._fed.set()
+
+    def __enter__(self):
+        if self.timeout > 0:
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._done.set()
+        self._fed.set()
+        return False
+
+
 def _estimate(args) -> int:
     import itertools
 
@@ -313,16 +355,23 @@ def _estimate(args) -> int:
             config.noise(robot)
         except ValueError as err:
             raise ParamsFileError(f"{args.params}: {name}.{err}") from None
-    config = dataclasses.replace(config, estimate=args.estimate)
+    config = dataclasses.replace(config, estimate=args.estimate, uk_method=args.uk_method)
     _progress(f"estimating with {name} on {robot.name} ({robot.n} cables, encoders "
               f"{[i + 1 for i in first.encoders]}, dt = {first.dt:g} s)")  # fmt: skip
     try:
         columns = extra_columns(robot, args.estimate)
-        with EstimateWriter(args.out, robot, extra=columns) as writer:
+        with (
+            EstimateWriter(args.out, robot, extra=columns) as writer,
+            _Watchdog(args.stall_timeout, "the estimate", cleanup=(writer.tmp,)) as watchdog,
+        ):
+
+            def progress(rows):
+                watchdog.feed()
+                _progress(f"{rows} rows")
+
             report = estimate_log(
                 robot, itertools.chain([first], chunks), observer=name, config=config,
-                writer=writer, slack_threshold=args.slack_threshold,
-                progress=lambda rows: _progress(f"{rows} rows"),
+                writer=writer, slack_threshold=args.slack_threshold, progress=progress,
             )  # fmt: skip
             writer.commit()
     except EstimationDivergedError as err:
@@ -496,6 +545,21 @@ def _parser() -> argparse.ArgumentParser:
         type=POSITIVE_INT,
         default=100_000,
         help="rows filtered per compiled call (bounds memory on long logs)",
+    )
+    est.add_argument(
+        "--uk-method",
+        choices=("cholesky", "pinv"),
+        default="cholesky",
+        help="EKF-UK: Cholesky solve (equal to the pinv while every cable is taut, 4x faster) "
+        "or the paper's SVD pseudoinverse (default: %(default)s)",
+    )
+    est.add_argument(
+        "--stall-timeout",
+        type=NON_NEGATIVE,
+        default=300.0,
+        metavar="S",
+        help="stop with exit status 1 if a chunk makes no progress for S seconds; 0: never "
+        "(default: %(default)s)",
     )
     augment(est)
     est.set_defaults(run=_estimate)

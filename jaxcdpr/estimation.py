@@ -159,11 +159,29 @@ class _Events:
         return self.events
 
 
+# The filter and the tensions are two programs, run one after the other, not one program.
+# In one program XLA:CPU runs them side by side, and both may hold a LAPACK kernel (the SVD of
+# the pinv Udwadia-Kalaba step, an LU or Cholesky solve): jaxlib's LAPACK kernels split their
+# batch over XLA's intra-op thread pool and block their own thread until the pieces are done,
+# so two of them at once on a 2-thread pool wait for each other for ever. On a loaded machine
+# (several estimates at once) that interleaving happened in about 1 run in 10; the hung
+# process sat in `PyArray_bf_getbuffer -> BlockUntilReady`, both `tf_XLAEigen` threads in
+# `jax::ParallelBatchMap` (one under `lapack_dgesdd_ffi`, one under `lapack_dgetrf_ffi`).
+# The formulations also avoid LAPACK for up to 8 cables (`_linalg.spd_solve`).
 @functools.partial(jax.jit, static_argnames=("name", "config"))
+def _filter_chunk(name, robot, config, thetas, taus, dt, x0, P0):
+    return filter_from(name, robot, config, thetas, taus, dt, x0, P0)
+
+
+@functools.partial(jax.jit, static_argnames=("name", "config"))
+def _chunk_tensions(name, robot, config, means, taus):
+    return observer_tensions(name, robot, config, means, taus)
+
+
 def _chunk(name, robot, config, thetas, taus, dt, x0, P0):
-    result = filter_from(name, robot, config, thetas, taus, dt, x0, P0)
-    tensions = observer_tensions(name, robot, config, result.means, taus)
-    return result, tensions
+    result = _filter_chunk(name, robot, config, thetas, taus, dt, x0, P0)
+    result.means.block_until_ready()  # the tensions' program starts only after the filter's
+    return result, _chunk_tensions(name, robot, config, result.means, taus)
 
 
 def estimate_log(

@@ -24,3 +24,16 @@ def paper_run(paper_robot):
     plan = plan_motion(paper_robot, PAPER_START, PAPER_END, 2.0, dt)
     result = jax.jit(simulate, static_argnames=("dt", "substeps"))(paper_robot, plan, dt=dt)
     return paper_robot, plan, result, dt
+
+
+def pytest_addoption(parser):
+    parser.addoption("--slow", action="store_true", help="also run the tests marked slow")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--slow"):
+        return
+    skip = pytest.mark.skip(reason="slow: run with --slow")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)

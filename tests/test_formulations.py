@@ -529,12 +529,12 @@ def test_gradients_are_finite_and_match_finite_differences(
         leaves = [g_robot.mass, g_robot.motor_inertia] + jax.tree.leaves(g_params)
         assert all(bool(jnp.all(jnp.isfinite(v))) for v in leaves), leaves
 
-    def check(make, x0, derivative):
+    def check(make, x0, derivative, rtol=1e-6):
         h = 1e-4 * abs(x0)
         up = _scalar_and_grads(accel, *make(x0 + h), qv, qdv, tau)[0]
         down = _scalar_and_grads(accel, *make(x0 - h), qv, qdv, tau)[0]
         fd = (float(up) - float(down)) / (2.0 * h)
-        assert abs(float(derivative) - fd) <= 1e-6 * abs(fd), (float(derivative), fd)
+        assert abs(float(derivative) - fd) <= rtol * abs(fd), (float(derivative), fd)
 
     _, (g_robot, g_params) = _scalar_and_grads(accel, paper_robot, params, qv, qdv, tau)
     check(
@@ -553,10 +553,14 @@ def test_gradients_are_finite_and_match_finite_differences(
     )
     if params is not None:
         for field, value, derivative in zip(params._fields, params, g_params, strict=True):
+            # alpha's difference quotient is rounding-bound: |s| ~ 1e3 carries ~1e-12 of
+            # rounding, against h |ds/dalpha| = 10 x 2.3e-8 (observed 2.1e-6 relative; the
+            # derivative itself is unchanged to 1e-16 between LU and Cholesky solves).
             check(
                 lambda v, field=field: (paper_robot, params._replace(**{field: v})),
                 float(value),
                 derivative,
+                rtol=5e-6 if field == "alpha" else 1e-6,
             )
 
 

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcdpr._linalg import small_matmul as _outer_sum
-from jaxcdpr._linalg import spd_inverse
+from jaxcdpr._linalg import spd_inverse, spd_solve
 from jaxcdpr.kinematics import cable_lengths, constraint_jacobian, split_coordinates
 from jaxcdpr.robot import Robot, generalized_force, mass_diagonal
 
@@ -114,7 +114,10 @@ def multipliers(robot: Robot, q: Array, qd: Array, qdd: Array, tau: Array) -> Ar
     del qd
     jac = constraint_jacobian(robot, q)
     residual = generalized_force(robot, tau) - mass_diagonal(robot) * qdd
-    return jnp.linalg.solve(jac @ jac.T, jac @ residual)
+    # J J^T is symmetric positive definite: a Cholesky inverse, unrolled (no LAPACK call) for
+    # up to 8 cables. LAPACK kernels in a program that runs beside the filter's can deadlock
+    # XLA:CPU's thread pool (see jaxcdpr.estimation).
+    return spd_solve(jac @ jac.T, jac @ residual)
 
 
 def cable_tensions(robot: Robot, q: Array, qd: Array, qdd: Array, tau: Array) -> Array:

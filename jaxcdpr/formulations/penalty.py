@@ -18,6 +18,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import Array
 
+from jaxcdpr._linalg import spd_solve
 from jaxcdpr.formulations.base import (
     PenaltyParams,
     multiplier_accel_and_jacobian,
@@ -44,7 +45,7 @@ def penalty_multipliers(
         + omega**2 * constraints(robot, q)
     )
     lhs = (jac * minv) @ jac.T + jnp.eye(robot.n, dtype=q.dtype) / alpha
-    return jnp.linalg.solve(lhs, rhs)
+    return spd_solve(lhs, rhs)
 
 
 def penalty_accel(robot: Robot, params: PenaltyParams, q: Array, qd: Array, tau: Array) -> Array:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import Array
 
+from jaxcdpr._linalg import spd_solve
 from jaxcdpr.formulations.base import (
     BaumgarteParams,
     multiplier_accel_and_jacobian,
@@ -84,7 +85,7 @@ def udwadia_kalaba_accel(
         correction = inv_sqrt * (jnp.linalg.pinv(jac * inv_sqrt) @ defect)
     elif method == "cholesky":
         weighted = jac / mdiag
-        correction = weighted.T @ jnp.linalg.solve(weighted @ jac.T, defect)
+        correction = weighted.T @ spd_solve(weighted @ jac.T, defect)
     else:
         raise ValueError(f"method: expected 'pinv' or 'cholesky', got {method!r}")
     return free + correction

@@ -28,10 +28,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxcdpr.observers import OBSERVER_NAMES, ObserverConfig, estimate_states  # noqa: E402
+from jaxcdpr.options import OBSERVER_NAMES  # noqa: E402
 from jaxcdpr.paper import StudyConfig, simulate_paper_motion  # noqa: E402
 from jaxcdpr.robot import PAPER_START, paper_robot  # noqa: E402
-from jaxcdpr.sweep import draw_models, sweep  # noqa: E402
+from jaxcdpr.sweep import draw_models, run_from_rest, sweep  # noqa: E402
 
 SPREADS = (0.0, 0.025, 0.05, 0.1, 0.2, 0.4)
 PPRS = (50, 100, 150, 300, 600, 1200)
@@ -59,8 +59,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
 
     robot = paper_robot()
-    study = StudyConfig()
-    config = ObserverConfig(uk_method="cholesky")
+    study = StudyConfig(uk_method="cholesky")  # the paper scenario's options and parameters
+    observers = study.observers(robot)  # {name: (ObserverOptions, ObserverParams)}
     p_start = jnp.asarray(PAPER_START)
     truth = simulate_paper_motion(robot, study)
     key = jax.random.PRNGKey(0)
@@ -68,7 +68,7 @@ def main() -> None:
 
     for spread in SPREADS:
         models = draw_models(robot, key, args.draws, spread)
-        rms = sweep(models, truth, study.dt, p_start, config)
+        rms = sweep(models, truth, p_start, observers)
         results["spread"][str(spread)] = {name: bands(rms[name]) for name in OBSERVER_NAMES}
         print(
             f"spread {spread:5.3f}: "
@@ -84,7 +84,7 @@ def main() -> None:
         true_robot = dataclasses.replace(robot, counts_per_rev=counts)
         truth_ppr = simulate_paper_motion(true_robot, study)
         models = draw_models(true_robot, key, args.draws, 0.1)
-        rms = sweep(models, truth_ppr, study.dt, p_start, config)
+        rms = sweep(models, truth_ppr, p_start, study.observers(true_robot))  # its own R
         results["ppr"][str(ppr)] = {name: bands(rms[name]) for name in OBSERVER_NAMES}
         print(
             f"ppr {ppr:5d}: "
@@ -98,15 +98,19 @@ def main() -> None:
     # Throughput, side by side: the vmapped + sharded sweep vs a Python loop of jitted runs.
     n = args.loop_draws
     models = draw_models(robot, jax.random.PRNGKey(1), args.draws, 0.1)
-    sweep(models, truth, study.dt, p_start, config, observers=("EKF-P",))  # compiled above
+    ekf_p = {"EKF-P": observers["EKF-P"]}
+    sweep(models, truth, p_start, ekf_p)  # compiled above
     t0 = time.perf_counter()
-    sweep(models, truth, study.dt, p_start, config, observers=("EKF-P",))
+    sweep(models, truth, p_start, ekf_p)
     t_sweep = time.perf_counter() - t0
     one = [jax.tree.map(lambda x, i=i: x[i], models) for i in range(n)]
 
+    opts, params = observers["EKF-P"]
+    one_run = jax.jit(run_from_rest, static_argnums=1)
+
     def run(m):
-        return estimate_states(
-            "EKF-P", m, config, truth.theta_measured, truth.tau, study.dt, p_start
+        return one_run(
+            m, opts, params, p_start, truth.theta_measured, truth.tau
         ).means.block_until_ready()
 
     run(one[0])

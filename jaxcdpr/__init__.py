@@ -5,267 +5,93 @@ penalty and Udwadia-Kalaba formulations), extended Kalman filters built on them,
 Boschetti et al., "Synthesis of an Extended Kalman Filter for Cable-Driven Parallel Robots".
 Nothing here changes JAX's configuration: choose float64 at your entry point with
 ``jax.config.update("jax_enable_x64", True)``.
+
+The names below are the curated API; everything else lives in the submodules (``cd.kinematics``,
+``cd.formulations``, ``cd.ekf``, ``cd.sensors``, ``cd.sweep``, ``cd.tuning``, ...), each one
+concept. Names are imported on first use, so ``import jaxcdpr`` is cheap.
 """
 
-from jaxcdpr.baselines import KinematicEstimate, forward_kinematics_baseline
-from jaxcdpr.ekf import FilterResult, extended_kalman_filter
-from jaxcdpr.estimation import (
-    EstimationDivergedError,
-    EstimationReport,
-    estimate_log,
-    extra_columns,
-    initial_covariance,
-    robot_observer_config,
-)
-from jaxcdpr.formulations import (
-    BaumgarteParams,
-    PenaltyParams,
-    baumgarte_rhs,
-    cable_tensions,
-    join_state,
-    multipliers,
-    penalty_accel,
-    projection_accel,
-    projection_minimal_accel,
-    split_state,
-    udwadia_kalaba_accel,
-    udwadia_kalaba_phohomsiri_accel,
-    vector_field,
-)
-from jaxcdpr.integrators import explicit_euler, rk4, semi_implicit_euler
-from jaxcdpr.kinematics import (
-    cable_lengths,
-    constraint_jacobian,
-    constraint_velocity_term,
-    constraints,
-    forward_kinematics,
-    inverse_kinematics,
-    inverse_kinematics_velocity,
-    lift,
-    unit_vectors,
-)
-from jaxcdpr.logs import (
-    EstimateWriter,
-    Log,
-    LogFileError,
-    estimate_columns,
-    iter_log,
-    log_columns,
-    read_log,
-    write_log,
-)
-from jaxcdpr.metrics import nees, nis, rms, rms_errors
-from jaxcdpr.motion import (
-    MotionInfeasibleError,
-    TorquePlan,
-    Trajectory,
-    inverse_dynamics,
-    plan_motion,
-    quintic_line,
-    tension_distribution,
-)
-from jaxcdpr.observers import (
-    OBSERVER_NAMES,
-    ObserverConfig,
-    approximate_transition_jacobian,
-    default_noise,
-    ekf_p,
-    ekf_uk,
-    encoder_measurement,
-    estimate_states,
-    filter_from,
-    observer_model,
-    observer_tensions,
-    observer_transition,
-    rest_state,
-    run_observer,
-)
-from jaxcdpr.paper import (
-    PAPER_TABLE2,
-    PAPER_TABLE3,
-    VALIDATION_END,
-    StudyConfig,
-    StudyResult,
-    format_tables,
-    reproduce,
-    sweep_study,
-    tuning_study,
-)
-from jaxcdpr.robot import (
-    PAPER_END,
-    PAPER_START,
-    Robot,
-    RobotFileError,
-    generalized_force,
-    load_robot,
-    make_robot,
-    mass_diagonal,
-    paper_robot,
-    robot_from_dict,
-    scale_masses,
-)
-from jaxcdpr.sensors import (
-    counts_to_angles,
-    encoder_counts,
-    encoder_quantize,
-    encoder_quantum,
-    lowpass_difference,
-    quantization_variance,
-)
-from jaxcdpr.simulate import (
-    Controller,
-    SimulationResult,
-    SlackCableError,
-    check_taut,
-    simulate,
-)
-from jaxcdpr.sweep import (
-    concat_robots,
-    draw_models,
-    perturb_masses,
-    stack_robots,
-    summarize,
-    sweep,
-)
-from jaxcdpr.tuning import (
-    TRAINABLE,
-    Motion,
-    ParamsFileError,
-    TuneResult,
-    TuningParams,
-    init_params,
-    load_params,
-    motion_data,
-    nll_loss,
-    observer_parameters,
-    rms_loss,
-    rms_per_coordinate,
-    save_params,
-    tune,
-    tuned_config,
-)
+from __future__ import annotations
 
-__version__ = "0.1.0"
+import importlib
 
-__all__ = [
-    "BaumgarteParams",
-    "Controller",
-    "EstimateWriter",
-    "EstimationDivergedError",
-    "EstimationReport",
-    "FilterResult",
-    "KinematicEstimate",
-    "Log",
-    "LogFileError",
-    "Motion",
-    "MotionInfeasibleError",
-    "OBSERVER_NAMES",
-    "ObserverConfig",
-    "PAPER_END",
-    "PAPER_START",
-    "PAPER_TABLE2",
-    "PAPER_TABLE3",
-    "ParamsFileError",
-    "PenaltyParams",
-    "Robot",
-    "RobotFileError",
-    "SimulationResult",
-    "SlackCableError",
-    "StudyConfig",
-    "StudyResult",
-    "TRAINABLE",
-    "TorquePlan",
-    "Trajectory",
-    "TuneResult",
-    "TuningParams",
-    "VALIDATION_END",
-    "approximate_transition_jacobian",
-    "baumgarte_rhs",
-    "cable_lengths",
-    "cable_tensions",
-    "check_taut",
-    "concat_robots",
-    "constraint_jacobian",
-    "constraint_velocity_term",
-    "constraints",
-    "counts_to_angles",
-    "default_noise",
-    "draw_models",
-    "ekf_p",
-    "ekf_uk",
-    "encoder_counts",
-    "encoder_measurement",
-    "encoder_quantize",
-    "encoder_quantum",
-    "estimate_columns",
-    "estimate_log",
-    "estimate_states",
-    "explicit_euler",
-    "extended_kalman_filter",
-    "extra_columns",
-    "filter_from",
-    "format_tables",
-    "forward_kinematics",
-    "forward_kinematics_baseline",
-    "generalized_force",
-    "init_params",
-    "initial_covariance",
-    "inverse_dynamics",
-    "inverse_kinematics",
-    "inverse_kinematics_velocity",
-    "iter_log",
-    "join_state",
-    "lift",
-    "load_params",
-    "load_robot",
-    "log_columns",
-    "lowpass_difference",
-    "make_robot",
-    "mass_diagonal",
-    "motion_data",
-    "multipliers",
-    "nees",
-    "nis",
-    "nll_loss",
-    "observer_model",
-    "observer_parameters",
-    "observer_tensions",
-    "observer_transition",
-    "paper_robot",
-    "penalty_accel",
-    "perturb_masses",
-    "plan_motion",
-    "projection_accel",
-    "projection_minimal_accel",
-    "quantization_variance",
-    "quintic_line",
-    "read_log",
-    "reproduce",
-    "rest_state",
-    "rk4",
-    "rms",
-    "rms_errors",
-    "rms_loss",
-    "rms_per_coordinate",
-    "robot_from_dict",
-    "robot_observer_config",
-    "run_observer",
-    "save_params",
-    "scale_masses",
-    "semi_implicit_euler",
-    "simulate",
-    "split_state",
-    "stack_robots",
-    "summarize",
-    "sweep",
-    "sweep_study",
-    "tension_distribution",
-    "tune",
-    "tuned_config",
-    "tuning_study",
-    "udwadia_kalaba_accel",
-    "udwadia_kalaba_phohomsiri_accel",
-    "unit_vectors",
-    "vector_field",
-    "write_log",
-]
+#: ``name -> submodule`` of every top-level name.
+_EXPORTS = {
+    # the robot
+    "Robot": "robot",
+    "make_robot": "robot",
+    "load_robot": "robot",
+    "paper_robot": "robot",
+    "RobotFileError": "robot",
+    "PAPER_START": "robot",
+    "PAPER_END": "robot",
+    # its model
+    "Formulation": "formulations",
+    "PenaltyParams": "formulations",
+    "BaumgarteParams": "formulations",
+    "projection_accel": "formulations",
+    "penalty_accel": "formulations",
+    "udwadia_kalaba_accel": "formulations",
+    "cable_tensions": "formulations",
+    "inverse_kinematics": "kinematics",
+    "forward_kinematics": "kinematics",
+    # the observer
+    "ObserverOptions": "options",
+    "ObserverParams": "options",
+    "default_params": "options",
+    "rest_state": "model",
+    "split_estimate": "model",
+    "FilterState": "filtering",
+    "Estimate": "filtering",
+    "FilterRun": "filtering",
+    "filter_init": "filtering",
+    "filter_step": "filtering",
+    "filter_run": "filtering",
+    "Estimator": "filtering",
+    # simulation, baseline, metrics
+    "plan_motion": "motion",
+    "simulate": "simulate",
+    "SimulationResult": "simulate",
+    "check_taut": "simulate",
+    "forward_kinematics_baseline": "baselines",
+    "rms": "metrics",
+    "rms_errors": "metrics",
+    "nees": "metrics",
+    "nis": "metrics",
+    # logs and real use
+    "read_log": "logs",
+    "iter_log": "logs",
+    "write_log": "logs",
+    "EstimateWriter": "logs",
+    "estimate_log": "estimation",
+    # studies
+    "sweep": "sweep",
+    "draw_models": "sweep",
+    "tune": "tuning",
+    "save_params": "tuning",
+    "load_params": "tuning",
+    "reproduce": "paper",
+}
+
+__all__ = sorted(_EXPORTS)
+
+# Two names are also submodules: importing ``jaxcdpr.simulate`` (or ``jaxcdpr.sweep``) sets the
+# package attribute to the module, so these functions are bound eagerly, after their modules.
+from jaxcdpr.simulate import simulate  # noqa: E402, F401
+from jaxcdpr.sweep import sweep  # noqa: E402, F401
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        try:
+            return importlib.import_module(f"jaxcdpr.{name}")  # a submodule: cd.kinematics
+        except ModuleNotFoundError:
+            raise AttributeError(f"module 'jaxcdpr' has no attribute {name!r}") from None
+    value = getattr(importlib.import_module(f"jaxcdpr.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

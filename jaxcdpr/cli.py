@@ -77,15 +77,19 @@ def _write_json(path: str, payload: dict) -> None:
 
 
 def _observer_names(choice: str) -> tuple[str, ...]:
-    from jaxcdpr.observers import OBSERVER_NAMES
+    from jaxcdpr.options import OBSERVER_NAMES
 
     return OBSERVER_NAMES if choice == "both" else (choice.upper(),)
 
 
 def _study_config(args, **overrides):
-    """A :class:`StudyConfig` from the options shared by the study commands."""
-    from jaxcdpr.observers import ObserverConfig
+    """A :class:`StudyConfig` from the options shared by the study commands.
+
+    ``--params`` replaces the scenario's parameters of the observers in the file
+    (:func:`jaxcdpr.tuning.load_params` on the scenario's defaults).
+    """
     from jaxcdpr.paper import StudyConfig
+    from jaxcdpr.robot import paper_robot
     from jaxcdpr.tuning import load_params
 
     encoders = None
@@ -94,20 +98,19 @@ def _study_config(args, **overrides):
         if len(set(enc)) != len(enc) or not all(1 <= i <= 4 for i in enc) or len(enc) < 3:
             raise UsageError(f"--encoders: expected at least 3 distinct motors in 1..4, got {enc}")
         encoders = tuple(sorted(i - 1 for i in enc))
-    observer = ObserverConfig(
+    config = StudyConfig(
         linearization=getattr(args, "linearization", "exact"),
         uk_method=args.uk_method,
         encoders=encoders,
-        estimate="none" if args.command == "sweep" else getattr(args, "estimate", "none"),
+        augment="none" if args.command == "sweep" else getattr(args, "estimate", "none"),
+        **overrides,
     )
-    tuned = ()
     if getattr(args, "params", None):
-        from jaxcdpr.robot import paper_robot
-
-        tuned = load_params(args.params, observer, robot=dataclasses.replace(paper_robot()))
-        tuned = tuple((k, dataclasses.replace(v, estimate=observer.estimate))
-                      for k, v in tuned.items())  # fmt: skip
-    return StudyConfig(observer=observer, tuned=tuned, **overrides)
+        robot = paper_robot()
+        defaults = {name: params for name, (_, params) in config.observers(robot).items()}
+        tuned = load_params(args.params, robot, defaults)
+        config = dataclasses.replace(config, tuned=tuned)
+    return config
 
 
 def _rms_line(label: str, values: list[float]) -> str:
@@ -130,7 +133,8 @@ def _reproduce(args) -> int:
         f"Done in {result.seconds:.1f} s (minimum true cable tension {result.min_tension:.2f} N)."
     )
     if args.json:
-        cfg = dataclasses.asdict(dataclasses.replace(config, tuned=()))
+        cfg = dataclasses.asdict(dataclasses.replace(config, tuned={}))
+        cfg["tuned"] = sorted(config.tuned)  # the observers whose parameters --params replaced
         _write_json(
             args.json,
             {
@@ -151,7 +155,7 @@ def _reproduce(args) -> int:
 
 def _sweep(args) -> int:
     from jaxcdpr.metrics import coordinate_names
-    from jaxcdpr.paper import sweep_study
+    from jaxcdpr.studies import sweep_study
 
     names = _observer_names(args.filter)
     out = sweep_study(
@@ -191,8 +195,10 @@ def _sweep(args) -> int:
 
 def _tune(args) -> int:
     from jaxcdpr.metrics import coordinate_names
-    from jaxcdpr.paper import PAPER_TABLE2, tuning_study
+    from jaxcdpr.paper import PAPER_TABLE2
     from jaxcdpr.plotting import plot_tuning
+    from jaxcdpr.robot import paper_robot
+    from jaxcdpr.studies import tuning_study
     from jaxcdpr.tuning import save_params
 
     names = _observer_names(args.filter)
@@ -219,18 +225,20 @@ def _tune(args) -> int:
                    res["before"]["validation"][k], res["after"]["validation"][k],
                    res["paper_motion_after"][k], PAPER_TABLE2[name][k]]  # fmt: skip
             print(_rms_line(f"{k} [{unit}]", row))
-        params = ", ".join(f"{k} = {v:.4g}" for k, v in res["params"].items() if k[-4:] != "diag")
+        params = ", ".join(f"{k} = {v:.4g}" for k, v in res["params"].items()
+                           if not isinstance(v, list))  # fmt: skip
         print(f"tuned: {params}; loss {res['losses'][0]:.4f} -> {res['losses'][-1]:.4f}")
     print(f"\nDone in {out['seconds']:.1f} s.")
     if args.save:
-        save_params(args.save, {name: out[name]["config"] for name in names})
+        save_params(args.save, {name: out[name]["tuned"] for name in names}, paper_robot())
         print(f"Parameters saved to {args.save} (use with --params).")
     if not args.no_figures:
         paths = plot_tuning({name: out[name] for name in names}, args.out)
         print(f"Figures written to {', '.join(str(p) for p in paths)}")
     if args.json:
         payload = {
-            name: {k: v for k, v in out[name].items() if k != "config"} for name in names
+            name: {k: v for k, v in out[name].items() if k not in ("options", "tuned")}
+            for name in names
         }  # fmt: skip
         payload["seconds"] = out["seconds"]
         _write_json(args.json, payload)
@@ -333,11 +341,12 @@ def _estimate(args) -> int:
 
     from jaxcdpr.estimation import (
         EstimationDivergedError,
+        StartNotLocatedError,
         estimate_log,
         extra_columns,
-        robot_observer_config,
     )
     from jaxcdpr.logs import EstimateWriter, iter_log
+    from jaxcdpr.options import default_params, options_for
     from jaxcdpr.robot import load_robot
     from jaxcdpr.tuning import ParamsFileError, load_params
 
@@ -345,17 +354,14 @@ def _estimate(args) -> int:
     name = args.filter.upper()
     chunks = iter_log(args.log, robot, chunk_rows=args.chunk_rows)
     first = next(chunks)  # validates the header and the first chunk before anything runs
-    config = robot_observer_config(robot, first.dt, first.encoders)
+    opts = options_for(name, uk_method=args.uk_method, augment=args.estimate,
+                       encoders=tuple(first.encoders))  # fmt: skip
+    params = default_params(robot, opts, first.dt)
     if args.params:
-        tuned = load_params(args.params, config)
+        tuned = load_params(args.params, robot, {name: params})
         if name not in tuned:
             raise ParamsFileError(f"{args.params}: has no parameters for {name}")
-        config = tuned[name]
-        try:
-            config.noise(robot)
-        except ValueError as err:
-            raise ParamsFileError(f"{args.params}: {name}.{err}") from None
-    config = dataclasses.replace(config, estimate=args.estimate, uk_method=args.uk_method)
+        params = tuned[name]
     _progress(f"estimating with {name} on {robot.name} ({robot.n} cables, encoders "
               f"{[i + 1 for i in first.encoders]}, dt = {first.dt:g} s)")  # fmt: skip
     try:
@@ -370,10 +376,13 @@ def _estimate(args) -> int:
                 _progress(f"{rows} rows")
 
             report = estimate_log(
-                robot, itertools.chain([first], chunks), observer=name, config=config,
+                robot, itertools.chain([first], chunks), opts=opts, params=params,
                 writer=writer, slack_threshold=args.slack_threshold, progress=progress,
             )  # fmt: skip
             writer.commit()
+    except StartNotLocatedError as err:
+        print(f"jaxcdpr: error: {args.log}: {err}", file=sys.stderr)
+        return 2
     except EstimationDivergedError as err:
         print(f"jaxcdpr: error: {err}", file=sys.stderr)
         return 1

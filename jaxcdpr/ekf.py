@@ -35,7 +35,16 @@ from jaxcdpr._linalg import small_matmul as _matmul
 from jaxcdpr._linalg import small_matvec as _matvec
 from jaxcdpr._linalg import spd_inverse
 
-__all__ = ["EulerJacobian", "FilterResult", "extended_kalman_filter", "symmetrize"]
+__all__ = [
+    "EulerJacobian",
+    "FilterResult",
+    "Update",
+    "extended_kalman_filter",
+    "update",
+    "update_selection",
+    "predict_covariance",
+    "symmetrize",
+]
 
 
 class FilterResult(NamedTuple):
@@ -75,11 +84,13 @@ class EulerJacobian(NamedTuple):
 
     For ``x = [v; q]`` (``k`` each) and ``x_next = x + dt [a(x, u); v]`` the Jacobian is
     ``F = I + dt G`` with ``G = [[A], [I, 0]]`` and ``A = da/dx = [da/dv, da/dq]``; only ``A``
-    is stored. :func:`extended_kalman_filter` then propagates the covariance as
+    is stored. A state may end in ``m`` constant entries ``c`` (``x = [v; q; c]``, ``c_next =
+    c``, e.g. an augmented observer's payload): ``A`` then has ``2k + m`` columns.
+    :func:`extended_kalman_filter` then propagates the covariance as
     ``F P F^T = P + dt (G P + P G^T) + dt^2 G P G^T`` from ``B = A P`` and ``B A^T`` alone.
 
     Attributes:
-      accel_jacobian: ``(k, 2k)`` ``A = [da/dv, da/dq]``.
+      accel_jacobian: ``(k, 2k)`` ``A = [da/dv, da/dq]`` (``(k, 2k + m)`` with constants).
       dt: step, the same units as the time in ``a``.
     """
 
@@ -89,11 +100,13 @@ class EulerJacobian(NamedTuple):
     def dense(self) -> Array:
         """The ``(2k, 2k)`` matrix ``F = I + dt [[A], [I, 0]]``."""
         a = self.accel_jacobian
-        k = a.shape[-2]
+        k, size = a.shape[-2], a.shape[-1]
         lower = jnp.concatenate(
-            [jnp.eye(k, dtype=a.dtype), jnp.zeros((k, k), dtype=a.dtype)], axis=-1
+            [jnp.eye(k, dtype=a.dtype), jnp.zeros((k, size - k), dtype=a.dtype)], axis=-1
         )
-        return jnp.eye(2 * k, dtype=a.dtype) + self.dt * jnp.concatenate([a, lower], axis=-2)
+        rest = jnp.zeros((size - 2 * k, size), dtype=a.dtype)
+        g = jnp.concatenate([a, lower, rest], axis=-2)
+        return jnp.eye(size, dtype=a.dtype) + self.dt * g
 
 
 def _predict_covariance(F: Array | EulerJacobian, cov: Array, Q: Array) -> Array:
@@ -104,6 +117,8 @@ def _predict_covariance(F: Array | EulerJacobian, cov: Array, Q: Array) -> Array
     # G P G^T = [[B A^T, B_v], [B_v^T, P_vv]], B = A P = [B_v, B_q]: block by block below.
     a, dt = F.accel_jacobian, F.dt
     k = a.shape[-2]
+    if a.shape[-1] != 2 * k:
+        return _predict_covariance_augmented(a, dt, cov, Q)
     b = _matmul(a, cov)
     c = _matmul(b, a.T)
     pvv, pvq, pqv, pqq = cov[:k, :k], cov[:k, k:], cov[k:, :k], cov[k:, k:]
@@ -116,6 +131,20 @@ def _predict_covariance(F: Array | EulerJacobian, cov: Array, Q: Array) -> Array
         [pqv + dt * (pvv + bq.T) + dt2 * bv.T, pqq + dt * (pvq + pqv) + dt2 * pvv], axis=1
     )
     return symmetrize(jnp.concatenate([top, bottom], axis=0) + Q)
+
+
+def _predict_covariance_augmented(a: Array, dt, cov: Array, Q: Array) -> Array:
+    # x = [v; q; c] with c constant: G = [[A_v, A_q, A_c], [I, 0, 0], [0, 0, 0]], so G P stacks
+    # B = A P, the v rows of P and zeros, and G P G^T = [[B A^T, B_v, 0], [B_v^T, P_vv, 0], 0].
+    k, size = a.shape[-2], cov.shape[-1]
+    b = _matmul(a, cov)  # (k, N)
+    c = _matmul(b, a.T)  # (k, k)
+    gp = jnp.concatenate([b, cov[:k], jnp.zeros((size - 2 * k, size), cov.dtype)], axis=0)
+    bv = b[:, :k]
+    gpg = jnp.zeros_like(cov)
+    gpg = gpg.at[:k, :k].set(c).at[:k, k : 2 * k].set(bv).at[k : 2 * k, :k].set(bv.T)
+    gpg = gpg.at[k : 2 * k, k : 2 * k].set(cov[:k, :k])
+    return symmetrize(cov + dt * (gp + gp.T) + (dt * dt) * gpg + Q)
 
 
 def _take(a: Array, idx: tuple[int, ...], axis: int) -> Array:
@@ -140,6 +169,103 @@ def _value_and_jacfwd(f: Callable[[Array, Array], Array]):
         return value, jac
 
     return value_and_jacobian
+
+
+class Update(NamedTuple):
+    """One measurement update (eqs. 26-27).
+
+    Attributes:
+      mean, covariance: the filtered ``x_{k|k}`` and ``P_{k|k}``.
+      innovation: ``(ny,)`` ``y - h(x_{k|k-1})``, zero where ``y`` is missing.
+      innovation_covariance: ``(ny, ny)`` ``S = H P H^T + R`` (``R``'s diagonal where missing).
+      log_likelihood: ``()`` Gaussian log-density of the observed innovation components.
+      nis: ``()`` normalised innovation squared ``v^T S^-1 v`` (zero if nothing observed).
+    """
+
+    mean: Array
+    covariance: Array
+    innovation: Array
+    innovation_covariance: Array
+    log_likelihood: Array
+    nis: Array
+
+
+def _log_likelihood(R: Array, logdet, quad, observed):
+    # Gaussian log-density of the observed components only: the unobserved rows of S are the
+    # diagonal of R and their innovation is zero, so remove their share.
+    logdet_missing = jnp.sum(jnp.where(observed, 0.0, jnp.log(jnp.diagonal(R))))
+    log2pi = jnp.log(2.0 * jnp.pi)
+    return -0.5 * (quad + logdet - logdet_missing + jnp.sum(observed) * log2pi)
+
+
+def _effective_r(R: Array, observed: Array) -> Array:
+    both = observed[:, None] & observed[None, :]
+    return jnp.where(both | jnp.eye(R.shape[0], dtype=bool), R, 0.0)
+
+
+def update(mean: Array, cov: Array, y: Array, h: Callable[[Array], Array], R: Array) -> Update:
+    """EKF measurement update with ``H = jax.jacfwd(h)``, Joseph form, symmetrised.
+
+    Non-finite components of ``y`` are missing: their rows of ``H`` are zeroed.
+    """
+    observed = jnp.isfinite(y)
+    nx = mean.shape[-1]
+    y_hat = h(mean)
+    H = jax.jacfwd(h)(mean) * observed[:, None]
+    innovation = jnp.where(observed, y - y_hat, 0.0)
+    R_eff = _effective_r(R, observed)
+    S = symmetrize(H @ cov @ H.T + R_eff)
+    chol = jsl.cho_factor(S, lower=True)
+    gain = jsl.cho_solve(chol, H @ cov).T
+    eye_kh = jnp.eye(nx, dtype=mean.dtype) - gain @ H
+    new_cov = symmetrize(eye_kh @ cov @ eye_kh.T + gain @ R_eff @ gain.T)
+    new_mean = mean + gain @ innovation
+    quad = innovation @ jsl.cho_solve(chol, innovation)
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol[0])))
+    ll = _log_likelihood(R, logdet, quad, observed)
+    return Update(new_mean, new_cov, innovation, S, ll, quad)
+
+
+def update_selection(mean: Array, cov: Array, y: Array, idx: tuple[int, ...], R: Array) -> Update:
+    """:func:`update` for ``h(x) = x[idx]`` with static ``idx``: blocks of ``P``, no ``H``.
+
+    Equal to :func:`update` to rounding. ``H P`` is rows of ``P``, ``H P H^T`` a block, and the
+    Joseph form ``(I - K H) P (I - K H)^T + K R K^T = EP + (K R - EP H^T) K^T`` with
+    ``EP = P - K H P``.
+    """
+    observed = jnp.isfinite(y)
+    weight = observed.astype(cov.dtype)
+    innovation = jnp.where(observed, y - _take(mean, idx, 0), 0.0)
+    R_eff = _effective_r(R, observed)
+    hp = _take(cov, idx, 0) * weight[:, None]  # (ny, nx) = H P
+    S = symmetrize(_take(hp, idx, 1) * weight[None, :] + R_eff)
+    # S^-1 once (ny x ny, unrolled Cholesky): the gain and the normalised innovation are
+    # then short sums that fuse with the rest of the update.
+    s_inv, logdet = spd_inverse(S)
+    gain_t = _matmul(s_inv, hp)  # K^T, (ny, nx)
+    ep_ht = (_take(cov, idx, 1) - _matmul(gain_t.T, _take(hp, idx, 1))) * weight[None, :]
+    corr = _matmul(gain_t.T, R_eff) - ep_ht
+    new_cov = symmetrize(cov - _matmul(gain_t.T, hp) + _matmul(corr, gain_t))
+    new_mean = mean + _matvec(gain_t.T, innovation)
+    quad = innovation @ _matvec(s_inv, innovation)
+    ll = _log_likelihood(R, logdet, quad, observed)
+    return Update(new_mean, new_cov, innovation, S, ll, quad)
+
+
+def predict_covariance(F: Array | EulerJacobian, cov: Array, Q: Array) -> Array:
+    """``F P F^T + Q``, symmetrised (eq. 25); ``F`` dense or an :class:`EulerJacobian`."""
+    return _predict_covariance(F, cov, Q)
+
+
+def check_measurement_indices(idx, ny: int, nx: int) -> tuple[int, ...]:
+    """``idx`` as a tuple of ints, checked to be ``ny`` state indices in ``[0, nx)``."""
+    idx = tuple(int(i) for i in idx)
+    if len(idx) != ny or not all(0 <= i < nx for i in idx):
+        raise ValueError(
+            f"measurement_indices: expected {ny} state indices in [0, {nx}) (one per "
+            f"measurement), got {idx}"
+        )
+    return idx
 
 
 def extended_kalman_filter(
@@ -197,76 +323,25 @@ def extended_kalman_filter(
 
     ny, nx = ys.shape[-1], x0.shape[-1]
     if measurement_indices is not None:
-        idx = tuple(int(i) for i in measurement_indices)
-        if len(idx) != ny or not all(0 <= i < nx for i in idx):
-            raise ValueError(
-                f"measurement_indices: expected {ny} state indices in [0, {nx}) (one per "
-                f"measurement), got {idx}"
-            )
-    log2pi = jnp.log(2.0 * jnp.pi)
+        idx = check_measurement_indices(measurement_indices, ny, nx)
 
-    def log_likelihood(logdet, quad, observed):
-        # Gaussian log-density of the observed components only: the unobserved rows of S
-        # are the diagonal of R and their innovation is zero, so remove their share.
-        logdet_missing = jnp.sum(jnp.where(observed, 0.0, jnp.log(jnp.diagonal(R))))
-        return -0.5 * (quad + logdet - logdet_missing + jnp.sum(observed) * log2pi)
-
-    def effective_r(observed):
-        both = observed[:, None] & observed[None, :]
-        return jnp.where(both | jnp.eye(ny, dtype=bool), R, 0.0)
-
-    def update_generic(mean, cov, y):
-        observed = jnp.isfinite(y)
-        y_hat = h(mean)
-        H = jac_h(mean) * observed[:, None]
-        innovation = jnp.where(observed, y - y_hat, 0.0)
-        R_eff = effective_r(observed)
-        S = symmetrize(H @ cov @ H.T + R_eff)
-        chol = jsl.cho_factor(S, lower=True)
-        gain = jsl.cho_solve(chol, H @ cov).T
-        eye_kh = jnp.eye(nx, dtype=mean.dtype) - gain @ H
-        new_cov = symmetrize(eye_kh @ cov @ eye_kh.T + gain @ R_eff @ gain.T)
-        new_mean = mean + gain @ innovation
-        quad = innovation @ jsl.cho_solve(chol, innovation)
-        logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol[0])))
-        return new_mean, new_cov, innovation, S, log_likelihood(logdet, quad, observed), quad
-
-    def update_selection(mean, cov, y):
-        # H = E[idx] * observed: H P is rows of P, H P H^T a block, and the Joseph form
-        # (I - K H) P (I - K H)^T + K R K^T = EP + (K R - EP H^T) K^T with EP = P - K H P.
-        observed = jnp.isfinite(y)
-        weight = observed.astype(cov.dtype)
-        innovation = jnp.where(observed, y - _take(mean, idx, 0), 0.0)
-        R_eff = effective_r(observed)
-        hp = _take(cov, idx, 0) * weight[:, None]  # (ny, nx) = H P
-        S = symmetrize(_take(hp, idx, 1) * weight[None, :] + R_eff)
-        # S^-1 once (ny x ny, unrolled Cholesky): the gain and the normalised innovation are
-        # then short sums that fuse with the rest of the update.
-        s_inv, logdet = spd_inverse(S)
-        gain_t = _matmul(s_inv, hp)  # K^T, (ny, nx)
-        ep_ht = (_take(cov, idx, 1) - _matmul(gain_t.T, _take(hp, idx, 1))) * weight[None, :]
-        corr = _matmul(gain_t.T, R_eff) - ep_ht
-        new_cov = symmetrize(cov - _matmul(gain_t.T, hp) + _matmul(corr, gain_t))
-        new_mean = mean + _matvec(gain_t.T, innovation)
-        quad = innovation @ _matvec(s_inv, innovation)
-        return new_mean, new_cov, innovation, S, log_likelihood(logdet, quad, observed), quad
-
-    if measurement_indices is None:
-        jac_h = jax.jacfwd(h)
-        update = update_generic
+        def measure(mean, cov, y):
+            return update_selection(mean, cov, y, idx, R)
     else:
-        update = update_selection
+
+        def measure(mean, cov, y):
+            return update(mean, cov, y, h, R)
 
     def body(carry, inputs):
         mean, cov, ll = carry
         y, u = inputs
-        mean, cov, innovation, S, ll_k, nis = update(mean, cov, y)
-        pred_mean, F = transition(mean, u)
-        pred_cov = _predict_covariance(F, cov, Q)
+        up = measure(mean, cov, y)
+        pred_mean, F = transition(up.mean, u)
+        pred_cov = _predict_covariance(F, up.covariance, Q)
         # One row per step (one write into the stacked outputs, not four), split after.
-        row = jnp.concatenate([mean, jnp.diagonal(cov), innovation, nis[None]])
-        out = (row, cov, S) if return_covariances else (row,)
-        return (pred_mean, pred_cov, ll + ll_k), out
+        row = jnp.concatenate([up.mean, jnp.diagonal(up.covariance), up.innovation, up.nis[None]])
+        out = (row, up.covariance, up.innovation_covariance) if return_covariances else (row,)
+        return (pred_mean, pred_cov, ll + up.log_likelihood), out
 
     init = (x0, P0, jnp.zeros((), dtype=x0.dtype))
     step = jax.checkpoint(body) if checkpoint else body

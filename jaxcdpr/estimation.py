@@ -1,9 +1,10 @@
 """Estimating the state of a real robot from a log: any robot file, chunked, with tensions.
 
 The observer starts at rest at the forward kinematics of the first complete encoder reading,
-with a covariance that covers the quantization; its default ``Q`` and ``R`` follow from the
-robot and the sample time (:func:`robot_observer_config`), so any robot file works without hand
-tuning. Long logs are filtered chunk by chunk, carrying the filter state, in bounded memory.
+with a covariance that covers the quantization; its default parameters follow from the robot
+and the sample time (:func:`jaxcdpr.options.default_params`), so any robot file works without
+hand tuning. A start the forward kinematics cannot locate (angles that fit no position) is
+refused. Long logs are filtered chunk by chunk, carrying the filter state, in bounded memory.
 Along the way it reports cable tensions, warns when one drops toward slack or when the
 innovations become inconsistent, and stops with a clear message if the estimate diverges.
 """
@@ -20,38 +21,35 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcdpr.kinematics import forward_kinematics
+from jaxcdpr.filtering import filter_init, filter_run
+from jaxcdpr.kinematics import forward_kinematics_solve
 from jaxcdpr.logs import EstimateWriter, Log
-from jaxcdpr.observers import (
-    ObserverConfig,
-    filter_from,
-    observer_tensions,
-    rest_state,
-    split_estimate,
-)
+from jaxcdpr.model import rest_state, split_estimate
+from jaxcdpr.options import ObserverOptions, ObserverParams, default_params
 from jaxcdpr.robot import Robot
 from jaxcdpr.sensors import encoder_quantum
 
 __all__ = [
     "EstimationDivergedError",
+    "StartNotLocatedError",
     "EstimationReport",
-    "robot_observer_config",
-    "initial_covariance",
     "extra_columns",
+    "start_tolerance",
     "estimate_log",
 ]
 
-# The SPEC's starting Q for the paper robot at dt = 1 ms, written as noise intensities so that
-# it carries over to other robots and sample times: an unmodelled end-effector acceleration of
-# SIGMA_G |g|, motor accelerations MOTOR_RATIO times that over the winch radius, and position
-# and angle random walks of sqrt(2) times the acceleration noise integrated twice.
-SIGMA_G = math.sqrt(5e-7) / (1e-3 * 9.81)
-MOTOR_RATIO = 0.005
-ANGLE_LENGTH = 0.05  # m: the paper's winch radius, converting the position walk to angles
+#: Steps of the forward kinematics that locate the start (from ``robot.home``).
+START_ITERATIONS = 30
 
 
 class EstimationDivergedError(RuntimeError):
     """The estimate or its covariance became non-finite."""
+
+
+class StartNotLocatedError(ValueError):
+    """The first complete encoder reading fits no end-effector position (see
+    :func:`start_tolerance`): encoders not zeroed at ``home``, another robot's file, a wrong
+    sign or unit, or a start the forward kinematics from ``home`` does not reach."""
 
 
 class EstimationReport(NamedTuple):
@@ -62,9 +60,10 @@ class EstimationReport(NamedTuple):
       encoders: 0-based motors whose readings were used.
       warnings: events ``{"kind": "slack" | "inconsistent", "t_start", "t_end", ...}``.
       min_tension: lowest estimated tension, N. mean_nis: mean NIS over measured steps.
-      config: the :class:`ObserverConfig` used.
+      opts: the :class:`~jaxcdpr.options.ObserverOptions` used (encoders: the log's).
+      params: the :class:`~jaxcdpr.options.ObserverParams` used.
       final_extra, final_extra_sd: the last estimate of the augmented entries (payload kg or
-        force N, see ``config.estimate``) and its standard deviation; empty if none.
+        force N, see ``opts.augment``) and its standard deviation; empty if none.
     """
 
     rows: int
@@ -74,39 +73,16 @@ class EstimationReport(NamedTuple):
     warnings: list
     min_tension: float
     mean_nis: float
-    config: ObserverConfig
+    opts: ObserverOptions
+    params: ObserverParams
     final_extra: list
     final_extra_sd: list
 
 
-def robot_observer_config(
-    robot: Robot, dt: float, encoders=None, base: ObserverConfig | None = None
-) -> ObserverConfig:
-    """Default observer settings for any robot and sample time (``Q`` from the robot itself).
-
-    ``Q`` per step on ``x = [qd; q]``: ``(sigma_a dt)^2`` on end-effector velocities with
-    ``sigma_a = SIGMA_G |g|``; ``(MOTOR_RATIO sigma_a dt / r_i)^2`` on motor speeds;
-    ``2 (sigma_a dt^2)^2`` on positions and ``2 (sigma_a dt^2 ANGLE_LENGTH / r_i)^2`` on angles.
-    On the paper robot at 1 ms these are the SPEC's 5e-7, 5e-9 and 1e-12. ``R`` is the
-    quantization variance ``Delta^2 / 12`` of each encoder.
-    """
-    base = ObserverConfig() if base is None else base
-    g = float(np.linalg.norm(np.asarray(robot.gravity)))
-    r = np.asarray(robot.winch_radius, dtype=float)
-    sigma_a = SIGMA_G * g
-    q = np.concatenate([
-        np.full(robot.d, (sigma_a * dt) ** 2),
-        (MOTOR_RATIO * sigma_a * dt / r) ** 2,
-        np.full(robot.d, 2 * (sigma_a * dt**2) ** 2),
-        2 * (sigma_a * dt**2 * ANGLE_LENGTH / r) ** 2,
-    ])  # fmt: skip
-    enc = None if encoders is None else tuple(int(i) for i in encoders)
-    return dataclasses.replace(base, q_diag=tuple(float(v) for v in q), encoders=enc)
-
-
 def extra_columns(robot: Robot, estimate: str = "none") -> tuple[str, ...]:
     """Columns an estimate file has beyond SPEC's: ``nis``, then the augmented estimates and
-    their standard deviations (``payload, sd_payload`` in kg or ``force_x .. sd_force_z`` in N)."""
+    their standard deviations (``payload, sd_payload`` in kg or ``force_x .. sd_force_z`` in N);
+    ``estimate`` is an :attr:`ObserverOptions.augment <jaxcdpr.options.ObserverOptions>`."""
     if estimate == "payload":
         names = ("payload",)
     elif estimate == "force":
@@ -116,20 +92,17 @@ def extra_columns(robot: Robot, estimate: str = "none") -> tuple[str, ...]:
     return ("nis", *names, *(f"sd_{n}" for n in names))
 
 
-def initial_covariance(robot: Robot) -> jnp.ndarray:
-    """``P0`` for a robot at rest located by quantized forward kinematics.
+def start_tolerance(robot: Robot, encoders: tuple[int, ...]) -> float:
+    """Largest RMS cable-length residual (m) of a start located by forward kinematics.
 
-    Positions: ``(2 max_i r_i Delta_i)^2``; angles: ``Delta_i^2``; velocities ``(1 mm/s)^2``
-    and motor speeds ``(1 mm/s / r_i)^2`` (at rest, up to drift of the encoder reading).
+    ``2 max_i r_i Delta_i`` over the encoders read (``Delta_i = 2 pi / N_i``, one count):
+    angles of a real position, rounded to the nearest count, leave each cable length within
+    ``r_i Delta_i / 2`` of the truth, so the least-squares residual stays below a quarter of
+    this; a reading that fits no position (or a solve that did not converge) exceeds it.
     """
-    quantum = encoder_quantum(robot)
-    r = robot.winch_radius
-    pos = (2.0 * jnp.max(r * quantum)) ** 2
-    d = robot.d
-    diag = jnp.concatenate([
-        jnp.full((d,), 1e-6), (1e-3 / r) ** 2, jnp.full((d,), pos), quantum**2
-    ])  # fmt: skip
-    return jnp.diag(diag)
+    idx = np.asarray(encoders)
+    r = np.asarray(robot.winch_radius)[idx]
+    return float(2.0 * np.max(r * np.asarray(encoder_quantum(robot))[idx]))
 
 
 class _Events:
@@ -159,37 +132,63 @@ class _Events:
         return self.events
 
 
-# The filter and the tensions are two programs, run one after the other, not one program.
-# In one program XLA:CPU runs them side by side, and both may hold a LAPACK kernel (the SVD of
-# the pinv Udwadia-Kalaba step, an LU or Cholesky solve): jaxlib's LAPACK kernels split their
-# batch over XLA's intra-op thread pool and block their own thread until the pieces are done,
-# so two of them at once on a 2-thread pool wait for each other for ever. On a loaded machine
-# (several estimates at once) that interleaving happened in about 1 run in 10; the hung
-# process sat in `PyArray_bf_getbuffer -> BlockUntilReady`, both `tf_XLAEigen` threads in
+# One XLA program per chunk, the filter, and nothing beside it. Two LAPACK kernels side by side
+# in one program deadlock XLA:CPU: jaxlib's LAPACK kernels split their batch over XLA's
+# intra-op thread pool and block their own thread until the pieces are done, so two of them at
+# once on a 2-thread pool wait for each other for ever. That happened when the tensions were a
+# second computation in the same program as the filter (the SVD of the pinv Udwadia-Kalaba step
+# beside an LU solve): on a loaded machine (several estimates at once) about 1 run in 10 hung
+# in `PyArray_bf_getbuffer -> BlockUntilReady`, both `tf_XLAEigen` threads in
 # `jax::ParallelBatchMap` (one under `lapack_dgesdd_ffi`, one under `lapack_dgetrf_ffi`).
-# The formulations also avoid LAPACK for up to 8 cables (`_linalg.spd_solve`).
-@functools.partial(jax.jit, static_argnames=("name", "config"))
-def _filter_chunk(name, robot, config, thetas, taus, dt, x0, P0):
-    return filter_from(name, robot, config, thetas, taus, dt, x0, P0)
+# It stays true because (1) the tensions are now part of the filter step (`run.tensions`, read
+# off the winch rows, no solve), not a program of their own; (2) the step calls no LAPACK
+# kernel for up to 8 cables (`_linalg.spd_solve` / `spd_inverse`: unrolled Cholesky in the
+# formulations, the EKF update and the forward kinematics); the one exception, EKF-UK with
+# uk_method="pinv", has one SVD per step, and the steps of a scan run one after another. Keep
+# it so: add no second computation to this program, and no LAPACK call to the step.
+# `filter_run` is compiled once per distinct chunk length (no padding): `iter_log` gives at most
+# two lengths, the full chunks and the last one.
+@functools.partial(jax.jit, static_argnames="opts")
+def _filter_chunk(robot, opts, params, state, thetas, taus):
+    return filter_run(robot, opts, params, state, thetas, taus)
 
 
-@functools.partial(jax.jit, static_argnames=("name", "config"))
-def _chunk_tensions(name, robot, config, means, taus):
-    return observer_tensions(name, robot, config, means, taus)
+@functools.partial(jax.jit, static_argnames=("iterations", "encoders"))
+def _locate(robot, theta, *, iterations, encoders):
+    return forward_kinematics_solve(robot, theta, iterations=iterations, encoders=encoders)
 
 
-def _chunk(name, robot, config, thetas, taus, dt, x0, P0):
-    result = _filter_chunk(name, robot, config, thetas, taus, dt, x0, P0)
-    result.means.block_until_ready()  # the tensions' program starts only after the filter's
-    return result, _chunk_tensions(name, robot, config, result.means, taus)
+def _start(robot: Robot, log: Log) -> jnp.ndarray:
+    """``p`` of the first complete reading of the first chunk, checked (see
+    :func:`start_tolerance`); raises :class:`StartNotLocatedError`."""
+    complete = np.flatnonzero(np.all(np.isfinite(log.thetas), axis=1))
+    if complete.size == 0:
+        raise EstimationDivergedError(
+            "the first chunk of the log has no row where every encoder reads; cannot "
+            "locate the robot to start the observer"
+        )
+    k = int(complete[0])
+    fk = _locate(robot, jnp.asarray(log.thetas[k]), iterations=START_ITERATIONS,
+                 encoders=tuple(log.encoders))  # fmt: skip
+    residual, limit = float(fk.residual), start_tolerance(robot, log.encoders)
+    if not residual <= limit:
+        raise StartNotLocatedError(
+            f"line {log.first_line + k}: the encoder angles fit no end-effector position "
+            f"(forward kinematics from home leaves an RMS cable-length residual of "
+            f"{residual * 1e3:.3g} mm, more than the encoder resolution allows, "
+            f"{limit * 1e3:.3g} mm). Check that the encoders read zero at the robot file's "
+            f"home, the angle signs (theta_i > 0 pays cable out) and units (rad or counts), "
+            f"and that the log belongs to this robot file."
+        )
+    return fk.position
 
 
 def estimate_log(
     robot: Robot,
     chunks: Iterable[Log],
     *,
-    observer: str = "EKF-P",
-    config: ObserverConfig | None = None,
+    opts: ObserverOptions,
+    params: ObserverParams | None = None,
     writer: EstimateWriter | None = None,
     slack_threshold: float = 1.0,
     nis_window: float = 0.2,
@@ -199,12 +198,16 @@ def estimate_log(
 ) -> EstimationReport:
     """Filter a log chunk by chunk, writing estimates and collecting warnings.
 
+    The chunks may have any lengths: the filter state is carried from one to the next, so the
+    result is that of filtering the whole log at once (to rounding).
+
     Args:
       robot: the observer's model of the robot.
       chunks: :class:`~jaxcdpr.logs.Log` chunks, e.g. from :func:`jaxcdpr.logs.iter_log`.
-      observer: ``"EKF-P"`` or ``"EKF-UK"``.
-      config: observer settings; default :func:`robot_observer_config` for this robot and the
-        log's sample time. Its encoders are set to those the log carries.
+      opts: the observer (:class:`~jaxcdpr.options.ObserverOptions`); its encoders are set to
+        those the log carries.
+      params: its parameters for those encoders; default
+        :func:`~jaxcdpr.options.default_params` for this robot and the log's sample time.
       writer: where the estimates go (an open :class:`~jaxcdpr.logs.EstimateWriter` whose
         extra columns are :func:`extra_columns`); ``None`` to only summarise.
       slack_threshold: warn while an estimated tension is below this, N.
@@ -214,51 +217,37 @@ def estimate_log(
       progress: called with the number of rows done after each chunk.
 
     Raises:
+      StartNotLocatedError: the first complete reading fits no position (naming its line).
       EstimationDivergedError: at the first non-finite estimate, naming its time.
     """
     slack = [_Events("slack", merge_gap, cable=i + 1) for i in range(robot.n)]
     inconsistent = _Events("inconsistent", merge_gap)
     rows, nis_sum, nis_count, min_tension = 0, 0.0, 0, math.inf
-    x_prior = P_prior = None
+    state = None
     nis_tail = obs_tail = None
-    size = None
     for log in chunks:
-        if x_prior is None:
+        if not len(log.t):
+            continue
+        if state is None:
             dt = log.dt
-            enc = log.encoders
-            if config is None:
-                config = robot_observer_config(robot, dt, enc)
-            else:
-                config = dataclasses.replace(config, encoders=enc)
-            config.noise(robot)  # validates the lengths of q_diag and r_diag
-            complete = np.flatnonzero(np.all(np.isfinite(log.thetas), axis=1))
-            if complete.size == 0:
-                raise EstimationDivergedError(
-                    "the first chunk of the log has no row where every encoder reads; cannot "
-                    "locate the robot to start the observer"
-                )
-            theta0 = jnp.asarray(log.thetas[complete[0]])
-            p0 = forward_kinematics(robot, theta0, robot.home, iterations=30, encoders=enc)
-            x_prior, P_prior = config.prior(robot, rest_state(robot, p0), initial_covariance(robot))
-            size = len(log.t)
+            enc = tuple(log.encoders)
+            opts = dataclasses.replace(opts, encoders=enc)
+            if params is None:
+                params = default_params(robot, opts, dt)
+            p0 = _start(robot, log)
+            state = filter_init(robot, opts, params, rest_state(robot, p0))
             t_first = float(log.t[0])
             window = max(1, int(round(nis_window / dt)))
             nis_tail, obs_tail = np.zeros(0), np.zeros(0)
-        count = len(log.t)
-        pad = size - count
-        thetas = np.concatenate([log.thetas, np.full((pad, log.thetas.shape[1]), np.nan)])
-        taus = np.concatenate([log.taus, np.zeros((pad, robot.n))])
-        result, tensions = _chunk(observer, robot, config, jnp.asarray(thetas),
-                                  jnp.asarray(taus), dt, x_prior, P_prior)  # fmt: skip
-        means = np.asarray(result.means[:count])
-        variances = np.asarray(result.variances[:count])
-        tensions = np.asarray(tensions[:count])
-        nis = np.asarray(result.nis[:count])
+        state, run = _filter_chunk(robot, opts, params, state, jnp.asarray(log.thetas),
+                                   jnp.asarray(log.taus))  # fmt: skip
+        means, variances = np.asarray(run.means), np.asarray(run.variances)
+        tensions, nis = np.asarray(run.tensions), np.asarray(run.nis)
         bad = ~(np.all(np.isfinite(means), axis=1) & np.all(np.isfinite(variances), axis=1))
         if bad.any():
             k = int(np.argmax(bad))
             raise EstimationDivergedError(
-                f"the {observer} estimate became non-finite at t = {log.t[k]:.6g} s (line "
+                f"the {opts.name} estimate became non-finite at t = {log.t[k]:.6g} s (line "
                 f"{log.first_line + k} of the log). Check the torque units and signs (tau_i > 0 "
                 f"pays cable out), the robot file (radii, inertias, exit points), and try a "
                 f"larger Q (--params) or a shorter sample time."
@@ -287,15 +276,14 @@ def estimate_log(
         nis_sum += float(np.sum(nis * observed))
         nis_count += int(np.sum(observed))
         min_tension = min(min_tension, float(tensions.min()))
-        rows += count
+        rows += len(log.t)
         t_last = float(log.t[-1])
-        x_prior, P_prior = result.final_mean, result.final_covariance
         if progress is not None:
             progress(rows)
-    if x_prior is None:
+    if state is None:
         raise ValueError("estimate_log: the log has no samples")
     events = [e for tracker in slack for e in tracker.close()] + inconsistent.close()
     events.sort(key=lambda e: e["t_start"])
     return EstimationReport(rows, t_last - t_first, dt, enc, events, min_tension,
-                            nis_sum / max(nis_count, 1), config, extra[-1].tolist(),
+                            nis_sum / max(nis_count, 1), opts, params, extra[-1].tolist(),
                             np.sqrt(vextra[-1]).tolist())  # fmt: skip

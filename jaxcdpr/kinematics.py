@@ -8,10 +8,13 @@ NaN-free gradient at zero).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from jax import Array
 
+from jaxcdpr._linalg import spd_solve
 from jaxcdpr.robot import Robot
 
 __all__ = [
@@ -27,6 +30,8 @@ __all__ = [
     "inverse_kinematics",
     "inverse_kinematics_velocity",
     "lift",
+    "FKSolution",
+    "forward_kinematics_solve",
     "forward_kinematics",
 ]
 
@@ -111,21 +116,41 @@ def lift(robot: Robot, p: Array, pd: Array) -> tuple[Array, Array]:
     return q, qd
 
 
-def forward_kinematics(
+class FKSolution(NamedTuple):
+    """Result of :func:`forward_kinematics_solve`.
+
+    Attributes:
+      position: ``(d,)`` end-effector position, m.
+      residual: ``()`` RMS cable-length residual at ``position``,
+        ``sqrt(mean_i (||p - a_i|| - (l0_i + r_i theta_i))^2)``, m: about the quantization
+        (a fraction of ``r_i Delta_i``) where the angles are those of a real position and
+        the solver converged; large where it did not, or where no position fits the angles.
+      iterations: ``()`` the number of Levenberg-Marquardt steps taken (fixed, int).
+    """
+
+    position: Array
+    residual: Array
+    iterations: Array
+
+
+def forward_kinematics_solve(
     robot: Robot,
     theta: Array,
     p_init: Array | None = None,
     *,
-    iterations: int = 12,
+    iterations: int = 30,
     damping: float = 1e-9,
     encoders: tuple[int, ...] | None = None,
-) -> Array:
-    """End-effector position from winch angles by Levenberg-Marquardt on the cable lengths.
+) -> FKSolution:
+    """End-effector position from winch angles by Levenberg-Marquardt, with its residual.
 
     Minimises ``sum_i (||p - a_i|| - (l0_i + r_i theta_i))^2`` with a fixed number of damped
     Gauss-Newton steps, so it is jit- and vmap-safe and works for any ``n >= d`` (least squares
-    when the angles are inconsistent, e.g. quantized). Suspended robots have a mirror solution
-    above the exit points: start below them (the default start is ``robot.home``).
+    when the angles are inconsistent, e.g. quantized). The ``d x d`` normal equations are solved
+    by :func:`jaxcdpr._linalg.spd_solve` (unrolled Cholesky, no LAPACK kernel). Suspended
+    robots have a mirror solution above the exit points: start below them (the default start
+    is ``robot.home``). The returned residual tells whether the angles were located: compare
+    it with the encoder resolution ``r_i Delta_i``.
 
     Args:
       theta: ``(n_e,)`` angles of the cables listed in ``encoders`` (all cables by default), rad.
@@ -135,22 +160,47 @@ def forward_kinematics(
       encoders: indices of the cables whose angles are given (static); needs at least ``d``.
 
     Returns:
-      ``(d,)`` position, m.
+      :class:`FKSolution` ``(position, residual, iterations)``.
     """
     idx = jnp.arange(robot.n) if encoders is None else jnp.asarray(encoders)
     a = robot.exit_points[idx]
     target = robot.l0[idx] + robot.winch_radius[idx] * theta
     p0 = robot.home if p_init is None else p_init
 
-    def step(p, _):
+    def residual_and_directions(p):
         v = p[None, :] - a
         length = safe_norm(v)
-        residual = length - target
-        jac = v / jnp.where(length > 0, length, 1.0)[:, None]
+        return length - target, v / jnp.where(length > 0, length, 1.0)[:, None]
+
+    def step(p, _):
+        residual, jac = residual_and_directions(p)
         jtj = jac.T @ jac
         mu = damping * jnp.trace(jtj)
-        delta = jnp.linalg.solve(jtj + mu * jnp.eye(robot.d, dtype=p.dtype), jac.T @ residual)
+        delta = spd_solve(jtj + mu * jnp.eye(robot.d, dtype=p.dtype), jac.T @ residual)
         return p - delta, None
 
     p, _ = jax.lax.scan(step, p0.astype(jnp.result_type(theta, p0)), None, length=iterations)
-    return p
+    residual, _ = residual_and_directions(p)
+    rms = jnp.sqrt(jnp.mean(residual * residual))
+    return FKSolution(p, rms, jnp.asarray(iterations, jnp.int32))
+
+
+def forward_kinematics(
+    robot: Robot,
+    theta: Array,
+    p_init: Array | None = None,
+    *,
+    iterations: int = 12,
+    damping: float = 1e-9,
+    encoders: tuple[int, ...] | None = None,
+) -> Array:
+    """End-effector position from winch angles: :func:`forward_kinematics_solve`'s position.
+
+    Args and method as :func:`forward_kinematics_solve` (here 12 steps by default).
+
+    Returns:
+      ``(d,)`` position, m.
+    """
+    return forward_kinematics_solve(
+        robot, theta, p_init, iterations=iterations, damping=damping, encoders=encoders
+    ).position

@@ -122,7 +122,7 @@ def inverse_dynamics(robot: Robot, traj: Trajectory, t_min=5.0, t_max=200.0) -> 
     """
 
     def one(p, pd, pdd):
-        wrench = robot.mass * (robot.gravity - pdd)
+        wrench = robot.mass * (robot.gravity - pdd) + robot.external_force
         tensions = tension_distribution(robot, p, wrench, t_min, t_max)
         thetadd = winch_accel(robot, p, pd, pdd)
         tau = robot.motor_inertia * thetadd - robot.winch_radius * tensions

@@ -3,14 +3,15 @@
 One function, :func:`reproduce`, simulates the "real system" along the paper's motion with the
 calibrated numbers of SPEC section 2, runs EKF-P, EKF-UK and the forward-kinematics baseline,
 and repeats the EKFs with a mass-perturbed model (Table 3). Everything it uses is public API;
-this module only wires it together.
+this module only wires it together. The studies beyond the paper (sweeps over many model
+errors, tuning) are in :mod:`jaxcdpr.studies`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 import jax
@@ -18,28 +19,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcdpr.baselines import forward_kinematics_baseline
-from jaxcdpr.metrics import coordinate_names, rms_errors
+from jaxcdpr.filtering import FilterRun
+from jaxcdpr.metrics import rms_errors
+from jaxcdpr.model import split_estimate
 from jaxcdpr.motion import plan_motion
-from jaxcdpr.observers import OBSERVER_NAMES, ObserverConfig, estimate_states, split_estimate
+from jaxcdpr.options import (
+    OBSERVER_NAMES,
+    ObserverOptions,
+    ObserverParams,
+    default_params,
+    options_for,
+    state_size,
+)
 from jaxcdpr.robot import PAPER_END, PAPER_START, Robot, paper_robot
 from jaxcdpr.simulate import SimulationResult, check_taut, simulate
-from jaxcdpr.sweep import (
-    concat_robots,
-    draw_models,
-    perturb_masses,
-    stack_robots,
-    summarize,
-    sweep,
-)
-from jaxcdpr.tuning import (
-    init_params,
-    motion_data,
-    natural_history,
-    natural_params,
-    rms_per_coordinate,
-    tune,
-    tuned_config,
-)
+from jaxcdpr.sweep import perturb_masses, run_from_rest
 
 __all__ = [
     "PAPER_TABLE2",
@@ -52,9 +46,9 @@ __all__ = [
     "run_estimators",
     "reproduce",
     "format_tables",
-    "sweep_study",
-    "tuning_study",
+    "PAPER_P0",
     "VALIDATION_END",
+    "scenario_params",
 ]
 
 #: Table 2 of the paper: RMS errors against the "real system" (m, m/s).
@@ -98,6 +92,33 @@ PAPER_TABLE3 = {
 }
 
 
+#: End of the held-out validation motion of the tuning study (start: the paper's ``P_i``).
+VALIDATION_END = (0.7, 1.05, 1.3)
+#: The paper scenario's initial covariance ``P0 = PAPER_P0 I`` on ``[qd; q]`` (SPEC section 2).
+PAPER_P0 = 1e-12
+
+
+def scenario_params(
+    robot: Robot, opts: ObserverOptions, dt, tuned: ObserverParams | None = None
+) -> ObserverParams:
+    """The parameters of an observer in the paper's scenario (SPEC section 2).
+
+    Without ``tuned``: :func:`jaxcdpr.options.default_params` with ``P0 = PAPER_P0 I`` (the
+    augmented prior as the defaults). ``tuned`` is used as given when its shapes fit ``opts``;
+    a plain observer's ``tuned`` parameters given to an augmented ``opts`` keep their
+    formulation values, ``Q`` and ``R`` on ``[qd; q]`` and get the default augmented blocks.
+    """
+    base = 2 * robot.num_coordinates
+    if tuned is None:
+        return default_params(robot, opts, dt, P0=PAPER_P0 * jnp.eye(base, dtype=robot.mass.dtype))
+    if tuned.Q.shape[-1] == state_size(robot, opts):
+        return tuned
+    return default_params(
+        robot, opts, dt, formulation=tuned.formulation, q_diag=jnp.diagonal(tuned.Q)[:base],
+        r_diag=jnp.diagonal(tuned.R), P0=tuned.P0[:base, :base],
+    )  # fmt: skip
+
+
 @dataclasses.dataclass(frozen=True)
 class StudyConfig:
     """Settings of the paper's study; the defaults are SPEC section 2's calibrated numbers.
@@ -106,9 +127,13 @@ class StudyConfig:
       dt: sample time of encoders, torques and observers, s.
       duration: motion time of the quintic line, s.
       substeps: RK4 substeps per sample of the "real system".
-      observer: parameters, noise and options of EKF-P and EKF-UK.
-      tuned: ``((name, ObserverConfig), ...)`` replacing ``observer`` for the named observers
-        (e.g. from :func:`jaxcdpr.tuning.load_params`).
+      uk_method: EKF-UK's ``B^+``: ``"pinv"`` (the paper's SVD pseudoinverse) or
+        ``"cholesky"`` (equal while every cable is taut, faster).
+      linearization: ``"exact"`` or ``"approximate"`` (the paper's eq. 21).
+      encoders: 0-based motors that carry an encoder (``None``: all).
+      augment: also estimate ``"payload"`` or ``"force"`` (``"none"``: the plain observers).
+      tuned: ``{name: ObserverParams}`` replacing the scenario's parameters for the named
+        observers (e.g. from :func:`jaxcdpr.tuning.load_params`).
       fk_cutoff_hz: low-pass bandwidth of the forward-kinematics baseline, Hz.
       spread: Table 3's perturbation: ``m`` and each ``Jm`` scaled by ``1 + U[0, spread]``.
       perturb: ``"inertia"`` (the paper: weight stays nominal) or ``"mass"`` (weight too).
@@ -119,17 +144,43 @@ class StudyConfig:
     dt: float = 1e-3
     duration: float = 2.0
     substeps: int = 10
-    observer: ObserverConfig = ObserverConfig()
-    tuned: tuple[tuple[str, ObserverConfig], ...] = ()
+    uk_method: str = "pinv"
+    linearization: str = "exact"
+    encoders: tuple[int, ...] | None = None
+    augment: str = "none"
+    tuned: Mapping[str, ObserverParams] = dataclasses.field(default_factory=dict)
     fk_cutoff_hz: float = 15.0
     spread: float = 0.1
     perturb: str = "inertia"
     seed: int = 0
     torque_noise: float = 0.0
 
-    def observer_config(self, name: str) -> ObserverConfig:
-        """The configuration of observer ``name``: its tuned one if given, else ``observer``."""
-        return dict(self.tuned).get(name, self.observer)
+    def __post_init__(self):
+        # a mapping or ``((name, params), ...)`` pairs
+        object.__setattr__(self, "tuned", dict(self.tuned))
+
+    def options(self, name: str, **overrides) -> ObserverOptions:
+        """The :class:`~jaxcdpr.options.ObserverOptions` of observer ``name`` (``"EKF-P"``,
+        ``"EKF-UK"``), with fields in ``overrides`` replaced (e.g. ``augment``)."""
+        fields = dict(uk_method=self.uk_method, linearization=self.linearization,
+                      encoders=self.encoders, augment=self.augment)  # fmt: skip
+        return options_for(name, **{**fields, **overrides})
+
+    def params(self, robot: Robot, opts: ObserverOptions) -> ObserverParams:
+        """The parameters of observer ``opts`` on ``robot``: the tuned ones of ``opts.name`` if
+        given, else the scenario's (:func:`scenario_params`)."""
+        return scenario_params(robot, opts, self.dt, self.tuned.get(opts.name))
+
+    def observers(
+        self, robot: Robot, names=OBSERVER_NAMES, **overrides
+    ) -> dict[str, tuple[ObserverOptions, ObserverParams]]:
+        """``{name: (options, params)}`` of the named observers (as :func:`jaxcdpr.sweep.sweep`
+        takes them)."""
+        out = {}
+        for name in names:
+            opts = self.options(name, **overrides)
+            out[name] = (opts, self.params(robot, opts))
+        return out
 
 
 class Estimate(NamedTuple):
@@ -157,7 +208,7 @@ class StudyResult(NamedTuple):
       perturbation: ``{"mass_scale": .., "inertia_scale": [..], "perturb": ..}`` of Table 3.
       min_tension: lowest true cable tension along the motion, N.
       seconds: wall time of the study, s.
-      augmented: for augmented observers (``observer.estimate``), per observer the last
+      augmented: for augmented observers (``config.augment``), per observer the last
         estimate of the payload (kg) or force (N) and its standard deviation; else ``None``.
     """
 
@@ -181,12 +232,15 @@ def simulate_paper_motion(robot: Robot, config: StudyConfig) -> SimulationResult
     return sim(robot, plan, dt=config.dt, substeps=config.substeps)
 
 
-def _ekf_estimate(result, model: Robot) -> Estimate:
+def _ekf_estimate(run: FilterRun, model: Robot) -> Estimate:
     d = model.d
-    qd, q, extra = split_estimate(model, result.means)
-    vqd, vq, vextra = split_estimate(model, result.variances)
+    qd, q, extra = split_estimate(model, run.means)
+    vqd, vq, vextra = split_estimate(model, run.variances)
     return Estimate(q[:, :d], qd[:, :d], jnp.sqrt(vq[:, :d]), jnp.sqrt(vqd[:, :d]), extra,
                     jnp.sqrt(vextra))  # fmt: skip
+
+
+_run_from_rest = jax.jit(run_from_rest, static_argnums=1)
 
 
 def measured_torques(truth: SimulationResult, config: StudyConfig):
@@ -199,28 +253,33 @@ def measured_torques(truth: SimulationResult, config: StudyConfig):
 
 
 def run_estimators(
-    model: Robot, truth: SimulationResult, config: StudyConfig, *, fk: bool = True
+    model: Robot,
+    truth: SimulationResult,
+    config: StudyConfig,
+    *,
+    fk: bool = True,
+    observers: Mapping[str, tuple[ObserverOptions, ObserverParams]] | None = None,
 ) -> dict[str, Estimate]:
-    """Run EKF-P, EKF-UK (and the FK baseline) with the observer's ``model`` on ``truth``."""
+    """Run EKF-P, EKF-UK (and the FK baseline) with the observer's ``model`` on ``truth``.
+
+    Args:
+      observers: ``{name: (options, params)}``; default ``config.observers(model)``.
+    """
     taus = measured_torques(truth, config)
+    observers = config.observers(model) if observers is None else observers
     out = {
         name: _ekf_estimate(
-            estimate_states(
-                name,
-                model,
-                config.observer_config(name),
-                truth.theta_measured,
-                taus,
-                config.dt,
-                PAPER_START,
+            _run_from_rest(
+                model, opts, params, jnp.asarray(PAPER_START), truth.theta_measured, taus
             ),
             model,
         )
-        for name in OBSERVER_NAMES
+        for name, (opts, params) in observers.items()
     }
     if fk:
-        enc = config.observer.encoders
-        thetas = config.observer.select(truth.theta_measured)
+        enc = config.encoders
+        thetas = truth.theta_measured
+        thetas = thetas if enc is None else thetas[:, jnp.asarray(enc)]
         base = forward_kinematics_baseline(
             model, thetas, config.dt, config.fk_cutoff_hz, encoders=enc
         )
@@ -259,13 +318,14 @@ def reproduce(
     min_tension = check_taut(truth)
 
     progress("running EKF-P, EKF-UK and forward kinematics (Table 2)")
-    estimates = run_estimators(robot, truth, config)
+    observers = config.observers(robot)  # the parameters of the true robot, for both tables
+    estimates = run_estimators(robot, truth, config, observers=observers)
     table2 = _rms_table(estimates, truth, d)
 
     progress(f"running EKF-P and EKF-UK with perturbed masses, +U[0, {config.spread:g}] (Table 3)")
     key = jax.random.PRNGKey(config.seed)
     model = perturb_masses(robot, key, config.spread, perturb=config.perturb)
-    perturbed = run_estimators(model, truth, config, fk=False)
+    perturbed = run_estimators(model, truth, config, fk=False, observers=observers)
     table3 = _rms_table(perturbed, truth, d)
     perturbation = {
         "perturb": config.perturb,
@@ -275,7 +335,7 @@ def reproduce(
         "inertia_scale": [float(s) for s in model.motor_inertia / robot.motor_inertia],
     }
     augmented = None
-    kind = config.observer.estimate
+    kind = config.augment
     if kind != "none":
         unit = "kg" if kind == "payload" else "N"
         augmented = {
@@ -317,12 +377,17 @@ def format_tables(result: StudyResult) -> str:
 
     pert = result.perturbation
     scales = ", ".join(f"{s:.4f}" for s in pert["inertia_scale"])
+    which = "inertia only" if pert["perturb"] == "inertia" else "weight too"
+    tuned = sorted(result.config.tuned)
+    given = f" ({', '.join(tuned)} with the given parameters)" if tuned else ""
     return "\n\n".join(
         [
-            table("Table 2. RMS errors against the real system", result.table2, PAPER_TABLE2),
+            table(
+                f"Table 2. RMS errors against the real system{given}", result.table2, PAPER_TABLE2
+            ),  # fmt: skip
             table(
                 f"Table 3. RMS errors with model mismatch (one draw, seed {pert['seed']}: "
-                f"m x {pert['mass_scale']:.4f}, Jm x [{scales}], {pert['perturb']} only)",
+                f"m x {pert['mass_scale']:.4f}, Jm x [{scales}], {which}){given}",
                 result.table3,
                 PAPER_TABLE3,
             ),
@@ -332,154 +397,3 @@ def format_tables(result: StudyResult) -> str:
             "dt ~ 3.5 ms or a ~100 Hz cutoff.",
         ]
     )
-
-
-def _nominal_and_draws(robot: Robot, key, draws: int, spread, law: str, perturb: str) -> Robot:
-    models = draw_models(robot, key, draws, spread, law=law, perturb=perturb)
-    return concat_robots(stack_robots([robot]), models)
-
-
-def sweep_study(
-    config: StudyConfig | None = None,
-    *,
-    draws: int = 1000,
-    spread: float = 0.1,
-    law: str = "uniform",
-    perturb: str = "inertia",
-    seed: int = 0,
-    observers: Sequence[str] = OBSERVER_NAMES,
-    chunk_size: int = 256,
-    estimate: str | None = None,
-    progress: Callable[[str], None] = lambda _: None,
-    chunk_progress: Callable[[int, int], None] | None = None,
-) -> dict:
-    """Table 3 as a distribution: RMS statistics over ``draws`` perturbed observer models.
-
-    The nominal model runs in the same compiled program (as draw 0). With ``estimate``
-    (``"payload"`` or ``"force"``) the same draws also run through the augmented observers,
-    reported under ``"augmented"`` beside the plain ones. Returns SPEC section 4's sweep object:
-    ``{"draws", "perturb", "spread", "nominal": {name: RMS}, name: {"mean", "median", "p95",
-    "max"}, "seconds", ...}``.
-    """
-    start = time.perf_counter()
-    config = StudyConfig() if config is None else config
-    robot = paper_robot()
-    progress("simulating the real system (projection model, RK4)")
-    truth = simulate_paper_motion(robot, config)
-    check_taut(truth)
-    models = _nominal_and_draws(robot, jax.random.PRNGKey(seed), draws, spread, law, perturb)
-    devices = jax.devices()
-    progress(
-        f"{draws} draws x {len(observers)} observer(s) over {len(devices)} "
-        f"{devices[0].platform} device(s), chunks of {chunk_size}"
-    )
-    keys = coordinate_names(robot.d)
-
-    def run(augment: str) -> dict:
-        configs = {
-            name: dataclasses.replace(config.observer_config(name), estimate=augment)
-            for name in observers
-        }
-        rms = sweep(
-            models, truth, config.dt, jnp.asarray(PAPER_START), configs,
-            taus=measured_torques(truth, config), observers=observers, chunk_size=chunk_size,
-            progress=chunk_progress,
-        )  # fmt: skip
-        table = {"nominal": {n: dict(zip(keys, map(float, rms[n][0]), strict=True))
-                             for n in observers}}  # fmt: skip
-        table.update({name: summarize(rms[name][1:], robot.d) for name in observers})
-        return table
-
-    out = {"draws": draws, "perturb": perturb, "spread": spread, "law": law, "seed": seed}
-    out.update(run(config.observer.estimate if estimate is None else "none"))
-    if estimate not in (None, "none"):
-        progress(f"the same draws with the augmented observers (estimate {estimate})")
-        out["augmented"] = {"estimate": estimate, **run(estimate)}
-    out["devices"] = [str(d) for d in devices]
-    out["paper_table3"] = PAPER_TABLE3
-    out["seconds"] = time.perf_counter() - start
-    return out
-
-
-#: End of the held-out validation motion of :func:`tuning_study` (start: the paper's ``P_i``).
-VALIDATION_END = (0.7, 1.05, 1.3)
-
-
-def tuning_study(
-    config: StudyConfig | None = None,
-    *,
-    observers: Sequence[str] = OBSERVER_NAMES,
-    steps: int = 60,
-    learning_rate: float = 0.05,
-    draws: int = 8,
-    perturb: str = "inertia",
-    seed: int = 0,
-    loss: str = "rms",
-    trainable: Sequence[str] | None = None,
-    progress: Callable[[str], None] = lambda _: None,
-    step_progress: Callable[[str], Callable[[int, int, float], None]] | None = None,
-) -> dict:
-    """Tune EKF-P and EKF-UK on the paper's motion and check them on a held-out one.
-
-    Training: the paper's motion, ``draws`` observer models with Table 3's law (seed ``seed``).
-    Validation: a different motion (to :data:`VALIDATION_END`) and different draws
-    (seed ``seed + 1``). Also reported: Table 2's case (nominal model, paper's motion) with the
-    tuned parameters.
-
-    Returns:
-      ``{name: {"before": {"train": RMS, "validation": RMS}, "after": {...},
-      "paper_motion_after": RMS, "params": {...}, "losses": [...], "history": {...},
-      "config": ObserverConfig}, "seconds": ..}``; RMS objects average over the draws.
-    """
-    start = time.perf_counter()
-    config = StudyConfig() if config is None else config
-    robot = paper_robot()
-    keys = coordinate_names(robot.d)
-    progress("simulating the training (paper) and validation motions")
-    train_truth = simulate_paper_motion(robot, config)
-    check_taut(train_truth)
-    plan = plan_motion(robot, PAPER_START, VALIDATION_END, config.duration, config.dt)
-    sim = jax.jit(simulate, static_argnames=("dt", "substeps"))
-    val_truth = sim(robot, plan, dt=config.dt, substeps=config.substeps)
-    check_taut(val_truth)
-    train = motion_data(train_truth, robot.d, PAPER_START)
-    val = motion_data(val_truth, robot.d, PAPER_START)
-    key = jax.random.PRNGKey(seed)
-    train_models = draw_models(robot, key, draws, config.spread, perturb=perturb)
-    val_models = draw_models(robot, jax.random.fold_in(key, 1), draws, config.spread,
-                             perturb=perturb)  # fmt: skip
-    nominal = stack_robots([robot])
-
-    def table(name, params, models, data, cfg):
-        values = np.mean(np.asarray(rms_per_coordinate(name, params, models, data, cfg, config.dt)),
-                         axis=0)  # fmt: skip
-        return dict(zip(keys, map(float, values), strict=True))
-
-    out = {}
-    for name in observers:
-        cfg = config.observer_config(name)
-        p0 = init_params(robot, cfg)
-        before = {"train": table(name, p0, train_models, train, cfg),
-                  "validation": table(name, p0, val_models, val, cfg)}  # fmt: skip
-        progress(f"tuning {name}: {steps} Adam steps on {draws} perturbed models ({perturb})")
-        result = tune(
-            name, train_models, train, cfg, config.dt, init=p0, steps=steps,
-            learning_rate=learning_rate, trainable=trainable, loss=loss,
-            progress=None if step_progress is None else step_progress(name),
-        )  # fmt: skip
-        after = {"train": table(name, result.params, train_models, train, cfg),
-                 "validation": table(name, result.params, val_models, val, cfg)}  # fmt: skip
-        tuned = tuned_config(result.params, cfg, robot, name)
-        out[name] = {
-            "before": before,
-            "after": after,
-            "paper_motion_after": table(name, result.params, nominal, train, cfg),
-            "params": natural_params(name, result.params),
-            "losses": result.losses.tolist(),
-            "history": {
-                k: np.asarray(v).tolist() for k, v in natural_history(name, result.history).items()
-            },
-            "config": tuned,
-        }
-    out["seconds"] = time.perf_counter() - start
-    return out

@@ -76,7 +76,7 @@ def plot_study(result, out_dir) -> list[Path]:
             slug = name.lower().replace("-", "_")
             paths.append(_save(plt, fig, out / f"fig{number}_{slug}_{kind}_errors.png"))
             number += 1
-    kind = result.config.observer.estimate
+    kind = result.config.augment
     if kind != "none":
         paths.append(_plot_augmented(result, kind, t, out))
     return paths
@@ -105,7 +105,7 @@ def plot_tuning(results: dict, out_dir) -> list[Path]:
 
     Args:
       results: ``{name: {"losses": [...], "history": {param: (steps + 1, ...)}}}`` as
-        returned by :func:`jaxcdpr.paper.tuning_study`.
+        returned by :func:`jaxcdpr.studies.tuning_study`.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

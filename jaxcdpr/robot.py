@@ -31,6 +31,7 @@ __all__ = [
     "paper_robot",
     "mass_diagonal",
     "generalized_force",
+    "free_acceleration",
     "scale_masses",
     "PAPER_START",
     "PAPER_END",
@@ -58,6 +59,9 @@ class Robot:
       home: ``(d,)`` a configuration inside the workspace (where the encoders read zero unless
         ``l0`` was given per cable); used as the starting guess of forward kinematics.
       counts_per_rev: ``(n,)`` encoder counts per revolution ``N = ppr * mult``.
+      external_force: ``(d,)`` a constant force on the end-effector besides its weight, N
+        (zero for a robot from a file; an observer's estimated force, or the correction that
+        keeps a perturbed model's weight nominal, see :func:`scale_masses`).
       name: a label (static metadata).
     """
 
@@ -69,6 +73,7 @@ class Robot:
     gravity: Array
     home: Array
     counts_per_rev: Array
+    external_force: Array
     name: str = "robot"
 
     @property
@@ -98,6 +103,7 @@ jax.tree_util.register_dataclass(
         "gravity",
         "home",
         "counts_per_rev",
+        "external_force",
     ],
     meta_fields=["name"],
 )
@@ -207,6 +213,7 @@ def make_robot(
         gravity=_float_array(g),
         home=_float_array(h),
         counts_per_rev=_float_array(ppr * mult),
+        external_force=_float_array(np.zeros(d)),
         name=name,
     )
 
@@ -244,12 +251,20 @@ def mass_diagonal(robot: Robot) -> Array:
 
 
 def generalized_force(robot: Robot, tau: Array) -> Array:
-    """Generalized force ``f = [m g; tau]``, shape ``(d + n,)`` (eq. 1; SPEC section 1).
+    """Generalized force ``f = [m g + F; tau]``, shape ``(d + n,)`` (eq. 1; SPEC section 1).
+
+    ``F`` is ``robot.external_force`` (zero for a robot from a file).
 
     Args:
       tau: ``(n,)`` motor torques, N m, positive in the direction of ``theta`` (pay-out).
     """
-    return jnp.concatenate([robot.mass * robot.gravity, tau])
+    return jnp.concatenate([robot.mass * robot.gravity + robot.external_force, tau])
+
+
+def free_acceleration(robot: Robot) -> Array:
+    """End-effector acceleration under its weight and the external force alone, ``g + F / m``,
+    ``(d,)``, m/s^2 (the ``p`` rows of ``M^-1 f`` without the cables)."""
+    return robot.gravity + robot.external_force / robot.mass
 
 
 def scale_masses(robot: Robot, mass_scale, inertia_scale, *, keep_weight: bool = True) -> Robot:
@@ -259,17 +274,16 @@ def scale_masses(robot: Robot, mass_scale, inertia_scale, *, keep_weight: bool =
       mass_scale: scalar factor on ``m``.
       inertia_scale: scalar or ``(n,)`` factors on ``Jm``.
       keep_weight: if true (the paper's reading of Table 3: "the entries of M"), only the
-        inertia of ``m`` changes and the gravity load ``m g`` stays nominal; this is done by
-        scaling ``gravity`` by ``1 / mass_scale``. If false, the weight scales too (an unknown
-        payload).
+        inertia of ``m`` changes and the gravity load stays the nominal ``m g``: the change of
+        weight is cancelled by an explicit ``external_force`` of ``(m - m') g``. If false, the
+        weight scales too (an unknown payload).
     """
-    mass_scale = jnp.asarray(mass_scale)
-    gravity = robot.gravity / mass_scale if keep_weight else robot.gravity
+    mass = robot.mass * jnp.asarray(mass_scale)
+    force = robot.external_force
+    if keep_weight:
+        force = force + (robot.mass - mass) * robot.gravity
     return dataclasses.replace(
-        robot,
-        mass=robot.mass * mass_scale,
-        motor_inertia=robot.motor_inertia * inertia_scale,
-        gravity=gravity,
+        robot, mass=mass, motor_inertia=robot.motor_inertia * inertia_scale, external_force=force
     )
 
 

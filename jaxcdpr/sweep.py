@@ -26,8 +26,10 @@ import numpy as np
 from jax import Array
 from jax.sharding import PartitionSpec
 
+from jaxcdpr.filtering import FilterRun, filter_init, filter_run
 from jaxcdpr.metrics import coordinate_names, rms
-from jaxcdpr.observers import OBSERVER_NAMES, ObserverConfig, estimate_states, split_estimate
+from jaxcdpr.model import rest_state, split_estimate
+from jaxcdpr.options import ObserverOptions, ObserverParams
 from jaxcdpr.robot import Robot, scale_masses
 from jaxcdpr.simulate import SimulationResult
 
@@ -36,6 +38,7 @@ __all__ = [
     "draw_models",
     "stack_robots",
     "concat_robots",
+    "run_from_rest",
     "sweep",
     "summarize",
 ]
@@ -108,15 +111,41 @@ def _gather(x: Array) -> np.ndarray:
     return np.asarray(x)
 
 
-@functools.lru_cache(maxsize=32)
-def _program(name: str, config: ObserverConfig, devices: tuple):
-    """The compiled sweep of one observer: vmap over draws, shard_map over devices (cached)."""
+def run_from_rest(
+    model: Robot,
+    opts: ObserverOptions,
+    params: ObserverParams,
+    p_start: Array,
+    thetas: Array,
+    taus: Array,
+) -> FilterRun:
+    """Run an observer over a whole motion that starts at rest at ``p_start`` (traceable).
 
-    def per_draw(model, thetas, taus, p_true, v_true, p_start, dt):
-        result = estimate_states(name, model, config, thetas, taus, dt, p_start)
-        qd, q, _ = split_estimate(model, result.means)
-        d = p_true.shape[-1]
-        return jnp.concatenate([rms(q[:, :d] - p_true), rms(qd[:, :d] - v_true)])
+    ``filter_run`` from ``filter_init`` at :func:`jaxcdpr.model.rest_state` (augmented entries
+    at zero, covariance ``params.P0``). Arguments as :func:`jaxcdpr.filtering.filter_run`.
+    """
+    state = filter_init(model, opts, params, rest_state(model, p_start))
+    return filter_run(model, opts, params, state, thetas, taus)[1]
+
+
+def _draw_rms(model, opts, params, thetas, taus, p_true, v_true, p_start):
+    """RMS errors ``[x, y, z, vx, vy, vz]`` of one observer model against the truth."""
+    run = run_from_rest(model, opts, params, p_start, thetas, taus)
+    qd, q, _ = split_estimate(model, run.means)
+    d = p_true.shape[-1]
+    return jnp.concatenate([rms(q[:, :d] - p_true), rms(qd[:, :d] - v_true)])
+
+
+@functools.lru_cache(maxsize=32)
+def _program(opts: ObserverOptions, devices: tuple):
+    """The compiled sweep of one observer: vmap over draws, shard_map over devices.
+
+    Cached on the static options and the devices only: the parameters are a traced argument,
+    so new ``Q``, ``R`` or formulation values reuse the program.
+    """
+
+    def per_draw(model, params, *data):
+        return _draw_rms(model, opts, params, *data)
 
     batched = jax.vmap(per_draw, in_axes=(0,) + (None,) * 6)
     mesh = jax.sharding.Mesh(np.asarray(devices), ("draws",))
@@ -131,12 +160,10 @@ def _program(name: str, config: ObserverConfig, devices: tuple):
 def sweep(
     models: Robot,
     truth: SimulationResult,
-    dt,
     p_start: Array,
-    config: ObserverConfig | Mapping[str, ObserverConfig] | None = None,
+    observers: Mapping[str, tuple[ObserverOptions, ObserverParams]],
     *,
     taus: Array | None = None,
-    observers: Sequence[str] = OBSERVER_NAMES,
     chunk_size: int = 256,
     devices: Sequence | None = None,
     progress: Callable[[int, int], None] | None = None,
@@ -149,54 +176,54 @@ def sweep(
       truth: the simulated "real system": its encoder readings are the measurements (each
         observer reads its own encoders), its applied torques the inputs, its states the
         reference of the RMS errors.
-      dt: sample time, s.
       p_start: ``(d,)`` where the robot starts at rest.
-      config: the observers' parameters, one for all or ``{name: config}`` (default
-        :class:`ObserverConfig`; its
-        ``uk_method="cholesky"`` is about 2.5x faster batched than the SVD pseudoinverse and
-        equal while ``J M^-1/2`` has full row rank).
+      observers: ``{label: (ObserverOptions, ObserverParams)}``, e.g.
+        ``{"EKF-P": (opts, default_params(robot, opts, dt))}``; the sample time is
+        ``params.dt``. One program is compiled per options (and device set) and reused for
+        any parameters (``uk_method="cholesky"`` is about 2.5x faster batched than the SVD
+        pseudoinverse and equal while ``J M^-1/2`` has full row rank).
       taus: ``(T, n)`` torques given to the observers instead of ``truth.tau`` (e.g. noisy).
-      observers: which of ``"EKF-P"``, ``"EKF-UK"`` to run.
       chunk_size: draws per compiled call (rounded up to a multiple of the device count);
         memory grows with it, speed saturates around a few hundred on a CPU.
       devices: devices to split the draws over; default ``jax.devices()``.
       progress: called as ``progress(done, total)`` after each chunk (chunks of all observers).
 
     Returns:
-      ``{name: (draws, 2 d) array}`` of RMS errors per coordinate (``x, y, z, vx, vy, vz``).
+      ``{label: (draws, 2 d) array}`` of RMS errors per coordinate (``x, y, z, vx, vy, vz``).
     """
-    for name in observers:
-        if name not in OBSERVER_NAMES:
-            raise ValueError(f"observers: expected names in {OBSERVER_NAMES}, got {name!r}")
     if chunk_size < 1:
         raise ValueError(f"chunk_size: expected a positive integer, got {chunk_size}")
-    configs = {n: ObserverConfig() if config is None else config for n in observers}
-    if isinstance(config, Mapping):
-        configs = {n: config.get(n, ObserverConfig()) for n in observers}
+    for label, pair in observers.items():
+        if not (isinstance(pair, tuple) and len(pair) == 2 and isinstance(pair[0], ObserverOptions)
+                and isinstance(pair[1], ObserverParams)):  # fmt: skip
+            raise TypeError(
+                f"observers[{label!r}]: expected (ObserverOptions, ObserverParams), got "
+                f"{type(pair).__name__}"
+            )
     thetas = truth.theta_measured
     taus = truth.tau if taus is None else taus
     devices = list(jax.devices() if devices is None else devices)
     ndev = len(devices)
-    chunk = -(-min(chunk_size, _batch_size(models)) // ndev) * ndev
     total = _batch_size(models)
+    chunk = -(-min(chunk_size, total) // ndev) * ndev
     n_chunks = -(-total // chunk)
     d = truth.q.shape[-1] - thetas.shape[-1]
-    data = (thetas, taus, truth.q[:, :d], truth.qd[:, :d], jnp.asarray(p_start), jnp.asarray(dt))
+    data = (thetas, taus, truth.q[:, :d], truth.qd[:, :d], jnp.asarray(p_start))
 
     results = {}
     done = 0
-    for name in observers:
-        run = _program(name, configs[name], tuple(devices))
+    for label, (opts, params) in observers.items():
+        run = _program(opts, tuple(devices))
         parts = []
         for c in range(n_chunks):
             lo, hi = c * chunk, min((c + 1) * chunk, total)
             idx = np.minimum(np.arange(lo, lo + chunk), hi - 1)  # pad with the last draw
             batch = jax.tree.map(lambda x, i=idx: x[i], models)
-            parts.append(_gather(run(batch, *data))[: hi - lo])
+            parts.append(_gather(run(batch, params, *data))[: hi - lo])
             done += 1
             if progress is not None:
                 progress(done, n_chunks * len(observers))
-        results[name] = np.concatenate(parts)
+        results[label] = np.concatenate(parts)
     return results
 
 

@@ -1,26 +1,26 @@
 """Tuning the observers by gradient: optax on the RMS error (or the innovations' likelihood).
 
 The paper tunes ``alpha, xi, omega`` / ``chi, phi`` and the noise covariances by trial and error;
-here the whole estimation run is differentiated. Positive numbers live in log form
-(:class:`TuningParams`) and are mapped to the observer's parameters in one place
-(:func:`observer_parameters`).
+here the whole estimation run is differentiated. The losses take the observer's
+:class:`~jaxcdpr.options.ObserverParams` directly (new values never recompile); the optimizer
+works on their logs (:class:`Unconstrained`), mapped back in one place
+(:func:`from_unconstrained`).
 
 With the nominal masses the observer's model equals the "real system" up to the Euler step, so
 shrinking ``Q`` keeps lowering the error with no optimum. The loss therefore averages over a
 batch of mass-perturbed observer models (the paper's Table 3 law by default), which makes the
 optimum a real trade-off between trusting the model and trusting the encoders.
 
-Gradients flow through the full ``lax.scan`` of the EKF with ``jax.checkpoint`` on each step:
-the backward pass stores only ``(x, P)`` per step and recomputes the rest, about one extra
-forward pass of compute (measured here: no slower than without, 0.7 s per gradient of 8 draws
-x 2001 steps on a 2-core CPU) for memory linear in the horizon with a small constant.
+Every run is :func:`jaxcdpr.filtering.filter_run` with ``jax.checkpoint`` on each step: the
+backward pass stores only ``(x, P)`` per step and recomputes the rest, about one extra forward
+pass of compute (measured here: no slower than without, 0.7 s per gradient of 8 draws x 2001
+steps on a 2-core CPU) for memory linear in the horizon with a small constant.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -30,28 +30,27 @@ import numpy as np
 import optax
 from jax import Array
 
+from jaxcdpr.filtering import filter_init, filter_run
 from jaxcdpr.formulations.base import BaumgarteParams, PenaltyParams
 from jaxcdpr.metrics import rms
-from jaxcdpr.observers import (
+from jaxcdpr.model import rest_state, split_estimate
+from jaxcdpr.options import (
     OBSERVER_NAMES,
-    ObserverConfig,
-    observer_model,
-    rest_state,
-    run_any_observer,
-    split_estimate,
+    ObserverOptions,
+    ObserverParams,
+    augmentation_size,
 )
 from jaxcdpr.robot import Robot
 from jaxcdpr.simulate import SimulationResult
 
 __all__ = [
     "TRAINABLE",
-    "TuningParams",
+    "Unconstrained",
     "Motion",
     "TuneResult",
     "motion_data",
-    "init_params",
-    "observer_parameters",
-    "tuned_config",
+    "to_unconstrained",
+    "from_unconstrained",
     "rms_per_coordinate",
     "rms_loss",
     "nll_loss",
@@ -63,27 +62,26 @@ __all__ = [
     "natural_history",
 ]
 
-#: The formulation parameters of each observer.
-_KEYS = {"EKF-P": ("alpha", "xi", "omega"), "EKF-UK": ("chi", "phi")}
-#: Names of the tunable parameters of each observer.
+#: The formulation parameters of each observer (also the keys of a parameters file).
+_KEYS = {"EKF-P": PenaltyParams._fields, "EKF-UK": BaumgarteParams._fields}
+#: Names of the tunable parameters of each observer (by ``ObserverOptions.name``): the fields
+#: of its formulation's parameters, then ``"Q"`` and ``"R"``.
 TRAINABLE = {name: keys + ("Q", "R") for name, keys in _KEYS.items()}
+#: The file format written by :func:`save_params`.
+_FORMAT = "jaxcdpr-params/1"
 
 
-class TuningParams(NamedTuple):
-    """Unconstrained tunable parameters (natural logs of positive numbers).
+class Unconstrained(NamedTuple):
+    """The tunable parameters in unconstrained form (natural logs of positive numbers).
 
     Attributes:
-      log_alpha, log_xi, log_omega: penalty parameters (EKF-P).
-      log_chi, log_phi: Baumgarte parameters (EKF-UK).
-      log_q: ``(2 (d + n),)`` log-diagonal of ``Q`` (per step).
-      log_r: ``(n_e,)`` log-diagonal of ``R``.
+      formulation: the formulation's parameters (same NamedTuple type as
+        ``ObserverParams.formulation``) holding the logs of their values.
+      log_q: ``(nx,)`` log-diagonal of ``Q`` (per step, the whole state incl. augmented).
+      log_r: ``(ne,)`` log-diagonal of ``R``.
     """
 
-    log_alpha: Array
-    log_xi: Array
-    log_omega: Array
-    log_chi: Array
-    log_phi: Array
+    formulation: PenaltyParams | BaumgarteParams
     log_q: Array
     log_r: Array
 
@@ -108,72 +106,36 @@ def motion_data(truth: SimulationResult, d: int, p_start=None) -> Motion:
     return Motion(truth.theta_measured, truth.tau, truth.q[:, :d], truth.qd[:, :d], p_start)
 
 
-def init_params(robot: Robot, config: ObserverConfig) -> TuningParams:
-    """The unconstrained form of an :class:`ObserverConfig`'s parameters."""
-    Q, R = config.noise(robot)
-    pen, bg = config.penalty, config.baumgarte
-    log = lambda v: jnp.log(jnp.asarray(v, dtype=robot.mass.dtype))  # noqa: E731
-    return TuningParams(
-        log(pen.alpha), log(pen.xi), log(pen.omega), log(bg.chi), log(bg.phi),
-        jnp.log(jnp.diagonal(Q)), jnp.log(jnp.diagonal(R)),
-    )  # fmt: skip
+def to_unconstrained(params: ObserverParams) -> Unconstrained:
+    """The logs of the tunable parameters: the formulation's, and the diagonals of ``Q``, ``R``.
 
-
-def observer_parameters(params: TuningParams):
-    """The one mapping from unconstrained to observer parameters.
-
-    Returns:
-      ``(PenaltyParams, BaumgarteParams, Q, R)``.
+    Off-diagonal entries of ``Q`` and ``R`` are not tuned (:func:`from_unconstrained` builds
+    diagonal matrices).
     """
-    e = jnp.exp
-    return (
-        PenaltyParams(e(params.log_alpha), e(params.log_xi), e(params.log_omega)),
-        BaumgarteParams(e(params.log_chi), e(params.log_phi)),
-        jnp.diag(e(params.log_q)),
-        jnp.diag(e(params.log_r)),
+    return Unconstrained(
+        jax.tree.map(jnp.log, params.formulation),
+        jnp.log(jnp.diagonal(params.Q, axis1=-2, axis2=-1)),
+        jnp.log(jnp.diagonal(params.R, axis1=-2, axis2=-1)),
     )
 
 
-def tuned_config(
-    params: TuningParams, config: ObserverConfig, robot: Robot, name: str | None = None
-) -> ObserverConfig:
-    """An :class:`ObserverConfig` carrying tuned parameters (plain floats, hashable).
-
-    With ``name``, only that observer's formulation parameters are taken from ``params`` (the
-    other's stay exactly as in ``config``). The entries of ``Q`` beyond ``[qd; q]`` (augmented
-    observers) become ``q_payload`` or ``q_force`` (their mean, if several).
-    """
-    pen, bg = jax.tree.map(float, observer_parameters(params)[:2])
-    q = np.exp(np.asarray(params.log_q))
-    base = 2 * robot.num_coordinates
-    tuned = dataclasses.replace(
-        config,
-        penalty=config.penalty if name == "EKF-UK" else PenaltyParams(*pen),
-        baumgarte=config.baumgarte if name == "EKF-P" else BaumgarteParams(*bg),
-        q_diag=tuple(float(v) for v in q[:base]),
-        r_diag=tuple(float(v) for v in np.exp(np.asarray(params.log_r))),
-    )
-    if q.shape[0] > base:
-        key = "q_payload" if config.estimate == "payload" else "q_force"
-        tuned = dataclasses.replace(tuned, **{key: float(np.mean(q[base:]))})
-    return tuned
+def from_unconstrained(u: Unconstrained, like: ObserverParams) -> ObserverParams:
+    """The one mapping from unconstrained to observer parameters (``P0`` and ``dt`` of ``like``)."""
+    diag = lambda v: jnp.vectorize(jnp.diag, signature="(k)->(k,k)")(jnp.exp(v))  # noqa: E731
+    formulation = jax.tree.map(jnp.exp, u.formulation)
+    return ObserverParams(formulation, diag(u.log_q), diag(u.log_r), like.P0, like.dt)
 
 
-def _run(name, params, model, data, config, dt):
-    pen, bg, Q, R = observer_parameters(params)
-    accel, _ = observer_model(name, config)
-    form = pen if name == "EKF-P" else bg
-    x0 = rest_state(model, data.p_start)
-    x0, P0 = config.prior(model, x0, config.p0 * jnp.eye(x0.shape[0], dtype=x0.dtype))
-    return run_any_observer(
-        accel, model, form, Q, R, config.select(data.thetas), data.taus, dt, x0, P0,
-        augment=config.estimate, encoders=config.encoders, linearization=config.linearization,
-        checkpoint=True,
-    )  # fmt: skip
+def _run(opts: ObserverOptions, params: ObserverParams, model: Robot, data: Motion):
+    state = filter_init(model, opts, params, rest_state(model, data.p_start))
+    _, run = filter_run(model, opts, params, state, data.thetas, data.taus, checkpoint=True)
+    return run
 
 
-def rms_per_coordinate(name, params, models, data, config, dt) -> Array:
-    """RMS errors ``(draws, 2 d)`` (``x, y, z, vx, vy, vz``) of observer ``name`` per model.
+def rms_per_coordinate(
+    opts: ObserverOptions, params: ObserverParams, models: Robot, data: Motion
+) -> Array:
+    """RMS errors ``(draws, 2 d)`` (``x, y, z, vx, vy, vz``) of the observer per model.
 
     Args:
       models: a batched robot (leading draw axis), e.g. :func:`jaxcdpr.sweep.draw_models`.
@@ -181,19 +143,17 @@ def rms_per_coordinate(name, params, models, data, config, dt) -> Array:
     d = data.p_true.shape[-1]
 
     def one(model):
-        qd, q, _ = split_estimate(model, _run(name, params, model, data, config, dt).means)
+        qd, q, _ = split_estimate(model, _run(opts, params, model, data).means)
         return jnp.concatenate([rms(q[:, :d] - data.p_true), rms(qd[:, :d] - data.v_true)])
 
     return jax.vmap(one)(models)
 
 
 def rms_loss(
-    params: TuningParams,
-    name: str,
+    params: ObserverParams,
+    opts: ObserverOptions,
     models: Robot,
     data: Motion,
-    config: ObserverConfig,
-    dt,
     *,
     coordinates: Sequence[int] | None = None,
     scales=(1e-4, 1e-3),
@@ -206,22 +166,20 @@ def rms_loss(
     """
     d = data.p_true.shape[-1]
     unit = jnp.concatenate([jnp.full((d,), scales[0]), jnp.full((d,), scales[1])])
-    errors = rms_per_coordinate(name, params, models, data, config, dt) / unit
+    errors = rms_per_coordinate(opts, params, models, data) / unit
     if coordinates is not None:
         errors = errors[:, jnp.asarray(coordinates)]
     return jnp.mean(errors)
 
 
-def nll_loss(
-    params: TuningParams, name: str, models: Robot, data: Motion, config: ObserverConfig, dt
-) -> Array:
+def nll_loss(params: ObserverParams, opts: ObserverOptions, models: Robot, data: Motion) -> Array:
     """Negative log-likelihood of the innovations per step, averaged over the models.
 
     Needs no ground truth (only ``data.thetas`` and ``data.taus``), so it can tune on logs of a
     real robot.
     """
     steps = data.thetas.shape[0]
-    ll = jax.vmap(lambda m: _run(name, params, m, data, config, dt).log_likelihood)(models)
+    ll = jax.vmap(lambda m: jnp.sum(_run(opts, params, m, data).log_likelihood))(models)
     return -jnp.mean(ll) / steps
 
 
@@ -229,34 +187,35 @@ class TuneResult(NamedTuple):
     """The outcome of :func:`tune`.
 
     Attributes:
-      params: the tuned :class:`TuningParams`.
+      params: the tuned :class:`~jaxcdpr.options.ObserverParams`.
       losses: ``(steps + 1,)`` loss before each step and after the last.
-      history: ``(steps + 1,)`` stacked :class:`TuningParams` along the run.
+      history: :class:`~jaxcdpr.options.ObserverParams` stacked ``(steps + 1, ...)`` along the
+        run (the start first).
     """
 
-    params: TuningParams
+    params: ObserverParams
     losses: np.ndarray
-    history: TuningParams
+    history: ObserverParams
 
 
-def _mask(name: str, trainable: Sequence[str] | None) -> TuningParams:
-    allowed = TRAINABLE[name]
+def _labels(opts: ObserverOptions, u: Unconstrained, trainable: Sequence[str] | None):
+    """``"tune"`` or ``"freeze"`` per leaf of ``u`` (an optax ``multi_transform`` labelling)."""
+    fields = type(u.formulation)._fields
+    allowed = tuple(fields) + ("Q", "R")
     chosen = allowed if trainable is None else tuple(trainable)
     bad = [t for t in chosen if t not in allowed]
     if bad:
-        raise ValueError(f"trainable: {name} tunes {allowed}, got {bad}")
-    on = lambda key: 1.0 if key in chosen else 0.0  # noqa: E731
-    return TuningParams(on("alpha"), on("xi"), on("omega"), on("chi"), on("phi"), on("Q"), on("R"))
+        raise ValueError(f"trainable: {opts.name} tunes {allowed}, got {bad}")
+    label = lambda key: "tune" if key in chosen else "freeze"  # noqa: E731
+    return Unconstrained(type(u.formulation)(*map(label, fields)), label("Q"), label("R"))
 
 
 def tune(
-    name: str,
+    opts: ObserverOptions,
+    params: ObserverParams,
     models: Robot,
     data: Motion,
-    config: ObserverConfig,
-    dt,
     *,
-    init: TuningParams | None = None,
     steps: int = 60,
     learning_rate: float = 0.05,
     trainable: Sequence[str] | None = None,
@@ -264,18 +223,21 @@ def tune(
     optimizer: optax.GradientTransformation | None = None,
     progress: Callable[[int, int, float], None] | None = None,
 ) -> TuneResult:
-    """Tune observer ``name`` by gradient descent on a loss over a batch of observer models.
+    """Tune an observer by gradient descent on a loss over a batch of observer models.
+
+    The optimizer steps on :func:`to_unconstrained` ``(params)``; the parameters not in
+    ``trainable`` get no update at all (``optax.multi_transform`` with ``set_to_zero``, so
+    weight decay does not move them either); ``P0`` and ``dt`` stay those of ``params``.
 
     Args:
-      name: ``"EKF-P"`` or ``"EKF-UK"``.
+      opts: the observer (formulation, encoders, linearization, augmentation).
+      params: the starting point.
       models: batched observer models (e.g. Table 3 draws; see the module docstring for why).
       data: the training :class:`Motion`.
-      config: the starting point (and the options: encoders, linearization, UK method).
-      dt: sample time, s.
-      init: starting parameters; default :func:`init_params` of ``config``.
       steps: optimizer steps (the run is capped by steps).
       learning_rate: Adam's step size on the log parameters.
-      trainable: which of :data:`TRAINABLE` ``[name]`` to tune; default all of them.
+      trainable: which of the formulation's fields, ``"Q"`` and ``"R"`` to tune (see
+        :data:`TRAINABLE`); default all of them.
       loss: ``"rms"`` (:func:`rms_loss`, needs ground truth) or ``"nll"`` (:func:`nll_loss`).
       optimizer: an optax transformation instead of Adam.
       progress: called as ``progress(step, steps, loss)``.
@@ -284,52 +246,104 @@ def tune(
         raise ValueError(f"steps: expected a non-negative integer, got {steps}")
     if loss not in ("rms", "nll"):
         raise ValueError(f"loss: expected 'rms' or 'nll', got {loss!r}")
-    robot0 = jax.tree.map(lambda x: x[0], models)
-    params = init_params(robot0, config) if init is None else init
-    mask = _mask(name, trainable)
-    opt = optax.adam(learning_rate) if optimizer is None else optimizer
+    u = to_unconstrained(params)
+    inner = optax.adam(learning_rate) if optimizer is None else optimizer
+    opt = optax.multi_transform(
+        {"tune": inner, "freeze": optax.set_to_zero()}, _labels(opts, u, trainable)
+    )
     objective = rms_loss if loss == "rms" else nll_loss
-    value_and_grad = jax.value_and_grad(lambda p: objective(p, name, models, data, config, dt))
+
+    def value(u, like, models, data):
+        return objective(from_unconstrained(u, like), opts, models, data)
 
     @jax.jit
-    def step(params, state):
-        value, grads = value_and_grad(params)
-        grads = jax.tree.map(lambda g, m: g * m, grads, mask)
-        updates, state = opt.update(grads, state, params)
-        return optax.apply_updates(params, updates), state, value
+    def step(u, state, like, models, data):
+        val, grads = jax.value_and_grad(value)(u, like, models, data)
+        updates, state = opt.update(grads, state, u)
+        return optax.apply_updates(u, updates), state, val
 
-    state = opt.init(params)
-    losses, history = [], [params]
+    state = opt.init(u)
+    losses, history = [], [u]
     for k in range(steps):
-        params, state, value = step(params, state)
-        losses.append(float(value))
-        history.append(params)
+        u, state, val = step(u, state, params, models, data)
+        losses.append(float(val))
+        history.append(u)
         if progress is not None:
             progress(k + 1, steps, losses[-1])
-    losses.append(float(jax.jit(lambda p: objective(p, name, models, data, config, dt))(params)))
+    losses.append(float(jax.jit(value)(u, params, models, data)))
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *history)
-    return TuneResult(params, np.asarray(losses), stacked)
+    path = jax.vmap(from_unconstrained, in_axes=(0, None))(stacked, params)
+    return TuneResult(from_unconstrained(u, params), np.asarray(losses), path)
+
+
+def _aug_size(opts: ObserverOptions, robot: Robot | None) -> int:
+    if robot is not None:
+        return augmentation_size(robot, opts.augment)
+    if opts.augment == "force":
+        raise ValueError("augment 'force': pass robot= to split the diagonal of Q")
+    return {"none": 0, "payload": 1}[opts.augment]
+
+
+def natural_params(opts: ObserverOptions, params: ObserverParams, *, robot=None) -> dict:
+    """The tunable parameters in natural units (plain floats and lists).
+
+    Returns:
+      ``{field: value}`` of the formulation, ``"q_diag"`` (the diagonal of ``Q`` on
+      ``[qd; q]``), ``"r_diag"``, and for an augmented observer ``"q_aug"`` (the rest of the
+      diagonal of ``Q``; ``robot`` is needed to split it for ``augment="force"``).
+    """
+    return {
+        k: np.asarray(v).tolist() for k, v in natural_history(opts, params, robot=robot).items()
+    }
+
+
+def natural_history(
+    opts: ObserverOptions, history: ObserverParams, *, robot=None
+) -> dict[str, np.ndarray]:
+    """Trajectories ``(steps + 1, ...)`` of the tunable parameters in natural units.
+
+    The keys are those of :func:`natural_params` (any leading axes of ``history`` are kept).
+    """
+    out = {k: np.asarray(v) for k, v in history.formulation._asdict().items()}
+    q = np.diagonal(np.asarray(history.Q), axis1=-2, axis2=-1)
+    base = q.shape[-1] - _aug_size(opts, robot)
+    out["q_diag"] = q[..., :base]
+    out["r_diag"] = np.diagonal(np.asarray(history.R), axis1=-2, axis2=-1)
+    if base < q.shape[-1]:
+        out["q_aug"] = q[..., base:]
+    return out
 
 
 class ParamsFileError(ValueError):
     """A tuned-parameters file that cannot be used."""
 
 
-def save_params(path, configs: dict[str, ObserverConfig]) -> None:
+def save_params(path, params_by_name: Mapping[str, ObserverParams], robot: Robot) -> None:
     """Write tuned observer parameters as JSON (what ``jaxcdpr tune --save`` writes).
 
     Format: ``{"format": "jaxcdpr-params/1", "EKF-P": {"alpha", "xi", "omega", "q_diag",
     "r_diag"}, "EKF-UK": {"chi", "phi", "q_diag", "r_diag"}}``; ``q_diag`` is the diagonal of
-    ``Q`` per step on ``x = [qd; q]``, ``r_diag`` that of ``R`` over the encoders.
+    ``Q`` per step on ``x = [qd; q]`` of ``robot`` (an augmented block is not saved),
+    ``r_diag`` that of ``R`` over the encoders.
     """
-    payload = {"format": "jaxcdpr-params/1"}
-    for name, cfg in configs.items():
-        form = cfg.penalty if name == "EKF-P" else cfg.baumgarte
-        entry = {k: float(getattr(form, k)) for k in _KEYS[name]}
-        if cfg.q_diag is None or cfg.r_diag is None:
-            raise ValueError(f"{name}: save_params needs explicit q_diag and r_diag")
-        entry["q_diag"] = list(cfg.q_diag)
-        entry["r_diag"] = list(cfg.r_diag)
+    base = 2 * robot.num_coordinates
+    payload = {"format": _FORMAT}
+    for name, params in params_by_name.items():
+        if name not in _KEYS:
+            raise ValueError(
+                f"save_params: observer expected one of {OBSERVER_NAMES}, got {name!r}"
+            )
+        form = params.formulation._asdict()
+        if tuple(form) != _KEYS[name]:
+            raise ValueError(
+                f"{name}: expected formulation parameters {_KEYS[name]}, got {tuple(form)}"
+            )
+        q = np.diagonal(np.asarray(params.Q))
+        if q.shape[0] < base:
+            raise ValueError(f"{name}: Q has {q.shape[0]} rows, expected at least {base}")
+        entry = {k: float(v) for k, v in form.items()}
+        entry["q_diag"] = [float(v) for v in q[:base]]
+        entry["r_diag"] = [float(v) for v in np.diagonal(np.asarray(params.R))]
         payload[name] = entry
     Path(path).write_text(json.dumps(payload, indent=2) + "\n")
 
@@ -345,19 +359,7 @@ def _positive(src: str, name: str, key: str, value):
     return value
 
 
-def load_params(
-    path, base: ObserverConfig | None = None, robot: Robot | None = None
-) -> dict[str, ObserverConfig]:
-    """Read a file written by :func:`save_params` into ``{name: ObserverConfig}``.
-
-    Observers absent from the file are absent from the result (they keep their defaults).
-    With ``robot``, the lengths of ``q_diag`` and ``r_diag`` are checked against it (and
-    ``base.encoders``).
-
-    Raises:
-      ParamsFileError: naming the file, the key and what was expected.
-    """
-    base = ObserverConfig() if base is None else base
+def _read(path) -> dict:
     src = str(path)
     try:
         data = json.loads(Path(path).read_text())
@@ -365,50 +367,67 @@ def load_params(
         raise ParamsFileError(f"{src}: no such parameters file") from None
     except json.JSONDecodeError as err:
         raise ParamsFileError(f"{src}: not valid JSON ({err})") from None
-    if not isinstance(data, dict) or data.get("format") != "jaxcdpr-params/1":
-        raise ParamsFileError(f'{src}: format: expected "jaxcdpr-params/1"')
+    if not isinstance(data, dict) or data.get("format") != _FORMAT:
+        raise ParamsFileError(f'{src}: format: expected "{_FORMAT}"')
     unknown = set(data) - {"format", *OBSERVER_NAMES}
     if unknown:
         raise ParamsFileError(f"{src}: unknown keys {sorted(unknown)}; expected {OBSERVER_NAMES}")
+    return data
+
+
+def _entry(src: str, name: str, entry, robot: Robot, encoders: int | None):
+    """The checked ``(formulation values, q_diag, r_diag)`` of one observer of a file."""
+    expected = set(_KEYS[name]) | {"q_diag", "r_diag"}
+    if not isinstance(entry, dict) or set(entry) != expected:
+        got = sorted(entry) if isinstance(entry, dict) else type(entry).__name__
+        raise ParamsFileError(f"{src}: {name}: expected keys {sorted(expected)}, got {got}")
+    scalars = [float(_positive(src, name, k, entry[k])) for k in _KEYS[name]]
+    q = [float(v) for v in _positive(src, name, "q_diag", entry["q_diag"])]
+    r = [float(v) for v in _positive(src, name, "r_diag", entry["r_diag"])]
+    base = 2 * robot.num_coordinates
+    for key, values, size, what in (("q_diag", q, base, "for this robot"),
+                                    ("r_diag", r, encoders, "(one per encoder)")):  # fmt: skip
+        if size is not None and len(values) != size:
+            raise ParamsFileError(
+                f"{src}: {name}.{key}: expected {size} values {what}, got {len(values)}"
+            )
+    return scalars, q, r
+
+
+def load_params(
+    path, robot: Robot, defaults: Mapping[str, ObserverParams]
+) -> dict[str, ObserverParams]:
+    """Read a file written by :func:`save_params` into ``{name: ObserverParams}``.
+
+    Each observer of the file that ``defaults`` has becomes ``defaults[name]`` with its
+    formulation parameters, the ``[qd; q]`` block of ``Q`` (``diag(q_diag)``; an augmented
+    block is kept) and ``R`` replaced; ``P0`` and ``dt`` stay. Observers absent from the file
+    are absent from the result (they keep their defaults). Every entry of the file is checked
+    (keys, positive values, ``q_diag`` of ``2 (d + n)`` values for ``robot``, ``r_diag`` of one
+    per encoder of ``defaults[name]``).
+
+    Raises:
+      ParamsFileError: naming the file, the observer, the key and what was expected.
+    """
+    src = str(path)
+    data = _read(path)
+    base = 2 * robot.num_coordinates
     out = {}
     for name in OBSERVER_NAMES:
         if name not in data:
             continue
-        entry = data[name]
-        expected = set(_KEYS[name]) | {"q_diag", "r_diag"}
-        if not isinstance(entry, dict) or set(entry) != expected:
-            got = sorted(entry) if isinstance(entry, dict) else type(entry).__name__
-            raise ParamsFileError(f"{src}: {name}: expected keys {sorted(expected)}, got {got}")
-
-        scalars = [float(_positive(src, name, k, entry[k])) for k in _KEYS[name]]
-        q = tuple(float(v) for v in _positive(src, name, "q_diag", entry["q_diag"]))
-        r = tuple(float(v) for v in _positive(src, name, "r_diag", entry["r_diag"]))
-        if name == "EKF-P":
-            cfg = dataclasses.replace(base, penalty=PenaltyParams(*scalars))
-        else:
-            cfg = dataclasses.replace(base, baumgarte=BaumgarteParams(*scalars))
-        out[name] = dataclasses.replace(cfg, q_diag=q, r_diag=r)
-        if robot is not None:
-            try:
-                out[name].noise(robot)
-            except ValueError as err:
-                raise ParamsFileError(f"{src}: {name}.{err}") from None
-    return out
-
-
-def natural_params(name: str, params: TuningParams) -> dict:
-    """The tunable parameters of observer ``name`` in natural units (plain floats and lists)."""
-    pen, bg, Q, R = observer_parameters(params)
-    form = pen if name == "EKF-P" else bg
-    out = {k: float(getattr(form, k)) for k in _KEYS[name]}
-    out["q_diag"] = [float(v) for v in jnp.diagonal(Q)]
-    out["r_diag"] = [float(v) for v in jnp.diagonal(R)]
-    return out
-
-
-def natural_history(name: str, history: TuningParams) -> dict[str, np.ndarray]:
-    """Trajectories ``(steps + 1, ...)`` of the tunable parameters in natural units."""
-    out = {k: np.exp(np.asarray(getattr(history, "log_" + k))) for k in _KEYS[name]}
-    out["q_diag"] = np.exp(np.asarray(history.log_q))
-    out["r_diag"] = np.exp(np.asarray(history.log_r))
+        like = defaults.get(name)
+        encoders = None if like is None else int(np.shape(like.R)[-1])
+        scalars, q, r = _entry(src, name, data[name], robot, encoders)
+        if like is None:
+            continue
+        if tuple(like.formulation._fields) != _KEYS[name]:
+            raise ParamsFileError(
+                f"{src}: {name}: the defaults' formulation has {like.formulation._fields}, the "
+                f"file {_KEYS[name]}"
+            )
+        dtype = like.Q.dtype
+        form = type(like.formulation)(*(jnp.asarray(v, dtype) for v in scalars))
+        Q = like.Q.at[:base, :base].set(jnp.diag(jnp.asarray(q, dtype)))
+        out[name] = ObserverParams(form, Q, jnp.diag(jnp.asarray(r, dtype)), like.P0, like.dt)
     return out

@@ -1,9 +1,11 @@
-"""The benchmark's peers compute the same filter (a speed ratio means nothing otherwise).
+"""The benchmark's peers compute the same filter as jaxcdpr (a speed ratio means nothing
+otherwise). No timing here: speed is measured by ``benchmarks/run.py``, never by tests.
 
-No timing here: speed is measured by ``benchmarks/run.py``, never by tests.
+The benchmark modules set nothing at import (``benchmarks.run.main`` sets the device count and
+float64), so importing them here leaks no configuration into later tests.
 """
 
-import importlib.util
+import sys
 from pathlib import Path
 
 import jax
@@ -11,32 +13,38 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcdpr.formulations.penalty import penalty_accel
-from jaxcdpr.observers import default_noise, observer_transition, rest_state, run_observer
-from jaxcdpr.robot import PAPER_START
-
-RUN_PY = Path(__file__).resolve().parents[1] / "benchmarks" / "run.py"
+ROOT = Path(__file__).resolve().parents[1]
 STEPS = 200
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("benchmarks_run", RUN_PY)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """The benchmark package (``benchmarks/`` is not installed: imported from the checkout)."""
+    sys.path.insert(0, str(ROOT))
+    try:
+        from benchmarks import flops, peers, scenario
+    finally:
+        sys.path.remove(str(ROOT))
+    return scenario, peers, flops
 
 
 @pytest.fixture(scope="module")
-def setup(paper_run, bench):
+def tiny(paper_run, bench):
+    """The paper scenario's first STEPS samples and jaxcdpr's EKF-P means on them."""
+    scenario = bench[0]
     robot, _, result, dt = paper_run
-    model = bench.NumpyPenaltyModel(robot, bench.PENALTY, dt)
-    return robot, result, dt, model
+    sc = scenario.scenario_from(robot, result, dt, STEPS)
+    opts, params = scenario.observer(sc, "EKF-P")
+    ours = jax.jit(scenario.fast_program(sc, opts))(sc.robot, params, sc.ys, sc.us)
+    return sc, opts, params, np.asarray(ours)
 
 
-def test_numpy_model_and_analytic_jacobian_equal_jaxcdpr(setup, bench):
-    robot, result, dt, model = setup
-    f = observer_transition(penalty_accel, robot, bench.PENALTY, dt)
+def test_numpy_model_and_analytic_jacobian_equal_jaxcdpr(bench, tiny, paper_run):
+    scenario, peers, _ = bench
+    sc, opts, params, _ = tiny
+    model = peers.NumpyPenaltyModel(sc.robot, params.formulation, sc.dt)
+    f = scenario.euler_transition(sc.robot, opts, params)
+    result = paper_run[2]
     for k in (0, 700, 1400):  # at rest and in motion, off the constraint manifold by noise
         x = np.concatenate([result.qd[k], result.q[k]]) + 1e-6 * np.sin(np.arange(14))
         u = np.asarray(result.tau[k])
@@ -46,35 +54,24 @@ def test_numpy_model_and_analytic_jacobian_equal_jaxcdpr(setup, bench):
         np.testing.assert_allclose(model.jacobian_fd(x, u), want, rtol=1e-4, atol=1e-4)
 
 
-@pytest.fixture(scope="module")
-def filtered(setup, bench):
-    """jaxcdpr's EKF-P over the first steps, and the arguments the NumPy peers take."""
-    robot, result, dt, model = setup
-    Q, R = default_noise(robot)
-    x0 = rest_state(robot, jnp.asarray(PAPER_START))
-    P0 = 1e-12 * jnp.eye(14)
-    ys, us = result.theta_measured[:STEPS], result.tau[:STEPS]
-    ours = run_observer(penalty_accel, robot, bench.PENALTY, Q, R, ys, us, dt, x0, P0).means
-    args = [np.asarray(a) for a in (Q, R, x0, P0, ys, us)]
-    idx = np.arange(robot.num_coordinates + robot.d, 2 * robot.num_coordinates)  # theta in x
-    return np.asarray(ours), args, idx
+# Largest |peer - jaxcdpr| over 200 steps: numpy ~2e-14, filterpy ~4e-13 and dynamax ~1e-11
+# (full horizon, from results.json), numpy_fd ~5e-8 (forward differences, 1.5e-8 steps).
+PEER_ATOL = {"numpy": 1e-11, "filterpy": 1e-11, "dynamax": 1e-9, "numpy_fd": 1e-6}
 
 
-def test_numpy_loop_equals_the_library_filter(setup, bench, filtered):
-    model = setup[-1]
-    ours, args, idx = filtered
-    theirs = bench.numpy_ekf(model, *args, model.jacobian_analytic, idx)
-    np.testing.assert_allclose(theirs, ours, rtol=0, atol=1e-11)
-
-
-def test_filterpy_equals_the_library_filter(setup, bench, filtered):
-    pytest.importorskip("filterpy")  # an optional benchmark extra
-    model = setup[-1]
-    ours, args, idx = filtered
-    np.testing.assert_allclose(bench.filterpy_ekf(model, *args, idx), ours, rtol=0, atol=1e-11)
+def test_peers_equal_the_library_filter(bench, tiny):
+    _, peers, _ = bench
+    sc, _, _, ours = tiny
+    runs = peers.estimators(sc)
+    assert callable(runs["numpy"]) and callable(runs["numpy_fd"])
+    for name, run in runs.items():
+        if isinstance(run, str):  # an optional peer not installed
+            continue
+        np.testing.assert_allclose(run(), ours, rtol=0, atol=PEER_ATOL[name], err_msg=name)
 
 
 def test_step_flop_count_is_below_the_dense_step(bench):
-    counts = bench.step_flops(3, 4)
+    flops = bench[2]
+    counts = flops.step_flops(3, 4)
     assert counts["total"] == sum(v for k, v in counts.items() if k != "total")
-    assert 0 < counts["total"] < bench.dense_step_flops(3, 4)
+    assert 0 < counts["total"] < flops.dense_step_flops(3, 4)

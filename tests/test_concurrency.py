@@ -17,7 +17,8 @@ def test_watchdog_stops_a_stalled_estimate_with_status_1_and_writes_nothing(tmp_
     script = textwrap.dedent(f"""
         import sys, time
         from jaxcdpr.cli import main
-        assert main(["simulate", "--robot", "paper", "--to", "0.9", "0.85", "0.95", "--duration", "0.3", "--log", r"{log}"]) == 0
+        assert main(["simulate", "--robot", "paper", "--to", "0.9", "0.85", "0.95",
+                     "--duration", "0.3", "--log", r"{log}"]) == 0
         import jaxcdpr.estimation as est
         def stalled(*args, **kwargs):
             time.sleep(60)

@@ -10,10 +10,11 @@ import pytest
 
 from jaxcdpr.baselines import forward_kinematics_baseline
 from jaxcdpr.cli import main
-from jaxcdpr.estimation import estimate_log, robot_observer_config
-from jaxcdpr.logs import EstimateWriter, iter_log, read_log
-from jaxcdpr.observers import default_noise
+from jaxcdpr.estimation import StartNotLocatedError, estimate_log, start_tolerance
+from jaxcdpr.logs import EstimateWriter, Log, iter_log, read_log
+from jaxcdpr.options import ObserverOptions, default_params
 from jaxcdpr.robot import load_robot, paper_robot
+from jaxcdpr.sensors import quantization_variance
 
 ROBOTS = Path(__file__).resolve().parents[1] / "jaxcdpr" / "robots"
 
@@ -136,18 +137,45 @@ def test_missing_stretch_is_estimated_through(tmp_path, paper_files):
     assert rms(e["vz"][after], t["vz"][after]) < 3e-3  # recovered: nominal level ~2e-3
 
 
+def _estimate_chunks(robot, chunks, path, **kwargs):
+    with EstimateWriter(path, robot, extra=("nis",)) as w:
+        report = estimate_log(robot, chunks, opts=ObserverOptions(), writer=w, **kwargs)
+        w.commit()
+    return report, table(path)
+
+
 def test_chunked_processing_equals_one_shot(paper_files, tmp_path):
     _, log, _, _ = paper_files
     robot = paper_robot()
-    outputs = []
-    for rows in (10_000, 300):
-        path = tmp_path / f"e{rows}.csv"
-        with EstimateWriter(path, robot, extra=("nis",)) as w:
-            estimate_log(robot, iter_log(log, robot, chunk_rows=rows), writer=w)
-            w.commit()
-        outputs.append(table(path))
-    for name in outputs[0].dtype.names:
-        np.testing.assert_allclose(outputs[1][name], outputs[0][name], rtol=1e-12, atol=1e-15)
+    outputs = [_estimate_chunks(robot, iter_log(log, robot, chunk_rows=rows), tmp_path / f"{rows}")
+               for rows in (10_000, 300)]  # fmt: skip
+    for name in outputs[0][1].dtype.names:
+        np.testing.assert_allclose(outputs[1][1][name], outputs[0][1][name], rtol=1e-12,
+                                   atol=1e-15)  # fmt: skip
+
+
+def test_uneven_chunks_equal_one_shot(paper_files, tmp_path):
+    # No padding: chunks of any lengths, in any order, are one run of the filter. The log
+    # (2001 rows) split 700, 300, 1001 (three compiled lengths) against one chunk.
+    _, log, _, _ = paper_files
+    robot = paper_robot()
+    whole = read_log(log, robot)
+    assert len(whole.t) == 2001
+    cuts = [0, 700, 1000, 2001]
+    pieces = [
+        Log(whole.t[a:b], whole.thetas[a:b], whole.taus[a:b], whole.encoders, whole.dt,
+            whole.first_line + a)
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True)
+    ]  # fmt: skip
+    one, e1 = _estimate_chunks(robot, [whole], tmp_path / "one.csv")
+    split, e3 = _estimate_chunks(robot, pieces, tmp_path / "split.csv")
+    for name in e1.dtype.names:
+        # measured: identical to the last bit on this machine; rounding allowed
+        np.testing.assert_allclose(e3[name], e1[name], rtol=1e-12, atol=1e-15, err_msg=name)
+    assert split.rows == one.rows == 2001 and split.warnings == one.warnings
+    np.testing.assert_allclose(split.min_tension, one.min_tension, rtol=1e-12)
+    np.testing.assert_allclose(split.mean_nis, one.mean_nis, rtol=1e-12)
+    assert split.opts == one.opts == ObserverOptions(encoders=(0, 1, 2, 3))
 
 
 def test_counts_and_a_subset_of_encoders(tmp_path, paper_files):
@@ -163,11 +191,48 @@ def test_counts_and_a_subset_of_encoders(tmp_path, paper_files):
 
 
 def test_default_noise_from_the_robot_matches_the_spec_on_the_paper_robot():
+    # SPEC section 2 at dt = 1 ms: Q = diag(5e-7 I_3, 5e-9 I_4, 1e-12 I_7), R = Delta^2 / 12
     robot = paper_robot()
-    Q_spec, R_spec = default_noise(robot)
-    Q, R = robot_observer_config(robot, 1e-3).noise(robot)
-    np.testing.assert_allclose(np.diag(Q), np.diag(Q_spec), rtol=1e-9)
-    np.testing.assert_allclose(R, R_spec)
+    params = default_params(robot, ObserverOptions(encoders=(0, 1, 2, 3)), 1e-3)
+    q_spec = np.concatenate([np.full(3, 5e-7), np.full(4, 5e-9), np.full(7, 1e-12)])
+    np.testing.assert_allclose(np.diag(params.Q), q_spec, rtol=1e-9)
+    np.testing.assert_allclose(params.R, np.diag(quantization_variance(robot)), rtol=1e-15)
+    np.testing.assert_allclose(params.Q, np.diag(np.diag(params.Q)), atol=0)
+
+
+def _offset_log(log, path, cable, radians):
+    """The log with encoder ``cable`` (1-based) reading ``radians`` more throughout."""
+    rows = list(csv.reader(open(log)))
+    for row in rows[1:]:
+        row[cable] = repr(float(row[cable]) + radians)
+    csv.writer(open(path, "w", newline="")).writerows(rows)
+
+
+def test_a_start_that_fits_no_position_is_refused(tmp_path, paper_files, capsys):
+    # Encoder 1 not zeroed at home (1 rad = 5 cm of cable): the four lengths fit no point.
+    # The FK residual is then ~1e-2 m, far above the tolerance 2 r Delta = 1.05 mm.
+    _, log, _, _ = paper_files
+    bad, est = tmp_path / "offset.csv", tmp_path / "est.csv"
+    _offset_log(log, bad, 1, 1.0)
+    assert main(["estimate", "--robot", "paper", "--log", str(bad), "--out", str(est)]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "line 2:" in err and "fit no end-effector position" in err, err
+    assert not est.exists() and not list(tmp_path.glob("*.partial"))
+    robot = paper_robot()
+    with pytest.raises(StartNotLocatedError, match="line 2: "):
+        estimate_log(robot, iter_log(bad, robot), opts=ObserverOptions())
+
+
+def test_a_normal_start_is_accepted_with_margin(paper_files, tmp_path):
+    # The quantized start of a real log: residual well inside the tolerance (here 0, the robot
+    # starts at home where every encoder reads 0), and an offset of one count still passes.
+    _, log, _, _ = paper_files
+    robot = paper_robot()
+    assert start_tolerance(robot, (0, 1, 2, 3)) == pytest.approx(2 * 0.05 * 2 * np.pi / 600)
+    shifted = tmp_path / "one_count.csv"
+    _offset_log(log, shifted, 2, 2 * np.pi / 600)
+    report = estimate_log(robot, iter_log(shifted, robot), opts=ObserverOptions())
+    assert report.rows == 2001
 
 
 def test_diverging_estimate_stops_with_a_message_and_writes_nothing(tmp_path, paper_files, capsys):

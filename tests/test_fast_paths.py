@@ -1,16 +1,23 @@
-"""Every fast path equals the generic code it replaces (no timings here: see benchmarks/run.py).
+"""The fast path equals independent references (no timings here: see benchmarks/run.py).
 
-References are independent: NumPy's inverse and log-determinant, ``jax.jacfwd`` of the
-formulations' accelerations, the dense ``F P F^T``, the generic EKF with ``h`` and its
-``jax.jacfwd``, and ``run_observer(fast=False)``.
+``filter_run`` has one path: the analytic linearisation of the formulation, the structured
+``F = I + dt [[A], [I, 0]]``, the selection update and :mod:`jaxcdpr._linalg`'s small kernels.
+Each piece is checked against code that shares none of it:
 
-Tolerances: the fast paths reorder the same float64 arithmetic, so single evaluations agree to
-a few ulps of their largest terms (observed <= 1e-14 relative; asserted 1e-10). Filter runs
-accumulate that round-off over hundreds of steps of a stiff model (Jacobian entries ~3e4): the
-observed differences of the means are ~3e-13 after 2001 steps, asserted 1e-9 absolute on
-states of size O(1); variances (~1e-10 to 1e-6) are compared relative, 1e-7.
+(a) whole runs against the generic :func:`jaxcdpr.ekf.extended_kalman_filter` with
+    ``jax.jacfwd`` of a dense forward-Euler transition of the formulation's plain ``accel``
+    (written here) and a generic ``h(x) = x[idx]`` (``jax.jacfwd(h)``, Joseph form);
+(b) every analytic Jacobian against ``jax.jacfwd``;
+(c) a wrapped formulation keeps its analytic Jacobian;
+(d) the small kernels against plain ``jnp``;
+and the generic EKF's own structured options against its generic path.
+
+Tolerances: single evaluations reorder the same float64 arithmetic (a few ulps of their
+largest terms); filter runs accumulate that over hundreds of steps of a stiff model (Jacobian
+entries ~3e4). Achieved values are written next to each assertion.
 """
 
+import dataclasses
 import functools
 
 import jax
@@ -18,53 +25,68 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcdpr._linalg import UNROLL_SOLVE, small_matmul, small_matvec, spd_inverse
+from jaxcdpr._linalg import UNROLL_SOLVE, small_matmul, small_matvec, spd_inverse, spd_solve
 from jaxcdpr.ekf import EulerJacobian, _predict_covariance, extended_kalman_filter
-from jaxcdpr.formulations.base import (
+from jaxcdpr.filtering import filter_init, filter_run
+from jaxcdpr.formulations import (
+    PENALTY,
+    UDWADIA_KALABA,
+    UDWADIA_KALABA_PINV,
     BaumgarteParams,
+    Formulation,
     PenaltyParams,
-    accel_jacobian,
-    register_accel_jacobian,
-)
-from jaxcdpr.formulations.penalty import penalty_accel, penalty_accel_and_jacobian
-from jaxcdpr.formulations.projection import projection_accel
-from jaxcdpr.formulations.udwadia_kalaba import (
-    udwadia_kalaba_accel,
-    udwadia_kalaba_accel_and_jacobian,
+    join_state,
 )
 from jaxcdpr.kinematics import lift
-from jaxcdpr.observers import default_noise, rest_state, run_observer
+from jaxcdpr.model import augmented_robot, rest_state, split_estimate, transition
+from jaxcdpr.options import ObserverOptions, default_params, options_for
 from jaxcdpr.robot import PAPER_START, load_robot
 
-PENALTY = PenaltyParams(1e5, 1.0, 50.0)
-BAUMGARTE = BaumgarteParams(50.0, 50.0)
-UK_CHOLESKY = functools.partial(udwadia_kalaba_accel, method="cholesky")
-STEPS = 400
-RUN_TOL = {"rtol": 0, "atol": 1e-9}
-VAR_TOL = {"rtol": 1e-7, "atol": 0}
+STEPS = 300
+#: The observers of (a): (name, ObserverOptions fields).
+OBSERVERS = {
+    "EKF-P": ("EKF-P", {}),
+    "EKF-UK-cholesky": ("EKF-UK", {}),
+    "EKF-UK-pinv": ("EKF-UK", {"uk_method": "pinv"}),
+}
 
 
 # --------------------------------------------------------------------------------------------
-# Small dense linear algebra
+# (d) Small dense linear algebra against plain jnp
+
+
+def _spd(rng, shape, n):
+    m = rng.standard_normal(shape + (n, n))
+    return jnp.asarray(m @ np.swapaxes(m, -1, -2) + 0.5 * np.eye(n))  # cond < 1e4
+
+
+def _sym_direction(rng, n):
+    d = rng.standard_normal((n, n))
+    return jnp.asarray(d + d.T)  # spd_inverse is a function of symmetric matrices
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 7, UNROLL_SOLVE, UNROLL_SOLVE + 1])
-def test_spd_inverse_equals_numpy(n):
+def test_spd_inverse_and_solve_equal_plain_jnp(n):
     """One matrix and a vmapped batch (unrolled up to UNROLL_SOLVE rows, LAPACK beyond)."""
     rng = np.random.default_rng(n)
-    m = rng.standard_normal((5, n, n))
-    a = m @ m.transpose(0, 2, 1) + 0.5 * np.eye(n)
-    ref_inv, ref_logdet = np.linalg.inv(a), np.linalg.slogdet(a)[1]
-    # Well conditioned (cond < 1e4): both are backward stable, 1e-10 relative is ample.
+    a = _spd(rng, (5,), n)
+    b = jnp.asarray(rng.standard_normal((5, n, 3)))
+    ref_inv, ref_logdet = jnp.linalg.inv(a), jnp.linalg.slogdet(a)[1]
+    # Backward stable on cond < 1e4: achieved <= 1e-13 relative.
     tol = {"rtol": 1e-10, "atol": 1e-12}
-    inv, logdet = jax.jit(spd_inverse)(jnp.asarray(a[0]))
+    inv, logdet = jax.jit(spd_inverse)(a[0])
     np.testing.assert_allclose(inv, ref_inv[0], **tol)
     np.testing.assert_allclose(logdet, ref_logdet[0], **tol)
-    inv, logdet = jax.jit(jax.vmap(spd_inverse))(jnp.asarray(a))
+    inv, logdet = jax.jit(jax.vmap(spd_inverse))(a)
     np.testing.assert_allclose(inv, ref_inv, **tol)
     np.testing.assert_allclose(logdet, ref_logdet, **tol)
-    inv, _ = jax.vmap(jax.vmap(spd_inverse))(jnp.asarray(a[None]))
+    inv, _ = jax.vmap(jax.vmap(spd_inverse))(a[None])
     np.testing.assert_allclose(inv[0], ref_inv, **tol)
+    np.testing.assert_allclose(spd_solve(a[0], b[0]), jnp.linalg.solve(a[0], b[0]), **tol)
+    np.testing.assert_allclose(
+        spd_solve(a[0], b[0, :, 0]), jnp.linalg.solve(a[0], b[0, :, 0]), **tol
+    )
+    np.testing.assert_allclose(jax.vmap(spd_solve)(a, b), jnp.linalg.solve(a, b), **tol)
 
 
 def test_spd_inverse_not_positive_definite_is_nan():
@@ -75,55 +97,58 @@ def test_spd_inverse_not_positive_definite_is_nan():
 
 
 @pytest.mark.parametrize("n", [4, UNROLL_SOLVE + 1])
-def test_spd_inverse_derivatives_against_finite_differences(n):
+def test_spd_inverse_and_solve_jvp_equal_jacfwd_of_plain(n):
     rng = np.random.default_rng(10 + n)
-    m = rng.standard_normal((n, n))
-    a = jnp.asarray(m @ m.T + n * np.eye(n))
+    a = _spd(rng, (), n) + n * jnp.eye(n)
+    da = _sym_direction(rng, n)
+    b = jnp.asarray(rng.standard_normal((n, 2)))
+
+    def plain(a):
+        return jnp.linalg.inv(a), jnp.linalg.slogdet(a)[1]
+
+    want = jax.tree.map(lambda j: jnp.tensordot(j, da, axes=2), jax.jacfwd(plain)(a))
+    _, got = jax.jvp(spd_inverse, (a,), (da,))
+    # The same derivative formula in other orders: achieved ~1e-15 relative.
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-10, atol=1e-13)
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-10)
+    _, batched = jax.vmap(lambda a, d: jax.jvp(spd_inverse, (a,), (d,)))(
+        jnp.stack([a, a]), jnp.stack([da, -da])
+    )
+    np.testing.assert_allclose(batched[0][1], -want[0], rtol=1e-10, atol=1e-13)
+    want_solve = jnp.tensordot(jax.jacfwd(jnp.linalg.solve)(a, b), da, axes=([2, 3], [0, 1]))
+    _, got_solve = jax.jvp(lambda a: spd_solve(a, b), (a,), (da,))
+    np.testing.assert_allclose(got_solve, want_solve, rtol=1e-10, atol=1e-13)
+    # Reverse mode (through the custom JVP's transpose) along the same direction.
     w = jnp.asarray(rng.standard_normal((n, n)))
-    direction = jnp.asarray(rng.standard_normal((n, n)))
-    direction = direction + direction.T  # the function is defined on symmetric matrices
-
-    def f(a):
-        inv, logdet = spd_inverse(a)
-        return jnp.sum(w * inv) + logdet
-
-    h = 1e-6
-    fd = (f(a + h * direction) - f(a - h * direction)) / (2 * h)
-    _, jvp = jax.jvp(f, (a,), (direction,))
-    grad = jnp.sum(jax.grad(f)(a) * direction)
-    batched = jax.vmap(jax.grad(f))(jnp.stack([a, a]))
-    # Central differences with h = 1e-6 on O(1) values: truncation ~1e-12, round-off ~1e-10.
-    np.testing.assert_allclose(jvp, fd, rtol=1e-7)
-    np.testing.assert_allclose(grad, fd, rtol=1e-7)
-    np.testing.assert_allclose(jnp.sum(batched * direction, axis=(1, 2)), fd, rtol=1e-7)
+    grad = jax.grad(lambda a: jnp.sum(w * spd_inverse(a)[0]) + spd_inverse(a)[1])(a)
+    np.testing.assert_allclose(jnp.sum(grad * da), jnp.sum(w * want[0]) + want[1], rtol=1e-10)
 
 
 @pytest.mark.parametrize("shape", [(3, 4, 5), (7, 14, 14), (14, 4, 1), (2, 40, 3)])
-def test_small_matmul_equals_dot_under_jit_vmap_and_grad(shape):
+def test_small_matmul_equals_matmul_batched_and_differentiated(shape):
     m, n, p = shape
     rng = np.random.default_rng(m * n * p)
     a = jnp.asarray(rng.standard_normal((m, n)))
     b = jnp.asarray(rng.standard_normal((n, p)))
-    np.testing.assert_allclose(jax.jit(small_matmul)(a, b), a @ b, rtol=1e-13, atol=1e-13)
-    batch = jnp.asarray(rng.standard_normal((5, m, n)))
-    np.testing.assert_allclose(
-        jax.vmap(small_matmul, in_axes=(0, None))(batch, b), batch @ b, rtol=1e-13, atol=1e-13
-    )
-    np.testing.assert_allclose(
-        jax.vmap(small_matmul, in_axes=(None, 0))(a, batch.transpose(0, 2, 1)[:, :n, :m]),
-        a @ batch.transpose(0, 2, 1)[:, :n, :m],
-        rtol=1e-13,
-        atol=1e-13,
-    )
-    ga = jax.grad(lambda a: jnp.sum(jnp.sin(small_matmul(a, b))))(a)
-    ref = jax.grad(lambda a: jnp.sum(jnp.sin(a @ b)))(a)
-    np.testing.assert_allclose(ga, ref, rtol=1e-12, atol=1e-12)
+    tol = {"rtol": 1e-13, "atol": 1e-13}  # achieved: a few ulps
+    np.testing.assert_allclose(jax.jit(small_matmul)(a, b), a @ b, **tol)
+    batch_a = jnp.asarray(rng.standard_normal((5, m, n)))
+    batch_b = jnp.asarray(rng.standard_normal((5, n, p)))
+    np.testing.assert_allclose(jax.vmap(small_matmul, (0, None))(batch_a, b), batch_a @ b, **tol)
+    np.testing.assert_allclose(jax.vmap(small_matmul, (None, 0))(a, batch_b), a @ batch_b, **tol)
+    np.testing.assert_allclose(jax.vmap(small_matmul)(batch_a, batch_b), batch_a @ batch_b, **tol)
     v = jnp.asarray(rng.standard_normal(n))
-    np.testing.assert_allclose(small_matvec(a, v), a @ v, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(small_matvec(a, v), a @ v, **tol)
+    got = jax.jacfwd(small_matmul, argnums=(0, 1))(a, b)
+    want = jax.jacfwd(jnp.matmul, argnums=(0, 1))(a, b)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, **tol)
+    ga = jax.grad(lambda a: jnp.sum(jnp.sin(small_matmul(a, b))))(a)
+    np.testing.assert_allclose(ga, jax.grad(lambda a: jnp.sum(jnp.sin(a @ b)))(a), **tol)
 
 
 # --------------------------------------------------------------------------------------------
-# Analytic Jacobians of the formulations
+# (b) Analytic Jacobians against jax.jacfwd
 
 
 def _random_state(robot, seed):
@@ -145,62 +170,255 @@ def _jacfwd(accel, robot, params, q, qd, tau):
 
 @pytest.mark.parametrize("robot_name", ["paper", "planar_3cable", "spatial_8cable"])
 @pytest.mark.parametrize(
-    "fast, accel, params",
+    "form, params, reference",
     [
-        (penalty_accel_and_jacobian, penalty_accel, PENALTY),
-        (penalty_accel_and_jacobian, penalty_accel, PenaltyParams(3e3, 0.7, 20.0)),
-        (udwadia_kalaba_accel_and_jacobian, UK_CHOLESKY, BAUMGARTE),
-        (udwadia_kalaba_accel_and_jacobian, udwadia_kalaba_accel, BaumgarteParams(30.0, 80.0)),
+        (PENALTY, PenaltyParams(), PENALTY.accel),
+        (PENALTY, PenaltyParams(3e3, 0.7, 20.0), PENALTY.accel),
+        (UDWADIA_KALABA, BaumgarteParams(), UDWADIA_KALABA.accel),
+        # The paper's pinv form: equal while J M^-1/2 has full row rank.
+        (UDWADIA_KALABA, BaumgarteParams(30.0, 80.0), UDWADIA_KALABA_PINV.accel),
     ],
 )
-def test_analytic_accel_jacobian_equals_jacfwd(robot_name, fast, accel, params):
+def test_analytic_accel_jacobian_equals_jacfwd(robot_name, form, params, reference):
     robot = load_robot(robot_name)
-    fast = jax.jit(fast)
-    reference = jax.jit(lambda *args: (accel(*args), _jacfwd(accel, *args)))
+    analytic = jax.jit(form.accel_and_jacobian)
+    ref = jax.jit(lambda *args: (reference(*args), _jacfwd(reference, *args)))
     for seed in range(3):
+        # An external force on the end-effector too (it enters f = [m g + F; tau]).
+        model = dataclasses.replace(robot, external_force=jnp.full((robot.d,), 0.7 * seed))
         q, qd, tau = _random_state(robot, seed)
-        qdd, jac = fast(robot, params, q, qd, tau)
-        ref_qdd, ref_jac = reference(robot, params, q, qd, tau)
+        qdd, jac = analytic(model, params, q, qd, tau)
+        ref_qdd, ref_jac = ref(model, params, q, qd, tau)
         assert jac.shape == (robot.num_coordinates, 2 * robot.num_coordinates)
-        # Relative to the largest entry (the constraint stiffness, ~1e4 here); the pinv form
-        # of Udwadia-Kalaba is compared too (equal while J M^-1/2 has full row rank).
+        # Relative to the largest entry (the constraint stiffness, ~1e4): achieved <= 1e-14.
         np.testing.assert_allclose(qdd, ref_qdd, rtol=0, atol=1e-10 * np.max(np.abs(ref_qdd)))
         np.testing.assert_allclose(jac, ref_jac, rtol=0, atol=1e-10 * np.max(np.abs(ref_jac)))
 
 
-def test_accel_jacobian_dispatch():
-    assert accel_jacobian(penalty_accel) is penalty_accel_and_jacobian
-    assert accel_jacobian(UK_CHOLESKY) is udwadia_kalaba_accel_and_jacobian
-    # The paper's pinv form (and any other formulation) gets one jacfwd of its accelerations.
-    robot = load_robot("paper")
-    q, qd, tau = _random_state(robot, 7)
-    for accel, params in ((udwadia_kalaba_accel, BAUMGARTE), (projection_accel, None)):
-        generic = accel_jacobian(accel)
-        assert generic is not udwadia_kalaba_accel_and_jacobian
-        qdd, jac = generic(robot, params, q, qd, tau)
-        np.testing.assert_allclose(qdd, accel(robot, params, q, qd, tau), rtol=1e-13)
-        np.testing.assert_allclose(jac, _jacfwd(accel, robot, params, q, qd, tau), rtol=1e-13)
+def euler_transition(robot, opts, params):
+    """The dense reference transition ``[x + dt [qdd; qd]; a]`` of ``opts.model.accel``."""
+    base = 2 * robot.num_coordinates
+    accel = opts.model.accel
+
+    def f(x, u):
+        qd, q, a = split_estimate(robot, x)
+        qdd = accel(augmented_robot(robot, opts.augment, a), params.formulation, q, qd, u)
+        return jnp.concatenate([x[:base] + params.dt * join_state(qdd, qd), a])
+
+    return f
 
 
-def test_register_accel_jacobian_for_a_partial():
-    calls = []
+def reference_jacobian(robot, opts, f):
+    """``jax.jacfwd(f)``; for ``linearization="approximate"`` without ``d qdd / d q`` (eq. 21)."""
+    k, base = robot.num_coordinates, 2 * robot.num_coordinates
 
-    def scaled(robot, params, q, qd, tau, *, gain=1.0):
-        return gain * penalty_accel(robot, params, q, qd, tau)
+    def jac(x, u):
+        F = jax.jacfwd(f)(x, u)
+        return F.at[:k, k:base].set(0.0) if opts.linearization == "approximate" else F
 
-    def scaled_jacobian(robot, params, q, qd, tau):
-        calls.append(1)
-        qdd, jac = penalty_accel_and_jacobian(robot, params, q, qd, tau)
-        return 2.0 * qdd, 2.0 * jac
+    return jac
 
-    register_accel_jacobian(scaled, scaled_jacobian, gain=2.0)
-    assert accel_jacobian(functools.partial(scaled, gain=2.0)) is scaled_jacobian
-    assert accel_jacobian(functools.partial(scaled, gain=3.0)) is not scaled_jacobian
-    assert accel_jacobian(scaled) is not scaled_jacobian
+
+def _augment_values(robot, augment, seed):
+    rng = np.random.default_rng(100 + seed)
+    sizes = {"none": 0, "payload": 1, "force": robot.d}
+    return jnp.asarray(0.3 * rng.standard_normal(sizes[augment]))
+
+
+@pytest.mark.parametrize("observer", list(OBSERVERS))
+@pytest.mark.parametrize("augment", ["none", "payload", "force"])
+@pytest.mark.parametrize("linearization", ["exact", "approximate"])
+def test_transition_jacobian_equals_jacfwd(paper_robot, observer, augment, linearization):
+    """``transition(...).jacobian.dense()``, augmented columns included, against jacfwd."""
+    name, fields = OBSERVERS[observer]
+    opts = options_for(name, augment=augment, linearization=linearization, **fields)
+    params = default_params(paper_robot, opts, 1e-3)
+    f = euler_transition(paper_robot, opts, params)
+    ours = jax.jit(lambda x, u: transition(paper_robot, opts, params, x, u))
+    ref_jac = jax.jit(reference_jacobian(paper_robot, opts, f))
+    mean_jac = jax.jit(jax.jacfwd(lambda x, u: transition(paper_robot, opts, params, x, u).mean))
+    for seed in range(2):
+        q, qd, tau = _random_state(paper_robot, seed)
+        x = jnp.concatenate([qd, q, _augment_values(paper_robot, augment, seed)])
+        step = ours(x, tau)
+        want_F = ref_jac(x, tau)
+        # F = I + dt A with A ~ 3e4: entries up to ~30; achieved ~1e-15 of that.
+        np.testing.assert_allclose(step.mean, f(x, tau), rtol=0, atol=1e-13)
+        np.testing.assert_allclose(step.jacobian.dense(), want_F, rtol=0, atol=1e-12)
+        if linearization == "exact":  # the mean's own derivative is the Jacobian
+            np.testing.assert_allclose(mean_jac(x, tau), want_F, rtol=0, atol=1e-12)
 
 
 # --------------------------------------------------------------------------------------------
-# The EKF's structured paths
+# (a) filter_run against the generic EKF on the paper motion
+
+
+def _paper_inputs(paper_run):
+    robot, _, result, dt = paper_run
+    thetas = result.theta_measured[:STEPS]
+    thetas = thetas.at[150:170].set(jnp.nan).at[250:260, 1].set(jnp.nan)  # missing samples
+    return robot, thetas, result.tau[:STEPS], dt
+
+
+def _both_runs(robot, opts, thetas, taus, dt):
+    """``(filter_run's FilterState and FilterRun, the generic EKF's FilterResult)``."""
+    params = default_params(robot, opts, dt, P0=1e-12 * jnp.eye(2 * robot.num_coordinates))
+    x0 = rest_state(robot, jnp.asarray(PAPER_START))
+
+    @jax.jit
+    def fast(params):
+        return filter_run(robot, opts, params, filter_init(robot, opts, params, x0), thetas, taus)
+
+    @jax.jit
+    def generic(params):
+        f = euler_transition(robot, opts, params)
+        enc = jnp.asarray(opts.encoder_indices(robot))
+        k, d = robot.num_coordinates, robot.d
+        x0_full = jnp.concatenate([x0, jnp.zeros((params.P0.shape[0] - x0.shape[0],))])
+        return extended_kalman_filter(
+            f, lambda x: x[k + d + enc], params.Q, params.R, x0_full, params.P0,
+            thetas[:, enc], taus, f_jacobian=reference_jacobian(robot, opts, f),
+        )  # fmt: skip
+
+    return fast(params), generic(params)
+
+
+def _assert_runs_equal(fast, generic):
+    (state, run), ref = fast, generic
+    # Means O(1) (angles of a few rad): achieved <= 1.1e-13 over 300 steps (pinv, force).
+    np.testing.assert_allclose(run.means, ref.means, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(state.mean, ref.final_mean, rtol=0, atol=1e-10)
+    # Variances 1e-12..1e-6 (and 0.25 kg^2 / 4 N^2 on a): achieved <= 3e-14 relative.
+    np.testing.assert_allclose(run.variances, ref.variances, rtol=1e-10, atol=0)
+    np.testing.assert_allclose(state.covariance, ref.final_covariance, rtol=1e-10, atol=1e-18)
+    # NIS O(1): achieved <= 1.3e-12; log-likelihood: achieved <= 6e-16 relative.
+    np.testing.assert_allclose(run.nis, ref.nis, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(jnp.sum(run.log_likelihood), ref.log_likelihood, rtol=1e-12)
+
+
+# Every observer with every augmentation, exactly linearised; the approximate linearisation on
+# the plain observers (the augmented approximate cases differ only in the dropped q columns,
+# which the Jacobian test above covers for all 18 combinations).
+RUN_CASES = [(o, a, "exact") for o in OBSERVERS for a in ("none", "payload", "force")] + [
+    (o, "none", "approximate") for o in OBSERVERS
+]
+
+
+@pytest.mark.parametrize(("observer", "augment", "linearization"), RUN_CASES)
+def test_filter_run_equals_generic_ekf(paper_run, observer, augment, linearization):
+    robot, thetas, taus, dt = _paper_inputs(paper_run)
+    name, fields = OBSERVERS[observer]
+    opts = options_for(name, augment=augment, linearization=linearization, **fields)
+    _assert_runs_equal(*_both_runs(robot, opts, thetas, taus, dt))
+
+
+def test_filter_run_with_an_encoder_subset_equals_generic_ekf(paper_run):
+    robot, thetas, taus, dt = _paper_inputs(paper_run)
+    opts = options_for("EKF-P", encoders=(3, 1, 0))
+    _assert_runs_equal(*_both_runs(robot, opts, thetas, taus, dt))
+
+
+def test_filter_run_gradients_equal_generic_ekf(paper_run):
+    robot, thetas, taus, dt = _paper_inputs(paper_run)
+    thetas = thetas[:200]
+    taus = taus[:200]
+    v_true = paper_run[2].qd[:200, :3]
+    opts = options_for("EKF-P")
+    base = default_params(robot, opts, dt, P0=1e-12 * jnp.eye(14))
+    x0 = rest_state(robot, jnp.asarray(PAPER_START))
+    enc = jnp.arange(robot.n)
+
+    def means(params, fast):
+        if fast:
+            state = filter_init(robot, opts, params, x0)
+            return filter_run(robot, opts, params, state, thetas, taus, checkpoint=True)[1].means
+        f = euler_transition(robot, opts, params)
+        return extended_kalman_filter(f, lambda x: x[7 + 3 + enc], params.Q, params.R, x0,
+                                      params.P0, thetas, taus, checkpoint=True).means  # fmt: skip
+
+    def loss(xi, omega, q_scale, fast):
+        params = dataclasses.replace(
+            base, formulation=PenaltyParams(1e5, xi, omega), Q=q_scale * base.Q
+        )
+        return jnp.sqrt(jnp.mean((means(params, fast)[:, :3] - v_true) ** 2))
+
+    grads = {
+        fast: jax.jit(jax.grad(functools.partial(loss, fast=fast), argnums=(0, 1, 2)))(
+            1.0, 50.0, 1.0
+        )
+        for fast in (True, False)
+    }
+    # Reverse mode through two exact linearisations: achieved ~1e-10 relative.
+    for g_fast, g_gen in zip(grads[True], grads[False], strict=True):
+        np.testing.assert_allclose(g_fast, g_gen, rtol=1e-6)
+
+
+def test_filter_run_float32(paper_run):
+    robot, thetas, taus, dt = _paper_inputs(paper_run)
+    opts = options_for("EKF-P")
+    x0 = rest_state(robot, jnp.asarray(PAPER_START))
+    params = default_params(robot, opts, dt, P0=1e-12 * jnp.eye(14))
+    to32 = functools.partial(jax.tree.map, lambda a: jnp.asarray(a, jnp.float32))
+    robot32, params32, x032, th32, tau32 = to32((robot, params, x0, thetas, taus))
+    state32 = filter_init(robot32, opts, params32, x032)
+    state32, out = jax.jit(filter_run, static_argnums=1)(
+        robot32, opts, params32, state32, th32, tau32
+    )
+    ref = jax.jit(filter_run, static_argnums=1)(
+        robot, opts, params, filter_init(robot, opts, params, x0), thetas, taus
+    )[1]
+    assert out.means.dtype == jnp.float32
+    eig = np.linalg.eigvalsh(np.asarray(state32.covariance, np.float64))
+    assert np.all(eig > -1e-3 * np.abs(eig).max())
+    # float32 against float64: angles of a few rad to ~1e-6, i.e. tens of float32 ulps.
+    np.testing.assert_allclose(out.means, ref.means, rtol=0, atol=1e-3)
+
+
+# --------------------------------------------------------------------------------------------
+# (c) A wrapped formulation keeps its analytic Jacobian
+
+
+@pytest.mark.parametrize("wrapper", ["jit", "lambda", "partial"])
+def test_wrapped_formulation_keeps_its_fast_path(paper_run, wrapper):
+    robot, thetas, taus, dt = _paper_inputs(paper_run)
+    calls = {"accel": 0, "analytic": 0}  # counted while tracing
+
+    def counted_accel(robot, params, q, qd, tau, *, gain=1.0):
+        calls["accel"] += 1
+        return gain * PENALTY.accel(robot, params, q, qd, tau)
+
+    def counted_analytic(*args):
+        calls["analytic"] += 1
+        return PENALTY.accel_and_jacobian(*args)
+
+    accel = {
+        "jit": jax.jit(counted_accel),
+        "lambda": lambda *args: counted_accel(*args),
+        "partial": functools.partial(counted_accel, gain=1.0),
+    }[wrapper]
+    wrapped = ObserverOptions(formulation=Formulation("wrapped", accel, counted_analytic))
+    P0 = 1e-12 * jnp.eye(14)
+    params = default_params(robot, wrapped, dt, formulation=PenaltyParams(), P0=P0)
+    x0 = rest_state(robot, jnp.asarray(PAPER_START))
+    run = jax.jit(filter_run, static_argnums=1)
+    ours = run(robot, wrapped, params, filter_init(robot, wrapped, params, x0), thetas, taus)
+    assert calls == {"accel": 0, "analytic": 1}  # the step traced once, accel never called
+    opts = options_for("EKF-P")
+    ref = run(robot, opts, params, filter_init(robot, opts, params, x0), thetas, taus)
+    # The same program as EKF-P's: achieved 0.
+    np.testing.assert_allclose(ours[1].means, ref[1].means, rtol=0, atol=1e-14)
+    # Without an analytic Jacobian, the accelerations are differentiated (one jacfwd).
+    plain = Formulation("plain", accel)
+    qdd, jac = plain.linearize(robot, PenaltyParams(), *_random_state(robot, 0))
+    assert calls["accel"] >= 1
+    q, qd, tau = _random_state(robot, 0)
+    want = PENALTY.accel_and_jacobian(robot, PenaltyParams(), q, qd, tau)
+    np.testing.assert_allclose(qdd, want[0], rtol=0, atol=1e-10 * np.max(np.abs(want[0])))
+    np.testing.assert_allclose(jac, want[1], rtol=0, atol=1e-10 * np.max(np.abs(want[1])))
+
+
+# --------------------------------------------------------------------------------------------
+# The generic EKF's own structured options (selection update, EulerJacobian)
 
 
 def test_euler_jacobian_covariance_predict_equals_dense():
@@ -328,101 +546,3 @@ def test_structured_transition_jacobian_equals_generic():
     _assert_results_equal(explicit, generic, atol=0)  # one jacfwd or two: the same arithmetic
     for out in (structured, via_f_jacobian, both):
         _assert_results_equal(out, generic)
-
-
-# --------------------------------------------------------------------------------------------
-# The observers: run_observer(fast=True) against fast=False on the paper motion
-
-
-def _observer_setup(paper_run, encoders=None):
-    robot, _, result, dt = paper_run
-    Q, R = default_noise(robot, encoders)
-    x0 = rest_state(robot, jnp.asarray(PAPER_START))
-    P0 = 1e-12 * jnp.eye(x0.shape[0])
-    thetas = result.theta_measured[:STEPS]
-    if encoders is not None:
-        thetas = thetas[:, jnp.asarray(encoders)]
-    return robot, Q, R, thetas, result.tau[:STEPS], dt, x0, P0
-
-
-@pytest.mark.parametrize(
-    "accel, params",
-    [(penalty_accel, PENALTY), (UK_CHOLESKY, BAUMGARTE), (udwadia_kalaba_accel, BAUMGARTE)],
-    ids=["EKF-P", "EKF-UK-cholesky", "EKF-UK-pinv"],
-)
-@pytest.mark.parametrize("linearization", ["exact", "approximate"])
-def test_fast_observer_equals_generic(paper_run, accel, params, linearization):
-    robot, Q, R, thetas, taus, dt, x0, P0 = _observer_setup(paper_run)
-    thetas = thetas.at[150:170].set(jnp.nan).at[250:260, 1].set(jnp.nan)
-    run = functools.partial(
-        run_observer, accel, robot, params, Q, R, thetas, taus, dt, x0, P0,
-        linearization=linearization, return_covariances=True,
-    )  # fmt: skip
-    fast, generic = run(), run(fast=False)
-    np.testing.assert_allclose(fast.means, generic.means, **RUN_TOL)
-    np.testing.assert_allclose(fast.variances, generic.variances, **VAR_TOL)
-    np.testing.assert_allclose(fast.covariances, generic.covariances, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(fast.innovations, generic.innovations, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(fast.nis, generic.nis, rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(fast.log_likelihood, generic.log_likelihood, rtol=1e-10)
-
-
-@pytest.mark.parametrize("encoders", [(0, 2, 3), (3, 1, 0)])
-def test_fast_observer_with_an_encoder_subset(paper_run, encoders):
-    robot, Q, R, thetas, taus, dt, x0, P0 = _observer_setup(paper_run, encoders)
-    run = functools.partial(
-        run_observer, penalty_accel, robot, PENALTY, Q, R, thetas, taus, dt, x0, P0,
-        encoders=encoders,
-    )  # fmt: skip
-    fast, generic = run(), run(fast=False)
-    np.testing.assert_allclose(fast.means, generic.means, **RUN_TOL)
-    np.testing.assert_allclose(fast.variances, generic.variances, **VAR_TOL)
-
-
-def test_fast_cholesky_uk_equals_paper_pinv(paper_run):
-    """The analytic structure for EKF-UK (Cholesky solve) against the paper's SVD pinv."""
-    robot, Q, R, thetas, taus, dt, x0, P0 = _observer_setup(paper_run)
-    args = (robot, BAUMGARTE, Q, R, thetas, taus, dt, x0, P0)
-    fast = run_observer(UK_CHOLESKY, *args)
-    pinv = run_observer(udwadia_kalaba_accel, *args, fast=False)
-    # B = J M^-1/2 has full row rank (every cable taut): two exact formulas for B^+; observed
-    # ~1e-13 over 400 steps.
-    np.testing.assert_allclose(fast.means, pinv.means, **RUN_TOL)
-    np.testing.assert_allclose(fast.variances, pinv.variances, **VAR_TOL)
-
-
-def test_fast_observer_gradients_equal_generic(paper_run):
-    robot, Q, R, thetas, taus, dt, x0, P0 = _observer_setup(paper_run)
-    v_true = paper_run[2].qd[:STEPS, :3]
-
-    def loss(alpha, xi, omega, q_scale, fast):
-        out = run_observer(
-            penalty_accel, robot, PenaltyParams(alpha, xi, omega), q_scale * Q, R, thetas,
-            taus, dt, x0, P0, checkpoint=True, fast=fast,
-        )  # fmt: skip
-        return jnp.sqrt(jnp.mean((out.means[:, :3] - v_true) ** 2))
-
-    point = (1e5, 1.0, 50.0, 1.0)
-    grads = {
-        fast: jax.jit(jax.grad(functools.partial(loss, fast=fast), argnums=(1, 2, 3)))(*point)
-        for fast in (True, False)
-    }
-    # Reverse mode through 400 steps of two exact linearisations: observed ~1e-10 relative.
-    for g_fast, g_gen in zip(grads[True], grads[False], strict=True):
-        np.testing.assert_allclose(g_fast, g_gen, rtol=1e-6)
-
-
-def test_fast_observer_float32(paper_run):
-    robot, Q, R, thetas, taus, dt, x0, P0 = _observer_setup(paper_run)
-    to32 = functools.partial(jax.tree.map, lambda a: jnp.asarray(a, jnp.float32))
-    robot32, Q32, R32, th32, tau32, x032, P032 = to32((robot, Q, R, thetas, taus, x0, P0))
-    out = run_observer(
-        penalty_accel, robot32, PenaltyParams(*to32(PENALTY)), Q32, R32, th32, tau32,
-        jnp.float32(dt), x032, P032, return_covariances=True,
-    )  # fmt: skip
-    ref = run_observer(penalty_accel, robot, PENALTY, Q, R, thetas, taus, dt, x0, P0)
-    assert out.means.dtype == jnp.float32
-    eig = np.linalg.eigvalsh(np.asarray(out.covariances, np.float64))
-    assert np.all(eig > -1e-3 * np.abs(eig).max(axis=-1, keepdims=True))
-    # float32 against float64: angles of a few rad to ~1e-6, i.e. tens of float32 ulps.
-    np.testing.assert_allclose(out.means, ref.means, rtol=0, atol=1e-3)

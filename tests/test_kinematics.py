@@ -18,6 +18,7 @@ from jaxcdpr.kinematics import (
     constraint_velocity_term,
     constraints,
     forward_kinematics,
+    forward_kinematics_solve,
     inverse_kinematics,
     lift,
 )
@@ -186,3 +187,51 @@ def test_forward_kinematics_with_quantized_angles(case, fk_pair):
         assert np.all(error <= 1.05 * bounds), (cables, error / r_delta, bounds / r_delta)
         assert error.max() < 3 * r_delta, (cables, error.max() / r_delta)
         assert error.max() > 1e-3 * r_delta  # the quantization did reach the estimate
+
+
+@pytest.fixture(scope="module")
+def fk_solve(case):
+    """Jitted, vmapped :func:`forward_kinematics_solve` with every encoder (30 steps)."""
+    robot, _, _ = case
+    return jax.jit(jax.vmap(lambda th: forward_kinematics_solve(robot, th)))
+
+
+def test_forward_kinematics_solve_reports_its_residual(case, fk_solve):
+    """The residual is ~0 for exact angles, within ``r Delta / 2`` for quantized ones (each
+    length is off by at most that, and least squares can only do better), and large for angles
+    that fit no position (one encoder 20 counts off; only where ``n > d`` is that detectable).
+
+    Observed: exact 2.5e-16 m; quantized up to 0.33 r Delta; offset at least 4.6 r Delta.
+    """
+    robot, points, _ = case
+    theta = jax.jit(jax.vmap(lambda p: inverse_kinematics(robot, p)))(points)
+    exact = fk_solve(theta)
+    assert exact.position.shape == points.shape and np.all(exact.iterations == 30)
+    np.testing.assert_allclose(exact.position, points, rtol=0, atol=1e-10)
+    assert float(jnp.max(exact.residual)) < 1e-12
+    r_delta = float(jnp.max(robot.winch_radius * encoder_quantum(robot)))
+    quantized = fk_solve(encoder_quantize(robot, theta))
+    assert float(jnp.max(quantized.residual)) <= 0.5 * r_delta
+    # the plain wrapper is the solver's position
+    np.testing.assert_array_equal(
+        jax.vmap(lambda th: forward_kinematics(robot, th, iterations=30))(theta), exact.position
+    )
+    if robot.n > robot.d:
+        offset = theta.at[:, 0].add(20 * float(encoder_quantum(robot)[0]))
+        assert float(jnp.min(fk_solve(offset).residual)) > 2 * r_delta
+
+
+def test_mirror_of_coplanar_exit_points_is_consistent():
+    """The paper robot's exit points are coplanar (z = 1.89 m): the reflection of a position
+    through that plane has the same cable lengths, so the residual cannot tell it apart. Started
+    above the plane the solver lands on the mirror, from ``home`` (below) on the position;
+    hence :func:`jaxcdpr.estimation.estimate_log` always starts from ``home``."""
+    robot = paper_robot()
+    p = jnp.array([0.7, 0.9, 1.2])
+    mirror = p.at[2].set(2 * 1.89 - p[2])
+    theta = inverse_kinematics(robot, p)
+    below = forward_kinematics_solve(robot, theta)
+    above = forward_kinematics_solve(robot, theta, p_init=mirror + 0.05)
+    np.testing.assert_allclose(below.position, p, atol=1e-10)
+    np.testing.assert_allclose(above.position, mirror, atol=1e-10)
+    assert float(below.residual) < 1e-12 and float(above.residual) < 1e-12

@@ -13,22 +13,27 @@ import pytest
 
 from jaxcdpr import metrics
 from jaxcdpr.baselines import forward_kinematics_baseline
-from jaxcdpr.formulations.base import BaumgarteParams, PenaltyParams
-from jaxcdpr.formulations.penalty import penalty_accel
-from jaxcdpr.observers import default_noise, ekf_p, ekf_uk, rest_state, run_observer
+from jaxcdpr.filtering import filter_init, filter_run
+from jaxcdpr.model import rest_state
+from jaxcdpr.options import ObserverParams, default_params, options_for, state_size
 from jaxcdpr.robot import PAPER_START
 
-PENALTY = PenaltyParams(1e5, 1.0, 50.0)
-BAUMGARTE = BaumgarteParams(50.0, 50.0)  # chi = xi * omega, phi = omega
 AXES = ("x", "y", "z")
 GAP = slice(900, 1100)  # 0.2 s without measurements in the middle of the 2 s motion
+_run = jax.jit(filter_run, static_argnums=1, static_argnames=("covariances", "checkpoint"))
 
 
-def _setup(robot, encoders=None, dtype=None, p0_scale=1e-12):
-    Q, R = default_noise(robot, encoders)
-    x0 = rest_state(robot, jnp.asarray(PAPER_START, robot.mass.dtype))
-    P0 = p0_scale * jnp.eye(x0.shape[0], dtype=x0.dtype)
-    return Q, R, x0, P0
+def _setup(robot, name, dt, **fields):
+    """The SPEC's paper scenario: default (robot-derived) Q and R, P0 = 1e-12 I at rest."""
+    opts = options_for(name, **fields)
+    nx = state_size(robot, opts)
+    params = default_params(robot, opts, dt, P0=1e-12 * jnp.eye(nx, dtype=robot.mass.dtype))
+    return opts, params, rest_state(robot, jnp.asarray(PAPER_START, robot.mass.dtype))
+
+
+def _filter(robot, opts, params, x0, thetas, taus, **kwargs):
+    state = filter_init(robot, opts, params, x0)
+    return _run(robot, opts, params, state, thetas, taus, **kwargs)[1]
 
 
 def _rms(robot, out, result, sl=slice(None)):
@@ -42,15 +47,16 @@ def _rms(robot, out, result, sl=slice(None)):
 
 @pytest.fixture(scope="module")
 def runs(paper_run):
-    """EKF-P, EKF-UK (with covariances) and the FK baseline on the paper motion, float64."""
+    """EKF-P, EKF-UK (pinv, with covariances) and the FK baseline on the paper motion."""
     robot, _, result, dt = paper_run
-    Q, R, x0, P0 = _setup(robot)
-    args = (Q, R, result.theta_measured, result.tau, dt, x0, P0)
-    p = ekf_p(robot, PENALTY, *args, return_covariances=True)
-    uk = ekf_uk(robot, BAUMGARTE, *args, return_covariances=True)
+    out = {}
+    for name, fields in (("EKF-P", {}), ("EKF-UK", {"uk_method": "pinv"})):
+        opts, params, x0 = _setup(robot, name, dt, **fields)
+        out[name] = _filter(robot, opts, params, x0, result.theta_measured, result.tau,
+                            covariances=True)  # fmt: skip
     fk = forward_kinematics_baseline(robot, result.theta_measured, dt)
-    fk_rms = metrics.rms_errors(fk.p, fk.pd, result.q[:, :3], result.qd[:, :3])
-    return {"EKF-P": p, "EKF-UK": uk, "FK": fk_rms}
+    out["FK"] = metrics.rms_errors(fk.p, fk.pd, result.q[:, :3], result.qd[:, :3])
+    return out
 
 
 @pytest.mark.parametrize("name", ["EKF-P", "EKF-UK"])
@@ -81,47 +87,23 @@ def test_penalty_and_udwadia_kalaba_nearly_identical(paper_run, runs):
 
 def test_udwadia_kalaba_pinv_equals_cholesky(paper_run, runs):
     robot, _, result, dt = paper_run
-    Q, R, x0, P0 = _setup(robot)
-    chol = ekf_uk(
-        robot,
-        BAUMGARTE,
-        Q,
-        R,
-        result.theta_measured,
-        result.tau,
-        dt,
-        x0,
-        P0,
-        method="cholesky",
-        return_covariances=True,
-    )
+    opts, params, x0 = _setup(robot, "EKF-UK", dt, uk_method="cholesky")
+    chol = _filter(robot, opts, params, x0, result.theta_measured, result.tau)
     pinv = runs["EKF-UK"]
     # Two exact formulas for the same B^+ (full row rank); round-off of an SVD vs a solve,
     # accumulated over 2000 filter steps: observed 2e-13 on the means, 5e-15 relative on the
     # variances.
     np.testing.assert_allclose(chol.means, pinv.means, rtol=0, atol=1e-10)
     np.testing.assert_allclose(chol.variances, pinv.variances, rtol=1e-10, atol=0)
-    with pytest.raises(ValueError, match="method"):
-        ekf_uk(robot, BAUMGARTE, Q, R, result.theta_measured, result.tau, dt, x0, P0, method="qr")
+    with pytest.raises(ValueError, match="uk_method"):
+        options_for("EKF-UK", uk_method="qr")
 
 
 @pytest.mark.parametrize("name", ["EKF-P", "EKF-UK"])
 def test_approximate_linearization(paper_run, runs, name):
     robot, _, result, dt = paper_run
-    Q, R, x0, P0 = _setup(robot)
-    fn, params = (ekf_p, PENALTY) if name == "EKF-P" else (ekf_uk, BAUMGARTE)
-    out = fn(
-        robot,
-        params,
-        Q,
-        R,
-        result.theta_measured,
-        result.tau,
-        dt,
-        x0,
-        P0,
-        linearization="approximate",
-    )
+    opts, params, x0 = _setup(robot, name, dt, linearization="approximate", uk_method="pinv")
+    out = _filter(robot, opts, params, x0, result.theta_measured, result.tau)
     assert np.all(np.isfinite(out.means)) and np.all(out.variances > 0)
     approx = _rms(robot, out, result)
     exact = _rms(robot, runs[name], result)
@@ -133,14 +115,14 @@ def test_approximate_linearization(paper_run, runs, name):
     for a in AXES:
         assert fk["v" + a] >= 4.0 * approx["v" + a]
     with pytest.raises(ValueError, match="linearization"):
-        fn(robot, params, Q, R, result.theta_measured, result.tau, dt, x0, P0, linearization="x")
+        options_for(name, linearization="x")
 
 
 def test_measurement_gap_predicts_through_and_recovers(paper_run, runs):
     robot, _, result, dt = paper_run
-    Q, R, x0, P0 = _setup(robot)
+    opts, params, x0 = _setup(robot, "EKF-P", dt)
     thetas = result.theta_measured.at[GAP].set(jnp.nan)
-    out = ekf_p(robot, PENALTY, Q, R, thetas, result.tau, dt, x0, P0, return_covariances=True)
+    out = _filter(robot, opts, params, x0, thetas, result.tau, covariances=True)
     base = runs["EKF-P"]
     assert np.all(np.isfinite(out.means)) and np.all(np.isfinite(out.covariances))
     v = np.asarray(out.variances)
@@ -152,8 +134,9 @@ def test_measurement_gap_predicts_through_and_recovers(paper_run, runs):
     assert np.all(np.diff(pos_var, axis=0) > 0)
     assert np.all(pos_var[-1] > 100.0 * v[GAP.start - 1, k : k + 3])
     assert np.all(vel_var[-1] > 3.0 * v[GAP.start - 1, :3])
-    # Innovations are zero where nothing was measured.
-    np.testing.assert_array_equal(out.innovations[GAP], 0.0)
+    # Nothing was measured: no innovation, no likelihood.
+    np.testing.assert_array_equal(out.nis[GAP], 0.0)
+    np.testing.assert_array_equal(out.log_likelihood[GAP], 0.0)
     # Recovery: 0.1 s after the gap the errors are back to the no-gap level (observed
     # ratio 1.000 in every coordinate; first 0.1 s after the gap: <= 1.4x).
     after = slice(GAP.stop + 100, None)
@@ -167,11 +150,12 @@ def test_measurement_gap_predicts_through_and_recovers(paper_run, runs):
 
 def test_single_encoder_dropouts(paper_run, runs):
     robot, _, result, dt = paper_run
-    Q, R, x0, P0 = _setup(robot)
+    opts, params, x0 = _setup(robot, "EKF-P", dt)
     thetas = result.theta_measured.at[500:1500:2, 1].set(jnp.nan)
-    out = ekf_p(robot, PENALTY, Q, R, thetas, result.tau, dt, x0, P0, return_covariances=True)
+    out = _filter(robot, opts, params, x0, thetas, result.tau)
     assert np.all(np.isfinite(out.means))
-    np.testing.assert_array_equal(out.innovations[500:1500:2, 1], 0.0)
+    # Three encoders of four still read: the NIS is finite and of order 3 there.
+    assert 0.0 < float(np.mean(out.nis[500:1500:2])) < 12.0
     drop = _rms(robot, out, result)
     full = _rms(robot, runs["EKF-P"], result)
     for key in drop:  # observed ratio <= 1.04 (half of one encoder's samples lost)
@@ -181,11 +165,13 @@ def test_single_encoder_dropouts(paper_run, runs):
 @pytest.mark.parametrize("encoders", [(0, 2), (0, 1, 2)])
 def test_encoder_subsets(paper_run, encoders):
     robot, _, result, dt = paper_run
-    Q, R, x0, P0 = _setup(robot, encoders)
-    assert R.shape == (len(encoders), len(encoders))
+    opts, params, x0 = _setup(robot, "EKF-P", dt, encoders=encoders)
+    assert params.R.shape == (len(encoders), len(encoders))
     thetas = result.theta_measured[:, list(encoders)]
-    out = ekf_p(robot, PENALTY, Q, R, thetas, result.tau, dt, x0, P0, encoders=encoders)
-    assert out.innovations.shape == (thetas.shape[0], len(encoders))
+    out = _filter(robot, opts, params, x0, thetas, result.tau)
+    # Every motor's column given: the unread encoders are ignored, the same estimate.
+    full = _filter(robot, opts, params, x0, result.theta_measured, result.tau)
+    np.testing.assert_array_equal(out.means, full.means)
     assert np.all(np.isfinite(out.means)) and np.all(out.variances > 0)
     est = _rms(robot, out, result)
     assert all(np.isfinite(v) for v in est.values())
@@ -219,7 +205,6 @@ def test_covariances_spd_float64(runs, name):
     out = runs[name]
     assert out.covariances.dtype == jnp.float64
     _check_spd(out.covariances, 1e-14)  # observed: exactly symmetric, min eigenvalue ~1e-12
-    _check_spd(out.innovation_covariances, 1e-14)
 
 
 @pytest.mark.parametrize("name", ["EKF-P", "EKF-UK"])
@@ -230,18 +215,17 @@ def test_covariances_spd_float32(paper_run, runs, name):
     though its condition number, ~1e8, is past 1/eps of float32).
     """
     robot64, _, result, dt = paper_run
-    robot = _to_float32(robot64)
-    Q, R, x0, P0 = _to_float32(_setup(robot64))
-    fn, params = (ekf_p, PENALTY) if name == "EKF-P" else (ekf_uk, BAUMGARTE)
+    opts, params64, x0 = _setup(robot64, name, dt)
+    robot, params, x0 = _to_float32((robot64, params64, x0))
     ys, us = _to_float32((result.theta_measured, result.tau))
-    out = fn(robot, _to_float32(params), Q, R, ys, us, dt, x0, P0, return_covariances=True)
+    out = _filter(robot, opts, params, x0, ys, us, covariances=True)
     for leaf in jax.tree.leaves(out):
         assert leaf.dtype == jnp.float32, leaf.dtype
     _check_spd(out.covariances, 1e-6)
-    _check_spd(out.innovation_covariances, 1e-6)
     est = _rms(robot64, out, result)
-    for a in AXES:  # float32 RMS observed within 0.1% of float64
-        assert runs["FK"]["v" + a] >= 4.0 * est["v" + a]
+    ref = _rms(robot64, runs[name], result)
+    for key in est:  # float32 RMS observed within 0.1% of float64 (velocities), 2% positions
+        assert abs(est[key] - ref[key]) <= 0.05 * ref[key], (key, est[key], ref[key])
 
 
 @pytest.mark.parametrize("name", ["EKF-P", "EKF-UK"])
@@ -250,7 +234,7 @@ def test_nees_and_nis(paper_run, runs, name):
     out = runs[name]
     truth = jnp.concatenate([result.qd, result.q], axis=1)
     nees = np.asarray(metrics.nees(truth - out.means, out.covariances))
-    nis = np.asarray(metrics.nis(out.innovations, out.innovation_covariances))
+    nis = np.asarray(out.nis)
     assert np.all(np.isfinite(nees)) and np.all(nees >= 0)
     assert np.all(np.isfinite(nis)) and np.all(nis >= 0)
     ny = robot.n
@@ -278,11 +262,21 @@ def test_metrics_against_numpy():
 SHORT = 300  # 0.3 s: enough for a meaningful loss, short enough to differentiate quickly
 
 
-def _short(paper_run):
+def _short_loss(paper_run, name, ys=None):
+    """A velocity-RMS loss of (formulation params, Q scale) over 0.3 s of the paper motion."""
     robot, _, result, dt = paper_run
-    Q, R, x0, P0 = _setup(robot)
-    data = (result.theta_measured[:SHORT], result.tau[:SHORT], result.qd[:SHORT, :3])
-    return robot, dt, Q, R, x0, P0, data
+    opts, params, x0 = _setup(robot, name, dt)
+    ys = result.theta_measured[:SHORT] if ys is None else ys
+    us, v_true = result.tau[:SHORT], result.qd[:SHORT, :3]
+    kind = type(params.formulation)
+
+    def loss(*values):
+        *form, q_scale = values
+        p = ObserverParams(kind(*form), q_scale * params.Q, params.R, params.P0, params.dt)
+        out = _filter(robot, opts, p, x0, ys, us)
+        return jnp.sqrt(jnp.mean((out.means[:, :3] - v_true) ** 2))
+
+    return loss
 
 
 def _assert_central_differences(loss, grads, point, indices):
@@ -299,14 +293,10 @@ def _assert_central_differences(loss, grads, point, indices):
 
 
 def test_grad_through_ekf_p(paper_run):
-    robot, dt, Q, R, x0, P0, (ys, us, v_true) = _short(paper_run)
     # Missing rows and components too: the masked branches must not leak NaN into gradients.
+    ys = paper_run[2].theta_measured[:SHORT]
     ys = ys.at[100:150].set(jnp.nan).at[200:220, 2].set(jnp.nan)
-
-    def loss(alpha, xi, omega, q_scale):
-        out = ekf_p(robot, PenaltyParams(alpha, xi, omega), q_scale * Q, R, ys, us, dt, x0, P0)
-        return jnp.sqrt(jnp.mean((out.means[:, :3] - v_true) ** 2))
-
+    loss = _short_loss(paper_run, "EKF-P", ys)
     point = (1e5, 1.0, 50.0, 1.0)
     grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3)))(*point)
     assert all(np.isfinite(g) for g in grads), grads
@@ -315,35 +305,8 @@ def test_grad_through_ekf_p(paper_run):
 
 
 def test_grad_through_ekf_uk(paper_run):
-    robot, dt, Q, R, x0, P0, (ys, us, v_true) = _short(paper_run)
-
-    def loss(chi, phi, q_scale):
-        out = ekf_uk(robot, BaumgarteParams(chi, phi), q_scale * Q, R, ys, us, dt, x0, P0)
-        return jnp.sqrt(jnp.mean((out.means[:, :3] - v_true) ** 2))
-
+    loss = _short_loss(paper_run, "EKF-UK")
     point = (50.0, 50.0, 1.0)
     grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(*point)
     assert all(np.isfinite(g) for g in grads), grads
     _assert_central_differences(loss, grads, point, (0, 1, 2))
-
-
-def test_new_data_of_same_shape_does_not_recompile(paper_run):
-    robot, dt, Q, R, x0, P0, (ys, us, _) = _short(paper_run)
-    traces = []
-
-    def counting_accel(robot, params, q, qd, tau):  # a new static arg: its own cache entry
-        traces.append(1)
-        return penalty_accel(robot, params, q, qd, tau)
-
-    def run(ys, us, params, Q):
-        return run_observer(counting_accel, robot, params, Q, R, ys, us, dt, x0, P0)
-
-    first = run(ys, us, PENALTY, Q)
-    n_traces = len(traces)
-    assert n_traces > 0
-    cache = run_observer._cache_size() if hasattr(run_observer, "_cache_size") else None
-    second = run(ys + 1e-3, 1.01 * us, PenaltyParams(2e5, 0.9, 40.0), 2.0 * Q)
-    assert len(traces) == n_traces  # new data, parameters and Q: not traced again
-    if cache is not None:
-        assert run_observer._cache_size() == cache
-    assert not np.allclose(first.means, second.means)

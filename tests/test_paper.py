@@ -93,3 +93,74 @@ def test_module_entry_point_prints_help():
         [sys.executable, "-m", "jaxcdpr", "--help"], capture_output=True, text=True, check=True
     )
     assert "reproduce" in out.stdout
+
+
+def test_scenario_parameters_are_spec_section_2(paper_robot):
+    """The paper scenario: default_params with P0 = 1e-12 I; Q the SPEC's starting point."""
+    import numpy as np
+
+    from jaxcdpr.options import options_for
+    from jaxcdpr.paper import StudyConfig
+
+    observers = StudyConfig().observers(paper_robot)
+    for name, (opts, params) in observers.items():
+        assert opts == options_for(name, uk_method="pinv")  # the paper's SVD pseudoinverse
+        expected = np.r_[[5e-7] * 3, [5e-9] * 4, [1e-12] * 7]
+        # SIGMA_G etc. rebuild the SPEC's numbers to rounding (achieved 4e-16)
+        np.testing.assert_allclose(np.diagonal(params.Q), expected, rtol=1e-14)
+        np.testing.assert_array_equal(params.P0, 1e-12 * np.eye(14))
+        assert float(params.dt) == 1e-3
+    (opts, params) = StudyConfig(augment="payload").observers(paper_robot)["EKF-UK"]
+    assert opts.augment == "payload" and params.P0.shape == (15, 15)
+    assert float(params.P0[-1, -1]) == 0.25 and float(params.P0[0, 0]) == 1e-12
+
+
+def test_params_file_of_the_scenario_defaults_reproduces_table2(reproduced, tmp_path, capsys):
+    """--params goes through load_params on the scenario's defaults; the tables say so."""
+    from jaxcdpr.paper import StudyConfig
+    from jaxcdpr.robot import paper_robot
+    from jaxcdpr.tuning import save_params
+
+    robot = paper_robot()
+    defaults = {n: p for n, (_, p) in StudyConfig().observers(robot).items()}
+    save_params(tmp_path / "p.json", {"EKF-P": defaults["EKF-P"]}, robot)
+    argv = ["reproduce", "--no-figures", "--params", str(tmp_path / "p.json")]
+    assert main([*argv, "--json", str(tmp_path / "r.json")]) == 0
+    assert "(EKF-P with the given parameters)" in capsys.readouterr().out
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert data["config"]["tuned"] == ["EKF-P"]
+    for name in ("EKF-P", "EKF-UK"):
+        for k in KEYS:  # the same numbers through the JSON file (achieved: equal)
+            assert data["table2"][name][k] == pytest.approx(reproduced[1]["table2"][name][k],
+                                                            rel=1e-12)  # fmt: skip
+
+
+def test_sweep_study_nominal_is_table2(reproduced):
+    """The sweep's draw 0 is the nominal model: Table 2 again, batched (achieved 2e-13)."""
+    from jaxcdpr.studies import sweep_study
+
+    out = sweep_study(draws=2, observers=("EKF-P",), chunk_size=4)
+    assert set(out) >= {"draws", "perturb", "spread", "nominal", "EKF-P", "seconds"}
+    for k in KEYS:
+        assert out["nominal"]["EKF-P"][k] == pytest.approx(
+            reproduced[1]["table2"]["EKF-P"][k], rel=1e-9
+        )
+        assert out["EKF-P"]["median"][k] <= out["EKF-P"]["max"][k]
+
+
+def test_tuning_study_reports_the_spec_keys():
+    """A two-step tuning on a short motion: the SPEC's keys and the tuned ObserverParams."""
+    from jaxcdpr.options import ObserverParams
+    from jaxcdpr.paper import StudyConfig
+    from jaxcdpr.studies import tuning_study
+
+    out = tuning_study(StudyConfig(duration=1.0), observers=("EKF-P",), steps=2, draws=1)
+    res = out["EKF-P"]
+    assert set(res) >= {"before", "after", "paper_motion_after", "params", "losses", "tuned"}
+    for when in ("before", "after"):
+        assert set(res[when]) == {"train", "validation"}
+        assert all(set(v) == KEYS for v in res[when].values())
+    assert isinstance(res["tuned"], ObserverParams) and res["tuned"].Q.shape == (14, 14)
+    assert {"alpha", "xi", "omega", "q_diag", "r_diag"} <= set(res["params"])
+    assert all(math.isfinite(v) for v in res["losses"]) and len(res["losses"]) >= 2
+    json.dumps({k: v for k, v in res.items() if k not in ("options", "tuned")})  # serialisable

@@ -284,7 +284,7 @@ def test_l0_override():
 def test_robot_is_a_pytree():
     robot = paper_robot()
     leaves = jax.tree_util.tree_leaves(robot)
-    assert len(leaves) == 8 and all(isinstance(x, jax.Array) for x in leaves)
+    assert len(leaves) == 9 and all(isinstance(x, jax.Array) for x in leaves)
     r2 = scale_masses(robot, 1.5, 1.0, keep_weight=False)
     batch = jax.tree.map(lambda *xs: jnp.stack(xs), robot, r2)
     assert batch.name == robot.name and batch.exit_points.shape == (2, 4, 3)
@@ -300,10 +300,15 @@ def test_scale_masses():
     robot = paper_robot()
     kept = scale_masses(robot, 1.2, 1.1, keep_weight=True)
     np.testing.assert_allclose(kept.mass, 3.6)
-    np.testing.assert_allclose(kept.mass * kept.gravity, robot.mass * robot.gravity)
+    # The weight stays nominal through an explicit force; gravity keeps its meaning.
+    np.testing.assert_allclose(kept.gravity, robot.gravity)
+    load = generalized_force(kept, jnp.zeros(4))[:3]
+    np.testing.assert_allclose(load, robot.mass * robot.gravity, rtol=1e-15)
+    np.testing.assert_allclose(kept.external_force, (3.0 - 3.6) * robot.gravity, rtol=1e-15)
     np.testing.assert_allclose(kept.motor_inertia, 1.1 * 5.12e-4)
     scaled = scale_masses(robot, 1.2, 1.0, keep_weight=False)
     np.testing.assert_allclose(scaled.mass, 3.6)
     np.testing.assert_allclose(scaled.gravity, robot.gravity)
     np.testing.assert_allclose(scaled.mass * scaled.gravity, 1.2 * robot.mass * robot.gravity)
+    np.testing.assert_allclose(scaled.external_force, 0.0)
     np.testing.assert_allclose(scaled.motor_inertia, robot.motor_inertia)

@@ -11,14 +11,24 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcdpr.formulations.base import split_state
+from jaxcdpr.filtering import filter_init, filter_run
 from jaxcdpr.metrics import rms
-from jaxcdpr.observers import ObserverConfig, estimate_states
+from jaxcdpr.model import rest_state, split_estimate
+from jaxcdpr.options import ObserverParams, default_params, options_for
 from jaxcdpr.robot import PAPER_START
-from jaxcdpr.sweep import draw_models, perturb_masses, stack_robots, summarize, sweep
+from jaxcdpr.sweep import _program, draw_models, perturb_masses, stack_robots, summarize, sweep
 
 STEPS = 300  # a short horizon: the start of the paper motion (0.3 s)
-CONFIG = ObserverConfig(uk_method="cholesky")
+
+
+def observers(robot, dt, names=("EKF-P", "EKF-UK"), **fields):
+    """``{name: (options, params)}`` of the paper scenario (P0 = 1e-12 I, SPEC section 2)."""
+    out = {}
+    for name in names:
+        opts = options_for(name, uk_method="cholesky", **fields)
+        P0 = 1e-12 * jnp.eye(2 * robot.num_coordinates)
+        out[name] = (opts, default_params(robot, opts, dt, P0=P0))
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -28,21 +38,21 @@ def short(paper_run):
     return robot, truth, dt
 
 
-def run_sweep(models, truth, dt, **kw):
-    return sweep(models, truth, dt, jnp.asarray(PAPER_START), CONFIG, **kw)
+def run_sweep(models, truth, obs, **kw):
+    return sweep(models, truth, jnp.asarray(PAPER_START), obs, **kw)
 
 
 def test_vmapped_sweep_equals_each_draw_alone(short):
     robot, truth, dt = short
     models = draw_models(robot, jax.random.PRNGKey(1), 2, 0.1)
-    swept = run_sweep(models, truth, dt, chunk_size=2)
-    for name in ("EKF-P", "EKF-UK"):
+    obs = observers(robot, dt)
+    swept = run_sweep(models, truth, obs, chunk_size=2)
+    for name, (opts, params) in obs.items():
         for i in range(2):
             model = jax.tree.map(lambda x, i=i: x[i], models)
-            res = estimate_states(
-                name, model, CONFIG, truth.theta_measured, truth.tau, dt, PAPER_START
-            )
-            qd, q = split_state(res.means)
+            state = filter_init(model, opts, params, rest_state(model, jnp.asarray(PAPER_START)))
+            _, run = filter_run(model, opts, params, state, truth.theta_measured, truth.tau)
+            qd, q, _ = split_estimate(model, run.means)
             alone = np.concatenate(
                 [rms(q[:, :3] - truth.q[:, :3]), rms(qd[:, :3] - truth.qd[:, :3])]
             )
@@ -53,24 +63,55 @@ def test_vmapped_sweep_equals_each_draw_alone(short):
 def test_chunking_and_padding_do_not_change_results(short):
     robot, truth, dt = short
     models = draw_models(robot, jax.random.PRNGKey(2), 5, 0.2)
-    whole = run_sweep(models, truth, dt, observers=("EKF-P",), chunk_size=8)
-    chunked = run_sweep(models, truth, dt, observers=("EKF-P",), chunk_size=2)
+    obs = observers(robot, dt, ("EKF-P",))
+    whole = run_sweep(models, truth, obs, chunk_size=8)
+    chunked = run_sweep(models, truth, obs, chunk_size=2)
     assert chunked["EKF-P"].shape == (5, 6)
     np.testing.assert_allclose(chunked["EKF-P"], whole["EKF-P"], rtol=1e-12)
 
 
+def test_new_parameters_reuse_the_compiled_program(short):
+    """The program is cached on the options and devices; Q, R, P0 are traced arguments."""
+    robot, truth, dt = short
+    models = draw_models(robot, jax.random.PRNGKey(4), 2, 0.1)
+    ((opts, params),) = observers(robot, dt, ("EKF-P",)).values()
+    first = run_sweep(models, truth, {"a": (opts, params)}, chunk_size=2)["a"]
+    program = _program(opts, tuple(jax.devices()))
+    compiled = program._cache_size()
+    misses = _program.cache_info().misses
+    louder = ObserverParams(params.formulation, 100.0 * params.Q, 4.0 * params.R,
+                            params.P0, params.dt)  # fmt: skip
+    second = run_sweep(models, truth, {"b": (opts, louder)}, chunk_size=2)["b"]
+    assert _program.cache_info().misses == misses
+    assert program._cache_size() == compiled  # no new executable for the new parameters
+    # the new Q and R are used: 100x Q trusts the model less (velocity RMS +148 % or more)
+    assert np.all(np.abs(second[:, 3:] / first[:, 3:] - 1) > 0.5)
+
+
 def test_zero_spread_reproduces_the_unperturbed_run_and_median_grows_with_spread(short):
     robot, truth, dt = short
-    nominal = run_sweep(stack_robots([robot]), truth, dt, observers=("EKF-P",), chunk_size=4)
+    obs = observers(robot, dt, ("EKF-P",))
+    nominal = run_sweep(stack_robots([robot]), truth, obs, chunk_size=4)
     medians = []
     for spread in (0.0, 0.1, 0.4):
         models = draw_models(robot, jax.random.PRNGKey(3), 4, spread)
-        out = run_sweep(models, truth, dt, observers=("EKF-P",), chunk_size=4)["EKF-P"]
+        out = run_sweep(models, truth, obs, chunk_size=4)["EKF-P"]
         if spread == 0.0:
             np.testing.assert_allclose(out, np.repeat(nominal["EKF-P"], 4, axis=0), rtol=1e-12)
         medians.append(summarize(out)["median"])
     for k in ("vx", "vy", "vz"):
         assert medians[0][k] < medians[1][k] < medians[2][k], (k, medians)
+
+
+def test_observers_must_be_options_and_params(short):
+    robot, truth, dt = short
+    ((opts, params),) = observers(robot, dt, ("EKF-P",)).values()
+    with pytest.raises(TypeError, match="ObserverOptions, ObserverParams"):
+        run_sweep(stack_robots([robot]), truth, {"EKF-P": opts})
+    with pytest.raises(ValueError, match="ObserverParams.Q"):
+        bad = ObserverParams(params.formulation, params.Q[:-1, :-1], params.R, params.P0,
+                             params.dt)  # fmt: skip
+        run_sweep(stack_robots([robot]), truth, {"EKF-P": (opts, bad)})
 
 
 def test_same_seed_same_draws_different_seed_different_draws(paper_robot):
@@ -88,9 +129,13 @@ def test_perturbation_laws(paper_robot):
     key = jax.random.PRNGKey(0)
     inertia = perturb_masses(paper_robot, key, 0.1)
     mass = perturb_masses(paper_robot, key, 0.1, perturb="mass")
+    # the weight m g + F stays nominal (the change is cancelled by an explicit force)
     np.testing.assert_allclose(
-        inertia.mass * inertia.gravity, paper_robot.mass * paper_robot.gravity
+        inertia.mass * inertia.gravity + inertia.external_force,
+        paper_robot.mass * paper_robot.gravity,
+        atol=1e-14,
     )
+    np.testing.assert_array_equal(mass.external_force, paper_robot.external_force)
     assert float(mass.mass * -mass.gravity[2]) > float(paper_robot.mass * 9.81)
     sym = draw_models(paper_robot, key, 200, 0.1, law="symmetric")
     scales = np.asarray(sym.mass / paper_robot.mass)
@@ -112,15 +157,15 @@ SCRIPT = textwrap.dedent(
     import json, sys
     import jax, jax.numpy as jnp
     jax.config.update("jax_enable_x64", True)
-    from jaxcdpr.observers import ObserverConfig
     from jaxcdpr.paper import StudyConfig, simulate_paper_motion
     from jaxcdpr.robot import PAPER_START, paper_robot
     from jaxcdpr.sweep import draw_models, sweep
     robot = paper_robot()
-    truth = jax.tree.map(lambda x: x[:STEPS], simulate_paper_motion(robot, StudyConfig()))
+    config = StudyConfig()
+    truth = jax.tree.map(lambda x: x[:STEPS], simulate_paper_motion(robot, config))
     models = draw_models(robot, jax.random.PRNGKey(5), 6, 0.1)
-    out = sweep(models, truth, 1e-3, jnp.asarray(PAPER_START),
-                ObserverConfig(), observers=("EKF-P",), chunk_size=4)
+    out = sweep(models, truth, jnp.asarray(PAPER_START), config.observers(robot, ("EKF-P",)),
+                chunk_size=4)
     json.dump({"devices": len(jax.devices()), **{k: v.tolist() for k, v in out.items()}},
               sys.stdout)
     """

@@ -5,29 +5,36 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from jaxcdpr.cli import main
 from jaxcdpr.motion import plan_motion
-from jaxcdpr.observers import ObserverConfig
+from jaxcdpr.options import default_params, options_for, state_size
 from jaxcdpr.robot import PAPER_START
 from jaxcdpr.simulate import simulate
 from jaxcdpr.sweep import draw_models
 from jaxcdpr.tuning import (
+    TRAINABLE,
     ParamsFileError,
-    init_params,
+    from_unconstrained,
     load_params,
     motion_data,
+    natural_history,
     natural_params,
     rms_loss,
     save_params,
+    to_unconstrained,
     tune,
-    tuned_config,
 )
 
 STEPS = 250  # a short horizon: 0.25 s of the motion
-CONFIG = ObserverConfig(uk_method="cholesky")
-SCALARS = {"EKF-P": ("log_alpha", "log_xi", "log_omega"), "EKF-UK": ("log_chi", "log_phi")}
+OPTS = {name: options_for(name, uk_method="cholesky") for name in ("EKF-P", "EKF-UK")}
+
+
+def scenario_params(robot, opts, dt=1e-3):
+    """The paper scenario's parameters (SPEC section 2: P0 = 1e-12 I)."""
+    return default_params(robot, opts, dt, P0=1e-12 * jnp.eye(state_size(robot, opts)))
 
 
 @pytest.fixture(scope="module")
@@ -38,95 +45,210 @@ def setup(paper_run):
     return robot, motion_data(short, robot.d, PAPER_START), models, dt
 
 
-def loss_fn(name, data, models, dt):
-    return jax.jit(lambda p: rms_loss(p, name, models, data, CONFIG, dt))
+def u_loss(name, like, data, models):
+    """The loss on the unconstrained parameters, as :func:`tune` differentiates it."""
+    return lambda u: rms_loss(from_unconstrained(u, like), OPTS[name], models, data)
+
+
+def shift(u, **deltas):
+    """``u`` with the formulation's fields named in ``deltas`` shifted (others ignored)."""
+    form = u.formulation
+    moved = {k: getattr(form, k) + v for k, v in deltas.items() if k in form._fields}
+    return u._replace(formulation=form._replace(**moved))
+
+
+def test_values_round_trip_and_old_losses_are_kept(setup):
+    robot, data, models, dt = setup
+    for name, opts in OPTS.items():
+        params = scenario_params(robot, opts, dt)
+        back = from_unconstrained(to_unconstrained(params), params)
+        for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(params), strict=True):
+            np.testing.assert_allclose(a, b, rtol=3e-15)  # exp(log x): achieved 1.4e-15
+        # The loss of the old ObserverConfig(uk_method="cholesky") code on this setup.
+        old = {"EKF-P": 1.9069107056922139, "EKF-UK": 1.9069082333659744}[name]
+        loss = float(jax.jit(rms_loss, static_argnames="opts")(params, opts, models, data))
+        assert loss == pytest.approx(old, rel=1e-14)  # achieved 0 and 1e-15
 
 
 @pytest.mark.parametrize("name", ["EKF-P", "EKF-UK"])
 def test_gradient_matches_central_differences(setup, name):
     robot, data, models, dt = setup
-    f = loss_fn(name, data, models, dt)
-    grad = jax.jit(jax.grad(lambda p: rms_loss(p, name, models, data, CONFIG, dt)))
-    base = init_params(robot, CONFIG)
-    shifted = base._replace(log_q=base.log_q + 0.7, log_omega=base.log_omega - 0.3,
-                            log_phi=base.log_phi + 0.2)  # fmt: skip
+    like = scenario_params(robot, OPTS[name], dt)
+    f = jax.jit(u_loss(name, like, data, models))
+    grad = jax.jit(jax.grad(u_loss(name, like, data, models)))
+    base = to_unconstrained(like)
+    shifted = shift(base._replace(log_q=base.log_q + 0.7), omega=-0.3, phi=0.2)
     rng = np.random.default_rng(0)
     for point in (base, shifted):
         g = grad(point)
         h = 1e-4  # in log units; the loss is smooth, so central differences are O(h^2)
-        directions = [(k, None) for k in SCALARS[name]] + [("log_q", None), ("log_r", None)]
-        for field, _ in directions:
-            value = getattr(point, field)
+        fields = [("formulation", k) for k in point.formulation._fields]
+        for field, sub in fields + [("log_q", None), ("log_r", None)]:
+            value = getattr(point.formulation, sub) if sub else getattr(point, field)
             v = rng.normal(size=value.shape) if value.ndim else np.array(1.0)
 
-            def bump(s, f=field, v=v, p=point):
+            def bump(s, f=field, k=sub, v=v, p=point):
+                if k is not None:
+                    return shift(p, **{k: s * v})
                 return p._replace(**{f: getattr(p, f) + s * v})
 
             fd = (f(bump(h)) - f(bump(-h))) / (2 * h)
-            analytic = float(np.sum(np.asarray(getattr(g, field)) * v))
+            gv = getattr(g.formulation, sub) if sub else getattr(g, field)
+            analytic = float(np.sum(np.asarray(gv) * v))
             # Relative error <= 1e-4, with a floor for the near-zero d/d(log alpha) (~1e-7 when
             # the penalty is saturated): compared with the largest component of the gradient.
             scale = max(abs(analytic), 1e-3 * float(np.abs(np.asarray(g.log_q)).max()))
-            assert abs(analytic - float(fd)) <= 1e-4 * scale, (name, field, analytic, fd)
+            assert abs(analytic - float(fd)) <= 1e-4 * scale, (name, field, sub, analytic, fd)
 
 
 @pytest.mark.parametrize("name", ["EKF-P", "EKF-UK"])
 @pytest.mark.parametrize("start", ["default", "bad"])
 def test_no_nan_gradient_along_a_tuning_run(setup, name, start):
     robot, data, models, dt = setup
-    init = init_params(robot, CONFIG)
-    if start == "bad":  # Q 100x too small, alpha 100x too large
-        init = init._replace(log_q=init.log_q - np.log(100.0),
-                             log_alpha=init.log_alpha + np.log(100.0))  # fmt: skip
-    result = tune(name, models, data, CONFIG, dt, init=init, steps=5, learning_rate=0.1)
-    grad = jax.jit(jax.grad(lambda p: rms_loss(p, name, models, data, CONFIG, dt)))
+    params = scenario_params(robot, OPTS[name], dt)
+    if start == "bad":  # Q 100x too small, alpha 100x too large (EKF-P)
+        u = to_unconstrained(params)
+        u = shift(u._replace(log_q=u.log_q - np.log(100.0)), alpha=np.log(100.0))
+        params = from_unconstrained(u, params)
+    result = tune(OPTS[name], params, models, data, steps=5, learning_rate=0.1)
+    grad = jax.jit(jax.grad(u_loss(name, params, data, models)))
     assert np.all(np.isfinite(result.losses))
     for k in range(result.losses.shape[0]):
-        params = jax.tree.map(lambda x, k=k: x[k], result.history)
-        leaves = jax.tree.leaves(grad(params))
+        point = to_unconstrained(jax.tree.map(lambda x, k=k: x[k], result.history))
+        leaves = jax.tree.leaves(grad(point))
         assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in leaves), k
+
+
+def test_tune_matches_the_old_code(setup):
+    robot, data, models, dt = setup
+    opts = OPTS["EKF-UK"]
+    result = tune(opts, scenario_params(robot, opts, dt), models, data, steps=5,
+                  learning_rate=0.1)  # fmt: skip
+    # The losses and tuned chi, phi of the old code (ObserverConfig, p0 = 1e-12) on this setup.
+    old = [1.9069082333659737, 1.770112416787728, 1.6437791817636076, 1.522454444342068,
+           1.4092272444207228, 1.3089657886381667]  # fmt: skip
+    np.testing.assert_allclose(result.losses, old, rtol=1e-13)  # achieved 2e-14
+    nat = natural_params(opts, result.params)
+    assert nat["chi"] == pytest.approx(44.156627715313206, rel=1e-14)  # achieved 3e-16
+    assert nat["phi"] == pytest.approx(82.08358508610704, rel=1e-14)  # achieved 9e-16
+    assert len(nat["q_diag"]) == 14 and len(nat["r_diag"]) == 4
+    history = natural_history(opts, result.history)
+    assert history["chi"].shape == (6,) and history["q_diag"].shape == (6, 14)
+    assert history["chi"][-1] == nat["chi"]
 
 
 def test_short_tuning_run_lowers_the_validation_loss(setup, paper_robot):
     robot, train, models, dt = setup
+    opts = OPTS["EKF-P"]
     plan = plan_motion(robot, PAPER_START, (0.7, 1.05, 1.3), 2.0, dt)
     val_truth = jax.tree.map(lambda x: x[: 2 * STEPS], simulate(robot, plan, dt=dt))
     val = motion_data(val_truth, robot.d, PAPER_START)
     val_models = draw_models(robot, jax.random.PRNGKey(99), 2, 0.1)
-    val_loss = loss_fn("EKF-P", val, val_models, dt)
-    init = init_params(robot, CONFIG)
-    result = tune("EKF-P", models, train, CONFIG, dt, init=init, steps=20, learning_rate=0.1)
+    val_loss = jax.jit(lambda p: rms_loss(p, opts, val_models, val))
+    init = scenario_params(robot, opts, dt)
+    result = tune(opts, init, models, train, steps=20, learning_rate=0.1)
     assert result.losses[-1] < result.losses[0]
     assert float(val_loss(result.params)) < float(val_loss(init))
 
 
+def assert_frozen(result, params, keys):
+    """The leaves of ``keys`` (formulation fields, "R") do not move along ``result``."""
+    start = from_unconstrained(to_unconstrained(params), params)  # exp(log x)
+    for key in keys:
+        path = result.history.R if key == "R" else getattr(result.history.formulation, key)
+        first = start.R if key == "R" else getattr(start.formulation, key)
+        for value in path:  # bit for bit the same value at every step
+            np.testing.assert_array_equal(value, first)
+
+
 def test_trainable_mask_freezes_the_other_parameters(setup):
     robot, data, models, dt = setup
-    result = tune("EKF-P", models, data, CONFIG, dt, steps=3, trainable=("Q",))
-    init = init_params(robot, CONFIG)
-    assert float(result.params.log_omega) == float(init.log_omega)
-    np.testing.assert_array_equal(result.params.log_r, init.log_r)
-    assert not np.allclose(result.params.log_q, init.log_q)
+    opts = OPTS["EKF-P"]
+    params = scenario_params(robot, opts, dt)
+    result = tune(opts, params, models, data, steps=3, trainable=("Q",))
+    assert_frozen(result, params, ("alpha", "xi", "omega", "R"))
+    assert not np.allclose(jnp.diagonal(result.params.Q), jnp.diagonal(params.Q))
+    np.testing.assert_array_equal(result.params.P0, params.P0)
+    assert TRAINABLE["EKF-UK"] == ("chi", "phi", "Q", "R")
     with pytest.raises(ValueError, match="trainable"):
-        tune("EKF-UK", models, data, CONFIG, dt, steps=1, trainable=("alpha",))
+        uk = OPTS["EKF-UK"]
+        tune(uk, scenario_params(robot, uk, dt), models, data, steps=1, trainable=("alpha",))
+
+
+def test_frozen_parameters_do_not_move_under_weight_decay(setup):
+    robot, data, models, dt = setup
+    opts = OPTS["EKF-UK"]
+    params = scenario_params(robot, opts, dt)
+    adamw = optax.adamw(0.1, weight_decay=0.5)
+    # The premise: a zeroed gradient still moves a parameter under weight decay.
+    u = to_unconstrained(params)
+    zeros = jax.tree.map(jnp.zeros_like, u)
+    moved, _ = adamw.update(zeros, adamw.init(u), u)
+    assert float(moved.formulation.chi) != 0.0
+    result = tune(opts, params, models, data, steps=2, trainable=("Q",), optimizer=adamw)
+    assert_frozen(result, params, ("chi", "phi", "R"))
+    assert not np.allclose(jnp.diagonal(result.params.Q), jnp.diagonal(params.Q))
+
+
+def test_new_parameter_values_do_not_recompile_the_loss(setup):
+    robot, data, models, dt = setup
+    opts = OPTS["EKF-P"]
+    params = scenario_params(robot, opts, dt)
+    other = from_unconstrained(shift(to_unconstrained(params), omega=0.5), params)
+    other = type(other)(other.formulation, other.Q * 2.0, other.R, other.P0 * 3.0, other.dt)
+    traces = []
+
+    @jax.jit
+    def loss(p):
+        traces.append(1)  # runs at trace time only: one entry per (re)compilation
+        return rms_loss(p, opts, models, data)
+
+    values = [float(loss(params)), float(loss(other)), float(loss(params))]
+    assert len(traces) == 1
+    assert values[0] != values[1] and values[0] == values[2]
+    # With the options static: new values reuse the program, new options make a new one.
+    counted = jax.jit(lambda p, o: (traces.append(o.name), rms_loss(p, o, models, data))[1],
+                      static_argnums=1)  # fmt: skip
+    approx = options_for("EKF-P", linearization="approximate")
+    for p, o in ((params, opts), (other, opts), (params, approx), (other, approx)):
+        counted(p, o)
+    assert traces[1:] == ["EKF-P", "EKF-P"]
 
 
 def test_save_and_load_round_trip_exactly(tmp_path, paper_robot):
-    params = init_params(paper_robot, CONFIG)
-    params = params._replace(log_q=params.log_q + jnp.linspace(-1, 1, 14), log_omega=jnp.log(77.7))
-    configs = {name: tuned_config(params, CONFIG, paper_robot) for name in ("EKF-P", "EKF-UK")}
+    saved = {}
+    for name, opts in OPTS.items():
+        params = scenario_params(paper_robot, opts)
+        u = to_unconstrained(params)
+        u = u._replace(log_q=u.log_q + jnp.linspace(-1, 1, 14))
+        form = u.formulation
+        u = u._replace(formulation=form._replace(**{form._fields[-1]: jnp.log(77.7)}))
+        saved[name] = from_unconstrained(u, params)
     path = tmp_path / "p.json"
-    save_params(path, configs)
-    loaded = load_params(path, CONFIG, robot=paper_robot)
-    for name, form in (("EKF-P", "penalty"), ("EKF-UK", "baumgarte")):
-        assert getattr(loaded[name], form) == getattr(configs[name], form)
-        assert loaded[name].q_diag == configs[name].q_diag
-        assert loaded[name].r_diag == configs[name].r_diag
-        Q1, R1 = loaded[name].noise(paper_robot)
-        Q0, R0 = configs[name].noise(paper_robot)
-        np.testing.assert_array_equal(Q1, Q0)
-        np.testing.assert_array_equal(R1, R0)
-    assert natural_params("EKF-P", params)["omega"] == pytest.approx(77.7)
+    save_params(path, saved, paper_robot)
+    defaults = {name: default_params(paper_robot, opts, 1e-3) for name, opts in OPTS.items()}
+    loaded = load_params(path, paper_robot, defaults)
+    assert set(loaded) == set(OPTS)
+    for name in OPTS:
+        for a, b in zip(loaded[name].formulation, saved[name].formulation, strict=True):
+            assert float(a) == float(b)
+        np.testing.assert_array_equal(loaded[name].Q, saved[name].Q)
+        np.testing.assert_array_equal(loaded[name].R, saved[name].R)
+        np.testing.assert_array_equal(loaded[name].P0, defaults[name].P0)  # P0, dt: defaults
+        assert float(loaded[name].dt) == float(defaults[name].dt)
+    assert natural_params(OPTS["EKF-P"], saved["EKF-P"])["omega"] == pytest.approx(77.7)
+    assert natural_params(OPTS["EKF-UK"], saved["EKF-UK"])["phi"] == pytest.approx(77.7)
+    # Only the observers asked for; an augmented default keeps its augmented block.
+    opts = options_for("EKF-P", augment="payload")
+    aug = default_params(paper_robot, opts, 1e-3)
+    loaded = load_params(path, paper_robot, {"EKF-P": aug})
+    assert set(loaded) == {"EKF-P"}
+    np.testing.assert_array_equal(loaded["EKF-P"].Q[:14, :14], saved["EKF-P"].Q)
+    assert float(loaded["EKF-P"].Q[14, 14]) == float(aug.Q[14, 14])
+    assert natural_params(opts, loaded["EKF-P"])["q_aug"] == [float(aug.Q[14, 14])]
+    save_params(tmp_path / "aug.json", loaded, paper_robot)  # the [qd; q] part is written
+    again = load_params(tmp_path / "aug.json", paper_robot, {"EKF-P": aug})
+    np.testing.assert_array_equal(again["EKF-P"].Q, loaded["EKF-P"].Q)
 
 
 @pytest.mark.parametrize(
@@ -146,13 +268,20 @@ def test_save_and_load_round_trip_exactly(tmp_path, paper_robot):
             ' "r_diag": [1, 1, 1, 1]}}',
             "q_diag: expected 14",
         ),
+        (
+            '{"format": "jaxcdpr-params/1", "EKF-UK": {"chi": 1, "phi": 1, "q_diag": '
+            + str([1] * 14)
+            + ', "r_diag": [1]}}',
+            "EKF-UK.r_diag: expected 4",
+        ),
     ],
 )
 def test_bad_parameter_files_are_refused(tmp_path, paper_robot, content, needle):
     path = tmp_path / "bad.json"
     path.write_text(content)
     with pytest.raises(ParamsFileError, match=needle) as err:
-        load_params(path, robot=paper_robot)
+        defaults = {name: default_params(paper_robot, opts, 1e-3) for name, opts in OPTS.items()}
+        load_params(path, paper_robot, defaults)
     assert str(path) in str(err.value)
 
 

@@ -7,17 +7,16 @@ Every formulation is a pure function with the one signature
 so the simulator, the observers and the tests can take any of them. ``params`` is the
 formulation's own NamedTuple of array leaves (``None`` for the projection model).
 
-A formulation may also register an analytic linearisation, ``accel_and_jacobian(robot, params,
-q, qd, tau) -> (qdd, d qdd / d [qd, q])`` (:func:`register_accel_jacobian`);
-:func:`accel_jacobian` returns it, or one ``jax.jacfwd`` of the accelerations for any other
-formulation. The penalty and Udwadia-Kalaba models share one: both are
+A :class:`Formulation` value carries ``accel`` and, optionally, its analytic linearisation
+``accel_and_jacobian(robot, params, q, qd, tau) -> (qdd, d qdd / d [qd, q])``;
+:meth:`Formulation.linearize` uses it, or one ``jax.jacfwd`` of the accelerations. The
+penalty and Udwadia-Kalaba models share one: both are
 ``M qdd + J^T lambda = f`` with ``lambda`` from an ``n x n`` system
 (:func:`multiplier_accel_and_jacobian`).
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -26,9 +25,9 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcdpr._linalg import small_matmul as _outer_sum
-from jaxcdpr._linalg import spd_inverse, spd_solve
-from jaxcdpr.kinematics import cable_lengths, constraint_jacobian, split_coordinates
-from jaxcdpr.robot import Robot, generalized_force, mass_diagonal
+from jaxcdpr._linalg import spd_inverse
+from jaxcdpr.kinematics import cable_lengths, split_coordinates
+from jaxcdpr.robot import Robot, free_acceleration
 
 __all__ = [
     "Accel",
@@ -40,8 +39,7 @@ __all__ = [
     "multipliers",
     "cable_tensions",
     "AccelJacobian",
-    "accel_jacobian",
-    "register_accel_jacobian",
+    "Formulation",
     "multiplier_accel_and_jacobian",
 ]
 
@@ -107,17 +105,17 @@ def vector_field(accel: Accel, robot: Robot, params) -> Callable[[Array, Array],
 def multipliers(robot: Robot, q: Array, qd: Array, qdd: Array, tau: Array) -> Array:
     """Lagrange multipliers ``lambda`` with ``M qdd + J^T lambda = f`` (eq. 1), ``(n,)``.
 
-    Solved in least squares, ``lambda = (J J^T)^{-1} J (f - M qdd)``, which is exact for every
-    formulation here (their constraint forces lie in the range of ``J^T``). ``J`` has full row
-    rank whenever every cable has a positive length.
+    Read off the winch rows of the DAE, where ``J^T`` is diagonal: ``Jm_i thetadd_i -
+    2 r_i w_i lambda_i = tau_i`` with ``w_i = l0_i + r_i theta_i``, so ``lambda_i = (Jm_i
+    thetadd_i - tau_i) / (2 r_i w_i)``. That is exact for every formulation here (their
+    constraint forces are ``J^T lambda``), needs no linear solve, and holds for massless winches
+    too; it needs every cable of positive length.
     """
     del qd
-    jac = constraint_jacobian(robot, q)
-    residual = generalized_force(robot, tau) - mass_diagonal(robot) * qdd
-    # J J^T is symmetric positive definite: a Cholesky inverse, unrolled (no LAPACK call) for
-    # up to 8 cables. LAPACK kernels in a program that runs beside the filter's can deadlock
-    # XLA:CPU's thread pool (see jaxcdpr.estimation).
-    return spd_solve(jac @ jac.T, jac @ residual)
+    _, theta = split_coordinates(robot, q)
+    _, thetadd = split_coordinates(robot, qdd)
+    r = robot.winch_radius
+    return (robot.motor_inertia * thetadd - tau) / (2.0 * r * (robot.l0 + r * theta))
 
 
 def cable_tensions(robot: Robot, q: Array, qd: Array, qdd: Array, tau: Array) -> Array:
@@ -173,7 +171,7 @@ def multiplier_accel_and_jacobian(
     v = p[None, :] - robot.exit_points  # (n, d): J = [2 v, -2 diag(r w)]
     w = robot.l0 + r * theta  # winch lengths l0 + r theta, (n,)
     rw = r * w
-    free_p, free_t = robot.gravity, tau * inv_jm  # M^-1 f, f = [m g; tau]
+    free_p, free_t = free_acceleration(robot), tau * inv_jm  # M^-1 f, f = [m g + F; tau]
 
     def jx(xp, xt):  # J x
         return 2.0 * _outer_sum(v, xp[:, None])[:, 0] - 2.0 * rw * xt
@@ -213,48 +211,36 @@ def multiplier_accel_and_jacobian(
     return jnp.concatenate([qdd_p, qdd_t]), jac
 
 
-_ACCEL_JACOBIANS: dict[Any, AccelJacobian] = {}
+class Formulation(NamedTuple):
+    """A DAE-to-ODE formulation as a value (static and hashable: a pair of functions).
 
+    Attributes:
+      name: a label.
+      accel: ``accel(robot, params, q, qd, tau) -> qdd``.
+      accel_and_jacobian: optional analytic ``(robot, params, q, qd, tau) -> (qdd, d qdd /
+        d [qd, q])``, equal to ``accel`` and its ``jax.jacfwd`` to rounding; ``None`` to
+        differentiate ``accel`` with one ``jax.jacfwd``.
 
-def _key(accel: Accel):
-    """A hashable identity of a formulation: the function, or a partial's function and keywords."""
-    if isinstance(accel, functools.partial) and not accel.args:
-        return accel.func, tuple(sorted(accel.keywords.items()))
-    return accel, ()
-
-
-def register_accel_jacobian(accel: Accel, accel_and_jacobian: AccelJacobian, **keywords) -> None:
-    """Register the analytic linearisation of a formulation for :func:`accel_jacobian`.
-
-    Args:
-      accel: the formulation, ``accel(robot, params, q, qd, tau) -> qdd``.
-      accel_and_jacobian: ``(robot, params, q, qd, tau) -> (qdd, d qdd / d [qd, q])``; it must
-        equal ``accel`` and its ``jax.jacfwd`` to rounding.
-      keywords: the keyword arguments of a ``functools.partial(accel, **keywords)`` that this
-        linearisation is for (e.g. ``method="cholesky"``).
+    Wrapping ``accel`` (``jax.jit``, a lambda, a ``functools.partial``) loses nothing: the
+    analytic Jacobian travels with the value, not with the function's identity.
     """
-    _ACCEL_JACOBIANS[(accel, tuple(sorted(keywords.items())))] = accel_and_jacobian
 
+    name: str
+    accel: Accel
+    accel_and_jacobian: AccelJacobian | None = None
 
-def accel_jacobian(accel: Accel) -> AccelJacobian:
-    """``(robot, params, q, qd, tau) -> (qdd, d qdd / d [qd, q])`` for any formulation.
-
-    The analytic linearisation registered for ``accel`` if there is one, else one
-    ``jax.jacfwd`` of the accelerations alone (``d + n`` outputs over ``2 (d + n)`` inputs)
-    whose primal output is the value.
-    """
-    known = _ACCEL_JACOBIANS.get(_key(accel))
-    if known is not None:
-        return known
-
-    def generic(robot: Robot, params, q: Array, qd: Array, tau: Array) -> tuple[Array, Array]:
+    def linearize(
+        self, robot: Robot, params, q: Array, qd: Array, tau: Array
+    ) -> tuple[Array, Array]:
+        """``(qdd, d qdd / d [qd, q])``: the analytic form if there is one, else one
+        ``jax.jacfwd`` of the accelerations (``d + n`` outputs over ``2 (d + n)`` inputs)."""
+        if self.accel_and_jacobian is not None:
+            return self.accel_and_jacobian(robot, params, q, qd, tau)
         k = q.shape[-1]
 
         def acc(x):
-            value = accel(robot, params, x[k:], x[:k], tau)
+            value = self.accel(robot, params, x[k:], x[:k], tau)
             return value, value
 
         jac, value = jax.jacfwd(acc, has_aux=True)(jnp.concatenate([qd, q]))
         return value, jac
-
-    return generic

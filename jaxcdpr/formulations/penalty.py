@@ -22,7 +22,6 @@ from jaxcdpr._linalg import spd_solve
 from jaxcdpr.formulations.base import (
     PenaltyParams,
     multiplier_accel_and_jacobian,
-    register_accel_jacobian,
 )
 from jaxcdpr.kinematics import constraint_jacobian, constraint_velocity_term, constraints
 from jaxcdpr.robot import Robot, generalized_force, mass_diagonal
@@ -72,6 +71,3 @@ def penalty_accel_and_jacobian(
     """
     alpha, xi, omega = params
     return multiplier_accel_and_jacobian(robot, q, qd, tau, 2.0 * xi * omega, omega**2, 1.0 / alpha)
-
-
-register_accel_jacobian(penalty_accel, penalty_accel_and_jacobian)

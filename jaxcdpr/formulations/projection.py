@@ -46,7 +46,7 @@ def projection_minimal_accel(robot: Robot, p: Array, pd: Array, tau: Array) -> A
     r = robot.winch_radius
     jm = robot.motor_inertia
     mbar = robot.mass * jnp.eye(robot.d, dtype=p.dtype) + (u.T * (jm / r**2)) @ u
-    fbar = robot.mass * robot.gravity + u.T @ ((tau - jm * c) / r)
+    fbar = robot.mass * robot.gravity + robot.external_force + u.T @ ((tau - jm * c) / r)
     return jnp.linalg.solve(mbar, fbar)
 
 

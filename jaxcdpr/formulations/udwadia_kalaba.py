@@ -26,7 +26,6 @@ from jaxcdpr._linalg import spd_solve
 from jaxcdpr.formulations.base import (
     BaumgarteParams,
     multiplier_accel_and_jacobian,
-    register_accel_jacobian,
 )
 from jaxcdpr.kinematics import constraint_jacobian, constraint_velocity_term, constraints
 from jaxcdpr.robot import Robot, generalized_force, mass_diagonal
@@ -126,6 +125,3 @@ def udwadia_kalaba_accel_and_jacobian(
     """
     chi, phi = params
     return multiplier_accel_and_jacobian(robot, q, qd, tau, 2.0 * chi, phi**2, 0.0)
-
-
-register_accel_jacobian(udwadia_kalaba_accel, udwadia_kalaba_accel_and_jacobian, method="cholesky")

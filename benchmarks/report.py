@@ -1,0 +1,200 @@
+"""The report: ``results.json`` (SPEC section 4's keys, and more) and ``results.md``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+__all__ = ["TARGETS", "targets_table", "markdown", "write"]
+
+TARGETS = {
+    "step_us": 10.0,
+    "vs_dynamax": 3.0,
+    "vs_numpy": 20.0,
+    "batched_steps_per_s": 5e5,
+    "floor_ratio": 10.0,
+    "compile_s": 2.0,
+}
+
+
+def targets_table(r: dict) -> list[dict]:
+    """SPEC section 4's targets: ``[{target, measured, met}]`` (``met`` None: not measured)."""
+    step = r["step_us"]
+    rows = [
+        ("one EKF step <= 10 us (one trajectory)",
+         f"EKF-P {step['EKF-P']:.2f} us, EKF-UK {step['EKF-UK']:.2f} us",
+         max(step.values()) <= TARGETS["step_us"]),
+    ]  # fmt: skip
+    dyn = r["peers_step_us"].get("dynamax")
+    rows.append(
+        (
+            "faster than dynamax >= 3x",
+            "n/a (not installed)" if dyn is None else f"{r['peers_ratio']['dynamax']:.2f}x",
+            None if dyn is None else r["peers_ratio"]["dynamax"] >= TARGETS["vs_dynamax"],
+        )
+    )
+    rows.append(
+        (
+            "faster than the NumPy loop >= 20x",
+            f"{r['peers_ratio']['numpy']:.1f}x",
+            r["peers_ratio"]["numpy"] >= TARGETS["vs_numpy"],
+        )
+    )
+    best = max(max(v.values()) for v in r["batched_filter_steps_per_s"].values())
+    rows.append(
+        (
+            "batched >= 500k filter-steps/s (every core)",
+            f"{best / 1e3:.0f}k",
+            best >= TARGETS["batched_steps_per_s"],
+        )
+    )
+    ratio = max(r["time_over_floor"].values())
+    rows.append(("within 10x of the FLOP floor", f"{ratio:.1f}x", ratio <= TARGETS["floor_ratio"]))
+    comp = max(r["compile_s"].values())
+    rows.append(("compile <= 2 s per observer", f"{comp:.2f} s", comp <= TARGETS["compile_s"]))
+    return [{"target": a, "measured": b, "met": c} for a, b, c in rows]
+
+
+def markdown(r: dict) -> str:
+    """``results.md`` from the results."""
+    steps = r["steps"]
+    horizon, rate = (steps - 1) * r["dt"], 1 / r["dt"]
+    lines = [
+        "# jaxcdpr benchmark",
+        "",
+        f"Machine: {r['machine']}. Paper scenario: {steps} filter steps ({horizon:g} s at "
+        f"{rate:g} Hz), "
+        f"float64; `python benchmarks/run.py{' --quick' if r.get('quick') else ''}` took "
+        f"{r['seconds']:.0f} s.",
+        "",
+        "## One trajectory (jitted, the step inside `lax.scan`)",
+        "",
+        "| observer | per step [us] | whole run [ms] | compile [s] | floor [us] | time / floor |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name in r["step_us"]:
+        lines.append(
+            f"| {name} | {r['step_us'][name]:.2f} | {r['run_ms'][name]:.1f} | "
+            f"{r['compile_s'][name]:.2f} | {r['floor_us'][name]:.2f} | "
+            f"{r['time_over_floor'][name]:.1f}x |"
+        )
+    fl = r["floor"]
+    lines += [
+        "",
+        f"Floor: {fl['flops_per_step']['total']} flop per step counted by hand (model "
+        f"{fl['flops_per_step']['model']}, Jacobian {fl['flops_per_step']['jacobian']}, covariance "
+        f"predict {fl['flops_per_step']['covariance_predict']}, update "
+        f"{fl['flops_per_step']['update']}; the dense generic step is about "
+        f"{fl['dense_flops_per_step']}) over the best rate measured here for 14 x 14 float64 "
+        f"products, {fl['rates_flop_per_s']['peak'] / 1e9:.2f} Gflop/s (a dependent chain in "
+        f"`lax.scan` {fl['rates_flop_per_s']['scan_chain_14x14'] / 1e9:.2f}, a batch in XLA "
+        f"{fl['rates_flop_per_s']['xla_batched_14x14'] / 1e9:.2f}, in NumPy "
+        f"{fl['rates_flop_per_s']['numpy_batched_14x14'] / 1e9:.2f}).",
+        "",
+        "## Against what a user would use instead (EKF-P's model and motion)",
+        "",
+        "| implementation | per step [us] | slower than jaxcdpr | max abs diff of estimates |",
+        "| --- | --- | --- | --- |",
+        f"| jaxcdpr (fast path) | {r['step_us']['EKF-P']:.2f} | 1 | - |",
+    ]
+    for name, us in r["peers_step_us"].items():
+        if us is None:
+            lines.append(f"| {name} | not run: {r['peers_notes'][name]} | | |")
+        else:
+            lines.append(
+                f"| {name} | {us:.1f} | {r['peers_ratio'][name]:.1f}x | "
+                f"{r['peers_max_abs_diff'][name]:.1e} |"
+            )
+    lines += [""] + [f"- {k}: {v}" for k, v in r["peers_notes"].items()]
+    if "dynamax_raw_units_max_abs_diff" in r:
+        lines.append(
+            f"- dynamax with the angles in rad differs by {r['dynamax_raw_units_max_abs_diff']:.1e}"
+            ": its `psd_solve` adds `1e-9 I` to `S`, 1e-4 of `R` here."
+        )
+    lines += [
+        "",
+        "## Batched: a sweep's per-draw program (vmap over draws, shard_map over devices, chunks "
+        "of 256)",
+        "",
+        "| draws | " + " | ".join(r["batched_filter_steps_per_s"]) + " |",
+        "| --- | " + " | ".join("---" for _ in r["batched_filter_steps_per_s"]) + " |",
+    ]
+    sizes = list(next(iter(r["batched_filter_steps_per_s"].values())))
+    for s in sizes:
+        cells = [f"{v[s] / 1e3:.0f}k" for v in r["batched_filter_steps_per_s"].values()]
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        f"Filter-steps per second (draws x {steps} steps / wall time). The generic path "
+        "against the fast one on the same per-draw program, one chunk:",
+        "",
+    ]
+    for k, v in r["batched_before_after_256"].items():
+        lines.append(f"- {k}: {v / 1e3:.0f}k")
+    lines += [
+        "",
+        "## Optimisations of the hot path, before and after (one trajectory)",
+        "",
+        "| observer | optimisation | before [us/step] | after [us/step] | speed-up | "
+        "max abs diff vs generic |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, opt in r["optimizations"].items():
+        for row in opt["steps"]:
+            lines.append(
+                f"| {name} | {row['optimization']} | {row['before_us']:.2f} | "
+                f"{row['after_us']:.2f} | {row['speedup']:.2f}x | "
+                f"{row['max_abs_diff_vs_generic']:.1e} |"
+            )
+        lines.append(f"| {name} | all | | | {opt['total_speedup']:.2f}x | |")
+    uk = r["uk_methods"]
+    lines += [
+        "",
+        "EKF-UK: the paper's SVD pseudoinverse against `B^T (B B^T)^-1` (`B = J M^-1/2` has full "
+        "row rank while every cable has a positive length):",
+        "",
+    ]
+    for k, v in uk.items():
+        if isinstance(v, dict):
+            lines.append(
+                f"- {k}: {v['step_us']:.2f} us/step (max abs diff vs pinv generic "
+                f"{v['max_abs_diff_vs_pinv_generic']:.1e})"
+            )
+    lines.append(
+        f"- speed-up of the Cholesky fast path over the generic pinv: "
+        f"{uk['speedup_cholesky_fast_over_pinv_generic']:.1f}x"
+    )
+    g = r["gradient"]
+    lines += [
+        "",
+        f"## Tuning gradient ({g['draws']} draws x {g['steps']} steps, reverse mode with "
+        "`jax.checkpoint` per step)",
+        "",
+        "| path | forward [s] | value and gradient [s] | gradient / forward |",
+        "| --- | --- | --- | --- |",
+    ]
+    for tag in ("generic", "fast"):
+        lines.append(
+            f"| {tag} | {g[f'forward {tag}_s']:.3f} | {g[f'gradient {tag}_s']:.3f} | "
+            f"{g[f'gradient_over_forward_{tag}']:.1f} |"
+        )
+    lines += [
+        "",
+        "## Targets",
+        "",
+        "| target | measured | met |",
+        "| --- | --- | --- |",
+    ]
+    for row in r["targets"]:
+        met = "n/a" if row["met"] is None else ("yes" if row["met"] else "**no**")
+        lines.append(f"| {row['target']} | {row['measured']} | {met} |")
+    return "\n".join(lines) + "\n"
+
+
+def write(results: dict, out: Path) -> tuple[Path, Path]:
+    """Write ``results.json`` and ``results.md`` into ``out`` (created); their paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = out / "results.json", out / "results.md"
+    paths[0].write_text(json.dumps(results, indent=2) + "\n")
+    paths[1].write_text(markdown(results))
+    return paths

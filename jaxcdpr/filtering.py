@@ -1,0 +1,214 @@
+"""The observer as a filter you can step: ``filter_init``, ``filter_step``, ``filter_run``.
+
+One step, used by everything (a control loop, a chunked log, a sweep, tuning): update with the
+encoder angles of sample ``k`` (NaN components are missing), report the estimate after that
+measurement, then predict to ``k + 1`` under ``tau_k`` (SPEC sections 3 and 5).
+:func:`filter_run` is a ``lax.scan`` of :func:`filter_step`; :class:`Estimator` wraps the step
+for a real-time loop (compiled once, NumPy in and out).
+
+All functions are pure and take ``(robot, opts, params, ...)``: ``opts``
+(:class:`~jaxcdpr.options.ObserverOptions`) is static under ``jax.jit``; the robot and
+``params`` (:class:`~jaxcdpr.options.ObserverParams`) are pytrees of arrays that ``jax.grad``
+and ``jax.vmap`` reach.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jaxcdpr.ekf import predict_covariance, update_selection
+from jaxcdpr.model import measurement_indices, transition
+from jaxcdpr.options import ObserverOptions, ObserverParams, _check_params, state_size
+from jaxcdpr.robot import Robot
+
+__all__ = [
+    "FilterState",
+    "Estimate",
+    "FilterRun",
+    "filter_init",
+    "filter_step",
+    "filter_run",
+    "Estimator",
+]
+
+
+class FilterState(NamedTuple):
+    """What the filter carries from sample to sample: the prior of the next sample.
+
+    Attributes:
+      mean: ``(nx,)`` ``x_{k|k-1}``.
+      covariance: ``(nx, nx)`` ``P_{k|k-1}``.
+    """
+
+    mean: Array
+    covariance: Array
+
+
+class Estimate(NamedTuple):
+    """The estimate after the measurement of one sample.
+
+    Attributes:
+      mean: ``(nx,)`` ``x_{k|k} = [qd; q; a]``.
+      variance: ``(nx,)`` diagonal of ``P_{k|k}``.
+      nis: ``()`` normalised innovation squared (zero without a measurement).
+      tensions: ``(n,)`` the model's cable tensions at ``x_{k|k}`` under ``tau_k``, N.
+      log_likelihood: ``()`` log-density of the observed innovation.
+    """
+
+    mean: Array
+    variance: Array
+    nis: Array
+    tensions: Array
+    log_likelihood: Array
+
+
+class FilterRun(NamedTuple):
+    """:class:`Estimate` fields stacked over the ``T`` samples of a run (``means (T, nx)``, ...),
+    and the filtered covariances ``(T, nx, nx)`` if asked for (else ``None``)."""
+
+    means: Array
+    variances: Array
+    nis: Array
+    tensions: Array
+    log_likelihood: Array
+    covariances: Array | None = None
+
+
+def filter_init(
+    robot: Robot, opts: ObserverOptions, params: ObserverParams, x0: Array
+) -> FilterState:
+    """The filter's state before the first sample: mean ``x0``, covariance ``params.P0``.
+
+    Args:
+      x0: ``(2 (d + n),)`` prior mean of ``[qd; q]`` (e.g. :func:`jaxcdpr.rest_state`), the
+        augmented entries then start at zero; or the whole ``(nx,)`` state.
+    """
+    _check_params(robot, opts, params)
+    nx = state_size(robot, opts)
+    x0 = jnp.asarray(x0, params.P0.dtype)
+    if x0.shape[-1] not in (2 * robot.num_coordinates, nx):
+        base = 2 * robot.num_coordinates
+        raise ValueError(f"x0: expected {base} or {nx} entries, got {x0.shape}")
+    pad = jnp.zeros((nx - x0.shape[-1],), x0.dtype)
+    return FilterState(jnp.concatenate([x0, pad]), params.P0)
+
+
+def _readings(robot: Robot, opts: ObserverOptions, theta: Array) -> Array:
+    enc = opts.encoder_indices(robot)
+    if theta.shape[-1] == len(enc):
+        return theta
+    if theta.shape[-1] == robot.n:
+        return theta[..., jnp.asarray(enc)]
+    raise ValueError(
+        f"theta: expected {len(enc)} readings (the encoders {enc}) or {robot.n} (every motor), "
+        f"got {theta.shape[-1]}"
+    )
+
+
+def _step(robot, opts, params, state, theta, tau):
+    idx = measurement_indices(robot, opts)
+    up = update_selection(state.mean, state.covariance, theta, idx, params.R)
+    step = transition(robot, opts, params, up.mean, tau)
+    cov = predict_covariance(step.jacobian, up.covariance, params.Q)
+    est = Estimate(up.mean, jnp.diagonal(up.covariance), up.nis, step.tensions,
+                   up.log_likelihood)  # fmt: skip
+    return FilterState(step.mean, cov), est, up.covariance
+
+
+def filter_step(
+    robot: Robot,
+    opts: ObserverOptions,
+    params: ObserverParams,
+    state: FilterState,
+    theta: Array,
+    tau: Array,
+) -> tuple[FilterState, Estimate]:
+    """One sample: update with ``theta``, estimate, predict under ``tau`` (eqs. 25-27).
+
+    Args:
+      theta: encoder angles of this sample, rad: one per encoder read (``opts.encoders``), or
+        one per motor (the unread ones are ignored); NaN components are missing.
+      tau: ``(n,)`` motor torques of this sample, N m, acting until the next sample.
+
+    Returns:
+      ``(state, estimate)``: the prior of the next sample and the :class:`Estimate` of this one.
+    """
+    theta = _readings(robot, opts, jnp.asarray(theta, params.R.dtype))
+    return _step(robot, opts, params, state, theta, jnp.asarray(tau, params.R.dtype))[:2]
+
+
+def filter_run(
+    robot: Robot,
+    opts: ObserverOptions,
+    params: ObserverParams,
+    state: FilterState,
+    thetas: Array,
+    taus: Array,
+    *,
+    checkpoint: bool = False,
+    covariances: bool = False,
+) -> tuple[FilterState, FilterRun]:
+    """:func:`filter_step` over ``T`` samples, as a ``lax.scan``.
+
+    Args:
+      thetas: ``(T, ne)`` or ``(T, n)`` encoder angles (as :func:`filter_step`), rad.
+      taus: ``(T, n)`` torques, N m.
+      checkpoint: ``jax.checkpoint`` each step, so a reverse-mode gradient stores only the
+        carried state per step (static).
+      covariances: also return the filtered covariances ``(T, nx, nx)`` (static).
+
+    Returns:
+      ``(state, run)``: the prior of the sample after the last (to continue with the next
+      chunk of a log) and the stacked :class:`FilterRun`.
+    """
+    _check_params(robot, opts, params)
+    thetas = _readings(robot, opts, jnp.asarray(thetas, params.R.dtype))
+    taus = jnp.asarray(taus, params.R.dtype)
+
+    def body(carry, inputs):
+        state, est, cov = _step(robot, opts, params, carry, *inputs)
+        return state, (est, cov) if covariances else (est,)
+
+    body = jax.checkpoint(body) if checkpoint else body
+    state, out = jax.lax.scan(body, state, (thetas, taus))
+    return state, FilterRun(*out[0], covariances=out[1] if covariances else None)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _jitted_step(robot, opts, params, state, theta, tau):
+    return _step(robot, opts, params, state, theta, tau)[:2]
+
+
+class Estimator:
+    """A filter for a real-time loop: built once, ``update(theta, tau)`` per sample.
+
+    The step is compiled on the first call and reused (no retracing while the shapes and
+    options stay the same); inputs and outputs are NumPy arrays.
+
+    Args:
+      robot, opts, params: as :func:`filter_step`.
+      x0: prior mean, as :func:`filter_init`.
+    """
+
+    def __init__(self, robot: Robot, opts: ObserverOptions, params: ObserverParams, x0):
+        self.robot, self.opts, self.params = robot, opts, params
+        self.state = filter_init(robot, opts, params, x0)
+        self._enc = np.asarray(opts.encoder_indices(robot))
+        self._dtype = np.dtype(params.R.dtype)
+
+    def update(self, theta, tau) -> Estimate:
+        """Filter one sample (``theta`` as :func:`filter_step`; NaN: missing); returns the
+        :class:`Estimate` of this sample as NumPy arrays and keeps the prior of the next."""
+        theta = np.asarray(theta, self._dtype)
+        if theta.shape[-1] != len(self._enc):
+            theta = theta[self._enc] if theta.shape[-1] == self.robot.n else theta
+        self.state, est = _jitted_step(
+            self.robot, self.opts, self.params, self.state, theta, np.asarray(tau, self._dtype)
+        )
+        return Estimate(*jax.device_get(est))

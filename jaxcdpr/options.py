@@ -1,0 +1,283 @@
+"""What an observer is (static options) and what it is tuned by (array parameters).
+
+:class:`ObserverOptions` changes the program: the formulation, the linearisation, which motors
+carry an encoder, what is estimated besides ``[qd; q]``. It is hashable, a static argument of
+``jax.jit``. :class:`ObserverParams` holds every number a user may tune or sweep (the
+formulation's ``alpha, xi, omega`` or ``chi, phi``, ``Q``, ``R``, ``P0``, ``dt``) as array
+leaves of a pytree: ``jax.grad`` and ``jax.vmap`` reach them, and new values never recompile.
+:func:`default_params` derives them from the robot itself.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jaxcdpr.formulations import (
+    PENALTY,
+    UDWADIA_KALABA,
+    UDWADIA_KALABA_PINV,
+    BaumgarteParams,
+    Formulation,
+    PenaltyParams,
+)
+from jaxcdpr.robot import Robot
+from jaxcdpr.sensors import encoder_quantum, quantization_variance
+
+__all__ = [
+    "FORMULATIONS",
+    "AUGMENTATIONS",
+    "ObserverOptions",
+    "ObserverParams",
+    "default_params",
+    "default_process_noise",
+    "initial_covariance",
+    "augmentation_size",
+    "state_size",
+    "OBSERVER_NAMES",
+    "options_for",
+]
+
+#: The formulations an observer may be built on, by name.
+FORMULATIONS = ("penalty", "udwadia_kalaba")
+#: What an observer may estimate besides ``[qd; q]``: a payload mass offset (kg, one entry) or
+#: a constant external force on the end-effector (N, ``d`` entries).
+AUGMENTATIONS = ("none", "payload", "force")
+#: The observers by the names the paper and the command line use.
+OBSERVER_NAMES = ("EKF-P", "EKF-UK")
+
+# The SPEC's starting Q for the paper robot at dt = 1 ms, written as noise intensities so that
+# it carries over to other robots and sample times: an unmodelled end-effector acceleration of
+# SIGMA_G |g|, motor accelerations MOTOR_RATIO times that over the winch radius, and position
+# and angle random walks of sqrt(2) times the acceleration noise integrated twice.
+SIGMA_G = math.sqrt(5e-7) / (1e-3 * 9.81)
+MOTOR_RATIO = 0.005
+ANGLE_LENGTH = 0.05  # m: the paper's winch radius, converting the position walk to angles
+# Random-walk variance per step and prior variance of the augmented entries.
+Q_PAYLOAD, P0_PAYLOAD = 1e-8, 0.25  # kg^2
+Q_FORCE, P0_FORCE = 1e-6, 4.0  # N^2
+
+
+@dataclasses.dataclass(frozen=True)
+class ObserverOptions:
+    """The static choices that make an observer (hashable; ``jax.jit`` static argument).
+
+    Attributes:
+      formulation: ``"penalty"`` (EKF-P, eqs. 6-9), ``"udwadia_kalaba"`` (EKF-UK, eqs. 10-14)
+        or a :class:`~jaxcdpr.formulations.Formulation` of your own (its ``accel_and_jacobian``
+        gives the fast path; without one, one ``jax.jacfwd`` of ``accel`` per step).
+      linearization: ``"exact"`` (the whole transition Jacobian) or ``"approximate"`` (the
+        paper's eq. 21: the dependence of the accelerations on ``q`` dropped).
+      uk_method: EKF-UK's ``B^+``: ``"cholesky"`` (``B^T (B B^T)^-1``, equal while every cable
+        is taut, analytic Jacobian) or ``"pinv"`` (the paper's SVD pseudoinverse).
+      encoders: ``None`` (every motor) or a tuple of the 0-based motors that carry an encoder.
+      augment: ``"none"``, ``"payload"`` or ``"force"`` (:data:`AUGMENTATIONS`).
+    """
+
+    formulation: str | Formulation = "penalty"
+    linearization: str = "exact"
+    uk_method: str = "cholesky"
+    encoders: tuple[int, ...] | None = None
+    augment: str = "none"
+
+    def __post_init__(self):
+        if not isinstance(self.formulation, Formulation) and self.formulation not in FORMULATIONS:
+            raise ValueError(
+                f"formulation: expected one of {FORMULATIONS} or a Formulation, got "
+                f"{self.formulation!r}"
+            )
+        if self.linearization not in ("exact", "approximate"):
+            raise ValueError(
+                f"linearization: expected 'exact' or 'approximate', got {self.linearization!r}"
+            )
+        if self.uk_method not in ("cholesky", "pinv"):
+            raise ValueError(f"uk_method: expected 'cholesky' or 'pinv', got {self.uk_method!r}")
+        if self.augment not in AUGMENTATIONS:
+            raise ValueError(f"augment: expected one of {AUGMENTATIONS}, got {self.augment!r}")
+        if self.encoders is not None:
+            enc = tuple(int(i) for i in self.encoders)
+            if not enc or len(set(enc)) != len(enc) or min(enc) < 0:
+                raise ValueError(f"encoders: expected distinct 0-based motors, got {enc}")
+            object.__setattr__(self, "encoders", enc)
+
+    @property
+    def model(self) -> Formulation:
+        """The :class:`~jaxcdpr.formulations.Formulation` the observer runs."""
+        if isinstance(self.formulation, Formulation):
+            return self.formulation
+        if self.formulation == "penalty":
+            return PENALTY
+        return UDWADIA_KALABA if self.uk_method == "cholesky" else UDWADIA_KALABA_PINV
+
+    @property
+    def name(self) -> str:
+        """``"EKF-P"``, ``"EKF-UK"`` or the custom formulation's name."""
+        if isinstance(self.formulation, Formulation):
+            return self.formulation.name
+        return "EKF-P" if self.formulation == "penalty" else "EKF-UK"
+
+    def encoder_indices(self, robot: Robot) -> tuple[int, ...]:
+        """The motors read, checked against ``robot`` (fewer than ``d`` encoders are allowed:
+        the model may still make the state observable, but forward kinematics cannot start)."""
+        enc = tuple(range(robot.n)) if self.encoders is None else self.encoders
+        if max(enc) >= robot.n:
+            raise ValueError(f"encoders: expected motors in 0..{robot.n - 1}, got {enc}")
+        return enc
+
+
+def options_for(name: str, **kwargs) -> ObserverOptions:
+    """:class:`ObserverOptions` of observer ``"EKF-P"`` or ``"EKF-UK"`` (other fields as given)."""
+    if name not in OBSERVER_NAMES:
+        raise ValueError(f"observer: expected one of {OBSERVER_NAMES}, got {name!r}")
+    return ObserverOptions(formulation="penalty" if name == "EKF-P" else "udwadia_kalaba", **kwargs)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ObserverParams:
+    """Every number of an observer, as array leaves (a pytree: ``grad``, ``vmap``, no recompile).
+
+    Attributes:
+      formulation: :class:`~jaxcdpr.formulations.PenaltyParams` ``(alpha, xi, omega)`` or
+        :class:`~jaxcdpr.formulations.BaumgarteParams` ``(chi, phi)``.
+      Q: ``(nx, nx)`` process noise per step on ``x = [qd; q; a]`` ((m/s)^2, (rad/s)^2, m^2,
+        rad^2; kg^2 or N^2 on the augmented ``a``).
+      R: ``(ne, ne)`` encoder noise, rad^2, over the encoders read.
+      P0: ``(nx, nx)`` covariance of the initial state.
+      dt: ``()`` sample time, s.
+    """
+
+    formulation: PenaltyParams | BaumgarteParams
+    Q: Array
+    R: Array
+    P0: Array
+    dt: Array
+
+
+def augmentation_size(robot: Robot, augment: str) -> int:
+    """Extra state entries: 0 (``"none"``), 1 (``"payload"``, kg) or ``d`` (``"force"``, N)."""
+    sizes = {"none": 0, "payload": 1, "force": robot.d}
+    if augment not in sizes:
+        raise ValueError(f"augment: expected one of {AUGMENTATIONS}, got {augment!r}")
+    return sizes[augment]
+
+
+def state_size(robot: Robot, opts: ObserverOptions) -> int:
+    """Size of the observer's state ``[qd; q; a]``: ``2 (d + n)`` plus the augmentation."""
+    return 2 * robot.num_coordinates + augmentation_size(robot, opts.augment)
+
+
+def default_process_noise(robot: Robot, dt) -> Array:
+    """Diagonal of ``Q`` per step on ``x = [qd; q]`` for any robot and sample time, ``(2(d+n),)``.
+
+    ``(sigma_a dt)^2`` on end-effector velocities with ``sigma_a = SIGMA_G |g|``;
+    ``(MOTOR_RATIO sigma_a dt / r_i)^2`` on motor speeds; ``2 (sigma_a dt^2)^2`` on positions
+    and ``2 (sigma_a dt^2 ANGLE_LENGTH / r_i)^2`` on angles. On the paper robot at 1 ms these
+    are the SPEC's 5e-7, 5e-9 and 1e-12.
+    """
+    g = jnp.linalg.norm(robot.gravity)
+    r = robot.winch_radius
+    sigma_a = SIGMA_G * g
+    d = robot.d
+    ones = jnp.ones((d,), r.dtype)
+    return jnp.concatenate([
+        ones * (sigma_a * dt) ** 2,
+        (MOTOR_RATIO * sigma_a * dt / r) ** 2,
+        ones * 2.0 * (sigma_a * dt**2) ** 2,
+        2.0 * (sigma_a * dt**2 * ANGLE_LENGTH / r) ** 2,
+    ])  # fmt: skip
+
+
+def initial_covariance(robot: Robot) -> Array:
+    """``P0`` on ``[qd; q]`` for a robot at rest located by quantized forward kinematics.
+
+    Positions: ``(2 max_i r_i Delta_i)^2``; angles: ``Delta_i^2``; velocities ``(1 mm/s)^2``
+    and motor speeds ``(1 mm/s / r_i)^2`` (at rest, up to drift of the encoder reading).
+    """
+    quantum = encoder_quantum(robot)
+    r = robot.winch_radius
+    pos = (2.0 * jnp.max(r * quantum)) ** 2
+    d = robot.d
+    diag = jnp.concatenate([
+        jnp.full((d,), 1e-6, r.dtype), (1e-3 / r) ** 2, jnp.full((d,), pos, r.dtype), quantum**2
+    ])  # fmt: skip
+    return jnp.diag(diag)
+
+
+def _augmentation_variances(robot: Robot, augment: str) -> tuple[Array, Array]:
+    k = augmentation_size(robot, augment)
+    q, p = (Q_PAYLOAD, P0_PAYLOAD) if augment == "payload" else (Q_FORCE, P0_FORCE)
+    dtype = robot.mass.dtype
+    return jnp.full((k,), q, dtype), jnp.full((k,), p, dtype)
+
+
+def default_params(
+    robot: Robot,
+    opts: ObserverOptions,
+    dt,
+    *,
+    formulation: PenaltyParams | BaumgarteParams | None = None,
+    q_diag=None,
+    r_diag=None,
+    P0=None,
+) -> ObserverParams:
+    """Parameters of an observer of ``robot`` at sample time ``dt``, derived from the robot.
+
+    ``Q`` from :func:`default_process_noise` (the SPEC's values on the paper robot at 1 ms),
+    ``R = Delta_i^2 / 12`` per encoder read (uniform quantization), ``P0`` from
+    :func:`initial_covariance` (a start located by forward kinematics), the formulation's
+    defaults (``alpha = 1e5, xi = 1, omega = 50``; ``chi = phi = 50``), and for an augmented
+    observer random-walk and prior variances of ``1e-8`` and ``0.25`` kg^2 (payload) or
+    ``1e-6`` and ``4`` N^2 (force) per entry.
+
+    Args:
+      formulation, q_diag, r_diag, P0: given values instead of the defaults (``q_diag`` on
+        ``[qd; q]`` only, ``P0`` on ``[qd; q]`` or the whole state).
+    """
+    dtype = robot.mass.dtype
+    dt = jnp.asarray(dt, dtype)
+    if formulation is None:
+        default_penalty = isinstance(opts.formulation, str) and opts.formulation == "penalty"
+        formulation = PenaltyParams() if default_penalty else BaumgarteParams()
+    formulation = jax.tree.map(lambda v: jnp.asarray(v, dtype), formulation)
+    base = 2 * robot.num_coordinates
+    q = default_process_noise(robot, dt) if q_diag is None else jnp.asarray(q_diag, dtype)
+    enc = opts.encoder_indices(robot)
+    r = quantization_variance(robot)[jnp.asarray(enc)] if r_diag is None else r_diag
+    r = jnp.asarray(r, dtype)
+    if q.shape != (base,):
+        raise ValueError(f"q_diag: expected {base} values for this robot, got {q.shape[0]}")
+    if r.shape != (len(enc),):
+        raise ValueError(f"r_diag: expected {len(enc)} values (one per encoder), got {r.shape}")
+    q_aug, p_aug = _augmentation_variances(robot, opts.augment)
+    P0 = initial_covariance(robot) if P0 is None else jnp.asarray(P0, dtype)
+    if P0.shape[0] == base and q_aug.shape[0]:
+        P0 = jax.scipy.linalg.block_diag(P0, jnp.diag(p_aug))
+    size = base + q_aug.shape[0]
+    if P0.shape != (size, size):
+        raise ValueError(f"P0: expected ({base}, {base}) or ({size}, {size}), got {P0.shape}")
+    Q = jnp.diag(jnp.concatenate([q, q_aug]))
+    return ObserverParams(formulation, Q, jnp.diag(r), P0, dt)
+
+
+def _check_params(robot: Robot, opts: ObserverOptions, params: ObserverParams) -> None:
+    """Static shape checks of ``params`` against the robot and options (raise ValueError)."""
+    nx, ne = state_size(robot, opts), len(opts.encoder_indices(robot))
+    for key, value, shape in (("Q", params.Q, (nx, nx)), ("R", params.R, (ne, ne)),
+                              ("P0", params.P0, (nx, nx))):  # fmt: skip
+        if tuple(np.shape(value))[-2:] != shape:
+            raise ValueError(
+                f"ObserverParams.{key}: expected shape {shape} for this robot and options, got "
+                f"{tuple(np.shape(value))}"
+            )
+    expected = PenaltyParams if opts.name == "EKF-P" else BaumgarteParams
+    if isinstance(opts.formulation, str) and not isinstance(params.formulation, expected):
+        raise ValueError(
+            f"ObserverParams.formulation: expected {expected.__name__} for {opts.name}, got "
+            f"{type(params.formulation).__name__}"
+        )

@@ -338,7 +338,14 @@ def test_float32_inputs_give_float32_outputs(model):
 
 
 def test_symmetrize():
-    a = jnp.arange(9.0).reshape(3, 3)
-    np.testing.assert_array_equal(symmetrize(a), 0.5 * (a + a.T))
-    batch = jnp.stack([a, 2 * a])
-    np.testing.assert_array_equal(symmetrize(batch)[1], a + a.T)
+    # Properties, not the formula again: the result is symmetric, a symmetric matrix is kept,
+    # an antisymmetric one vanishes, and the last two axes of a batch are the matrix axes.
+    rng = np.random.default_rng(0)
+    a = jnp.asarray(rng.standard_normal((3, 3)))
+    s = symmetrize(a)
+    np.testing.assert_array_equal(s, s.T)
+    np.testing.assert_array_equal(symmetrize(s), s)
+    np.testing.assert_allclose(symmetrize(a - a.T), 0.0, atol=1e-15)
+    np.testing.assert_allclose(s + (a - a.T) / 2, a, rtol=1e-15)
+    batch = jnp.stack([a, 2 * a.T])
+    np.testing.assert_allclose(symmetrize(batch)[1], 2 * s, rtol=1e-15)

@@ -370,8 +370,14 @@ def test_filter_run_float32(paper_run):
     assert out.means.dtype == jnp.float32
     eig = np.linalg.eigvalsh(np.asarray(state32.covariance, np.float64))
     assert np.all(eig > -1e-3 * np.abs(eig).max())
-    # float32 against float64: angles of a few rad to ~1e-6, i.e. tens of float32 ulps.
-    np.testing.assert_allclose(out.means, ref.means, rtol=0, atol=1e-3)
+    # float32 against float64 over 300 steps, about 2x the largest difference observed per
+    # block: end-effector velocities 6.0e-6 m/s (against ~2e-3 m/s of estimation error), motor
+    # speeds 9.7e-5 rad/s, positions 3.8e-7 m, angles 8.5e-7 rad (tens of float32 ulps).
+    diff = np.abs(np.asarray(out.means, np.float64) - np.asarray(ref.means))
+    k, d = robot.num_coordinates, robot.d
+    for cols, bound in ((slice(0, d), 1.2e-5), (slice(d, k), 2e-4), (slice(k, k + d), 8e-7),
+                        (slice(k + d, 2 * k), 2e-6)):  # fmt: skip
+        assert diff[:, cols].max() <= bound, (cols, diff[:, cols].max())
 
 
 # --------------------------------------------------------------------------------------------

@@ -69,7 +69,7 @@ def test_observer_beats_forward_kinematics(paper_run, runs, name):
         # 2.0, 2.2)e-3 m/s for the EKFs and the 15 Hz FK recipe gives 0.01-0.02 m/s.
         assert fk["v" + a] >= 4.0 * est["v" + a], (a, est, fk)
         # Position: observed EKF/FK about 0.46, 0.54, 0.42.
-        assert est[a] <= 2.0 * fk[a], (a, est, fk)
+        assert est[a] <= 0.7 * fk[a], (a, est, fk)
     assert all(np.isfinite(v) for v in est.values())
 
 
@@ -236,6 +236,11 @@ def test_nees_and_nis(paper_run, runs, name):
     nees = np.asarray(metrics.nees(truth - out.means, out.covariances))
     nis = np.asarray(out.nis)
     assert np.all(np.isfinite(nees)) and np.all(nees >= 0)
+    # Consistency: the mean NEES of the 14-dim state should be of order 14; quantization makes
+    # the errors heavy-tailed, so a band [nx / 2, 2 nx] rather than a chi^2 test. Observed
+    # 11.86 for both filters (median 5.35).
+    nx = truth.shape[1]
+    assert nx / 2 <= nees.mean() <= 2 * nx, nees.mean()
     assert np.all(np.isfinite(nis)) and np.all(nis >= 0)
     ny = robot.n
     # Quantization noise is uniform, not Gaussian, and deterministic given the path, so no

@@ -49,6 +49,22 @@ def test_ekfs_match_or_beat_the_papers_velocity_accuracy(reproduced):
             assert data["table2"][name][k] <= paper[name][k]
 
 
+def test_headline_accuracy_within_a_two_sided_band(reproduced):
+    """A regression of 20 % in either direction must fail: the observers' velocity RMS, as a
+    multiple of filtered forward kinematics' (both computed here), stays within 12 % of what
+    the paper scenario gives today (FK / EKF-P = 6.04, 5.50, 7.96 in vx, vy, vz; EKF-UK the
+    same to 1e-4), and the EKF-P position RMS within 12 % of 0.462, 0.542, 0.417 x FK."""
+    _, data = reproduced
+    table = data["table2"]
+    velocity = {"vx": 6.04, "vy": 5.50, "vz": 7.96}
+    position = {"x": 0.462, "y": 0.542, "z": 0.417}
+    for name in ("EKF-P", "EKF-UK"):
+        for k, ratio in velocity.items():
+            assert 0.88 * ratio < table["FK"][k] / table[name][k] < 1.12 * ratio, (name, k)
+        for k, ratio in position.items():
+            assert 0.88 * ratio < table[name][k] / table["FK"][k] < 1.12 * ratio, (name, k)
+
+
 def test_inertia_mismatch_costs_little(reproduced):
     """Table 3's claim: a [0, +10 %] inertia error raises the velocity RMS only slightly."""
     _, data = reproduced

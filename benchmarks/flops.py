@@ -1,7 +1,13 @@
-"""The floor: the floating-point operations of one EKF step, counted by hand, over the best
-rate measured on this machine for small (14 x 14) float64 matrix products."""
+"""The floor: the floating-point operations of one EKF step, counted by hand and
+cross-checked against XLA's count of the compiled step, over the peak single-core float64
+matrix-multiply rate (DGEMM) measured on this machine in the same run."""
 
 from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +15,32 @@ import numpy as np
 
 from benchmarks.harness import log, race, wall
 
-__all__ = ["step_flops", "dense_step_flops", "peak_rate", "floor"]
+__all__ = [
+    "step_flops",
+    "dense_step_flops",
+    "xla_step_flops",
+    "peak_dgemm",
+    "peak_rate",
+    "floor",
+]
+
+#: DGEMM sizes timed for the peak (large enough to run at the core's peak rate).
+DGEMM_SIZES = (512, 768, 1024)
+_DGEMM = """
+import json, sys, time
+import numpy as np
+sizes, repeats = json.loads(sys.argv[1]), int(sys.argv[2])
+rng = np.random.default_rng(0)
+out = {}
+for n in sizes:
+    a, b = rng.standard_normal((n, n)), rng.standard_normal((n, n))
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter(); a @ b; best = min(best, time.perf_counter() - t0)
+    out[str(n)] = 2 * n**3 / best
+print(json.dumps(out))
+"""
 
 
 def step_flops(d: int, n: int) -> dict[str, int]:
@@ -90,8 +121,36 @@ def dense_step_flops(d: int, n: int) -> int:
     return model_once + jacfwd + predict + update + k
 
 
+def xla_step_flops(compiled) -> float:
+    """XLA's own count of the floating-point operations of a compiled program
+    (``compiled.cost_analysis()["flops"]``)."""
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost["flops"])
+
+
+def peak_dgemm(repeats: int, sizes=DGEMM_SIZES) -> dict:
+    """The single-core float64 matrix-multiply rate, flop/s, by size and its best (``peak``).
+
+    Measured with NumPy's BLAS in a subprocess started with one BLAS/OpenMP thread (the
+    thread count is read when the BLAS library loads, so it cannot be set in this process
+    once NumPy is imported).
+    """
+    env = dict(os.environ)
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS",
+                "BLIS_NUM_THREADS"):  # fmt: skip
+        env[var] = "1"
+    res = subprocess.run(
+        [sys.executable, "-c", _DGEMM, json.dumps(list(sizes)), str(max(3, repeats))],
+        env=env, capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    rates = json.loads(res.stdout)
+    return {"by_size": rates, "peak": max(rates.values())}
+
+
 def peak_rate(repeats: int) -> dict:
-    """Best float64 rate measured for 14 x 14 matrix products on this machine, flop/s."""
+    """Best float64 rate measured for 14 x 14 matrix products on this machine, flop/s (for
+    reference: the floor uses :func:`peak_dgemm`)."""
     n = 14
     rng = np.random.default_rng(0)
     a = rng.standard_normal((n, n)) / n
@@ -116,26 +175,40 @@ def peak_rate(repeats: int) -> dict:
     xn, yn = np.asarray(x), np.asarray(y)
     t = min(wall(lambda: xn @ yn) for _ in range(repeats))
     out["numpy_batched_14x14"] = batch * 2 * n**3 / t
-    out["peak"] = max(out.values())
+    out["best"] = max(out.values())
     return out
 
 
-def floor(d: int, n: int, step_us: dict, repeats: int) -> dict:
-    """The floor of a step of a robot with ``d`` and ``n``, and ``step_us`` over it."""
+def floor(d: int, n: int, step_us: dict, repeats: int, xla_flops: dict) -> dict:
+    """The floor of a step of a robot with ``d`` and ``n`` at the peak DGEMM rate, and
+    ``step_us`` over it; ``xla_flops``: ``{observer: XLA's count of its compiled step}``.
+
+    The hand count (:func:`step_flops`) is the algorithm's; XLA's also counts the elementwise
+    work of the step as compiled (the missing-measurement masks, symmetrisations, tensions),
+    so it is larger. The floor uses the hand count, the stricter of the two.
+    """
     counts = step_flops(d, n)
-    rates = peak_rate(repeats)
-    floor_us = 1e6 * counts["total"] / rates["peak"]
+    dgemm = peak_dgemm(repeats)
+    small = peak_rate(repeats)
+    peak = dgemm["peak"]
+    floor_us = 1e6 * counts["total"] / peak
     res = {
+        # EKF-UK's step differs from EKF-P's only in the scalars (b, k, c) of the n x n system.
+        "flops": {name: counts["total"] for name in step_us},
+        "xla_flops": dict(xla_flops),
+        "xla_over_hand": {k: v / counts["total"] for k, v in xla_flops.items()},
+        "peak_gflops": peak / 1e9,
+        "dgemm_gflops_by_size": {k: v / 1e9 for k, v in dgemm["by_size"].items()},
         "flops_per_step": counts,
         "dense_flops_per_step": dense_step_flops(d, n),
-        "rates_flop_per_s": rates,
-        # EKF-UK's step differs from EKF-P's only in the scalars (b, k, c) of the n x n system.
+        "small_products_flop_per_s": small,
         "floor_us": {name: floor_us for name in step_us},
         "time_over_floor": {name: us / floor_us for name, us in step_us.items()},
     }
     log(
-        f"[floor] {counts['total']} flop/step, peak {rates['peak'] / 1e9:.2f} Gflop/s: floor "
-        f"{floor_us:.2f} us; measured/floor "
-        + ", ".join(f"{k} {v:.1f}x" for k, v in res["time_over_floor"].items())
+        f"[floor] {counts['total']} flop/step by hand (XLA: "
+        + ", ".join(f"{k} {v:.0f}" for k, v in xla_flops.items())
+        + f"), single-core DGEMM peak {peak / 1e9:.2f} Gflop/s: floor {floor_us:.2f} us; "
+        "measured/floor " + ", ".join(f"{k} {v:.1f}x" for k, v in res["time_over_floor"].items())
     )
     return res

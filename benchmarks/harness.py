@@ -56,18 +56,26 @@ def wall(fn: Callable[[], object]) -> float:
     return time.perf_counter() - t0
 
 
-def race(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, dict[str, float]]:
+def race(
+    fns: dict[str, Callable[[], object]], repeats: int, rounds: dict[str, int] | None = None
+) -> dict[str, dict[str, float]]:
     """Time each ``fn()`` ``repeats`` times, round robin after one warm-up call each.
+
+    Args:
+      rounds: for a slow ``fn``, how many of the first rounds include it (default every one):
+        it is still timed side by side with the others.
 
     Returns:
       ``{name: {"min": s, "median": s}}``.
     """
+    rounds = rounds or {}
     times = {k: [] for k in fns}
     for fn in fns.values():
         block(fn())
-    for _ in range(repeats):
+    for i in range(repeats):
         for k, fn in fns.items():
-            times[k].append(wall(fn))
+            if i < rounds.get(k, repeats):
+                times[k].append(wall(fn))
     return {k: {"min": min(v), "median": float(np.median(v))} for k, v in times.items()}
 
 

@@ -1,12 +1,17 @@
-"""The peers: EKF-P as a user would write it without jaxcdpr, each timed and checked.
+"""The peers: EKF-P as a user would write it without jaxcdpr, each given its best fair form.
 
-- a hand-written NumPy loop, with the analytic Jacobian or forward differences;
-- filterpy's ``ExtendedKalmanFilter`` on the same NumPy model (if installed);
-- dynamax's ``extended_kalman_filter`` on jaxcdpr's dense transition (if installed).
+- a hand-written NumPy loop, with the analytic Jacobian or forward differences, one model
+  evaluation per step for the value and the analytic Jacobian together;
+- filterpy's ``ExtendedKalmanFilter`` on the same NumPy model (if installed), also one model
+  evaluation per step;
+- dynamax's ``extended_kalman_filter`` (if installed) on the same transition twice: with
+  ``jax.jacfwd`` of it (``dynamax``, what a user would write) and with jaxcdpr's analytic
+  Jacobian given through ``jax.custom_jvp`` (``dynamax_analytic``: the same model work as
+  jaxcdpr, so the ratio is the filter's own).
 
-``pip install -e ".[bench]"`` installs the optional two. :func:`estimators` gives each peer's
-run as a function of nothing (the test checks they equal jaxcdpr's estimates);
-:func:`measure` times them against jaxcdpr's per-step time.
+``pip install -e ".[bench]"`` installs the optional ones. :func:`estimators` gives each peer's
+run as a function of nothing (the test checks they equal jaxcdpr's estimates); :func:`measure`
+times them and jaxcdpr in one interleaved race (:func:`benchmarks.harness.race`).
 """
 
 from __future__ import annotations
@@ -15,28 +20,34 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.harness import aot, block, log, wall
+from benchmarks.harness import aot, block, log, race
 from benchmarks.scenario import Scenario, euler_transition, observer
 from jaxcdpr.formulations import PenaltyParams
-from jaxcdpr.model import measurement_indices
+from jaxcdpr.model import measurement_indices, transition
 
 __all__ = [
     "NumpyPenaltyModel",
     "numpy_ekf",
     "filterpy_ekf",
     "dynamax_ekf",
+    "analytic_transition",
     "estimators",
     "measure",
 ]
 
 NOTES = {
-    "numpy": "hand-written NumPy loop, analytic Jacobian (Joseph form)",
-    "numpy_fd": "hand-written NumPy loop, forward-difference Jacobian (14 extra model calls)",
-    "filterpy": "filterpy.kalman.ExtendedKalmanFilter, predict_x overridden with the NumPy "
-    "model, analytic NumPy Jacobian",
-    "dynamax": "dynamax.nonlinear_gaussian_ssm.extended_kalman_filter on jaxcdpr's transition "
-    "(jacfwd inside dynamax) and encoder measurement, angles in mrad (see "
-    "dynamax_raw_units_max_abs_diff)",
+    "numpy": "hand-written NumPy loop, analytic Jacobian, one model evaluation per step for "
+    "f and F together (Joseph form)",
+    "numpy_fd": "hand-written NumPy loop, forward-difference Jacobian (15 model calls per step, "
+    "f reused)",
+    "filterpy": "filterpy.kalman.ExtendedKalmanFilter, predict_x overridden to return the value "
+    "computed with the analytic NumPy Jacobian (one model evaluation per step)",
+    "dynamax": "dynamax.nonlinear_gaussian_ssm.extended_kalman_filter on the dense Euler "
+    "transition of the same accelerations, F by jax.jacfwd inside dynamax (as a user would "
+    "write it); angles in mrad (see dynamax_raw_units_max_abs_diff)",
+    "dynamax_analytic": "the same dynamax filter on jaxcdpr's transition with its analytic "
+    "Jacobian given through jax.custom_jvp (jacfwd then returns F = I + dt [[A], [I, 0]]): "
+    "the same model work as jaxcdpr",
 }
 
 
@@ -78,10 +89,15 @@ class NumpyPenaltyModel:
 
     def jacobian_analytic(self, x, u):
         """``F = I + dt [[d qdd/d[qd, q]], [I, 0]]`` from the analytic derivative of eq. (8)."""
+        return self.value_and_jacobian(x, u)[1]
+
+    def value_and_jacobian(self, x, u):
+        """``(f(x, u), F)`` from one evaluation of the model (the Jacobian reuses ``qdd``)."""
         d, n = self.d, self.n
         k = d + n
         qd, q = x[:k], x[k:]
         qdd, J, lam, lhs, v, w = self.accel(q, qd, u)
+        fx = x + self.dt * np.concatenate([qdd, qd])
         r, c, s = self.r, 2 * self.xi * self.omega, self.omega**2
         rhs_v = np.zeros((n, k))
         rhs_v[:, :d] = 4.0 * qd[:d]
@@ -99,10 +115,14 @@ class NumpyPenaltyModel:
         F = np.eye(2 * k)
         F[:k] += self.dt * A
         F[k:, :k] += self.dt * np.eye(k)
-        return F
+        return fx, F
 
     def jacobian_fd(self, x, u):
-        """Forward differences, one model call per state (steps ``sqrt(eps) max(1, |x_j|)``)."""
+        """Forward differences (steps ``sqrt(eps) max(1, |x_j|)``)."""
+        return self.value_and_jacobian_fd(x, u)[1]
+
+    def value_and_jacobian_fd(self, x, u):
+        """``(f(x, u), F)`` with ``F`` by forward differences: ``1 + nx`` model calls."""
         fx = self.f(x, u)
         F = np.empty((x.size, x.size))
         for j in range(x.size):
@@ -110,11 +130,12 @@ class NumpyPenaltyModel:
             xp = x.copy()
             xp[j] += h
             F[:, j] = (self.f(xp, u) - fx) / h
-        return F
+        return fx, F
 
 
-def numpy_ekf(model: NumpyPenaltyModel, Q, R, x0, P0, ys, us, jacobian, idx):
-    """A plain NumPy EKF loop with the library's conventions (update, then predict; Joseph)."""
+def numpy_ekf(Q, R, x0, P0, ys, us, value_and_jacobian, idx):
+    """A plain NumPy EKF loop with the library's conventions (update, then predict; Joseph);
+    ``value_and_jacobian(x, u) -> (f(x, u), F)``."""
     x, P = np.array(x0), np.array(P0)
     nx = x.size
     eye = np.eye(nx)
@@ -129,19 +150,19 @@ def numpy_ekf(model: NumpyPenaltyModel, Q, R, x0, P0, ys, us, jacobian, idx):
         P = IKH @ P @ IKH.T + K @ R @ K.T
         P = 0.5 * (P + P.T)
         means[t] = x
-        F = jacobian(x, us[t])
-        x = model.f(x, us[t])
+        x, F = value_and_jacobian(x, us[t])
         P = F @ P @ F.T + Q
     return means
 
 
 def filterpy_ekf(model: NumpyPenaltyModel, Q, R, x0, P0, ys, us, idx):
-    """filterpy's ExtendedKalmanFilter on the same NumPy model (predict_x overridden)."""
+    """filterpy's ExtendedKalmanFilter on the same NumPy model: ``F`` and ``f(x)`` from one
+    model evaluation before ``predict``, whose ``predict_x`` takes that value."""
     from filterpy.kalman import ExtendedKalmanFilter
 
     class CableRobotEKF(ExtendedKalmanFilter):
         def predict_x(self, u=0):
-            self.x = model.f(self.x, u)
+            self.x = self.x_next
 
     nx = x0.size
     H = np.zeros((idx.size, nx))
@@ -152,14 +173,37 @@ def filterpy_ekf(model: NumpyPenaltyModel, Q, R, x0, P0, ys, us, idx):
     for t in range(ys.shape[0]):
         ekf.update(ys[t], HJacobian=lambda x: H, Hx=lambda x: x[idx])
         means[t] = ekf.x
-        ekf.F = model.jacobian_analytic(ekf.x, us[t])
+        ekf.x_next, ekf.F = model.value_and_jacobian(ekf.x, us[t])
         ekf.predict(us[t])
     return means
 
 
-def dynamax_ekf(sc: Scenario, scale: float = 1e3):
+def analytic_transition(sc: Scenario, opts, params):
+    """``f(x, u)``: jaxcdpr's transition mean with ``jax.custom_jvp`` giving its analytic
+    Jacobian, so ``jax.jacfwd(f)`` (as dynamax calls it) returns ``F = I + dt [[A], [I, 0]]``
+    from the same model evaluation as jaxcdpr's step. Only ``x`` is differentiable."""
+
+    @jax.custom_jvp
+    def f(x, u):
+        return transition(sc.robot, opts, params, x, u).mean
+
+    def f_jvp(primals, tangents):
+        x, u = primals
+        dx, du = tangents
+        if not isinstance(du, jax.custom_derivatives.SymbolicZero):
+            raise NotImplementedError("analytic_transition: no derivative in u")
+        step = transition(sc.robot, opts, params, x, u)
+        return step.mean, step.jacobian.dense() @ dx
+
+    f.defjvp(f_jvp, symbolic_zeros=True)
+    return f
+
+
+def dynamax_ekf(sc: Scenario, scale: float = 1e3, analytic: bool = False):
     """``(ys, us) -> means`` of dynamax's EKF on EKF-P's model (unjitted), or a string saying
-    why not. ``scale``: the unit of the angles given to dynamax (1e3: mrad).
+    why not. ``scale``: the unit of the angles given to dynamax (1e3: mrad); ``analytic``:
+    the transition of :func:`analytic_transition` (else :func:`euler_transition`, ``F`` by
+    ``jax.jacfwd``).
 
     dynamax uses ``u_t`` for the transition into ``t`` (ours: ``u_k`` from ``k`` to ``k + 1``),
     so the inputs are shifted by one. Its ``psd_solve`` adds ``1e-9 I`` to ``S``, 1e-4 of our
@@ -175,7 +219,10 @@ def dynamax_ekf(sc: Scenario, scale: float = 1e3):
     finally:  # dynamax sets a global matmul precision on import; put ours back
         jax.config.update("jax_default_matmul_precision", precision)
     opts, params = observer(sc, "EKF-P")
-    f = euler_transition(sc.robot, opts, params)
+    if analytic:
+        f = analytic_transition(sc, opts, params)
+    else:
+        f = euler_transition(sc.robot, opts, params)
     idx = jnp.asarray(measurement_indices(sc.robot, opts))
 
     def run(ys, us):
@@ -196,12 +243,22 @@ def _numpy_args(sc: Scenario):
     return model, tuple(np.asarray(a) for a in arrays), idx
 
 
+def _dynamax_runs(sc: Scenario) -> dict:
+    """``{"dynamax": run, "dynamax_analytic": run}`` (``run: (ys, us) -> means``) or reasons."""
+    return {"dynamax": dynamax_ekf(sc), "dynamax_analytic": dynamax_ekf(sc, analytic=True)}
+
+
+def _jitted_peer(run, sc: Scenario):
+    jitted = jax.jit(run)
+    return lambda: np.asarray(jitted(sc.ys, sc.us))
+
+
 def estimators(sc: Scenario) -> dict:
     """``{peer: () -> means (T, nx)}`` for every peer available; ``{peer: reason}`` otherwise."""
     model, args, idx = _numpy_args(sc)
     out = {
-        "numpy": lambda: numpy_ekf(model, *args, model.jacobian_analytic, idx),
-        "numpy_fd": lambda: numpy_ekf(model, *args, model.jacobian_fd, idx),
+        "numpy": lambda: numpy_ekf(*args, model.value_and_jacobian, idx),
+        "numpy_fd": lambda: numpy_ekf(*args, model.value_and_jacobian_fd, idx),
     }
     try:
         import filterpy  # noqa: F401
@@ -209,45 +266,56 @@ def estimators(sc: Scenario) -> dict:
         out["filterpy"] = f"not installed: {err}"
     else:
         out["filterpy"] = lambda: filterpy_ekf(model, *args, idx)
-    dyn = dynamax_ekf(sc)
-    if isinstance(dyn, str):
-        out["dynamax"] = dyn
-    else:
-        jitted = jax.jit(dyn)
-        out["dynamax"] = lambda: np.asarray(jitted(sc.ys, sc.us))
+    for name, run in _dynamax_runs(sc).items():
+        if isinstance(run, str):
+            out[name] = run
+        else:
+            out[name] = _jitted_peer(run, sc)
     return out
 
 
-def measure(sc: Scenario, reference: np.ndarray, jax_step_us: float, repeats: int) -> dict:
-    """Each peer's time per step, its ratio to ``jax_step_us`` and the largest difference of
-    its estimates from ``reference`` (jaxcdpr's EKF-P means)."""
-    out = {"peers_step_us": {}, "peers_ratio": {}, "peers_max_abs_diff": {}, "peers_notes": {}}
-    reps = {"numpy": max(2, repeats // 4), "numpy_fd": 2, "filterpy": max(2, repeats // 4),
-            "dynamax": repeats}  # fmt: skip
+#: Repeats of a peer in the race, as a fraction of the jitted programs' (the NumPy loops take
+#: 0.3-1 s a run; they are timed in the first rounds, interleaved with the rest).
+SLOW_SHARE = {"numpy": 4, "filterpy": 4, "numpy_fd": 10}
+
+
+def measure(sc: Scenario, jaxcdpr_run, reference: np.ndarray, repeats: int) -> dict:
+    """Each peer's time per step, in one interleaved race with ``jaxcdpr_run`` (a function of
+    nothing: jaxcdpr's compiled EKF-P on the scenario), its ratio to jaxcdpr's time and the
+    largest difference of its estimates from ``reference`` (jaxcdpr's EKF-P means)."""
+    out = {"peers_step_us": {}, "peers_ratio": {}, "peers_max_abs_diff": {}, "peers_notes": {},
+           "peers_compile_s": {}}  # fmt: skip
     runs = estimators(sc)
-    dyn = runs.get("dynamax")
-    if callable(dyn):  # compiled ahead of time, to report the compile time
-        run = dynamax_ekf(sc)
-        compiled, out["dynamax_compile_s"] = aot(jax.jit(run), sc.ys, sc.us)
-        runs["dynamax"] = lambda: np.asarray(block(compiled(sc.ys, sc.us)))
+    for name, run in _dynamax_runs(sc).items():  # compiled ahead of time, for the compile time
+        if callable(run):
+            compiled, out["peers_compile_s"][name] = aot(jax.jit(run), sc.ys, sc.us)
+            runs[name] = lambda c=compiled: np.asarray(block(c(sc.ys, sc.us)))
+    if callable(runs["dynamax"]):
         raw = jax.jit(dynamax_ekf(sc, scale=1.0))
         out["dynamax_raw_units_max_abs_diff"] = float(
             np.max(np.abs(np.asarray(raw(sc.ys, sc.us)) - reference))
         )
+    timed_fns, rounds = {"jaxcdpr": jaxcdpr_run}, {}
     for name, fn in runs.items():
         if isinstance(fn, str):
             out["peers_step_us"][name] = None
             out["peers_notes"][name] = fn
             continue
-        means = fn()
-        t = min(wall(fn) for _ in range(reps[name]))
-        out["peers_step_us"][name] = 1e6 * t / sc.steps
-        out["peers_ratio"][name] = out["peers_step_us"][name] / jax_step_us
-        out["peers_max_abs_diff"][name] = float(np.max(np.abs(means - reference)))
+        out["peers_max_abs_diff"][name] = float(np.max(np.abs(fn() - reference)))
+        timed_fns[name] = fn
+        rounds[name] = max(2, repeats // SLOW_SHARE.get(name, 1))
+    log(f"[peers] racing {', '.join(timed_fns)} ({repeats} rounds)")
+    t = race(timed_fns, repeats, rounds=rounds)
+    out["peers_jaxcdpr_step_us"] = 1e6 * t["jaxcdpr"]["min"] / sc.steps
+    for name in timed_fns:
+        if name == "jaxcdpr":
+            continue
+        out["peers_step_us"][name] = 1e6 * t[name]["min"] / sc.steps
+        out["peers_ratio"][name] = t[name]["min"] / t["jaxcdpr"]["min"]
         out["peers_notes"][name] = NOTES[name]
         log(
             f"[peers] {name}: {out['peers_step_us'][name]:.1f} us/step "
-            f"({out['peers_ratio'][name]:.1f}x jaxcdpr), max |diff| "
-            f"{out['peers_max_abs_diff'][name]:.1e}"
+            f"({out['peers_ratio'][name]:.1f}x jaxcdpr's {out['peers_jaxcdpr_step_us']:.2f}), "
+            f"max |diff| {out['peers_max_abs_diff'][name]:.1e}"
         )
     return out

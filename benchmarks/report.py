@@ -8,50 +8,55 @@ from pathlib import Path
 __all__ = ["TARGETS", "targets_table", "markdown", "write"]
 
 TARGETS = {
-    "step_us": 10.0,
-    "vs_dynamax": 3.0,
+    "step_us": 3.0,
+    "vs_dynamax_analytic": 3.0,
     "vs_numpy": 20.0,
-    "batched_steps_per_s": 5e5,
-    "floor_ratio": 10.0,
+    "batched_steps_per_s": 1.5e6,
+    "floor_ratio": 8.0,
     "compile_s": 2.0,
+    "estimator_p99_us": 100.0,
 }
 
 
+def _ratio_row(r: dict, peer: str, label: str, target: float):
+    us = r["peers_step_us"].get(peer)
+    if us is None:
+        return (label, f"n/a ({r['peers_notes'].get(peer, 'not run')})", None)
+    ratio = r["peers_ratio"][peer]
+    return (label, f"{ratio:.2f}x ({us:.1f} us vs {r['peers_jaxcdpr_step_us']:.2f} us, same race)",
+            ratio >= target)  # fmt: skip
+
+
 def targets_table(r: dict) -> list[dict]:
-    """SPEC section 4's targets: ``[{target, measured, met}]`` (``met`` None: not measured)."""
+    """Issue 16's targets: ``[{target, measured, met}]`` (``met`` None: not measured)."""
     step = r["step_us"]
     rows = [
-        ("one EKF step <= 10 us (one trajectory)",
+        (f"one EKF step <= {TARGETS['step_us']:g} us (one trajectory, every output)",
          f"EKF-P {step['EKF-P']:.2f} us, EKF-UK {step['EKF-UK']:.2f} us",
          max(step.values()) <= TARGETS["step_us"]),
+        _ratio_row(r, "dynamax_analytic", "faster than dynamax with the same analytic Jacobian "
+                   ">= 3x", TARGETS["vs_dynamax_analytic"]),
+        _ratio_row(r, "numpy", "faster than the NumPy loop (one model evaluation per step) "
+                   ">= 20x", TARGETS["vs_numpy"]),
     ]  # fmt: skip
-    dyn = r["peers_step_us"].get("dynamax")
-    rows.append(
-        (
-            "faster than dynamax >= 3x",
-            "n/a (not installed)" if dyn is None else f"{r['peers_ratio']['dynamax']:.2f}x",
-            None if dyn is None else r["peers_ratio"]["dynamax"] >= TARGETS["vs_dynamax"],
-        )
-    )
-    rows.append(
-        (
-            "faster than the NumPy loop >= 20x",
-            f"{r['peers_ratio']['numpy']:.1f}x",
-            r["peers_ratio"]["numpy"] >= TARGETS["vs_numpy"],
-        )
-    )
     best = max(max(v.values()) for v in r["batched_filter_steps_per_s"].values())
     rows.append(
         (
-            "batched >= 500k filter-steps/s (every core)",
+            f"batched >= {TARGETS['batched_steps_per_s'] / 1e6:g}M filter-steps/s (every core)",
             f"{best / 1e3:.0f}k",
             best >= TARGETS["batched_steps_per_s"],
         )
     )
     ratio = max(r["time_over_floor"].values())
-    rows.append(("within 10x of the FLOP floor", f"{ratio:.1f}x", ratio <= TARGETS["floor_ratio"]))
+    rows.append((f"within {TARGETS['floor_ratio']:g}x of the floor at the single-core DGEMM "
+                 f"peak", f"{ratio:.1f}x", ratio <= TARGETS["floor_ratio"]))  # fmt: skip
     comp = max(r["compile_s"].values())
     rows.append(("compile <= 2 s per observer", f"{comp:.2f} s", comp <= TARGETS["compile_s"]))
+    lat = r.get("estimator_update_us")
+    if lat:
+        rows.append((f"Estimator.update p99 < {TARGETS['estimator_p99_us']:g} us (from Python)",
+                     f"median {lat['median']:.1f} us, p99 {lat['p99']:.1f} us",
+                     lat["p99"] < TARGETS["estimator_p99_us"]))  # fmt: skip
     return [{"target": a, "measured": b, "met": c} for a, b, c in rows]
 
 
@@ -69,33 +74,46 @@ def markdown(r: dict) -> str:
         "",
         "## One trajectory (jitted, the step inside `lax.scan`)",
         "",
-        "| observer | per step [us] | whole run [ms] | compile [s] | floor [us] | time / floor |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| observer | per step [us] | means only | without tensions | whole run [ms] | "
+        "compile [s] | floor [us] | time / floor |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name in r["step_us"]:
         lines.append(
-            f"| {name} | {r['step_us'][name]:.2f} | {r['run_ms'][name]:.1f} | "
+            f"| {name} | {r['step_us'][name]:.2f} | {r['step_us_means_only'][name]:.2f} | "
+            f"{r['step_us_without_tensions'][name]:.2f} | {r['run_ms'][name]:.1f} | "
             f"{r['compile_s'][name]:.2f} | {r['floor_us'][name]:.2f} | "
             f"{r['time_over_floor'][name]:.1f}x |"
         )
     fl = r["floor"]
+    small = fl["small_products_flop_per_s"]
+    lat = r["estimator_update_us"]
     lines += [
+        "",
+        f"Per step: `filter_run` with every output (means, variances, NIS, tensions, "
+        f"log-likelihoods); 'means only' returns the means alone (XLA drops the rest); "
+        f"'without tensions' every output but the tensions. `Estimator.update` called from "
+        f"Python per sample: median {lat['median']:.1f} us, p99 {lat['p99']:.1f} us.",
         "",
         f"Floor: {fl['flops_per_step']['total']} flop per step counted by hand (model "
         f"{fl['flops_per_step']['model']}, Jacobian {fl['flops_per_step']['jacobian']}, covariance "
         f"predict {fl['flops_per_step']['covariance_predict']}, update "
-        f"{fl['flops_per_step']['update']}; the dense generic step is about "
-        f"{fl['dense_flops_per_step']}) over the best rate measured here for 14 x 14 float64 "
-        f"products, {fl['rates_flop_per_s']['peak'] / 1e9:.2f} Gflop/s (a dependent chain in "
-        f"`lax.scan` {fl['rates_flop_per_s']['scan_chain_14x14'] / 1e9:.2f}, a batch in XLA "
-        f"{fl['rates_flop_per_s']['xla_batched_14x14'] / 1e9:.2f}, in NumPy "
-        f"{fl['rates_flop_per_s']['numpy_batched_14x14'] / 1e9:.2f}).",
+        f"{fl['flops_per_step']['update']}; XLA counts "
+        + ", ".join(f"{k} {v:.0f}" for k, v in fl["xla_flops"].items())
+        + f" for the compiled step; the dense generic step is about "
+        f"{fl['dense_flops_per_step']}) over the single-core DGEMM peak measured in this run, "
+        f"{fl['peak_gflops']:.1f} Gflop/s (sizes "
+        + ", ".join(f"{k}: {v:.1f}" for k, v in fl["dgemm_gflops_by_size"].items())
+        + f"; for 14 x 14 products: a dependent chain in `lax.scan` "
+        f"{small['scan_chain_14x14'] / 1e9:.2f}, a batch in XLA "
+        f"{small['xla_batched_14x14'] / 1e9:.2f}, in NumPy "
+        f"{small['numpy_batched_14x14'] / 1e9:.2f}).",
         "",
-        "## Against what a user would use instead (EKF-P's model and motion)",
+        "## Against what a user would use instead (EKF-P's model and motion, one race)",
         "",
         "| implementation | per step [us] | slower than jaxcdpr | max abs diff of estimates |",
         "| --- | --- | --- | --- |",
-        f"| jaxcdpr (fast path) | {r['step_us']['EKF-P']:.2f} | 1 | - |",
+        f"| jaxcdpr (`filter_run`, every output) | {r['peers_jaxcdpr_step_us']:.2f} | 1 | - |",
     ]
     for name, us in r["peers_step_us"].items():
         if us is None:
@@ -111,6 +129,11 @@ def markdown(r: dict) -> str:
             f"- dynamax with the angles in rad differs by {r['dynamax_raw_units_max_abs_diff']:.1e}"
             ": its `psd_solve` adds `1e-9 I` to `S`, 1e-4 of `R` here."
         )
+    smooth = {k: v for k, v in r.get("smoother_step_us", {}).items() if v is not None}
+    if smooth:
+        lines += ["", "Fixed-interval RTS smoother per step (from `benchmarks/smoothing.py`, raced "
+                  "there with the filter): " + ", ".join(f"{k} {v:.2f} us" for k, v in
+                                                        smooth.items()) + "."]  # fmt: skip
     lines += [
         "",
         "## Batched: a sweep's per-draw program (vmap over draws, shard_map over devices, chunks "

@@ -6,11 +6,15 @@ Everything runs on the paper's robot and motion (SPEC section 2: 2 s at 1 kHz, 2
 steps, float64), on the CPU unless JAX sees a GPU, with one host device per core. It measures:
 
 1. per-step latency, whole-run time and compile time of one jitted ``filter_run`` of EKF-P and
-   EKF-UK, and the hot path's optimisations one by one (:mod:`benchmarks.single`);
-2. the batched throughput of a sweep's per-draw program and the cost of a tuning gradient
+   EKF-UK (every output), without the tensions, and the hot path's optimisations one by one;
+   ``Estimator.update``'s latency from Python (:mod:`benchmarks.single`);
+2. the same EKF-P as a NumPy loop, filterpy, dynamax with ``jacfwd`` and dynamax with the
+   analytic Jacobian, raced against jaxcdpr (:mod:`benchmarks.peers`);
+3. a floor: the step's flops (by hand, cross-checked against XLA's count of the compiled step)
+   over the single-core DGEMM rate measured in the run (:mod:`benchmarks.flops`);
+4. the batched throughput of a sweep's per-draw program and the cost of a tuning gradient
    (:mod:`benchmarks.batched`);
-3. the same EKF-P as a NumPy loop, filterpy and dynamax (:mod:`benchmarks.peers`);
-4. a floor: the step's flops over the best measured rate (:mod:`benchmarks.flops`).
+5. the smoother's step from ``benchmarks/smoothing.py`` when it provides it (else null).
 
 Timings are the minimum over interleaved repeats (:mod:`benchmarks.harness`). It writes
 ``results.json`` and ``results.md`` (:mod:`benchmarks.report`) to ``--out``, by default the
@@ -30,6 +34,7 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: make the package `benchmarks` importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks import batched, flops, harness, peers, report, scenario, single  # noqa: E402
@@ -59,6 +64,24 @@ def configure_jax() -> None:
     jax.config.update("jax_enable_x64", True)
 
 
+def smoother_step_us(sc, repeats) -> dict:
+    """``{"EKF-P": us, ..}``: the fixed-interval smoother's time per step, from
+    :mod:`benchmarks.smoothing` (its ``step_us(sc, repeats)``, else the ``"smoother"`` rows of
+    its ``cost(repeats)``, timed there interleaved with the filter); ``{"EKF-P": None}`` when
+    that module or the smoother is not available."""
+    try:
+        from benchmarks import smoothing
+
+        if hasattr(smoothing, "step_us"):
+            res = smoothing.step_us(sc, repeats)
+            return res if isinstance(res, dict) else {"EKF-P": float(res)}
+        rows = smoothing.cost(repeats)
+        return {k: v["smoother"]["min_us"] for k, v in rows.items() if isinstance(v, dict)}
+    except Exception as err:  # noqa: BLE001 - another module's work in progress: recorded, not fatal
+        harness.log(f"[smoother] not measured: {type(err).__name__}: {err}")
+        return {"EKF-P": None}
+
+
 def run_all(steps, repeats, sizes, draws, rungs=None, uk=None, variants=None) -> dict:
     """Every measurement on the paper scenario (cut to ``steps``), as ``results.json``'s dict
     (the arguments as :data:`CONFIGS`)."""
@@ -68,13 +91,18 @@ def run_all(steps, repeats, sizes, draws, rungs=None, uk=None, variants=None) ->
     harness.log(f"machine: {results['machine']}")
     results.update(single.single_trajectory(sc, repeats, rungs))
     results.update(single.uk_methods(sc, repeats, uk))
+    results["estimator_update_us"] = single.estimator_latency(sc)
     opts, params = scenario.observer(sc, "EKF-P")
-    reference = np.asarray(scenario.fast_program(sc, opts)(sc.robot, params, sc.ys, sc.us))
-    results.update(peers.measure(sc, reference, results["step_us"]["EKF-P"], repeats))
-    fl = flops.floor(sc.robot.d, sc.robot.n, results["step_us"], repeats)
+    args = (sc.robot, params, sc.ys, sc.us)
+    full, _ = harness.aot(jax.jit(scenario.full_program(sc, opts)), *args)
+    reference = np.asarray(full(*args)[1].means)
+    results.update(peers.measure(sc, lambda: full(*args), reference, repeats))
+    fl = flops.floor(sc.robot.d, sc.robot.n, results["step_us"], repeats,
+                     single.step_flops_xla(sc))  # fmt: skip
     results["floor_us"] = fl["floor_us"]
     results["time_over_floor"] = fl["time_over_floor"]
     results["floor"] = fl
+    results["smoother_step_us"] = smoother_step_us(sc, repeats)
     results.update(batched.batched(sc, sizes, max(2, repeats // 5), variants))
     cores = os.cpu_count() or 1
     results["batched_time_over_floor"] = {

@@ -6,7 +6,11 @@ SPEC section 2: the paper's robot and motion (2 s at 1 kHz, 2001 filter steps), 
 
 The programs all take ``(robot, params, ys, us)`` and return the filtered means ``(T, nx)``:
 
-- :func:`fast_program`: :func:`jaxcdpr.filtering.filter_run` (the library's only path);
+- :func:`fast_program`: :func:`jaxcdpr.filtering.filter_run` (the library's only path), its
+  means (XLA drops the outputs not returned);
+- :func:`full_program`: ``filter_run`` with every output of the contract (means, variances,
+  NIS, tensions, log-likelihoods): what a user gets, and the headline's program;
+- :func:`no_tension_program`: the same step without the tensions (their cost);
 - :func:`generic_program`: the generic :func:`jaxcdpr.ekf.extended_kalman_filter` on the dense
   forward-Euler transition of the formulation's plain ``accel`` (:func:`euler_transition`),
   ``jax.jacfwd`` for ``F`` and ``h(x) = x[idx]``, optionally with ``F`` from a second
@@ -26,7 +30,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcdpr.ekf import extended_kalman_filter
-from jaxcdpr.filtering import filter_init, filter_run
+from jaxcdpr.filtering import _step, filter_init, filter_run
 from jaxcdpr.formulations import Formulation, join_state
 from jaxcdpr.model import augmented_robot, measurement_indices, rest_state, split_estimate
 from jaxcdpr.motion import plan_motion
@@ -42,6 +46,8 @@ __all__ = [
     "observer",
     "euler_transition",
     "fast_program",
+    "full_program",
+    "no_tension_program",
     "generic_program",
     "structured_program",
     "draw_models",
@@ -121,6 +127,29 @@ def _fast_means(robot, params, ys, us, *, opts, x0, checkpoint=False):
 def fast_program(sc: Scenario, opts: ObserverOptions, *, checkpoint: bool = False):
     """``(robot, params, ys, us) -> means``: ``filter_run`` (``opts`` static), unjitted."""
     return functools.partial(_fast_means, opts=opts, x0=sc.x0, checkpoint=checkpoint)
+
+
+def _full_run(robot, params, ys, us, *, opts, x0):
+    return filter_run(robot, opts, params, filter_init(robot, opts, params, x0), ys, us)
+
+
+def full_program(sc: Scenario, opts: ObserverOptions):
+    """``(robot, params, ys, us) -> (state, FilterRun)``: ``filter_run``, every output."""
+    return functools.partial(_full_run, opts=opts, x0=sc.x0)
+
+
+def _no_tension_run(robot, params, ys, us, *, opts, x0):
+    def body(state, inputs):
+        state, est, _ = _step(robot, opts, params, state, *inputs)
+        return state, (est.mean, est.variance, est.nis, est.log_likelihood)
+
+    return jax.lax.scan(body, filter_init(robot, opts, params, x0), (ys, us))
+
+
+def no_tension_program(sc: Scenario, opts: ObserverOptions):
+    """:func:`full_program` without the tensions (the step's private ``_step``, its tensions
+    output dropped, so XLA removes their computation)."""
+    return functools.partial(_no_tension_run, opts=opts, x0=sc.x0)
 
 
 def structured_program(sc: Scenario, opts: ObserverOptions):

@@ -1,6 +1,8 @@
 """Sensitivity study: RMS estimation error vs model mismatch and vs encoder resolution.
 
     python benchmarks/sensitivity.py [--draws 128] [--out benchmarks/out]
+    python benchmarks/sensitivity.py --robot ROBOT.toml --to X Y [Z] [--from X Y [Z]]
+        [--duration 2] [--counts 600 2048 8192] [--dt 4e-3 2e-3 1e-3] [--target 1e-3]
 
 Two axes, both EKFs, Monte-Carlo over mass draws (vmapped and sharded, :mod:`jaxcdpr.sweep`):
 1. the spread of the observers' mass error, ``m, Jm x 1 + U[0, spread]`` (inertia only, as the
@@ -9,6 +11,12 @@ Two axes, both EKFs, Monte-Carlo over mass draws (vmapped and sharded, :mod:`jax
    resolution is a new "real system" run (the quantization changes) and its own ``R``.
 It also measures the throughput of the vmapped sweep against a Python loop over the same draws
 (side by side, in one run) and writes ``sensitivity.json`` and ``sensitivity.png`` to ``--out``.
+
+With ``--robot``: any robot file and motion; the grid of encoder resolutions (counts per
+revolution) and sample times of :func:`jaxcdpr.studies.resolution_study` (each cell a new
+"real system" and the observers' defaults for it), written as ``resolution.json`` and
+``resolution.png``: the median velocity RMS of EKF-P over the draws per cell against the
+``--target`` (1 mm/s), answering "which encoder and which loop rate do I need?".
 """
 
 from __future__ import annotations
@@ -48,15 +56,78 @@ def bands(rms: np.ndarray) -> dict:
     }
 
 
+def resolution_main(args, out: Path) -> None:
+    """``--robot``: the encoder-resolution x sample-time grid of any robot (see the docstring)."""
+    from jaxcdpr.robot import load_robot
+    from jaxcdpr.studies import resolution_study
+
+    robot = load_robot(args.robot)
+    if args.to is None or len(args.to) != robot.d:
+        sys.exit(f"--to: expected {robot.d} coordinates for {robot.name}")
+    result = resolution_study(
+        robot, args.to, start=args.from_, duration=args.duration, counts=args.counts,
+        dts=args.dt, draws=args.draws, spread=args.spread,
+        progress=lambda m: print(f"[sensitivity] {m}", file=sys.stderr, flush=True),
+    )  # fmt: skip
+    result["target"] = args.target
+    (out / "resolution.json").write_text(json.dumps(result, indent=2) + "\n")
+    plot_resolution(result, out / "resolution.png")
+    med = np.asarray(result["EKF-P"]["median"])
+    for i, c in enumerate(result["counts"]):
+        cells = "  ".join(f"{v:.2e}" for v in med[i])
+        print(f"{c:>7} counts/rev: EKF-P median |v| RMS {cells} m/s (dt {result['dt']})")
+    ok = [(c, t) for i, c in enumerate(result["counts"]) for j, t in enumerate(result["dt"])
+          if med[i, j] <= args.target]  # fmt: skip
+    print(f"cells at or below {args.target:g} m/s: {ok or 'none'}")
+    print(f"wrote {out / 'resolution.json'} and {out / 'resolution.png'}", file=sys.stderr)
+
+
+def plot_resolution(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    med = np.asarray(result["EKF-P"]["median"])
+    fk = np.asarray(result["FK"])
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for j, dt in enumerate(result["dt"]):
+        ax.plot(result["counts"], med[:, j], f"C{j}o-", label=f"EKF-P, dt {dt * 1e3:g} ms")
+        ax.plot(result["counts"], fk[:, j], f"C{j}:", lw=1)
+    ax.axhline(result["target"], color="k", lw=1, ls="--", label=f"{result['target']:g} m/s")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("encoder resolution [counts/rev]")
+    ax.set_ylabel("velocity RMS norm [m/s] (median; dotted: filtered FK)")
+    ax.set_title(f"{result['robot']}: which encoder and loop rate? ({result['draws']} draws, "
+                 f"{result['perturb']} x 1+U[0, {result['spread']:g}])", fontsize=9)  # fmt: skip
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--draws", type=int, default=128)
     parser.add_argument("--loop-draws", type=int, default=16)
     parser.add_argument("--out", default="benchmarks/out")
+    parser.add_argument("--robot", help="any robot file: the resolution x sample-time grid")
+    parser.add_argument("--to", type=float, nargs="+", help="end of the motion (--robot), m")
+    parser.add_argument("--from", dest="from_", type=float, nargs="+", help="start, m")
+    parser.add_argument("--duration", type=float, default=2.0, help="motion time, s")
+    parser.add_argument("--counts", type=int, nargs="+", default=[600, 2048, 8192, 32768])
+    parser.add_argument("--dt", type=float, nargs="+", default=[4e-3, 2e-3, 1e-3])
+    parser.add_argument("--spread", type=float, default=0.1, help="m, Jm x 1+U[0, spread]")
+    parser.add_argument("--target", type=float, default=1e-3, help="velocity RMS goal, m/s")
     args = parser.parse_args()
     jax.config.update("jax_enable_x64", True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.robot:
+        resolution_main(args, out)
+        return
 
     robot = paper_robot()
     study = StudyConfig(uk_method="cholesky")  # the paper scenario's options and parameters

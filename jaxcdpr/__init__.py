@@ -14,6 +14,8 @@ concept. Names are imported on first use, so ``import jaxcdpr`` is cheap.
 from __future__ import annotations
 
 import importlib
+import sys
+import types
 
 #: ``name -> submodule`` of every top-level name.
 _EXPORTS = {
@@ -48,6 +50,8 @@ _EXPORTS = {
     "filter_step": "filtering",
     "filter_run": "filtering",
     "Estimator": "filtering",
+    "smoother_run": "smoothing",
+    "SmootherRun": "smoothing",
     # simulation, baseline, metrics
     "plan_motion": "motion",
     "simulate": "simulate",
@@ -75,10 +79,23 @@ _EXPORTS = {
 
 __all__ = sorted(_EXPORTS)
 
-# Two names are also submodules: importing ``jaxcdpr.simulate`` (or ``jaxcdpr.sweep``) sets the
-# package attribute to the module, so these functions are bound eagerly, after their modules.
-from jaxcdpr.simulate import simulate  # noqa: E402, F401
-from jaxcdpr.sweep import sweep  # noqa: E402, F401
+#: Names that are also submodules: importing ``jaxcdpr.simulate`` (or ``jaxcdpr.sweep``) makes
+#: the import system set the package attribute to the module. :class:`_Package` ignores that, so
+#: the name stays the function, bound lazily like the others (eager binding imported JAX on
+#: ``import jaxcdpr``, e.g. for ``jaxcdpr --help``).
+_SHADOWED = frozenset({"simulate", "sweep"})
+
+
+class _Package(types.ModuleType):
+    """The package's module type: keeps :data:`_SHADOWED` names bound to their functions."""
+
+    def __setattr__(self, name, value):
+        if name in _SHADOWED and isinstance(value, types.ModuleType):
+            return  # the import system binding the submodule of the same name
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
 
 
 def __getattr__(name: str):

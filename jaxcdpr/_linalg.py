@@ -11,8 +11,10 @@ trajectory or under ``vmap``:
   (Written as a sum of outer products it would be plain elementwise work, which XLA fuses into
   every consumer, recomputing each entry once per consumer element that reads it: on the EKF's
   update and predict about 1.5x slower.) Batched (``custom_vmap``), it is one batched dot.
-- :func:`spd_inverse`: up to ``UNROLL_SOLVE`` rows the Cholesky factorisation is unrolled into
-  scalar (or, under ``vmap``, vector) arithmetic that XLA fuses into a few kernels; one LAPACK
+- :func:`spd_inverse`: up to ``UNROLL_COFACTOR`` rows the inverse is the adjugate over the
+  determinant (one division), up to ``UNROLL_SOLVE`` the Cholesky factorisation is unrolled;
+  both are scalar (or, under ``vmap``, vector) arithmetic that XLA fuses into a few kernels
+  (the Cholesky form into about seven: each reciprocal square root is its own). One LAPACK
   factor and two triangular solves per matrix cost more (about 1.2 us of the 5 us EKF step).
 
 Derivatives are defined with ordinary dots (``custom_jvp``): differentiating the unrolled forms
@@ -26,12 +28,22 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jax import Array
 
-__all__ = ["UNROLL", "UNROLL_SOLVE", "small_matmul", "small_matvec", "spd_inverse", "spd_solve"]
+__all__ = [
+    "UNROLL",
+    "UNROLL_SOLVE",
+    "UNROLL_COFACTOR",
+    "small_matmul",
+    "small_matvec",
+    "spd_inverse",
+    "spd_solve",
+]
 
 #: Longest contraction written as a fused broadcast product and reduction rather than a dot.
 UNROLL = 32
 #: Largest symmetric positive-definite matrix inverted by unrolled Cholesky (else LAPACK).
 UNROLL_SOLVE = 8
+#: Largest one inverted by its cofactors (one division, fewer kernels than the Cholesky form).
+UNROLL_COFACTOR = 4
 
 
 @jax.custom_batching.custom_vmap
@@ -107,6 +119,77 @@ def _spd_inverse_unrolled(a: Array) -> tuple[Array, Array]:
     return jnp.stack([jnp.stack(row, axis=-1) for row in inv], axis=-2), logdet
 
 
+def _spd_inverse_cofactor(a: Array) -> tuple[Array, Array]:
+    # a^-1 = adj(a) / det(a) from the cofactors of the lower triangle (n <= 4), for a leading
+    # batch of matrices (..., n, n). One division; positive definiteness by Sylvester's
+    # criterion on the leading minors, which the cofactors already hold (NaN otherwise, as
+    # the Cholesky form). Against the unrolled Cholesky: the same estimates to 3e-13 on the
+    # paper's EKF-P and EKF-UK (2001 steps), 8 fewer kernels per EKF step, 0.2-0.3 us of 5.
+    n = a.shape[-1]
+    e = [[a[..., max(i, j), min(i, j)] for j in range(n)] for i in range(n)]
+    if n == 1:
+        det = e[0][0]
+        low = {(0, 0): jnp.ones_like(det)}
+        minors = [det]
+    elif n == 2:
+        det = e[0][0] * e[1][1] - e[1][0] * e[1][0]
+        low = {(0, 0): e[1][1], (1, 0): -e[1][0], (1, 1): e[0][0]}
+        minors = [e[0][0], det]
+    elif n == 3:
+        c00 = e[1][1] * e[2][2] - e[2][1] * e[2][1]
+        c10 = e[2][1] * e[2][0] - e[1][0] * e[2][2]
+        c20 = e[1][0] * e[2][1] - e[1][1] * e[2][0]
+        c11 = e[0][0] * e[2][2] - e[2][0] * e[2][0]
+        c21 = e[1][0] * e[2][0] - e[0][0] * e[2][1]
+        m2 = e[0][0] * e[1][1] - e[1][0] * e[1][0]
+        det = e[0][0] * c00 + e[1][0] * c10 + e[2][0] * c20
+        low = {(0, 0): c00, (1, 0): c10, (2, 0): c20, (1, 1): c11, (2, 1): c21, (2, 2): m2}
+        minors = [e[0][0], m2, det]
+    else:
+        s0 = e[0][0] * e[1][1] - e[1][0] * e[0][1]
+        s1 = e[0][0] * e[1][2] - e[1][0] * e[0][2]
+        s2 = e[0][0] * e[1][3] - e[1][0] * e[0][3]
+        s3 = e[0][1] * e[1][2] - e[1][1] * e[0][2]
+        s4 = e[0][1] * e[1][3] - e[1][1] * e[0][3]
+        s5 = e[0][2] * e[1][3] - e[1][2] * e[0][3]
+        c5 = e[2][2] * e[3][3] - e[3][2] * e[2][3]
+        c4 = e[2][1] * e[3][3] - e[3][1] * e[2][3]
+        c3 = e[2][1] * e[3][2] - e[3][1] * e[2][2]
+        c2 = e[2][0] * e[3][3] - e[3][0] * e[2][3]
+        c1 = e[2][0] * e[3][2] - e[3][0] * e[2][2]
+        c0 = e[2][0] * e[3][1] - e[3][0] * e[2][1]
+        det = s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
+        m3 = e[2][0] * s3 - e[2][1] * s1 + e[2][2] * s0
+        low = {
+            (0, 0): e[1][1] * c5 - e[1][2] * c4 + e[1][3] * c3,
+            (1, 0): -e[1][0] * c5 + e[1][2] * c2 - e[1][3] * c1,
+            (1, 1): e[0][0] * c5 - e[0][2] * c2 + e[0][3] * c1,
+            (2, 0): e[1][0] * c4 - e[1][1] * c2 + e[1][3] * c0,
+            (2, 1): -e[0][0] * c4 + e[0][1] * c2 - e[0][3] * c0,
+            (2, 2): e[3][0] * s4 - e[3][1] * s2 + e[3][3] * s0,
+            (3, 0): -e[1][0] * c3 + e[1][1] * c1 - e[1][2] * c0,
+            (3, 1): e[0][0] * c3 - e[0][1] * c1 + e[0][2] * c0,
+            (3, 2): -e[3][0] * s3 + e[3][1] * s1 - e[3][2] * s0,
+            (3, 3): m3,
+        }
+        minors = [e[0][0], s0, m3, det]
+    pd = minors[0] > 0
+    for m in minors[1:]:
+        pd = pd & (m > 0)
+    rdet = jnp.where(pd, 1.0 / det, jnp.nan)
+    rows = [jnp.stack([low[max(i, j), min(i, j)] for j in range(n)], axis=-1) for i in range(n)]
+    inv = jnp.stack(rows, axis=-2) * rdet[..., None, None]
+    return inv, jnp.log(jnp.where(pd, det, jnp.nan))
+
+
+def _spd_inverse_small(a: Array) -> tuple[Array, Array]:
+    # (An optimization barrier on the cofactor form's result, so that XLA writes it once rather
+    # than fusing it into its consumers, measured 0.1 us slower per EKF step.)
+    if a.shape[-1] <= UNROLL_COFACTOR:
+        return _spd_inverse_cofactor(a)
+    return _spd_inverse_unrolled(a)
+
+
 def _spd_inverse_lapack(a: Array) -> tuple[Array, Array]:
     chol = jsl.cho_factor(a, lower=True)
     inv = jsl.cho_solve(chol, jnp.eye(a.shape[-1], dtype=a.dtype))
@@ -118,7 +201,7 @@ def _spd_inverse(a: Array) -> tuple[Array, Array]:
     # One matrix: unrolled too, as LAPACK's factor and two solves are three kernels that the
     # rest of the step cannot fuse with (about 1.2 us of a 5 us EKF step here).
     if a.shape[-1] <= UNROLL_SOLVE:
-        return _spd_inverse_unrolled(a)
+        return _spd_inverse_small(a)
     return _spd_inverse_lapack(a)
 
 
@@ -129,7 +212,7 @@ def _spd_inverse_vmap(axis_size, in_batched, a):
     # applied to the batch directly (vmapping the one-matrix form measured ~10% slower).
     del axis_size, in_batched
     if a.shape[-1] <= UNROLL_SOLVE:
-        return _spd_inverse_unrolled(a), (True, True)
+        return _spd_inverse_small(a), (True, True)
     return jax.vmap(_spd_inverse_lapack)(a), (True, True)
 
 
@@ -137,10 +220,12 @@ def _spd_inverse_vmap(axis_size, in_batched, a):
 def spd_inverse(a: Array) -> tuple[Array, Array]:
     """``(a^-1, log det a)`` of a symmetric positive-definite ``(n, n)`` matrix, by Cholesky.
 
-    Matrices of up to ``UNROLL_SOLVE`` rows are factored by unrolled elementwise arithmetic
-    (over the batch under ``vmap``), larger ones by LAPACK (a factor and two triangular
-    solves). Equal to ``cho_solve(cho_factor(a), I)`` to rounding; NaN where ``a`` is not
-    positive definite. Only the lower triangle of ``a`` is read.
+    Matrices of up to ``UNROLL_COFACTOR`` rows are inverted by their cofactors, up to
+    ``UNROLL_SOLVE`` rows factored by unrolled Cholesky, both elementwise arithmetic (over the
+    batch under ``vmap``), larger ones by LAPACK (a factor and two triangular
+    solves). Equal to ``cho_solve(cho_factor(a), I)`` to rounding (for a well-conditioned
+    ``a``: the cofactor form's error grows with the condition number like the others');
+    NaN where ``a`` is not positive definite. Only the lower triangle of ``a`` is read.
     """
     return _spd_inverse(a)
 

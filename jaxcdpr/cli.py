@@ -8,9 +8,48 @@ import json
 import math
 import os
 import sys
+import time
 from pathlib import Path
 
 __all__ = ["main"]
+
+#: When the command started (before JAX's import): "Done in" counts from here.
+_T0 = time.perf_counter()
+#: ``--quiet``: no progress lines on stderr (warnings and errors still print).
+_QUIET = False
+#: The robots shipped in ``jaxcdpr/robots`` (names that ``--robot`` and ``load_robot`` take).
+ROBOT_HELP = (
+    "robot file (TOML), or a shipped robot by name: paper (= paper_cspr, the paper's 4-cable "
+    "robot), planar_3cable, spatial_8cable"
+)
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("jaxcdpr")
+    except PackageNotFoundError:  # run from a source tree that was not installed
+        return "unknown (not installed)"
+
+
+def _elapsed() -> float:
+    """Seconds since the command started, imports, compilation and figures included."""
+    return time.perf_counter() - _T0
+
+
+def _cache_dir(no_cache: bool = False) -> Path | None:
+    """Folder of JAX's persistent compilation cache for the command line, or ``None`` (off).
+
+    Off with ``--no-cache`` or ``JAXCDPR_NO_CACHE=1``; ``JAXCDPR_CACHE_DIR`` moves it; default
+    ``$XDG_CACHE_HOME/jaxcdpr/jax`` (``~/.cache/jaxcdpr/jax``).
+    """
+    if no_cache or os.environ.get("JAXCDPR_NO_CACHE", "").strip() not in ("", "0"):
+        return None
+    if os.environ.get("JAXCDPR_CACHE_DIR"):
+        return Path(os.environ["JAXCDPR_CACHE_DIR"]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base).expanduser() / "jaxcdpr" / "jax"
 
 
 class UsageError(ValueError):
@@ -43,16 +82,31 @@ NON_NEGATIVE = _number(float, "a non-negative number", zero_ok=True)
 
 
 def _progress(message: str) -> None:
-    print(f"[jaxcdpr] {message}", file=sys.stderr, flush=True)
+    if not _QUIET:
+        print(f"[jaxcdpr] {message}", file=sys.stderr, flush=True)
 
 
 def _bar(label: str):
-    """A progress bar on stderr: ``show(done, total, loss=None)``."""
+    """A progress bar on stderr: ``show(done, total, loss=None)``.
+
+    On a terminal it redraws one line (``\\r``); elsewhere (a file, a pipe, CI) it prints plain
+    lines, one per tenth of the work, so captured logs stay readable. Silent with ``--quiet``.
+    """
+    tty = sys.stderr.isatty()
+    shown = {"tenth": -1}
 
     def show(done: int, total: int, loss: float | None = None) -> None:
+        if _QUIET:
+            return
+        tail = "" if loss is None else f"  loss {loss:.4f}"
+        if not tty:
+            tenth = 10 * done // max(total, 1)
+            if tenth > shown["tenth"] or done == total:
+                shown["tenth"] = tenth
+                print(f"[jaxcdpr] {label} {done}/{total}{tail}", file=sys.stderr, flush=True)
+            return
         width = 30
         filled = int(width * done / max(total, 1))
-        tail = "" if loss is None else f"  loss {loss:.4f}"
         end = "\n" if done == total else ""
         bar = "#" * filled + "." * (width - filled)
         print(f"\r[jaxcdpr] {label} [{bar}] {done}/{total}{tail}", end=end, file=sys.stderr,
@@ -82,22 +136,27 @@ def _observer_names(choice: str) -> tuple[str, ...]:
     return OBSERVER_NAMES if choice == "both" else (choice.upper(),)
 
 
-def _study_config(args, **overrides):
+def _study_config(args, robot=None, **overrides):
     """A :class:`StudyConfig` from the options shared by the study commands.
 
-    ``--params`` replaces the scenario's parameters of the observers in the file
-    (:func:`jaxcdpr.tuning.load_params` on the scenario's defaults).
+    ``robot``: the robot the study runs on (default the paper's); ``--encoders`` and
+    ``--params`` are checked against it. ``--params`` replaces the observers' parameters of the
+    observers in the file (:func:`jaxcdpr.tuning.load_params` on the defaults for ``robot``).
     """
+    from jaxcdpr.options import default_params
     from jaxcdpr.paper import StudyConfig
     from jaxcdpr.robot import paper_robot
     from jaxcdpr.tuning import load_params
 
+    paper = robot is None
+    robot = paper_robot() if paper else robot
     encoders = None
     if getattr(args, "encoders", None):
-        enc = args.encoders
-        if len(set(enc)) != len(enc) or not all(1 <= i <= 4 for i in enc) or len(enc) < 3:
-            raise UsageError(f"--encoders: expected at least 3 distinct motors in 1..4, got {enc}")
-        encoders = tuple(sorted(i - 1 for i in enc))
+        encoders = _encoders(args.encoders, robot)
+    if getattr(args, "dt", None) is not None:
+        overrides.setdefault("dt", args.dt)
+    if getattr(args, "duration", None) is not None:
+        overrides.setdefault("duration", args.duration)
     config = StudyConfig(
         linearization=getattr(args, "linearization", "exact"),
         uk_method=args.uk_method,
@@ -106,8 +165,13 @@ def _study_config(args, **overrides):
         **overrides,
     )
     if getattr(args, "params", None):
-        robot = paper_robot()
-        defaults = {name: params for name, (_, params) in config.observers(robot).items()}
+        if paper:
+            defaults = {name: params for name, (_, params) in config.observers(robot).items()}
+        else:
+            defaults = {}
+            for name in ("EKF-P", "EKF-UK"):
+                opts = config.options(name, augment="none")
+                defaults[name] = default_params(robot, opts, config.dt)
         tuned = load_params(args.params, robot, defaults)
         config = dataclasses.replace(config, tuned=tuned)
     return config
@@ -117,21 +181,47 @@ def _rms_line(label: str, values: list[float]) -> str:
     return f"{label:<9}" + "".join(f"{v:>11.3e}" for v in values)
 
 
+def _observers_run(config, params_file: str | None) -> str:
+    """What ran, per observer: ``EKF-P (tuned, P.json; + force estimation), EKF-UK (...)``."""
+    from jaxcdpr.options import OBSERVER_NAMES
+
+    parts = []
+    for name in OBSERVER_NAMES:
+        what = [f"tuned, {params_file}" if name in config.tuned else "default parameters"]
+        if config.augment != "none":
+            what.append(f"augmented: + {config.augment} estimation")
+        parts.append(f"{name} ({'; '.join(what)})")
+    return "Observers run: " + ", ".join(parts)
+
+
 def _reproduce(args) -> int:
+    from jaxcdpr.options import OBSERVER_NAMES
     from jaxcdpr.paper import PAPER_TABLE2, PAPER_TABLE3, format_tables, reproduce
     from jaxcdpr.plotting import plot_study
 
     config = _study_config(args, seed=args.seed, spread=args.spread, perturb=args.perturb)
+    untuned = [name for name in OBSERVER_NAMES if args.params and name not in config.tuned]
+    if untuned:
+        print(f"jaxcdpr: warning: {args.params} has no parameters for {', '.join(untuned)}; "
+              f"it runs untuned (the scenario's default parameters)", file=sys.stderr)  # fmt: skip
     result = reproduce(config, progress=_progress)
-    print(format_tables(result))
+    tables = format_tables(result)
+    if config.augment != "none":  # the tables' rows are then the augmented observers'
+        aug = f"observers augmented with {config.augment} estimation; the paper's are not"
+        for table in ("Table 2", "Table 3"):
+            tables = tables.replace(f"{table}. ", f"{table} ({aug}). ", 1)
+    print(_observers_run(config, args.params))
+    print(tables)
     figures = []
     if not args.no_figures:
-        _progress(f"writing Figures 3-9 to {args.out}")
+        _progress(f"writing the figures to {args.out}")
         figures = [str(p) for p in plot_study(result, args.out)]
-        print(f"\nFigures 3-9 written to {args.out}/")
-    print(
-        f"Done in {result.seconds:.1f} s (minimum true cable tension {result.min_tension:.2f} N)."
-    )
+        which = "Figures 3-9"
+        if any(Path(p).name.startswith("fig10") for p in figures):
+            which += f" and Figure 10 ({config.augment} estimate)"
+        print(f"\n{which} written to {args.out}/")
+    print(f"Done in {_elapsed():.1f} s, all included (the study itself {result.seconds:.1f} s; "
+          f"minimum true cable tension {result.min_tension:.2f} N).")  # fmt: skip
     if args.json:
         cfg = dataclasses.asdict(dataclasses.replace(config, tuned={}))
         cfg["tuned"] = sorted(config.tuned)  # the observers whose parameters --params replaced
@@ -148,52 +238,88 @@ def _reproduce(args) -> int:
                 "config": cfg,
                 "params": args.params,
                 "augmented": result.augmented,
+                "wall_seconds": _elapsed(),
             },
         )
     return 0
 
 
+def _point(values, robot, flag: str):
+    import numpy as np
+
+    point = np.asarray(values, dtype=float)
+    if point.shape != (robot.d,):
+        raise UsageError(f"{flag}: expected {robot.d} coordinates for this robot, got "
+                         f"{len(values)}")  # fmt: skip
+    return point
+
+
 def _sweep(args) -> int:
     from jaxcdpr.metrics import coordinate_names
+    from jaxcdpr.robot import load_robot
     from jaxcdpr.studies import sweep_study
 
     names = _observer_names(args.filter)
+    robot = None
+    motion = {}
+    if args.robot:
+        robot = load_robot(args.robot)
+        if args.to is None:
+            raise UsageError("--to: expected the motion's end point with --robot")
+        start = robot.home if args.from_ is None else _point(args.from_, robot, "--from")
+        motion = dict(robot=robot, start=start, end=_point(args.to, robot, "--to"))
+    elif args.to is not None or args.from_ is not None:
+        raise UsageError("--to/--from: give --robot too (without it, the paper's motion)")
+    if args.perturb == "exit-points" and args.spread > 0.05:
+        _progress(f"exit points moved by up to {args.spread:g} m per axis (--spread is in m here)")
     out = sweep_study(
-        _study_config(args),
+        _study_config(args, robot),
         draws=args.draws,
         spread=args.spread,
         law=args.law,
         perturb=args.perturb,
         seed=args.seed,
         observers=names,
-        chunk_size=args.chunk_size,
+        chunk_size=min(args.chunk_size, args.draws + 1),  # + the nominal model: what runs
         estimate=args.estimate,
         progress=_progress,
         chunk_progress=_bar("sweep"),
+        **motion,
     )
-    low = "-" if args.law == "symmetric" else "0"
-    which = "inertia only" if args.perturb == "inertia" else "weight too"
+    low = f"-{args.spread:g}" if args.law == "symmetric" else "0"
+    laws = {
+        "inertia": f"m and Jm x 1+U[{low}, {args.spread:g}] (inertia only)",
+        "mass": f"m and Jm x 1+U[{low}, {args.spread:g}] (weight too)",
+        "radius": f"winch radii x 1+U[-{args.spread:g}, {args.spread:g}]",
+        "exit-points": f"exit points + U[-{args.spread:g}, {args.spread:g}] m per axis",
+    }
     tables = [("", out)]
     if "augmented" in out:
         tables.append((f" + {args.estimate} estimation", out["augmented"]))
+    d = 3 if robot is None else robot.d
+    paper = out.get("paper_table3")
     for name in names:
         for label, table in tables:
-            law = f"m and Jm x 1+U[{low}, {args.spread:g}] ({which})"
-            print(f"\n{name}{label}: RMS over {args.draws} draws, {law}")
-            heads = ("nominal", "mean", "median", "p95", "max", "paper T3")
+            where = "" if robot is None else f" on {robot.name}"
+            print(f"\n{name}{label}{where}: RMS over {args.draws} draws, {laws[args.perturb]}")
+            last = "paper T3" if paper else "FK"
+            heads = ("nominal", "mean", "median", "p95", "max", last)
             print(f"{'':<9}" + "".join(f"{h:>11}" for h in heads))
-            for k in coordinate_names(3):
+            for k in coordinate_names(d):
                 unit = "m/s" if k.startswith("v") else "m"
                 stats = [table[name][s][k] for s in ("mean", "median", "p95", "max")]
-                row = [table["nominal"][name][k], *stats, out["paper_table3"][name][k]]
+                ref = paper[name][k] if paper else out["FK"][k]
+                row = [table["nominal"][name][k], *stats, ref]
                 print(_rms_line(f"{k} [{unit}]", row))
-    print(f"\nDone in {out['seconds']:.1f} s.")
+    print(f"\nDone in {_elapsed():.1f} s, all included (the sweep {out['seconds']:.1f} s).")
     if args.json:
         _write_json(args.json, out)
     return 0
 
 
 def _tune(args) -> int:
+    if args.log or args.robot or args.truth:
+        return _tune_log(args)
     from jaxcdpr.metrics import coordinate_names
     from jaxcdpr.paper import PAPER_TABLE2
     from jaxcdpr.plotting import plot_tuning
@@ -216,19 +342,23 @@ def _tune(args) -> int:
     )
     for name in names:
         res = out[name]
-        print(f"\n{name}: RMS before and after tuning (mean over {args.draws} perturbed models)")
-        heads = ("train", "-> after", "valid.", "-> after", "paper mot.", "paper T2")
+        print(f"\n{name}: held-out RMS (validation motion and draws) before and after tuning, "
+              f"mean over {args.draws} perturbed models; in-sample (the motion and draws tuned "
+              f"on) for reference")  # fmt: skip
+        heads = ("valid.", "-> after", "in-sample", "-> after", "paper T2")
         print(f"{'':<9}" + "".join(f"{h:>11}" for h in heads))
         for k in coordinate_names(3):
             unit = "m/s" if k.startswith("v") else "m"
-            row = [res["before"]["train"][k], res["after"]["train"][k],
-                   res["before"]["validation"][k], res["after"]["validation"][k],
-                   res["paper_motion_after"][k], PAPER_TABLE2[name][k]]  # fmt: skip
+            row = [res["before"]["validation"][k], res["after"]["validation"][k],
+                   res["before"]["train"][k], res["after"]["train"][k],
+                   PAPER_TABLE2[name][k]]  # fmt: skip
             print(_rms_line(f"{k} [{unit}]", row))
         params = ", ".join(f"{k} = {v:.4g}" for k, v in res["params"].items()
                            if not isinstance(v, list))  # fmt: skip
-        print(f"tuned: {params}; loss {res['losses'][0]:.4f} -> {res['losses'][-1]:.4f}")
-    print(f"\nDone in {out['seconds']:.1f} s.")
+        print(f"tuned: {params}; training loss {res['losses'][0]:.4f} -> "
+              f"{res['losses'][-1]:.4f}")  # fmt: skip
+        _print_consistency(res["consistency"])
+    print(f"\nDone in {_elapsed():.1f} s, all included (the tuning {out['seconds']:.1f} s).")
     if args.save:
         save_params(args.save, {name: out[name]["tuned"] for name in names}, paper_robot())
         print(f"Parameters saved to {args.save} (use with --params).")
@@ -240,6 +370,78 @@ def _tune(args) -> int:
             name: {k: v for k, v in out[name].items() if k not in ("options", "tuned")}
             for name in names
         }  # fmt: skip
+        payload["seconds"] = out["seconds"]
+        _write_json(args.json, payload)
+    return 0
+
+
+def _print_consistency(consistency: dict) -> None:
+    """The held-out NIS and NEES before and after tuning, against their chi-square bands."""
+    for when in ("before", "after"):
+        cons = consistency[when]
+        parts = []
+        for stat in ("nis", "nees"):
+            if stat in cons:
+                c = cons[stat]
+                inside = c["band"][0] <= c["mean"] <= c["band"][1]
+                parts.append(f"mean {stat.upper()} {c['mean']:.3g} (expected {c['dof']}, "
+                             f"95 % band {c['band'][0]:.3g}..{c['band'][1]:.3g}: "
+                             f"{'consistent' if inside else 'outside'})")  # fmt: skip
+        print(f"held-out consistency {when}: " + "; ".join(parts))
+
+
+def _tune_log(args) -> int:
+    """``tune --robot R.toml --log L.csv [--truth T.csv]``: tuning on a user's own log."""
+    from jaxcdpr.estimation import StartNotLocatedError
+    from jaxcdpr.metrics import coordinate_names
+    from jaxcdpr.robot import load_robot
+    from jaxcdpr.studies import log_tuning_study
+    from jaxcdpr.tuning import save_params
+
+    if not (args.robot and args.log):
+        raise UsageError("--robot and --log: expected both to tune on a log (--truth optional)")
+    if not 0.0 < args.validation < 1.0:
+        raise UsageError(f"--validation: expected a fraction in (0, 1), got {args.validation}")
+    robot = load_robot(args.robot)
+    names = _observer_names(args.filter)
+    try:
+        out = log_tuning_study(
+            robot, args.log, args.truth, validation=args.validation, observers=names,
+            steps=args.steps, learning_rate=args.learning_rate, uk_method=args.uk_method,
+            progress=_progress, step_progress=lambda name: _bar(f"tune {name}"),
+        )  # fmt: skip
+    except StartNotLocatedError as err:
+        raise UsageError(f"{args.log}: {err}") from None
+    except ValueError as err:
+        if "validation" in str(err):
+            raise UsageError(f"--validation: {err}") from None
+        raise
+    rows = out["rows"]
+    for name in names:
+        res = out[name]
+        print(f"\n{name} on {robot.name}: held-out tail ({rows['validation']} rows, "
+              f"{args.validation:g} of the log) before and after tuning on the first "
+              f"{rows['train']} rows; in-sample for reference")  # fmt: skip
+        heads = ("held-out", "-> after", "in-sample", "-> after")
+        print(f"{'':<9}" + "".join(f"{h:>11}" for h in heads))
+        keys = coordinate_names(robot.d) if out["loss"] == "rms" else ("nll",)
+        for k in keys:
+            unit = "" if k == "nll" else (" [m/s]" if k.startswith("v") else " [m]")
+            row = [res["before"]["validation"][k], res["after"]["validation"][k],
+                   res["before"]["train"][k], res["after"]["train"][k]]  # fmt: skip
+            print(_rms_line(f"{k}{unit}", row))
+        _print_consistency(res["consistency"])
+    what = "RMS error against --truth" if out["loss"] == "rms" else "innovations NLL"
+    print(f"\nDone in {_elapsed():.1f} s (the tuning {out['seconds']:.1f} s; loss: {what}).")
+    if args.save:
+        save_params(args.save, {name: out[name]["tuned"] for name in names}, robot)
+        print(f"Parameters saved to {args.save} (use with estimate --robot {args.robot} "
+              f"--params).")  # fmt: skip
+    if args.json:
+        payload = {"loss": out["loss"], "rows": rows, "dt": out["dt"],
+                   "encoders": out["encoders"]}  # fmt: skip
+        for name in names:
+            payload[name] = {k: v for k, v in out[name].items() if k not in ("options", "tuned")}
         payload["seconds"] = out["seconds"]
         _write_json(args.json, payload)
     return 0
@@ -344,16 +546,21 @@ def _estimate(args) -> int:
         StartNotLocatedError,
         estimate_log,
         extra_columns,
+        smooth_log,
     )
     from jaxcdpr.logs import EstimateWriter, iter_log
     from jaxcdpr.options import default_params, options_for
+    from jaxcdpr.plausibility import check_log, require_winch_inertias
     from jaxcdpr.robot import load_robot
     from jaxcdpr.tuning import ParamsFileError, load_params
 
     robot = load_robot(args.robot)
+    require_winch_inertias(robot, args.robot)
     name = args.filter.upper()
     chunks = iter_log(args.log, robot, chunk_rows=args.chunk_rows)
     first = next(chunks)  # validates the header and the first chunk before anything runs
+    if not args.no_plausibility_check:
+        check_log(robot, first, args.log)  # units off by orders of magnitude: exit 2
     opts = options_for(name, uk_method=args.uk_method, augment=args.estimate,
                        encoders=tuple(first.encoders))  # fmt: skip
     params = default_params(robot, opts, first.dt)
@@ -375,10 +582,27 @@ def _estimate(args) -> int:
                 watchdog.feed()
                 _progress(f"{rows} rows")
 
-            report = estimate_log(
-                robot, itertools.chain([first], chunks), opts=opts, params=params,
-                writer=writer, slack_threshold=args.slack_threshold, progress=progress,
-            )  # fmt: skip
+            shown = {}
+
+            def smooth_progress(stage, rows):  # a line per stage and ~100k rows
+                watchdog.feed()
+                if rows - shown.get(stage, -math.inf) >= 100_000 or stage not in shown:
+                    shown[stage] = rows
+                    _progress(f"{stage}: {rows} rows")
+
+            log_rows = itertools.chain([first], chunks)
+            if args.smooth or args.lag is not None:
+                what = "fixed-interval" if args.smooth else f"fixed-lag ({args.lag:g} s)"
+                _progress(f"smoothing: {what}")
+                report = smooth_log(robot, log_rows, opts=opts, params=params, writer=writer,
+                                    lag=None if args.smooth else args.lag,
+                                    slack_threshold=args.slack_threshold,
+                                    progress=smooth_progress)  # fmt: skip
+            else:
+                report = estimate_log(
+                    robot, log_rows, opts=opts, params=params,
+                    writer=writer, slack_threshold=args.slack_threshold, progress=progress,
+                )  # fmt: skip
             writer.commit()
     except StartNotLocatedError as err:
         print(f"jaxcdpr: error: {args.log}: {err}", file=sys.stderr)
@@ -411,17 +635,53 @@ def _estimate(args) -> int:
             "min_tension": report.min_tension, "mean_nis": report.mean_nis,
             "warnings": report.warnings, "out": args.out, "estimate": args.estimate,
             "final": report.final_extra, "final_sd": report.final_extra_sd,
+            "smoothed": bool(args.smooth or args.lag is not None),
+            "lag": args.lag,
         })  # fmt: skip
     return 0
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="jaxcdpr", description="State estimation of cable-driven parallel robots in JAX."
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's default in its help, except where there is none (None, a flag's False)."""
 
-    def common(p, uk_default: str):
+    def _get_help_string(self, action):
+        if action.default is False or action.default in (None, argparse.SUPPRESS):
+            return action.help or ""
+        return super()._get_help_string(action)
+
+
+class _Parser(argparse.ArgumentParser):
+    """``jaxcdpr``'s parsers: defaults in the help, and the global options (``--quiet``,
+    ``--no-cache``) before or after the command (``globals_default``: the main parser's
+    defaults; a subcommand's copies leave the main parser's value unless given)."""
+
+    def __init__(self, *args, globals_default=argparse.SUPPRESS, **kwargs):
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+        self.add_argument(
+            "-q",
+            "--quiet",
+            action="store_true",
+            default=globals_default,
+            help="no progress lines on stderr (warnings, errors still print)",
+        )
+        self.add_argument("--no-cache", action="store_true", default=globals_default,
+                          help="do not use the persistent compilation cache (~/.cache/jaxcdpr/"
+                          "jax; also JAXCDPR_NO_CACHE=1; JAXCDPR_CACHE_DIR moves it)")  # fmt: skip
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="jaxcdpr",
+        description="State estimation of cable-driven parallel robots in JAX.",
+        epilog="jaxcdpr COMMAND --help shows a command's options and their defaults.",
+        globals_default=False,
+    )
+    parser.add_argument("--version", action="version", version=f"jaxcdpr {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                parser_class=_Parser)  # fmt: skip
+
+    def common(p, uk_default: str, perturbations=("inertia", "mass")):
         p.add_argument("--json", metavar="FILE", help="write machine-readable results here")
         p.add_argument("--params", metavar="P.json", help="tuned parameters (from tune --save)")
         p.add_argument(
@@ -431,11 +691,17 @@ def _parser() -> argparse.ArgumentParser:
             help="EKF-UK: SVD pseudoinverse (paper) or Cholesky solve (equal here)",
         )
         p.add_argument("--seed", type=int, default=0, help="seed of the mass draws")
+        geometry = "radius" in perturbations
         p.add_argument(
             "--perturb",
-            choices=("inertia", "mass"),
+            choices=perturbations,
             default="inertia",
-            help="perturb the inertia only (the paper's Table 3) or the weight too",
+            help=(
+                "model error: inertia (Table 3), mass (weight too), radius (winch radii x "
+                "1+U[-s, s]), exit-points (moved by U[-s, s] m per axis)"
+                if geometry
+                else "perturb the inertia only (the paper's Table 3) or the weight too"
+            ),
         )
 
     def figures(p):
@@ -443,7 +709,12 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--no-figures", action="store_true", help="skip writing the figures")
 
     def which(p):
-        p.add_argument("--filter", choices=("ekf-p", "ekf-uk", "both"), default="both")
+        p.add_argument(
+            "--filter",
+            choices=("ekf-p", "ekf-uk", "both"),
+            default="both",
+            help="the observer(s): EKF-P (penalty), EKF-UK (Udwadia-Kalaba)",
+        )
 
     def augment(p):
         p.add_argument(
@@ -453,7 +724,10 @@ def _parser() -> argparse.ArgumentParser:
             help="also estimate a payload mass offset or an external force",
         )
 
-    rep = sub.add_parser("reproduce", help="run the paper's study: Tables 2 and 3, Figures 3-9")
+    rep = sub.add_parser("reproduce", help="run the paper's study: Tables 2 and 3, Figures 3-9",
+                         description="The paper's study on its robot and motion: Table 2, "
+                         "Table 3 (one perturbed draw) beside the paper's numbers, Figures 3-9 "
+                         "(and Figure 10 with --estimate) as PNG.")  # fmt: skip
     common(rep, "pinv")
     figures(rep)
     rep.add_argument(
@@ -475,8 +749,8 @@ def _parser() -> argparse.ArgumentParser:
     augment(rep)
     rep.set_defaults(run=_reproduce)
 
-    swp = sub.add_parser("sweep", help="Monte-Carlo mass-perturbation study (vmapped, sharded)")
-    common(swp, "cholesky")
+    swp = sub.add_parser("sweep", help="Monte-Carlo model-error study (vmapped, sharded)")
+    common(swp, "cholesky", ("inertia", "mass", "radius", "exit-points"))  # SPEC section 4
     which(swp)
     swp.add_argument("--draws", type=POSITIVE_INT, default=1000, help="number of random models")
     swp.add_argument("--spread", type=NON_NEGATIVE, default=0.1, help="masses x 1+U[0,spread]")
@@ -487,6 +761,14 @@ def _parser() -> argparse.ArgumentParser:
         help="U[0, spread] (the paper) or U[-spread, spread]",
     )
     swp.add_argument("--chunk-size", type=POSITIVE_INT, default=256, help="draws per compiled call")
+    swp.add_argument("--robot", metavar="ROBOT.toml", help=f"{ROBOT_HELP} (default: the paper's)")
+    swp.add_argument("--to", type=float, nargs="+", metavar="X", help="end of the motion, m")
+    swp.add_argument("--from", dest="from_", type=float, nargs="+", metavar="X",
+                     help="start of the motion, m (default: the robot's home)")  # fmt: skip
+    swp.add_argument("--duration", type=POSITIVE, default=None, help="motion time, s (2)")
+    swp.add_argument("--dt", type=POSITIVE, default=None, help="sample time, s (1e-3)")
+    swp.add_argument("--encoders", type=int, nargs="+", metavar="I",
+                     help="motors (1-based) that carry an encoder; default all")  # fmt: skip
     augment(swp)
     swp.set_defaults(run=_sweep)
 
@@ -504,10 +786,19 @@ def _parser() -> argparse.ArgumentParser:
         help="RMS error (needs truth) or innovations' negative log-likelihood",
     )
     tun.add_argument("--save", metavar="P.json", help="write the tuned parameters here")
+    tun.add_argument("--robot", metavar="ROBOT.toml", help=f"the log's robot: {ROBOT_HELP}")
+    tun.add_argument("--log", metavar="LOG.csv", help="the log to tune on (with --robot)")
+    tun.add_argument("--truth", metavar="TRUTH.csv",
+                     help="reference states (estimate format): RMS loss; else the NLL")  # fmt: skip
+    tun.add_argument("--validation", type=POSITIVE, default=0.3,
+                     help="fraction of the log held out at its end (%(default)s)")  # fmt: skip
     tun.set_defaults(run=_tune)
 
-    sim = sub.add_parser("simulate", help="simulate a robot file and write an encoder/torque log")
-    sim.add_argument("--robot", required=True, metavar="ROBOT.toml", help="robot file or 'paper'")
+    sim = sub.add_parser("simulate", help="simulate a robot file and write an encoder/torque log",
+                         description="Plans a motion (rest to rest), simulates the real system "
+                         "(projection model, RK4; winch inertias may be 0) and writes the "
+                         "encoder/torque log that estimate reads.")  # fmt: skip
+    sim.add_argument("--robot", required=True, metavar="ROBOT.toml", help=ROBOT_HELP)
     sim.add_argument(
         "--to",
         type=float,
@@ -519,7 +810,9 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--hold", type=NON_NEGATIVE, default=0.0, help="time at rest at the end, s")
     sim.add_argument("--dt", type=POSITIVE, default=1e-3, help="sample time, s")
     sim.add_argument("--log", required=True, metavar="LOG.csv", help="where the log goes")
-    sim.add_argument("--truth", metavar="TRUTH.csv", help="also write the true states")
+    sim.add_argument("--truth", metavar="TRUTH.csv",
+                     help="also write the true states: the estimate's columns t .. tension_i and "
+                     "sd_* (all 0: exact), without nis")  # fmt: skip
     sim.add_argument("--counts", action="store_true", help="log integer counts, not angles")
     sim.add_argument(
         "--encoders",
@@ -537,9 +830,15 @@ def _parser() -> argparse.ArgumentParser:
     sim.set_defaults(run=_simulate)
 
     est = sub.add_parser("estimate", help="run an observer over a log (CSV in, CSV out)")
-    est.add_argument("--robot", required=True, metavar="ROBOT.toml", help="robot file or 'paper'")
-    est.add_argument("--log", required=True, metavar="LOG.csv")
-    est.add_argument("--filter", choices=("ekf-p", "ekf-uk"), default="ekf-p")
+    est.add_argument("--robot", required=True, metavar="ROBOT.toml", help=ROBOT_HELP)
+    est.add_argument("--log", required=True, metavar="LOG.csv",
+                     help="the measurement log: CSV with t (s), theta_i (rad) or count_i, "
+                     "tau_i (N m)")  # fmt: skip
+    est.add_argument("--filter", choices=("ekf-p", "ekf-uk"), default="ekf-p",
+                     help="the observer: EKF-P (penalty) or EKF-UK (Udwadia-Kalaba)")  # fmt: skip
+    est.add_argument("--no-plausibility-check", action="store_true",
+                     help="run even if the torques or angles look like wrong units (mN m, "
+                     "degrees: refused by default)")  # fmt: skip
     est.add_argument("--params", metavar="P.json", help="tuned parameters (from tune --save)")
     est.add_argument("--out", required=True, metavar="EST.csv", help="where the estimates go")
     est.add_argument("--json", metavar="FILE", help="write a summary with the warnings here")
@@ -570,6 +869,19 @@ def _parser() -> argparse.ArgumentParser:
         help="stop with exit status 1 if a chunk makes no progress for S seconds; 0: never "
         "(default: %(default)s)",
     )
+    smoothing = est.add_mutually_exclusive_group()
+    smoothing.add_argument(
+        "--smooth",
+        action="store_true",
+        help="write the fixed-interval (Rauch-Tung-Striebel) smoothed estimates of the whole "
+        "log instead of the filtered ones (offline; sd_* are then the smoothed ones)",
+    )
+    smoothing.add_argument(
+        "--lag",
+        type=NON_NEGATIVE,
+        metavar="S",
+        help="write the fixed-lag smoothed estimates: row k from the rows up to t_k + S (s)",
+    )
     augment(est)
     est.set_defaults(run=_estimate)
     return parser
@@ -577,7 +889,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``jaxcdpr`` console script; returns the exit status."""
+    global _QUIET
     args = _parser().parse_args(argv)
+    _QUIET = bool(args.quiet)
     # One XLA host device per core, so sharded sweeps use every core (must precede JAX's
     # backend initialisation; a user's own XLA_FLAGS win).
     os.environ.setdefault(
@@ -586,6 +900,13 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    # JAX's persistent compilation cache: a second run of a command on a robot and log shape
+    # seen before loads its programs instead of compiling them (README "Command line"). Set
+    # before the first compilation; a user's own JAX_COMPILATION_CACHE_DIR wins.
+    cache = _cache_dir(args.no_cache)
+    if cache is not None and not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", str(cache))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     from jaxcdpr.logs import LogFileError
     from jaxcdpr.motion import MotionInfeasibleError
     from jaxcdpr.robot import RobotFileError

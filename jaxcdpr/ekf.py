@@ -231,7 +231,7 @@ def update_selection(mean: Array, cov: Array, y: Array, idx: tuple[int, ...], R:
 
     Equal to :func:`update` to rounding. ``H P`` is rows of ``P``, ``H P H^T`` a block, and the
     Joseph form ``(I - K H) P (I - K H)^T + K R K^T = EP + (K R - EP H^T) K^T`` with
-    ``EP = P - K H P``.
+    ``EP = P - K H P`` and ``K R - EP H^T = K S - P H^T``, one product in all.
     """
     observed = jnp.isfinite(y)
     weight = observed.astype(cov.dtype)
@@ -243,9 +243,13 @@ def update_selection(mean: Array, cov: Array, y: Array, idx: tuple[int, ...], R:
     # then short sums that fuse with the rest of the update.
     s_inv, logdet = spd_inverse(S)
     gain_t = _matmul(s_inv, hp)  # K^T, (ny, nx)
-    ep_ht = (_take(cov, idx, 1) - _matmul(gain_t.T, _take(hp, idx, 1))) * weight[None, :]
-    corr = _matmul(gain_t.T, R_eff) - ep_ht
-    new_cov = symmetrize(cov - _matmul(gain_t.T, hp) + _matmul(corr, gain_t))
+    # K R - EP H^T = K (R + H P H^T) - P H^T = K S - P H^T (zero but for rounding: the part
+    # of the Joseph form that keeps P symmetric positive definite); an unobserved column of K
+    # is zero, so the weights apply to the columns. Both corrections in one product:
+    # P - K H P + (K S - P H^T) K^T = P + [-K, K S - P H^T] [H P; K^T].
+    corr = (_matmul(gain_t.T, S) - _take(cov, idx, 1)) * weight[None, :]
+    left = jnp.concatenate([-gain_t.T, corr], axis=1)  # (nx, 2 ny)
+    new_cov = symmetrize(cov + _matmul(left, jnp.concatenate([hp, gain_t], axis=0)))
     new_mean = mean + _matvec(gain_t.T, innovation)
     quad = innovation @ _matvec(s_inv, innovation)
     ll = _log_likelihood(R, logdet, quad, observed)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import math
 from collections.abc import Callable, Iterable
 from typing import NamedTuple
@@ -21,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcdpr.filtering import filter_init, filter_run
+from jaxcdpr.filtering import _forward_pass, filter_init, filter_run
 from jaxcdpr.kinematics import forward_kinematics_solve
 from jaxcdpr.logs import EstimateWriter, Log
 from jaxcdpr.model import rest_state, split_estimate
@@ -36,6 +37,7 @@ __all__ = [
     "extra_columns",
     "start_tolerance",
     "estimate_log",
+    "smooth_log",
 ]
 
 #: Steps of the forward kinematics that locate the start (from ``robot.home``).
@@ -287,3 +289,307 @@ def estimate_log(
     return EstimationReport(rows, t_last - t_first, dt, enc, events, min_tension,
                             nis_sum / max(nis_count, 1), opts, params, extra[-1].tolist(),
                             np.sqrt(vextra[-1]).tolist())  # fmt: skip
+
+
+# --- Smoothing a log (fixed-interval and fixed-lag), in bounded memory -----------------------
+#: Rows per compiled smoothing block (the moments kept per row: ~4 kB at nx = 14).
+SMOOTH_BLOCK_ROWS = 4096
+
+
+def _blocks(chunks: Iterable[Log], rows: int):
+    """The log's rows re-cut into blocks of exactly ``rows`` (the last may be shorter), so the
+    compiled programs see at most two lengths. Yields ``(t, thetas, taus, first_line, log)``."""
+    parts, have = [], 0
+    template = None
+    for log in chunks:
+        if not len(log.t):
+            continue
+        template = template or log
+        start = 0
+        while start < len(log.t):
+            take = min(rows - have, len(log.t) - start)
+            parts.append((log, start, start + take))
+            have += take
+            start += take
+            if have == rows:
+                yield _join(parts)
+                parts, have = [], 0
+    if parts:
+        yield _join(parts)
+
+
+def _join(parts) -> Log:
+    first, a, _ = parts[0]
+    return Log(
+        np.concatenate([log.t[i:j] for log, i, j in parts]),
+        np.concatenate([log.thetas[i:j] for log, i, j in parts]),
+        np.concatenate([log.taus[i:j] for log, i, j in parts]),
+        first.encoders, first.dt, first.first_line + a,
+    )  # fmt: skip
+
+
+class _Monitor:
+    """The warnings and summaries of :func:`estimate_log`, fed in time order (smoothing)."""
+
+    def __init__(self, robot, n_enc, dt, slack_threshold, nis_window, nis_factor, merge_gap):
+        self.slack = [_Events("slack", merge_gap, cable=i + 1) for i in range(robot.n)]
+        self.inconsistent = _Events("inconsistent", merge_gap)
+        self.threshold, self.limit = slack_threshold, nis_factor * n_enc
+        self.window = max(1, int(round(nis_window / dt)))
+        self.nis_tail, self.obs_tail = np.zeros(0), np.zeros(0)
+        self.nis_sum, self.nis_count, self.min_tension = 0.0, 0, math.inf
+
+    def innovations(self, t, nis, observed) -> None:
+        nis_all = np.concatenate([self.nis_tail, nis])
+        obs_all = np.concatenate([self.obs_tail, observed])
+        kernel = np.ones(self.window)
+        total = np.convolve(nis_all * obs_all, kernel)[: len(nis_all)]
+        n_obs = np.convolve(obs_all, kernel)[: len(obs_all)]
+        mean_nis = np.where(n_obs >= self.window / 2, total / np.maximum(n_obs, 1), 0.0)
+        mean_nis = mean_nis[len(self.nis_tail) :]
+        self.inconsistent.feed(t, mean_nis > self.limit, mean_nis, worst=np.max)
+        keep = len(nis_all) - (self.window - 1)
+        self.nis_tail, self.obs_tail = nis_all[keep:], obs_all[keep:]
+        self.nis_sum += float(np.sum(nis * observed))
+        self.nis_count += int(np.sum(observed))
+
+    def tensions(self, t, tensions) -> None:
+        for i, tracker in enumerate(self.slack):
+            tracker.feed(t, tensions[:, i] < self.threshold, tensions[:, i])
+        self.min_tension = min(self.min_tension, float(tensions.min()))
+
+    def events(self) -> list:
+        events = [e for tracker in self.slack for e in tracker.close()]
+        events += self.inconsistent.close()
+        return sorted(events, key=lambda e: e["t_start"])
+
+
+@functools.partial(jax.jit, static_argnames="opts")
+def _forward_block(robot, opts, params, state, thetas, taus):
+    # The filter alone (pass 1 of the fixed-interval smoother): one program, nothing beside it.
+    return filter_run(robot, opts, params, state, thetas, taus)
+
+
+@functools.partial(jax.jit, static_argnames="opts")
+def _smooth_block(robot, opts, params, state, thetas, taus, terminal):
+    # Forward pass of one block from its stored prior (recomputed, so nothing per step is kept
+    # between the passes), then the RTS backward pass from the smoothed moments of the next
+    # block's first row. The LAPACK factorisations of the backward pass depend on the forward
+    # pass and on each other: they never run side by side.
+    from jaxcdpr.smoothing import _dense_jacobians, _tensions, rts_backward
+
+    _, run, lin = _forward_pass(robot, opts, params, state, thetas, taus)
+    F = _dense_jacobians(lin, params.dt)
+    means, variances, first = rts_backward(lin.filtered_mean, lin.filtered_cov,
+                                           lin.predicted_mean, lin.predicted_cov, F,
+                                           terminal)  # fmt: skip
+    return means, variances, _tensions(robot, opts, params, means, taus), run.nis, first
+
+
+@functools.partial(jax.jit, static_argnames="opts")
+def _forward_moments(robot, opts, params, state, thetas, taus):
+    state, run, lin = _forward_pass(robot, opts, params, state, thetas, taus)
+    return state, run.nis, lin
+
+
+@functools.partial(jax.jit, static_argnames=("opts", "lag", "rows"))
+def _lag_block(robot, opts, params, lin, taus, lag, rows):
+    # Fixed-lag outputs of the first ``rows`` rows of a buffer of moments (all of it if the
+    # log ends there).
+    from jaxcdpr.smoothing import _dense_jacobians, _tensions, fixed_lag_backward
+
+    F = _dense_jacobians(lin, params.dt)
+    means, variances = fixed_lag_backward(
+        lin.filtered_mean, lin.filtered_cov, lin.predicted_mean, lin.predicted_cov, F, lag
+    )
+    means, variances = means[:rows], variances[:rows]  # fmt: skip
+    return means, variances, _tensions(robot, opts, params, means, taus[:rows])
+
+
+def _check_finite(opts, log: Log, means, variances, offset: int = 0) -> None:
+    bad = ~(np.all(np.isfinite(means), axis=1) & np.all(np.isfinite(variances), axis=1))
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise EstimationDivergedError(
+            f"the {opts.name} estimate became non-finite at t = {log.t[offset + k]:.6g} s (line "
+            f"{log.first_line + offset + k} of the log). Check the torque units and signs "
+            f"(tau_i > 0 pays cable out), the robot file (radii, inertias, exit points), and try "
+            f"a larger Q (--params) or a shorter sample time."
+        )
+
+
+def smooth_log(
+    robot: Robot,
+    chunks: Iterable[Log],
+    *,
+    opts: ObserverOptions,
+    params: ObserverParams | None = None,
+    writer: EstimateWriter | None = None,
+    lag: float | None = None,
+    slack_threshold: float = 1.0,
+    nis_window: float = 0.2,
+    nis_factor: float = 3.0,
+    merge_gap: float = 0.1,
+    block_rows: int = SMOOTH_BLOCK_ROWS,
+    progress: Callable[[str, int], None] | None = None,
+    workdir=None,
+) -> EstimationReport:
+    """Smooth a log: :func:`estimate_log` with the smoothed estimates written instead.
+
+    Same start, parameters, columns and warnings as :func:`estimate_log` (``nis`` stays the
+    forward pass's; slack warnings and ``min_tension`` are on the smoothed tensions). Memory
+    stays bounded for any log length:
+
+    - fixed-interval (``lag=None``), three passes over blocks of ``block_rows`` rows: (1) the
+      filter, keeping only each block's prior and the log's rows (a temporary file, ~8 bytes per
+      number of a row); (2) backwards, block by block, the filter recomputed from its prior and
+      the RTS backward pass from the next block's first smoothed row, the results to a second
+      temporary file; (3) these written out in order. About 2x the filter's cost plus the
+      backward pass; disk ``T (n_e + 2 n + 2 nx + 1)`` numbers.
+    - fixed-lag (``lag`` in s, ``L = round(lag / dt)`` samples): one forward pass, each block's
+      outputs computed once the moments of ``L`` more rows are in (a buffer of ``block_rows +
+      L`` rows); cost per row independent of ``L``.
+
+    Args: as :func:`estimate_log`, and
+      lag: ``None`` (fixed-interval) or the lag in s (``>= 0``; ``0`` is the filter).
+      progress: called with ``(pass name, rows done)``.
+      workdir: where the temporary files go (default: the system's temporary directory).
+
+    Raises: as :func:`estimate_log`.
+    """
+    import tempfile
+
+    if lag is not None and not (math.isfinite(lag) and lag >= 0):
+        raise ValueError(f"lag: expected a time >= 0 in s, got {lag}")
+    blocks = _blocks(chunks, block_rows)
+    first = next(blocks, None)
+    if first is None:
+        raise ValueError("smooth_log: the log has no samples")
+    dt, enc = first.dt, tuple(first.encoders)
+    opts = dataclasses.replace(opts, encoders=enc)
+    if params is None:
+        params = default_params(robot, opts, dt)
+    state = filter_init(robot, opts, params, rest_state(robot, _start(robot, first)))
+    monitor = _Monitor(robot, len(enc), dt, slack_threshold, nis_window, nis_factor, merge_gap)
+    blocks = itertools.chain([first], blocks)
+    report = functools.partial(_smooth_report, robot, opts, params, enc, monitor, first)
+    d = robot.d
+
+    def write(t, means, variances, tensions, nis):
+        monitor.tensions(t, tensions)
+        if writer is not None:
+            qd, q, extra = split_estimate(robot, means)
+            vqd, vq, vextra = split_estimate(robot, variances)
+            writer.write(t, q[:, :d], qd[:, :d], q[:, d:], qd[:, d:], tensions,
+                         np.sqrt(vq[:, :d]), np.sqrt(vqd[:, :d]), nis, extra,
+                         np.sqrt(vextra))  # fmt: skip
+        return means[-1], variances[-1]
+
+    if lag is not None:
+        steps = int(round(lag / dt))
+        last = None
+        rows, buffer = 0, None  # buffer: (log rows, nis, moments) not yet written
+        for log in blocks:
+            state, nis, lin = _forward_moments(robot, opts, params, state,
+                                               jnp.asarray(log.thetas),
+                                               jnp.asarray(log.taus))  # fmt: skip
+            nis, lin = np.asarray(nis), jax.tree.map(np.asarray, lin)
+            _check_finite(opts, log, lin.filtered_mean, np.diagonal(lin.filtered_cov, 0, 1, 2))
+            monitor.innovations(log.t, nis, np.all(np.isfinite(log.thetas), axis=1))
+            item = (log, nis, lin)
+            buffer = item if buffer is None else _concat(buffer, item)
+            while len(buffer[0].t) >= block_rows + steps:
+                last = _emit_lag(robot, opts, params, buffer, steps, block_rows, write)
+                buffer = _drop(buffer, block_rows)
+                rows += block_rows
+                if progress is not None:
+                    progress("fixed-lag", rows)
+        if buffer is not None and len(buffer[0].t):
+            last = _emit_lag(robot, opts, params, buffer, steps, len(buffer[0].t), write)
+            rows += len(buffer[0].t)
+        return report(rows, float(log.t[-1]), last)
+
+    with tempfile.TemporaryDirectory(dir=workdir, prefix="jaxcdpr-smooth-") as tmp:
+        # pass 1: the filter; keep the rows and each block's prior
+        priors, sizes, rows = [], [], 0
+        with open(f"{tmp}/rows.bin", "wb") as rows_file:
+            for log in blocks:
+                priors.append(state)
+                state, run = _forward_block(robot, opts, params, state, jnp.asarray(log.thetas),
+                                            jnp.asarray(log.taus))  # fmt: skip
+                means, variances, nis = (np.asarray(a) for a in (run.means, run.variances,
+                                                                 run.nis))  # fmt: skip
+                _check_finite(opts, log, means, variances)
+                monitor.innovations(log.t, nis, np.all(np.isfinite(log.thetas), axis=1))
+                np.column_stack([log.t, log.thetas, log.taus]).astype(np.float64).tofile(rows_file)
+                sizes.append(len(log.t))
+                rows += len(log.t)
+                if progress is not None:
+                    progress("forward", rows)
+        n_enc, nx = len(enc), int(params.Q.shape[-1])
+        data = np.memmap(f"{tmp}/rows.bin", np.float64, "r", shape=(rows, 1 + n_enc + robot.n))
+        width = 2 * nx + robot.n + 1
+        out = np.memmap(f"{tmp}/smoothed.bin", np.float64, "w+", shape=(rows, width))
+        # pass 2: backwards, block by block
+        # from the last row's own prediction (so its smoothed moments are its filtered ones)
+        terminal, end, done = (state.mean, state.covariance), rows, 0
+        for b in range(len(sizes) - 1, -1, -1):
+            start = end - sizes[b]
+            block = data[start:end]
+            thetas, taus = block[:, 1 : 1 + n_enc], block[:, 1 + n_enc :]
+            means, variances, tensions, nis, terminal = _smooth_block(
+                robot, opts, params, priors[b], jnp.asarray(thetas), jnp.asarray(taus), terminal
+            )
+            means, variances = np.asarray(means), np.asarray(variances)
+            view = Log(block[:, 0], thetas, taus, enc, dt, first.first_line + start)
+            _check_finite(opts, view, means, variances)
+            out[start:end] = np.column_stack([means, variances, np.asarray(tensions),
+                                              np.asarray(nis)])  # fmt: skip
+            end = start
+            done += sizes[b]
+            if progress is not None:
+                progress("backward", done)
+        # pass 3: in order
+        last = None
+        for start in range(0, rows, block_rows):
+            part = np.asarray(out[start : start + block_rows])
+            t = np.asarray(data[start : start + block_rows, 0])
+            last = write(t, part[:, :nx], part[:, nx : 2 * nx], part[:, 2 * nx : -1],
+                         part[:, -1])  # fmt: skip
+            if progress is not None:
+                progress("writing", min(start + block_rows, rows))
+        t_last = float(data[-1, 0])
+        del data, out
+    return report(rows, t_last, last)
+
+
+def _concat(a, b):
+    (la, na, ma), (lb, nb, mb) = a, b
+    log = Log(np.concatenate([la.t, lb.t]), np.concatenate([la.thetas, lb.thetas]),
+              np.concatenate([la.taus, lb.taus]), la.encoders, la.dt, la.first_line)  # fmt: skip
+    return log, np.concatenate([na, nb]), jax.tree.map(lambda x, y: np.concatenate([x, y]), ma, mb)
+
+
+def _drop(buffer, rows: int):
+    log, nis, lin = buffer
+    log = Log(log.t[rows:], log.thetas[rows:], log.taus[rows:], log.encoders, log.dt,
+              log.first_line + rows)  # fmt: skip
+    return log, nis[rows:], jax.tree.map(lambda a: a[rows:], lin)
+
+
+def _emit_lag(robot, opts, params, buffer, steps, rows, write):
+    log, nis, lin = buffer
+    means, variances, tensions = _lag_block(robot, opts, params, lin, jnp.asarray(log.taus),
+                                            steps, rows)  # fmt: skip
+    means, variances = np.asarray(means), np.asarray(variances)
+    _check_finite(opts, log, means, variances)
+    return write(log.t[:rows], means, variances, np.asarray(tensions), nis[:rows])
+
+
+def _smooth_report(robot, opts, params, enc, monitor, first, rows, t_last, last):
+    means, variances = last
+    _, _, extra = split_estimate(robot, means)
+    _, _, vextra = split_estimate(robot, variances)
+    return EstimationReport(rows, t_last - float(first.t[0]), first.dt, enc, monitor.events(),
+                            monitor.min_tension, monitor.nis_sum / max(monitor.nis_count, 1),
+                            opts, params, extra.tolist(), np.sqrt(vextra).tolist())  # fmt: skip

@@ -111,14 +111,19 @@ def _readings(robot: Robot, opts: ObserverOptions, theta: Array) -> Array:
     )
 
 
-def _step(robot, opts, params, state, theta, tau):
+def _step_parts(robot, opts, params, state, theta, tau):
+    # The one filter step; also returns the transition's Jacobian (for the smoothers).
     idx = measurement_indices(robot, opts)
     up = update_selection(state.mean, state.covariance, theta, idx, params.R)
     step = transition(robot, opts, params, up.mean, tau)
     cov = predict_covariance(step.jacobian, up.covariance, params.Q)
     est = Estimate(up.mean, jnp.diagonal(up.covariance), up.nis, step.tensions,
                    up.log_likelihood)  # fmt: skip
-    return FilterState(step.mean, cov), est, up.covariance
+    return FilterState(step.mean, cov), est, up.covariance, step.jacobian.accel_jacobian
+
+
+def _step(robot, opts, params, state, theta, tau):
+    return _step_parts(robot, opts, params, state, theta, tau)[:3]
 
 
 def filter_step(
@@ -178,6 +183,42 @@ def filter_run(
     body = jax.checkpoint(body) if checkpoint else body
     state, out = jax.lax.scan(body, state, (thetas, taus))
     return state, FilterRun(*out[0], covariances=out[1] if covariances else None)
+
+
+class _Linearisation(NamedTuple):
+    """Per step ``k`` of a forward pass, what a smoother needs (private; see
+    :mod:`jaxcdpr.smoothing`).
+
+    Attributes:
+      filtered_mean, filtered_cov: ``x_{k|k}`` ``(T, nx)`` and ``P_{k|k}`` ``(T, nx, nx)``.
+      predicted_mean, predicted_cov: ``x_{k+1|k}`` and ``P_{k+1|k}``, the prediction under
+        ``tau_k`` (of the last row: the prior of the sample after the run).
+      accel_jacobian: ``(T, k, nx)`` the transition's ``A_k`` (an
+        :class:`~jaxcdpr.ekf.EulerJacobian` at ``x_{k|k}``, with step ``params.dt``).
+    """
+
+    filtered_mean: Array
+    filtered_cov: Array
+    predicted_mean: Array
+    predicted_cov: Array
+    accel_jacobian: Array
+
+
+def _forward_pass(robot, opts, params, state, thetas, taus, *, checkpoint=False):
+    """:func:`filter_run` (the same ``_step``) that also returns the :class:`_Linearisation`
+    of every step: ``(state, run, linearisation)``. ``thetas`` as :func:`filter_run`."""
+    _check_params(robot, opts, params)
+    thetas = _readings(robot, opts, jnp.asarray(thetas, params.R.dtype))
+    taus = jnp.asarray(taus, params.R.dtype)
+
+    def body(carry, inputs):
+        state, est, cov, accel_jac = _step_parts(robot, opts, params, carry, *inputs)
+        lin = _Linearisation(est.mean, cov, state.mean, state.covariance, accel_jac)
+        return state, (est, lin)
+
+    body = jax.checkpoint(body) if checkpoint else body
+    state, (est, lin) = jax.lax.scan(body, state, (thetas, taus))
+    return state, FilterRun(*est), lin
 
 
 @functools.partial(jax.jit, static_argnums=1)

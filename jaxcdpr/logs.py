@@ -2,8 +2,10 @@
 
 A log has a header row, then one row per sample: ``t`` (s, uniform steps), the encoder
 readings of any subset of the motors as ``theta_i`` (rad) or ``count_i`` (integer counts), and
-``tau_1 .. tau_n`` (N m). Extra columns are ignored. An empty or non-finite reading means "no
-measurement at that step"; an empty or non-finite torque is an error. Logs are read in chunks
+``tau_1 .. tau_n`` (N m), in any column order (``t`` usually first). Extra columns are ignored;
+a UTF-8 byte-order mark (Excel's "CSV UTF-8") is accepted. An empty or non-finite reading means
+"no measurement at that step"; an empty or non-finite torque is an error, and so is a finite
+but absurd number (an angle or torque above :data:`MAX_MAGNITUDE` in size). Logs are read in chunks
 (:func:`iter_log`), so a log of millions of rows is processed in bounded memory.
 """
 
@@ -32,6 +34,10 @@ __all__ = [
 ]
 
 _SENSOR = re.compile(r"^(theta|count|tau)_(\d+)$")
+
+#: Largest angle (rad) or torque (N m) a log may hold: 1e6 rad is 160 000 winch turns and 1e6
+#: N m no cable winch's torque; a larger number is a corrupted cell, not a measurement.
+MAX_MAGNITUDE = 1e6
 
 
 class LogFileError(ValueError):
@@ -66,10 +72,10 @@ def log_columns(robot: Robot, encoders: Sequence[int] | None = None, counts=Fals
 
 
 def _parse_header(src: str, header: list[str], robot: Robot):
-    if not header or header[0].strip() != "t":
-        first = header[0] if header else ""
-        raise LogFileError(f"{src}: line 1: expected a header whose first column is 't', "
-                           f"got {first!r}")  # fmt: skip
+    if "t" not in [h.strip() for h in header]:
+        shown = ", ".join(repr(h) for h in header[:4]) + (", ..." if len(header) > 4 else "")
+        raise LogFileError(f"{src}: line 1: expected a header row with a time column 't' (s, "
+                           f"anywhere; usually the first column is 't'), got {shown}")  # fmt: skip
     seen: dict[str, int] = {}
     readings: dict[int, tuple[str, int]] = {}
     torques: dict[int, int] = {}
@@ -104,7 +110,8 @@ def _parse_header(src: str, header: list[str], robot: Robot):
         encoders, kinds.pop() == "count"  # fmt: skip
 
 
-def _number(src: str, line: int, column: str, text: str, *, required: bool) -> float:
+def _number(src: str, line: int, column: str, text: str, *, required: bool,
+            limit: float = math.inf, unit: str = "") -> float:  # fmt: skip
     text = text.strip()
     if text == "":
         if required:
@@ -119,6 +126,9 @@ def _number(src: str, line: int, column: str, text: str, *, required: bool) -> f
     if required and not math.isfinite(value):
         raise LogFileError(f"{src}: line {line}: column {column}: expected a finite number, "
                            f"got {text!r}")  # fmt: skip
+    if abs(value) > limit:  # NaN passes: "no measurement" where allowed
+        raise LogFileError(f"{src}: line {line}: column {column}: expected a magnitude up to "
+                           f"{limit:g}{unit}, got {text!r} (a corrupted cell?)")  # fmt: skip
     return value
 
 
@@ -133,11 +143,14 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000) -> Iterator[Log]:
     src = str(path)
     quantum = 2.0 * np.pi / np.asarray(robot.counts_per_rev, dtype=float)
     try:
-        handle = open(path, newline="")  # noqa: SIM115 - closed in the finally below
+        # utf-8-sig: a byte-order mark (spreadsheets' "CSV UTF-8") is dropped, not read as
+        # part of the first column's name
+        handle = open(path, newline="", encoding="utf-8-sig")  # noqa: SIM115 - closed below
     except (FileNotFoundError, IsADirectoryError):
         raise LogFileError(f"{src}: no such log file") from None
     try:
         reader = csv.reader(handle)
+        line = 0
         header = next(reader, None)
         if header is None:
             raise LogFileError(f"{src}: the file is empty (expected a header row and samples)")
@@ -174,13 +187,16 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000) -> Iterator[Log]:
                                        f"of {dt:.6g} s, got {step:.6g} s")  # fmt: skip
             t_prev = t
             row = [t]
-            for col in enc_cols:
-                value = _number(src, line, names[col], fields[col], required=False)
+            for col, q in zip(enc_cols, scale, strict=True):
+                value = _number(src, line, names[col], fields[col], required=False,
+                                limit=MAX_MAGNITUDE / (q if counts else 1.0),
+                                unit=" counts" if counts else " rad")  # fmt: skip
                 if counts and math.isfinite(value) and not float(value).is_integer():
                     raise LogFileError(f"{src}: line {line}: column {names[col]}: expected an "
                                        f"integer count, got {fields[col].strip()!r}")  # fmt: skip
                 row.append(value if math.isfinite(value) else math.nan)
-            row += [_number(src, line, names[c], fields[c], required=True) for c in tau_cols]
+            row += [_number(src, line, names[c], fields[c], required=True,
+                            limit=MAX_MAGNITUDE, unit=" N m") for c in tau_cols]  # fmt: skip
             rows.append(row)
             total += 1
             if len(rows) == chunk_rows:
@@ -190,6 +206,9 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000) -> Iterator[Log]:
             raise LogFileError(f"{src}: expected at least 2 samples, got {total}")
         if rows:
             yield chunk(first)
+    except UnicodeDecodeError as err:
+        raise LogFileError(f"{src}: line {line + 1}: expected UTF-8 text (CSV), got byte "
+                           f"{err.object[err.start:err.start + 1]!r}") from None  # fmt: skip
     finally:
         handle.close()
 

@@ -37,6 +37,9 @@ __all__ = [
     "default_params",
     "default_process_noise",
     "initial_covariance",
+    "length_quantum",
+    "workspace_length",
+    "unmodelled_acceleration",
     "augmentation_size",
     "state_size",
     "OBSERVER_NAMES",
@@ -51,13 +54,18 @@ AUGMENTATIONS = ("none", "payload", "force")
 #: The observers by the names the paper and the command line use.
 OBSERVER_NAMES = ("EKF-P", "EKF-UK")
 
-# The SPEC's starting Q for the paper robot at dt = 1 ms, written as noise intensities so that
-# it carries over to other robots and sample times: an unmodelled end-effector acceleration of
-# SIGMA_G |g|, motor accelerations MOTOR_RATIO times that over the winch radius, and position
-# and angle random walks of sqrt(2) times the acceleration noise integrated twice.
+# The SPEC's starting Q for the paper robot at dt = 1 ms, written as dimensionless design numbers
+# so that it carries over to any robot and sample time (see unmodelled_acceleration):
+# TRACKING_INDEX = sigma_a dt^2 / sigma_l, the end-effector's unmodelled acceleration over one
+# step against the quantization of a cable length (Kalata's tracking index; 4.68e-3 on the
+# paper robot: sqrt(5e-7) 1e-3 m over 0.05 m x 2 pi / 600 / sqrt(12)); SIGMA_G = sigma_a / |g|
+# (0.072); MOTOR_RATIO and ANGLE_RATIO, the shares of that acceleration noise seen directly by
+# the motor speeds and the winch angles (over r_i).
+PAPER_LENGTH_QUANTUM = 0.05 * 2.0 * math.pi / 600.0 / math.sqrt(12.0)  # m, SPEC section 2
+TRACKING_INDEX = math.sqrt(5e-7) * 1e-3 / PAPER_LENGTH_QUANTUM
 SIGMA_G = math.sqrt(5e-7) / (1e-3 * 9.81)
 MOTOR_RATIO = 0.005
-ANGLE_LENGTH = 0.05  # m: the paper's winch radius, converting the position walk to angles
+ANGLE_RATIO = 0.05
 # Random-walk variance per step and prior variance of the augmented entries.
 Q_PAYLOAD, P0_PAYLOAD = 1e-8, 0.25  # kg^2
 Q_FORCE, P0_FORCE = 1e-6, 4.0  # N^2
@@ -172,39 +180,81 @@ def state_size(robot: Robot, opts: ObserverOptions) -> int:
     return 2 * robot.num_coordinates + augmentation_size(robot, opts.augment)
 
 
+def length_quantum(robot: Robot) -> Array:
+    """RMS over the cables of a cable length's quantization, ``sigma_l = r_i Delta_i / sqrt(12)``,
+    m (1.51e-4 m on the paper robot)."""
+    return jnp.sqrt(jnp.mean((robot.winch_radius * encoder_quantum(robot)) ** 2 / 12.0))
+
+
+def workspace_length(robot: Robot) -> Array:
+    """RMS cable length at ``robot.home``, m: the robot's size (1.5 m on the paper robot)."""
+    lengths = jnp.linalg.norm(robot.home - robot.exit_points, axis=-1)
+    return jnp.sqrt(jnp.mean(lengths**2))
+
+
+def unmodelled_acceleration(robot: Robot, dt) -> Array:
+    """The default end-effector acceleration noise ``sigma_a``, m/s^2 (0.707 on the paper robot
+    at 1 ms): the geometric mean of two ways to carry the paper's value to another robot,
+
+    - ``a_q = TRACKING_INDEX sigma_l / dt^2``: the paper's balance between the model and the
+      encoders (Kalata's tracking index), in the robot's own length resolution ``sigma_l``
+      (:func:`length_quantum`: winch radii and encoder counts) and sample time;
+    - ``a_m = SIGMA_G |g|``: the paper's model error as a fraction of gravity (7.2 %), which
+      sets the size of a cable robot's accelerations.
+
+    ``sigma_a = sqrt(a_q a_m)``. Either alone fails on a robot far from the paper's: ``a_m``
+    trusts a fine encoder too little, ``a_q`` trusts the model too much at a slow loop (the
+    Euler step's error grows with ``dt``). Measured on ``spatial_8cable`` (1 s motion, 10 %
+    inertia error, median velocity RMS over 4 draws, mm/s; 8192 counts/rev at 2 / 1 ms):
+    ``a_q`` 2.46 / 1.40, ``a_m`` 1.66 / 1.23, ``sqrt(a_q a_m)`` 0.97 / 0.80; at 600 counts/rev
+    the three are within 15 % of each other (2.4-3.0).
+    """
+    a_q = TRACKING_INDEX * length_quantum(robot) / jnp.asarray(dt) ** 2
+    a_m = SIGMA_G * jnp.linalg.norm(robot.gravity)
+    return jnp.sqrt(a_q * a_m)
+
+
 def default_process_noise(robot: Robot, dt) -> Array:
     """Diagonal of ``Q`` per step on ``x = [qd; q]`` for any robot and sample time, ``(2(d+n),)``.
 
-    ``(sigma_a dt)^2`` on end-effector velocities with ``sigma_a = SIGMA_G |g|``;
-    ``(MOTOR_RATIO sigma_a dt / r_i)^2`` on motor speeds; ``2 (sigma_a dt^2)^2`` on positions
-    and ``2 (sigma_a dt^2 ANGLE_LENGTH / r_i)^2`` on angles. On the paper robot at 1 ms these
-    are the SPEC's 5e-7, 5e-9 and 1e-12.
+    From one unmodelled acceleration ``sigma_a`` (:func:`unmodelled_acceleration`: the
+    robot's winch radii, encoder resolution, gravity and ``dt``): ``(sigma_a dt)^2`` on the
+    end-effector velocities; ``(MOTOR_RATIO sigma_a dt / r_i)^2`` on the motor speeds;
+    ``2 (sigma_a dt^2)^2`` on the positions (a random walk of the integrated noise) and
+    ``2 (ANGLE_RATIO sigma_a dt^2 / r_i)^2`` on the angles (through the robot's own radii).
+    On the paper robot at 1 ms these are the SPEC's 5e-7, 5e-9 and 1e-12. A robot with ten
+    times its winch radii (same encoders) gets 10 times the variances on ``qd`` and ``p``
+    (its cable lengths are quantized 10 times coarser) and a tenth on motor speeds and angles.
     """
-    g = jnp.linalg.norm(robot.gravity)
     r = robot.winch_radius
-    sigma_a = SIGMA_G * g
+    sigma_a = unmodelled_acceleration(robot, dt)
     d = robot.d
     ones = jnp.ones((d,), r.dtype)
     return jnp.concatenate([
         ones * (sigma_a * dt) ** 2,
         (MOTOR_RATIO * sigma_a * dt / r) ** 2,
         ones * 2.0 * (sigma_a * dt**2) ** 2,
-        2.0 * (sigma_a * dt**2 * ANGLE_LENGTH / r) ** 2,
+        2.0 * (ANGLE_RATIO * sigma_a * dt**2 / r) ** 2,
     ])  # fmt: skip
 
 
 def initial_covariance(robot: Robot) -> Array:
     """``P0`` on ``[qd; q]`` for a robot at rest located by quantized forward kinematics.
 
-    Positions: ``(2 max_i r_i Delta_i)^2``; angles: ``Delta_i^2``; velocities ``(1 mm/s)^2``
-    and motor speeds ``(1 mm/s / r_i)^2`` (at rest, up to drift of the encoder reading).
+    Positions: ``s_p^2 = (2 max_i r_i Delta_i)^2`` (the start-location tolerance); angles:
+    ``Delta_i^2``; velocities ``(s_p sqrt(|g| / L))^2``, the speed of the suspended mass
+    swinging as a pendulum of the robot's size ``L`` (:func:`workspace_length`) with amplitude
+    ``s_p`` (2.6 mm/s on the paper robot), and motor speeds that over ``r_i``.
     """
     quantum = encoder_quantum(robot)
     r = robot.winch_radius
-    pos = (2.0 * jnp.max(r * quantum)) ** 2
+    s_p = 2.0 * jnp.max(r * quantum)
+    g = jnp.linalg.norm(robot.gravity)
+    s_v = s_p * jnp.sqrt(jnp.maximum(g, 1e-12) / workspace_length(robot))
     d = robot.d
     diag = jnp.concatenate([
-        jnp.full((d,), 1e-6, r.dtype), (1e-3 / r) ** 2, jnp.full((d,), pos, r.dtype), quantum**2
+        jnp.full((d,), s_v**2, r.dtype), (s_v / r) ** 2, jnp.full((d,), s_p**2, r.dtype),
+        quantum**2,
     ])  # fmt: skip
     return jnp.diag(diag)
 

@@ -225,9 +225,12 @@ class StudyResult(NamedTuple):
     augmented: dict | None = None
 
 
-def simulate_paper_motion(robot: Robot, config: StudyConfig) -> SimulationResult:
-    """Plan the paper's motion, simulate the "real system" and refuse a slack cable."""
-    plan = plan_motion(robot, PAPER_START, PAPER_END, config.duration, config.dt)
+def simulate_paper_motion(
+    robot: Robot, config: StudyConfig, start=PAPER_START, end=PAPER_END
+) -> SimulationResult:
+    """Plan the paper's motion (or ``start -> end`` on another robot), simulate the "real
+    system" (the caller refuses a slack cable with :func:`jaxcdpr.simulate.check_taut`)."""
+    plan = plan_motion(robot, start, end, config.duration, config.dt)
     sim = jax.jit(simulate, static_argnames=("dt", "substeps"))
     return sim(robot, plan, dt=config.dt, substeps=config.substeps)
 
@@ -259,19 +262,19 @@ def run_estimators(
     *,
     fk: bool = True,
     observers: Mapping[str, tuple[ObserverOptions, ObserverParams]] | None = None,
+    p_start=PAPER_START,
 ) -> dict[str, Estimate]:
     """Run EKF-P, EKF-UK (and the FK baseline) with the observer's ``model`` on ``truth``.
 
     Args:
       observers: ``{name: (options, params)}``; default ``config.observers(model)``.
+      p_start: ``(d,)`` where the motion starts at rest (the observers start there), m.
     """
     taus = measured_torques(truth, config)
     observers = config.observers(model) if observers is None else observers
     out = {
         name: _ekf_estimate(
-            _run_from_rest(
-                model, opts, params, jnp.asarray(PAPER_START), truth.theta_measured, taus
-            ),
+            _run_from_rest(model, opts, params, jnp.asarray(p_start), truth.theta_measured, taus),
             model,
         )
         for name, (opts, params) in observers.items()
@@ -296,6 +299,8 @@ def reproduce(
     config: StudyConfig | None = None,
     robot: Robot | None = None,
     *,
+    start=None,
+    end=None,
     progress: Callable[[str], None] = lambda _: None,
 ) -> StudyResult:
     """Run the paper's study: Table 2, Table 3 (one draw) and the data of Figures 3-9.
@@ -303,29 +308,34 @@ def reproduce(
     Args:
       config: study settings (default :class:`StudyConfig`, SPEC section 2).
       robot: the true robot (default :func:`jaxcdpr.robot.paper_robot`).
+      start, end: the rest-to-rest line, m (default the paper's ``P_i -> P_f``; give both
+        for a robot whose workspace does not hold them).
       progress: called with a short line at the start of each stage (the CLI prints them).
 
     Raises:
       jaxcdpr.simulate.SlackCableError: if a true cable tension goes negative.
     """
-    start = time.perf_counter()
+    t0 = time.perf_counter()
     config = StudyConfig() if config is None else config
     robot = paper_robot() if robot is None else robot
     d = robot.d
 
+    p_start = PAPER_START if start is None else start
+    p_end = PAPER_END if end is None else end
     progress("simulating the real system (projection model, RK4)")
-    truth = simulate_paper_motion(robot, config)
+    truth = simulate_paper_motion(robot, config, p_start, p_end)
     min_tension = check_taut(truth)
 
     progress("running EKF-P, EKF-UK and forward kinematics (Table 2)")
     observers = config.observers(robot)  # the parameters of the true robot, for both tables
-    estimates = run_estimators(robot, truth, config, observers=observers)
+    estimates = run_estimators(robot, truth, config, observers=observers, p_start=p_start)
     table2 = _rms_table(estimates, truth, d)
 
     progress(f"running EKF-P and EKF-UK with perturbed masses, +U[0, {config.spread:g}] (Table 3)")
     key = jax.random.PRNGKey(config.seed)
     model = perturb_masses(robot, key, config.spread, perturb=config.perturb)
-    perturbed = run_estimators(model, truth, config, fk=False, observers=observers)
+    perturbed = run_estimators(model, truth, config, fk=False, observers=observers,
+                               p_start=p_start)  # fmt: skip
     table3 = _rms_table(perturbed, truth, d)
     perturbation = {
         "perturb": config.perturb,
@@ -354,7 +364,7 @@ def reproduce(
         table3,
         perturbation,
         min_tension,
-        time.perf_counter() - start,
+        time.perf_counter() - t0,
         augmented,
     )
 

@@ -1,14 +1,18 @@
-"""Studies beyond the paper on its scenario: model-error sweeps and tuning (SPEC section 4).
+"""Studies beyond the paper: model-error sweeps and tuning, on any robot (SPEC section 4).
 
 :func:`sweep_study` turns Table 3's single draw into a distribution over many perturbed
-observer models (:func:`jaxcdpr.sweep.sweep`); :func:`tuning_study` tunes the observers by
-gradient on the paper's motion and checks them on a held-out one (:func:`jaxcdpr.tuning.tune`).
-Both use the paper's scenario (:class:`jaxcdpr.paper.StudyConfig`, SPEC section 2); data flow
-one way: this module imports :mod:`jaxcdpr.paper`, never the reverse.
+observer models (:func:`jaxcdpr.sweep.sweep`), on the paper's scenario or on any robot and
+motion; :func:`resolution_study` sweeps the encoder resolution and the sample time of any robot
+("which encoder and loop rate for 1 mm/s?"); :func:`tuning_study` tunes the observers by
+gradient on the paper's motion and checks them on a held-out one (:func:`jaxcdpr.tuning.tune`);
+:func:`log_tuning_study` tunes them on a user's own log, holding out its tail. Data flow one
+way: this module imports :mod:`jaxcdpr.paper`, never the reverse.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import time
 from collections.abc import Callable, Sequence
 
@@ -16,20 +20,25 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcdpr.metrics import coordinate_names
+from jaxcdpr.baselines import forward_kinematics_baseline
+from jaxcdpr.filtering import filter_init, filter_run
+from jaxcdpr.metrics import coordinate_names, rms
+from jaxcdpr.model import rest_state, split_estimate
 from jaxcdpr.motion import plan_motion
-from jaxcdpr.options import OBSERVER_NAMES
+from jaxcdpr.options import OBSERVER_NAMES, default_params, options_for
 from jaxcdpr.paper import (
     PAPER_TABLE3,
     VALIDATION_END,
     StudyConfig,
     measured_torques,
+    scenario_params,
     simulate_paper_motion,
 )
 from jaxcdpr.robot import PAPER_START, Robot, paper_robot
 from jaxcdpr.simulate import check_taut, simulate
 from jaxcdpr.sweep import concat_robots, draw_models, stack_robots, summarize, sweep
 from jaxcdpr.tuning import (
+    Motion,
     motion_data,
     natural_history,
     natural_params,
@@ -37,12 +46,52 @@ from jaxcdpr.tuning import (
     tune,
 )
 
-__all__ = ["sweep_study", "tuning_study", "VALIDATION_END"]
+__all__ = [
+    "sweep_study",
+    "resolution_study",
+    "tuning_study",
+    "log_tuning_study",
+    "consistency",
+    "read_truth",
+    "VALIDATION_END",
+]
 
 
 def _nominal_and_draws(robot: Robot, key, draws: int, spread, law: str, perturb: str) -> Robot:
     models = draw_models(robot, key, draws, spread, law=law, perturb=perturb)
     return concat_robots(stack_robots([robot]), models)
+
+
+def _robot_observers(robot: Robot, config: StudyConfig, names, dt, augment: str) -> dict:
+    """``{name: (options, params)}`` on any robot: :func:`jaxcdpr.options.default_params`
+    (derived from the robot and ``dt``), or ``config.tuned[name]`` where given."""
+    out = {}
+    for name in names:
+        opts = config.options(name, augment=augment)
+        tuned = config.tuned.get(name)
+        params = (default_params(robot, opts, dt) if tuned is None
+                  else scenario_params(robot, opts, dt, tuned))  # fmt: skip
+        out[name] = (opts, params)
+    return out
+
+
+def simulate_motion(robot: Robot, start, end, duration: float, dt: float, substeps: int = 10):
+    """Plan a rest-to-rest line on ``robot`` (:func:`jaxcdpr.motion.plan_motion`), simulate the
+    "real system" (:func:`jaxcdpr.simulate.simulate`) and refuse a slack cable."""
+    plan = plan_motion(robot, start, end, duration, dt)
+    sim = jax.jit(simulate, static_argnames=("dt", "substeps"))
+    truth = sim(robot, plan, dt=dt, substeps=substeps)
+    check_taut(truth)
+    return truth
+
+
+def _fk_rms(robot: Robot, truth, dt: float, encoders, cutoff_hz: float) -> dict:
+    enc = tuple(range(robot.n)) if encoders is None else tuple(encoders)
+    thetas = truth.theta_measured[:, jnp.asarray(enc)]
+    base = forward_kinematics_baseline(robot, thetas, dt, cutoff_hz, encoders=enc)
+    d = robot.d
+    values = jnp.concatenate([rms(base.p - truth.q[:, :d]), rms(base.pd - truth.qd[:, :d])])
+    return dict(zip(coordinate_names(d), map(float, values), strict=True))
 
 
 def sweep_study(
@@ -56,25 +105,55 @@ def sweep_study(
     observers: Sequence[str] = OBSERVER_NAMES,
     chunk_size: int = 256,
     estimate: str | None = None,
+    robot: Robot | None = None,
+    start=None,
+    end=None,
+    duration: float | None = None,
     progress: Callable[[str], None] = lambda _: None,
     chunk_progress: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Table 3 as a distribution: RMS statistics over ``draws`` perturbed observer models.
 
-    The nominal model runs in the same compiled program (as draw 0). The observers are those
-    of ``config`` (its options, and its tuned or scenario parameters). With ``estimate``
+    Without ``robot``: the paper's robot and motion, the scenario's parameters. With ``robot``
+    (any :class:`~jaxcdpr.robot.Robot`): the rest-to-rest line ``start`` (default
+    ``robot.home``) to ``end`` in ``duration`` s (default ``config.duration``) at
+    ``config.dt``, planned and simulated on that robot, observers with the parameters derived
+    from it (:func:`jaxcdpr.options.default_params`, or ``config.tuned``), and the filtered
+    forward kinematics on the same readings under ``"FK"``. ``perturb`` is any of
+    :data:`jaxcdpr.sweep.PERTURBATIONS` (``spread`` relative for the masses and radii, in m for
+    ``"exit-points"``).
+
+    The nominal model runs in the same compiled program (as draw 0). With ``estimate``
     (``"payload"`` or ``"force"``) the plain observers run, and the same draws also run through
     the augmented ones, reported under ``"augmented"``; with ``estimate=None`` the observers
     estimate what ``config.augment`` says. Returns SPEC section 4's sweep object:
     ``{"draws", "perturb", "spread", "nominal": {name: RMS}, name: {"mean", "median", "p95",
-    "max"}, "seconds", ...}``.
+    "max"}, "seconds", ...}`` (planar robots: RMS objects without ``z, vz``).
     """
-    start = time.perf_counter()
+    start_time = time.perf_counter()
     config = StudyConfig() if config is None else config
-    robot = paper_robot()
-    progress("simulating the real system (projection model, RK4)")
-    truth = simulate_paper_motion(robot, config)
-    check_taut(truth)
+    paper = robot is None
+    if paper:
+        robot = paper_robot()
+        progress("simulating the real system (projection model, RK4)")
+        truth = simulate_paper_motion(robot, config)
+        check_taut(truth)
+        p_start = jnp.asarray(PAPER_START)
+        taus = measured_torques(truth, config)
+    else:
+        if end is None:
+            raise ValueError("sweep_study: a robot needs the motion's end point (end=)")
+        p_start = jnp.asarray(robot.home if start is None else start, robot.mass.dtype)
+        p_end = jnp.asarray(end, robot.mass.dtype)
+        for what, point in (("start", p_start), ("end", p_end)):
+            if point.shape != (robot.d,):
+                raise ValueError(f"{what}: expected {robot.d} coordinates for this robot, got "
+                                 f"{point.shape[0] if point.ndim else 1}")  # fmt: skip
+        duration = config.duration if duration is None else duration
+        a, b = (np.round(np.asarray(x), 4).tolist() for x in (p_start, p_end))
+        progress(f"planning {robot.name}: {a} -> {b} in {duration:g} s, simulating")
+        truth = simulate_motion(robot, p_start, p_end, duration, config.dt, config.substeps)
+        taus = measured_torques(truth, config)
     models = _nominal_and_draws(robot, jax.random.PRNGKey(seed), draws, spread, law, perturb)
     devices = jax.devices()
     progress(
@@ -84,14 +163,13 @@ def sweep_study(
     keys = coordinate_names(robot.d)
 
     def run(augment: str) -> dict:
-        rms = sweep(
-            models, truth, jnp.asarray(PAPER_START),
-            config.observers(robot, observers, augment=augment),
-            taus=measured_torques(truth, config), chunk_size=chunk_size, progress=chunk_progress,
-        )  # fmt: skip
-        table = {"nominal": {n: dict(zip(keys, map(float, rms[n][0]), strict=True))
+        obs = (config.observers(robot, observers, augment=augment) if paper
+               else _robot_observers(robot, config, observers, config.dt, augment))  # fmt: skip
+        rms_draws = sweep(models, truth, p_start, obs, taus=taus, chunk_size=chunk_size,
+                          progress=chunk_progress)  # fmt: skip
+        table = {"nominal": {n: dict(zip(keys, map(float, rms_draws[n][0]), strict=True))
                              for n in observers}}  # fmt: skip
-        table.update({name: summarize(rms[name][1:], robot.d) for name in observers})
+        table.update({name: summarize(rms_draws[name][1:], robot.d) for name in observers})
         return table
 
     out = {"draws": draws, "perturb": perturb, "spread": spread, "law": law, "seed": seed}
@@ -100,8 +178,81 @@ def sweep_study(
         progress(f"the same draws with the augmented observers (estimate {estimate})")
         out["augmented"] = {"estimate": estimate, **run(estimate)}
     out["devices"] = [str(d) for d in devices]
-    out["paper_table3"] = PAPER_TABLE3
-    out["seconds"] = time.perf_counter() - start
+    if paper:
+        out["paper_table3"] = PAPER_TABLE3
+    else:
+        out["robot"] = robot.name
+        out["motion"] = {"start": np.asarray(p_start).tolist(),
+                         "end": np.asarray(truth.q[-1, : robot.d]).tolist(),
+                         "duration": float(duration), "dt": config.dt}  # fmt: skip
+        out["FK"] = _fk_rms(robot, truth, config.dt, config.encoders, config.fk_cutoff_hz)
+    out["seconds"] = time.perf_counter() - start_time
+    return out
+
+
+def resolution_study(
+    robot: Robot,
+    end,
+    *,
+    start=None,
+    duration: float = 2.0,
+    counts: Sequence[int] = (600, 2048, 8192, 32768),
+    dts: Sequence[float] = (4e-3, 2e-3, 1e-3, 5e-4),
+    draws: int = 16,
+    spread: float = 0.1,
+    perturb: str = "inertia",
+    observers: Sequence[str] = ("EKF-P",),
+    seed: int = 0,
+    config: StudyConfig | None = None,
+    progress: Callable[[str], None] = lambda _: None,
+) -> dict:
+    """RMS errors over a grid of encoder resolutions and sample times, on any robot.
+
+    For each ``counts`` (counts per revolution, every encoder) and ``dt`` (s): the robot with
+    those encoders, the motion ``start -> end`` simulated at that ``dt`` (a new "real system":
+    the quantization and the loop rate change), the observers with their defaults for it
+    (:func:`jaxcdpr.options.default_params`) over ``draws`` perturbed models
+    (:func:`jaxcdpr.sweep.draw_models`), and the filtered forward kinematics.
+
+    Returns:
+      ``{"counts": [..], "dt": [..], name: {"median": grid, "p95": grid, "nominal": grid},
+      "FK": grid, "seconds": ..}`` with ``grid[i][j]`` the velocity RMS norm
+      ``sqrt(sum_k v_k^2)`` (m/s) at ``counts[i]``, ``dts[j]``.
+    """
+    start_time = time.perf_counter()
+    config = StudyConfig() if config is None else config
+    p_start = np.asarray(robot.home if start is None else start, dtype=float)
+    d = robot.d
+    out = {"counts": [int(c) for c in counts], "dt": [float(t) for t in dts],
+           "draws": draws, "spread": spread, "perturb": perturb, "robot": robot.name}  # fmt: skip
+    for name in observers:
+        out[name] = {"nominal": [], "median": [], "p95": []}
+    out["FK"] = []
+    for c in counts:
+        rows = {name: {"nominal": [], "median": [], "p95": []} for name in observers}
+        fk_row = []
+        cpr = jnp.full((robot.n,), float(c), robot.mass.dtype)
+        variant = dataclasses.replace(robot, counts_per_rev=cpr)
+        for dt in dts:
+            progress(f"{c} counts/rev, dt = {dt:g} s")
+            truth = simulate_motion(variant, p_start, end, duration, dt, config.substeps)
+            models = _nominal_and_draws(variant, jax.random.PRNGKey(seed), draws, spread,
+                                        "uniform", perturb)  # fmt: skip
+            cfg = dataclasses.replace(config, dt=dt)
+            obs = _robot_observers(variant, cfg, observers, dt, "none")
+            result = sweep(models, truth, jnp.asarray(p_start), obs)
+            for name in observers:
+                speed = np.linalg.norm(result[name][:, d:], axis=1)
+                rows[name]["nominal"].append(float(speed[0]))
+                rows[name]["median"].append(float(np.median(speed[1:])))
+                rows[name]["p95"].append(float(np.percentile(speed[1:], 95)))
+            fk = _fk_rms(variant, truth, dt, None, config.fk_cutoff_hz)
+            fk_row.append(float(np.linalg.norm([v for k, v in fk.items() if k.startswith("v")])))
+        for name in observers:
+            for stat in ("nominal", "median", "p95"):
+                out[name][stat].append(rows[name][stat])
+        out["FK"].append(fk_row)
+    out["seconds"] = time.perf_counter() - start_time
     return out
 
 
@@ -128,7 +279,8 @@ def tuning_study(
 
     Returns:
       ``{name: {"before": {"train": RMS, "validation": RMS}, "after": {...},
-      "paper_motion_after": RMS, "params": {...}, "losses": [...], "history": {...},
+      "consistency": {"before", "after"} (:func:`consistency` on the held-out motion with the
+      nominal model), "paper_motion_after": RMS, "params": {...}, "losses": [...], "history": {...},
       "options": ObserverOptions, "tuned": ObserverParams}, "seconds": ..}``; RMS objects
       average over the draws. ``"params"`` and ``"history"`` are in natural units
       (:func:`jaxcdpr.tuning.natural_params`); ``"tuned"`` is what
@@ -172,6 +324,10 @@ def tuning_study(
         out[name] = {
             "before": before,
             "after": after,
+            "consistency": {  # the held-out motion, nominal model
+                "before": consistency(robot, opts, p0, val),
+                "after": consistency(robot, opts, result.params, val),
+            },
             "paper_motion_after": table(opts, result.params, nominal, train),
             "params": natural_params(opts, result.params, robot=robot),
             "losses": np.asarray(result.losses).tolist(),
@@ -183,4 +339,233 @@ def tuning_study(
             "tuned": result.params,
         }
     out["seconds"] = time.perf_counter() - start
+    return out
+
+
+def read_truth(path, robot: Robot, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Reference positions and velocities ``(T, d)`` from a CSV in the estimate format (e.g.
+    ``jaxcdpr simulate --truth`` or motion capture resampled to the log's times).
+
+    Reads the columns ``t, x, y[, z], vx, vy[, vz]`` (others ignored); its rows must be the
+    log's (same count, same times to 1e-6 of a step).
+
+    Raises:
+      jaxcdpr.logs.LogFileError: naming the file, and the column or line.
+    """
+    import csv
+
+    from jaxcdpr.logs import LogFileError
+
+    src = str(path)
+    names = ["t", *coordinate_names(robot.d)]
+    try:
+        handle = open(path, newline="")  # noqa: SIM115 - closed below
+    except (FileNotFoundError, IsADirectoryError):
+        raise LogFileError(f"{src}: no such truth file") from None
+    with handle:
+        reader = csv.reader(handle)
+        header = [h.strip() for h in next(reader, [])]
+        missing = [n for n in names if n not in header]
+        if missing:
+            raise LogFileError(f"{src}: line 1: missing column(s) {', '.join(missing)} (the "
+                               f"estimate format of a {robot.d}D robot)")  # fmt: skip
+        cols = [header.index(n) for n in names]
+        rows = []
+        for line, fields in enumerate(reader, start=2):
+            if not fields or all(f.strip() == "" for f in fields):
+                continue
+            try:
+                rows.append([float(fields[c]) for c in cols])
+            except (ValueError, IndexError):
+                raise LogFileError(f"{src}: line {line}: expected numbers in columns "
+                                   f"{', '.join(names)}") from None  # fmt: skip
+    data = np.asarray(rows, dtype=float).reshape(-1, len(names))
+    if data.shape[0] != len(t):
+        raise LogFileError(f"{src}: expected {len(t)} rows (one per row of the log), got "
+                           f"{data.shape[0]}")  # fmt: skip
+    step = float(t[1] - t[0]) if len(t) > 1 else 1.0
+    bad = np.flatnonzero(~(np.abs(data[:, 0] - t) <= 1e-6 * step))
+    if bad.size:
+        k = int(bad[0])
+        raise LogFileError(f"{src}: line {k + 2}: column t: expected {t[k]:.9g} (the log's "
+                           f"time), got {data[k, 0]:.9g}")  # fmt: skip
+    if not np.all(np.isfinite(data)):
+        k = int(np.argwhere(~np.isfinite(data))[0, 0])
+        raise LogFileError(f"{src}: line {k + 2}: expected finite numbers")
+    d = robot.d
+    return data[:, 1 : 1 + d], data[:, 1 + d :]
+
+
+@functools.partial(jax.jit, static_argnames="opts")
+def _full_run(model, opts, params, data: Motion):
+    state = filter_init(model, opts, params, rest_state(model, data.p_start))
+    return filter_run(model, opts, params, state, data.thetas, data.taus)[1]
+
+
+def _chi2_band(dof: float, samples: int, level: float = 0.95) -> list[float]:
+    """Band of the mean of ``samples`` independent chi-square(``dof``) values."""
+    from scipy.stats import chi2
+
+    lo, hi = chi2.ppf([(1 - level) / 2, (1 + level) / 2], dof * samples)
+    return [float(lo / samples), float(hi / samples)]
+
+
+def consistency(
+    model: Robot, opts, params, data: Motion, rows: slice = slice(None), *, truth: bool = True
+) -> dict:
+    """NIS (and NEES against ``data.p_true, v_true``) of an observer over ``rows`` of a run.
+
+    The run is the whole motion from rest at ``data.p_start``; the statistics use ``rows``
+    only (e.g. the held-out tail). NIS: ``v^T S^-1 v`` per measured step, mean ``n_e`` if
+    consistent. NEES: of the end-effector position and velocity, ``sum_k e_k^2 / P_kk`` over
+    the ``2 d`` coordinates (the marginal variances: cross-correlations ignored), mean ``2 d``
+    if consistent. Bands: 95 % of the mean of as many independent chi-square values; the
+    errors of successive steps are correlated, so the bands are narrower than a fair test.
+
+    Returns:
+      ``{"nis": {"mean", "dof", "band"}, "nees": {"mean", "dof", "band"}}`` (NEES with
+      ``truth`` only).
+    """
+    run = _full_run(model, opts, params, data)
+    thetas = np.asarray(data.thetas)[rows]
+    measured = np.all(np.isfinite(thetas), axis=1)
+    nis = np.asarray(run.nis)[rows][measured]
+    ne = thetas.shape[1]
+    out = {"nis": {"mean": float(np.mean(nis)), "dof": ne, "band": _chi2_band(ne, nis.size)}}
+    if truth:
+        d = model.d
+        qd, q, _ = split_estimate(model, run.means)
+        vqd, vq, _ = split_estimate(model, run.variances)
+        err = np.concatenate([np.asarray(q[:, :d] - data.p_true),
+                              np.asarray(qd[:, :d] - data.v_true)], axis=1)[rows]  # fmt: skip
+        var = np.concatenate([np.asarray(vq[:, :d]), np.asarray(vqd[:, :d])], axis=1)[rows]
+        nees = np.sum(err**2 / var, axis=1)
+        out["nees"] = {"mean": float(np.mean(nees)), "dof": 2 * d,
+                       "band": _chi2_band(2 * d, nees.size)}  # fmt: skip
+    return out
+
+
+def _log_metrics(model, opts, params, data: Motion, split: int, loss: str) -> dict:
+    """``{"train": V, "validation": V}`` of one run over the whole log, split at row ``split``:
+    RMS objects (``loss == "rms"``) or ``{"nll": ..}`` per row."""
+    run = _full_run(model, opts, params, data)
+    d = model.d
+    out = {}
+    for part, rows in (("train", slice(0, split)), ("validation", slice(split, None))):
+        if loss == "rms":
+            qd, q, _ = split_estimate(model, run.means)
+            values = jnp.concatenate([rms(q[rows, :d] - data.p_true[rows]),
+                                      rms(qd[rows, :d] - data.v_true[rows])])  # fmt: skip
+            out[part] = dict(zip(coordinate_names(d), map(float, values), strict=True))
+        else:
+            ll = np.asarray(run.log_likelihood)[rows]
+            out[part] = {"nll": float(-np.mean(ll))}
+    return out
+
+
+def log_tuning_study(
+    robot: Robot,
+    log,
+    truth=None,
+    *,
+    validation: float = 0.3,
+    observers: Sequence[str] = OBSERVER_NAMES,
+    steps: int = 60,
+    learning_rate: float = 0.05,
+    uk_method: str = "cholesky",
+    trainable: Sequence[str] | None = None,
+    reference=None,
+    progress: Callable[[str], None] = lambda _: None,
+    step_progress: Callable[[str], Callable[[int, int, float], None]] | None = None,
+) -> dict:
+    """Tune the observers on a user's own log; hold out its tail (SPEC section 4, ``--log``).
+
+    The observer starts at rest at the forward kinematics of the first complete reading (as
+    ``jaxcdpr estimate``), from :func:`jaxcdpr.options.default_params` for the robot and the
+    log's sample time. Training uses the first ``1 - validation`` of the rows only; the
+    figures of both parts come from one run over the whole log (the filter is causal: the
+    training rows' estimates are those of the training run, the held-out rows continue from
+    the state the training rows left). Loss: with ``truth`` (``(p, v)`` arrays ``(T, d)``, or
+    a CSV path in the estimate format, :func:`read_truth`) the RMS error
+    (:func:`jaxcdpr.tuning.rms_loss`, ``R`` fixed at the quantization variance); without, the
+    innovations' negative log-likelihood per row (:func:`jaxcdpr.tuning.nll_loss`, ``Q`` and
+    ``R``). The model is the robot file's (no perturbed draws: the log is the real robot).
+
+    Args:
+      log: a path (read with :func:`jaxcdpr.logs.read_log`) or a :class:`~jaxcdpr.logs.Log`.
+      reference: ``(p, v)`` used only to report (RMS and NEES, under ``"reference"``), e.g. a
+        simulator's truth when tuning without ``truth``.
+
+    Returns:
+      ``{"loss": "rms" | "nll", name: {"before": {"train": V, "validation": V}, "after":
+      {..}, "consistency": {"before": .., "after": ..}, "params": {..}, "losses": [..],
+      "options", "tuned"}, "rows": {"train", "validation"}, "seconds"}`` with ``V`` an RMS
+      object (with ``truth``) or ``{"nll": ..}``; the consistency (:func:`consistency`) is on
+      the held-out rows.
+    """
+    from jaxcdpr.estimation import _start
+    from jaxcdpr.logs import Log, read_log
+
+    start_time = time.perf_counter()
+    if not 0.0 < validation < 1.0:
+        raise ValueError(f"validation: expected a fraction in (0, 1), got {validation}")
+    if not isinstance(log, Log):
+        log = read_log(log, robot)
+    rows = len(log.t)
+    split = int(round((1.0 - validation) * rows))
+    if split < 2 or rows - split < 2:
+        raise ValueError(f"validation {validation}: the log's {rows} rows leave {split} to "
+                         f"train on and {rows - split} to hold out; expected at least 2 "
+                         f"each")  # fmt: skip
+    if isinstance(truth, (str, bytes)) or hasattr(truth, "__fspath__"):
+        truth = read_truth(truth, robot, np.asarray(log.t))
+    loss = "nll" if truth is None else "rms"
+    p0 = _start(robot, log)
+    dtype = robot.mass.dtype
+    d = robot.d
+    ref = truth if truth is not None else reference
+    zeros = jnp.zeros((rows, d), dtype)
+    p_ref, v_ref = (zeros, zeros) if ref is None else (jnp.asarray(ref[0], dtype),
+                                                       jnp.asarray(ref[1], dtype))  # fmt: skip
+    data = Motion(jnp.asarray(log.thetas, dtype), jnp.asarray(log.taus, dtype), p_ref, v_ref, p0)
+    train = jax.tree.map(lambda x: x[:split], data._replace(p_start=None))._replace(p_start=p0)
+    model = stack_robots([robot])
+    held_out = slice(split, None)
+    out = {"loss": loss, "rows": {"train": split, "validation": rows - split},
+           "encoders": [i + 1 for i in log.encoders], "dt": float(log.dt)}  # fmt: skip
+    for name in observers:
+        opts = options_for(name, uk_method=uk_method, encoders=tuple(log.encoders))
+        p_init = default_params(robot, opts, log.dt)
+        before = _log_metrics(robot, opts, p_init, data, split, loss)
+        cons_before = consistency(robot, opts, p_init, data, held_out, truth=ref is not None)
+        what = "RMS error against the truth" if loss == "rms" else "innovations' NLL"
+        progress(f"tuning {name}: {steps} Adam steps on {split} rows ({what}), "
+                 f"{rows - split} held out")  # fmt: skip
+        result = tune(
+            opts, p_init, model, train, steps=steps, learning_rate=learning_rate,
+            trainable=trainable, loss=loss,
+            progress=None if step_progress is None else step_progress(name),
+        )  # fmt: skip
+        after = _log_metrics(robot, opts, result.params, data, split, loss)
+        entry = {
+            "before": before,
+            "after": after,
+            "consistency": {
+                "before": cons_before,
+                "after": consistency(
+                    robot, opts, result.params, data, held_out, truth=ref is not None
+                ),  # fmt: skip
+            },
+            "params": natural_params(opts, result.params, robot=robot),
+            "losses": np.asarray(result.losses).tolist(),
+            "options": opts,
+            "tuned": result.params,
+        }
+        if truth is None and reference is not None:
+            entry["reference"] = {
+                "before": _log_metrics(robot, opts, p_init, data, split, "rms"),
+                "after": _log_metrics(robot, opts, result.params, data, split, "rms"),
+            }
+        out[name] = entry
+    out["seconds"] = time.perf_counter() - start_time
     return out

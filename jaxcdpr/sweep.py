@@ -17,6 +17,7 @@ The ``jaxcdpr`` command line does this for you unless ``XLA_FLAGS`` is already s
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable, Mapping, Sequence
 
@@ -34,7 +35,10 @@ from jaxcdpr.robot import Robot, scale_masses
 from jaxcdpr.simulate import SimulationResult
 
 __all__ = [
+    "PERTURBATIONS",
     "perturb_masses",
+    "perturb_geometry",
+    "perturb_model",
     "draw_models",
     "stack_robots",
     "concat_robots",
@@ -42,6 +46,10 @@ __all__ = [
     "sweep",
     "summarize",
 ]
+
+
+#: The observer model errors a sweep draws (SPEC section 4, ``--perturb``).
+PERTURBATIONS = ("inertia", "mass", "radius", "exit-points")
 
 
 def perturb_masses(
@@ -68,6 +76,46 @@ def perturb_masses(
     return scale_masses(robot, scales[0], scales[1:], keep_weight=perturb == "inertia")
 
 
+def perturb_geometry(robot: Robot, key: Array, spread, *, perturb: str = "radius") -> Robot:
+    """One draw of the observer's geometry (a calibration error); the masses stay nominal.
+
+    Args:
+      key: a PRNG key.
+      spread: ``"radius"``: relative (every winch radius scaled by ``1 + U[-spread, spread]``,
+        independently); ``"exit-points"``: absolute, m (every exit point moved by
+        ``U[-spread, spread]`` per axis, independently).
+      perturb: ``"radius"`` or ``"exit-points"``.
+
+    The lengths at zero reading ``l0`` are recomputed from the moved exit points and the
+    robot's ``home`` (as a robot file defines them: the encoders were zeroed at ``home``), so
+    the erroneous model is self-consistent there, as a user's miscalibrated file would be.
+    """
+    if perturb == "radius":
+        u = jax.random.uniform(key, (robot.n,), dtype=robot.mass.dtype, minval=-1.0, maxval=1.0)
+        return dataclasses.replace(robot, winch_radius=robot.winch_radius * (1.0 + spread * u))
+    if perturb == "exit-points":
+        u = jax.random.uniform(key, robot.exit_points.shape, dtype=robot.mass.dtype,
+                               minval=-1.0, maxval=1.0)  # fmt: skip
+        moved = robot.exit_points + spread * u
+        old = jnp.linalg.norm(robot.home - robot.exit_points, axis=-1)
+        new = jnp.linalg.norm(robot.home - moved, axis=-1)
+        return dataclasses.replace(robot, exit_points=moved, l0=robot.l0 - old + new)
+    raise ValueError(f"perturb: expected 'radius' or 'exit-points', got {perturb!r}")
+
+
+def perturb_model(
+    robot: Robot, key: Array, spread, *, law: str = "uniform", perturb: str = "inertia"
+) -> Robot:
+    """One draw of any of :data:`PERTURBATIONS`: :func:`perturb_masses` (``"inertia"``,
+    ``"mass"``, with ``law``) or :func:`perturb_geometry` (``"radius"``, ``"exit-points"``,
+    always symmetric)."""
+    if perturb not in PERTURBATIONS:
+        raise ValueError(f"perturb: expected one of {PERTURBATIONS}, got {perturb!r}")
+    if perturb in ("inertia", "mass"):
+        return perturb_masses(robot, key, spread, law=law, perturb=perturb)
+    return perturb_geometry(robot, key, spread, perturb=perturb)
+
+
 def draw_models(
     robot: Robot,
     key: Array,
@@ -79,12 +127,14 @@ def draw_models(
 ) -> Robot:
     """``draws`` perturbed models as one batched robot (every leaf has a leading ``draws`` axis).
 
-    Draw ``i`` uses ``jax.random.split(key, draws)[i]``, so a sweep is reproducible by seed.
+    ``perturb`` is any of :data:`PERTURBATIONS` (:func:`perturb_model`; ``law`` applies to the
+    mass ones). Draw ``i`` uses ``jax.random.split(key, draws)[i]``, so a sweep is
+    reproducible by seed.
     """
     if draws < 1:
         raise ValueError(f"draws: expected a positive number of draws, got {draws}")
     keys = jax.random.split(key, draws)
-    return jax.vmap(lambda k: perturb_masses(robot, k, spread, law=law, perturb=perturb))(keys)
+    return jax.vmap(lambda k: perturb_model(robot, k, spread, law=law, perturb=perturb))(keys)
 
 
 def stack_robots(robots: Sequence[Robot]) -> Robot:
@@ -227,13 +277,16 @@ def sweep(
     return results
 
 
-def summarize(rms_draws: np.ndarray, d: int = 3) -> dict[str, dict[str, float]]:
+def summarize(rms_draws: np.ndarray, d: int | None = None) -> dict[str, dict[str, float]]:
     """Mean, median, 95th percentile and worst RMS per coordinate over the draws.
+
+    ``d`` (2 planar, 3 spatial) defaults to half the number of columns of ``rms_draws``.
 
     Returns:
       ``{"mean": RMS, "median": RMS, "p95": RMS, "max": RMS}`` with SPEC's RMS objects.
     """
-    keys = coordinate_names(d)
+    rms_draws = np.asarray(rms_draws)
+    keys = coordinate_names(rms_draws.shape[-1] // 2 if d is None else d)
     stats = {
         "mean": np.mean(rms_draws, axis=0),
         "median": np.median(rms_draws, axis=0),

@@ -36,9 +36,11 @@ from jaxcdpr.metrics import rms
 from jaxcdpr.model import rest_state, split_estimate
 from jaxcdpr.options import (
     OBSERVER_NAMES,
+    PAPER_LENGTH_QUANTUM,
     ObserverOptions,
     ObserverParams,
     augmentation_size,
+    length_quantum,
 )
 from jaxcdpr.robot import Robot
 from jaxcdpr.simulate import SimulationResult
@@ -52,6 +54,7 @@ __all__ = [
     "to_unconstrained",
     "from_unconstrained",
     "rms_per_coordinate",
+    "loss_scales",
     "rms_loss",
     "nll_loss",
     "tune",
@@ -149,6 +152,32 @@ def rms_per_coordinate(
     return jax.vmap(one)(models)
 
 
+#: The paper's loss units (1e-4 m, 1e-3 m/s at 1 ms) over its length quantization
+#: ``sigma_l`` (:func:`jaxcdpr.options.length_quantum`) and ``sigma_l / dt``: dimensionless, so
+#: that :func:`loss_scales` carries them to any robot.
+POSITION_UNIT = 1e-4 / PAPER_LENGTH_QUANTUM
+VELOCITY_UNIT = 1e-3 * 1e-3 / PAPER_LENGTH_QUANTUM
+
+
+def loss_scales(models: Robot, dt) -> tuple[Array, Array]:
+    """The units of :func:`rms_loss`: ``(POSITION_UNIT sigma_l, VELOCITY_UNIT sigma_l / dt)``.
+
+    ``sigma_l`` is the quantization of a cable length (m, mean over a batch of models),
+    ``dt`` the sample time (s): the errors a good estimate reaches scale with the encoder's
+    length resolution (position) and that over a sample (velocity). On the paper robot at
+    1 ms these are the paper-tuned units ``1e-4`` m and ``1e-3`` m/s (``POSITION_UNIT = 0.66``,
+    ``VELOCITY_UNIT = 6.6e-3``).
+    """
+    sigma = jnp.mean(jnp.atleast_1d(_length_quantum_batched(models)))
+    return POSITION_UNIT * sigma, VELOCITY_UNIT * sigma / dt
+
+
+def _length_quantum_batched(models: Robot) -> Array:
+    if models.winch_radius.ndim == 1:
+        return length_quantum(models)
+    return jax.vmap(length_quantum)(models)
+
+
 def rms_loss(
     params: ObserverParams,
     opts: ObserverOptions,
@@ -156,15 +185,17 @@ def rms_loss(
     data: Motion,
     *,
     coordinates: Sequence[int] | None = None,
-    scales=(1e-4, 1e-3),
+    scales=None,
 ) -> Array:
     """Mean normalised RMS error over a batch of observer models.
 
-    Each coordinate's RMS is divided by its unit (``scales = (position m, velocity m/s)``, the
-    size of a good estimate's error on the paper robot), then averaged over ``coordinates``
-    (indices into ``x, y, z, vx, vy, vz``; default all) and over the models.
+    Each coordinate's RMS is divided by its unit (``scales = (position m, velocity m/s)``;
+    default :func:`loss_scales` of the models at ``params.dt``, ``1e-4`` m and ``1e-3`` m/s on
+    the paper robot at 1 ms), then averaged over ``coordinates`` (indices into ``x, y, z, vx,
+    vy, vz``; default all) and over the models.
     """
     d = data.p_true.shape[-1]
+    scales = loss_scales(models, params.dt) if scales is None else scales
     unit = jnp.concatenate([jnp.full((d,), scales[0]), jnp.full((d,), scales[1])])
     errors = rms_per_coordinate(opts, params, models, data) / unit
     if coordinates is not None:
@@ -237,7 +268,13 @@ def tune(
       steps: optimizer steps (the run is capped by steps).
       learning_rate: Adam's step size on the log parameters.
       trainable: which of the formulation's fields, ``"Q"`` and ``"R"`` to tune (see
-        :data:`TRAINABLE`); default all of them.
+        :data:`TRAINABLE`). Default: all of them under ``"nll"``; all but ``"R"`` under
+        ``"rms"``, which keeps ``R`` at its value (the quantization variance ``Delta^2 / 12``
+        by default). The RMS error cannot see the common scale of ``Q`` and ``R`` (scaling both
+        by ``e^2`` leaves the Kalman gain, hence the estimates, almost unchanged), so tuning
+        both lets ``R``, the reported ``sd_*`` and the NIS drift freely; with ``R`` fixed the
+        tuned ``Q`` has a meaning and the filter's consistency can be checked
+        (:func:`consistency`).
       loss: ``"rms"`` (:func:`rms_loss`, needs ground truth) or ``"nll"`` (:func:`nll_loss`).
       optimizer: an optax transformation instead of Adam.
       progress: called as ``progress(step, steps, loss)``.
@@ -246,6 +283,8 @@ def tune(
         raise ValueError(f"steps: expected a non-negative integer, got {steps}")
     if loss not in ("rms", "nll"):
         raise ValueError(f"loss: expected 'rms' or 'nll', got {loss!r}")
+    if trainable is None and loss == "rms":
+        trainable = tuple(type(params.formulation)._fields) + ("Q",)
     u = to_unconstrained(params)
     inner = optax.adam(learning_rate) if optimizer is None else optimizer
     opt = optax.multi_transform(

@@ -1,9 +1,14 @@
 """Test configuration: float64 everywhere, chosen once at the entry point (not on import)."""
 
+import os
+
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+# The command line keeps a persistent compilation cache in the user's folder; tests that call
+# it (in process or in a subprocess, which inherits this) must not write there.
+os.environ.setdefault("JAXCDPR_NO_CACHE", "1")
 
 
 @pytest.fixture(scope="session")

@@ -52,11 +52,31 @@ def test_numpy_model_and_analytic_jacobian_equal_jaxcdpr(bench, tiny, paper_run)
         want = np.asarray(jax.jacfwd(f)(jnp.asarray(x), u))
         np.testing.assert_allclose(model.jacobian_analytic(x, u), want, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(model.jacobian_fd(x, u), want, rtol=1e-4, atol=1e-4)
+        # One model evaluation gives both (what the NumPy and filterpy peers run).
+        fx, F = model.value_and_jacobian(x, u)
+        np.testing.assert_array_equal(fx, model.f(x, u))
+        np.testing.assert_array_equal(F, model.jacobian_analytic(x, u))
+
+
+def test_dynamax_analytic_transition_gives_the_analytic_jacobian_to_jacfwd(bench, tiny, paper_run):
+    scenario, peers, _ = bench
+    sc, opts, params, _ = tiny
+    f = peers.analytic_transition(sc, opts, params)
+    plain = scenario.euler_transition(sc.robot, opts, params)
+    result = paper_run[2]
+    x = jnp.concatenate([result.qd[700], result.q[700]])
+    u = result.tau[700]
+    step = peers.transition(sc.robot, opts, params, x, u)
+    np.testing.assert_array_equal(jax.jacfwd(f)(x, u), step.jacobian.dense())
+    np.testing.assert_array_equal(f(x, u), step.mean)
+    # the analytic Jacobian is jacfwd's of the plain transition to rounding
+    np.testing.assert_allclose(jax.jacfwd(f)(x, u), jax.jacfwd(plain)(x, u), rtol=0, atol=1e-9)
 
 
 # Largest |peer - jaxcdpr| over 200 steps: numpy ~2e-14, filterpy ~4e-13 and dynamax ~1e-11
 # (full horizon, from results.json), numpy_fd ~5e-8 (forward differences, 1.5e-8 steps).
-PEER_ATOL = {"numpy": 1e-11, "filterpy": 1e-11, "dynamax": 1e-9, "numpy_fd": 1e-6}
+PEER_ATOL = {"numpy": 1e-11, "filterpy": 1e-11, "dynamax": 1e-9, "dynamax_analytic": 1e-9,
+             "numpy_fd": 1e-6}  # fmt: skip
 
 
 def test_peers_equal_the_library_filter(bench, tiny):

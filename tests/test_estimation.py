@@ -243,9 +243,13 @@ def test_diverging_estimate_stops_with_a_message_and_writes_nothing(tmp_path, pa
     bad = tmp_path / "bad.csv"
     csv.writer(open(bad, "w", newline="")).writerows(rows)
     est = tmp_path / "est.csv"
-    assert main(["estimate", "--robot", "paper", "--log", str(bad), "--out", str(est)]) == 1
+    # The unit check would refuse this log first (exit 2); past it, the divergence guard.
+    argv = ["estimate", "--robot", "paper", "--log", str(bad), "--out", str(est)]
+    assert main([*argv, "--no-plausibility-check"]) == 1
     err = capsys.readouterr().err
     assert "non-finite at t =" in err and "torque units" in err
+    assert main(argv) == 2
+    assert "torque" in capsys.readouterr().err
     assert not est.exists() and not list(tmp_path.glob("*.partial"))
 
 

@@ -123,8 +123,9 @@ def test_tune_matches_the_old_code(setup):
     robot, data, models, dt = setup
     opts = OPTS["EKF-UK"]
     result = tune(opts, scenario_params(robot, opts, dt), models, data, steps=5,
-                  learning_rate=0.1)  # fmt: skip
-    # The losses and tuned chi, phi of the old code (ObserverConfig, p0 = 1e-12) on this setup.
+                  learning_rate=0.1, trainable=TRAINABLE["EKF-UK"])  # fmt: skip
+    # The losses and tuned chi, phi of the old code (ObserverConfig, p0 = 1e-12) on this setup,
+    # which tuned R too (now frozen by default under the RMS loss, see the next test).
     old = [1.9069082333659737, 1.770112416787728, 1.6437791817636076, 1.522454444342068,
            1.4092272444207228, 1.3089657886381667]  # fmt: skip
     np.testing.assert_allclose(result.losses, old, rtol=1e-13)  # achieved 2e-14
@@ -135,6 +136,18 @@ def test_tune_matches_the_old_code(setup):
     history = natural_history(opts, result.history)
     assert history["chi"].shape == (6,) and history["q_diag"].shape == (6, 14)
     assert history["chi"][-1] == nat["chi"]
+
+
+def test_rms_tuning_keeps_r_at_the_quantization_variance(setup):
+    """The RMS loss cannot see the common scale of Q and R: R stays fixed by default."""
+    robot, data, models, dt = setup
+    opts = OPTS["EKF-P"]
+    start = scenario_params(robot, opts, dt)
+    result = tune(opts, start, models, data, steps=2, learning_rate=0.1)
+    np.testing.assert_allclose(result.params.R, start.R, rtol=1e-15)  # exp(log R): 1 ulp
+    assert not np.allclose(np.diagonal(result.params.Q), np.diagonal(start.Q))
+    nll = tune(opts, start, models, data, steps=1, learning_rate=0.1, loss="nll")
+    assert not np.allclose(np.diagonal(nll.params.R), np.diagonal(start.R))
 
 
 def test_short_tuning_run_lowers_the_validation_loss(setup, paper_robot):

@@ -6,9 +6,10 @@ valid log of any length without simulating it). Each size runs in its own proces
 resident memory is that process's ``ru_maxrss``. Memory must not grow with the log length
 (the log is read and filtered in chunks of ``--chunk-rows``, 100 000 by default).
 
-    python benchmarks/long_log.py [--rows 100000 1000000] [--out benchmarks/out]
+    python benchmarks/long_log.py [--rows 100000 1000000] [--smooth] [--out benchmarks/out]
 
-Writes ``long_log.json``: ``{"rows": {N: {"seconds": .., "rows_per_s": .., "peak_rss_mb": ..}}}``.
+Writes ``long_log.json``: ``{"rows": {"filter": {N: {"seconds": .., "rows_per_s": ..,
+"peak_rss_mb": ..}}, "smooth": {..}}}`` (``smooth`` with ``--smooth``: ``estimate --smooth``).
 """
 
 from __future__ import annotations
@@ -64,9 +65,11 @@ def write_rest_log(path: Path, rows: int, dt: float = 1e-3) -> None:
             handle.write("\n".join(lines) + "\n")
 
 
-def measure(log: Path, out: Path, chunk_rows: int) -> dict:
+def measure(log: Path, out: Path, chunk_rows: int, smooth: bool = False) -> dict:
     cmd = [sys.executable, "-m", "jaxcdpr", "estimate", "--robot", "paper", "--log", str(log),
            "--out", str(out), "--chunk-rows", str(chunk_rows)]  # fmt: skip
+    if smooth:
+        cmd.append("--smooth")
     proc = subprocess.run([sys.executable, "-c", _MEASURE, *cmd], capture_output=True, text=True)
     status, seconds, peak = proc.stdout.split()[-3:]
     if int(status) != 0:
@@ -79,6 +82,7 @@ def main(argv=None) -> int:
     parser.add_argument("--rows", type=int, nargs="+", default=[100_000, 1_000_000])
     parser.add_argument("--chunk-rows", type=int, default=100_000)
     parser.add_argument("--out", default="benchmarks/out", help="folder of long_log.json")
+    parser.add_argument("--smooth", action="store_true", help="also time estimate --smooth")
     args = parser.parse_args(argv)
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -87,12 +91,14 @@ def main(argv=None) -> int:
             start = time.perf_counter()
             write_rest_log(log, rows)
             written = time.perf_counter() - start
-            r = measure(log, Path(tmp) / f"est_{rows}.csv", args.chunk_rows)
-            r["rows_per_s"] = rows / r["seconds"]
-            r["log_written_s"] = written
-            results[str(rows)] = r
-            print(f"{rows:>9} rows: {r['seconds']:.1f} s ({r['rows_per_s'] / 1e3:.1f}k rows/s), "
-                  f"peak RSS {r['peak_rss_mb']:.0f} MB", flush=True)  # fmt: skip
+            for mode in ("filter", "smooth") if args.smooth else ("filter",):
+                r = measure(log, Path(tmp) / f"est_{rows}.csv", args.chunk_rows, mode == "smooth")
+                r["rows_per_s"] = rows / r["seconds"]
+                r["log_written_s"] = written
+                results.setdefault(mode, {})[str(rows)] = r
+                print(f"{mode}: {rows:>9} rows: {r['seconds']:.1f} s "
+                      f"({r['rows_per_s'] / 1e3:.1f}k rows/s), peak RSS {r['peak_rss_mb']:.0f} MB",
+                      flush=True)  # fmt: skip
     Path(args.out).mkdir(parents=True, exist_ok=True)
     payload = {"chunk_rows": args.chunk_rows, "rows": results}
     (Path(args.out) / "long_log.json").write_text(json.dumps(payload, indent=2) + "\n")

@@ -562,7 +562,7 @@ def _estimate(args) -> int:
     if not args.no_plausibility_check:
         check_log(robot, first, args.log)  # units off by orders of magnitude: exit 2
     opts = options_for(name, uk_method=args.uk_method, augment=args.estimate,
-                       encoders=tuple(first.encoders))  # fmt: skip
+                       encoders=tuple(first.encoders), gate=args.gate or None)  # fmt: skip
     params = default_params(robot, opts, first.dt)
     if args.params:
         tuned = load_params(args.params, robot, {name: params})
@@ -614,6 +614,14 @@ def _estimate(args) -> int:
         if event["kind"] == "slack":
             what = (f"cable {event['cable']} tension below {args.slack_threshold:g} N "
                     f"(lowest {event['value']:.3g} N): slack risk")  # fmt: skip
+        elif event["kind"] == "rejected":
+            what = (
+                f"encoder {event['encoder']} readings rejected by the innovation gate "
+                f"(up to {event['value']:.3g} rad off the estimate): a glitch or wrong counts"
+            )
+        elif event["kind"] == "stuck":
+            what = (f"encoder {event['encoder']} stuck (its reading did not change while its "
+                    f"winch moved)")  # fmt: skip
         else:
             what = f"innovations inconsistent (windowed NIS up to {event['value']:.3g})"
         print(f"jaxcdpr: warning: {what}, t = {event['t_start']:.3f} .. {event['t_end']:.3f} s",
@@ -860,6 +868,14 @@ def _parser() -> argparse.ArgumentParser:
         default="cholesky",
         help="EKF-UK: Cholesky solve (equal to the pinv while every cable is taut, 4x faster) "
         "or the paper's SVD pseudoinverse (default: %(default)s)",
+    )
+    est.add_argument(
+        "--gate",
+        type=NON_NEGATIVE,
+        default=5.0,
+        metavar="SIGMA",
+        help="treat an encoder reading as missing when its innovation exceeds SIGMA standard "
+        "deviations of its prediction (a glitch); 0: use every reading (default: %(default)s)",
     )
     est.add_argument(
         "--stall-timeout",

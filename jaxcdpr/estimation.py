@@ -196,9 +196,16 @@ def estimate_log(
     nis_window: float = 0.2,
     nis_factor: float = 3.0,
     merge_gap: float = 0.1,
+    stuck_time: float = 0.1,
+    lost_time: float = 0.5,
     progress: Callable[[int], None] | None = None,
 ) -> EstimationReport:
     """Filter a log chunk by chunk, writing estimates and collecting warnings.
+
+    Besides slack and inconsistency it warns of faulty encoders: ``"rejected"`` while the
+    innovation gate (``opts.gate``) discards an encoder's readings (a glitch, a burst of wrong
+    counts), and ``"stuck"`` while an encoder's reading stays the same for ``stuck_time``
+    seconds although the estimated angle of its winch moves by three counts or more.
 
     The chunks may have any lengths: the filter state is carried from one to the next, so the
     result is that of filtering the whole log at once (to rounding).
@@ -216,6 +223,9 @@ def estimate_log(
       nis_window: warn while the NIS averaged over this long (s) exceeds ``nis_factor`` times
         the number of encoders (far outside its chi-square band).
       merge_gap: warnings of one kind (and cable) closer than this (s) are one event.
+      stuck_time: how long an unchanged reading of a moving winch makes a ``"stuck"`` warning, s.
+      lost_time: if the gate rejects every reading for this long (s), the observer has lost
+        track (it would run open loop): :class:`EstimationDivergedError`.
       progress: called with the number of rows done after each chunk.
 
     Raises:
@@ -224,6 +234,9 @@ def estimate_log(
     """
     slack = [_Events("slack", merge_gap, cable=i + 1) for i in range(robot.n)]
     inconsistent = _Events("inconsistent", merge_gap)
+    faults = []  # per encoder read: (_Events rejected, _Events stuck)
+    stuck_tail = None
+    blind = 0  # consecutive rows whose readings were all rejected
     rows, nis_sum, nis_count, min_tension = 0, 0.0, 0, math.inf
     state = None
     nis_tail = obs_tail = None
@@ -241,6 +254,11 @@ def estimate_log(
             t_first = float(log.t[0])
             window = max(1, int(round(nis_window / dt)))
             nis_tail, obs_tail = np.zeros(0), np.zeros(0)
+            faults = [(_Events("rejected", merge_gap, encoder=i + 1),
+                       _Events("stuck", merge_gap, encoder=i + 1)) for i in enc]  # fmt: skip
+            stuck_rows = max(2, int(round(stuck_time / dt)))
+            quantum = np.asarray(encoder_quantum(robot))[list(enc)]
+            stuck_tail = (np.zeros((0, len(enc))), np.zeros((0, len(enc))))
         state, run = _filter_chunk(robot, opts, params, state, jnp.asarray(log.thetas),
                                    jnp.asarray(log.taus))  # fmt: skip
         means, variances = np.asarray(run.means), np.asarray(run.variances)
@@ -263,6 +281,24 @@ def estimate_log(
                          np.sqrt(vextra))  # fmt: skip
         for i in range(robot.n):
             slack[i].feed(log.t, tensions[:, i] < slack_threshold, tensions[:, i])
+        used = np.asarray(run.used) > 0
+        read = np.any(np.isfinite(log.thetas), axis=1)
+        for k in np.flatnonzero(read):
+            blind = 0 if used[k].any() else blind + 1
+            if blind * dt >= lost_time:
+                raise EstimationDivergedError(
+                    f"the {opts.name} observer lost track at t = {log.t[k]:.6g} s (line "
+                    f"{log.first_line + k} of the log): the innovation gate rejected every "
+                    f"reading for {lost_time:g} s. Check the torque units and signs and the "
+                    f"robot file, or widen the gate (--gate)."
+                )
+        angles = q[:, d:][:, list(enc)]
+        stuck, stuck_tail = _stuck(log.thetas, angles, stuck_tail, stuck_rows, 3.0 * quantum)
+        for j, (rejected, frozen) in enumerate(faults):
+            reading = log.thetas[:, j]
+            rejected.feed(log.t, np.isfinite(reading) & ~used[:, j], reading - angles[:, j],
+                          worst=lambda v: max(v, key=abs))  # fmt: skip
+            frozen.feed(log.t, stuck[:, j], reading)
         observed = np.all(np.isfinite(log.thetas), axis=1).astype(float)
         nis_all = np.concatenate([nis_tail, nis])
         obs_all = np.concatenate([obs_tail, observed])
@@ -285,10 +321,31 @@ def estimate_log(
     if state is None:
         raise ValueError("estimate_log: the log has no samples")
     events = [e for tracker in slack for e in tracker.close()] + inconsistent.close()
+    events += [e for pair in faults for tracker in pair for e in tracker.close()]
     events.sort(key=lambda e: e["t_start"])
     return EstimationReport(rows, t_last - t_first, dt, enc, events, min_tension,
                             nis_sum / max(nis_count, 1), opts, params, extra[-1].tolist(),
                             np.sqrt(vextra[-1]).tolist())  # fmt: skip
+
+
+def _stuck(readings, angles, tail, rows: int, moved):
+    """Per row and encoder: the reading has not changed over the last ``rows`` rows while the
+    estimated angle moved by ``moved`` (rad) or more. ``tail``: the previous chunk's last rows
+    ``(readings, angles)``; returns ``(flags, new tail)``."""
+    values = np.concatenate([tail[0], readings])
+    est = np.concatenate([tail[1], angles])
+    flags = np.zeros(readings.shape, dtype=bool)
+    if len(values) >= rows:
+        win = np.lib.stride_tricks.sliding_window_view(values, rows, axis=0)  # (T', ne, rows)
+        same = np.all(win == win[..., :1], axis=-1) & np.isfinite(win[..., 0])
+        span = np.lib.stride_tricks.sliding_window_view(est, rows, axis=0)
+        travel = np.abs(span[..., -1] - span[..., 0]) >= moved
+        hit = same & travel  # row (window end) k + rows - 1 of `values`
+        ends = np.arange(rows - 1, len(values)) - len(tail[0])
+        keep = ends >= 0
+        flags[ends[keep]] = hit[keep]
+    keep = rows - 1
+    return flags, (values[len(values) - keep :], est[len(est) - keep :])
 
 
 # --- Smoothing a log (fixed-interval and fixed-lag), in bounded memory -----------------------

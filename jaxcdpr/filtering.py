@@ -14,7 +14,6 @@ and ``jax.vmap`` reach.
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -59,6 +58,8 @@ class Estimate(NamedTuple):
       nis: ``()`` normalised innovation squared (zero without a measurement).
       tensions: ``(n,)`` the model's cable tensions at ``x_{k|k}`` under ``tau_k``, N.
       log_likelihood: ``()`` log-density of the observed innovation.
+      used: ``(ne,)`` 1 for each encoder reading the update used, 0 where it was missing or
+        rejected by the innovation gate (``ObserverOptions.gate``).
     """
 
     mean: Array
@@ -66,6 +67,7 @@ class Estimate(NamedTuple):
     nis: Array
     tensions: Array
     log_likelihood: Array
+    used: Array
 
 
 class FilterRun(NamedTuple):
@@ -77,6 +79,7 @@ class FilterRun(NamedTuple):
     nis: Array
     tensions: Array
     log_likelihood: Array
+    used: Array
     covariances: Array | None = None
 
 
@@ -111,14 +114,32 @@ def _readings(robot: Robot, opts: ObserverOptions, theta: Array) -> Array:
     )
 
 
+def gate_readings(theta: Array, mean: Array, cov: Array, idx, R: Array, gate) -> Array:
+    """Innovation gating: ``theta`` with each reading NaN (missing) whose innovation exceeds
+    ``gate`` standard deviations of its prediction, ``|y_i - x_i| > gate sqrt(P_ii + R_ii)``.
+
+    Each encoder is tested on its own (a chi-square test with one degree of freedom: ``gate =
+    5`` rejects a consistent reading with probability 5.7e-7), so one glitching encoder does
+    not take the others with it. ``gate = None``: ``theta`` unchanged.
+    """
+    if gate is None:
+        return theta
+    idx = jnp.asarray(idx)
+    variance = jnp.diagonal(cov)[idx] + jnp.diagonal(R)
+    z2 = (theta - mean[idx]) ** 2 / variance
+    return jnp.where(z2 <= gate**2, theta, jnp.nan)
+
+
 def _step_parts(robot, opts, params, state, theta, tau):
     # The one filter step; also returns the transition's Jacobian (for the smoothers).
     idx = measurement_indices(robot, opts)
+    theta = gate_readings(theta, state.mean, state.covariance, idx, params.R, opts.gate)
     up = update_selection(state.mean, state.covariance, theta, idx, params.R)
     step = transition(robot, opts, params, up.mean, tau)
     cov = predict_covariance(step.jacobian, up.covariance, params.Q)
+    used = jnp.isfinite(theta).astype(cov.dtype)
     est = Estimate(up.mean, jnp.diagonal(up.covariance), up.nis, step.tensions,
-                   up.log_likelihood)  # fmt: skip
+                   up.log_likelihood, used)  # fmt: skip
     return FilterState(step.mean, cov), est, up.covariance, step.jacobian.accel_jacobian
 
 
@@ -178,11 +199,26 @@ def filter_run(
 
     def body(carry, inputs):
         state, est, cov = _step(robot, opts, params, carry, *inputs)
-        return state, (est, cov) if covariances else (est,)
+        # One row per step (one write into the stacked outputs, not five), split after.
+        row = _pack(est)
+        return state, (row, cov) if covariances else (row,)
 
     body = jax.checkpoint(body) if checkpoint else body
     state, out = jax.lax.scan(body, state, (thetas, taus))
-    return state, FilterRun(*out[0], covariances=out[1] if covariances else None)
+    run = FilterRun(*_unpack(out[0], state.mean.shape[-1], robot.n))
+    return state, run._replace(covariances=out[1] if covariances else None)
+
+
+def _pack(est: Estimate) -> Array:
+    parts = [est.mean, est.variance, est.nis[..., None], est.log_likelihood[..., None]]
+    return jnp.concatenate([*parts, est.tensions, est.used], axis=-1)
+
+
+def _unpack(rows: Array, nx: int, n: int) -> Estimate:
+    mean, variance = rows[..., :nx], rows[..., nx : 2 * nx]
+    nis, ll = rows[..., 2 * nx], rows[..., 2 * nx + 1]
+    tensions, used = rows[..., 2 * nx + 2 : 2 * nx + 2 + n], rows[..., 2 * nx + 2 + n :]
+    return Estimate(mean, variance, nis, tensions, ll, used)
 
 
 class _Linearisation(NamedTuple):
@@ -221,16 +257,14 @@ def _forward_pass(robot, opts, params, state, thetas, taus, *, checkpoint=False)
     return state, FilterRun(*est), lin
 
 
-@functools.partial(jax.jit, static_argnums=1)
-def _jitted_step(robot, opts, params, state, theta, tau):
-    return _step(robot, opts, params, state, theta, tau)[:2]
-
-
 class Estimator:
     """A filter for a real-time loop: built once, ``update(theta, tau)`` per sample.
 
-    The step is compiled on the first call and reused (no retracing while the shapes and
-    options stay the same); inputs and outputs are NumPy arrays.
+    The step is compiled on the first call and reused (no retracing while the shapes stay
+    the same); inputs and outputs are NumPy arrays. The robot and the parameters are closed
+    over (constants of the compiled step: a call passes only the state and the sample), the
+    estimate comes back as one array, split on the host: a call costs the dispatch of one
+    small program and one copy, not one per output.
 
     Args:
       robot, opts, params: as :func:`filter_step`.
@@ -242,6 +276,13 @@ class Estimator:
         self.state = filter_init(robot, opts, params, x0)
         self._enc = np.asarray(opts.encoder_indices(robot))
         self._dtype = np.dtype(params.R.dtype)
+        self._nx = self.state.mean.shape[-1]
+
+        def step(state, theta, tau):
+            state, est = _step(robot, opts, params, state, theta, tau)[:2]
+            return state, _pack(est)
+
+        self._step = jax.jit(step)
 
     def update(self, theta, tau) -> Estimate:
         """Filter one sample (``theta`` as :func:`filter_step`; NaN: missing); returns the
@@ -249,7 +290,5 @@ class Estimator:
         theta = np.asarray(theta, self._dtype)
         if theta.shape[-1] != len(self._enc):
             theta = theta[self._enc] if theta.shape[-1] == self.robot.n else theta
-        self.state, est = _jitted_step(
-            self.robot, self.opts, self.params, self.state, theta, np.asarray(tau, self._dtype)
-        )
-        return Estimate(*jax.device_get(est))
+        self.state, row = self._step(self.state, theta, np.asarray(tau, self._dtype))
+        return _unpack(np.asarray(row), self._nx, self.robot.n)

@@ -85,6 +85,9 @@ class ObserverOptions:
         is taut, analytic Jacobian) or ``"pinv"`` (the paper's SVD pseudoinverse).
       encoders: ``None`` (every motor) or a tuple of the 0-based motors that carry an encoder.
       augment: ``"none"``, ``"payload"`` or ``"force"`` (:data:`AUGMENTATIONS`).
+      gate: innovation gate in standard deviations per encoder (``None``: every reading is
+        used): a reading whose innovation exceeds ``gate sqrt(P_ii + R_ii)`` is treated as
+        missing (:func:`jaxcdpr.filtering.gate_readings`; ``jaxcdpr estimate`` uses 5).
     """
 
     formulation: str | Formulation = "penalty"
@@ -92,6 +95,7 @@ class ObserverOptions:
     uk_method: str = "cholesky"
     encoders: tuple[int, ...] | None = None
     augment: str = "none"
+    gate: float | None = None
 
     def __post_init__(self):
         if not isinstance(self.formulation, Formulation) and self.formulation not in FORMULATIONS:
@@ -105,6 +109,9 @@ class ObserverOptions:
             )
         if self.uk_method not in ("cholesky", "pinv"):
             raise ValueError(f"uk_method: expected 'cholesky' or 'pinv', got {self.uk_method!r}")
+        if self.gate is not None and not (float(self.gate) > 0 and math.isfinite(self.gate)):
+            raise ValueError(f"gate: expected a positive number of standard deviations or None, "
+                             f"got {self.gate!r}")  # fmt: skip
         if self.augment not in AUGMENTATIONS:
             raise ValueError(f"augment: expected one of {AUGMENTATIONS}, got {self.augment!r}")
         if self.encoders is not None:

@@ -243,11 +243,15 @@ def test_diverging_estimate_stops_with_a_message_and_writes_nothing(tmp_path, pa
     bad = tmp_path / "bad.csv"
     csv.writer(open(bad, "w", newline="")).writerows(rows)
     est = tmp_path / "est.csv"
-    # The unit check would refuse this log first (exit 2); past it, the divergence guard.
+    # The unit check would refuse this log first (exit 2); past it, the innovation gate stops
+    # a run that rejects every reading (exit 1), and without the gate the divergence guard.
     argv = ["estimate", "--robot", "paper", "--log", str(bad), "--out", str(est)]
-    assert main([*argv, "--no-plausibility-check"]) == 1
+    assert main([*argv, "--no-plausibility-check", "--gate", "0"]) == 1
     err = capsys.readouterr().err
     assert "non-finite at t =" in err and "torque units" in err
+    assert main([*argv, "--no-plausibility-check"]) == 1
+    err = capsys.readouterr().err
+    assert "lost track" in err and "torque units" in err
     assert main(argv) == 2
     assert "torque" in capsys.readouterr().err
     assert not est.exists() and not list(tmp_path.glob("*.partial"))

@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 
 import jaxcdpr as cd
-from jaxcdpr.filtering import _jitted_step
 
 SHORT = 300
 _run = jax.jit(cd.filter_run, static_argnums=1)
@@ -94,8 +93,8 @@ def test_the_estimator_is_compiled_once_and_equals_filter_step(setup):
         state, ref = cd.filter_step(robot, opts, params, state, thetas[k], taus[k])
         np.testing.assert_allclose(est.mean, ref.mean, rtol=0, atol=1e-12)
         if k == 0:
-            before = _jitted_step._cache_size()
-    assert _jitted_step._cache_size() == before  # 19 more samples, no new compilation
+            before = live._step._cache_size()
+    assert live._step._cache_size() == before == 1  # 19 more samples, no new compilation
     est = live.update(np.full(4, np.nan), np.asarray(taus[20]))  # a missing sample
     assert est.nis == 0.0 and np.all(np.isfinite(est.mean))
 

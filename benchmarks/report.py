@@ -215,8 +215,15 @@ def markdown(r: dict) -> str:
 
 
 def write(results: dict, out: Path) -> tuple[Path, Path]:
-    """Write ``results.json`` and ``results.md`` into ``out`` (created); their paths."""
+    """Write ``results.json`` and ``results.md`` into ``out`` (created); their paths.
+
+    The long-log measurement (``benchmarks/long_log.py``, minutes of CSV work, run on its own)
+    is carried into ``results.json`` as ``long_log`` from the ``long_log.json`` in ``out``.
+    """
     out.mkdir(parents=True, exist_ok=True)
+    long_log = out / "long_log.json"
+    if long_log.exists():
+        results = {**results, "long_log": json.loads(long_log.read_text())}
     paths = out / "results.json", out / "results.md"
     paths[0].write_text(json.dumps(results, indent=2) + "\n")
     paths[1].write_text(markdown(results))

@@ -263,15 +263,7 @@ def estimate_log(
                                    jnp.asarray(log.taus))  # fmt: skip
         means, variances = np.asarray(run.means), np.asarray(run.variances)
         tensions, nis = np.asarray(run.tensions), np.asarray(run.nis)
-        bad = ~(np.all(np.isfinite(means), axis=1) & np.all(np.isfinite(variances), axis=1))
-        if bad.any():
-            k = int(np.argmax(bad))
-            raise EstimationDivergedError(
-                f"the {opts.name} estimate became non-finite at t = {log.t[k]:.6g} s (line "
-                f"{log.first_line + k} of the log). Check the torque units and signs (tau_i > 0 "
-                f"pays cable out), the robot file (radii, inertias, exit points), and try a "
-                f"larger Q (--params) or a shorter sample time."
-            )
+        _check_finite(opts, log, means, variances)
         qd, q, extra = split_estimate(robot, means)
         vqd, vq, vextra = split_estimate(robot, variances)
         d = robot.d

@@ -36,10 +36,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from jaxcdpr.filtering import run_from_rest  # noqa: E402
 from jaxcdpr.options import OBSERVER_NAMES  # noqa: E402
 from jaxcdpr.paper import StudyConfig, simulate_paper_motion  # noqa: E402
 from jaxcdpr.robot import PAPER_START, paper_robot  # noqa: E402
-from jaxcdpr.sweep import draw_models, run_from_rest, sweep  # noqa: E402
+from jaxcdpr.sweep import draw_models, sweep  # noqa: E402
 
 SPREADS = (0.0, 0.025, 0.05, 0.1, 0.2, 0.4)
 PPRS = (50, 100, 150, 300, 600, 1200)

@@ -36,6 +36,7 @@ __all__ = [
     "EstimationReport",
     "extra_columns",
     "start_tolerance",
+    "locate_start",
     "estimate_log",
     "smooth_log",
 ]
@@ -160,9 +161,9 @@ def _locate(robot, theta, *, iterations, encoders):
     return forward_kinematics_solve(robot, theta, iterations=iterations, encoders=encoders)
 
 
-def _start(robot: Robot, log: Log) -> jnp.ndarray:
-    """``p`` of the first complete reading of the first chunk, checked (see
-    :func:`start_tolerance`); raises :class:`StartNotLocatedError`."""
+def locate_start(robot: Robot, log: Log) -> jnp.ndarray:
+    """Where the robot starts: forward kinematics of the first complete reading of ``log``
+    (a chunk), checked against :func:`start_tolerance`; raises :class:`StartNotLocatedError`."""
     complete = np.flatnonzero(np.all(np.isfinite(log.thetas), axis=1))
     if complete.size == 0:
         raise EstimationDivergedError(
@@ -249,7 +250,7 @@ def estimate_log(
             opts = dataclasses.replace(opts, encoders=enc)
             if params is None:
                 params = default_params(robot, opts, dt)
-            p0 = _start(robot, log)
+            p0 = locate_start(robot, log)
             state = filter_init(robot, opts, params, rest_state(robot, p0))
             t_first = float(log.t[0])
             window = max(1, int(round(nis_window / dt)))
@@ -274,16 +275,15 @@ def estimate_log(
         for i in range(robot.n):
             slack[i].feed(log.t, tensions[:, i] < slack_threshold, tensions[:, i])
         used = np.asarray(run.used) > 0
-        read = np.any(np.isfinite(log.thetas), axis=1)
-        for k in np.flatnonzero(read):
-            blind = 0 if used[k].any() else blind + 1
-            if blind * dt >= lost_time:
-                raise EstimationDivergedError(
-                    f"the {opts.name} observer lost track at t = {log.t[k]:.6g} s (line "
-                    f"{log.first_line + k} of the log): the innovation gate rejected every "
-                    f"reading for {lost_time:g} s. Check the torque units and signs and the "
-                    f"robot file, or widen the gate (--gate)."
-                )
+        blind, lost = _blind_run(np.any(np.isfinite(log.thetas), axis=1), used.any(axis=1),
+                                 blind, max(1, int(math.ceil(lost_time / dt - 1e-9))))  # fmt: skip
+        if lost is not None:
+            raise EstimationDivergedError(
+                f"the {opts.name} observer lost track at t = {log.t[lost]:.6g} s (line "
+                f"{log.first_line + lost} of the log): the innovation gate rejected every "
+                f"reading for {lost_time:g} s. Check the torque units and signs and the "
+                f"robot file, or widen the gate (--gate)."
+            )
         angles = q[:, d:][:, list(enc)]
         stuck, stuck_tail = _stuck(log.thetas, angles, stuck_tail, stuck_rows, 3.0 * quantum)
         for j, (rejected, frozen) in enumerate(faults):
@@ -318,6 +318,21 @@ def estimate_log(
     return EstimationReport(rows, t_last - t_first, dt, enc, events, min_tension,
                             nis_sum / max(nis_count, 1), opts, params, extra[-1].tolist(),
                             np.sqrt(vextra[-1]).tolist())  # fmt: skip
+
+
+def _blind_run(read, used, carried: int, limit: int):
+    """Consecutive rows with readings of which none was used (rows without readings neither
+    count nor reset), carried over from the previous chunk: ``(count at the end, first row
+    where the count reaches limit or None)``."""
+    idx = np.flatnonzero(read)
+    if idx.size == 0:
+        return carried, None
+    bad = ~used[idx]
+    total = np.cumsum(bad)
+    reset = np.maximum.accumulate(np.where(bad, 0, total))  # total at the last used row
+    run = total - reset + np.where(reset == 0, carried, 0) * np.cumprod(bad)
+    hit = np.flatnonzero(run >= limit)
+    return int(run[-1]), (int(idx[hit[0]]) if hit.size else None)
 
 
 def _stuck(readings, angles, tail, rows: int, moved):
@@ -486,7 +501,9 @@ def smooth_log(
     """Smooth a log: :func:`estimate_log` with the smoothed estimates written instead.
 
     Same start, parameters, columns and warnings as :func:`estimate_log` (``nis`` stays the
-    forward pass's; slack warnings and ``min_tension`` are on the smoothed tensions). Memory
+    forward pass's; slack warnings and ``min_tension`` are on the smoothed tensions), except
+    the faulty-encoder warnings (``rejected``, ``stuck``) and the lost-track guard, which only
+    :func:`estimate_log` reports: filter a log first to check its encoders. Memory
     stays bounded for any log length:
 
     - fixed-interval (``lag=None``), three passes over blocks of ``block_rows`` rows: (1) the
@@ -518,7 +535,7 @@ def smooth_log(
     opts = dataclasses.replace(opts, encoders=enc)
     if params is None:
         params = default_params(robot, opts, dt)
-    state = filter_init(robot, opts, params, rest_state(robot, _start(robot, first)))
+    state = filter_init(robot, opts, params, rest_state(robot, locate_start(robot, first)))
     monitor = _Monitor(robot, len(enc), dt, slack_threshold, nis_window, nis_factor, merge_gap)
     blocks = itertools.chain([first], blocks)
     report = functools.partial(_smooth_report, robot, opts, params, enc, monitor, first)

@@ -22,7 +22,7 @@ import numpy as np
 from jax import Array
 
 from jaxcdpr.ekf import predict_covariance, update_selection
-from jaxcdpr.model import measurement_indices, transition
+from jaxcdpr.model import measurement_indices, rest_state, transition
 from jaxcdpr.options import ObserverOptions, ObserverParams, _check_params, state_size
 from jaxcdpr.robot import Robot
 
@@ -34,6 +34,7 @@ __all__ = [
     "filter_step",
     "filter_run",
     "Estimator",
+    "run_from_rest",
 ]
 
 
@@ -207,6 +208,25 @@ def filter_run(
     state, out = jax.lax.scan(body, state, (thetas, taus))
     run = FilterRun(*_unpack(out[0], state.mean.shape[-1], robot.n))
     return state, run._replace(covariances=out[1] if covariances else None)
+
+
+def run_from_rest(
+    model: Robot,
+    opts: ObserverOptions,
+    params: ObserverParams,
+    p_start: Array,
+    thetas: Array,
+    taus: Array,
+    *,
+    checkpoint: bool = False,
+) -> FilterRun:
+    """Run an observer over a whole motion that starts at rest at ``p_start`` (traceable).
+
+    ``filter_run`` from ``filter_init`` at :func:`jaxcdpr.model.rest_state` (augmented entries
+    at zero, covariance ``params.P0``). Arguments as :func:`filter_run`.
+    """
+    state = filter_init(model, opts, params, rest_state(model, p_start))
+    return filter_run(model, opts, params, state, thetas, taus, checkpoint=checkpoint)[1]
 
 
 def _pack(est: Estimate) -> Array:

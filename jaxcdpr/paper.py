@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcdpr.baselines import forward_kinematics_baseline
-from jaxcdpr.filtering import FilterRun
+from jaxcdpr.filtering import FilterRun, run_from_rest
 from jaxcdpr.metrics import rms_errors
 from jaxcdpr.model import split_estimate
 from jaxcdpr.motion import plan_motion
@@ -33,7 +33,7 @@ from jaxcdpr.options import (
 )
 from jaxcdpr.robot import PAPER_END, PAPER_START, Robot, paper_robot
 from jaxcdpr.simulate import SimulationResult, check_taut, simulate
-from jaxcdpr.sweep import perturb_masses, run_from_rest
+from jaxcdpr.sweep import perturb_masses
 
 __all__ = [
     "PAPER_TABLE2",

@@ -21,9 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcdpr.baselines import forward_kinematics_baseline
-from jaxcdpr.filtering import filter_init, filter_run
+from jaxcdpr.filtering import run_from_rest
 from jaxcdpr.metrics import coordinate_names, rms
-from jaxcdpr.model import rest_state, split_estimate
+from jaxcdpr.model import split_estimate
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.options import OBSERVER_NAMES, default_params, options_for
 from jaxcdpr.paper import (
@@ -398,8 +398,7 @@ def read_truth(path, robot: Robot, t: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 @functools.partial(jax.jit, static_argnames="opts")
 def _full_run(model, opts, params, data: Motion):
-    state = filter_init(model, opts, params, rest_state(model, data.p_start))
-    return filter_run(model, opts, params, state, data.thetas, data.taus)[1]
+    return run_from_rest(model, opts, params, data.p_start, data.thetas, data.taus)
 
 
 def _chi2_band(dof: float, samples: int, level: float = 0.95) -> list[float]:
@@ -503,7 +502,7 @@ def log_tuning_study(
       object (with ``truth``) or ``{"nll": ..}``; the consistency (:func:`consistency`) is on
       the held-out rows.
     """
-    from jaxcdpr.estimation import _start
+    from jaxcdpr.estimation import locate_start
     from jaxcdpr.logs import Log, read_log
 
     start_time = time.perf_counter()
@@ -520,7 +519,7 @@ def log_tuning_study(
     if isinstance(truth, (str, bytes)) or hasattr(truth, "__fspath__"):
         truth = read_truth(truth, robot, np.asarray(log.t))
     loss = "nll" if truth is None else "rms"
-    p0 = _start(robot, log)
+    p0 = locate_start(robot, log)
     dtype = robot.mass.dtype
     d = robot.d
     ref = truth if truth is not None else reference

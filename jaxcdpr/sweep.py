@@ -27,9 +27,9 @@ import numpy as np
 from jax import Array
 from jax.sharding import PartitionSpec
 
-from jaxcdpr.filtering import FilterRun, filter_init, filter_run
+from jaxcdpr.filtering import run_from_rest
 from jaxcdpr.metrics import coordinate_names, rms
-from jaxcdpr.model import rest_state, split_estimate
+from jaxcdpr.model import split_estimate
 from jaxcdpr.options import ObserverOptions, ObserverParams
 from jaxcdpr.robot import Robot, scale_masses
 from jaxcdpr.simulate import SimulationResult
@@ -42,7 +42,6 @@ __all__ = [
     "draw_models",
     "stack_robots",
     "concat_robots",
-    "run_from_rest",
     "sweep",
     "summarize",
 ]
@@ -159,23 +158,6 @@ def _gather(x: Array) -> np.ndarray:
 
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return np.asarray(x)
-
-
-def run_from_rest(
-    model: Robot,
-    opts: ObserverOptions,
-    params: ObserverParams,
-    p_start: Array,
-    thetas: Array,
-    taus: Array,
-) -> FilterRun:
-    """Run an observer over a whole motion that starts at rest at ``p_start`` (traceable).
-
-    ``filter_run`` from ``filter_init`` at :func:`jaxcdpr.model.rest_state` (augmented entries
-    at zero, covariance ``params.P0``). Arguments as :func:`jaxcdpr.filtering.filter_run`.
-    """
-    state = filter_init(model, opts, params, rest_state(model, p_start))
-    return filter_run(model, opts, params, state, thetas, taus)[1]
 
 
 def _draw_rms(model, opts, params, thetas, taus, p_true, v_true, p_start):

@@ -30,10 +30,10 @@ import numpy as np
 import optax
 from jax import Array
 
-from jaxcdpr.filtering import filter_init, filter_run
+from jaxcdpr.filtering import run_from_rest
 from jaxcdpr.formulations.base import BaumgarteParams, PenaltyParams
 from jaxcdpr.metrics import rms
-from jaxcdpr.model import rest_state, split_estimate
+from jaxcdpr.model import split_estimate
 from jaxcdpr.options import (
     OBSERVER_NAMES,
     PAPER_LENGTH_QUANTUM,
@@ -130,9 +130,8 @@ def from_unconstrained(u: Unconstrained, like: ObserverParams) -> ObserverParams
 
 
 def _run(opts: ObserverOptions, params: ObserverParams, model: Robot, data: Motion):
-    state = filter_init(model, opts, params, rest_state(model, data.p_start))
-    _, run = filter_run(model, opts, params, state, data.thetas, data.taus, checkpoint=True)
-    return run
+    return run_from_rest(model, opts, params, data.p_start, data.thetas, data.taus,
+                         checkpoint=True)  # fmt: skip
 
 
 def rms_per_coordinate(

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcdpr.estimation import _start, smooth_log
+from jaxcdpr.estimation import locate_start, smooth_log
 from jaxcdpr.filtering import filter_init, filter_run
 from jaxcdpr.logs import Log
 from jaxcdpr.model import rest_state
@@ -189,7 +189,8 @@ def test_smooth_log_in_blocks_equals_one_shot(paper_run, lag):
 
     opts = options_for("EKF-P", encoders=enc)
     params = default_params(robot, opts, dt)
-    state = filter_init(robot, opts, params, rest_state(robot, _start(robot, next(chunks(T)))))
+    start = locate_start(robot, next(chunks(T)))
+    state = filter_init(robot, opts, params, rest_state(robot, start))
     steps = None if lag is None else int(round(lag / dt))
     ref = _smoother(robot, opts, params, state, thetas, taus, lag=steps)
     rows = []

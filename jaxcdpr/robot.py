@@ -31,6 +31,9 @@ __all__ = [
     "paper_robot",
     "mass_diagonal",
     "generalized_force",
+    "winch_friction",
+    "winch_friction_slope",
+    "FRICTION_SPEED",
     "free_acceleration",
     "scale_masses",
     "PAPER_START",
@@ -39,6 +42,12 @@ __all__ = [
     "robot_from_dict",
     "load_robot",
 ]
+
+#: Default speed of the smooth Coulomb law, rad/s: ``tanh(omega / omega_s)`` is 0.76 at
+#: ``omega_s`` and above 0.999 at ``4 omega_s`` (a winch turning at 0.4 rad/s, 1.2 cm/s of
+#: cable on a 3 cm radius). A regularisation, not a property of one robot: per cable in the
+#: robot file (``friction_speed``).
+FRICTION_SPEED = 0.1
 
 #: Start and end of the paper's rest-to-rest motion, m (Section 4.1).
 PAPER_START = (0.8875, 0.8425, 0.9450)
@@ -62,6 +71,10 @@ class Robot:
       external_force: ``(d,)`` a constant force on the end-effector besides its weight, N
         (zero for a robot from a file; an observer's estimated force, or the correction that
         keeps a perturbed model's weight nominal, see :func:`scale_masses`).
+      friction_coulomb: ``(n,)`` Coulomb friction torque of each winch, N m (smooth law, see
+        :func:`winch_friction`; zero: none).
+      friction_viscous: ``(n,)`` viscous friction of each winch, N m s/rad.
+      friction_speed: ``(n,)`` speed ``omega_s`` of the smooth Coulomb law, rad/s.
       name: a label (static metadata).
     """
 
@@ -74,6 +87,9 @@ class Robot:
     home: Array
     counts_per_rev: Array
     external_force: Array
+    friction_coulomb: Array
+    friction_viscous: Array
+    friction_speed: Array
     name: str = "robot"
 
     @property
@@ -104,6 +120,9 @@ jax.tree_util.register_dataclass(
         "home",
         "counts_per_rev",
         "external_force",
+        "friction_coulomb",
+        "friction_viscous",
+        "friction_speed",
     ],
     meta_fields=["name"],
 )
@@ -124,6 +143,9 @@ def make_robot(
     l0=None,
     encoder_ppr=150,
     encoder_mult=4,
+    friction_coulomb=0.0,
+    friction_viscous=0.0,
+    friction_speed=FRICTION_SPEED,
     name: str = "robot",
 ) -> Robot:
     """Build and validate a :class:`Robot` from plain numbers.
@@ -139,6 +161,9 @@ def make_robot(
       l0: optional ``(n,)`` lengths at zero reading, overriding ``home`` cable by cable
         (``nan`` entries fall back to ``home``).
       encoder_ppr, encoder_mult: scalars or ``(n,)``; ``N = ppr * mult`` counts per revolution.
+      friction_coulomb, friction_viscous: scalars or ``(n,)``, non-negative: winch friction,
+        N m and N m s/rad (:func:`winch_friction`); default none.
+      friction_speed: scalar or ``(n,)``, positive: the smooth Coulomb law's speed, rad/s.
       name: a label.
 
     Raises:
@@ -204,6 +229,14 @@ def make_robot(
     mult = per_cable(encoder_mult, "encoder_mult")
     if np.any(ppr <= 0) or np.any(mult <= 0):
         raise ValueError("encoder_ppr, encoder_mult: expected positive counts")
+    coulomb = per_cable(friction_coulomb, "friction_coulomb")
+    viscous = per_cable(friction_viscous, "friction_viscous")
+    speed = per_cable(friction_speed, "friction_speed")
+    for key, v in (("friction_coulomb", coulomb), ("friction_viscous", viscous)):
+        if np.any(v < 0):
+            raise ValueError(f"{key}: expected non-negative friction, got {v.tolist()}")
+    if np.any(speed <= 0):
+        raise ValueError(f"friction_speed: expected positive speeds (rad/s), got {speed.tolist()}")
     return Robot(
         exit_points=_float_array(a),
         winch_radius=_float_array(r),
@@ -214,6 +247,9 @@ def make_robot(
         home=_float_array(h),
         counts_per_rev=_float_array(ppr * mult),
         external_force=_float_array(np.zeros(d)),
+        friction_coulomb=_float_array(coulomb),
+        friction_viscous=_float_array(viscous),
+        friction_speed=_float_array(speed),
         name=name,
     )
 
@@ -250,15 +286,37 @@ def mass_diagonal(robot: Robot) -> Array:
     return jnp.concatenate([m, robot.motor_inertia])
 
 
-def generalized_force(robot: Robot, tau: Array) -> Array:
-    """Generalized force ``f = [m g + F; tau]``, shape ``(d + n,)`` (eq. 1; SPEC section 1).
+def winch_friction(robot: Robot, thetad: Array) -> Array:
+    """Friction torque on each winch, ``c_i tanh(thetad_i / omega_s,i) + b_i thetad_i``, N m.
 
-    ``F`` is ``robot.external_force`` (zero for a robot from a file).
+    A smooth Coulomb law (differentiable everywhere, so the observers' Jacobians and
+    ``jax.grad`` stay finite) plus viscous friction; it opposes the winch speed ``thetad``
+    (rad/s), so the winch feels ``tau - winch_friction(robot, thetad)``. Zero for a robot
+    without friction.
+    """
+    speed = robot.friction_speed
+    return robot.friction_coulomb * jnp.tanh(thetad / speed) + robot.friction_viscous * thetad
+
+
+def winch_friction_slope(robot: Robot, thetad: Array) -> Array:
+    """``d winch_friction / d thetad`` per winch (the Jacobian is diagonal), N m s/rad."""
+    speed = robot.friction_speed
+    sech2 = 1.0 - jnp.tanh(thetad / speed) ** 2
+    return robot.friction_coulomb * sech2 / speed + robot.friction_viscous
+
+
+def generalized_force(robot: Robot, tau: Array, thetad: Array) -> Array:
+    """Generalized force ``f = [m g + F; tau - tau_f(thetad)]``, ``(d + n,)`` (eq. 1; SPEC 1).
+
+    ``F`` is ``robot.external_force`` (zero for a robot from a file), ``tau_f`` the winch
+    friction (:func:`winch_friction`, zero without).
 
     Args:
       tau: ``(n,)`` motor torques, N m, positive in the direction of ``theta`` (pay-out).
+      thetad: ``(n,)`` winch speeds, rad/s (friction depends on them).
     """
-    return jnp.concatenate([robot.mass * robot.gravity + robot.external_force, tau])
+    winch = tau - winch_friction(robot, thetad)
+    return jnp.concatenate([robot.mass * robot.gravity + robot.external_force, winch])
 
 
 def free_acceleration(robot: Robot) -> Array:
@@ -298,6 +356,9 @@ _CABLE_KEYS = (
     "encoder_ppr",
     "encoder_mult",
     "l0",
+    "friction_coulomb",
+    "friction_viscous",
+    "friction_speed",
 )
 #: Shipped robot files by special name (``load_robot("paper")``).
 #: Robots shipped in ``jaxcdpr/robots/``, loadable by name with :func:`load_robot`.
@@ -334,8 +395,10 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
       data: the table: ``name`` (str, optional), ``gravity`` (optional, ``d`` numbers), ``mass``,
         ``home`` (``d`` numbers, ``d`` = 2 or 3) and ``cables``, a list of at least ``d`` tables
         with ``exit_point`` (``d`` numbers), ``winch_radius``, ``motor_inertia`` and optionally
-        ``encoder_ppr``, ``encoder_mult`` (positive integers, default 150 and 4) and ``l0``
-        (a positive length overriding ``home`` for that cable).
+        ``encoder_ppr``, ``encoder_mult`` (positive integers, default 150 and 4), ``l0``
+        (a positive length overriding ``home`` for that cable), ``friction_coulomb`` (N m),
+        ``friction_viscous`` (N m s/rad; both non-negative, default 0) and ``friction_speed``
+        (rad/s, positive, default :data:`FRICTION_SPEED`).
       source: the file name used in error messages.
 
     Raises:
@@ -430,6 +493,13 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
         cols["encoder_mult"].append(integer(cable, "encoder_mult", at + "encoder_mult", 4))
         l0 = number(cable, "l0", at + "l0", "a positive length (m)", lambda v: v > 0, False)
         cols["l0"].append(math.nan if l0 is None else l0)
+        for key, unit in (("friction_coulomb", "N m"), ("friction_viscous", "N m s/rad")):
+            value = number(cable, key, at + key, f"a non-negative number ({unit})",
+                           lambda v: v >= 0, False)  # fmt: skip
+            cols[key].append(0.0 if value is None else value)
+        speed = number(cable, "friction_speed", at + "friction_speed",
+                       "a positive number (rad/s)", lambda v: v > 0, False)  # fmt: skip
+        cols["friction_speed"].append(FRICTION_SPEED if speed is None else speed)
     a = np.asarray(cols["exit_point"])
     for i in range(len(a)):
         for j in range(i + 1, len(a)):
@@ -456,6 +526,9 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
             l0=l0,
             encoder_ppr=cols["encoder_ppr"],
             encoder_mult=cols["encoder_mult"],
+            friction_coulomb=cols["friction_coulomb"],
+            friction_viscous=cols["friction_viscous"],
+            friction_speed=cols["friction_speed"],
             name=name,
         )
     except ValueError as e:

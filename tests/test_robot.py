@@ -284,12 +284,12 @@ def test_l0_override():
 def test_robot_is_a_pytree():
     robot = paper_robot()
     leaves = jax.tree_util.tree_leaves(robot)
-    assert len(leaves) == 9 and all(isinstance(x, jax.Array) for x in leaves)
+    assert len(leaves) == 12 and all(isinstance(x, jax.Array) for x in leaves)
     r2 = scale_masses(robot, 1.5, 1.0, keep_weight=False)
     batch = jax.tree.map(lambda *xs: jnp.stack(xs), robot, r2)
     assert batch.name == robot.name and batch.exit_points.shape == (2, 4, 3)
     np.testing.assert_allclose(jax.vmap(lambda r: r.mass * 2)(batch), [6.0, 9.0])
-    weights = jax.vmap(lambda r: generalized_force(r, jnp.zeros(r.n))[:3])(batch)
+    weights = jax.vmap(lambda r: generalized_force(r, jnp.zeros(r.n), jnp.zeros(r.n))[:3])(batch)
     np.testing.assert_allclose(weights[:, 2], [-3.0 * 9.81, -4.5 * 9.81])
     grad = jax.grad(lambda r: jnp.sum(r.mass * r.gravity))(robot)
     assert isinstance(grad, Robot)
@@ -302,7 +302,7 @@ def test_scale_masses():
     np.testing.assert_allclose(kept.mass, 3.6)
     # The weight stays nominal through an explicit force; gravity keeps its meaning.
     np.testing.assert_allclose(kept.gravity, robot.gravity)
-    load = generalized_force(kept, jnp.zeros(4))[:3]
+    load = generalized_force(kept, jnp.zeros(4), jnp.zeros(4))[:3]
     np.testing.assert_allclose(load, robot.mass * robot.gravity, rtol=1e-15)
     np.testing.assert_allclose(kept.external_force, (3.0 - 3.6) * robot.gravity, rtol=1e-15)
     np.testing.assert_allclose(kept.motor_inertia, 1.1 * 5.12e-4)

@@ -27,7 +27,7 @@ from jax import Array
 from jaxcdpr._linalg import small_matmul as _outer_sum
 from jaxcdpr._linalg import spd_inverse
 from jaxcdpr.kinematics import cable_lengths, split_coordinates
-from jaxcdpr.robot import Robot, free_acceleration
+from jaxcdpr.robot import Robot, free_acceleration, winch_friction, winch_friction_slope
 
 __all__ = [
     "Accel",
@@ -106,16 +106,18 @@ def multipliers(robot: Robot, q: Array, qd: Array, qdd: Array, tau: Array) -> Ar
     """Lagrange multipliers ``lambda`` with ``M qdd + J^T lambda = f`` (eq. 1), ``(n,)``.
 
     Read off the winch rows of the DAE, where ``J^T`` is diagonal: ``Jm_i thetadd_i -
-    2 r_i w_i lambda_i = tau_i`` with ``w_i = l0_i + r_i theta_i``, so ``lambda_i = (Jm_i
-    thetadd_i - tau_i) / (2 r_i w_i)``. That is exact for every formulation here (their
+    2 r_i w_i lambda_i = tau_i - tau_f,i`` with ``w_i = l0_i + r_i theta_i`` and the winch
+    friction ``tau_f`` at ``thetad`` (:func:`jaxcdpr.winch_friction`), so ``lambda_i = (Jm_i
+    thetadd_i - tau_i + tau_f,i) / (2 r_i w_i)``. That is exact for every formulation here (their
     constraint forces are ``J^T lambda``), needs no linear solve, and holds for massless winches
     too; it needs every cable of positive length.
     """
-    del qd
     _, theta = split_coordinates(robot, q)
+    _, thetad = split_coordinates(robot, qd)
     _, thetadd = split_coordinates(robot, qdd)
     r = robot.winch_radius
-    return (robot.motor_inertia * thetadd - tau) / (2.0 * r * (robot.l0 + r * theta))
+    winch = tau - winch_friction(robot, thetad)
+    return (robot.motor_inertia * thetadd - winch) / (2.0 * r * (robot.l0 + r * theta))
 
 
 def cable_tensions(robot: Robot, q: Array, qd: Array, qdd: Array, tau: Array) -> Array:
@@ -137,6 +139,9 @@ def multiplier_accel_and_jacobian(
     (``b = damping``, ``k = stiffness``, ``c = compliance``). The penalty formulation is
     ``(b, k, c) = (2 xi omega, omega^2, 1 / alpha)`` (its Woodbury form, eq. 8); Udwadia-Kalaba
     with Baumgarte terms is ``(2 chi, phi^2, 0)`` (eqs. 10-14 with ``B^+ = B^T (B B^T)^-1``).
+    The winch torques are ``tau - tau_f(thetad)`` (:func:`jaxcdpr.winch_friction`): friction
+    adds its diagonal slope ``s = d tau_f / d thetad`` to the ``thetad`` columns, as ``-s / Jm``
+    in ``M^-1 f`` and ``+2 r w s / Jm`` in ``d rhs / d thetad``.
 
     The Jacobian uses that ``J`` is affine in ``q``: with ``D_x(v) = d(J v)/dq`` for a fixed
     ``v`` (rows ``[2 v_p^T, -2 r_i^2 v_theta_i e_i^T]``) and the diagonal
@@ -171,7 +176,9 @@ def multiplier_accel_and_jacobian(
     v = p[None, :] - robot.exit_points  # (n, d): J = [2 v, -2 diag(r w)]
     w = robot.l0 + r * theta  # winch lengths l0 + r theta, (n,)
     rw = r * w
-    free_p, free_t = free_acceleration(robot), tau * inv_jm  # M^-1 f, f = [m g + F; tau]
+    slope = winch_friction_slope(robot, thetad) * inv_jm  # d(M^-1 f)_theta / d thetad = -slope
+    tau = tau - winch_friction(robot, thetad)
+    free_p, free_t = free_acceleration(robot), tau * inv_jm  # M^-1 f, f = [m g + F; tau - tau_f]
 
     def jx(xp, xt):  # J x
         return 2.0 * _outer_sum(v, xp[:, None])[:, 0] - 2.0 * rw * xt
@@ -194,7 +201,7 @@ def multiplier_accel_and_jacobian(
     eye = jnp.eye(n, dtype=lhs.dtype)
     sum_lam = jnp.sum(lam)
     rhs_vp = 4.0 * pd[None, :] + 2.0 * damping * v
-    rhs_vt = eye * (-4.0 * r * r * thetad - 2.0 * damping * rw)
+    rhs_vt = eye * (-4.0 * r * r * thetad - 2.0 * damping * rw + 2.0 * rw * slope)
     rhs_qp = 2.0 * (qdd_p + damping * pd)[None, :] + 2.0 * (stiffness - 2.0 * sum_lam * inv_m) * v
     rhs_qt = eye * (
         -2.0 * r * r * (qdd_t + damping * thetad)
@@ -208,6 +215,8 @@ def multiplier_accel_and_jacobian(
     d_lam = jnp.concatenate([jnp.full((d,), 2.0 * sum_lam * inv_m), -2.0 * r * r * lam * inv_jm])
     jac = jnp.concatenate([-inv_m * dj_p, -inv_jm[:, None] * dj_t], axis=0)
     jac = jac - jnp.concatenate([jnp.zeros((k, k), lhs.dtype), jnp.diag(d_lam)], axis=1)
+    # The friction's own term in M^-1 f: -slope on the (theta, thetad) diagonal.
+    jac = jac.at[d:, d:k].add(-jnp.diag(slope))
     return jnp.concatenate([qdd_p, qdd_t]), jac
 
 

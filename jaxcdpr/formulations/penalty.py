@@ -36,7 +36,7 @@ def penalty_multipliers(
     alpha, xi, omega = params
     jac = constraint_jacobian(robot, q)
     minv = 1.0 / mass_diagonal(robot)
-    free = minv * generalized_force(robot, tau)
+    free = minv * generalized_force(robot, tau, qd[robot.d :])
     rhs = (
         jac @ free
         + constraint_velocity_term(robot, q, qd)
@@ -57,7 +57,7 @@ def penalty_accel(robot: Robot, params: PenaltyParams, q: Array, qd: Array, tau:
     """
     lam = penalty_multipliers(robot, params, q, qd, tau)
     jac = constraint_jacobian(robot, q)
-    return (generalized_force(robot, tau) - jac.T @ lam) / mass_diagonal(robot)
+    return (generalized_force(robot, tau, qd[robot.d :]) - jac.T @ lam) / mass_diagonal(robot)
 
 
 def penalty_accel_and_jacobian(

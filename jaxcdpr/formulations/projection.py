@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcdpr.kinematics import cable_lengths, split_coordinates, unit_vectors
-from jaxcdpr.robot import Robot
+from jaxcdpr.robot import Robot, winch_friction
 
 __all__ = ["projection_minimal_accel", "projection_accel", "winch_accel"]
 
@@ -40,11 +40,13 @@ def projection_minimal_accel(robot: Robot, p: Array, pd: Array, tau: Array) -> A
 
     Args:
       p, pd: ``(d,)`` position (m) and velocity (m/s).
-      tau: ``(n,)`` motor torques, N m (positive in pay-out direction).
+      tau: ``(n,)`` motor torques, N m (positive in pay-out direction); the winch friction at
+        the winch speeds ``thetad = U pd / r`` is subtracted (:func:`jaxcdpr.winch_friction`).
     """
     u, c = _centripetal(robot, p, pd)
     r = robot.winch_radius
     jm = robot.motor_inertia
+    tau = tau - winch_friction(robot, u @ pd / r)
     mbar = robot.mass * jnp.eye(robot.d, dtype=p.dtype) + (u.T * (jm / r**2)) @ u
     fbar = robot.mass * robot.gravity + robot.external_force + u.T @ ((tau - jm * c) / r)
     return jnp.linalg.solve(mbar, fbar)

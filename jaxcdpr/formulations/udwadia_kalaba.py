@@ -77,7 +77,7 @@ def udwadia_kalaba_accel(
     """
     jac = constraint_jacobian(robot, q)
     mdiag = mass_diagonal(robot)
-    free = generalized_force(robot, tau) / mdiag
+    free = generalized_force(robot, tau, qd[robot.d :]) / mdiag
     defect = baumgarte_rhs(robot, params, q, qd) - jac @ free
     inv_sqrt = 1.0 / jnp.sqrt(mdiag)
     if method == "pinv":
@@ -104,7 +104,8 @@ def udwadia_kalaba_phohomsiri_accel(
     mdiag = mass_diagonal(robot)
     stacked = jnp.concatenate([null_proj * mdiag, jac], axis=0)
     rhs = jnp.concatenate(
-        [null_proj @ generalized_force(robot, tau), baumgarte_rhs(robot, params, q, qd)]
+        [null_proj @ generalized_force(robot, tau, qd[robot.d :]),
+         baumgarte_rhs(robot, params, q, qd)]  # fmt: skip
     )
     return jnp.linalg.pinv(stacked) @ rhs
 

@@ -104,8 +104,10 @@ def udwadia_kalaba_phohomsiri_accel(
     mdiag = mass_diagonal(robot)
     stacked = jnp.concatenate([null_proj * mdiag, jac], axis=0)
     rhs = jnp.concatenate(
-        [null_proj @ generalized_force(robot, tau, qd[robot.d :]),
-         baumgarte_rhs(robot, params, q, qd)]  # fmt: skip
+        [
+            null_proj @ generalized_force(robot, tau, qd[robot.d :]),
+            baumgarte_rhs(robot, params, q, qd),
+        ]  # fmt: skip
     )
     return jnp.linalg.pinv(stacked) @ rhs
 

@@ -39,6 +39,7 @@ __all__ = [
     "PAPER_START",
     "PAPER_END",
     "RobotFileError",
+    "SensorNoise",
     "robot_from_dict",
     "load_robot",
 ]
@@ -368,6 +369,24 @@ _SHIPPED = {
     "planar_3cable": "planar_3cable.toml",
     "spatial_8cable": "spatial_8cable.toml",
 }
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorNoise:
+    """Noise of the sensors besides the encoders (the robot file's ``[sensors]``, SPEC 3).
+
+    Plain numbers (no JAX): what a file says. ``None`` where the file gives no noise for that
+    sensor (its log columns can then not be used).
+
+    Attributes:
+      tension_sd: ``(n,)`` load-cell noise per cable, N.
+      acceleration_sd: ``(d,)`` accelerometer noise per world axis, m/s^2.
+      position_sd: ``(d,)`` position-tracker noise per world axis, m.
+    """
+
+    tension_sd: tuple[float, ...] | None = None
+    acceleration_sd: tuple[float, ...] | None = None
+    position_sd: tuple[float, ...] | None = None
 
 
 class RobotFileError(ValueError):

@@ -32,7 +32,7 @@ from jax import Array
 from jaxcdpr.ekf import extended_kalman_filter
 from jaxcdpr.filtering import _step, filter_init, filter_run
 from jaxcdpr.formulations import Formulation, join_state
-from jaxcdpr.model import augmented_robot, measurement_indices, rest_state, split_estimate
+from jaxcdpr.model import augmented_model, measurement_indices, rest_state, split_estimate
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.options import ObserverOptions, ObserverParams, default_params, options_for
 from jaxcdpr.robot import PAPER_END, PAPER_START, Robot, paper_robot, scale_masses
@@ -112,8 +112,8 @@ def euler_transition(robot: Robot, opts: ObserverOptions, params: ObserverParams
 
     def f(x, u):
         qd, q, a = split_estimate(robot, x)
-        model = augmented_robot(robot, opts.augment, a)
-        qdd = accel(model, params.formulation, q, qd, u)
+        model, torque = augmented_model(robot, opts.augment, a, u)
+        qdd = accel(model, params.formulation, q, qd, torque)
         return jnp.concatenate([x[:base] + params.dt * join_state(qdd, qd), a])
 
     return f

@@ -79,6 +79,22 @@ POSITIVE_INT = _number(int, "a positive whole number")
 NON_NEGATIVE_INT = _number(int, "a non-negative whole number", zero_ok=True)
 POSITIVE = _number(float, "a positive number")
 NON_NEGATIVE = _number(float, "a non-negative number", zero_ok=True)
+#: The parts ``--estimate`` accepts (as jaxcdpr.options.AUGMENTATIONS, which imports JAX:
+#: ``--help`` must not); tests/test_cli.py checks that the two agree.
+ESTIMATE_PARTS = ("payload", "force", "torque-bias", "friction")
+
+
+def _estimate_parts(text: str) -> str:
+    """An argparse ``type`` for ``--estimate``: ``none`` or distinct parts joined by commas."""
+    parts = [p.strip() for p in text.split(",")]
+    if parts != ["none"] and (
+        any(p not in ESTIMATE_PARTS for p in parts) or len(set(parts)) != len(parts)
+    ):
+        raise argparse.ArgumentTypeError(
+            f"expected none or distinct parts of {', '.join(ESTIMATE_PARTS)} joined by commas "
+            f"(e.g. payload,friction), got {text!r}"
+        )
+    return ",".join(p for p in ESTIMATE_PARTS if p in parts) or "none"
 
 
 def _progress(message: str) -> None:
@@ -549,7 +565,12 @@ def _estimate(args) -> int:
         smooth_log,
     )
     from jaxcdpr.logs import EstimateWriter, iter_log
-    from jaxcdpr.options import default_params, options_for
+    from jaxcdpr.options import (
+        augmentation_names,
+        augmentation_units,
+        default_params,
+        options_for,
+    )
     from jaxcdpr.plausibility import check_log, require_winch_inertias
     from jaxcdpr.robot import load_robot
     from jaxcdpr.tuning import ParamsFileError, load_params
@@ -630,12 +651,15 @@ def _estimate(args) -> int:
           f"lowest estimated tension {report.min_tension:.2f} N; mean NIS {report.mean_nis:.2f} "
           f"for {len(report.encoders)} encoders; {len(report.warnings)} warning(s))")  # fmt: skip
     if args.estimate != "none":
-        unit = "kg" if args.estimate == "payload" else "N"
+        names = augmentation_names(robot, args.estimate)
+        units = augmentation_units(robot, args.estimate)
         values = ", ".join(
-            f"{v:.4g} +- {sd:.2g}"
-            for v, sd in zip(report.final_extra, report.final_extra_sd, strict=True)
+            f"{n} {v:.4g} +- {sd:.2g} {u}"
+            for n, u, v, sd in zip(
+                names, units, report.final_extra, report.final_extra_sd, strict=True
+            )  # fmt: skip
         )
-        print(f"estimated {args.estimate} at the end of the log: {values} {unit}")
+        print(f"estimated {args.estimate} at the end of the log: {values}")
     if args.json:
         _write_json(args.json, {
             "observer": name, "rows": report.rows, "duration": report.duration,
@@ -727,9 +751,12 @@ def _parser() -> argparse.ArgumentParser:
     def augment(p):
         p.add_argument(
             "--estimate",
-            choices=("none", "payload", "force"),
+            type=_estimate_parts,
             default="none",
-            help="also estimate a payload mass offset or an external force",
+            metavar="WHAT",
+            help="also estimate: none, payload (mass offset), force (external force), "
+            "torque-bias (a torque offset per winch), friction (Coulomb and viscous "
+            "coefficients per winch); combine with commas, e.g. payload,friction",
         )
 
     rep = sub.add_parser("reproduce", help="run the paper's study: Tables 2 and 3, Figures 3-9",

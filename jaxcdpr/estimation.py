@@ -26,7 +26,7 @@ from jaxcdpr.filtering import _forward_pass, filter_init, filter_run
 from jaxcdpr.kinematics import forward_kinematics_solve
 from jaxcdpr.logs import EstimateWriter, Log
 from jaxcdpr.model import rest_state, split_estimate
-from jaxcdpr.options import ObserverOptions, ObserverParams, default_params
+from jaxcdpr.options import ObserverOptions, ObserverParams, augmentation_names, default_params
 from jaxcdpr.robot import Robot
 from jaxcdpr.sensors import encoder_quantum
 
@@ -84,14 +84,11 @@ class EstimationReport(NamedTuple):
 
 def extra_columns(robot: Robot, estimate: str = "none") -> tuple[str, ...]:
     """Columns an estimate file has beyond SPEC's: ``nis``, then the augmented estimates and
-    their standard deviations (``payload, sd_payload`` in kg or ``force_x .. sd_force_z`` in N);
-    ``estimate`` is an :attr:`ObserverOptions.augment <jaxcdpr.options.ObserverOptions>`."""
-    if estimate == "payload":
-        names = ("payload",)
-    elif estimate == "force":
-        names = tuple(f"force_{a}" for a in ("x", "y", "z")[: robot.d])
-    else:
-        names = ()
+    their standard deviations (``payload, sd_payload`` in kg, ``force_x .. sd_force_z`` in N,
+    ``torque_bias_i`` in N m, ``dfriction_coulomb_i``, ``dfriction_viscous_i``: see
+    :func:`jaxcdpr.options.augmentation_names`); ``estimate`` is an
+    :attr:`ObserverOptions.augment <jaxcdpr.options.ObserverOptions>`."""
+    names = augmentation_names(robot, estimate)
     return ("nis", *names, *(f"sd_{n}" for n in names))
 
 

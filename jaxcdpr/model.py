@@ -1,10 +1,11 @@
 """The observer's model: the discrete transition, its Jacobian, the encoders, the tensions.
 
 An observer's state is ``x = [qd; q; a]``: velocities first (eq. 24), then the redundant
-coordinates, then the augmented entries ``a`` (a payload mass offset in kg, or an external
-force on the end-effector in N; empty for the plain observers). The transition is forward
-Euler at the sample time (eqs. 21-24) of the formulation's accelerations on the model robot
-with ``a`` applied as explicit leaves (:func:`augmented_robot`), with ``a`` a random walk.
+coordinates, then the augmented entries ``a`` (a payload mass offset in kg, an external force
+on the end-effector in N, torque offsets on the winches in N m, corrections to the winches'
+friction coefficients; empty for the plain observers). The transition is forward Euler at the
+sample time (eqs. 21-24) of the formulation's accelerations on the model robot and torques
+with ``a`` applied (:func:`augmented_model`), with ``a`` a random walk.
 Its Jacobian is kept in the structured form ``I + dt [[d qdd / d x], [I, 0, 0], 0]``
 (:class:`jaxcdpr.ekf.EulerJacobian`), analytic in ``[qd, q]`` where the formulation has it
 and by forward mode in the few ``a`` columns. The encoders are a selection of the state.
@@ -22,12 +23,12 @@ from jax import Array
 from jaxcdpr.ekf import EulerJacobian
 from jaxcdpr.formulations import cable_tensions, join_state
 from jaxcdpr.kinematics import inverse_kinematics
-from jaxcdpr.options import ObserverOptions, ObserverParams
+from jaxcdpr.options import ObserverOptions, ObserverParams, _part_size, augmentation_parts
 from jaxcdpr.robot import Robot
 
 __all__ = [
     "Transition",
-    "augmented_robot",
+    "augmented_model",
     "split_estimate",
     "rest_state",
     "measurement_indices",
@@ -49,17 +50,34 @@ class Transition(NamedTuple):
     tensions: Array
 
 
-def augmented_robot(robot: Robot, augment: str, a: Array) -> Robot:
-    """The model robot with the augmented entries ``a`` applied (the formulations are reused).
+def augmented_model(robot: Robot, augment: str, a: Array, tau: Array) -> tuple[Robot, Array]:
+    """The model robot and torques with the augmented entries ``a`` applied, part by part in
+    the state's order (the formulations are reused unchanged).
 
-    ``"payload"``: the end-effector mass becomes ``m + a[0]`` (inertia and weight);
-    ``"force"``: ``a`` (N) is added to ``robot.external_force``; ``"none"``: ``robot``.
+    ``"payload"``: the end-effector mass becomes ``m + a_0`` (inertia and weight);
+    ``"force"``: ``a`` (N) is added to ``robot.external_force``; ``"torque-bias"``: ``a`` (N m)
+    is added to the torques; ``"friction"``: ``a = [dc; db]`` is added to the winches'
+    ``friction_coulomb`` (N m) and ``friction_viscous`` (N m s/rad); ``"none"``: unchanged.
     """
-    if augment == "payload":
-        return dataclasses.replace(robot, mass=robot.mass + a[0])
-    if augment == "force":
-        return dataclasses.replace(robot, external_force=robot.external_force + a)
-    return robot
+    start = 0
+    for part in augmentation_parts(augment):
+        size = _part_size(robot, part)
+        e = a[..., start : start + size]
+        start += size
+        if part == "payload":
+            robot = dataclasses.replace(robot, mass=robot.mass + e[..., 0])
+        elif part == "force":
+            robot = dataclasses.replace(robot, external_force=robot.external_force + e)
+        elif part == "torque-bias":
+            tau = tau + e
+        else:  # friction
+            n = robot.n
+            robot = dataclasses.replace(
+                robot,
+                friction_coulomb=robot.friction_coulomb + e[..., :n],
+                friction_viscous=robot.friction_viscous + e[..., n:],
+            )
+    return robot, tau
 
 
 def split_estimate(robot: Robot, x: Array) -> tuple[Array, Array, Array]:
@@ -96,19 +114,19 @@ def transition(
     form, fparams = opts.model, params.formulation
 
     def accel(a_):
-        model = augmented_robot(robot, opts.augment, a_)
-        qdd, jac = form.linearize(model, fparams, q, qd, tau)
-        return qdd, (qdd, jac, model)
+        model, torque = augmented_model(robot, opts.augment, a_, tau)
+        qdd, jac = form.linearize(model, fparams, q, qd, torque)
+        return qdd, (qdd, jac, model, torque)
 
     if x.shape[-1] == base:
-        _, (qdd, jac, model) = accel(a)
+        _, (qdd, jac, model, torque) = accel(a)
     else:
         # The few augmented columns by forward mode, the [qd, q] ones from the formulation.
-        d_da, (qdd, jac, model) = jax.jacfwd(accel, has_aux=True)(a)
+        d_da, (qdd, jac, model, torque) = jax.jacfwd(accel, has_aux=True)(a)
         jac = jnp.concatenate([jac, d_da], axis=1)
     if opts.linearization == "approximate":  # eq. 21: the q columns are dropped
         jac = jac.at[:, k:base].set(0.0)
     dt = params.dt
     mean = jnp.concatenate([x[:base] + dt * join_state(qdd, qd), a])
-    tensions = cable_tensions(model, q, qd, qdd, tau)
+    tensions = cable_tensions(model, q, qd, qdd, torque)
     return Transition(mean, EulerJacobian(jac, dt), tensions)

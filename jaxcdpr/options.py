@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jaxcdpr._linalg import spd_solve
 from jaxcdpr.formulations import (
     PENALTY,
     UDWADIA_KALABA,
@@ -26,6 +27,7 @@ from jaxcdpr.formulations import (
     Formulation,
     PenaltyParams,
 )
+from jaxcdpr.kinematics import unit_vectors
 from jaxcdpr.robot import Robot
 from jaxcdpr.sensors import encoder_quantum, quantization_variance
 
@@ -41,6 +43,10 @@ __all__ = [
     "workspace_length",
     "unmodelled_acceleration",
     "augmentation_size",
+    "augmentation_parts",
+    "augmentation_names",
+    "augmentation_units",
+    "holding_torques",
     "state_size",
     "OBSERVER_NAMES",
     "options_for",
@@ -48,9 +54,12 @@ __all__ = [
 
 #: The formulations an observer may be built on, by name.
 FORMULATIONS = ("penalty", "udwadia_kalaba")
-#: What an observer may estimate besides ``[qd; q]``: a payload mass offset (kg, one entry) or
-#: a constant external force on the end-effector (N, ``d`` entries).
-AUGMENTATIONS = ("none", "payload", "force")
+#: What an observer may estimate besides ``[qd; q]``: a payload mass offset (kg, one entry), a
+#: constant external force on the end-effector (N, ``d`` entries), a torque offset on each
+#: winch (N m, ``n`` entries: friction, motor-constant error) or corrections to each winch's
+#: Coulomb and viscous friction coefficients (``2 n`` entries, N m and N m s/rad). Parts
+#: combine with commas (``"payload,friction"``), in this order in the state.
+AUGMENTATIONS = ("none", "payload", "force", "torque-bias", "friction")
 #: The observers by the names the paper and the command line use.
 OBSERVER_NAMES = ("EKF-P", "EKF-UK")
 
@@ -69,6 +78,18 @@ ANGLE_RATIO = 0.05
 # Random-walk variance per step and prior variance of the augmented entries.
 Q_PAYLOAD, P0_PAYLOAD = 1e-8, 0.25  # kg^2
 Q_FORCE, P0_FORCE = 1e-6, 4.0  # N^2
+# Torque offsets and friction coefficients, in units of the robot's holding torques
+# (holding_torques): prior sd of either; the time over which a torque offset may change by its
+# prior sd, and over which the friction coefficients may (they are constants to the model).
+# Measured on a held-out 2 s friction log of the paper robot (velocity RMS, mm/s, for a bias
+# time of 0.1 / 1 / 3 / 10 s): 5.8 / 3.7 / 3.2 / 3.2 with friction, 6.2 / 3.8 / 3.1 / 2.7
+# without (plain EKF-P 1.9); friction drift 10 / 100 s: 1.89 / 1.77 with friction.
+TORQUE_PRIOR_RATIO = 0.25
+TORQUE_BIAS_TIME = 3.0  # s
+FRICTION_DRIFT_TIME = 100.0  # s
+# The winch speed that relates the viscous to the Coulomb prior: a cable moving at
+# VISCOUS_SPEED_RATIO sqrt(|g| L) (0.38 m/s on the paper robot, its fast moves).
+VISCOUS_SPEED_RATIO = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,7 +105,8 @@ class ObserverOptions:
       uk_method: EKF-UK's ``B^+``: ``"cholesky"`` (``B^T (B B^T)^-1``, equal while every cable
         is taut, analytic Jacobian) or ``"pinv"`` (the paper's SVD pseudoinverse).
       encoders: ``None`` (every motor) or a tuple of the 0-based motors that carry an encoder.
-      augment: ``"none"``, ``"payload"`` or ``"force"`` (:data:`AUGMENTATIONS`).
+      augment: ``"none"`` or one or more of ``"payload"``, ``"force"``, ``"torque-bias"``,
+        ``"friction"`` joined by commas (:data:`AUGMENTATIONS`); kept in that canonical order.
       gate: innovation gate in standard deviations per encoder (``None``: every reading is
         used): a reading whose innovation exceeds ``gate sqrt(P_ii + R_ii)`` is treated as
         missing (:func:`jaxcdpr.filtering.gate_readings`; ``jaxcdpr estimate`` uses 5).
@@ -112,8 +134,7 @@ class ObserverOptions:
         if self.gate is not None and not (float(self.gate) > 0 and math.isfinite(self.gate)):
             raise ValueError(f"gate: expected a positive number of standard deviations or None, "
                              f"got {self.gate!r}")  # fmt: skip
-        if self.augment not in AUGMENTATIONS:
-            raise ValueError(f"augment: expected one of {AUGMENTATIONS}, got {self.augment!r}")
+        object.__setattr__(self, "augment", ",".join(augmentation_parts(self.augment)) or "none")
         if self.encoders is not None:
             enc = tuple(int(i) for i in self.encoders)
             if not enc or len(set(enc)) != len(enc) or min(enc) < 0:
@@ -174,12 +195,56 @@ class ObserverParams:
     dt: Array
 
 
+def augmentation_parts(augment: str) -> tuple[str, ...]:
+    """The parts of an ``augment`` string in canonical order: ``"friction,payload"`` ->
+    ``("payload", "friction")``; ``"none"`` -> ``()``. Raises ValueError for an unknown or
+    repeated part."""
+    if not isinstance(augment, str):
+        raise ValueError(f"augment: expected a string such as 'payload,friction', got {augment!r}")
+    parts = [p.strip() for p in augment.split(",")]
+    if parts == ["none"]:
+        return ()
+    known = AUGMENTATIONS[1:]
+    bad = [p for p in parts if p not in known]
+    if bad or len(set(parts)) != len(parts):
+        raise ValueError(
+            f"augment: expected 'none' or distinct parts of {known} joined by commas, got "
+            f"{augment!r}"
+        )
+    return tuple(p for p in known if p in parts)
+
+
+def _part_size(robot: Robot, part: str) -> int:
+    return {"payload": 1, "force": robot.d, "torque-bias": robot.n, "friction": 2 * robot.n}[part]
+
+
 def augmentation_size(robot: Robot, augment: str) -> int:
-    """Extra state entries: 0 (``"none"``), 1 (``"payload"``, kg) or ``d`` (``"force"``, N)."""
-    sizes = {"none": 0, "payload": 1, "force": robot.d}
-    if augment not in sizes:
-        raise ValueError(f"augment: expected one of {AUGMENTATIONS}, got {augment!r}")
-    return sizes[augment]
+    """Extra state entries: 1 for ``"payload"`` (kg), ``d`` for ``"force"`` (N), ``n`` for
+    ``"torque-bias"`` (N m), ``2 n`` for ``"friction"``, summed over the parts."""
+    return sum(_part_size(robot, p) for p in augmentation_parts(augment))
+
+
+def augmentation_names(robot: Robot, augment: str) -> tuple[str, ...]:
+    """Names of the augmented entries, in state order (the estimate file's columns):
+    ``payload``; ``force_x ..``; ``torque_bias_1 ..``; ``dfriction_coulomb_1 ..,
+    dfriction_viscous_1 ..`` (corrections to the robot's coefficients, as ``payload`` is one
+    to its mass)."""
+    cables = range(1, robot.n + 1)
+    names = {
+        "payload": ["payload"],
+        "force": [f"force_{a}" for a in "xyz"[: robot.d]],
+        "torque-bias": [f"torque_bias_{i}" for i in cables],
+        "friction": [f"dfriction_coulomb_{i}" for i in cables]
+        + [f"dfriction_viscous_{i}" for i in cables],
+    }
+    return tuple(n for p in augmentation_parts(augment) for n in names[p])
+
+
+def augmentation_units(robot: Robot, augment: str) -> tuple[str, ...]:
+    """Units of the augmented entries, as :func:`augmentation_names`."""
+    units = {"payload": ["kg"], "force": ["N"] * robot.d, "torque-bias": ["N m"] * robot.n,
+             "friction": ["N m"] * robot.n + ["N m s/rad"] * robot.n}  # fmt: skip
+    return tuple(u for p in augmentation_parts(augment) for u in units[p])
 
 
 def state_size(robot: Robot, opts: ObserverOptions) -> int:
@@ -266,11 +331,38 @@ def initial_covariance(robot: Robot) -> Array:
     return jnp.diag(diag)
 
 
-def _augmentation_variances(robot: Robot, augment: str) -> tuple[Array, Array]:
-    k = augmentation_size(robot, augment)
-    q, p = (Q_PAYLOAD, P0_PAYLOAD) if augment == "payload" else (Q_FORCE, P0_FORCE)
+def holding_torques(robot: Robot) -> Array:
+    """Torques ``r_i T_i`` that hold the robot at rest at ``robot.home``, ``(n,)``, N m: the
+    least-squares (minimum-norm) cable tensions ``T = U (U^T U)^-1 w`` that balance the
+    weight and external force ``w = m g + F`` (``sum_i T_i u_i = w``, ``U`` the ``(n, d)``
+    unit vectors from exit point to mass; 0.6 N m on the paper robot, whose planner's tension
+    distribution holds about 0.8 N m). The scale of the torque augmentations' priors."""
+    u = unit_vectors(robot, robot.home)  # (n, d), exit point -> mass
+    weight = robot.mass * robot.gravity + robot.external_force
+    tensions = u @ spd_solve(u.T @ u, weight)
+    return robot.winch_radius * jnp.abs(tensions)
+
+
+def _augmentation_variances(robot: Robot, augment: str, dt) -> tuple[Array, Array]:
+    """Per-step random-walk variances and prior variances of the augmented entries."""
     dtype = robot.mass.dtype
-    return jnp.full((k,), q, dtype), jnp.full((k,), p, dtype)
+    torque = TORQUE_PRIOR_RATIO * holding_torques(robot)  # prior sd, N m
+    speed = VISCOUS_SPEED_RATIO * jnp.sqrt(
+        jnp.linalg.norm(robot.gravity) * workspace_length(robot)
+    ) / robot.winch_radius  # fmt: skip
+    parts = {
+        "payload": (jnp.full((1,), Q_PAYLOAD, dtype), jnp.full((1,), P0_PAYLOAD, dtype)),
+        "force": (jnp.full((robot.d,), Q_FORCE, dtype), jnp.full((robot.d,), P0_FORCE, dtype)),
+        "torque-bias": (torque**2 * dt / TORQUE_BIAS_TIME, torque**2),
+        "friction": (
+            jnp.concatenate([torque, torque / speed]) ** 2 * dt / FRICTION_DRIFT_TIME,
+            jnp.concatenate([torque, torque / speed]) ** 2,
+        ),
+    }
+    chosen = [parts[p] for p in augmentation_parts(augment)]
+    q = jnp.concatenate([jnp.zeros((0,), dtype)] + [c[0] for c in chosen])
+    p0 = jnp.concatenate([jnp.zeros((0,), dtype)] + [c[1] for c in chosen])
+    return q.astype(dtype), p0.astype(dtype)
 
 
 def default_params(
@@ -290,7 +382,10 @@ def default_params(
     :func:`initial_covariance` (a start located by forward kinematics), the formulation's
     defaults (``alpha = 1e5, xi = 1, omega = 50``; ``chi = phi = 50``), and for an augmented
     observer random-walk and prior variances of ``1e-8`` and ``0.25`` kg^2 (payload) or
-    ``1e-6`` and ``4`` N^2 (force) per entry.
+    ``1e-6`` and ``4`` N^2 (force) per entry; for torque offsets and Coulomb coefficients a
+    prior sd of a quarter of the robot's :func:`holding_torques` that a torque offset may move
+    in 3 s (``TORQUE_BIAS_TIME``) and a friction coefficient in 100 s
+    (``FRICTION_DRIFT_TIME``), the viscous coefficients that over a fast winch speed.
 
     Args:
       formulation, q_diag, r_diag, P0: given values instead of the defaults (``q_diag`` on
@@ -311,7 +406,7 @@ def default_params(
         raise ValueError(f"q_diag: expected {base} values for this robot, got {q.shape[0]}")
     if r.shape != (len(enc),):
         raise ValueError(f"r_diag: expected {len(enc)} values (one per encoder), got {r.shape}")
-    q_aug, p_aug = _augmentation_variances(robot, opts.augment)
+    q_aug, p_aug = _augmentation_variances(robot, opts.augment, dt)
     P0 = initial_covariance(robot) if P0 is None else jnp.asarray(P0, dtype)
     if P0.shape[0] == base and q_aug.shape[0]:
         P0 = jax.scipy.linalg.block_diag(P0, jnp.diag(p_aug))

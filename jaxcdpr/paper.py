@@ -27,6 +27,8 @@ from jaxcdpr.options import (
     OBSERVER_NAMES,
     ObserverOptions,
     ObserverParams,
+    augmentation_names,
+    augmentation_units,
     default_params,
     options_for,
     state_size,
@@ -131,7 +133,9 @@ class StudyConfig:
         ``"cholesky"`` (equal while every cable is taut, faster).
       linearization: ``"exact"`` or ``"approximate"`` (the paper's eq. 21).
       encoders: 0-based motors that carry an encoder (``None``: all).
-      augment: also estimate ``"payload"`` or ``"force"`` (``"none"``: the plain observers).
+      augment: also estimate a payload, a force, torque offsets or friction (an
+        :attr:`ObserverOptions.augment <jaxcdpr.options.ObserverOptions>`; ``"none"``: the
+        plain observers).
       tuned: ``{name: ObserverParams}`` replacing the scenario's parameters for the named
         observers (e.g. from :func:`jaxcdpr.tuning.load_params`).
       fk_cutoff_hz: low-pass bandwidth of the forward-kinematics baseline, Hz.
@@ -347,9 +351,10 @@ def reproduce(
     augmented = None
     kind = config.augment
     if kind != "none":
-        unit = "kg" if kind == "payload" else "N"
+        units = augmentation_units(robot, kind)
         augmented = {
-            name: {"estimate": kind, "unit": unit,
+            name: {"estimate": kind, "names": list(augmentation_names(robot, kind)),
+                   "unit": units[0] if len(set(units)) == 1 else list(units),
                    "final": np.asarray(estimates[name].extra[-1]).tolist(),
                    "final_sd": np.asarray(estimates[name].sd_extra[-1]).tolist()}
             for name in OBSERVER_NAMES

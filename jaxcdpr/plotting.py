@@ -83,8 +83,13 @@ def plot_study(result, out_dir) -> list[Path]:
 
 
 def _plot_augmented(result, kind: str, t: np.ndarray, out: Path) -> Path:
-    """Figure 10: the augmented estimates (payload or force) with their 2-sigma bands."""
-    labels = ["dm [kg]"] if kind == "payload" else [f"F_{a} [N]" for a in _AXES[: result.robot.d]]
+    """Figure 10: the augmented estimates (payload, force, torque offsets, friction) with
+    their 2-sigma bands."""
+    from jaxcdpr.options import augmentation_names, augmentation_units
+
+    robot = result.robot
+    names, units = augmentation_names(robot, kind), augmentation_units(robot, kind)
+    labels = [f"{n} [{u}]" for n, u in zip(names, units, strict=True)]
     plt, fig, axes = _figure(len(labels))
     for i, (ax, label) in enumerate(zip(axes, labels, strict=True)):
         for j, name in enumerate(("EKF-P", "EKF-UK")):
@@ -97,7 +102,7 @@ def _plot_augmented(result, kind: str, t: np.ndarray, out: Path) -> Path:
     axes[0].legend(fontsize=8)
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(f"Figure 10. Estimated {kind} (2-sigma bands)")
-    return _save(plt, fig, out / f"fig10_{kind}.png")
+    return _save(plt, fig, out / f"fig10_{kind.replace(',', '_')}.png")
 
 
 def plot_tuning(results: dict, out_dir) -> list[Path]:

@@ -38,8 +38,8 @@ from jaxcdpr.formulations import (
     join_state,
 )
 from jaxcdpr.kinematics import lift
-from jaxcdpr.model import augmented_robot, rest_state, split_estimate, transition
-from jaxcdpr.options import ObserverOptions, default_params, options_for
+from jaxcdpr.model import augmented_model, rest_state, split_estimate, transition
+from jaxcdpr.options import ObserverOptions, augmentation_size, default_params, options_for
 from jaxcdpr.robot import PAPER_START, load_robot
 
 STEPS = 300
@@ -202,7 +202,8 @@ def euler_transition(robot, opts, params):
 
     def f(x, u):
         qd, q, a = split_estimate(robot, x)
-        qdd = accel(augmented_robot(robot, opts.augment, a), params.formulation, q, qd, u)
+        model, torque = augmented_model(robot, opts.augment, a, u)
+        qdd = accel(model, params.formulation, q, qd, torque)
         return jnp.concatenate([x[:base] + params.dt * join_state(qdd, qd), a])
 
     return f
@@ -221,12 +222,11 @@ def reference_jacobian(robot, opts, f):
 
 def _augment_values(robot, augment, seed):
     rng = np.random.default_rng(100 + seed)
-    sizes = {"none": 0, "payload": 1, "force": robot.d}
-    return jnp.asarray(0.3 * rng.standard_normal(sizes[augment]))
+    return jnp.asarray(0.3 * rng.standard_normal(augmentation_size(robot, augment)))
 
 
 @pytest.mark.parametrize("observer", list(OBSERVERS))
-@pytest.mark.parametrize("augment", ["none", "payload", "force"])
+@pytest.mark.parametrize("augment", ["none", "payload", "force", "torque-bias", "friction"])
 @pytest.mark.parametrize("linearization", ["exact", "approximate"])
 def test_transition_jacobian_equals_jacfwd(paper_robot, observer, augment, linearization):
     """``transition(...).jacobian.dense()``, augmented columns included, against jacfwd."""
@@ -299,9 +299,11 @@ def _assert_runs_equal(fast, generic):
 # Every observer with every augmentation, exactly linearised; the approximate linearisation on
 # the plain observers (the augmented approximate cases differ only in the dropped q columns,
 # which the Jacobian test above covers for all 18 combinations).
-RUN_CASES = [(o, a, "exact") for o in OBSERVERS for a in ("none", "payload", "force")] + [
-    (o, "none", "approximate") for o in OBSERVERS
-]
+RUN_CASES = (
+    [(o, a, "exact") for o in OBSERVERS for a in ("none", "payload", "force")]
+    + [(o, "none", "approximate") for o in OBSERVERS]
+    + [("EKF-P", "torque-bias", "exact"), ("EKF-UK-cholesky", "payload,friction", "exact")]
+)
 
 
 @pytest.mark.parametrize(("observer", "augment", "linearization"), RUN_CASES)

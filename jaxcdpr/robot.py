@@ -41,7 +41,9 @@ __all__ = [
     "RobotFileError",
     "SensorNoise",
     "robot_from_dict",
+    "sensor_noise_from_dict",
     "load_robot",
+    "load_sensor_noise",
 ]
 
 #: Default speed of the smooth Coulomb law, rad/s: ``tanh(omega / omega_s)`` is 0.76 at
@@ -349,7 +351,7 @@ def scale_masses(robot: Robot, mass_scale, inertia_scale, *, keep_weight: bool =
 # --------------------------------------------------------------------------------------------
 # Robot description files (SPEC section 3).
 
-_TOP_KEYS = ("name", "gravity", "mass", "home", "cables")
+_TOP_KEYS = ("name", "gravity", "mass", "home", "cables", "sensors")
 _CABLE_KEYS = (
     "exit_point",
     "winch_radius",
@@ -361,7 +363,13 @@ _CABLE_KEYS = (
     "friction_viscous",
     "friction_speed",
 )
-#: Shipped robot files by special name (``load_robot("paper")``).
+#: Keys of the ``[sensors]`` table: the noise of each sensor besides the encoders, with its unit
+#: and what its list runs over (SPEC section 3).
+_SENSOR_KEYS = {
+    "tension_sd": ("N", "cable"),
+    "acceleration_sd": ("m/s^2", "axis"),
+    "position_sd": ("m", "axis"),
+}
 #: Robots shipped in ``jaxcdpr/robots/``, loadable by name with :func:`load_robot`.
 _SHIPPED = {
     "paper": "paper_cspr.toml",
@@ -417,7 +425,8 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
         ``encoder_ppr``, ``encoder_mult`` (positive integers, default 150 and 4), ``l0``
         (a positive length overriding ``home`` for that cable), ``friction_coulomb`` (N m),
         ``friction_viscous`` (N m s/rad; both non-negative, default 0) and ``friction_speed``
-        (rad/s, positive, default :data:`FRICTION_SPEED`).
+        (rad/s, positive, default :data:`FRICTION_SPEED`); optionally ``sensors``, the noise of
+        the other sensors (validated here, read by :func:`sensor_noise_from_dict`).
       source: the file name used in error messages.
 
     Raises:
@@ -534,6 +543,7 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
                 f"cables[{i + 1}].exit_point {a[i].tolist()}",
             )
     l0 = None if all(math.isnan(x) for x in cols["l0"]) else cols["l0"]
+    _sensor_table(data.get("sensors", {}), len(cables), d, source)
     try:
         return make_robot(
             a,
@@ -554,18 +564,53 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
         raise RobotFileError(f"{source}: {e}", source) from e
 
 
-def load_robot(path: str | os.PathLike) -> Robot:
-    """Load a robot description file (TOML, SPEC section 3).
+def _sensor_table(table, n: int, d: int, source: str) -> SensorNoise:
+    """The ``[sensors]`` table of a robot with ``n`` cables in ``d`` dimensions, validated."""
+
+    def fail(key, message):
+        raise RobotFileError(f"{source}: {key}: {message}", source, key)
+
+    if not isinstance(table, dict):
+        fail("sensors", f"expected a table ([sensors]) of noise levels, got {table!r}")
+    values = {}
+    for key, value in table.items():
+        if key not in _SENSOR_KEYS:
+            fail(f"sensors.{key}", "unknown key; the keys allowed in [sensors] are "
+                 + ", ".join(_SENSOR_KEYS))  # fmt: skip
+        unit, per = _SENSOR_KEYS[key]
+        size = n if per == "cable" else d
+        expected = (f"a positive standard deviation ({unit}) or a list of {size} (one per "
+                    f"{per})")  # fmt: skip
+        items = value if isinstance(value, list) else [value] * size
+        if not (len(items) == size and all(_is_number(v) and math.isfinite(v) and v > 0
+                                           for v in items)):  # fmt: skip
+            fail(f"sensors.{key}", f"expected {expected}, got {value!r}")
+        values[key] = tuple(float(v) for v in items)
+    return SensorNoise(**values)
+
+
+def sensor_noise_from_dict(data: dict, source: str = "<dict>") -> SensorNoise:
+    """The noise of the sensors besides the encoders, from a parsed robot description.
 
     Args:
-      path: the file, or the name of a shipped robot: ``"paper"`` (the robot of
-        :func:`paper_robot`, ``jaxcdpr/robots/paper_cspr.toml``), ``"planar_3cable"`` or
-        ``"spatial_8cable"``.
+      data: the robot's table (SPEC section 3), validated whole by :func:`robot_from_dict`;
+        its optional ``[sensors]`` table holds ``tension_sd`` (N, per cable),
+        ``acceleration_sd`` (m/s^2, per world axis) and ``position_sd`` (m, per world axis),
+        each a positive number (every cable or axis alike) or a list of ``n`` or ``d``.
+      source: the file name used in error messages.
+
+    Returns:
+      :class:`SensorNoise`, ``None`` for each sensor the table does not mention.
 
     Raises:
-      RobotFileError: for a missing or unreadable file, a TOML syntax error (with the parser's
-        line and column) or a bad description (see :func:`robot_from_dict`).
+      RobotFileError: naming ``source`` and the key (e.g. ``sensors.tension_sd``).
     """
+    robot = robot_from_dict(data, source)
+    return _sensor_table(data.get("sensors", {}), robot.n, robot.d, source)
+
+
+def _read_robot_file(path) -> tuple[dict, str]:
+    """The parsed TOML of a robot file or shipped robot, and the name used in messages."""
     if isinstance(path, str) and path in _SHIPPED:
         resource = importlib.resources.files("jaxcdpr.robots") / _SHIPPED[path]
         source, read = _SHIPPED[path], resource.read_bytes
@@ -579,7 +624,7 @@ def load_robot(path: str | os.PathLike) -> Robot:
                 source,
             )
     try:
-        data = tomllib.loads(read().decode("utf-8"))
+        return tomllib.loads(read().decode("utf-8")), source
     except OSError as e:
         raise RobotFileError(
             f"{source}: cannot read the robot file: {e.strerror or e}", source
@@ -588,4 +633,35 @@ def load_robot(path: str | os.PathLike) -> Robot:
         raise RobotFileError(f"{source}: expected UTF-8 text (TOML): {e}", source) from e
     except tomllib.TOMLDecodeError as e:
         raise RobotFileError(f"{source}: TOML syntax error: {e}", source) from e
+
+
+def load_robot(path: str | os.PathLike) -> Robot:
+    """Load a robot description file (TOML, SPEC section 3).
+
+    Args:
+      path: the file, or the name of a shipped robot: ``"paper"`` (the robot of
+        :func:`paper_robot`, ``jaxcdpr/robots/paper_cspr.toml``), ``"planar_3cable"`` or
+        ``"spatial_8cable"``.
+
+    Raises:
+      RobotFileError: for a missing or unreadable file, a TOML syntax error (with the parser's
+        line and column) or a bad description (see :func:`robot_from_dict`; a bad
+        ``[sensors]`` table too, although the robot does not hold it: see
+        :func:`load_sensor_noise`).
+    """
+    data, source = _read_robot_file(path)
     return robot_from_dict(data, source)
+
+
+def load_sensor_noise(path: str | os.PathLike) -> SensorNoise:
+    """The ``[sensors]`` table of a robot file: the noise of its load cells, accelerometer and
+    position tracker (SPEC section 3; see :func:`sensor_noise_from_dict`).
+
+    Args:
+      path: as :func:`load_robot`.
+
+    Raises:
+      RobotFileError: as :func:`load_robot`.
+    """
+    data, source = _read_robot_file(path)
+    return sensor_noise_from_dict(data, source)

@@ -7,6 +7,11 @@ a UTF-8 byte-order mark (Excel's "CSV UTF-8") is accepted. An empty or non-finit
 "no measurement at that step"; an empty or non-finite torque is an error, and so is a finite
 but absurd number (an angle or torque above :data:`MAX_MAGNITUDE` in size). Logs are read in chunks
 (:func:`iter_log`), so a log of millions of rows is processed in bounded memory.
+
+The other sensors have optional columns (:func:`sensor_columns`): ``tension_1 .. tension_n``
+(N, load cells), ``acc_x, acc_y[, acc_z]`` (m/s^2, an accelerometer's specific force) and
+``pos_x, pos_y[, pos_z]`` (m, a position tracker), all of a sensor's columns together; an empty
+cell is a missing sample of that sensor alone (sensors run at their own rates).
 """
 
 from __future__ import annotations
@@ -14,13 +19,14 @@ from __future__ import annotations
 import csv
 import math
 import re
-from collections.abc import Iterator, Sequence
+import types
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
-from jaxcdpr.robot import Robot
+from jaxcdpr.robot import Robot, SensorNoise
 
 __all__ = [
     "LogFileError",
@@ -28,12 +34,26 @@ __all__ = [
     "read_log",
     "iter_log",
     "log_columns",
+    "LOG_SENSORS",
+    "sensor_columns",
     "write_log",
     "estimate_columns",
     "EstimateWriter",
 ]
 
 _SENSOR = re.compile(r"^(theta|count|tau)_(\d+)$")
+
+#: The sensors besides the encoders a log may carry, in the order of
+#: :data:`jaxcdpr.measurements.SENSORS`, each with its noise's field of
+#: :class:`~jaxcdpr.robot.SensorNoise` (the key in the robot file's ``[sensors]``).
+LOG_SENSORS = {
+    "tension": "tension_sd",
+    "acceleration": "acceleration_sd",
+    "position": "position_sd",
+}
+_WHAT = {"tension": "load cells", "acceleration": "accelerometer", "position": "position tracker"}
+_UNIT = {"tension": " N", "acceleration": " m/s^2", "position": " m"}
+_NO_SENSORS = types.MappingProxyType({})
 
 #: Largest angle (rad) or torque (N m) a log may hold: 1e6 rad is 160 000 winch turns and 1e6
 #: N m no cable winch's torque; a larger number is a corrupted cell, not a measurement.
@@ -54,6 +74,9 @@ class Log(NamedTuple):
       encoders: 0-based indices of the motors whose readings the log carries.
       dt: the (uniform) sample time, s.
       first_line: file line number of the chunk's first row (for messages).
+      sensors: the other sensors whose columns the log has, by name (:data:`LOG_SENSORS`):
+        ``(T, n)`` tensions (N), ``(T, d)`` specific forces (m/s^2) or positions (m), NaN
+        where that sensor gave no sample.
     """
 
     t: np.ndarray
@@ -62,13 +85,52 @@ class Log(NamedTuple):
     encoders: tuple[int, ...]
     dt: float
     first_line: int
+    sensors: Mapping[str, np.ndarray] = _NO_SENSORS
 
 
-def log_columns(robot: Robot, encoders: Sequence[int] | None = None, counts=False) -> list[str]:
-    """Header of a log for ``robot``: ``t``, the readings of ``encoders``, ``tau_1 .. tau_n``."""
+def sensor_columns(robot: Robot, sensor: str) -> list[str]:
+    """Log columns of a sensor: ``tension_1 .. tension_n`` (``"tension"``), ``acc_x, acc_y[,
+    acc_z]`` (``"acceleration"``) or ``pos_x, pos_y[, pos_z]`` (``"position"``)."""
+    if sensor == "tension":
+        return [f"tension_{i + 1}" for i in range(robot.n)]
+    if sensor not in LOG_SENSORS:
+        raise ValueError(f"sensor: expected one of {', '.join(LOG_SENSORS)}, got {sensor!r}")
+    prefix = "acc" if sensor == "acceleration" else "pos"
+    return [f"{prefix}_{a}" for a in ("x", "y", "z")[: robot.d]]
+
+
+def log_columns(robot: Robot, encoders: Sequence[int] | None = None, counts=False,
+                sensors: Sequence[str] = ()) -> list[str]:  # fmt: skip
+    """Header of a log for ``robot``: ``t``, the readings of ``encoders``, ``tau_1 .. tau_n``,
+    then the columns of ``sensors`` (:func:`sensor_columns`)."""
     enc = range(robot.n) if encoders is None else encoders
     kind = "count" if counts else "theta"
-    return ["t"] + [f"{kind}_{i + 1}" for i in enc] + [f"tau_{i + 1}" for i in range(robot.n)]
+    names = ["t"] + [f"{kind}_{i + 1}" for i in enc] + [f"tau_{i + 1}" for i in range(robot.n)]
+    return names + [c for s in LOG_SENSORS if s in sensors for c in sensor_columns(robot, s)]
+
+
+def _sensor_header(src: str, seen: dict[str, int], robot: Robot) -> dict[str, list[int]]:
+    """Columns of the other sensors in a header (``seen``: name -> column), by sensor."""
+    found = {}
+    for sensor in LOG_SENSORS:
+        names = sensor_columns(robot, sensor)
+        have = [name for name in names if name in seen]
+        if have and len(have) < len(names):
+            lacking = [name for name in names if name not in seen]
+            raise LogFileError(f"{src}: line 1: column(s) {', '.join(have)} without "
+                               f"{', '.join(lacking)}: the {_WHAT[sensor]} columns are "
+                               f"{', '.join(names)}, all of them or none")  # fmt: skip
+        if have:
+            found[sensor] = [seen[name] for name in names]
+    pattern = re.compile(r"^(?:tension_(\d+)|(acc|pos)_([xyz]))$")
+    for name in seen:
+        match = pattern.match(name)
+        if match and not any(name in sensor_columns(robot, s) for s in LOG_SENSORS):
+            expected = (f"cables 1..{robot.n}" if match.group(1) else
+                        f"axes {', '.join(('x', 'y', 'z')[: robot.d])}")  # fmt: skip
+            raise LogFileError(f"{src}: line 1: column {name!r} does not match the robot, "
+                               f"which has {expected}")  # fmt: skip
+    return found
 
 
 def _parse_header(src: str, header: list[str], robot: Robot):
@@ -107,7 +169,7 @@ def _parse_header(src: str, header: list[str], robot: Robot):
                            f"(theta_i or count_i), got {len(readings)}")  # fmt: skip
     encoders = tuple(sorted(readings))
     return seen["t"], [readings[i][1] for i in encoders], [torques[i] for i in range(robot.n)], \
-        encoders, kinds.pop() == "count"  # fmt: skip
+        encoders, kinds.pop() == "count", _sensor_header(src, seen, robot)  # fmt: skip
 
 
 def _number(src: str, line: int, column: str, text: str, *, required: bool,
@@ -132,8 +194,18 @@ def _number(src: str, line: int, column: str, text: str, *, required: bool,
     return value
 
 
-def iter_log(path, robot: Robot, chunk_rows: int = 100_000) -> Iterator[Log]:
+def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNoise | None = None,
+             robot_source: str = "the robot file") -> Iterator[Log]:  # fmt: skip
     """Read and validate a log in chunks of ``chunk_rows`` rows.
+
+    Args:
+      path: the CSV file.
+      robot: the robot it belongs to (the columns must match its cables and axes).
+      chunk_rows: rows per chunk (at least 2).
+      noise: if given, the noise the robot file gives its other sensors: a sample (a
+        non-empty cell) of a sensor it gives no noise for is an error, naming the column and
+        the missing key (a column with every cell empty is then the same as none).
+      robot_source: the robot file's name, for that message.
 
     Raises:
       LogFileError: on the first problem, naming the file, the line and the column.
@@ -154,17 +226,28 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000) -> Iterator[Log]:
         header = next(reader, None)
         if header is None:
             raise LogFileError(f"{src}: the file is empty (expected a header row and samples)")
-        t_col, enc_cols, tau_cols, encoders, counts = _parse_header(src, header, robot)
+        t_col, enc_cols, tau_cols, encoders, counts, sensor_cols = _parse_header(src, header,
+                                                                                 robot)  # fmt: skip
         names = [h.strip() for h in header]
         scale = quantum[list(encoders)]
         t_prev, dt, line, rows, total = None, None, 1, [], 0
+        n_enc, n = len(encoders), robot.n
+        # per sensor column: (column, sensor, a sample is an error: the robot file's key)
+        sensor_cells = [(col, sensor, f"sensors.{LOG_SENSORS[sensor]}" if noise is not None
+                         and getattr(noise, LOG_SENSORS[sensor]) is None else None)
+                        for sensor, cols in sensor_cols.items() for col in cols]  # fmt: skip
 
         def chunk(first_line):
-            data = np.asarray(rows, dtype=float)
-            thetas = data[:, 1 : 1 + len(encoders)]
+            data = np.asarray(rows, dtype=float).reshape(len(rows), -1)
+            thetas = data[:, 1 : 1 + n_enc]
             if counts:
                 thetas = thetas * scale
-            return Log(data[:, 0], thetas, data[:, 1 + len(encoders) :], encoders, dt, first_line)
+            sensors, at = {}, 1 + n_enc + n
+            for sensor, cols in sensor_cols.items():
+                sensors[sensor] = data[:, at : at + len(cols)]
+                at += len(cols)
+            return Log(data[:, 0], thetas, data[:, 1 + n_enc : 1 + n_enc + n], encoders, dt,
+                       first_line, types.MappingProxyType(sensors))  # fmt: skip
 
         first = 2
         for fields in reader:
@@ -197,6 +280,16 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000) -> Iterator[Log]:
                 row.append(value if math.isfinite(value) else math.nan)
             row += [_number(src, line, names[c], fields[c], required=True,
                             limit=MAX_MAGNITUDE, unit=" N m") for c in tau_cols]  # fmt: skip
+            for col, sensor, no_noise in sensor_cells:
+                value = _number(src, line, names[col], fields[col], required=False,
+                                limit=MAX_MAGNITUDE, unit=_UNIT[sensor])  # fmt: skip
+                if no_noise is not None and math.isfinite(value):
+                    raise LogFileError(
+                        f"{src}: line {line}: column {names[col]}: a sample of the "
+                        f"{_WHAT[sensor]}, but {robot_source} gives no noise for it (key "
+                        f"{no_noise}); add it to its [sensors] table, or drop the column"
+                    )
+                row.append(value if math.isfinite(value) else math.nan)
             rows.append(row)
             total += 1
             if len(rows) == chunk_rows:
@@ -223,26 +316,43 @@ def _fmt(value: float) -> str:
     return "" if not math.isfinite(value) else repr(float(value))
 
 
-def write_log(path, robot: Robot, t, thetas, taus, *, encoders=None, counts=False) -> None:
+def write_log(path, robot: Robot, t, thetas, taus, *, encoders=None, counts=False,
+              sensors: Mapping[str, np.ndarray] | None = None) -> None:  # fmt: skip
     """Write a measurement log (the format :func:`iter_log` reads).
 
     Args:
       t: ``(T,)`` times, s. thetas: ``(T, n_e)`` angles of ``encoders`` (rad; NaN: missing).
       taus: ``(T, n)`` torques, N m. counts: write integer counts instead of angles.
+      sensors: the other sensors' samples by name (as :attr:`Log.sensors`; NaN: no sample,
+        an empty cell), written after the torques.
     """
     enc = tuple(range(robot.n)) if encoders is None else tuple(encoders)
     thetas = np.asarray(thetas, dtype=float)
     if counts:
         quantum = 2.0 * np.pi / np.asarray(robot.counts_per_rev, dtype=float)[list(enc)]
         thetas = np.round(thetas / quantum)
+    sensors = {} if sensors is None else sensors
+    unknown = [s for s in sensors if s not in LOG_SENSORS]
+    if unknown:
+        raise ValueError(f"sensors: expected names among {', '.join(LOG_SENSORS)}, got {unknown}")
+    other = []
+    for sensor in (s for s in LOG_SENSORS if s in sensors):
+        values = np.asarray(sensors[sensor], dtype=float)
+        if values.shape != (len(t), len(sensor_columns(robot, sensor))):
+            raise ValueError(f"sensors[{sensor!r}]: expected shape "
+                             f"({len(t)}, {len(sensor_columns(robot, sensor))}), got "
+                             f"{values.shape}")  # fmt: skip
+        other.append(values)
+    other = np.concatenate(other, axis=1) if other else np.zeros((len(t), 0))
     with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
-        writer.writerow(log_columns(robot, enc, counts))
+        writer.writerow(log_columns(robot, enc, counts, tuple(sensors)))
         for k in range(len(t)):
             cells = [_fmt(t[k])]
             cells += [("" if not math.isfinite(v) else str(int(v))) if counts else _fmt(v)
                       for v in thetas[k]]  # fmt: skip
             cells += [_fmt(v) for v in np.asarray(taus[k], dtype=float)]
+            cells += [_fmt(v) for v in other[k]]
             writer.writerow(cells)
 
 

@@ -3,10 +3,14 @@
 The minimal state ``[pd; p]`` is integrated by RK4 with substeps; at each sample the encoders
 are read (quantized), a light PD on the measured angles corrects the feed-forward torques, and
 the torque is held over the sample. The observers are given the torques actually applied.
+The other sensors (load cells, an accelerometer, a position tracker) are read at each sample
+together with the encoders, before the new torque acts (SPEC section 3):
+:func:`measure_sensors` adds their noise.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -19,7 +23,7 @@ from jaxcdpr.formulations.projection import projection_accel, projection_minimal
 from jaxcdpr.integrators import rk4
 from jaxcdpr.kinematics import inverse_kinematics, lift
 from jaxcdpr.motion import TorquePlan
-from jaxcdpr.robot import Robot
+from jaxcdpr.robot import Robot, SensorNoise
 from jaxcdpr.sensors import encoder_quantize, lowpass_difference_step
 
 __all__ = [
@@ -29,6 +33,8 @@ __all__ = [
     "pd_gains",
     "simulate",
     "check_taut",
+    "tracker_rows",
+    "measure_sensors",
 ]
 
 
@@ -75,6 +81,11 @@ class SimulationResult(NamedTuple):
       tau: ``(T, n)`` torques applied over ``[t_k, t_k+1)``, N m.
       theta_measured: ``(T, n)`` quantized encoder angles at ``t_k``, rad.
       tensions: ``(T, n)`` true cable tensions at ``t_k`` under ``tau_k``, N.
+      sensed_tensions: ``(T, n)`` what ideal load cells read at ``t_k``: the true tensions
+        under ``tau_{k-1}`` (on the first row under ``tau_0``), N.
+      specific_force: ``(T, d)`` what an ideal world-aligned accelerometer reads at ``t_k``,
+        ``pdd - g`` under ``tau_{k-1}`` (on the first row under ``tau_0``), m/s^2.
+      position: ``(T, d)`` the true end-effector position at ``t_k`` (an ideal tracker), m.
     """
 
     t: Array
@@ -83,6 +94,9 @@ class SimulationResult(NamedTuple):
     tau: Array
     theta_measured: Array
     tensions: Array
+    sensed_tensions: Array | None = None
+    specific_force: Array | None = None
+    position: Array | None = None
 
 
 def simulate(
@@ -123,7 +137,7 @@ def simulate(
     theta0 = encoder_quantize(robot, inverse_kinematics(robot, p0))
 
     def body(carry, ref):
-        s, filt = carry
+        s, filt, tau_prev, first = carry
         tau_ff, theta_ref, thetad_ref = ref
         pd, p = s[:d], s[d:]
         theta_meas = encoder_quantize(robot, inverse_kinematics(robot, p))
@@ -132,14 +146,20 @@ def simulate(
         q, qd = lift(robot, p, pd)
         qdd = projection_accel(robot, None, q, qd, tau)
         tensions = cable_tensions(robot, q, qd, qdd, tau)
-        return (step(s, tau), filt), (q, qd, tau, theta_meas, tensions)
+        # the other sensors read before tau acts: under the torque held since t_{k-1}
+        tau_read = jnp.where(first, tau, tau_prev)
+        qdd_read = projection_accel(robot, None, q, qd, tau_read)
+        sensed = cable_tensions(robot, q, qd, qdd_read, tau_read)
+        force = qdd_read[:d] - robot.gravity
+        out = (q, qd, tau, theta_meas, tensions, sensed, force)
+        return (step(s, tau), filt, tau, jnp.zeros_like(first)), out
 
     s0 = jnp.concatenate([pd0, p0])
-    init = (s0, (theta0, jnp.zeros_like(theta0)))
-    _, (q, qd, tau, theta_meas, tensions) = jax.lax.scan(
+    init = (s0, (theta0, jnp.zeros_like(theta0)), jnp.zeros_like(theta0), jnp.asarray(True))
+    _, (q, qd, tau, theta_meas, tensions, sensed, force) = jax.lax.scan(
         body, init, (plan.tau, plan.theta, plan.thetad)
     )
-    return SimulationResult(traj.t, q, qd, tau, theta_meas, tensions)
+    return SimulationResult(traj.t, q, qd, tau, theta_meas, tensions, sensed, force, q[:, :d])
 
 
 def check_taut(result: SimulationResult, min_tension: float = 0.0) -> float:
@@ -154,3 +174,68 @@ def check_taut(result: SimulationResult, min_tension: float = 0.0) -> float:
             f"T_min of the tension distribution, or allow slack explicitly."
         )
     return lowest
+
+
+def tracker_rows(rows: int, dt: float, rate_hz: float) -> np.ndarray:
+    """Rows of a ``dt`` grid on which a sensor sampling at ``rate_hz`` gives a sample.
+
+    Row ``k`` has one when ``floor(k dt f)`` steps up (row 0 always): exactly ``f`` samples a
+    second on average, each on the grid row at or just after its own sampling time.
+
+    Args:
+      rows: length ``T`` of the grid. dt: its step, s. rate_hz: the sampling rate, at most
+        ``1 / dt``.
+
+    Returns:
+      ``(T,)`` booleans.
+    """
+    if not (math.isfinite(rate_hz) and 0 < rate_hz <= (1 + 1e-9) / dt):
+        raise ValueError(f"rate_hz: expected a rate in (0, {1 / dt:g}] Hz (one sample per row "
+                         f"at most), got {rate_hz}")  # fmt: skip
+    ticks = np.floor(np.arange(rows) * (dt * rate_hz) + 1e-9)
+    return np.concatenate([[True], ticks[1:] > ticks[:-1]])
+
+
+def measure_sensors(
+    key: Array,
+    result: SimulationResult,
+    noise: SensorNoise,
+    dt: float,
+    *,
+    position_rate: float = 100.0,
+) -> dict[str, Array]:
+    """Noisy readings of the other sensors of a simulated run (SPEC section 3).
+
+    Independent Gaussian noise of the robot file's standard deviations on
+    :attr:`SimulationResult.sensed_tensions` (load cells), ``specific_force`` (accelerometer)
+    and ``position`` (tracker); load cells and accelerometer sample every row, the tracker at
+    ``position_rate`` (:func:`tracker_rows`), NaN on the rows between.
+
+    Args:
+      key: a ``jax.random`` key.
+      result: the run, from :func:`simulate`.
+      noise: the sensors' noise (:func:`jaxcdpr.robot.load_sensor_noise`); a sensor whose noise
+        is ``None`` is not read.
+      dt: the run's sample time, s.
+      position_rate: the tracker's sampling rate, Hz (at most ``1 / dt``).
+
+    Returns:
+      ``{"tension": (T, n) N, "acceleration": (T, d) m/s^2, "position": (T, d) m}``, the
+      sensors with noise only (the :attr:`jaxcdpr.logs.Log.sensors` of a log).
+    """
+    signals = {
+        "tension": (result.sensed_tensions, noise.tension_sd),
+        "acceleration": (result.specific_force, noise.acceleration_sd),
+        "position": (result.position, noise.position_sd),
+    }
+    keys = jax.random.split(key, len(signals))
+    out = {}
+    for k, (name, (truth, sd)) in zip(keys, signals.items(), strict=True):
+        if sd is None:
+            continue
+        sd = jnp.asarray(sd, dtype=truth.dtype)
+        out[name] = truth + sd * jax.random.normal(k, truth.shape, truth.dtype)
+    if "position" in out:
+        sampled = jnp.asarray(tracker_rows(len(result.t), dt, position_rate))
+        out["position"] = jnp.where(sampled[:, None], out["position"], jnp.nan)
+    return out

@@ -451,17 +451,21 @@ def _simulate(args) -> int:
     import jax
     import numpy as np
 
-    from jaxcdpr.logs import EstimateWriter, write_log
+    from jaxcdpr.logs import EstimateWriter, sensor_columns, write_log
     from jaxcdpr.motion import plan_motion
-    from jaxcdpr.robot import load_robot
-    from jaxcdpr.simulate import check_taut, simulate
+    from jaxcdpr.robot import load_robot, load_sensor_noise
+    from jaxcdpr.simulate import check_taut, measure_sensors, simulate
 
     robot = load_robot(args.robot)
+    noise = load_sensor_noise(args.robot)
     start = np.asarray(robot.home)
     end = start + 0.1 if args.to is None else np.asarray(args.to, dtype=float)
     if end.shape != start.shape:
         raise UsageError(f"--to: expected {robot.d} coordinates for this robot, got {len(end)}")
     encoders = _encoders(args.encoders, robot)
+    if noise.position_sd is not None and args.position_rate > (1 + 1e-9) / args.dt:
+        raise UsageError(f"--position-rate: expected at most one sample per row, {1 / args.dt:g} "
+                         f"Hz at --dt {args.dt:g} s, got {args.position_rate:g} Hz")  # fmt: skip
     _progress(f"planning {robot.name}: {start.tolist()} -> {end.tolist()} in {args.duration} s")
     plan = plan_motion(robot, start, end, args.duration, args.dt, hold=args.hold,
                        t_min=args.t_min)  # fmt: skip
@@ -471,9 +475,18 @@ def _simulate(args) -> int:
     if not args.allow_slack:
         lowest = check_taut(truth)
     idx = list(encoders)
+    sensors = measure_sensors(jax.random.key(args.seed), truth, noise, args.dt,
+                              position_rate=args.position_rate)  # fmt: skip
+    sensors = {name: np.asarray(values) for name, values in sensors.items()}
     write_log(args.log, robot, np.asarray(truth.t), np.asarray(truth.theta_measured)[:, idx],
-              np.asarray(truth.tau), encoders=encoders, counts=args.counts)  # fmt: skip
+              np.asarray(truth.tau), encoders=encoders, counts=args.counts,
+              sensors=sensors)  # fmt: skip
     print(f"wrote {len(truth.t)} samples to {args.log} (lowest true tension {lowest:.2f} N)")
+    for name, values in sensors.items():
+        columns = sensor_columns(robot, name)
+        rate = args.position_rate if name == "position" else 1 / args.dt
+        print(f"  with {columns[0]} .. {columns[-1]} ({_SENSOR_WHAT[name]}, {rate:g} Hz, "
+              f"noise seed {args.seed})")  # fmt: skip
     if args.truth:
         d = robot.d
         q, qd = np.asarray(truth.q), np.asarray(truth.qd)
@@ -484,6 +497,11 @@ def _simulate(args) -> int:
             out.commit()
         print(f"wrote the true states to {args.truth}")
     return 0
+
+
+#: The sensors besides the encoders, as a user calls them.
+_SENSOR_WHAT = {"tension": "load cells", "acceleration": "accelerometer",
+                "position": "position tracker"}  # fmt: skip
 
 
 def _encoders(chosen, robot) -> tuple[int, ...]:
@@ -805,7 +823,9 @@ def _parser() -> argparse.ArgumentParser:
     sim = sub.add_parser("simulate", help="simulate a robot file and write an encoder/torque log",
                          description="Plans a motion (rest to rest), simulates the real system "
                          "(projection model, RK4; winch inertias may be 0) and writes the "
-                         "encoder/torque log that estimate reads.")  # fmt: skip
+                         "encoder/torque log that estimate reads, with the columns of the load "
+                         "cells, accelerometer and position tracker whose noise the robot "
+                         "file's [sensors] table gives (seeded Gaussian noise).")  # fmt: skip
     sim.add_argument("--robot", required=True, metavar="ROBOT.toml", help=ROBOT_HELP)
     sim.add_argument(
         "--to",
@@ -830,6 +850,11 @@ def _parser() -> argparse.ArgumentParser:
         help="motors (1-based) with an encoder; default all",
     )
     sim.add_argument("--t-min", type=NON_NEGATIVE, default=5.0, help="lowest planned tension, N")
+    sim.add_argument("--seed", type=int, default=0,
+                     help="seed of the sensors' noise (robot file [sensors])")  # fmt: skip
+    sim.add_argument("--position-rate", type=POSITIVE, default=100.0, metavar="HZ",
+                     help="sampling rate of the position tracker (pos_* columns; the rows "
+                     "between are empty), Hz")  # fmt: skip
     sim.add_argument(
         "--allow-slack",
         action="store_true",

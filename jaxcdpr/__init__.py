@@ -25,6 +25,7 @@ _EXPORTS = {
     "load_robot": "robot",
     "paper_robot": "robot",
     "RobotFileError": "robot",
+    "SensorNoise": "robot",
     "PAPER_START": "robot",
     "PAPER_END": "robot",
     # its model
@@ -41,6 +42,7 @@ _EXPORTS = {
     "ObserverOptions": "options",
     "ObserverParams": "options",
     "default_params": "options",
+    "SensorReadings": "measurements",
     "rest_state": "model",
     "split_estimate": "model",
     "FilterState": "filtering",

@@ -42,6 +42,7 @@ __all__ = [
     "extended_kalman_filter",
     "update",
     "update_selection",
+    "update_linearized",
     "predict_covariance",
     "symmetrize",
 ]
@@ -249,6 +250,41 @@ def update_selection(mean: Array, cov: Array, y: Array, idx: tuple[int, ...], R:
     # P - K H P + (K S - P H^T) K^T = P + [-K, K S - P H^T] [H P; K^T].
     corr = (_matmul(gain_t.T, S) - _take(cov, idx, 1)) * weight[None, :]
     left = jnp.concatenate([-gain_t.T, corr], axis=1)  # (nx, 2 ny)
+    new_cov = symmetrize(cov + _matmul(left, jnp.concatenate([hp, gain_t], axis=0)))
+    new_mean = mean + _matvec(gain_t.T, innovation)
+    quad = innovation @ _matvec(s_inv, innovation)
+    ll = _log_likelihood(R, logdet, quad, observed)
+    return Update(new_mean, new_cov, innovation, S, ll, quad)
+
+
+def update_linearized(
+    mean: Array, cov: Array, y: Array, y_hat: Array, H: Array, R: Array
+) -> Update:
+    """:func:`update` for a measurement linearised elsewhere: ``h(mean) ~ y_hat`` and
+    ``dh/dx = H`` given (e.g. analytic), Joseph form as :func:`update_selection`.
+
+    Non-finite components of ``y`` are missing (their rows of ``H`` count as zero). For a
+    measurement linearised at a point ``x0`` other than ``mean`` (a sequential update after
+    another sensor's), pass ``y_hat = h(x0) + H (mean - x0)``: two such updates in a row
+    equal one joint update with the stacked ``H`` (independent noises), to rounding.
+
+    Args:
+      mean, cov: ``(nx,)``, ``(nx, nx)`` the prior.
+      y, y_hat: ``(ny,)`` the measurement and its prediction.
+      H: ``(ny, nx)``; R: ``(ny, ny)`` its noise covariance.
+    """
+    observed = jnp.isfinite(y)
+    weight = observed.astype(cov.dtype)
+    innovation = jnp.where(observed, y - y_hat, 0.0)
+    R_eff = _effective_r(R, observed)
+    H = H * weight[:, None]
+    hp = _matmul(H, cov)  # (ny, nx) = H P
+    S = symmetrize(_matmul(hp, H.T) + R_eff)
+    s_inv, logdet = spd_inverse(S)
+    gain_t = _matmul(s_inv, hp)  # K^T
+    # Joseph form as update_selection: P + [-K, K S - P H^T] [H P; K^T].
+    corr = (_matmul(gain_t.T, S) - hp.T) * weight[None, :]
+    left = jnp.concatenate([-gain_t.T, corr], axis=1)
     new_cov = symmetrize(cov + _matmul(left, jnp.concatenate([hp, gain_t], axis=0)))
     new_mean = mean + _matvec(gain_t.T, innovation)
     quad = innovation @ _matvec(s_inv, innovation)

@@ -1,8 +1,16 @@
 """The observer as a filter you can step: ``filter_init``, ``filter_step``, ``filter_run``.
 
 One step, used by everything (a control loop, a chunked log, a sweep, tuning): update with the
-encoder angles of sample ``k`` (NaN components are missing), report the estimate after that
-measurement, then predict to ``k + 1`` under ``tau_k`` (SPEC sections 3 and 5).
+encoder angles of sample ``k`` (NaN components are missing) and with the other sensors of
+``opts.sensors`` (load cells, accelerometer, tracker: :mod:`jaxcdpr.measurements`), report the
+estimate after that measurement, then predict to ``k + 1`` under ``tau_k`` (SPEC sections 3
+and 5).
+
+The other sensors are fused after the encoders, one sequential update per sensor, each
+linearised at the prior ``x_{k|k-1}`` (their predicted reading carried to the updated mean by
+its Jacobian): for independent noises that equals one joint update with the stacked
+measurement, to rounding (``tests/test_sensors.py``), and each update's innovation
+covariance stays as small as its sensor (``n x n`` or ``d x d``, inverted without LAPACK).
 :func:`filter_run` is a ``lax.scan`` of :func:`filter_step`; :class:`Estimator` wraps the step
 for a real-time loop (compiled once, NumPy in and out).
 
@@ -21,9 +29,24 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jaxcdpr.ekf import predict_covariance, update_selection
+from jaxcdpr.ekf import Update, predict_covariance, update_linearized, update_selection
+from jaxcdpr.measurements import (
+    SensorModel,
+    SensorReadings,
+    sensor_model,
+    sensor_noise,
+    sensor_slices,
+    stack_readings,
+)
 from jaxcdpr.model import measurement_indices, rest_state, transition
-from jaxcdpr.options import ObserverOptions, ObserverParams, _check_params, state_size
+from jaxcdpr.options import (
+    SENSORS,
+    ObserverOptions,
+    ObserverParams,
+    _check_params,
+    sensor_sizes,
+    state_size,
+)
 from jaxcdpr.robot import Robot
 
 __all__ = [
@@ -32,6 +55,8 @@ __all__ = [
     "FilterRun",
     "filter_init",
     "filter_step",
+    "gate_readings",
+    "gate_sensors",
     "filter_run",
     "Estimator",
     "run_from_rest",
@@ -44,10 +69,15 @@ class FilterState(NamedTuple):
     Attributes:
       mean: ``(nx,)`` ``x_{k|k-1}``.
       covariance: ``(nx, nx)`` ``P_{k|k-1}``.
+      torque: ``(n,)`` the torques of the previous sample, N m, under which the load cells
+        and the accelerometer read the next sample (SPEC section 3); NaN before the first
+        sample (which then reads under its own torques). ``None`` for an observer without
+        those sensors (nothing reads it) or a state built by hand (as NaN).
     """
 
     mean: Array
     covariance: Array
+    torque: Array | None = None
 
 
 class Estimate(NamedTuple):
@@ -59,8 +89,9 @@ class Estimate(NamedTuple):
       nis: ``()`` normalised innovation squared (zero without a measurement).
       tensions: ``(n,)`` the model's cable tensions at ``x_{k|k}`` under ``tau_k``, N.
       log_likelihood: ``()`` log-density of the observed innovation.
-      used: ``(ne,)`` 1 for each encoder reading the update used, 0 where it was missing or
-        rejected by the innovation gate (``ObserverOptions.gate``).
+      used: ``(ne + ns,)`` 1 for each reading the update used, 0 where it was missing or
+        rejected by the innovation gate (``ObserverOptions.gate``): the encoders, then the
+        components of ``opts.sensors`` in their canonical order (``(ne,)`` without them).
     """
 
     mean: Array
@@ -100,7 +131,22 @@ def filter_init(
         base = 2 * robot.num_coordinates
         raise ValueError(f"x0: expected {base} or {nx} entries, got {x0.shape}")
     pad = jnp.zeros((nx - x0.shape[-1],), x0.dtype)
-    return FilterState(jnp.concatenate([x0, pad]), params.P0)
+    return _with_torque(robot, opts, FilterState(jnp.concatenate([x0, pad]), params.P0))
+
+
+def _with_torque(robot: Robot, opts: ObserverOptions, state: FilterState) -> FilterState:
+    # An observer with the other sensors carries the previous torques (NaN: none yet).
+    if opts.sensors and state.torque is None:
+        return state._replace(torque=jnp.full((robot.n,), jnp.nan, state.mean.dtype))
+    return state
+
+
+def _reading_torque(state: FilterState, tau: Array) -> Array:
+    """The torques the sensors read under: the previous sample's, on the first sample its own
+    (``where``, not arithmetic, on the NaN: no NaN reaches a gradient)."""
+    if state.torque is None:
+        return tau
+    return jnp.where(jnp.isnan(state.torque), tau, state.torque)
 
 
 def _readings(robot: Robot, opts: ObserverOptions, theta: Array) -> Array:
@@ -131,21 +177,58 @@ def gate_readings(theta: Array, mean: Array, cov: Array, idx, R: Array, gate) ->
     return jnp.where(z2 <= gate**2, theta, jnp.nan)
 
 
-def _step_parts(robot, opts, params, state, theta, tau):
+def gate_sensors(y: Array, model: SensorModel, cov: Array, R: Array, gate) -> Array:
+    """:func:`gate_readings` for the other sensors: each component of ``y`` NaN whose
+    innovation exceeds ``gate sqrt((H P H^T)_ii + R_ii)`` at the prior (``model``: the stacked
+    prediction and Jacobian, ``R`` the stacked noise); ``gate = None``: ``y`` unchanged."""
+    if gate is None:
+        return y
+    H = model.jacobian
+    variance = jnp.sum(H * (H @ cov), axis=-1) + jnp.diagonal(R)
+    z2 = (y - model.value) ** 2 / variance
+    return jnp.where(z2 <= gate**2, y, jnp.nan)
+
+
+def _sensor_updates(robot, opts, params, prior: FilterState, up: Update, y, model) -> Update:
+    """The other sensors' updates after the encoders', one per sensor, each linearised at the
+    prior: the predicted reading ``h(x_prior) + H (x - x_prior)``. NIS and log-likelihoods add
+    up (those of the joint update: the innovations' chain rule)."""
+    nis, ll = up.nis, up.log_likelihood
+    slices = sensor_slices(robot, opts).values()
+    for sl, R in zip(slices, sensor_noise(params, opts), strict=True):
+        H = model.jacobian[sl]
+        y_hat = model.value[sl] + H @ (up.mean - prior.mean)
+        up = update_linearized(up.mean, up.covariance, y[sl], y_hat, H, R)
+        nis, ll = nis + up.nis, ll + up.log_likelihood
+    return up._replace(nis=nis, log_likelihood=ll)
+
+
+def _step_parts(robot, opts, params, state, theta, tau, y=None):
     # The one filter step; also returns the transition's Jacobian (for the smoothers).
     idx = measurement_indices(robot, opts)
     theta = gate_readings(theta, state.mean, state.covariance, idx, params.R, opts.gate)
+    if opts.sensors:
+        model = sensor_model(robot, opts, params, state.mean, _reading_torque(state, tau))
+        if opts.gate is not None:
+            R = jax.scipy.linalg.block_diag(*sensor_noise(params, opts))
+            y = gate_sensors(y, model, state.covariance, R, opts.gate)
     up = update_selection(state.mean, state.covariance, theta, idx, params.R)
+    if opts.sensors:
+        up = _sensor_updates(robot, opts, params, state, up, y, model)
     step = transition(robot, opts, params, up.mean, tau)
     cov = predict_covariance(step.jacobian, up.covariance, params.Q)
     used = jnp.isfinite(theta).astype(cov.dtype)
+    if opts.sensors:
+        used = jnp.concatenate([used, jnp.isfinite(y).astype(cov.dtype)])
     est = Estimate(up.mean, jnp.diagonal(up.covariance), up.nis, step.tensions,
                    up.log_likelihood, used)  # fmt: skip
-    return FilterState(step.mean, cov), est, up.covariance, step.jacobian.accel_jacobian
+    torque = None if state.torque is None and not opts.sensors else tau
+    new = FilterState(step.mean, cov, torque)
+    return new, est, up.covariance, step.jacobian.accel_jacobian
 
 
-def _step(robot, opts, params, state, theta, tau):
-    return _step_parts(robot, opts, params, state, theta, tau)[:3]
+def _step(robot, opts, params, state, theta, tau, y=None):
+    return _step_parts(robot, opts, params, state, theta, tau, y)[:3]
 
 
 def filter_step(
@@ -155,19 +238,31 @@ def filter_step(
     state: FilterState,
     theta: Array,
     tau: Array,
+    sensors: SensorReadings | None = None,
 ) -> tuple[FilterState, Estimate]:
-    """One sample: update with ``theta``, estimate, predict under ``tau`` (eqs. 25-27).
+    """One sample: update with ``theta`` (and ``sensors``), estimate, predict under ``tau``
+    (eqs. 25-27).
 
     Args:
       theta: encoder angles of this sample, rad: one per encoder read (``opts.encoders``), or
         one per motor (the unread ones are ignored); NaN components are missing.
       tau: ``(n,)`` motor torques of this sample, N m, acting until the next sample.
+      sensors: readings of the other sensors of this sample
+        (:class:`~jaxcdpr.measurements.SensorReadings`, NaN components missing), for the
+        sensors of ``opts.sensors`` (a sensor not given: missing); they read under the
+        previous sample's torques (``state.torque``).
 
     Returns:
       ``(state, estimate)``: the prior of the next sample and the :class:`Estimate` of this one.
+
+    Raises:
+      ValueError: readings of a sensor not in ``opts.sensors``.
     """
-    theta = _readings(robot, opts, jnp.asarray(theta, params.R.dtype))
-    return _step(robot, opts, params, state, theta, jnp.asarray(tau, params.R.dtype))[:2]
+    dtype = params.R.dtype
+    theta = _readings(robot, opts, jnp.asarray(theta, dtype))
+    y = stack_readings(robot, opts, sensors, dtype)
+    state = _with_torque(robot, opts, state)
+    return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype), y)[:2]
 
 
 def filter_run(
@@ -178,6 +273,7 @@ def filter_run(
     thetas: Array,
     taus: Array,
     *,
+    sensors: SensorReadings | None = None,
     checkpoint: bool = False,
     covariances: bool = False,
 ) -> tuple[FilterState, FilterRun]:
@@ -186,6 +282,8 @@ def filter_run(
     Args:
       thetas: ``(T, ne)`` or ``(T, n)`` encoder angles (as :func:`filter_step`), rad.
       taus: ``(T, n)`` torques, N m.
+      sensors: the other sensors' readings stacked over the run (``(T, n)``, ``(T, d)``;
+        NaN: missing, so a sensor slower than the log is NaN between its samples).
       checkpoint: ``jax.checkpoint`` each step, so a reverse-mode gradient stores only the
         carried state per step (static).
       covariances: also return the filtered covariances ``(T, nx, nx)`` (static).
@@ -194,9 +292,7 @@ def filter_run(
       ``(state, run)``: the prior of the sample after the last (to continue with the next
       chunk of a log) and the stacked :class:`FilterRun`.
     """
-    _check_params(robot, opts, params)
-    thetas = _readings(robot, opts, jnp.asarray(thetas, params.R.dtype))
-    taus = jnp.asarray(taus, params.R.dtype)
+    thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
 
     def body(carry, inputs):
         state, est, cov = _step(robot, opts, params, carry, *inputs)
@@ -205,9 +301,20 @@ def filter_run(
         return state, (row, cov) if covariances else (row,)
 
     body = jax.checkpoint(body) if checkpoint else body
-    state, out = jax.lax.scan(body, state, (thetas, taus))
+    state, out = jax.lax.scan(body, state, inputs)
     run = FilterRun(*_unpack(out[0], state.mean.shape[-1], robot.n))
     return state, run._replace(covariances=out[1] if covariances else None)
+
+
+def _run_inputs(robot, opts, params, state, thetas, taus, sensors):
+    # The scanned inputs of a run: (thetas, taus) and the stacked readings of opts.sensors.
+    _check_params(robot, opts, params)
+    dtype = params.R.dtype
+    thetas = _readings(robot, opts, jnp.asarray(thetas, dtype))
+    taus = jnp.asarray(taus, dtype)
+    y = stack_readings(robot, opts, sensors, dtype, batch=thetas.shape[:1])
+    inputs = (thetas, taus) if y is None else (thetas, taus, y)
+    return thetas, taus, inputs, _with_torque(robot, opts, state)
 
 
 def run_from_rest(
@@ -218,6 +325,7 @@ def run_from_rest(
     thetas: Array,
     taus: Array,
     *,
+    sensors: SensorReadings | None = None,
     checkpoint: bool = False,
 ) -> FilterRun:
     """Run an observer over a whole motion that starts at rest at ``p_start`` (traceable).
@@ -226,7 +334,8 @@ def run_from_rest(
     at zero, covariance ``params.P0``). Arguments as :func:`filter_run`.
     """
     state = filter_init(model, opts, params, rest_state(model, p_start))
-    return filter_run(model, opts, params, state, thetas, taus, checkpoint=checkpoint)[1]
+    return filter_run(model, opts, params, state, thetas, taus, sensors=sensors,
+                      checkpoint=checkpoint)[1]  # fmt: skip
 
 
 def _pack(est: Estimate) -> Array:
@@ -260,12 +369,11 @@ class _Linearisation(NamedTuple):
     accel_jacobian: Array
 
 
-def _forward_pass(robot, opts, params, state, thetas, taus, *, checkpoint=False):
+def _forward_pass(robot, opts, params, state, thetas, taus, *, sensors=None, checkpoint=False):
     """:func:`filter_run` (the same ``_step``) that also returns the :class:`_Linearisation`
-    of every step: ``(state, run, linearisation)``. ``thetas`` as :func:`filter_run`."""
-    _check_params(robot, opts, params)
-    thetas = _readings(robot, opts, jnp.asarray(thetas, params.R.dtype))
-    taus = jnp.asarray(taus, params.R.dtype)
+    of every step: ``(state, run, linearisation)``. ``thetas``, ``sensors`` as
+    :func:`filter_run`."""
+    thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
 
     def body(carry, inputs):
         state, est, cov, accel_jac = _step_parts(robot, opts, params, carry, *inputs)
@@ -273,7 +381,7 @@ def _forward_pass(robot, opts, params, state, thetas, taus, *, checkpoint=False)
         return state, (est, lin)
 
     body = jax.checkpoint(body) if checkpoint else body
-    state, (est, lin) = jax.lax.scan(body, state, (thetas, taus))
+    state, (est, lin) = jax.lax.scan(body, state, inputs)
     return state, FilterRun(*est), lin
 
 
@@ -297,18 +405,46 @@ class Estimator:
         self._enc = np.asarray(opts.encoder_indices(robot))
         self._dtype = np.dtype(params.R.dtype)
         self._nx = self.state.mean.shape[-1]
+        sizes = sensor_sizes(robot)
+        self._slices = {name: (sl, sizes[name]) for name, sl in
+                        sensor_slices(robot, opts).items()}  # fmt: skip
+        self._ns = sum(sizes[name] for name in opts.sensors)
 
-        def step(state, theta, tau):
-            state, est = _step(robot, opts, params, state, theta, tau)[:2]
+        def step(state, theta, tau, *y):
+            state, est = _step(robot, opts, params, state, theta, tau, *y)[:2]
             return state, _pack(est)
 
         self._step = jax.jit(step)
 
-    def update(self, theta, tau) -> Estimate:
-        """Filter one sample (``theta`` as :func:`filter_step`; NaN: missing); returns the
-        :class:`Estimate` of this sample as NumPy arrays and keeps the prior of the next."""
+    def _sensor_row(self, sensors: SensorReadings | None) -> tuple[np.ndarray, ...]:
+        # The stacked readings of opts.sensors on the host (NaN: missing), as stack_readings.
+        sensors = SensorReadings() if sensors is None else sensors
+        for name in SENSORS:
+            if getattr(sensors, name) is not None and name not in self._slices:
+                raise ValueError(
+                    f"sensors: readings of {name!r} given, but ObserverOptions.sensors is "
+                    f"{self.opts.sensors} (add {name!r} to fuse them)"
+                )
+        if not self._slices:
+            return ()
+        y = np.full((self._ns,), np.nan, self._dtype)
+        for name, (sl, size) in self._slices.items():
+            value = getattr(sensors, name)
+            if value is not None:
+                value = np.asarray(value, self._dtype)
+                if value.shape != (size,):
+                    raise ValueError(f"sensors.{name}: expected readings of shape {(size,)}, "
+                                     f"got {value.shape}")  # fmt: skip
+                y[sl] = value
+        return (y,)
+
+    def update(self, theta, tau, sensors: SensorReadings | None = None) -> Estimate:
+        """Filter one sample (``theta``, ``sensors`` as :func:`filter_step`; NaN: missing);
+        returns the :class:`Estimate` of this sample as NumPy arrays and keeps the prior of
+        the next."""
         theta = np.asarray(theta, self._dtype)
         if theta.shape[-1] != len(self._enc):
             theta = theta[self._enc] if theta.shape[-1] == self.robot.n else theta
-        self.state, row = self._step(self.state, theta, np.asarray(tau, self._dtype))
+        y = self._sensor_row(sensors)
+        self.state, row = self._step(self.state, theta, np.asarray(tau, self._dtype), *y)
         return _unpack(np.asarray(row), self._nx, self.robot.n)

@@ -26,7 +26,7 @@ from jaxcdpr.formulations import (
     Formulation,
     PenaltyParams,
 )
-from jaxcdpr.robot import Robot
+from jaxcdpr.robot import Robot, SensorNoise
 from jaxcdpr.sensors import encoder_quantum, quantization_variance
 
 __all__ = [
@@ -44,6 +44,8 @@ __all__ = [
     "state_size",
     "OBSERVER_NAMES",
     "options_for",
+    "SENSORS",
+    "sensor_sizes",
 ]
 
 #: The formulations an observer may be built on, by name.
@@ -53,6 +55,11 @@ FORMULATIONS = ("penalty", "udwadia_kalaba")
 AUGMENTATIONS = ("none", "payload", "force")
 #: The observers by the names the paper and the command line use.
 OBSERVER_NAMES = ("EKF-P", "EKF-UK")
+#: The sensors an observer may fuse besides the encoders (SPEC section 3), in the canonical
+#: order of ``ObserverOptions.sensors`` and of the stacked measurement: load cells (cable
+#: tensions, N), an accelerometer (the end-effector's specific force ``pdd - g``, m/s^2) and a
+#: position tracker (the end-effector's position, m). See :mod:`jaxcdpr.measurements`.
+SENSORS = ("tension", "acceleration", "position")
 
 # The SPEC's starting Q for the paper robot at dt = 1 ms, written as dimensionless design numbers
 # so that it carries over to any robot and sample time (see unmodelled_acceleration):
@@ -88,6 +95,12 @@ class ObserverOptions:
       gate: innovation gate in standard deviations per encoder (``None``: every reading is
         used): a reading whose innovation exceeds ``gate sqrt(P_ii + R_ii)`` is treated as
         missing (:func:`jaxcdpr.filtering.gate_readings`; ``jaxcdpr estimate`` uses 5).
+        It applies per component to the other sensors too.
+      sensors: the sensors fused besides the encoders, a tuple of names of :data:`SENSORS`
+        (or one comma-separated string), kept in that canonical order; ``()``: encoders only.
+        Each needs its noise in ``ObserverParams`` (``R_tension``, ``R_acceleration``,
+        ``R_position``; :func:`default_params` takes them from a
+        :class:`~jaxcdpr.robot.SensorNoise`).
     """
 
     formulation: str | Formulation = "penalty"
@@ -96,6 +109,7 @@ class ObserverOptions:
     encoders: tuple[int, ...] | None = None
     augment: str = "none"
     gate: float | None = None
+    sensors: tuple[str, ...] = ()
 
     def __post_init__(self):
         if not isinstance(self.formulation, Formulation) and self.formulation not in FORMULATIONS:
@@ -119,6 +133,7 @@ class ObserverOptions:
             if not enc or len(set(enc)) != len(enc) or min(enc) < 0:
                 raise ValueError(f"encoders: expected distinct 0-based motors, got {enc}")
             object.__setattr__(self, "encoders", enc)
+        object.__setattr__(self, "sensors", _canonical_sensors(self.sensors))
 
     @property
     def model(self) -> Formulation:
@@ -145,6 +160,24 @@ class ObserverOptions:
         return enc
 
 
+def _canonical_sensors(sensors) -> tuple[str, ...]:
+    """``sensors`` as a tuple of distinct names of :data:`SENSORS` in canonical order."""
+    names = sensors.split(",") if isinstance(sensors, str) else sensors
+    try:
+        names = [str(s).strip() for s in names if str(s).strip()]
+    except TypeError:
+        names = None
+    if names is None or any(s not in SENSORS for s in names) or len(set(names)) != len(names):
+        raise ValueError(f"sensors: expected distinct names of {SENSORS}, got {sensors!r}")
+    return tuple(s for s in SENSORS if s in names)
+
+
+def sensor_sizes(robot: Robot) -> dict[str, int]:
+    """Components of each sensor of :data:`SENSORS`: ``n`` load cells, ``d`` axes of the
+    accelerometer and of the tracker."""
+    return {"tension": robot.n, "acceleration": robot.d, "position": robot.d}
+
+
 def options_for(name: str, **kwargs) -> ObserverOptions:
     """:class:`ObserverOptions` of observer ``"EKF-P"`` or ``"EKF-UK"`` (other fields as given)."""
     if name not in OBSERVER_NAMES:
@@ -165,6 +198,10 @@ class ObserverParams:
       R: ``(ne, ne)`` encoder noise, rad^2, over the encoders read.
       P0: ``(nx, nx)`` covariance of the initial state.
       dt: ``()`` sample time, s.
+      R_tension: ``(n, n)`` load-cell noise, N^2; ``None`` without load cells
+        (``ObserverOptions.sensors``).
+      R_acceleration: ``(d, d)`` accelerometer noise, (m/s^2)^2; ``None`` without.
+      R_position: ``(d, d)`` position-tracker noise, m^2; ``None`` without.
     """
 
     formulation: PenaltyParams | BaumgarteParams
@@ -172,6 +209,9 @@ class ObserverParams:
     R: Array
     P0: Array
     dt: Array
+    R_tension: Array | None = None
+    R_acceleration: Array | None = None
+    R_position: Array | None = None
 
 
 def augmentation_size(robot: Robot, augment: str) -> int:
@@ -282,6 +322,7 @@ def default_params(
     q_diag=None,
     r_diag=None,
     P0=None,
+    sensor_noise: SensorNoise | None = None,
 ) -> ObserverParams:
     """Parameters of an observer of ``robot`` at sample time ``dt``, derived from the robot.
 
@@ -295,6 +336,14 @@ def default_params(
     Args:
       formulation, q_diag, r_diag, P0: given values instead of the defaults (``q_diag`` on
         ``[qd; q]`` only, ``P0`` on ``[qd; q]`` or the whole state).
+      sensor_noise: the standard deviations of the other sensors (a
+        :class:`~jaxcdpr.robot.SensorNoise`, e.g. :func:`jaxcdpr.robot.load_sensor_noise`):
+        ``R_tension``, ``R_acceleration``, ``R_position`` are their squares on the diagonal,
+        for the sensors in ``opts.sensors`` (the others stay ``None``).
+
+    Raises:
+      ValueError: a sensor of ``opts.sensors`` without its noise, naming the key (e.g.
+        ``sensors.tension_sd``), or a noise of the wrong length or not positive.
     """
     dtype = robot.mass.dtype
     dt = jnp.asarray(dt, dtype)
@@ -319,7 +368,38 @@ def default_params(
     if P0.shape != (size, size):
         raise ValueError(f"P0: expected ({base}, {base}) or ({size}, {size}), got {P0.shape}")
     Q = jnp.diag(jnp.concatenate([q, q_aug]))
-    return ObserverParams(formulation, Q, jnp.diag(r), P0, dt)
+    noise = _sensor_variances(robot, opts, sensor_noise, dtype)
+    return ObserverParams(formulation, Q, jnp.diag(r), P0, dt, **noise)
+
+
+#: The ``SensorNoise`` field (robot file key under ``[sensors]``) of each sensor's noise.
+_NOISE_KEYS = {"tension": "tension_sd", "acceleration": "acceleration_sd",
+               "position": "position_sd"}  # fmt: skip
+_NOISE_UNITS = {"tension": "N", "acceleration": "m/s^2", "position": "m"}
+
+
+def _sensor_variances(robot, opts, noise, dtype) -> dict[str, Array]:
+    """``{"R_tension": diag(sd^2), ...}`` for the sensors of ``opts.sensors``."""
+    out = {}
+    sizes = sensor_sizes(robot)
+    for name in opts.sensors:
+        key = _NOISE_KEYS[name]
+        sd = None if noise is None else getattr(noise, key)
+        if sd is None:
+            raise ValueError(
+                f"sensors.{key}: ObserverOptions.sensors has {name!r} but no noise was given "
+                f"for it (default_params(..., sensor_noise=SensorNoise({key}=...)), "
+                f"{_NOISE_UNITS[name]})"
+            )
+        sd = np.broadcast_to(np.asarray(sd, float), (sizes[name],)) if np.ndim(sd) == 0 else sd
+        sd = np.asarray(sd, float)
+        if sd.shape != (sizes[name],) or not np.all(np.isfinite(sd)) or not np.all(sd > 0):
+            raise ValueError(
+                f"sensors.{key}: expected {sizes[name]} positive standard deviations "
+                f"({_NOISE_UNITS[name]}), got {sd.tolist()}"
+            )
+        out[f"R_{name}"] = jnp.diag(jnp.asarray(sd**2, dtype))
+    return out
 
 
 def _check_params(robot: Robot, opts: ObserverOptions, params: ObserverParams) -> None:
@@ -331,6 +411,14 @@ def _check_params(robot: Robot, opts: ObserverOptions, params: ObserverParams) -
             raise ValueError(
                 f"ObserverParams.{key}: expected shape {shape} for this robot and options, got "
                 f"{tuple(np.shape(value))}"
+            )
+    for name, size in sensor_sizes(robot).items():
+        value = getattr(params, f"R_{name}")
+        if name in opts.sensors and (value is None or tuple(np.shape(value))[-2:] != (size, size)):
+            shape = None if value is None else tuple(np.shape(value))
+            raise ValueError(
+                f"ObserverParams.R_{name}: expected shape {(size, size)} (ObserverOptions.sensors "
+                f"has {name!r}), got {shape}"
             )
     expected = PenaltyParams if opts.name == "EKF-P" else BaumgarteParams
     if isinstance(opts.formulation, str) and not isinstance(params.formulation, expected):

@@ -45,6 +45,7 @@ from jax import Array
 from jaxcdpr._linalg import small_matmul, small_matvec
 from jaxcdpr.ekf import EulerJacobian, symmetrize
 from jaxcdpr.filtering import FilterRun, FilterState, _forward_pass, _Linearisation
+from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.model import transition
 from jaxcdpr.options import ObserverOptions, ObserverParams
 from jaxcdpr.robot import Robot
@@ -240,6 +241,7 @@ def smoother_run(
     thetas: Array,
     taus: Array,
     *,
+    sensors: SensorReadings | None = None,
     lag: int | None = None,
     covariances: bool = False,
     terminal: tuple[Array, Array] | None = None,
@@ -253,6 +255,9 @@ def smoother_run(
     Args:
       state: the filter's prior of the first sample (:func:`jaxcdpr.filtering.filter_init`).
       thetas, taus: as :func:`jaxcdpr.filtering.filter_run` (rad, N m).
+      sensors: the other sensors' readings over the run (as
+        :func:`jaxcdpr.filtering.filter_run`): they enter the forward pass; the backward pass
+        needs only its moments and transition Jacobians.
       lag: ``None``: fixed-interval (row ``k`` from every reading of the run); an ``int`` ``L``
         (static, samples): fixed-lag, row ``k`` from the readings up to row ``k + L``.
       covariances: also return the full smoothed covariances (fixed-interval only; static).
@@ -263,7 +268,7 @@ def smoother_run(
       :class:`SmootherRun`.
     """
     taus = jnp.asarray(taus, params.R.dtype)
-    _, run, lin = _forward_pass(robot, opts, params, state, thetas, taus)
+    _, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors)
     F = _dense_jacobians(lin, params.dt)
     moments = (lin.filtered_mean, lin.filtered_cov, lin.predicted_mean, lin.predicted_cov, F)
     full = None

@@ -19,6 +19,7 @@ steps on a 2-core CPU) for memory linear in the horizon with a small constant.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -126,7 +127,8 @@ def from_unconstrained(u: Unconstrained, like: ObserverParams) -> ObserverParams
     """The one mapping from unconstrained to observer parameters (``P0`` and ``dt`` of ``like``)."""
     diag = lambda v: jnp.vectorize(jnp.diag, signature="(k)->(k,k)")(jnp.exp(v))  # noqa: E731
     formulation = jax.tree.map(jnp.exp, u.formulation)
-    return ObserverParams(formulation, diag(u.log_q), diag(u.log_r), like.P0, like.dt)
+    # (the other leaves, P0, dt and the other sensors' noise, as in ``like``)
+    return dataclasses.replace(like, formulation=formulation, Q=diag(u.log_q), R=diag(u.log_r))
 
 
 def _run(opts: ObserverOptions, params: ObserverParams, model: Robot, data: Motion):
@@ -467,5 +469,6 @@ def load_params(
         dtype = like.Q.dtype
         form = type(like.formulation)(*(jnp.asarray(v, dtype) for v in scalars))
         Q = like.Q.at[:base, :base].set(jnp.diag(jnp.asarray(q, dtype)))
-        out[name] = ObserverParams(form, Q, jnp.diag(jnp.asarray(r, dtype)), like.P0, like.dt)
+        out[name] = dataclasses.replace(like, formulation=form, Q=Q,
+                                        R=jnp.diag(jnp.asarray(r, dtype)))  # fmt: skip
     return out

@@ -482,7 +482,7 @@ def _simulate(args) -> int:
               np.asarray(truth.tau), encoders=encoders, counts=args.counts,
               sensors=sensors)  # fmt: skip
     print(f"wrote {len(truth.t)} samples to {args.log} (lowest true tension {lowest:.2f} N)")
-    for name, values in sensors.items():
+    for name in sensors:
         columns = sensor_columns(robot, name)
         rate = args.position_rate if name == "position" else 1 / args.dt
         print(f"  with {columns[0]} .. {columns[-1]} ({_SENSOR_WHAT[name]}, {rate:g} Hz, "
@@ -564,31 +564,46 @@ def _estimate(args) -> int:
         StartNotLocatedError,
         estimate_log,
         extra_columns,
+        log_sensors,
         smooth_log,
     )
-    from jaxcdpr.logs import EstimateWriter, iter_log
+    from jaxcdpr.logs import EstimateWriter, iter_log, sensor_columns
     from jaxcdpr.options import default_params, options_for
     from jaxcdpr.plausibility import check_log, require_winch_inertias
-    from jaxcdpr.robot import load_robot
+    from jaxcdpr.robot import load_robot, load_sensor_noise
     from jaxcdpr.tuning import ParamsFileError, load_params
 
     robot = load_robot(args.robot)
+    noise = load_sensor_noise(args.robot)
     require_winch_inertias(robot, args.robot)
     name = args.filter.upper()
-    chunks = iter_log(args.log, robot, chunk_rows=args.chunk_rows)
+    # a sensor sample the robot file gives no noise for: exit 2, naming column and key
+    chunks = iter_log(args.log, robot, chunk_rows=args.chunk_rows, noise=noise,
+                      robot_source=args.robot)  # fmt: skip
     first = next(chunks)  # validates the header and the first chunk before anything runs
     if not args.no_plausibility_check:
         check_log(robot, first, args.log)  # units off by orders of magnitude: exit 2
+    sensors = log_sensors(first, noise)
     opts = options_for(name, uk_method=args.uk_method, augment=args.estimate,
-                       encoders=tuple(first.encoders), gate=args.gate or None)  # fmt: skip
-    params = default_params(robot, opts, first.dt)
+                       encoders=tuple(first.encoders), gate=args.gate or None,
+                       sensors=sensors)  # fmt: skip
+    params = default_params(robot, opts, first.dt, sensor_noise=noise)
     if args.params:
         tuned = load_params(args.params, robot, {name: params})
         if name not in tuned:
             raise ParamsFileError(f"{args.params}: has no parameters for {name}")
-        params = tuned[name]
+        # the sensors' noise the parameter file does not hold stays the robot file's
+        keep = {f"R_{s}": getattr(params, f"R_{s}") for s in sensors
+                if getattr(tuned[name], f"R_{s}", None) is None}  # fmt: skip
+        params = dataclasses.replace(tuned[name], **keep)
+
+    def described(names):
+        return ", ".join(f"{_SENSOR_WHAT[s]} ({sensor_columns(robot, s)[0]} .. "
+                         f"{sensor_columns(robot, s)[-1]})" for s in names)  # fmt: skip
+
+    also = f"; sensor columns: {described(sensors)}" if sensors else ""
     _progress(f"estimating with {name} on {robot.name} ({robot.n} cables, encoders "
-              f"{[i + 1 for i in first.encoders]}, dt = {first.dt:g} s)")  # fmt: skip
+              f"{[i + 1 for i in first.encoders]}{also}, dt = {first.dt:g} s)")  # fmt: skip
     try:
         columns = extra_columns(robot, args.estimate)
         with (
@@ -615,11 +630,11 @@ def _estimate(args) -> int:
                 report = smooth_log(robot, log_rows, opts=opts, params=params, writer=writer,
                                     lag=None if args.smooth else args.lag,
                                     slack_threshold=args.slack_threshold,
-                                    progress=smooth_progress)  # fmt: skip
+                                    progress=smooth_progress, sensor_noise=noise)  # fmt: skip
             else:
                 report = estimate_log(
-                    robot, log_rows, opts=opts, params=params,
-                    writer=writer, slack_threshold=args.slack_threshold, progress=progress,
+                    robot, log_rows, opts=opts, params=params, writer=writer,
+                    slack_threshold=args.slack_threshold, progress=progress, sensor_noise=noise,
                 )  # fmt: skip
             writer.commit()
     except StartNotLocatedError as err:
@@ -644,9 +659,16 @@ def _estimate(args) -> int:
             what = f"innovations inconsistent (windowed NIS up to {event['value']:.3g})"
         print(f"jaxcdpr: warning: {what}, t = {event['t_start']:.3f} .. {event['t_end']:.3f} s",
               file=sys.stderr)  # fmt: skip
+    empty = [s for s in sensors if s not in report.sensors]
+    if empty:
+        _progress(f"not fused (every cell empty): {described(empty)}")
+    _progress("fused: encoders " + ", ".join(str(i + 1) for i in report.encoders)
+              + "".join(f", {_SENSOR_WHAT[s]}" for s in report.sensors))  # fmt: skip
+    plus = "".join(f" + {_SENSOR_WHAT[s]}" for s in report.sensors)
     print(f"wrote {report.rows} estimates to {args.out} ({report.duration:.3f} s of log; "
           f"lowest estimated tension {report.min_tension:.2f} N; mean NIS {report.mean_nis:.2f} "
-          f"for {len(report.encoders)} encoders; {len(report.warnings)} warning(s))")  # fmt: skip
+          f"for {len(report.encoders)} encoders{plus}; {len(report.warnings)} "
+          f"warning(s))")  # fmt: skip
     if args.estimate != "none":
         unit = "kg" if args.estimate == "payload" else "N"
         values = ", ".join(
@@ -662,7 +684,7 @@ def _estimate(args) -> int:
             "warnings": report.warnings, "out": args.out, "estimate": args.estimate,
             "final": report.final_extra, "final_sd": report.final_extra_sd,
             "smoothed": bool(args.smooth or args.lag is not None),
-            "lag": args.lag,
+            "lag": args.lag, "sensors": list(report.sensors),
         })  # fmt: skip
     return 0
 
@@ -866,7 +888,8 @@ def _parser() -> argparse.ArgumentParser:
     est.add_argument("--robot", required=True, metavar="ROBOT.toml", help=ROBOT_HELP)
     est.add_argument("--log", required=True, metavar="LOG.csv",
                      help="the measurement log: CSV with t (s), theta_i (rad) or count_i, "
-                     "tau_i (N m)")  # fmt: skip
+                     "tau_i (N m); optionally tension_i (N), acc_x.. (m/s^2), pos_x.. (m), "
+                     "fused with their noise from the robot file's [sensors]")  # fmt: skip
     est.add_argument("--filter", choices=("ekf-p", "ekf-uk"), default="ekf-p",
                      help="the observer: EKF-P (penalty) or EKF-UK (Udwadia-Kalaba)")  # fmt: skip
     est.add_argument("--no-plausibility-check", action="store_true",

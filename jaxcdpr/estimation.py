@@ -7,6 +7,8 @@ hand tuning. A start the forward kinematics cannot locate (angles that fit no po
 refused. Long logs are filtered chunk by chunk, carrying the filter state, in bounded memory.
 Along the way it reports cable tensions, warns when one drops toward slack or when the
 innovations become inconsistent, and stops with a clear message if the estimate diverges.
+The other sensors of a log (load cells, accelerometer, tracker: :attr:`jaxcdpr.logs.Log.sensors`)
+are fused when ``ObserverOptions.sensors`` names them (:func:`log_sensors`), chunk by chunk too.
 """
 
 from __future__ import annotations
@@ -24,10 +26,11 @@ import numpy as np
 
 from jaxcdpr.filtering import _forward_pass, filter_init, filter_run
 from jaxcdpr.kinematics import forward_kinematics_solve
-from jaxcdpr.logs import EstimateWriter, Log
+from jaxcdpr.logs import LOG_SENSORS, EstimateWriter, Log
+from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.model import rest_state, split_estimate
-from jaxcdpr.options import ObserverOptions, ObserverParams, default_params
-from jaxcdpr.robot import Robot
+from jaxcdpr.options import SENSORS, ObserverOptions, ObserverParams, default_params
+from jaxcdpr.robot import Robot, SensorNoise
 from jaxcdpr.sensors import encoder_quantum
 
 __all__ = [
@@ -35,6 +38,7 @@ __all__ = [
     "StartNotLocatedError",
     "EstimationReport",
     "extra_columns",
+    "log_sensors",
     "start_tolerance",
     "locate_start",
     "estimate_log",
@@ -67,6 +71,8 @@ class EstimationReport(NamedTuple):
       params: the :class:`~jaxcdpr.options.ObserverParams` used.
       final_extra, final_extra_sd: the last estimate of the augmented entries (payload kg or
         force N, see ``opts.augment``) and its standard deviation; empty if none.
+      sensors: the sensors of ``opts.sensors`` fused: those with at least one sample in the
+        log (a sensor whose columns are all empty changed nothing).
     """
 
     rows: int
@@ -80,6 +86,35 @@ class EstimationReport(NamedTuple):
     params: ObserverParams
     final_extra: list
     final_extra_sd: list
+    sensors: tuple[str, ...] = ()
+
+
+def log_sensors(log: Log, noise: SensorNoise | None) -> tuple[str, ...]:
+    """The sensors a log carries columns of and ``noise`` (the robot file's ``[sensors]``)
+    gives the noise of: what ``ObserverOptions.sensors`` fuses (canonical order)."""
+    noise = SensorNoise() if noise is None else noise
+    return tuple(s for s in SENSORS
+                 if s in log.sensors and getattr(noise, LOG_SENSORS[s]) is not None)  # fmt: skip
+
+
+def _readings(opts: ObserverOptions, log: Log) -> SensorReadings | None:
+    # The chunk's readings of opts.sensors (a sensor the log lacks: missing throughout).
+    if not opts.sensors:
+        return None
+    return SensorReadings(**{s: jnp.asarray(log.sensors[s]) for s in opts.sensors
+                             if s in log.sensors})  # fmt: skip
+
+
+def _sensor_counts(opts: ObserverOptions, log: Log) -> tuple[np.ndarray, set]:
+    """Per row, the finite components of ``opts.sensors`` (the NIS's extra degrees of
+    freedom); and the sensors with at least one sample in the chunk."""
+    count, sampled = np.zeros(len(log.t)), set()
+    for s in opts.sensors:
+        finite = np.isfinite(log.sensors[s]) if s in log.sensors else np.zeros((len(log.t), 0))
+        count += finite.sum(axis=1)
+        if finite.any():
+            sampled.add(s)
+    return count, sampled
 
 
 def extra_columns(robot: Robot, estimate: str = "none") -> tuple[str, ...]:
@@ -152,8 +187,8 @@ class _Events:
 # `filter_run` is compiled once per distinct chunk length (no padding): `iter_log` gives at most
 # two lengths, the full chunks and the last one.
 @functools.partial(jax.jit, static_argnames="opts")
-def _filter_chunk(robot, opts, params, state, thetas, taus):
-    return filter_run(robot, opts, params, state, thetas, taus)
+def _filter_chunk(robot, opts, params, state, thetas, taus, sensors):
+    return filter_run(robot, opts, params, state, thetas, taus, sensors=sensors)
 
 
 @functools.partial(jax.jit, static_argnames=("iterations", "encoders"))
@@ -200,6 +235,7 @@ def estimate_log(
     stuck_time: float = 0.1,
     lost_time: float = 0.5,
     progress: Callable[[int], None] | None = None,
+    sensor_noise: SensorNoise | None = None,
 ) -> EstimationReport:
     """Filter a log chunk by chunk, writing estimates and collecting warnings.
 
@@ -215,14 +251,17 @@ def estimate_log(
       robot: the observer's model of the robot.
       chunks: :class:`~jaxcdpr.logs.Log` chunks, e.g. from :func:`jaxcdpr.logs.iter_log`.
       opts: the observer (:class:`~jaxcdpr.options.ObserverOptions`); its encoders are set to
-        those the log carries.
-      params: its parameters for those encoders; default
-        :func:`~jaxcdpr.options.default_params` for this robot and the log's sample time.
+        those the log carries; it fuses the log's columns of the sensors ``opts.sensors``
+        names (e.g. :func:`log_sensors`; a sensor without columns: no sample).
+      params: its parameters for those encoders (and sensors); default
+        :func:`~jaxcdpr.options.default_params` for this robot and the log's sample time,
+        with ``sensor_noise``.
+      sensor_noise: the other sensors' noise, for the default ``params``.
       writer: where the estimates go (an open :class:`~jaxcdpr.logs.EstimateWriter` whose
         extra columns are :func:`extra_columns`); ``None`` to only summarise.
       slack_threshold: warn while an estimated tension is below this, N.
       nis_window: warn while the NIS averaged over this long (s) exceeds ``nis_factor`` times
-        the number of encoders (far outside its chi-square band).
+        its degrees of freedom, the readings per row (far outside its chi-square band).
       merge_gap: warnings of one kind (and cable) closer than this (s) are one event.
       stuck_time: how long an unchanged reading of a moving winch makes a ``"stuck"`` warning, s.
       lost_time: if the gate rejects every reading for this long (s), the observer has lost
@@ -240,7 +279,8 @@ def estimate_log(
     blind = 0  # consecutive rows whose readings were all rejected
     rows, nis_sum, nis_count, min_tension = 0, 0.0, 0, math.inf
     state = None
-    nis_tail = obs_tail = None
+    nis_tail = obs_tail = dof_tail = None
+    fused = set()
     for log in chunks:
         if not len(log.t):
             continue
@@ -249,19 +289,21 @@ def estimate_log(
             enc = tuple(log.encoders)
             opts = dataclasses.replace(opts, encoders=enc)
             if params is None:
-                params = default_params(robot, opts, dt)
+                params = default_params(robot, opts, dt, sensor_noise=sensor_noise)
             p0 = locate_start(robot, log)
             state = filter_init(robot, opts, params, rest_state(robot, p0))
             t_first = float(log.t[0])
             window = max(1, int(round(nis_window / dt)))
-            nis_tail, obs_tail = np.zeros(0), np.zeros(0)
+            nis_tail, obs_tail, dof_tail = np.zeros(0), np.zeros(0), np.zeros(0)
             faults = [(_Events("rejected", merge_gap, encoder=i + 1),
                        _Events("stuck", merge_gap, encoder=i + 1)) for i in enc]  # fmt: skip
             stuck_rows = max(2, int(round(stuck_time / dt)))
             quantum = np.asarray(encoder_quantum(robot))[list(enc)]
             stuck_tail = (np.zeros((0, len(enc))), np.zeros((0, len(enc))))
         state, run = _filter_chunk(robot, opts, params, state, jnp.asarray(log.thetas),
-                                   jnp.asarray(log.taus))  # fmt: skip
+                                   jnp.asarray(log.taus), _readings(opts, log))  # fmt: skip
+        extra_dof, sampled = _sensor_counts(opts, log)
+        fused |= sampled
         means, variances = np.asarray(run.means), np.asarray(run.variances)
         tensions, nis = np.asarray(run.tensions), np.asarray(run.nis)
         _check_finite(opts, log, means, variances)
@@ -274,9 +316,10 @@ def estimate_log(
                          np.sqrt(vextra))  # fmt: skip
         for i in range(robot.n):
             slack[i].feed(log.t, tensions[:, i] < slack_threshold, tensions[:, i])
-        used = np.asarray(run.used) > 0
-        blind, lost = _blind_run(np.any(np.isfinite(log.thetas), axis=1), used.any(axis=1),
-                                 blind, max(1, int(math.ceil(lost_time / dt - 1e-9))))  # fmt: skip
+        used = np.asarray(run.used) > 0  # the encoders, then the other sensors' components
+        read = np.any(np.isfinite(log.thetas), axis=1) | (extra_dof > 0)
+        blind, lost = _blind_run(read, used.any(axis=1), blind,
+                                 max(1, int(math.ceil(lost_time / dt - 1e-9))))  # fmt: skip
         if lost is not None:
             raise EstimationDivergedError(
                 f"the {opts.name} observer lost track at t = {log.t[lost]:.6g} s (line "
@@ -294,15 +337,17 @@ def estimate_log(
         observed = np.all(np.isfinite(log.thetas), axis=1).astype(float)
         nis_all = np.concatenate([nis_tail, nis])
         obs_all = np.concatenate([obs_tail, observed])
+        dof_all = np.concatenate([dof_tail, len(enc) + extra_dof])
         kernel = np.ones(window)
         total = np.convolve(nis_all * obs_all, kernel)[: len(nis_all)]
         n_obs = np.convolve(obs_all, kernel)[: len(obs_all)]
+        dofs = np.convolve(dof_all * obs_all, kernel)[: len(obs_all)]
         mean_nis = np.where(n_obs >= window / 2, total / np.maximum(n_obs, 1), 0.0)
-        mean_nis = mean_nis[len(nis_tail) :]
-        limit = nis_factor * len(enc)
-        inconsistent.feed(log.t, mean_nis > limit, mean_nis, worst=np.max)
+        flag = (n_obs >= window / 2) & (total > nis_factor * dofs)
+        mean_nis, flag = mean_nis[len(nis_tail) :], flag[len(nis_tail) :]
+        inconsistent.feed(log.t, flag, mean_nis, worst=np.max)
         keep = len(nis_all) - (window - 1)
-        nis_tail, obs_tail = nis_all[keep:], obs_all[keep:]
+        nis_tail, obs_tail, dof_tail = nis_all[keep:], obs_all[keep:], dof_all[keep:]
         nis_sum += float(np.sum(nis * observed))
         nis_count += int(np.sum(observed))
         min_tension = min(min_tension, float(tensions.min()))
@@ -317,7 +362,8 @@ def estimate_log(
     events.sort(key=lambda e: e["t_start"])
     return EstimationReport(rows, t_last - t_first, dt, enc, events, min_tension,
                             nis_sum / max(nis_count, 1), opts, params, extra[-1].tolist(),
-                            np.sqrt(vextra[-1]).tolist())  # fmt: skip
+                            np.sqrt(vextra[-1]).tolist(),
+                            tuple(s for s in opts.sensors if s in fused))  # fmt: skip
 
 
 def _blind_run(read, used, carried: int, limit: int):
@@ -389,31 +435,47 @@ def _join(parts) -> Log:
         np.concatenate([log.thetas[i:j] for log, i, j in parts]),
         np.concatenate([log.taus[i:j] for log, i, j in parts]),
         first.encoders, first.dt, first.first_line + a,
+        {s: np.concatenate([log.sensors[s][i:j] for log, i, j in parts]) for s in first.sensors},
     )  # fmt: skip
+
+
+def _tail(log: Log, rows: int) -> Log:
+    # The log without its first ``rows`` rows.
+    return Log(log.t[rows:], log.thetas[rows:], log.taus[rows:], log.encoders, log.dt,
+               log.first_line + rows, {s: v[rows:] for s, v in log.sensors.items()})  # fmt: skip
 
 
 class _Monitor:
     """The warnings and summaries of :func:`estimate_log`, fed in time order (smoothing)."""
 
-    def __init__(self, robot, n_enc, dt, slack_threshold, nis_window, nis_factor, merge_gap):
+    def __init__(self, robot, opts, dt, slack_threshold, nis_window, nis_factor, merge_gap):
         self.slack = [_Events("slack", merge_gap, cable=i + 1) for i in range(robot.n)]
         self.inconsistent = _Events("inconsistent", merge_gap)
-        self.threshold, self.limit = slack_threshold, nis_factor * n_enc
+        self.opts, self.n_enc, self.factor = opts, len(opts.encoders), nis_factor
+        self.threshold = slack_threshold
         self.window = max(1, int(round(nis_window / dt)))
-        self.nis_tail, self.obs_tail = np.zeros(0), np.zeros(0)
+        self.nis_tail, self.obs_tail, self.dof_tail = np.zeros(0), np.zeros(0), np.zeros(0)
         self.nis_sum, self.nis_count, self.min_tension = 0.0, 0, math.inf
+        self.fused = set()
 
-    def innovations(self, t, nis, observed) -> None:
+    def innovations(self, log: Log, nis) -> None:
+        observed = np.all(np.isfinite(log.thetas), axis=1).astype(float)
+        extra_dof, sampled = _sensor_counts(self.opts, log)
+        self.fused |= sampled
         nis_all = np.concatenate([self.nis_tail, nis])
         obs_all = np.concatenate([self.obs_tail, observed])
+        dof_all = np.concatenate([self.dof_tail, self.n_enc + extra_dof])
         kernel = np.ones(self.window)
         total = np.convolve(nis_all * obs_all, kernel)[: len(nis_all)]
         n_obs = np.convolve(obs_all, kernel)[: len(obs_all)]
+        dofs = np.convolve(dof_all * obs_all, kernel)[: len(obs_all)]
         mean_nis = np.where(n_obs >= self.window / 2, total / np.maximum(n_obs, 1), 0.0)
-        mean_nis = mean_nis[len(self.nis_tail) :]
-        self.inconsistent.feed(t, mean_nis > self.limit, mean_nis, worst=np.max)
+        flag = (n_obs >= self.window / 2) & (total > self.factor * dofs)
+        start = len(self.nis_tail)
+        self.inconsistent.feed(log.t, flag[start:], mean_nis[start:], worst=np.max)
         keep = len(nis_all) - (self.window - 1)
         self.nis_tail, self.obs_tail = nis_all[keep:], obs_all[keep:]
+        self.dof_tail = dof_all[keep:]
         self.nis_sum += float(np.sum(nis * observed))
         self.nis_count += int(np.sum(observed))
 
@@ -429,20 +491,20 @@ class _Monitor:
 
 
 @functools.partial(jax.jit, static_argnames="opts")
-def _forward_block(robot, opts, params, state, thetas, taus):
+def _forward_block(robot, opts, params, state, thetas, taus, sensors):
     # The filter alone (pass 1 of the fixed-interval smoother): one program, nothing beside it.
-    return filter_run(robot, opts, params, state, thetas, taus)
+    return filter_run(robot, opts, params, state, thetas, taus, sensors=sensors)
 
 
 @functools.partial(jax.jit, static_argnames="opts")
-def _smooth_block(robot, opts, params, state, thetas, taus, terminal):
+def _smooth_block(robot, opts, params, state, thetas, taus, sensors, terminal):
     # Forward pass of one block from its stored prior (recomputed, so nothing per step is kept
     # between the passes), then the RTS backward pass from the smoothed moments of the next
     # block's first row. The LAPACK factorisations of the backward pass depend on the forward
     # pass and on each other: they never run side by side.
     from jaxcdpr.smoothing import _dense_jacobians, _tensions, rts_backward
 
-    _, run, lin = _forward_pass(robot, opts, params, state, thetas, taus)
+    _, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors)
     F = _dense_jacobians(lin, params.dt)
     means, variances, first = rts_backward(lin.filtered_mean, lin.filtered_cov,
                                            lin.predicted_mean, lin.predicted_cov, F,
@@ -451,8 +513,8 @@ def _smooth_block(robot, opts, params, state, thetas, taus, terminal):
 
 
 @functools.partial(jax.jit, static_argnames="opts")
-def _forward_moments(robot, opts, params, state, thetas, taus):
-    state, run, lin = _forward_pass(robot, opts, params, state, thetas, taus)
+def _forward_moments(robot, opts, params, state, thetas, taus, sensors):
+    state, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors)
     return state, run.nis, lin
 
 
@@ -497,6 +559,7 @@ def smooth_log(
     block_rows: int = SMOOTH_BLOCK_ROWS,
     progress: Callable[[str, int], None] | None = None,
     workdir=None,
+    sensor_noise: SensorNoise | None = None,
 ) -> EstimationReport:
     """Smooth a log: :func:`estimate_log` with the smoothed estimates written instead.
 
@@ -511,7 +574,8 @@ def smooth_log(
       number of a row); (2) backwards, block by block, the filter recomputed from its prior and
       the RTS backward pass from the next block's first smoothed row, the results to a second
       temporary file; (3) these written out in order. About 2x the filter's cost plus the
-      backward pass; disk ``T (n_e + 2 n + 2 nx + 1)`` numbers.
+      backward pass; disk ``T (n_e + 2 n + n_s + 2 nx + 1)`` numbers (``n_s``: the other
+      sensors' components).
     - fixed-lag (``lag`` in s, ``L = round(lag / dt)`` samples): one forward pass, each block's
       outputs computed once the moments of ``L`` more rows are in (a buffer of ``block_rows +
       L`` rows); cost per row independent of ``L``.
@@ -534,9 +598,9 @@ def smooth_log(
     dt, enc = first.dt, tuple(first.encoders)
     opts = dataclasses.replace(opts, encoders=enc)
     if params is None:
-        params = default_params(robot, opts, dt)
+        params = default_params(robot, opts, dt, sensor_noise=sensor_noise)
     state = filter_init(robot, opts, params, rest_state(robot, locate_start(robot, first)))
-    monitor = _Monitor(robot, len(enc), dt, slack_threshold, nis_window, nis_factor, merge_gap)
+    monitor = _Monitor(robot, opts, dt, slack_threshold, nis_window, nis_factor, merge_gap)
     blocks = itertools.chain([first], blocks)
     report = functools.partial(_smooth_report, robot, opts, params, enc, monitor, first)
     d = robot.d
@@ -557,11 +621,11 @@ def smooth_log(
         rows, buffer = 0, None  # buffer: (log rows, nis, moments) not yet written
         for log in blocks:
             state, nis, lin = _forward_moments(robot, opts, params, state,
-                                               jnp.asarray(log.thetas),
-                                               jnp.asarray(log.taus))  # fmt: skip
+                                               jnp.asarray(log.thetas), jnp.asarray(log.taus),
+                                               _readings(opts, log))  # fmt: skip
             nis, lin = np.asarray(nis), jax.tree.map(np.asarray, lin)
             _check_finite(opts, log, lin.filtered_mean, np.diagonal(lin.filtered_cov, 0, 1, 2))
-            monitor.innovations(log.t, nis, np.all(np.isfinite(log.thetas), axis=1))
+            monitor.innovations(log, nis)
             item = (log, nis, lin)
             buffer = item if buffer is None else _concat(buffer, item)
             while len(buffer[0].t) >= block_rows + steps:
@@ -576,24 +640,31 @@ def smooth_log(
         return report(rows, float(log.t[-1]), last)
 
     with tempfile.TemporaryDirectory(dir=workdir, prefix="jaxcdpr-smooth-") as tmp:
-        # pass 1: the filter; keep the rows and each block's prior
+        # pass 1: the filter; keep the rows (with the readings of opts.sensors) and each
+        # block's prior
+        stored = [s for s in opts.sensors if s in first.sensors]
+        widths = [first.sensors[s].shape[1] for s in stored]
         priors, sizes, rows = [], [], 0
         with open(f"{tmp}/rows.bin", "wb") as rows_file:
             for log in blocks:
                 priors.append(state)
                 state, run = _forward_block(robot, opts, params, state, jnp.asarray(log.thetas),
-                                            jnp.asarray(log.taus))  # fmt: skip
+                                            jnp.asarray(log.taus),
+                                            _readings(opts, log))  # fmt: skip
                 means, variances, nis = (np.asarray(a) for a in (run.means, run.variances,
                                                                  run.nis))  # fmt: skip
                 _check_finite(opts, log, means, variances)
-                monitor.innovations(log.t, nis, np.all(np.isfinite(log.thetas), axis=1))
-                np.column_stack([log.t, log.thetas, log.taus]).astype(np.float64).tofile(rows_file)
+                monitor.innovations(log, nis)
+                readings = [log.sensors[s] for s in stored]
+                np.column_stack([log.t, log.thetas, log.taus, *readings]).astype(
+                    np.float64).tofile(rows_file)  # fmt: skip
                 sizes.append(len(log.t))
                 rows += len(log.t)
                 if progress is not None:
                     progress("forward", rows)
         n_enc, nx = len(enc), int(params.Q.shape[-1])
-        data = np.memmap(f"{tmp}/rows.bin", np.float64, "r", shape=(rows, 1 + n_enc + robot.n))
+        width_in = 1 + n_enc + robot.n + sum(widths)
+        data = np.memmap(f"{tmp}/rows.bin", np.float64, "r", shape=(rows, width_in))
         width = 2 * nx + robot.n + 1
         out = np.memmap(f"{tmp}/smoothed.bin", np.float64, "w+", shape=(rows, width))
         # pass 2: backwards, block by block
@@ -602,12 +673,17 @@ def smooth_log(
         for b in range(len(sizes) - 1, -1, -1):
             start = end - sizes[b]
             block = data[start:end]
-            thetas, taus = block[:, 1 : 1 + n_enc], block[:, 1 + n_enc :]
+            thetas = block[:, 1 : 1 + n_enc]
+            taus = block[:, 1 + n_enc : 1 + n_enc + robot.n]
+            at, readings = 1 + n_enc + robot.n, {}
+            for s, w in zip(stored, widths, strict=True):
+                readings[s], at = block[:, at : at + w], at + w
+            view = Log(block[:, 0], thetas, taus, enc, dt, first.first_line + start, readings)
             means, variances, tensions, nis, terminal = _smooth_block(
-                robot, opts, params, priors[b], jnp.asarray(thetas), jnp.asarray(taus), terminal
-            )
+                robot, opts, params, priors[b], jnp.asarray(thetas), jnp.asarray(taus),
+                _readings(opts, view), terminal,
+            )  # fmt: skip
             means, variances = np.asarray(means), np.asarray(variances)
-            view = Log(block[:, 0], thetas, taus, enc, dt, first.first_line + start)
             _check_finite(opts, view, means, variances)
             out[start:end] = np.column_stack([means, variances, np.asarray(tensions),
                                               np.asarray(nis)])  # fmt: skip
@@ -631,16 +707,13 @@ def smooth_log(
 
 def _concat(a, b):
     (la, na, ma), (lb, nb, mb) = a, b
-    log = Log(np.concatenate([la.t, lb.t]), np.concatenate([la.thetas, lb.thetas]),
-              np.concatenate([la.taus, lb.taus]), la.encoders, la.dt, la.first_line)  # fmt: skip
+    log = _join([(la, 0, len(la.t)), (lb, 0, len(lb.t))])
     return log, np.concatenate([na, nb]), jax.tree.map(lambda x, y: np.concatenate([x, y]), ma, mb)
 
 
 def _drop(buffer, rows: int):
     log, nis, lin = buffer
-    log = Log(log.t[rows:], log.thetas[rows:], log.taus[rows:], log.encoders, log.dt,
-              log.first_line + rows)  # fmt: skip
-    return log, nis[rows:], jax.tree.map(lambda a: a[rows:], lin)
+    return _tail(log, rows), nis[rows:], jax.tree.map(lambda a: a[rows:], lin)
 
 
 def _emit_lag(robot, opts, params, buffer, steps, rows, write):
@@ -658,4 +731,5 @@ def _smooth_report(robot, opts, params, enc, monitor, first, rows, t_last, last)
     _, _, vextra = split_estimate(robot, variances)
     return EstimationReport(rows, t_last - float(first.t[0]), first.dt, enc, monitor.events(),
                             monitor.min_tension, monitor.nis_sum / max(monitor.nis_count, 1),
-                            opts, params, extra.tolist(), np.sqrt(vextra).tolist())  # fmt: skip
+                            opts, params, extra.tolist(), np.sqrt(vextra).tolist(),
+                            tuple(s for s in opts.sensors if s in monitor.fused))  # fmt: skip

@@ -592,10 +592,7 @@ def _estimate(args) -> int:
         tuned = load_params(args.params, robot, {name: params})
         if name not in tuned:
             raise ParamsFileError(f"{args.params}: has no parameters for {name}")
-        # the sensors' noise the parameter file does not hold stays the robot file's
-        keep = {f"R_{s}": getattr(params, f"R_{s}") for s in sensors
-                if getattr(tuned[name], f"R_{s}", None) is None}  # fmt: skip
-        params = dataclasses.replace(tuned[name], **keep)
+        params = tuned[name]  # the sensors' noise stays the robot file's
 
     def described(names):
         return ", ".join(f"{_SENSOR_WHAT[s]} ({sensor_columns(robot, s)[0]} .. "

@@ -491,12 +491,6 @@ class _Monitor:
 
 
 @functools.partial(jax.jit, static_argnames="opts")
-def _forward_block(robot, opts, params, state, thetas, taus, sensors):
-    # The filter alone (pass 1 of the fixed-interval smoother): one program, nothing beside it.
-    return filter_run(robot, opts, params, state, thetas, taus, sensors=sensors)
-
-
-@functools.partial(jax.jit, static_argnames="opts")
 def _smooth_block(robot, opts, params, state, thetas, taus, sensors, terminal):
     # Forward pass of one block from its stored prior (recomputed, so nothing per step is kept
     # between the passes), then the RTS backward pass from the smoothed moments of the next
@@ -648,9 +642,9 @@ def smooth_log(
         with open(f"{tmp}/rows.bin", "wb") as rows_file:
             for log in blocks:
                 priors.append(state)
-                state, run = _forward_block(robot, opts, params, state, jnp.asarray(log.thetas),
-                                            jnp.asarray(log.taus),
-                                            _readings(opts, log))  # fmt: skip
+                # the filter alone, the program of estimate_log (compiled once for both)
+                state, run = _filter_chunk(robot, opts, params, state, jnp.asarray(log.thetas),
+                                           jnp.asarray(log.taus), _readings(opts, log))  # fmt: skip
                 means, variances, nis = (np.asarray(a) for a in (run.means, run.variances,
                                                                  run.nis))  # fmt: skip
                 _check_finite(opts, log, means, variances)

@@ -111,17 +111,6 @@ def log_columns(robot: Robot, encoders: Sequence[int] | None = None, counts=Fals
 
 def _sensor_header(src: str, seen: dict[str, int], robot: Robot) -> dict[str, list[int]]:
     """Columns of the other sensors in a header (``seen``: name -> column), by sensor."""
-    found = {}
-    for sensor in LOG_SENSORS:
-        names = sensor_columns(robot, sensor)
-        have = [name for name in names if name in seen]
-        if have and len(have) < len(names):
-            lacking = [name for name in names if name not in seen]
-            raise LogFileError(f"{src}: line 1: column(s) {', '.join(have)} without "
-                               f"{', '.join(lacking)}: the {_WHAT[sensor]} columns are "
-                               f"{', '.join(names)}, all of them or none")  # fmt: skip
-        if have:
-            found[sensor] = [seen[name] for name in names]
     pattern = re.compile(r"^(?:tension_(\d+)|(acc|pos)_([xyz]))$")
     for name in seen:
         match = pattern.match(name)
@@ -130,6 +119,17 @@ def _sensor_header(src: str, seen: dict[str, int], robot: Robot) -> dict[str, li
                         f"axes {', '.join(('x', 'y', 'z')[: robot.d])}")  # fmt: skip
             raise LogFileError(f"{src}: line 1: column {name!r} does not match the robot, "
                                f"which has {expected}")  # fmt: skip
+    found = {}
+    for sensor in LOG_SENSORS:
+        names = sensor_columns(robot, sensor)
+        have = [name for name in names if name in seen]
+        if have and len(have) < len(names):
+            lacking = [name for name in names if name not in seen]
+            raise LogFileError(f"{src}: line 1: column(s) {', '.join(have)} without "
+                               f"{', '.join(lacking)}: the columns of the {_WHAT[sensor]} are "
+                               f"{', '.join(names)}, all of them or none")  # fmt: skip
+        if have:
+            found[sensor] = [seen[name] for name in names]
     return found
 
 

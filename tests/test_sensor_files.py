@@ -237,6 +237,49 @@ def test_an_empty_column_without_noise_is_no_column(tmp_path):
 # --- simulate ----------------------------------------------------------------------------------
 
 
+def test_simulated_sensor_signals_obey_the_physics_and_the_observers_model():
+    """The true signals of :func:`simulate`: Newton on the point mass (``m (pdd - g) =
+    sum_i T_i (a_i - p) / ||a_i - p||``, the load cells' tensions against the accelerometer's
+    specific force), the first row under its own torque, and equal to the Udwadia-Kalaba
+    observer's measurement model ``h(x_k, tau_{k-1})`` at the true state (another
+    formulation of the same dynamics)."""
+    from jaxcdpr.measurements import sensor_measurement
+    from jaxcdpr.motion import plan_motion
+    from jaxcdpr.options import default_params, options_for
+    from jaxcdpr.simulate import measure_sensors, simulate, tracker_rows
+
+    robot, dt = paper_robot(), 1e-3
+    # the motion of the `sim` fixture, as `jaxcdpr simulate` plans and runs it
+    plan = plan_motion(robot, np.asarray(robot.home), np.array([0.9, 0.86, 0.96]), 0.4, dt,
+                       hold=0.0, t_min=5.0)  # fmt: skip
+    res = jax.jit(simulate, static_argnames=("dt",))(robot, plan, dt=dt)
+    p, tension, force = (np.asarray(a) for a in (res.position, res.sensed_tensions,
+                                                 res.specific_force))  # fmt: skip
+    np.testing.assert_array_equal(p, np.asarray(res.q)[:, :3])
+    towards = np.asarray(robot.exit_points)[None] - p[:, None]
+    towards /= np.linalg.norm(towards, axis=-1, keepdims=True)
+    newton = np.einsum("ki,kij->kj", tension, towards) / float(robot.mass)
+    np.testing.assert_allclose(force, newton, rtol=0, atol=1e-11)  # achieved 7e-15 m/s^2
+    np.testing.assert_array_equal(tension[0], np.asarray(res.tensions)[0])
+    opts = options_for("EKF-UK", sensors=SENSORS)
+    noise = SensorNoise((0.2,) * 4, (0.05,) * 3, (5e-4,) * 3)
+    params = default_params(robot, opts, dt, sensor_noise=noise)
+    x = np.concatenate([res.qd, res.q], axis=1)
+    u = np.concatenate([res.tau[:1], res.tau[:-1]])
+    h = jax.jit(jax.vmap(lambda x, u: sensor_measurement(robot, opts, params, x, u)))(x, u)
+    reference = np.concatenate([tension, force, p], axis=1)
+    np.testing.assert_allclose(h, reference, rtol=0, atol=1e-9)  # achieved 2e-13
+    # measure_sensors: the tracker on its rows only, the others everywhere, seeded
+    got = measure_sensors(jax.random.key(3), res, noise, dt, position_rate=100.0)
+    again = measure_sensors(jax.random.key(3), res, noise, dt, position_rate=100.0)
+    jax.tree.map(np.testing.assert_array_equal, got, again)
+    rows = tracker_rows(len(p), dt, 100.0)
+    assert np.isfinite(got["position"][rows]).all() and np.isnan(got["position"][~rows]).all()
+    assert measure_sensors(jax.random.key(3), res, SensorNoise(), dt) == {}
+    with pytest.raises(ValueError, match="rate_hz"):
+        tracker_rows(10, dt, 1001.0)
+
+
 def test_simulate_writes_the_sensor_columns_at_their_rates(sim):
     robot, log, truth = sim
     table, true = read_csv(log), read_csv(truth)

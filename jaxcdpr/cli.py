@@ -467,17 +467,21 @@ def _simulate(args) -> int:
     import jax
     import numpy as np
 
-    from jaxcdpr.logs import EstimateWriter, write_log
+    from jaxcdpr.logs import EstimateWriter, sensor_columns, write_log
     from jaxcdpr.motion import plan_motion
-    from jaxcdpr.robot import load_robot
-    from jaxcdpr.simulate import check_taut, simulate
+    from jaxcdpr.robot import load_robot, load_sensor_noise
+    from jaxcdpr.simulate import check_taut, measure_sensors, simulate
 
     robot = load_robot(args.robot)
+    noise = load_sensor_noise(args.robot)
     start = np.asarray(robot.home)
     end = start + 0.1 if args.to is None else np.asarray(args.to, dtype=float)
     if end.shape != start.shape:
         raise UsageError(f"--to: expected {robot.d} coordinates for this robot, got {len(end)}")
     encoders = _encoders(args.encoders, robot)
+    if noise.position_sd is not None and args.position_rate > (1 + 1e-9) / args.dt:
+        raise UsageError(f"--position-rate: expected at most one sample per row, {1 / args.dt:g} "
+                         f"Hz at --dt {args.dt:g} s, got {args.position_rate:g} Hz")  # fmt: skip
     _progress(f"planning {robot.name}: {start.tolist()} -> {end.tolist()} in {args.duration} s")
     plan = plan_motion(robot, start, end, args.duration, args.dt, hold=args.hold,
                        t_min=args.t_min)  # fmt: skip
@@ -487,9 +491,18 @@ def _simulate(args) -> int:
     if not args.allow_slack:
         lowest = check_taut(truth)
     idx = list(encoders)
+    sensors = measure_sensors(jax.random.key(args.seed), truth, noise, args.dt,
+                              position_rate=args.position_rate)  # fmt: skip
+    sensors = {name: np.asarray(values) for name, values in sensors.items()}
     write_log(args.log, robot, np.asarray(truth.t), np.asarray(truth.theta_measured)[:, idx],
-              np.asarray(truth.tau), encoders=encoders, counts=args.counts)  # fmt: skip
+              np.asarray(truth.tau), encoders=encoders, counts=args.counts,
+              sensors=sensors)  # fmt: skip
     print(f"wrote {len(truth.t)} samples to {args.log} (lowest true tension {lowest:.2f} N)")
+    for name in sensors:
+        columns = sensor_columns(robot, name)
+        rate = args.position_rate if name == "position" else 1 / args.dt
+        print(f"  with {columns[0]} .. {columns[-1]} ({_SENSOR_WHAT[name]}, {rate:g} Hz, "
+              f"noise seed {args.seed})")  # fmt: skip
     if args.truth:
         d = robot.d
         q, qd = np.asarray(truth.q), np.asarray(truth.qd)
@@ -500,6 +513,11 @@ def _simulate(args) -> int:
             out.commit()
         print(f"wrote the true states to {args.truth}")
     return 0
+
+
+#: The sensors besides the encoders, as a user calls them.
+_SENSOR_WHAT = {"tension": "load cells", "acceleration": "accelerometer",
+                "position": "position tracker"}  # fmt: skip
 
 
 def _encoders(chosen, robot) -> tuple[int, ...]:
@@ -562,9 +580,10 @@ def _estimate(args) -> int:
         StartNotLocatedError,
         estimate_log,
         extra_columns,
+        log_sensors,
         smooth_log,
     )
-    from jaxcdpr.logs import EstimateWriter, iter_log
+    from jaxcdpr.logs import EstimateWriter, iter_log, sensor_columns
     from jaxcdpr.options import (
         augmentation_names,
         augmentation_units,
@@ -572,26 +591,37 @@ def _estimate(args) -> int:
         options_for,
     )
     from jaxcdpr.plausibility import check_log, require_winch_inertias
-    from jaxcdpr.robot import load_robot
+    from jaxcdpr.robot import load_robot, load_sensor_noise
     from jaxcdpr.tuning import ParamsFileError, load_params
 
     robot = load_robot(args.robot)
+    noise = load_sensor_noise(args.robot)
     require_winch_inertias(robot, args.robot)
     name = args.filter.upper()
-    chunks = iter_log(args.log, robot, chunk_rows=args.chunk_rows)
+    # a sensor sample the robot file gives no noise for: exit 2, naming column and key
+    chunks = iter_log(args.log, robot, chunk_rows=args.chunk_rows, noise=noise,
+                      robot_source=args.robot)  # fmt: skip
     first = next(chunks)  # validates the header and the first chunk before anything runs
     if not args.no_plausibility_check:
         check_log(robot, first, args.log)  # units off by orders of magnitude: exit 2
+    sensors = log_sensors(first, noise)
     opts = options_for(name, uk_method=args.uk_method, augment=args.estimate,
-                       encoders=tuple(first.encoders), gate=args.gate or None)  # fmt: skip
-    params = default_params(robot, opts, first.dt)
+                       encoders=tuple(first.encoders), gate=args.gate or None,
+                       sensors=sensors)  # fmt: skip
+    params = default_params(robot, opts, first.dt, sensor_noise=noise)
     if args.params:
         tuned = load_params(args.params, robot, {name: params})
         if name not in tuned:
             raise ParamsFileError(f"{args.params}: has no parameters for {name}")
-        params = tuned[name]
+        params = tuned[name]  # the sensors' noise stays the robot file's
+
+    def described(names):
+        return ", ".join(f"{_SENSOR_WHAT[s]} ({sensor_columns(robot, s)[0]} .. "
+                         f"{sensor_columns(robot, s)[-1]})" for s in names)  # fmt: skip
+
+    also = f"; sensor columns: {described(sensors)}" if sensors else ""
     _progress(f"estimating with {name} on {robot.name} ({robot.n} cables, encoders "
-              f"{[i + 1 for i in first.encoders]}, dt = {first.dt:g} s)")  # fmt: skip
+              f"{[i + 1 for i in first.encoders]}{also}, dt = {first.dt:g} s)")  # fmt: skip
     try:
         columns = extra_columns(robot, args.estimate)
         with (
@@ -618,11 +648,11 @@ def _estimate(args) -> int:
                 report = smooth_log(robot, log_rows, opts=opts, params=params, writer=writer,
                                     lag=None if args.smooth else args.lag,
                                     slack_threshold=args.slack_threshold,
-                                    progress=smooth_progress)  # fmt: skip
+                                    progress=smooth_progress, sensor_noise=noise)  # fmt: skip
             else:
                 report = estimate_log(
-                    robot, log_rows, opts=opts, params=params,
-                    writer=writer, slack_threshold=args.slack_threshold, progress=progress,
+                    robot, log_rows, opts=opts, params=params, writer=writer,
+                    slack_threshold=args.slack_threshold, progress=progress, sensor_noise=noise,
                 )  # fmt: skip
             writer.commit()
     except StartNotLocatedError as err:
@@ -647,9 +677,16 @@ def _estimate(args) -> int:
             what = f"innovations inconsistent (windowed NIS up to {event['value']:.3g})"
         print(f"jaxcdpr: warning: {what}, t = {event['t_start']:.3f} .. {event['t_end']:.3f} s",
               file=sys.stderr)  # fmt: skip
+    empty = [s for s in sensors if s not in report.sensors]
+    if empty:
+        _progress(f"not fused (every cell empty): {described(empty)}")
+    _progress("fused: encoders " + ", ".join(str(i + 1) for i in report.encoders)
+              + "".join(f", {_SENSOR_WHAT[s]}" for s in report.sensors))  # fmt: skip
+    plus = "".join(f" + {_SENSOR_WHAT[s]}" for s in report.sensors)
     print(f"wrote {report.rows} estimates to {args.out} ({report.duration:.3f} s of log; "
           f"lowest estimated tension {report.min_tension:.2f} N; mean NIS {report.mean_nis:.2f} "
-          f"for {len(report.encoders)} encoders; {len(report.warnings)} warning(s))")  # fmt: skip
+          f"for {len(report.encoders)} encoders{plus}; {len(report.warnings)} "
+          f"warning(s))")  # fmt: skip
     if args.estimate != "none":
         names = augmentation_names(robot, args.estimate)
         units = augmentation_units(robot, args.estimate)
@@ -668,7 +705,7 @@ def _estimate(args) -> int:
             "warnings": report.warnings, "out": args.out, "estimate": args.estimate,
             "final": report.final_extra, "final_sd": report.final_extra_sd,
             "smoothed": bool(args.smooth or args.lag is not None),
-            "lag": args.lag,
+            "lag": args.lag, "sensors": list(report.sensors),
         })  # fmt: skip
     return 0
 
@@ -832,7 +869,9 @@ def _parser() -> argparse.ArgumentParser:
     sim = sub.add_parser("simulate", help="simulate a robot file and write an encoder/torque log",
                          description="Plans a motion (rest to rest), simulates the real system "
                          "(projection model, RK4; winch inertias may be 0) and writes the "
-                         "encoder/torque log that estimate reads.")  # fmt: skip
+                         "encoder/torque log that estimate reads, with the columns of the load "
+                         "cells, accelerometer and position tracker whose noise the robot "
+                         "file's [sensors] table gives (seeded Gaussian noise).")  # fmt: skip
     sim.add_argument("--robot", required=True, metavar="ROBOT.toml", help=ROBOT_HELP)
     sim.add_argument(
         "--to",
@@ -857,6 +896,11 @@ def _parser() -> argparse.ArgumentParser:
         help="motors (1-based) with an encoder; default all",
     )
     sim.add_argument("--t-min", type=NON_NEGATIVE, default=5.0, help="lowest planned tension, N")
+    sim.add_argument("--seed", type=int, default=0,
+                     help="seed of the sensors' noise (robot file [sensors])")  # fmt: skip
+    sim.add_argument("--position-rate", type=POSITIVE, default=100.0, metavar="HZ",
+                     help="sampling rate of the position tracker (pos_* columns; the rows "
+                     "between are empty), Hz")  # fmt: skip
     sim.add_argument(
         "--allow-slack",
         action="store_true",
@@ -868,7 +912,8 @@ def _parser() -> argparse.ArgumentParser:
     est.add_argument("--robot", required=True, metavar="ROBOT.toml", help=ROBOT_HELP)
     est.add_argument("--log", required=True, metavar="LOG.csv",
                      help="the measurement log: CSV with t (s), theta_i (rad) or count_i, "
-                     "tau_i (N m)")  # fmt: skip
+                     "tau_i (N m); optionally tension_i (N), acc_x.. (m/s^2), pos_x.. (m), "
+                     "fused with their noise from the robot file's [sensors]")  # fmt: skip
     est.add_argument("--filter", choices=("ekf-p", "ekf-uk"), default="ekf-p",
                      help="the observer: EKF-P (penalty) or EKF-UK (Udwadia-Kalaba)")  # fmt: skip
     est.add_argument("--no-plausibility-check", action="store_true",

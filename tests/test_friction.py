@@ -110,23 +110,27 @@ def test_friction_law_is_smooth_odd_and_its_slope_is_its_derivative(paper_robot)
 
 
 @pytest.mark.parametrize("form", [PENALTY, UDWADIA_KALABA], ids=lambda f: f.name)
-@pytest.mark.parametrize("speed", [0.0, 0.05, 0.1, 2.0])
-def test_analytic_jacobian_with_friction_equals_jacfwd(paper_robot, form, speed):
+def test_analytic_jacobian_with_friction_equals_jacfwd(paper_robot, form):
+    """At rest, below, at and far above the Coulomb law's speed (where its slope is largest
+    and smallest)."""
     robot = _with_friction(paper_robot)
     params = PenaltyParams() if form is PENALTY else BaumgarteParams()
-    rng = np.random.default_rng(int(speed * 100))
     k = robot.num_coordinates
+    ours = jax.jit(lambda q, qd, tau: form.accel_and_jacobian(robot, params, q, qd, tau))
+    plain = jax.jit(lambda q, qd, tau: form.accel(robot, params, q, qd, tau))
+    ref = jax.jit(jax.jacfwd(lambda x, tau: form.accel(robot, params, x[k:], x[:k], tau)))
     p0 = jnp.asarray(PAPER_START)
-    q = jnp.concatenate([p0, inverse_kinematics(robot, p0)])
-    q = q + 1e-4 * jnp.asarray(rng.standard_normal(k))  # off the constraint manifold
-    qd = jnp.asarray(rng.choice([-1.0, 1.0], k) * speed + 1e-3 * rng.standard_normal(k))
-    tau = jnp.asarray(-0.8 + 0.1 * rng.standard_normal(robot.n))
-    qdd, jac = form.accel_and_jacobian(robot, params, q, qd, tau)
-    x = jnp.concatenate([qd, q])
-    ref = jax.jacfwd(lambda x: form.accel(robot, params, x[k:], x[:k], tau))(x)
-    np.testing.assert_allclose(qdd, form.accel(robot, params, q, qd, tau), rtol=0, atol=1e-9)
-    # Entries up to ~3e4 (the constraint stiffness); achieved ~1e-15 of the largest.
-    np.testing.assert_allclose(jac, ref, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(ref))))
+    for speed in (0.0, 0.05, 0.1, 2.0):
+        rng = np.random.default_rng(int(speed * 100))
+        q = jnp.concatenate([p0, inverse_kinematics(robot, p0)])
+        q = q + 1e-4 * jnp.asarray(rng.standard_normal(k))  # off the constraint manifold
+        qd = jnp.asarray(rng.choice([-1.0, 1.0], k) * speed + 1e-3 * rng.standard_normal(k))
+        tau = jnp.asarray(-0.8 + 0.1 * rng.standard_normal(robot.n))
+        qdd, jac = ours(q, qd, tau)
+        want = ref(jnp.concatenate([qd, q]), tau)
+        np.testing.assert_allclose(qdd, plain(q, qd, tau), rtol=0, atol=1e-9)
+        # Entries up to ~3e4 (the constraint stiffness); achieved ~1e-15 of the largest.
+        np.testing.assert_allclose(jac, want, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(want))))
 
 
 def test_multiplier_models_equal_the_projection_model_with_friction(paper_robot):

@@ -25,6 +25,7 @@ _EXPORTS = {
     "load_robot": "robot",
     "paper_robot": "robot",
     "RobotFileError": "robot",
+    "save_robot": "robot",
     "PAPER_START": "robot",
     "PAPER_END": "robot",
     # its model
@@ -74,16 +75,18 @@ _EXPORTS = {
     "tune": "tuning",
     "save_params": "tuning",
     "load_params": "tuning",
+    "identify": "identify",
+    "IdentifyResult": "identify",
     "reproduce": "paper",
 }
 
 __all__ = sorted(_EXPORTS)
 
-#: Names that are also submodules: importing ``jaxcdpr.simulate`` (or ``jaxcdpr.sweep``) makes
+#: Names that are also submodules: importing ``jaxcdpr.simulate`` (``.sweep``, ``.identify``) makes
 #: the import system set the package attribute to the module. :class:`_Package` ignores that, so
 #: the name stays the function, bound lazily like the others (eager binding imported JAX on
 #: ``import jaxcdpr``, e.g. for ``jaxcdpr --help``).
-_SHADOWED = frozenset({"simulate", "sweep"})
+_SHADOWED = frozenset({"simulate", "sweep", "identify"})
 
 
 class _Package(types.ModuleType):

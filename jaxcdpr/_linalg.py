@@ -58,9 +58,10 @@ def _product_sum(a: Array, b: Array) -> Array:
 @_product_sum.def_vmap
 def _product_sum_vmap(axis_size, in_batched, a, b):
     # Batched, a dot is the better kernel: one call for the whole batch (matmul broadcasts
-    # whichever operand is not batched).
-    del axis_size, in_batched
-    return jnp.matmul(a, b), True
+    # whichever operand is not batched). Neither may be: JAX calls the rule so for the primal
+    # of a forward-mode derivative under vmap (jax.hessian), whose output is then unbatched.
+    del axis_size
+    return jnp.matmul(a, b), bool(any(in_batched))
 
 
 @jax.custom_jvp
@@ -210,10 +211,13 @@ def _spd_inverse_vmap(axis_size, in_batched, a):
     # Batched, LAPACK factors one small matrix per call; unrolled, the factorisation is
     # vector arithmetic over the whole batch (about 3x faster at n = 4). The unrolled code is
     # applied to the batch directly (vmapping the one-matrix form measured ~10% slower).
-    del axis_size, in_batched
+    # (Unbatched too: see _product_sum_vmap.)
+    del axis_size
+    batched = bool(any(in_batched))
     if a.shape[-1] <= UNROLL_SOLVE:
-        return _spd_inverse_small(a), (True, True)
-    return jax.vmap(_spd_inverse_lapack)(a), (True, True)
+        return _spd_inverse_small(a), (batched, batched)
+    solve = jax.vmap(_spd_inverse_lapack) if batched else _spd_inverse_lapack
+    return solve(a), (batched, batched)
 
 
 @jax.custom_jvp

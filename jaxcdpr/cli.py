@@ -447,6 +447,85 @@ def _tune_log(args) -> int:
     return 0
 
 
+def _identify(args) -> int:
+    """``identify --robot R.toml --log L.csv [--truth T.csv] --save OUT.toml``: fits the
+    robot's physical parameters to a log (:func:`jaxcdpr.identify.identify`)."""
+    import numpy as np
+
+    from jaxcdpr.estimation import StartNotLocatedError
+    from jaxcdpr.identify import IDENTIFIABLE, identify
+    from jaxcdpr.logs import read_log
+    from jaxcdpr.metrics import coordinate_names
+    from jaxcdpr.robot import load_robot, robot_to_toml
+    from jaxcdpr.studies import read_truth
+
+    what = [w.strip() for w in args.what.split(",") if w.strip()]
+    bad = [w for w in what if w not in IDENTIFIABLE]
+    if bad or not what:
+        raise UsageError(f"--what: expected a comma-separated list of {', '.join(IDENTIFIABLE)}, "
+                         f"got {args.what!r}")  # fmt: skip
+    if not 0.0 < args.validation < 1.0:
+        raise UsageError(f"--validation: expected a fraction in (0, 1), got {args.validation}")
+    robot = load_robot(args.robot)
+    log = read_log(args.log, robot)
+    truth = None if args.truth is None else read_truth(args.truth, robot, np.asarray(log.t))
+    loss = "innovations' NLL" if truth is None else "RMS error against --truth"
+    _progress(f"identifying {', '.join(what)} of {robot.name} from {len(log.t)} rows "
+              f"({args.validation:g} held out; loss: {loss})")  # fmt: skip
+    try:
+        res = identify(
+            robot, log.thetas, log.taus, log.dt, what=what, truth=truth,
+            validation=args.validation, steps=args.steps, encoders=log.encoders,
+            progress=_bar("identify"),
+        )  # fmt: skip
+    except StartNotLocatedError as err:
+        raise UsageError(f"{args.log}: {err}") from None
+    except ValueError as err:
+        if "validation" in str(err):
+            raise UsageError(f"--validation: {err}") from None
+        raise
+    values = [p.after for p in res.parameters.values()]
+    losses = [v for part in res.after.values() for v in part.values()]
+    if not (np.all(np.isfinite(values)) and np.all(np.isfinite(losses))):
+        print("jaxcdpr: error: the identification diverged (a non-finite parameter or loss); "
+              "nothing written", file=sys.stderr)  # fmt: skip
+        return 1
+    print(f"\n{robot.name}: identified from {args.log} ({res.rows['train']} rows; the last "
+          f"{res.rows['validation']} held out), loss: {loss}")  # fmt: skip
+    print(f"{'parameter':<22}{'before':>13}{'after':>13}{'sd':>11}{'change/sd':>11}")
+    skipped = []
+    for name, p in res.parameters.items():
+        if not p.informed:
+            skipped.append(name)
+            print(f"{name:<22}{p.before:>13.6g}{p.after:>13.6g}{'':>11}{'':>11}  "
+                  f"not informed by this log (kept)")  # fmt: skip
+            continue
+        sd = f"{p.sd:.3g}" if math.isfinite(p.sd) else "n/a"
+        z = f"{(p.after - p.before) / p.sd:+.1f}" if math.isfinite(p.sd) and p.sd > 0 else ""
+        print(f"{name:<22}{p.before:>13.6g}{p.after:>13.6g}{sd:>11}{z:>11}")
+    keys = coordinate_names(robot.d) if res.loss == "rms" else ("nll",)
+    heads = ("held-out", "-> after", "in-sample", "-> after")
+    print(f"\n{'':<9}" + "".join(f"{h:>11}" for h in heads))
+    for k in keys:
+        unit = "" if k == "nll" else (" [m/s]" if k.startswith("v") else " [m]")
+        row = [res.before["validation"][k], res.after["validation"][k],
+               res.before["train"][k], res.after["train"][k]]  # fmt: skip
+        print(_rms_line(f"{k}{unit}", row))
+    print(f"\nDone in {_elapsed():.1f} s (the identification {res.seconds:.1f} s).")
+    kept = f"; not informed by this log, kept: {', '.join(skipped)}" if skipped else ""
+    comment = (
+        f"Identified by jaxcdpr identify from {args.robot} and {args.log}\n"
+        f"(what: {', '.join(what)}; loss: {loss}; held out: {args.validation:g}{kept})."
+    )
+    text = robot_to_toml(res.robot, comment=comment)
+    Path(args.save).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.save).write_text(text, encoding="utf-8")
+    print(f"Robot saved to {args.save} (use with estimate --robot {args.save}).")
+    if args.json:
+        _write_json(args.json, res.as_json())
+    return 0
+
+
 def _simulate(args) -> int:
     import jax
     import numpy as np
@@ -801,6 +880,30 @@ def _parser() -> argparse.ArgumentParser:
     tun.add_argument("--validation", type=POSITIVE, default=0.3,
                      help="fraction of the log held out at its end (%(default)s)")  # fmt: skip
     tun.set_defaults(run=_tune)
+
+    idn = sub.add_parser("identify", help="fit the robot's physical parameters to a log "
+                         "(friction, mass, inertia, radius, exit points)",
+                         description="Fits physical parameters of the robot file to a log by "
+                         "gradient through the whole filter (EKF-P, default parameters): the "
+                         "innovations' negative log-likelihood, or the RMS error against "
+                         "--truth. The log's tail is held out; each parameter is reported with "
+                         "an approximate standard deviation, and one the log does not inform "
+                         "is kept.")  # fmt: skip
+    idn.add_argument("--robot", required=True, metavar="ROBOT.toml", help=ROBOT_HELP)
+    idn.add_argument("--log", required=True, metavar="LOG.csv", help="the measurement log")
+    idn.add_argument("--truth", metavar="TRUTH.csv",
+                     help="reference states (estimate format): RMS loss; else the NLL")  # fmt: skip
+    idn.add_argument("--what", default="friction", metavar="LIST",
+                     help="what to fit, comma-separated: friction, mass, inertia, radius, "
+                     "exit-points")  # fmt: skip
+    idn.add_argument("--validation", type=POSITIVE, default=0.3,
+                     help="fraction of the log held out at its end")  # fmt: skip
+    idn.add_argument("--steps", type=NON_NEGATIVE_INT, default=50,
+                     help="L-BFGS iterations at most (it stops when converged)")  # fmt: skip
+    idn.add_argument("--save", required=True, metavar="OUT.toml",
+                     help="where the identified robot file goes")  # fmt: skip
+    idn.add_argument("--json", metavar="FILE", help="write machine-readable results here")
+    idn.set_defaults(run=_identify)
 
     sim = sub.add_parser("simulate", help="simulate a robot file and write an encoder/torque log",
                          description="Plans a motion (rest to rest), simulates the real system "

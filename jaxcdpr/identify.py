@@ -1,0 +1,585 @@
+"""Identifying the robot from a log: its physical parameters by gradient through the filter.
+
+The observer's model is the robot file; when the file is wrong (winch friction it does not
+list, a payload, worn radii, exit points measured off) the innovations show it. Here the
+whole filter run is differentiated with respect to the robot's physical leaves (friction,
+mass, motor inertias, winch radii, exit points) and those are fitted by optax (L-BFGS by
+default), the observer itself (EKF-P, its default parameters from the initial robot) held
+fixed. Loss: the innovations' negative log-likelihood (no ground truth needed), or with a
+reference trajectory the squared position/velocity error in the units of
+:func:`jaxcdpr.tuning.loss_scales`.
+
+The log's tail is held out and reported before and after; each parameter gets an
+approximate standard deviation from the curvature of the loss at the optimum, and a
+parameter the log cannot inform (near-zero curvature at the start) is not moved at all.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax import Array
+
+from jaxcdpr.estimation import locate_start
+from jaxcdpr.filtering import run_from_rest
+from jaxcdpr.kinematics import forward_kinematics
+from jaxcdpr.logs import Log
+from jaxcdpr.metrics import coordinate_names, rms
+from jaxcdpr.model import split_estimate
+from jaxcdpr.options import ObserverOptions, default_params, workspace_length
+from jaxcdpr.robot import Robot
+from jaxcdpr.tuning import loss_scales
+
+__all__ = [
+    "IDENTIFIABLE",
+    "MIN_CURVATURE",
+    "EXIT_POINT_SCALE",
+    "FRICTION_CORNER",
+    "ParameterEstimate",
+    "IdentifyResult",
+    "parameter_names",
+    "identify",
+]
+
+#: What :func:`identify` can fit (``what=``): both friction coefficients of every winch, the
+#: end-effector mass (inertia and weight), the motor inertias, the winch radii, the exit
+#: points (every coordinate).
+IDENTIFIABLE = ("friction", "mass", "inertia", "radius", "exit-points")
+
+#: A parameter is informed by a log when moving it by its scale ``s`` raises the train loss
+#: (the total NLL, or the least-squares equivalent) by more than 2, i.e. its curvature
+#: ``H_ii s^2 > 4``: alone, the log would pin it to a standard deviation below ``s / 2``.
+MIN_CURVATURE = 4.0
+
+#: The scale of an exit point's coordinates, as a fraction of the robot's size
+#: (:func:`jaxcdpr.options.workspace_length`; 0.15 m on the paper robot).
+EXIT_POINT_SCALE = 0.1
+
+#: Width of the rounded corner at zero of a friction coefficient's parametrisation, as a
+#: fraction of its scale: ``z = s eps softplus(u / eps)`` is ``s u`` above a few ``eps`` (the
+#: loss stays nearly quadratic in ``u`` where friction acts linearly), and reaches zero as
+#: ``u -> -inf``. A zero friction starts the fit at ``eps log 2`` times its scale.
+FRICTION_CORNER = 0.01
+
+#: Steps of forward kinematics that re-locate the start for each candidate robot (from the
+#: start located once for the initial robot): the start moves with radii and exit points.
+_FK_STEPS = 3
+
+#: L-BFGS stops when an iteration lowers the train loss by less than this, in units of
+#: log-likelihood (the whitened objective's; a standard deviation is worth 0.5).
+_TOLERANCE = 1e-6
+
+
+class ParameterEstimate(NamedTuple):
+    """One identified parameter, in natural units (SI).
+
+    Attributes:
+      before: the initial robot's value.
+      after: the identified value (``before`` when not informed).
+      sd: approximate standard deviation at the optimum from the curvature (``nan`` when
+        not informed or where the curvature is not positive definite); see :func:`identify`.
+      informed: whether the log informs it (its curvature at the start passed
+        :data:`MIN_CURVATURE`); a parameter that is not keeps its value.
+      scale: the parameter's scale ``s`` (the curvature test's and the optimizer's unit).
+    """
+
+    before: float
+    after: float
+    sd: float
+    informed: bool
+    scale: float
+
+
+class IdentifyResult(NamedTuple):
+    """What :func:`identify` found.
+
+    Attributes:
+      robot: the identified :class:`~jaxcdpr.robot.Robot` (:func:`jaxcdpr.robot.save_robot`
+        writes it as a robot file).
+      parameters: ``{name: ParameterEstimate}`` in the order of :func:`parameter_names`.
+      loss: ``"nll"`` (the innovations') or ``"rms"`` (the error against the reference).
+      before, after: ``{"train": V, "validation": V}`` of the initial and the identified robot,
+        from one filter run over the whole log split at its training rows: ``V`` an RMS object
+        ``{"x": .., "vz": ..}`` (m, m/s; ``"rms"``) or ``{"nll": ..}`` (per row).
+      losses: ``(iterations + 1,)`` the objective per train row (the NLL, or the mean square of
+        the normalised errors) before each optimizer iteration and after the last.
+      rows: ``{"train": .., "validation": ..}`` row counts.
+      seconds: wall time of :func:`identify`, compilation included.
+    """
+
+    robot: Robot
+    parameters: dict
+    loss: str
+    before: dict
+    after: dict
+    losses: np.ndarray
+    rows: dict
+    seconds: float
+
+    def as_json(self) -> dict:
+        """The SPEC section 4 object, ``{"parameters": {name: {"before", "after", "sd",
+        "informed"[, "note"]}}, "before": {"train": V, "validation": V}, "after": {..},
+        "seconds": ..}``, plus ``"loss"``, ``"rows"`` and ``"losses"``. ``sd`` is ``None``
+        (JSON ``null``) where it is not a number; a parameter the log does not inform has
+        ``"informed": false`` and ``"note": "not informed by this log"``."""
+        params = {}
+        for name, p in self.parameters.items():
+            sd = p.sd if math.isfinite(p.sd) else None
+            entry = {"before": p.before, "after": p.after, "sd": sd, "informed": p.informed}
+            if not p.informed:
+                entry["note"] = "not informed by this log"
+            params[name] = entry
+        return {"parameters": params, "before": self.before, "after": self.after,
+                "seconds": self.seconds, "loss": self.loss, "rows": self.rows,
+                "losses": np.asarray(self.losses).tolist()}  # fmt: skip
+
+
+def parameter_names(robot: Robot, what: Sequence[str] = ("friction",)) -> tuple[str, ...]:
+    """The names :func:`identify` gives the parameters of ``what``, in its order.
+
+    ``friction_coulomb_i`` (N m) then ``friction_viscous_i`` (N m s/rad), ``mass`` (kg),
+    ``motor_inertia_i`` (kg m^2), ``winch_radius_i`` (m), ``exit_point_i_x`` (m; ``_y``,
+    ``_z``), cables numbered from 1 as in the robot file; ``what`` in the order of
+    :data:`IDENTIFIABLE` whatever the order given.
+    """
+    return tuple(name for kind in _check_what(what) for name in _names(robot, kind))
+
+
+def _check_what(what) -> tuple[str, ...]:
+    chosen = (what,) if isinstance(what, str) else tuple(what)
+    bad = [w for w in chosen if w not in IDENTIFIABLE]
+    if bad or not chosen:
+        got = ", ".join(map(repr, bad)) if bad else "nothing"
+        raise ValueError(f"what: expected entries of {', '.join(IDENTIFIABLE)}, got {got}")
+    return tuple(k for k in IDENTIFIABLE if k in chosen)  # canonical order, no repeats
+
+
+def _names(robot: Robot, kind: str) -> list[str]:
+    cables = range(1, robot.n + 1)
+    if kind == "friction":
+        return [f"friction_coulomb_{i}" for i in cables] + [f"friction_viscous_{i}" for i in cables]
+    if kind == "mass":
+        return ["mass"]
+    if kind == "inertia":
+        return [f"motor_inertia_{i}" for i in cables]
+    if kind == "radius":
+        return [f"winch_radius_{i}" for i in cables]
+    axes = ("x", "y", "z")[: robot.d]
+    return [f"exit_point_{i}_{a}" for i in cables for a in axes]
+
+
+def _get(robot: Robot, kind: str) -> Array:
+    if kind == "friction":
+        return jnp.concatenate([robot.friction_coulomb, robot.friction_viscous])
+    if kind == "mass":
+        return robot.mass[None]
+    if kind == "inertia":
+        return robot.motor_inertia
+    if kind == "radius":
+        return robot.winch_radius
+    return robot.exit_points.reshape(-1)
+
+
+def _put(robot: Robot, kind: str, z: Array) -> Robot:
+    n, d = robot.n, robot.d
+    if kind == "friction":
+        return dataclasses.replace(robot, friction_coulomb=z[:n], friction_viscous=z[n:])
+    if kind == "mass":
+        return dataclasses.replace(robot, mass=z[0])
+    if kind == "inertia":
+        return dataclasses.replace(robot, motor_inertia=z)
+    if kind == "radius":
+        return dataclasses.replace(robot, winch_radius=z)
+    # l0 follows the exit points (the encoders were zeroed at home), keeping each cable's
+    # offset from ||home - a_i||, as jaxcdpr.sweep.perturb_geometry does.
+    moved = z.reshape(n, d)
+    old = jnp.linalg.norm(robot.home - robot.exit_points, axis=-1)
+    new = jnp.linalg.norm(robot.home - moved, axis=-1)
+    return dataclasses.replace(robot, exit_points=moved, l0=robot.l0 - old + new)
+
+
+def _values(robot: Robot, what: tuple[str, ...]) -> Array:
+    return jnp.concatenate([_get(robot, kind) for kind in what])
+
+
+def _with_values(robot: Robot, what: tuple[str, ...], z: Array) -> Robot:
+    """``robot`` with the parameters of ``what`` set to ``z`` (natural units; traceable)."""
+    start = 0
+    for kind in what:
+        k = _get(robot, kind).shape[0]
+        robot = _put(robot, kind, z[start : start + k])
+        start += k
+    return robot
+
+
+def _scales(robot: Robot, what, torque_scale: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
+    """The scale ``s`` of every parameter (see :func:`identify`), NumPy ``(P,)``."""
+    out = []
+    for kind in what:
+        if kind == "friction":
+            out += [torque_scale, torque_scale / speed_scale]
+        elif kind == "exit-points":
+            size = EXIT_POINT_SCALE * float(workspace_length(robot))
+            out.append(np.full(robot.n * robot.d, size))
+        else:
+            out.append(np.asarray(_get(robot, kind), dtype=float))
+    return np.concatenate(out)
+
+
+def _softplus_inverse(y):
+    return y + jnp.log(-jnp.expm1(-y))
+
+
+class _Transform(NamedTuple):
+    """The one map between the optimizer's unconstrained ``u`` and the natural ``z``: per
+    entry ``kind`` 0 (``z = z0 e^u``), 1 (``z = s eps softplus(u / eps)``) or 2 (``z = z0 +
+    s u``); a pytree of arrays."""
+
+    kind: Array
+    z0: Array
+    scale: Array
+
+    def to_natural(self, u: Array) -> Array:
+        eps = FRICTION_CORNER
+        log = self.z0 * jnp.exp(u)
+        soft = self.scale * eps * jax.nn.softplus(u / eps)
+        shift = self.z0 + self.scale * u
+        return jnp.where(self.kind == 0, log, jnp.where(self.kind == 1, soft, shift))
+
+    def start(self) -> Array:
+        eps = FRICTION_CORNER
+        frac = jnp.maximum(self.z0 / (eps * self.scale), math.log(2.0))
+        return jnp.where(self.kind == 1, eps * _softplus_inverse(frac), 0.0)
+
+
+def _transform(robot: Robot, what, z0: Array, scale: np.ndarray) -> _Transform:
+    codes = {"friction": 1, "exit-points": 2}
+    kind = np.concatenate([np.full(_get(robot, k).shape[0], codes.get(k, 0)) for k in what])
+    return _Transform(jnp.asarray(kind), z0, jnp.asarray(scale, z0.dtype))
+
+
+class _Spec(NamedTuple):
+    """What changes the program (static, hashable): the parameters fitted, the loss, the
+    observer, whether the start is re-located for each candidate robot."""
+
+    what: tuple[str, ...]
+    loss: str
+    opts: ObserverOptions
+    relocate: bool
+
+
+class _Data(NamedTuple):
+    """The training rows and what the loss needs (a pytree of arrays).
+
+    Attributes: ``thetas (T, ne)``, ``taus (T, n)``, ``theta_first (ne,)`` the first complete
+    reading, ``p_located (d,)`` the start located for the initial robot, ``p_ref, v_ref (T,
+    d)`` the reference (zeros for the NLL), ``units (2,)`` of position and velocity errors.
+    """
+
+    thetas: Array
+    taus: Array
+    theta_first: Array
+    p_located: Array
+    p_ref: Array
+    v_ref: Array
+    units: Array
+
+
+def _start(spec: _Spec, model: Robot, data: _Data) -> Array:
+    if not spec.relocate:
+        return data.p_located
+    return forward_kinematics(model, data.theta_first, data.p_located, iterations=_FK_STEPS,
+                              encoders=spec.opts.encoders)  # fmt: skip
+
+
+def _total(z: Array, spec: _Spec, robot: Robot, params, data: _Data) -> Array:
+    """The total train loss at parameters ``z`` (natural units): the NLL of the innovations,
+    or the sum of squares of the normalised position and velocity errors."""
+    model = _with_values(robot, spec.what, z)
+    run = run_from_rest(model, spec.opts, params, _start(spec, model, data), data.thetas,
+                        data.taus, checkpoint=True)  # fmt: skip
+    if spec.loss == "nll":
+        return -jnp.sum(run.log_likelihood)
+    d = robot.d
+    qd, q, _ = split_estimate(model, run.means)
+    e_p = (q[:, :d] - data.p_ref) / data.units[0]
+    e_v = (qd[:, :d] - data.v_ref) / data.units[1]
+    return jnp.sum(e_p**2) + jnp.sum(e_v**2)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _curvature(z: Array, spec: _Spec, robot: Robot, params, data: _Data):
+    """``(value, gradient, Hessian)`` of :func:`_total` at ``z`` (forward over reverse)."""
+
+    def grad_and_aux(z):
+        value, grad = jax.value_and_grad(_total)(z, spec, robot, params, data)
+        return grad, (value, grad)
+
+    hessian, (value, grad) = jax.jacfwd(grad_and_aux, has_aux=True)(z)
+    return value, grad, hessian
+
+
+def _objective(w, spec, robot, params, data, tr, u_start, whiten, info):
+    """The loss the optimizer sees: the total in units of information (over ``info``), at
+    ``u = u_start + whiten @ w``."""
+    return _total(tr.to_natural(u_start + whiten @ w), spec, robot, params, data) / info
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _optimizer_step(w, state, spec, opt, *args):
+    def fun(w):
+        return _objective(w, spec, *args)
+
+    value, grad = optax.value_and_grad_from_state(fun)(w, state=state)
+    updates, state = opt.update(grad, state, w, value=value, grad=grad, value_fn=fun)
+    return optax.apply_updates(w, updates), state, value
+
+
+@functools.lru_cache(maxsize=1)
+def _lbfgs() -> optax.GradientTransformationExtraArgs:
+    # One object, so that the compiled optimizer step is reused across calls.
+    return optax.lbfgs()
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _run(model: Robot, opts: ObserverOptions, params, p_start, thetas, taus):
+    return run_from_rest(model, opts, params, p_start, thetas, taus)
+
+
+def _split_metrics(spec, model, params, p_start, thetas, taus, reference, split):
+    """``{"train": V, "validation": V}`` of one filter run of ``model`` over the whole log,
+    and the run (``V`` as :class:`IdentifyResult`)."""
+    run = _run(model, spec.opts, params, p_start, thetas, taus)
+    d = model.d
+    out = {}
+    for part, rows in (("train", slice(0, split)), ("validation", slice(split, None))):
+        if spec.loss == "rms":
+            qd, q, _ = split_estimate(model, run.means)
+            values = jnp.concatenate([rms(q[rows, :d] - reference[0][rows]),
+                                      rms(qd[rows, :d] - reference[1][rows])])  # fmt: skip
+            out[part] = dict(zip(coordinate_names(d), map(float, values), strict=True))
+        else:
+            out[part] = {"nll": float(-np.mean(np.asarray(run.log_likelihood)[rows]))}
+    return out, run
+
+
+def _sd_from_information(information: np.ndarray) -> np.ndarray:
+    """``sqrt(diag(I^-1))`` of a curvature in units of information; ``nan`` for a parameter
+    with a share in a direction of non-positive curvature (no minimum there, or a combination
+    of parameters the log does not inform)."""
+    w, v = np.linalg.eigh(0.5 * (information + information.T))
+    ok = w > 1e-12 * max(float(np.max(np.abs(w))), 1e-300)
+    var = np.sum(v[:, ok] ** 2 / w[ok], axis=1)
+    flat = np.any(np.abs(v[:, ~ok]) > 1e-6, axis=1)
+    return np.where(flat, np.nan, np.sqrt(var))
+
+
+def identify(
+    robot: Robot,
+    thetas,
+    taus,
+    dt,
+    *,
+    what: Sequence[str] = ("friction",),
+    truth=None,
+    validation: float = 0.3,
+    steps: int = 50,
+    encoders: Sequence[int] | None = None,
+    p_start=None,
+    optimizer: optax.GradientTransformation | None = None,
+    progress: Callable[[int, int, float], None] | None = None,
+) -> IdentifyResult:
+    """Fit physical parameters of the robot to a log by gradient through the whole filter.
+
+    The observer is EKF-P with :func:`jaxcdpr.options.default_params` of the initial robot at
+    ``dt`` (held fixed: only the robot changes), no innovation gate, started at rest at the
+    forward kinematics of the first complete reading (re-located for each candidate robot, so
+    radii and exit points move the start with them). Training uses the first ``1 -
+    validation`` of the rows; the figures of both parts come from one run over the whole log.
+
+    Loss: without ``truth``, the innovations' negative log-likelihood per train row; with
+    ``truth = (p, v)`` (``(T, d)`` each, m and m/s), the mean square of the position and
+    velocity errors in the units of :func:`jaxcdpr.tuning.loss_scales` (1e-4 m and 1e-3 m/s on
+    the paper robot at 1 ms). The optimizer (``optax.lbfgs()`` by default; ``steps`` is its
+    iteration cap, it stops earlier when an iteration improves the objective by less than
+    1e-9 of its size) runs on unconstrained values: logs of ``m``, ``Jm_i``, ``r_i``
+    (``z = z0 e^u``); for friction ``z = s eps softplus(u / eps)`` (:data:`FRICTION_CORNER`:
+    linear above a small corner, zero reachable); exit points additive, ``z = z0 + s u``.
+
+    Scales ``s``: friction ``c_i``: the RMS torque of winch ``i`` over the train rows;
+    ``b_i``: that over the RMS winch speed the initial observer estimates (at least
+    ``friction_speed``); ``m``, ``Jm_i``, ``r_i``: their initial values; exit points
+    :data:`EXIT_POINT_SCALE` times the robot's size.
+
+    Curvature: ``H``, the Hessian of the total train loss in natural units. For the NLL, the
+    total NLL itself: ``sd = sqrt(diag(H^-1))`` (the inverse observed Fisher information). For
+    the error loss, the nonlinear least-squares form: with ``S`` the sum of squares of the
+    ``N`` normalised errors and ``P`` parameters, ``sigma^2 = S / (N - P)`` and ``cov = 2
+    sigma^2 H^-1`` (``H = 2 J^T J`` near the optimum). Both take successive rows as
+    independent, so they are lower bounds when the errors are correlated in time (the
+    filter's are). Before fitting, a parameter whose curvature at the start, scaled to
+    information like the ``sd`` (``H_ii`` or ``H_ii / (2 sigma^2)``), is below
+    :data:`MIN_CURVATURE` ``/ s^2`` is not informed by the log: it keeps its value and gets
+    no ``sd``.
+
+    Args:
+      robot: the initial robot (e.g. the robot file).
+      thetas: ``(T, ne)`` encoder angles of the motors in ``encoders`` (default all), rad; NaN:
+        missing.
+      taus: ``(T, n)`` motor torques, N m.
+      dt: sample time, s.
+      what: entries of :data:`IDENTIFIABLE`.
+      truth: ``None`` (NLL loss) or reference ``(p, v)`` arrays ``(T, d)``.
+      validation: the fraction of the rows held out at the end, in ``(0, 1)``.
+      steps: optimizer iterations at most.
+      encoders: the 0-based motors ``thetas`` holds (default all).
+      p_start: ``(d,)`` where the robot starts at rest (default: located by forward
+        kinematics as ``jaxcdpr estimate`` does; :func:`jaxcdpr.estimation.locate_start`).
+      optimizer: another optax transformation (e.g. ``optax.adam(0.05)``; then ``steps`` all
+        run).
+      progress: called as ``progress(iteration, steps, objective)``.
+
+    Returns:
+      :class:`IdentifyResult`.
+
+    Raises:
+      ValueError: for an unknown ``what``, ``validation`` outside ``(0, 1)``, too few rows,
+        a zero mass, inertia or radius to fit by its logarithm, or shapes that do not match.
+      jaxcdpr.estimation.StartNotLocatedError: when the start cannot be located.
+    """
+    t_start = time.perf_counter()
+    what = _check_what(what)
+    if not 0.0 < validation < 1.0:
+        raise ValueError(f"validation: expected a fraction in (0, 1), got {validation}")
+    if steps < 0:
+        raise ValueError(f"steps: expected a non-negative integer, got {steps}")
+    dtype = robot.mass.dtype
+    enc = tuple(range(robot.n)) if encoders is None else tuple(int(i) for i in encoders)
+    thetas = np.asarray(thetas, dtype=float)
+    taus = np.asarray(taus, dtype=float)
+    rows = thetas.shape[0]
+    if thetas.shape != (rows, len(enc)) or taus.shape != (rows, robot.n):
+        raise ValueError(f"thetas, taus: expected ({rows}, {len(enc)}) and ({rows}, {robot.n}), "
+                         f"got {thetas.shape} and {taus.shape}")  # fmt: skip
+    split = int(round((1.0 - validation) * rows))
+    if split < 2 or rows - split < 2:
+        raise ValueError(f"validation {validation}: the log's {rows} rows leave {split} to "
+                         f"train on and {rows - split} to hold out; expected at least 2 "
+                         f"each")  # fmt: skip
+    for kind in set(what) & {"mass", "inertia", "radius"}:
+        value = np.asarray(_get(robot, kind))
+        if not np.all(value > 0):
+            raise ValueError(f"{kind}: expected positive values to identify (fitted through "
+                             f"their logarithms), got {value.tolist()}")  # fmt: skip
+    loss = "nll" if truth is None else "rms"
+    zeros = jnp.zeros((rows, robot.d), dtype)
+    reference = (zeros, zeros)
+    if truth is not None:
+        reference = tuple(jnp.asarray(np.asarray(a, float), dtype) for a in truth)
+        if len(reference) != 2 or any(a.shape != (rows, robot.d) for a in reference):
+            raise ValueError(f"truth: expected (p, v), each ({rows}, {robot.d})")
+    opts = ObserverOptions(formulation="penalty", encoders=enc)
+    spec = _Spec(what, loss, opts, p_start is None)
+    params = default_params(robot, opts, dt)
+    if p_start is None:
+        log = Log(np.arange(rows) * float(dt), thetas, taus, enc, float(dt), 2)
+        p_located = locate_start(robot, log)
+    else:
+        p_located = jnp.asarray(p_start, dtype)
+    complete = np.flatnonzero(np.all(np.isfinite(thetas), axis=1))
+    first = int(complete[0]) if complete.size else 0
+    units = jnp.asarray(loss_scales(robot, params.dt), dtype)
+    thetas_j, taus_j = jnp.asarray(thetas, dtype), jnp.asarray(taus, dtype)
+    data = _Data(thetas_j[:split], taus_j[:split], jnp.asarray(thetas[first], dtype), p_located,
+                 reference[0][:split], reference[1][:split], units)  # fmt: skip
+    before, run0 = _split_metrics(spec, robot, params, _start(spec, robot, data), thetas_j,
+                                  taus_j, reference, split)  # fmt: skip
+
+    # Scales: the RMS torque of each winch over the train rows (its weight share if none), the
+    # RMS winch speed the initial observer estimates (at least the Coulomb law's speed).
+    torque_scale = np.sqrt(np.mean(taus[:split] ** 2, axis=0))
+    weight = float(robot.mass) * float(jnp.linalg.norm(robot.gravity)) / robot.n
+    torque_scale = np.where(torque_scale > 0, torque_scale, weight * np.asarray(robot.winch_radius))
+    omega = np.asarray(split_estimate(robot, run0.means)[0])[:split, robot.d :]
+    speed_scale = np.maximum(np.sqrt(np.mean(omega**2, axis=0)), np.asarray(robot.friction_speed))
+    names = parameter_names(robot, what)
+    scales = _scales(robot, what, torque_scale, speed_scale)
+    z_before = _values(robot, what)
+    tr = _transform(robot, what, z_before, scales)
+    count = split * 2 * robot.d  # normalised errors in the sum of squares
+
+    def curvature(z):
+        # The gradient and Hessian in units of information (a log-likelihood): the NLL is
+        # one; a sum of squares S over 2 sigma^2, sigma^2 = S / (N - P) (its least-squares
+        # model's likelihood). Returns the loss, them and that unit.
+        value, grad, hessian = _curvature(z, spec, robot, params, data)
+        unit = 1.0 if loss == "nll" else 2.0 * float(value) / max(count - len(names), 1)
+        return float(value), np.asarray(grad) / unit, np.asarray(hessian) / unit, unit
+
+    u_start = tr.start()
+    z_start = tr.to_natural(u_start)
+    _, _, h_start, info0 = curvature(z_start)
+    informed = np.diag(h_start) * scales**2 > MIN_CURVATURE
+    free = np.flatnonzero(informed)
+
+    u_after, losses = u_start, []
+    per_row = split if loss == "nll" else count
+    # The optimizer moves the informed parameters along the combinations the log informs:
+    # the eigenvectors of the scaled start curvature H_ij s_i s_j above MIN_CURVATURE, each
+    # whitened by its curvature (so that it sees a problem close to the identity's and
+    # cannot wander along a flat combination), carried to u by the start's dz/du.
+    h_scaled = (scales[:, None] * h_start * scales[None, :])[np.ix_(free, free)]
+    eig, vec = np.linalg.eigh(0.5 * (h_scaled + h_scaled.T))
+    keep = eig > MIN_CURVATURE
+    if keep.any() and steps > 0:
+        dz = jax.jvp(tr.to_natural, (u_start,), (jnp.ones_like(u_start),))[1]
+        to_u = scales[free] / np.asarray(dz)[free]
+        # (P, P) whatever the log informs, zero where it informs nothing: the shapes, hence
+        # the compiled step, depend only on what is fitted.
+        whiten = np.zeros((len(names), len(names)))
+        whiten[np.ix_(free, np.flatnonzero(keep))] = (
+            to_u[:, None] * vec[:, keep] / np.sqrt(eig[keep])
+        )
+        whiten = jnp.asarray(whiten, dtype)
+        args = (robot, params, data, tr, u_start, whiten, info0)
+        opt = optax.with_extra_args_support(_lbfgs() if optimizer is None else optimizer)
+        w = jnp.zeros(len(names), dtype)
+        # Strongly typed (the update returns strong types: one compilation, not two).
+        state = jax.tree.map(lambda x: jnp.asarray(x).astype(jnp.asarray(x).dtype), opt.init(w))
+        for k in range(steps):
+            w, state, value = _optimizer_step(w, state, spec, opt, *args)
+            losses.append(float(value) * info0 / per_row)
+            if progress is not None:
+                progress(k + 1, steps, losses[-1])
+            drop = (losses[-2] - losses[-1]) * per_row / info0 if k else math.inf
+            if optimizer is None and drop < _TOLERANCE:
+                break
+        u_after = u_start + whiten @ w
+    z_after = np.where(informed, np.asarray(tr.to_natural(u_after)), np.asarray(z_before))
+    sd = np.full(len(names), np.nan)
+    if free.size:
+        value, _, h_opt, _ = curvature(jnp.asarray(z_after, dtype))
+        sd[free] = _sd_from_information(h_opt[np.ix_(free, free)])
+        if losses:
+            losses.append(value / per_row)
+    identified = _with_values(robot, what, jnp.asarray(z_after, dtype))
+    after, _ = _split_metrics(spec, identified, params, _start(spec, identified, data),
+                              thetas_j, taus_j, reference, split)  # fmt: skip
+    table = {
+        name: ParameterEstimate(
+            float(z_before[i]), float(z_after[i]), float(sd[i]), bool(informed[i]), float(scales[i])
+        )  # fmt: skip
+        for i, name in enumerate(names)
+    }
+    return IdentifyResult(identified, table, loss, before, after, np.asarray(losses),
+                          {"train": split, "validation": rows - split},
+                          time.perf_counter() - t_start)  # fmt: skip

@@ -1,0 +1,236 @@
+"""Identifying the robot from a log: known friction and mass recovered from simulated logs,
+exact gradients, refusal of what a log does not inform, the robot file writer, the CLI."""
+
+import dataclasses
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcdpr as cd
+from jaxcdpr.cli import main
+from jaxcdpr.identify import IDENTIFIABLE, parameter_names
+from jaxcdpr.logs import write_log
+from jaxcdpr.options import ObserverOptions, default_params
+from jaxcdpr.robot import load_robot, make_robot, paper_robot, robot_to_toml, save_robot
+
+identify_module = sys.modules["jaxcdpr.identify"]  # (cd.identify is the function)
+
+DT = 2e-3
+LEG = 0.5  # s per leg: 3 legs, 751 rows
+#: Out along x and up, across along y and down, back: every cable both pays out and reels
+#: in, so each winch's friction shows (a single straight line leaves the combination along
+#: the cables' internal force, which cancels on the end-effector, nearly unseen).
+OFFSETS = ((0.0, 0.0, 0.0), (0.15, 0.0, 0.1), (0.15, 0.15, 0.0), (0.0, 0.0, 0.0))
+COULOMB, VISCOUS = 0.12, 0.01  # N m, N m s/rad: ~15 % of the ~0.8 N m holding torques
+WHAT = ("friction", "mass", "inertia")  # one compiled program for every log below
+
+
+def legs(robot, offsets, dt=DT, leg=LEG):
+    """Rest-to-rest legs through ``PAPER_START + offsets``, concatenated into one plan."""
+    points = [np.asarray(cd.PAPER_START) + np.asarray(o) for o in offsets]
+    plans = [cd.plan_motion(robot, a, b, leg, dt) for a, b in zip(points, points[1:], strict=False)]
+    plan = jax.tree.map(lambda *xs: jnp.concatenate([xs[0]] + [x[1:] for x in xs[1:]]), *plans)
+    t = jnp.arange(plan.tau.shape[0]) * dt
+    return plan._replace(trajectory=plan.trajectory._replace(t=t))
+
+
+@pytest.fixture(scope="module")
+def logs():
+    """Three logs of the paper robot (same shape): ``"friction"`` (friction and a 5 % heavier
+    end-effector than the file says), ``"clean"`` (the file's robot), ``"rest"`` (friction,
+    held at rest)."""
+    robot = paper_robot()
+    friction = {"friction_coulomb": jnp.full(4, COULOMB), "friction_viscous": jnp.full(4, VISCOUS)}
+    true = dataclasses.replace(robot, mass=1.05 * robot.mass, **friction)
+    sim = jax.jit(cd.simulate, static_argnames=("dt",))
+    plan = legs(robot, OFFSETS)
+    rest = legs(robot, [OFFSETS[0]] * 4)
+    return (
+        robot,
+        true,
+        {
+            "friction": sim(true, legs(true, OFFSETS), dt=DT),
+            "clean": sim(robot, plan, dt=DT),
+            "rest": sim(dataclasses.replace(true, mass=robot.mass), rest, dt=DT),
+        },
+    )
+
+
+@pytest.fixture(scope="module")
+def identified(logs):
+    robot, _, runs = logs
+    return {name: cd.identify(robot, run.theta_measured, run.tau, DT, what=WHAT)
+            for name, run in runs.items()}  # fmt: skip
+
+
+def test_recovers_friction_and_a_mass_error(logs, identified):
+    _, true, _ = logs
+    res = identified["friction"]
+    p = res.parameters
+    assert list(p) == list(parameter_names(true, WHAT))
+    coulomb = np.array([p[f"friction_coulomb_{i}"].after for i in range(1, 5)])
+    viscous = np.array([p[f"friction_viscous_{i}"].after for i in range(1, 5)])
+    # Achieved: Coulomb within 0.017 N m of 0.12 (14 %), viscous within 0.0034 of 0.01,
+    # the mass 3.121 kg for 3.15 (0.9 %), from a file that says no friction and 3 kg.
+    assert np.max(np.abs(coulomb - COULOMB)) < 0.035
+    assert np.max(np.abs(viscous - VISCOUS)) < 0.007
+    assert abs(p["mass"].after - float(true.mass)) < 0.06
+    # The curvature's sd is about right: every error within 1.73 sd here (Coulomb 2).
+    truth = dict.fromkeys([k for k in p if "coulomb" in k], COULOMB)
+    truth |= dict.fromkeys([k for k in p if "viscous" in k], VISCOUS)
+    truth["mass"] = float(true.mass)
+    z = [abs(p[k].after - v) / p[k].sd for k, v in truth.items()]
+    assert max(z) < 3.5, z
+    # The held-out tail is explained far better (NLL per row 7.1 -> -17.4).
+    assert res.after["validation"]["nll"] < res.before["validation"]["nll"] - 20.0
+    assert res.after["train"]["nll"] < res.before["train"]["nll"]
+    assert res.robot.friction_coulomb.shape == (4,) and res.loss == "nll"
+
+
+def test_a_log_without_friction_identifies_friction_near_zero(logs, identified):
+    robot, _, _ = logs
+    p = identified["clean"].parameters
+    coulomb = [p[f"friction_coulomb_{i}"].after for i in range(1, 5)]
+    viscous = [p[f"friction_viscous_{i}"].after for i in range(1, 5)]
+    # Achieved: Coulomb below 3e-9 N m, viscous below 4.3e-4 N m s/rad, mass 3.002 kg.
+    assert max(coulomb) < 1e-4 and min(coulomb) >= 0.0
+    assert max(viscous) < 1e-3 and min(viscous) >= 0.0
+    assert abs(p["mass"].after - float(robot.mass)) < 0.01
+
+
+def test_refuses_to_move_what_the_log_does_not_inform(logs, identified):
+    robot, _, _ = logs
+    res = identified["rest"]
+    p = res.parameters
+    # At rest nothing accelerates: the winch inertias are not informed (curvature H s^2 = 0.06
+    # against MIN_CURVATURE 4), and kept; the weight is (the holding torques carry it).
+    for i in range(1, 5):
+        entry = p[f"motor_inertia_{i}"]
+        assert not entry.informed and entry.after == entry.before and np.isnan(entry.sd)
+    assert np.array_equal(res.robot.motor_inertia, robot.motor_inertia)
+    assert p["mass"].informed and abs(p["mass"].after - float(robot.mass)) < 0.01
+    payload = json.loads(json.dumps(res.as_json()))
+    assert payload["parameters"]["motor_inertia_1"]["sd"] is None
+    assert payload["parameters"]["motor_inertia_1"]["note"] == "not informed by this log"
+    assert payload["parameters"]["mass"]["informed"] is True
+
+
+@pytest.mark.parametrize("loss", ["nll", "rms"])
+def test_loss_gradient_matches_central_differences(logs, loss):
+    robot, true, runs = logs
+    run = jax.tree.map(lambda x: x[:120], runs["friction"])
+    what = ("friction", "mass", "radius")
+    opts = ObserverOptions(encoders=(0, 1, 2, 3))
+    params = default_params(robot, opts, DT)
+    spec = identify_module._Spec(what, loss, opts, True)
+    units = jnp.asarray(cd.tuning.loss_scales(robot, DT))
+    data = identify_module._Data(run.theta_measured, run.tau, run.theta_measured[0],
+                                 run.q[0, :3], run.q[:, :3], run.qd[:, :3], units)  # fmt: skip
+    z = identify_module._values(true, what)
+    total = jax.jit(lambda z: identify_module._total(z, spec, robot, params, data))
+    grad = np.asarray(jax.grad(total)(z))
+    steps = np.concatenate([np.full(4, 1e-5), np.full(4, 1e-6), [1e-5], np.full(4, 1e-8)])
+    fd = [(total(z.at[i].add(h)) - total(z.at[i].add(-h))) / (2 * h) for i, h in enumerate(steps)]
+    # Achieved: relative errors below 1.6e-7 (NLL) and 4.1e-6 (error loss; radii, h = 1e-8 m).
+    np.testing.assert_allclose(grad, np.asarray(fd), rtol=1e-5, atol=1e-6 * np.max(np.abs(grad)))
+    assert np.all(np.isfinite(grad))
+
+
+def test_parameter_names_and_bad_arguments(logs):
+    robot, _, runs = logs
+    names = parameter_names(robot, ["exit-points", "radius", "mass"])
+    assert names[:5] == ("mass", "winch_radius_1", "winch_radius_2", "winch_radius_3",
+                         "winch_radius_4")  # fmt: skip
+    assert names[5:8] == ("exit_point_1_x", "exit_point_1_y", "exit_point_1_z")
+    assert len(parameter_names(robot, IDENTIFIABLE)) == 8 + 1 + 4 + 4 + 12
+    run = runs["clean"]
+    with pytest.raises(ValueError, match="what: expected entries"):
+        cd.identify(robot, run.theta_measured, run.tau, DT, what=("friction", "payload"))
+    for bad in (0.0, 1.0, -0.2):
+        with pytest.raises(ValueError, match="validation"):
+            cd.identify(robot, run.theta_measured, run.tau, DT, validation=bad)
+
+
+def _leaves_equal(a, b):
+    return a.name == b.name and all(
+        np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+
+
+def test_robot_file_round_trip(tmp_path):
+    odd = make_robot(
+        [(0.0, 0.0), (2.0, 0.1), (1.0, 1.7)],
+        winch_radius=[0.03, 0.031, 1 / 3],
+        motor_inertia=[1e-4, 0.0, 2.5e-4],
+        mass=1.2345678901234567,
+        home=(1.0, 0.5),
+        l0=[1.1, float("nan"), 1.3],
+        encoder_ppr=[1000, 1001, 77],
+        encoder_mult=[4, 1, 2],
+        friction_coulomb=[0.1, 0.0, 1e-17],
+        friction_viscous=[0.0, 0.02, 3e-3],
+        friction_speed=[0.1, 0.2, 0.05],
+        name='odd "robot" \\ é',
+    )
+    robots = [load_robot(name) for name in ("paper", "planar_3cable", "spatial_8cable")]
+    for robot in [*robots, odd]:
+        path = tmp_path / "r.toml"
+        save_robot(robot, path, comment="a comment\nof two lines")
+        back = load_robot(path)
+        assert _leaves_equal(robot, back), robot.name  # every leaf to the last bit
+        assert path.read_text().startswith("# a comment\n# of two lines\n")
+    with pytest.raises(ValueError, match="external_force"):
+        robot_to_toml(cd.robot.scale_masses(paper_robot(), 1.1, 1.0))
+
+
+def test_cli_writes_a_robot_file_and_the_spec_json(tmp_path, logs, identified):
+    robot, _, runs = logs
+    run = runs["friction"]
+    log = tmp_path / "log.csv"
+    write_log(log, robot, np.asarray(run.t), np.asarray(run.theta_measured),
+              np.asarray(run.tau))  # fmt: skip
+    out, report = tmp_path / "out" / "robot.toml", tmp_path / "id.json"
+    args = ["identify", "--robot", "paper", "--log", str(log), "--what", "friction,mass,inertia",
+            "--save", str(out), "--json", str(report), "-q"]  # fmt: skip
+    assert main(args) == 0
+    written = load_robot(out)  # a valid robot file: the identified robot, bit for bit
+    assert _leaves_equal(written, identified["friction"].robot)
+    payload = json.loads(report.read_text())
+    assert set(payload) >= {"parameters", "before", "after", "seconds"}
+    assert list(payload["parameters"]) == list(parameter_names(robot, WHAT))
+    for entry in payload["parameters"].values():
+        assert set(entry) >= {"before", "after", "sd"}
+    for when in ("before", "after"):
+        assert set(payload[when]) == {"train", "validation"}
+        assert set(payload[when]["train"]) == {"nll"}
+    mass = payload["parameters"]["mass"]
+    assert mass["after"] == pytest.approx(identified["friction"].parameters["mass"].after)
+
+
+@pytest.mark.parametrize(
+    "change, needle",
+    [
+        (["--what", "friction,payload"], "--what"),
+        (["--validation", "1.5"], "--validation"),
+        (["--log", "missing.csv"], "missing.csv"),
+        (["--robot", "missing.toml"], "missing.toml"),
+    ],
+)
+def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, logs, change, needle):
+    robot, _, runs = logs
+    run = runs["clean"]
+    log = tmp_path / "log.csv"
+    write_log(log, robot, np.asarray(run.t)[:50], np.asarray(run.theta_measured)[:50],
+              np.asarray(run.tau)[:50])  # fmt: skip
+    out, report = tmp_path / "robot.toml", tmp_path / "id.json"
+    args = {"--robot": "paper", "--log": str(log), "--save": str(out), "--json": str(report)}
+    for key, value in zip(change[::2], change[1::2], strict=True):
+        args[key] = str(tmp_path / value) if value.startswith("missing") else value
+    assert main(["identify", *[x for kv in args.items() for x in kv]]) == 2
+    err = capsys.readouterr().err
+    assert needle in err, err
+    assert not out.exists() and not report.exists()

@@ -35,7 +35,7 @@ from jaxcdpr.kinematics import forward_kinematics
 from jaxcdpr.logs import Log
 from jaxcdpr.metrics import coordinate_names, rms
 from jaxcdpr.model import split_estimate
-from jaxcdpr.options import ObserverOptions, default_params, workspace_length
+from jaxcdpr.options import ObserverOptions, ObserverParams, default_params, workspace_length
 from jaxcdpr.robot import Robot
 from jaxcdpr.tuning import loss_scales
 
@@ -44,6 +44,7 @@ __all__ = [
     "MIN_CURVATURE",
     "EXIT_POINT_SCALE",
     "FRICTION_CORNER",
+    "Q_SCALES",
     "ParameterEstimate",
     "IdentifyResult",
     "parameter_names",
@@ -69,6 +70,17 @@ EXIT_POINT_SCALE = 0.1
 #: loss stays nearly quadratic in ``u`` where friction acts linearly), and reaches zero as
 #: ``u -> -inf``. A zero friction starts the fit at ``eps log 2`` times its scale.
 FRICTION_CORNER = 0.01
+
+#: The stages of the fit, as factors on the observer's process noise ``Q``: first the
+#: default ``Q`` (an unmodelled acceleration of 7 % of ``g``: an observer that tolerates the
+#: initial robot's errors), then a hundredth of it (an observer that trusts its model, whose
+#: likelihood sees the remaining errors sharply), from the first stage's result. Measured on
+#: a 2 s friction log of the paper robot (3 legs, 1 kHz; friction 0.12 N m and 0.01 N m s/rad
+#: not in the robot file): the default ``Q`` alone leaves Coulomb coefficients 0.095-0.125 N m
+#: and one viscous coefficient 3x too large; ``Q / 100`` alone brings every coefficient within
+#: 3 % (viscous 9 %) but from a worse start (5 % mass error, inertias fitted too) loses a
+#: winch's inertia to zero; ``Q / 1000`` is no better. The reported losses use ``params``.
+Q_SCALES = (1.0, 0.01)
 
 #: Steps of forward kinematics that re-locate the start for each candidate robot (from the
 #: start located once for the initial robot): the start moves with radii and exit points.
@@ -110,8 +122,9 @@ class IdentifyResult(NamedTuple):
       before, after: ``{"train": V, "validation": V}`` of the initial and the identified robot,
         from one filter run over the whole log split at its training rows: ``V`` an RMS object
         ``{"x": .., "vz": ..}`` (m, m/s; ``"rms"``) or ``{"nll": ..}`` (per row).
-      losses: ``(iterations + 1,)`` the objective per train row (the NLL, or the mean square of
-        the normalised errors) before each optimizer iteration and after the last.
+      losses: the objective per train row (the NLL, or the mean square of the normalised
+        errors) at each optimizer iteration of every stage (the stages' ``Q`` differ, so it
+        jumps between them).
       rows: ``{"train": .., "validation": ..}`` row counts.
       seconds: wall time of :func:`identify`, compilation included.
     """
@@ -372,6 +385,26 @@ def _split_metrics(spec, model, params, p_start, thetas, taus, reference, split)
     return out, run
 
 
+def _whitening(h, scales, free, tr, u) -> np.ndarray | None:
+    """The map ``(P, P)`` from the optimizer's ``w`` to ``u``: along the combinations of the
+    informed parameters ``free`` that the log informs (eigenvectors of the scaled curvature
+    ``H_ij s_i s_j`` above :data:`MIN_CURVATURE`), each scaled by its curvature, so that the
+    optimizer sees a problem close to the identity's and cannot wander along a flat
+    combination; carried to ``u`` by ``dz/du`` at ``u``. Zero where the log informs nothing,
+    so that the shapes (the compiled step) depend only on what is fitted. ``None`` if the
+    log informs nothing."""
+    scaled = (scales[:, None] * h * scales[None, :])[np.ix_(free, free)]
+    eig, vec = np.linalg.eigh(0.5 * (scaled + scaled.T))
+    keep = eig > MIN_CURVATURE
+    if not keep.any():
+        return None
+    dz = np.asarray(jax.jvp(tr.to_natural, (u,), (jnp.ones_like(u),))[1])[free]
+    out = np.zeros((len(scales), len(scales)))
+    out[np.ix_(free, np.flatnonzero(keep))] = (scales[free] / dz)[:, None] * vec[:, keep]
+    out[:, np.flatnonzero(keep)] /= np.sqrt(eig[keep])
+    return out
+
+
 def _sd_from_information(information: np.ndarray) -> np.ndarray:
     """``sqrt(diag(I^-1))`` of a curvature in units of information; ``nan`` for a parameter
     with a share in a direction of non-positive curvature (no minimum there, or a combination
@@ -395,13 +428,16 @@ def identify(
     steps: int = 50,
     encoders: Sequence[int] | None = None,
     p_start=None,
+    params: ObserverParams | None = None,
+    q_scales: Sequence[float] = Q_SCALES,
     optimizer: optax.GradientTransformation | None = None,
     progress: Callable[[int, int, float], None] | None = None,
 ) -> IdentifyResult:
     """Fit physical parameters of the robot to a log by gradient through the whole filter.
 
     The observer is EKF-P with :func:`jaxcdpr.options.default_params` of the initial robot at
-    ``dt`` (held fixed: only the robot changes), no innovation gate, started at rest at the
+    ``dt`` (held fixed: only the robot changes; the fit runs in stages with its ``Q`` scaled by
+    ``q_scales``), no innovation gate, started at rest at the
     forward kinematics of the first complete reading (re-located for each candidate robot, so
     radii and exit points move the start with them). Training uses the first ``1 -
     validation`` of the rows; the figures of both parts come from one run over the whole log.
@@ -444,6 +480,10 @@ def identify(
       encoders: the 0-based motors ``thetas`` holds (default all).
       p_start: ``(d,)`` where the robot starts at rest (default: located by forward
         kinematics as ``jaxcdpr estimate`` does; :func:`jaxcdpr.estimation.locate_start`).
+      params: the observer's parameters (EKF-P's, over ``encoders``; e.g. tuned ones), held
+        fixed; default :func:`jaxcdpr.options.default_params` of ``robot`` at ``dt``.
+      q_scales: the stages of the fit: factors on the process noise ``Q`` of ``params``, each
+        stage starting from the last one's result (:data:`Q_SCALES`).
       optimizer: another optax transformation (e.g. ``optax.adam(0.05)``; then ``steps`` all
         run).
       progress: called as ``progress(iteration, steps, objective)``.
@@ -489,7 +529,7 @@ def identify(
             raise ValueError(f"truth: expected (p, v), each ({rows}, {robot.d})")
     opts = ObserverOptions(formulation="penalty", encoders=enc)
     spec = _Spec(what, loss, opts, p_start is None)
-    params = default_params(robot, opts, dt)
+    params = default_params(robot, opts, dt) if params is None else params
     if p_start is None:
         log = Log(np.arange(rows) * float(dt), thetas, taus, enc, float(dt), 2)
         p_located = locate_start(robot, log)
@@ -517,60 +557,50 @@ def identify(
     tr = _transform(robot, what, z_before, scales)
     count = split * 2 * robot.d  # normalised errors in the sum of squares
 
-    def curvature(z):
+    def curvature(z, stage_params):
         # The gradient and Hessian in units of information (a log-likelihood): the NLL is
         # one; a sum of squares S over 2 sigma^2, sigma^2 = S / (N - P) (its least-squares
         # model's likelihood). Returns the loss, them and that unit.
-        value, grad, hessian = _curvature(z, spec, robot, params, data)
+        value, grad, hessian = _curvature(z, spec, robot, stage_params, data)
         unit = 1.0 if loss == "nll" else 2.0 * float(value) / max(count - len(names), 1)
         return float(value), np.asarray(grad) / unit, np.asarray(hessian) / unit, unit
 
-    u_start = tr.start()
-    z_start = tr.to_natural(u_start)
-    _, _, h_start, info0 = curvature(z_start)
-    informed = np.diag(h_start) * scales**2 > MIN_CURVATURE
+    u = tr.start()
+    stages = [dataclasses.replace(params, Q=params.Q * f) for f in q_scales]
+    h = curvature(tr.to_natural(u), stages[0])[2]
+    informed = np.diag(h) * scales**2 > MIN_CURVATURE
     free = np.flatnonzero(informed)
-
-    u_after, losses = u_start, []
     per_row = split if loss == "nll" else count
-    # The optimizer moves the informed parameters along the combinations the log informs:
-    # the eigenvectors of the scaled start curvature H_ij s_i s_j above MIN_CURVATURE, each
-    # whitened by its curvature (so that it sees a problem close to the identity's and
-    # cannot wander along a flat combination), carried to u by the start's dz/du.
-    h_scaled = (scales[:, None] * h_start * scales[None, :])[np.ix_(free, free)]
-    eig, vec = np.linalg.eigh(0.5 * (h_scaled + h_scaled.T))
-    keep = eig > MIN_CURVATURE
-    if keep.any() and steps > 0:
-        dz = jax.jvp(tr.to_natural, (u_start,), (jnp.ones_like(u_start),))[1]
-        to_u = scales[free] / np.asarray(dz)[free]
-        # (P, P) whatever the log informs, zero where it informs nothing: the shapes, hence
-        # the compiled step, depend only on what is fitted.
-        whiten = np.zeros((len(names), len(names)))
-        whiten[np.ix_(free, np.flatnonzero(keep))] = (
-            to_u[:, None] * vec[:, keep] / np.sqrt(eig[keep])
-        )
-        whiten = jnp.asarray(whiten, dtype)
-        args = (robot, params, data, tr, u_start, whiten, info0)
-        opt = optax.with_extra_args_support(_lbfgs() if optimizer is None else optimizer)
+    opt = optax.with_extra_args_support(_lbfgs() if optimizer is None else optimizer)
+    losses, done, total_steps = [], 0, steps * len(stages)
+    for number, stage in enumerate(stages):
+        _, _, h, info = curvature(tr.to_natural(u), stage)
+        whiten = _whitening(h, scales, free, tr, u)
+        if whiten is None or steps == 0:
+            continue
+        args = (robot, stage, data, tr, u, jnp.asarray(whiten, dtype), info)
         w = jnp.zeros(len(names), dtype)
         # Strongly typed (the update returns strong types: one compilation, not two).
         state = jax.tree.map(lambda x: jnp.asarray(x).astype(jnp.asarray(x).dtype), opt.init(w))
-        for k in range(steps):
+        previous = math.inf
+        for _ in range(steps):
             w, state, value = _optimizer_step(w, state, spec, opt, *args)
-            losses.append(float(value) * info0 / per_row)
+            losses.append(float(value) * info / per_row)
+            done += 1
             if progress is not None:
-                progress(k + 1, steps, losses[-1])
-            drop = (losses[-2] - losses[-1]) * per_row / info0 if k else math.inf
-            if optimizer is None and drop < _TOLERANCE:
+                progress(done, total_steps, losses[-1])
+            if optimizer is None and previous - float(value) < _TOLERANCE:
                 break
-        u_after = u_start + whiten @ w
-    z_after = np.where(informed, np.asarray(tr.to_natural(u_after)), np.asarray(z_before))
+            previous = float(value)
+        u = u + jnp.asarray(whiten, dtype) @ w
+        done = (number + 1) * steps
+    z_after = np.where(informed, np.asarray(tr.to_natural(u)), np.asarray(z_before))
     sd = np.full(len(names), np.nan)
     if free.size:
-        value, _, h_opt, _ = curvature(jnp.asarray(z_after, dtype))
-        sd[free] = _sd_from_information(h_opt[np.ix_(free, free)])
-        if losses:
-            losses.append(value / per_row)
+        # The curvature of the reported loss (the observer with ``params``): that of the
+        # sharpened stage (Q / 100) measured 8x overconfident (errors up to 9 of its sd).
+        h = curvature(jnp.asarray(z_after, dtype), params)[2]
+        sd[free] = _sd_from_information(h[np.ix_(free, free)])
     identified = _with_values(robot, what, jnp.asarray(z_after, dtype))
     after, _ = _split_metrics(spec, identified, params, _start(spec, identified, data),
                               thetas_j, taus_j, reference, split)  # fmt: skip

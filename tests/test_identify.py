@@ -74,17 +74,17 @@ def test_recovers_friction_and_a_mass_error(logs, identified):
     assert list(p) == list(parameter_names(true, WHAT))
     coulomb = np.array([p[f"friction_coulomb_{i}"].after for i in range(1, 5)])
     viscous = np.array([p[f"friction_viscous_{i}"].after for i in range(1, 5)])
-    # Achieved: Coulomb within 0.017 N m of 0.12 (14 %), viscous within 0.0034 of 0.01,
-    # the mass 3.121 kg for 3.15 (0.9 %), from a file that says no friction and 3 kg.
-    assert np.max(np.abs(coulomb - COULOMB)) < 0.035
-    assert np.max(np.abs(viscous - VISCOUS)) < 0.007
-    assert abs(p["mass"].after - float(true.mass)) < 0.06
-    # The curvature's sd is about right: every error within 1.73 sd here (Coulomb 2).
+    # Achieved: Coulomb within 0.0090 N m of 0.12 (7.5 %), viscous within 0.0012 of 0.01,
+    # the mass 3.163 kg for 3.15 (0.4 %), from a file that says no friction and 3 kg.
+    assert np.max(np.abs(coulomb - COULOMB)) < 0.02
+    assert np.max(np.abs(viscous - VISCOUS)) < 0.0025
+    assert abs(p["mass"].after - float(true.mass)) < 0.03
+    # The curvature's sd is about right: every error within 1.6 sd here.
     truth = dict.fromkeys([k for k in p if "coulomb" in k], COULOMB)
     truth |= dict.fromkeys([k for k in p if "viscous" in k], VISCOUS)
     truth["mass"] = float(true.mass)
     z = [abs(p[k].after - v) / p[k].sd for k, v in truth.items()]
-    assert max(z) < 3.5, z
+    assert max(z) < 3.2, z
     # The held-out tail is explained far better (NLL per row 7.1 -> -17.4).
     assert res.after["validation"]["nll"] < res.before["validation"]["nll"] - 20.0
     assert res.after["train"]["nll"] < res.before["train"]["nll"]
@@ -96,10 +96,11 @@ def test_a_log_without_friction_identifies_friction_near_zero(logs, identified):
     p = identified["clean"].parameters
     coulomb = [p[f"friction_coulomb_{i}"].after for i in range(1, 5)]
     viscous = [p[f"friction_viscous_{i}"].after for i in range(1, 5)]
-    # Achieved: Coulomb below 3e-9 N m, viscous below 4.3e-4 N m s/rad, mass 3.002 kg.
+    # Achieved: Coulomb below 2.1e-9 N m, viscous below 4.3e-4 N m s/rad (4 % of the
+    # friction log's), mass 3.0020 kg.
     assert max(coulomb) < 1e-4 and min(coulomb) >= 0.0
     assert max(viscous) < 1e-3 and min(viscous) >= 0.0
-    assert abs(p["mass"].after - float(robot.mass)) < 0.01
+    assert abs(p["mass"].after - float(robot.mass)) < 0.005
 
 
 def test_refuses_to_move_what_the_log_does_not_inform(logs, identified):
@@ -112,7 +113,7 @@ def test_refuses_to_move_what_the_log_does_not_inform(logs, identified):
         entry = p[f"motor_inertia_{i}"]
         assert not entry.informed and entry.after == entry.before and np.isnan(entry.sd)
     assert np.array_equal(res.robot.motor_inertia, robot.motor_inertia)
-    assert p["mass"].informed and abs(p["mass"].after - float(robot.mass)) < 0.01
+    assert p["mass"].informed and abs(p["mass"].after - float(robot.mass)) < 1e-4  # 1.1e-6
     payload = json.loads(json.dumps(res.as_json()))
     assert payload["parameters"]["motor_inertia_1"]["sd"] is None
     assert payload["parameters"]["motor_inertia_1"]["note"] == "not informed by this log"

@@ -6,11 +6,14 @@ encoder angles of sample ``k`` (NaN components are missing) and with the other s
 estimate after that measurement, then predict to ``k + 1`` under ``tau_k`` (SPEC sections 3
 and 5).
 
-The other sensors are fused after the encoders, one sequential update per sensor, each
-linearised at the prior ``x_{k|k-1}`` (their predicted reading carried to the updated mean by
-its Jacobian): for independent noises that equals one joint update with the stacked
-measurement, to rounding (``tests/test_sensors.py``), and each update's innovation
-covariance stays as small as its sensor (``n x n`` or ``d x d``, inverted without LAPACK).
+The other sensors are fused in sequential updates after the encoders', all linearised at the
+prior ``x_{k|k-1}`` (each one's predicted reading carried to the updated mean by its
+Jacobian), in groups of at most ``UNROLL_COFACTOR`` rows (one per sensor on the paper robot;
+the tracker joins the encoders' selection update where it fits), so that each innovation
+covariance is inverted by its cofactors: no LAPACK call in the step. For independent noises
+that equals one joint update with the stacked measurement, to rounding
+(``tests/test_sensors.py``).
+
 :func:`filter_run` is a ``lax.scan`` of :func:`filter_step`; :class:`Estimator` wraps the step
 for a real-time loop (compiled once, NumPy in and out).
 
@@ -29,6 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jaxcdpr._linalg import UNROLL_COFACTOR
+from jaxcdpr._linalg import small_matvec as _matvec
 from jaxcdpr.ekf import Update, predict_covariance, update_linearized, update_selection
 from jaxcdpr.measurements import (
     SensorModel,
@@ -189,16 +194,55 @@ def gate_sensors(y: Array, model: SensorModel, cov: Array, R: Array, gate) -> Ar
     return jnp.where(z2 <= gate**2, y, jnp.nan)
 
 
-def _sensor_updates(robot, opts, params, prior: FilterState, up: Update, y, model) -> Update:
-    """The other sensors' updates after the encoders', one per sensor, each linearised at the
-    prior: the predicted reading ``h(x_prior) + H (x - x_prior)``. NIS and log-likelihoods add
-    up (those of the joint update: the innovations' chain rule)."""
+def _update_plan(robot: Robot, opts: ObserverOptions) -> tuple[bool, tuple[tuple[str, ...], ...]]:
+    """How the other sensors are fused (static): whether the tracker (a selection of the state,
+    like the encoders) joins the encoders' update, and the groups of the others updated
+    together, each of at most ``UNROLL_COFACTOR`` components, consecutive in canonical order.
+
+    The innovation covariance of each update is then inverted by its cofactors (no LAPACK
+    call in the step, see :mod:`jaxcdpr.estimation`, and no unrolled Cholesky): measured on
+    the paper robot, four updates of 3-4 rows cost less than two of 7 (whose 7 x 7 unrolled
+    Cholesky costs about three 4-row updates)."""
+    sizes = sensor_sizes(robot)
+    ne = len(opts.encoder_indices(robot))
+    joined = "position" in opts.sensors and ne + robot.d <= UNROLL_COFACTOR
+    groups, current, size = [], [], 0
+    for name in opts.sensors:
+        if name == "position" and joined:
+            continue
+        if current and size + sizes[name] > UNROLL_COFACTOR:
+            groups.append(tuple(current))
+            current, size = [], 0
+        current.append(name)
+        size += sizes[name]
+    return joined, tuple(groups) + ((tuple(current),) if current else ())
+
+
+def _fused_update(robot, opts, params, prior: FilterState, theta, y, model) -> Update:
+    """The encoders' and the other sensors' updates: first the selection update of the
+    encoders (with the tracker, when it fits), then one linearised update per group of the
+    others (:func:`_update_plan`), each linearised at the prior: the predicted reading
+    ``h(x_prior) + H (x - x_prior)``. For independent noises that is the joint update (to
+    rounding); NIS and log-likelihoods add up to the joint ones (the innovations' chain
+    rule)."""
+    idx = measurement_indices(robot, opts)
+    slices = sensor_slices(robot, opts)
+    joined, groups = _update_plan(robot, opts)
+    if joined:
+        k = robot.num_coordinates
+        idx = idx + tuple(range(k, k + robot.d))
+        theta = jnp.concatenate([theta, y[slices["position"]]])
+        R = jax.scipy.linalg.block_diag(params.R, params.R_position)
+    else:
+        R = params.R
+    up = update_selection(prior.mean, prior.covariance, theta, idx, R)
     nis, ll = up.nis, up.log_likelihood
-    slices = sensor_slices(robot, opts).values()
-    for sl, R in zip(slices, sensor_noise(params, opts), strict=True):
-        H = model.jacobian[sl]
-        y_hat = model.value[sl] + H @ (up.mean - prior.mean)
-        up = update_linearized(up.mean, up.covariance, y[sl], y_hat, H, R)
+    for group in groups:
+        rows = slice(slices[group[0]].start, slices[group[-1]].stop)
+        R = jax.scipy.linalg.block_diag(*(getattr(params, f"R_{name}") for name in group))
+        H = model.jacobian[rows]
+        y_hat = model.value[rows] + _matvec(H, up.mean - prior.mean)
+        up = update_linearized(up.mean, up.covariance, y[rows], y_hat, H, R)
         nis, ll = nis + up.nis, ll + up.log_likelihood
     return up._replace(nis=nis, log_likelihood=ll)
 
@@ -212,9 +256,9 @@ def _step_parts(robot, opts, params, state, theta, tau, y=None):
         if opts.gate is not None:
             R = jax.scipy.linalg.block_diag(*sensor_noise(params, opts))
             y = gate_sensors(y, model, state.covariance, R, opts.gate)
-    up = update_selection(state.mean, state.covariance, theta, idx, params.R)
-    if opts.sensors:
-        up = _sensor_updates(robot, opts, params, state, up, y, model)
+        up = _fused_update(robot, opts, params, state, theta, y, model)
+    else:
+        up = update_selection(state.mean, state.covariance, theta, idx, params.R)
     step = transition(robot, opts, params, up.mean, tau)
     cov = predict_covariance(step.jacobian, up.covariance, params.Q)
     used = jnp.isfinite(theta).astype(cov.dtype)

@@ -192,12 +192,14 @@ def _tension_jacobian(model: Robot, q: Array, qd: Array, jac: Array, tensions: A
     length = jnp.sqrt(length2)
     w = model.l0 + r * theta
     scale = length / (r * w)  # (n,)
-    out = (scale * model.motor_inertia)[:, None] * jac[d:, :]  # Jm dthetadd
     eye = jnp.eye(n, dtype=jac.dtype)
     slope = winch_friction_slope(model, thetad)
-    out = out.at[:, d:k].add(eye * (scale * slope))
-    out = out.at[:, k : k + d].add((tensions / length2)[:, None] * v)
-    return out.at[:, k + d :].add(eye * (-tensions * r / w))
+    # the direct terms by column block [pd, thetad, p, theta], added in one go (no scatters)
+    direct = jnp.concatenate([
+        jnp.zeros((n, d), jac.dtype), eye * (scale * slope), (tensions / length2)[:, None] * v,
+        eye * (-tensions * r / w),
+    ], axis=1)  # fmt: skip
+    return (scale * model.motor_inertia)[:, None] * jac[d:k] + direct
 
 
 def sensor_model(

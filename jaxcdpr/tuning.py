@@ -33,6 +33,7 @@ from jax import Array
 
 from jaxcdpr.filtering import run_from_rest
 from jaxcdpr.formulations.base import BaumgarteParams, PenaltyParams
+from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.metrics import rms
 from jaxcdpr.model import split_estimate
 from jaxcdpr.options import (
@@ -48,6 +49,7 @@ from jaxcdpr.simulate import SimulationResult
 
 __all__ = [
     "TRAINABLE",
+    "SENSOR_TRAINABLE",
     "Unconstrained",
     "Motion",
     "TuneResult",
@@ -69,8 +71,12 @@ __all__ = [
 #: The formulation parameters of each observer (also the keys of a parameters file).
 _KEYS = {"EKF-P": PenaltyParams._fields, "EKF-UK": BaumgarteParams._fields}
 #: Names of the tunable parameters of each observer (by ``ObserverOptions.name``): the fields
-#: of its formulation's parameters, then ``"Q"`` and ``"R"``.
+#: of its formulation's parameters, then ``"Q"`` and ``"R"``. An observer with other sensors
+#: (``ObserverOptions.sensors``) may also tune their noise, :data:`SENSOR_TRAINABLE`.
 TRAINABLE = {name: keys + ("Q", "R") for name, keys in _KEYS.items()}
+#: The noise leaves of the other sensors, tunable where the observer uses the sensor (named in
+#: ``trainable``; under ``"nll"`` they are tuned by default, under ``"rms"`` kept, like ``R``).
+SENSOR_TRAINABLE = ("R_tension", "R_acceleration", "R_position")
 #: The file format written by :func:`save_params`.
 _FORMAT = "jaxcdpr-params/1"
 
@@ -83,18 +89,24 @@ class Unconstrained(NamedTuple):
         ``ObserverParams.formulation``) holding the logs of their values.
       log_q: ``(nx,)`` log-diagonal of ``Q`` (per step, the whole state incl. augmented).
       log_r: ``(ne,)`` log-diagonal of ``R``.
+      log_r_tension, log_r_acceleration, log_r_position: log-diagonals of the other sensors'
+        noise (``None`` for a sensor the observer does not use).
     """
 
     formulation: PenaltyParams | BaumgarteParams
     log_q: Array
     log_r: Array
+    log_r_tension: Array | None = None
+    log_r_acceleration: Array | None = None
+    log_r_position: Array | None = None
 
 
 class Motion(NamedTuple):
     """One recorded motion to tune or validate on (all arrays over time ``T``).
 
     Attributes: ``thetas (T, n)`` encoder readings, ``taus (T, n)`` torques,
-    ``p_true, v_true (T, d)`` reference position and velocity, ``p_start (d,)``.
+    ``p_true, v_true (T, d)`` reference position and velocity, ``p_start (d,)``, and the other
+    sensors' readings (a :class:`~jaxcdpr.measurements.SensorReadings` or ``None``).
     """
 
     thetas: Array
@@ -102,24 +114,29 @@ class Motion(NamedTuple):
     p_true: Array
     v_true: Array
     p_start: Array
+    sensors: SensorReadings | None = None
 
 
-def motion_data(truth: SimulationResult, d: int, p_start=None) -> Motion:
-    """A :class:`Motion` from a simulated run (starting at rest at its first position)."""
+def motion_data(truth: SimulationResult, d: int, p_start=None, sensors=None) -> Motion:
+    """A :class:`Motion` from a simulated run (starting at rest at its first position), with
+    the other sensors' readings ``sensors`` if given."""
     p_start = truth.q[0, :d] if p_start is None else jnp.asarray(p_start)
-    return Motion(truth.theta_measured, truth.tau, truth.q[:, :d], truth.qd[:, :d], p_start)
+    return Motion(truth.theta_measured, truth.tau, truth.q[:, :d], truth.qd[:, :d], p_start,
+                  sensors)  # fmt: skip
 
 
 def to_unconstrained(params: ObserverParams) -> Unconstrained:
     """The logs of the tunable parameters: the formulation's, and the diagonals of ``Q``, ``R``.
 
     Off-diagonal entries of ``Q`` and ``R`` are not tuned (:func:`from_unconstrained` builds
-    diagonal matrices).
+    diagonal matrices); the same for the other sensors' noise leaves that ``params`` has.
     """
+    log_diag = lambda a: None if a is None else jnp.log(jnp.diagonal(a, axis1=-2, axis2=-1))  # noqa: E731
     return Unconstrained(
         jax.tree.map(jnp.log, params.formulation),
-        jnp.log(jnp.diagonal(params.Q, axis1=-2, axis2=-1)),
-        jnp.log(jnp.diagonal(params.R, axis1=-2, axis2=-1)),
+        log_diag(params.Q),
+        log_diag(params.R),
+        *(log_diag(getattr(params, key)) for key in SENSOR_TRAINABLE),
     )
 
 
@@ -127,13 +144,16 @@ def from_unconstrained(u: Unconstrained, like: ObserverParams) -> ObserverParams
     """The one mapping from unconstrained to observer parameters (``P0`` and ``dt`` of ``like``)."""
     diag = lambda v: jnp.vectorize(jnp.diag, signature="(k)->(k,k)")(jnp.exp(v))  # noqa: E731
     formulation = jax.tree.map(jnp.exp, u.formulation)
-    # (the other leaves, P0, dt and the other sensors' noise, as in ``like``)
-    return dataclasses.replace(like, formulation=formulation, Q=diag(u.log_q), R=diag(u.log_r))
+    # (the other leaves, P0 and dt, as in ``like``; a sensor's noise where u has none)
+    sensors = {key: diag(getattr(u, "log_" + key.lower())) for key in SENSOR_TRAINABLE
+               if getattr(u, "log_" + key.lower()) is not None}  # fmt: skip
+    return dataclasses.replace(like, formulation=formulation, Q=diag(u.log_q), R=diag(u.log_r),
+                               **sensors)  # fmt: skip
 
 
 def _run(opts: ObserverOptions, params: ObserverParams, model: Robot, data: Motion):
     return run_from_rest(model, opts, params, data.p_start, data.thetas, data.taus,
-                         checkpoint=True)  # fmt: skip
+                         sensors=data.sensors, checkpoint=True)  # fmt: skip
 
 
 def rms_per_coordinate(
@@ -233,13 +253,15 @@ class TuneResult(NamedTuple):
 def _labels(opts: ObserverOptions, u: Unconstrained, trainable: Sequence[str] | None):
     """``"tune"`` or ``"freeze"`` per leaf of ``u`` (an optax ``multi_transform`` labelling)."""
     fields = type(u.formulation)._fields
-    allowed = tuple(fields) + ("Q", "R")
+    present = [key for key in SENSOR_TRAINABLE if getattr(u, "log_" + key.lower()) is not None]
+    allowed = tuple(fields) + ("Q", "R") + tuple(present)
     chosen = allowed if trainable is None else tuple(trainable)
     bad = [t for t in chosen if t not in allowed]
     if bad:
         raise ValueError(f"trainable: {opts.name} tunes {allowed}, got {bad}")
     label = lambda key: "tune" if key in chosen else "freeze"  # noqa: E731
-    return Unconstrained(type(u.formulation)(*map(label, fields)), label("Q"), label("R"))
+    sensors = [label(key) if key in present else None for key in SENSOR_TRAINABLE]
+    return Unconstrained(type(u.formulation)(*map(label, fields)), label("Q"), label("R"), *sensors)
 
 
 def tune(
@@ -269,9 +291,11 @@ def tune(
       steps: optimizer steps (the run is capped by steps).
       learning_rate: Adam's step size on the log parameters.
       trainable: which of the formulation's fields, ``"Q"`` and ``"R"`` to tune (see
-        :data:`TRAINABLE`). Default: all of them under ``"nll"``; all but ``"R"`` under
-        ``"rms"``, which keeps ``R`` at its value (the quantization variance ``Delta^2 / 12``
-        by default). The RMS error cannot see the common scale of ``Q`` and ``R`` (scaling both
+        :data:`TRAINABLE`), and of the other sensors' noise leaves the observer uses
+        (:data:`SENSOR_TRAINABLE`, with ``data.sensors`` their readings). Default: all of
+        them under ``"nll"``; all but ``"R"`` (and the sensors' noise) under ``"rms"``,
+        which keeps ``R`` at its value (the quantization variance ``Delta^2 / 12`` by
+        default). The RMS error cannot see the common scale of ``Q`` and ``R`` (scaling both
         by ``e^2`` leaves the Kalman gain, hence the estimates, almost unchanged), so tuning
         both lets ``R``, the reported ``sd_*`` and the NIS drift freely; with ``R`` fixed the
         tuned ``Q`` has a meaning and the filter's consistency can be checked

@@ -401,3 +401,21 @@ def test_options_and_params_validate_the_sensors(paper_robot):
     live = cd.Estimator(robot, opts, params, x0)
     with pytest.raises(ValueError, match="acceleration"):
         live.update(x0[10:], -0.7 * np.ones(4), SensorReadings(acceleration=np.zeros(3)))
+
+
+def test_tuning_sees_the_sensor_noise_leaves(paper_robot):
+    from jaxcdpr.tuning import _labels, from_unconstrained, to_unconstrained
+
+    opts = cd.ObserverOptions(sensors=("tension", "position"))
+    params = cd.default_params(paper_robot, opts, DT, sensor_noise=NOISE)
+    u = to_unconstrained(params)
+    assert u.log_r_acceleration is None
+    np.testing.assert_allclose(u.log_r_tension, np.log(0.04) * np.ones(4), rtol=1e-15)
+    back = from_unconstrained(u._replace(log_r_tension=u.log_r_tension + 1.0), params)
+    np.testing.assert_allclose(back.R_tension, np.e * params.R_tension, rtol=1e-14)
+    np.testing.assert_allclose(back.R_position, params.R_position, rtol=1e-14)
+    labels = _labels(opts, u, ("Q", "R_tension"))
+    assert (labels.log_q, labels.log_r, labels.log_r_tension) == ("tune", "freeze", "tune")
+    assert labels.log_r_position == "freeze" and labels.log_r_acceleration is None
+    with pytest.raises(ValueError, match="R_acceleration"):
+        _labels(opts, u, ("R_acceleration",))

@@ -21,8 +21,9 @@ sample; the tracker at 100 Hz (NaN on the other rows); seeded Gaussian noise (se
   ``accelerometer``: the clean case: velocity RMS at most 0.5x encoders alone?
   ``cost``: ``filter_run`` per step with every sensor against encoders only, interleaved
   (round robin, the minimum of the repeats), jitted, float64: at most 2x?
-  ``friction``: Coulomb winch friction of 15 % of the holding torques in the real system,
-  unknown to the observer; load cells with ``augment="torque-bias"``: tension RMS under
+  ``friction``: winch friction in the real system (Coulomb 0.12 N m, 15 % of the ~0.8 N m
+  holding torques, and 0.005 N m s/rad viscous, as ``benchmarks/friction.py``), unknown to the
+  observer; load cells with ``augment="torque-bias"``: tension RMS under
   0.3 N and velocity RMS within 1.5x of the friction-free case? (computed only when
   ``"torque-bias"`` is in ``jaxcdpr.options.AUGMENTATIONS``; the same without augmentation
   is reported either way).
@@ -56,7 +57,9 @@ from jaxcdpr.sweep import perturb_geometry
 DT, DURATION = 1e-3, 2.0
 NOISE = SensorNoise(tension_sd=(0.2,) * 4, acceleration_sd=(0.05,) * 3, position_sd=(5e-4,) * 3)
 TRACKER_EVERY = 10  # 100 Hz at 1 kHz
-FRICTION_SHARE = 0.15  # Coulomb friction as a share of the holding torques
+# Winch friction of the real system, as benchmarks/friction.py (issue 18): Coulomb 15 % of the
+# ~0.8 N m the planner's tension distribution holds on the paper robot, a little viscous.
+COULOMB, VISCOUS = 0.12, 0.005  # N m, N m s/rad
 OUT = Path(__file__).parent / "out" / "sensors.json"
 ROWS = (
     ("encoders alone", ()),
@@ -185,7 +188,8 @@ def cost_target(robot, truth, read, repeats: int) -> dict:
     """``filter_run`` per step, every sensor vs encoders only, interleaved, min of repeats."""
     T = truth.tau.shape[0]
     fns = {}
-    for key, sensors in (("encoders", ()), ("all_sensors", SENSORS)):
+    variants = [("encoders", ()), ("all_sensors", SENSORS)] + [(s, (s,)) for s in SENSORS]
+    for key, sensors in variants:
         opts = ObserverOptions(sensors=sensors)
         params = default_params(robot, opts, DT, sensor_noise=NOISE)
         state = filter_init(robot, opts, params, rest_state(robot, truth.q[0, : robot.d]))
@@ -207,22 +211,20 @@ def cost_target(robot, truth, read, repeats: int) -> dict:
     out["met"] = bool(out["ratio"] <= 2.0)
     out["steps"], out["repeats"] = T, repeats
     log(
-        f"cost: encoders {out['encoders']['min_us']:.2f} us, every sensor "
-        f"{out['all_sensors']['min_us']:.2f} us per step (x{out['ratio']:.2f})"
+        "cost per step: "
+        + ", ".join(f"{k} {out[k]['min_us']:.2f} us" for k, _ in variants)
+        + f" (every sensor x{out['ratio']:.2f})"
     )
     return out
 
 
 def friction_target(robot, plan, clean: dict) -> dict:
     """Load cells under unmodelled winch friction (15 % of the holding torques)."""
-    free = _simulate(robot, plan, dt=DT)
-    holding = float(np.mean(np.abs(np.asarray(free.tau[0]))))  # N m, at rest at the start
-    coulomb = FRICTION_SHARE * holding
-    real = dataclasses.replace(robot, friction_coulomb=jnp.full((robot.n,), coulomb))
+    real = dataclasses.replace(robot, friction_coulomb=jnp.full((robot.n,), COULOMB),
+                               friction_viscous=jnp.full((robot.n,), VISCOUS))  # fmt: skip
     truth = _simulate(real, plan, dt=DT)
     read = readings(real, truth)
-    out = {"holding_torque_Nm": holding, "coulomb_Nm": coulomb,
-           "friction_free_encoders": clean}  # fmt: skip
+    out = {"coulomb_Nm": COULOMB, "viscous_Nm_s": VISCOUS, "friction_free_encoders": clean}
     for key, sensors, augment in (("encoders", (), "none"), ("load_cells", ("tension",), "none")):
         out[key] = observe(robot, truth, read, sensors, augment=augment)["filtered"]
         log(f"friction {key}: {_fmt(out[key])}")

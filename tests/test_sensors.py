@@ -129,8 +129,8 @@ def test_each_model_jacobian_matches_jacfwd(paper_robot, formulation, augment):
     np.testing.assert_allclose(model.value, value, rtol=1e-12, atol=1e-12)
     for rows in (slice(0, 4), slice(4, 7), slice(7, 10)):
         scale = float(jnp.max(jnp.abs(ref[rows])))  # up to ~290 (the penalty's stiffness)
-        # achieved: 2e-15 of the largest entry of each model's rows
-        np.testing.assert_allclose(model.jacobian[rows], ref[rows], rtol=0, atol=1e-13 * scale)
+        # achieved: 6e-16 of the largest entry of each model's rows (worst over the cases)
+        np.testing.assert_allclose(model.jacobian[rows], ref[rows], rtol=0, atol=2e-15 * scale)
 
 
 def test_models_read_physics_at_rest(paper_robot):
@@ -146,8 +146,9 @@ def test_models_read_physics_at_rest(paper_robot):
     tens = u_vec @ jnp.linalg.solve(u_vec.T @ u_vec, robot.mass * robot.gravity)
     tau = -robot.winch_radius * tens
     y = sensor_measurement(robot, opts, params, x, tau)
-    np.testing.assert_allclose(y[:4], tens, rtol=1e-6)  # achieved 2e-8 (the penalty's 1/alpha)
-    np.testing.assert_allclose(y[4:7], -robot.gravity, atol=1e-5)  # achieved 1e-7 m/s^2
+    # achieved 1.9e-7 relative and 1.9e-6 m/s^2 (the penalty's compliance 1 / alpha)
+    np.testing.assert_allclose(y[:4], tens, rtol=5e-7)
+    np.testing.assert_allclose(y[4:7], -robot.gravity, atol=5e-6)
     np.testing.assert_allclose(y[7:], p, rtol=0, atol=1e-15)
 
 
@@ -195,12 +196,13 @@ def test_sequential_updates_equal_one_joint_generic_update(paper_robot, short_ru
 
         y = jnp.concatenate([truth.theta_measured[k], *sensors])
         ref = reference(prior.mean, prior.covariance, y, u)
-        # achieved: means 2e-15 relative, variances 4e-13 relative, NIS 1e-10 absolute
-        np.testing.assert_allclose(est.mean, ref.mean, rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(est.variance, jnp.diagonal(ref.covariance), rtol=1e-9,
-                                   atol=1e-22)  # fmt: skip
-        np.testing.assert_allclose(est.nis, ref.nis, rtol=1e-8, atol=1e-8)
-        np.testing.assert_allclose(est.log_likelihood, ref.log_likelihood, rtol=1e-10)
+        # achieved: means to 3e-12 relative (the smallest entries; most ~1e-15), variances
+        # 1e-14 relative, NIS 4e-12 absolute, log-likelihood 5e-14 relative
+        np.testing.assert_allclose(est.mean, ref.mean, rtol=1e-11, atol=1e-14)
+        np.testing.assert_allclose(est.variance, jnp.diagonal(ref.covariance), rtol=3e-14,
+                                   atol=0)  # fmt: skip
+        np.testing.assert_allclose(est.nis, ref.nis, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(est.log_likelihood, ref.log_likelihood, rtol=1.5e-13)
         np.testing.assert_array_equal(est.used, np.isfinite(y))
     np.testing.assert_array_equal(state.torque, truth.tau[rows[-1]])
 
@@ -216,8 +218,8 @@ def test_load_cells_bring_tensions_closer_under_a_mass_error(paper_robot, short_
     enc = errors(heavy, run(heavy, cd.ObserverOptions(augment="payload"), truth, readings), truth)
     opts = cd.ObserverOptions(augment="payload", sensors=("tension",))
     cells = errors(heavy, run(heavy, opts, truth, readings), truth)
-    # achieved (0.5 s): tension RMS 0.032 N encoders alone, 0.017 N with load cells
-    assert cells[2] < 0.7 * enc[2], (enc, cells)
+    # achieved (0.5 s): tension RMS 0.038 N encoders alone, 0.019 N with load cells (0.50x)
+    assert cells[2] < 0.6 * enc[2], (enc, cells)
 
 
 def test_tracker_reduces_the_position_error_of_a_miscalibrated_model(paper_robot, short_run):
@@ -226,9 +228,10 @@ def test_tracker_reduces_the_position_error_of_a_miscalibrated_model(paper_robot
     enc = errors(bad, run(bad, cd.ObserverOptions(), truth, readings), truth)
     tracked = errors(bad, run(bad, cd.ObserverOptions(sensors=("position",)), truth, readings),
                      truth)  # fmt: skip
-    # achieved: see the README (the filter trusts its encoders and geometry far more than a
-    # 0.5 mm tracker; a calibration state is what removes the bias)
-    assert tracked[0] < enc[0], (enc, tracked)
+    # achieved: 0.2564 -> 0.2531 mm. Only a little: the filter trusts its encoders and
+    # geometry far more than a 0.5 mm tracker at 100 Hz (README; a calibration state would
+    # give the tracker the bias to estimate)
+    assert tracked[0] < 0.995 * enc[0], (enc, tracked)
 
 
 # -- multi-rate and missing ---------------------------------------------------------------
@@ -240,16 +243,16 @@ def test_an_empty_sensor_column_equals_not_having_it(paper_robot, short_run):
     empty = readings._replace(position=np.full_like(readings.position, np.nan))
     with_empty = run(robot, cd.ObserverOptions(sensors=("tension", "position")), truth, empty)
     without = run(robot, cd.ObserverOptions(sensors=("tension",)), truth, readings)
-    # achieved: means 0 (bit-equal), log-likelihood 1e-13 relative
-    np.testing.assert_allclose(with_empty.means, without.means, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(with_empty.nis, without.nis, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(with_empty.log_likelihood, without.log_likelihood, rtol=1e-12)
+    # achieved: means and NIS bit-equal, log-likelihood 3e-16 relative
+    np.testing.assert_allclose(with_empty.means, without.means, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(with_empty.nis, without.nis, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(with_empty.log_likelihood, without.log_likelihood, rtol=1e-15)
     assert not np.any(with_empty.used[:, -3:])
     # and a sensor with no readings at all is the encoders alone
     none = run(robot, cd.ObserverOptions(sensors=("tension",)), truth, SensorReadings())
     enc = run(robot, cd.ObserverOptions(), truth, readings)
-    np.testing.assert_allclose(none.means, enc.means, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(none.log_likelihood, enc.log_likelihood, rtol=1e-12)
+    np.testing.assert_allclose(none.means, enc.means, rtol=0, atol=1e-15)  # achieved: equal
+    np.testing.assert_allclose(none.log_likelihood, enc.log_likelihood, rtol=1e-15)
 
 
 def test_estimator_and_smoother_take_the_sensors(paper_robot, short_run):
@@ -301,7 +304,7 @@ def test_grad_wrt_tension_noise_is_finite_and_matches_central_differences(paper_
     h = 1e-4
     fd = (jax.jit(loss)(0.3 + h) - jax.jit(loss)(0.3 - h)) / (2 * h)
     assert np.isfinite(g) and g != 0
-    np.testing.assert_allclose(g, fd, rtol=1e-5)  # achieved 3e-8
+    np.testing.assert_allclose(g, fd, rtol=3e-8)  # achieved 7e-9 (the differences' own error)
 
 
 def test_vmap_over_params_equals_one_by_one(paper_robot, short_run):

@@ -10,8 +10,9 @@ The other sensors are fused in sequential updates after the encoders', all linea
 prior ``x_{k|k-1}`` (each one's predicted reading carried to the updated mean by its
 Jacobian), in groups of at most ``UNROLL_COFACTOR`` rows (one per sensor on the paper robot;
 the tracker joins the encoders' selection update where it fits), so that each innovation
-covariance is inverted by its cofactors: no LAPACK call in the step. For independent noises
-that equals one joint update with the stacked measurement, to rounding
+covariance is inverted by its cofactors (a sensor of more rows, the load cells of a robot of
+more than 4 cables, is one update of its own: no LAPACK call in the step up to 8 cables). For
+independent noises that equals one joint update with the stacked measurement, to rounding
 (``tests/test_sensors.py``).
 
 :func:`filter_run` is a ``lax.scan`` of :func:`filter_step`; :class:`Estimator` wraps the step
@@ -33,6 +34,7 @@ import numpy as np
 from jax import Array
 
 from jaxcdpr._linalg import UNROLL_COFACTOR
+from jaxcdpr._linalg import small_matmul as _matmul
 from jaxcdpr._linalg import small_matvec as _matvec
 from jaxcdpr.ekf import Update, predict_covariance, update_linearized, update_selection
 from jaxcdpr.measurements import (
@@ -189,7 +191,7 @@ def gate_sensors(y: Array, model: SensorModel, cov: Array, R: Array, gate) -> Ar
     if gate is None:
         return y
     H = model.jacobian
-    variance = jnp.sum(H * (H @ cov), axis=-1) + jnp.diagonal(R)
+    variance = jnp.sum(H * _matmul(H, cov), axis=-1) + jnp.diagonal(R)
     z2 = (y - model.value) ** 2 / variance
     return jnp.where(z2 <= gate**2, y, jnp.nan)
 
@@ -254,8 +256,14 @@ def _step_parts(robot, opts, params, state, theta, tau, y=None):
     if opts.sensors:
         model = sensor_model(robot, opts, params, state.mean, _reading_torque(state, tau))
         if opts.gate is not None:
-            R = jax.scipy.linalg.block_diag(*sensor_noise(params, opts))
-            y = gate_sensors(y, model, state.covariance, R, opts.gate)
+            # sensor by sensor: each one's test is then the same program whatever the others
+            # (a column with every cell empty gives the same numbers as no column, to the bit)
+            parts = []
+            for sl, R in zip(sensor_slices(robot, opts).values(), sensor_noise(params, opts),
+                             strict=True):  # fmt: skip
+                one = SensorModel(model.value[sl], model.jacobian[sl])
+                parts.append(gate_sensors(y[sl], one, state.covariance, R, opts.gate))
+            y = jnp.concatenate(parts)
         up = _fused_update(robot, opts, params, state, theta, y, model)
     else:
         up = update_selection(state.mean, state.covariance, theta, idx, params.R)

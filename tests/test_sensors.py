@@ -240,9 +240,11 @@ def test_tracker_reduces_the_position_error_of_a_miscalibrated_model(paper_robot
 def test_an_empty_sensor_column_equals_not_having_it(paper_robot, short_run):
     robot = paper_robot
     truth, readings = short_run
-    empty = readings._replace(position=np.full_like(readings.position, np.nan))
-    with_empty = run(robot, cd.ObserverOptions(sensors=("tension", "position")), truth, empty)
-    without = run(robot, cd.ObserverOptions(sensors=("tension",)), truth, readings)
+    # (with the innovation gate of `jaxcdpr estimate`, which tests each sensor on its own)
+    empty = readings._replace(acceleration=np.full_like(readings.acceleration, np.nan))
+    opts = cd.ObserverOptions(sensors=("tension", "acceleration"), gate=5.0)
+    with_empty = run(robot, opts, truth, empty)
+    without = run(robot, cd.ObserverOptions(sensors=("tension",), gate=5.0), truth, readings)
     # achieved: means and NIS bit-equal, log-likelihood 3e-16 relative
     np.testing.assert_allclose(with_empty.means, without.means, rtol=0, atol=1e-15)
     np.testing.assert_allclose(with_empty.nis, without.nis, rtol=0, atol=1e-15)

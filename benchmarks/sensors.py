@@ -17,7 +17,8 @@ sample; the tracker at 100 Hz (NaN on the other rows); seeded Gaussian noise (se
 - ``targets`` (issue 15):
   ``tracker``: exit points of the observer's model moved by up to 5 mm per axis
   (:func:`jaxcdpr.sweep.perturb_geometry`, ``l0`` re-zeroed at ``home``), seeds 0-3: position
-  RMS with a tracker under 0.2 mm?
+  RMS with a tracker under 0.2 mm? (plain, and with ``augment="cable-length"``: a state for
+  each cable's length offset, what a calibration error mostly is)
   ``accelerometer``: the clean case: velocity RMS at most 0.5x encoders alone?
   ``cost``: ``filter_run`` per step with every sensor against encoders only, interleaved
   (round robin, the minimum of the repeats), jitted, float64: at most 2x?
@@ -151,20 +152,22 @@ def table(robot, truth, read) -> list[dict]:
 
 def tracker_target(robot, truth, read, seeds) -> dict:
     """Position RMS with and without the tracker under a 5 mm exit-point calibration error."""
-    out = {"spread_m": 5e-3, "seeds": list(seeds), "encoders": [], "tracker": [],
-           "all_sensors": []}  # fmt: skip
+    cases = (("encoders", (), "none"), ("tracker", ("position",), "none"),
+             ("all_sensors", SENSORS, "none"), ("encoders_cable_length", (), "cable-length"),
+             ("tracker_cable_length", ("position",), "cable-length"))  # fmt: skip
+    out = {"spread_m": 5e-3, "seeds": list(seeds), **{key: [] for key, _, _ in cases}}
     for seed in seeds:
         bad = perturb_geometry(robot, jax.random.PRNGKey(seed), 5e-3, perturb="exit-points")
-        for key, sensors in (("encoders", ()), ("tracker", ("position",)),
-                             ("all_sensors", SENSORS)):  # fmt: skip
-            out[key].append(observe(bad, truth, read, sensors)["filtered"]["position"])
-        log(
-            f"tracker seed {seed}: position RMS encoders {out['encoders'][-1] * 1e3:.3f} mm, "
-            f"tracker {out['tracker'][-1] * 1e3:.3f} mm, all {out['all_sensors'][-1] * 1e3:.3f}"
-        )
+        for key, sensors, augment in cases:
+            err = observe(bad, truth, read, sensors, augment=augment)["filtered"]["position"]
+            out[key].append(err)
+        log(f"tracker seed {seed}: position RMS (mm) " + ", ".join(
+            f"{key} {out[key][-1] * 1e3:.3f}" for key, _, _ in cases))  # fmt: skip
     out["median_tracker_m"] = float(np.median(out["tracker"]))
     out["target_m"] = 2e-4
-    out["met"] = bool(max(out["tracker"]) < 2e-4)
+    # The target with the observer that has a state for the calibration error.
+    out["met"] = bool(max(out["tracker_cable_length"]) < 2e-4)
+    out["met_without_augmentation"] = bool(max(out["tracker"]) < 2e-4)
     return out
 
 

@@ -81,7 +81,7 @@ POSITIVE = _number(float, "a positive number")
 NON_NEGATIVE = _number(float, "a non-negative number", zero_ok=True)
 #: The parts ``--estimate`` accepts (as jaxcdpr.options.AUGMENTATIONS, which imports JAX:
 #: ``--help`` must not); tests/test_cli.py checks that the two agree.
-ESTIMATE_PARTS = ("payload", "force", "torque-bias", "friction")
+ESTIMATE_PARTS = ("payload", "force", "torque-bias", "friction", "cable-length")
 
 
 def _estimate_parts(text: str) -> str:
@@ -872,7 +872,8 @@ def _parser() -> argparse.ArgumentParser:
             metavar="WHAT",
             help="also estimate: none, payload (mass offset), force (external force), "
             "torque-bias (a torque offset per winch), friction (Coulomb and viscous "
-            "coefficients per winch); combine with commas, e.g. payload,friction",
+            "coefficients per winch), cable-length (an offset of each cable's l0: calibration); "
+            "combine with commas, e.g. payload,friction",
         )
 
     rep = sub.add_parser("reproduce", help="run the paper's study: Tables 2 and 3, Figures 3-9",

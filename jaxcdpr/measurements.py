@@ -33,10 +33,9 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from jaxcdpr import model as _model
 from jaxcdpr.formulations import cable_tensions
 from jaxcdpr.kinematics import split_coordinates
-from jaxcdpr.model import split_estimate
+from jaxcdpr.model import augmented_model, split_estimate
 from jaxcdpr.options import SENSORS, ObserverOptions, ObserverParams, sensor_sizes
 from jaxcdpr.robot import Robot, winch_friction_slope
 
@@ -140,13 +139,6 @@ def stack_readings(
     return jnp.concatenate(parts, axis=-1)
 
 
-def _augmented(robot: Robot, augment: str, a: Array, tau: Array) -> tuple[Robot, Array]:
-    # The model robot and torques with the augmented entries applied, as the transition does.
-    if hasattr(_model, "augmented_model"):
-        return _model.augmented_model(robot, augment, a, tau)
-    return _model.augmented_robot(robot, augment, a), tau
-
-
 def sensor_measurement(
     robot: Robot, opts: ObserverOptions, params: ObserverParams, x: Array, u: Array
 ) -> Array:
@@ -160,7 +152,7 @@ def sensor_measurement(
       u: ``(n,)`` the torques acting on the robot at the reading (the previous sample's), N m.
     """
     qd, q, a = split_estimate(robot, x)
-    model, torque = _augmented(robot, opts.augment, a, u)
+    model, torque = augmented_model(robot, opts.augment, a, u)
     parts = []
     if {"tension", "acceleration"} & set(opts.sensors):
         qdd = opts.model.accel(model, params.formulation, q, qd, torque)
@@ -224,7 +216,7 @@ def sensor_model(
     if dynamic:
 
         def accel(a_):
-            model, torque = _augmented(robot, opts.augment, a_, u)
+            model, torque = augmented_model(robot, opts.augment, a_, u)
             qdd, jac = form.linearize(model, fparams, q, qd, torque)
             tens = cable_tensions(model, q, qd, qdd, torque) if "tension" in dynamic else None
             return (qdd, tens), (qdd, jac, tens, model)

@@ -57,7 +57,8 @@ def augmented_model(robot: Robot, augment: str, a: Array, tau: Array) -> tuple[R
     ``"payload"``: the end-effector mass becomes ``m + a_0`` (inertia and weight);
     ``"force"``: ``a`` (N) is added to ``robot.external_force``; ``"torque-bias"``: ``a`` (N m)
     is added to the torques; ``"friction"``: ``a = [dc; db]`` is added to the winches'
-    ``friction_coulomb`` (N m) and ``friction_viscous`` (N m s/rad); ``"none"``: unchanged.
+    ``friction_coulomb`` (N m) and ``friction_viscous`` (N m s/rad); ``"cable-length"``: ``a``
+    (m) is added to ``robot.l0``; ``"none"``: unchanged.
     """
     start = 0
     for part in augmentation_parts(augment):
@@ -70,6 +71,8 @@ def augmented_model(robot: Robot, augment: str, a: Array, tau: Array) -> tuple[R
             robot = dataclasses.replace(robot, external_force=robot.external_force + e)
         elif part == "torque-bias":
             tau = tau + e
+        elif part == "cable-length":
+            robot = dataclasses.replace(robot, l0=robot.l0 + e)
         else:  # friction
             n = robot.n
             robot = dataclasses.replace(

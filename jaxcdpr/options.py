@@ -59,9 +59,11 @@ FORMULATIONS = ("penalty", "udwadia_kalaba")
 #: What an observer may estimate besides ``[qd; q]``: a payload mass offset (kg, one entry), a
 #: constant external force on the end-effector (N, ``d`` entries), a torque offset on each
 #: winch (N m, ``n`` entries: friction, motor-constant error) or corrections to each winch's
-#: Coulomb and viscous friction coefficients (``2 n`` entries, N m and N m s/rad). Parts
-#: combine with commas (``"payload,friction"``), in this order in the state.
-AUGMENTATIONS = ("none", "payload", "force", "torque-bias", "friction")
+#: Coulomb and viscous friction coefficients (``2 n`` entries, N m and N m s/rad) or offsets
+#: of each cable's length at zero reading ``l0`` (``n`` entries, m: a calibration error of
+#: the exit points or ``home``, a cable that slipped on its drum). Parts combine with commas
+#: (``"payload,friction"``), in this order in the state.
+AUGMENTATIONS = ("none", "payload", "force", "torque-bias", "friction", "cable-length")
 #: The observers by the names the paper and the command line use.
 OBSERVER_NAMES = ("EKF-P", "EKF-UK")
 #: The sensors an observer may fuse besides the encoders (SPEC section 3), in the canonical
@@ -97,6 +99,11 @@ FRICTION_DRIFT_TIME = 100.0  # s
 # The winch speed that relates the viscous to the Coulomb prior: a cable moving at
 # VISCOUS_SPEED_RATIO sqrt(|g| L) (0.38 m/s on the paper robot, its fast moves).
 VISCOUS_SPEED_RATIO = 0.1
+# Cable-length offsets: prior sd as a fraction of the robot's size (workspace_length: 15 mm on
+# the paper robot, three times the 5 mm exit-point errors of the calibration benchmark), a
+# constant to the model (random walk over CALIBRATION_DRIFT_TIME).
+LENGTH_PRIOR_RATIO = 0.01
+CALIBRATION_DRIFT_TIME = 100.0  # s
 
 
 @dataclasses.dataclass(frozen=True)
@@ -255,12 +262,15 @@ def augmentation_parts(augment: str) -> tuple[str, ...]:
 
 
 def _part_size(robot: Robot, part: str) -> int:
-    return {"payload": 1, "force": robot.d, "torque-bias": robot.n, "friction": 2 * robot.n}[part]
+    sizes = {"payload": 1, "force": robot.d, "torque-bias": robot.n, "friction": 2 * robot.n,
+             "cable-length": robot.n}  # fmt: skip
+    return sizes[part]
 
 
 def augmentation_size(robot: Robot, augment: str) -> int:
     """Extra state entries: 1 for ``"payload"`` (kg), ``d`` for ``"force"`` (N), ``n`` for
-    ``"torque-bias"`` (N m), ``2 n`` for ``"friction"``, summed over the parts."""
+    ``"torque-bias"`` (N m), ``2 n`` for ``"friction"``, ``n`` for ``"cable-length"`` (m),
+    summed over the parts."""
     return sum(_part_size(robot, p) for p in augmentation_parts(augment))
 
 
@@ -268,7 +278,7 @@ def augmentation_names(robot: Robot, augment: str) -> tuple[str, ...]:
     """Names of the augmented entries, in state order (the estimate file's columns):
     ``payload``; ``force_x ..``; ``torque_bias_1 ..``; ``dfriction_coulomb_1 ..,
     dfriction_viscous_1 ..`` (corrections to the robot's coefficients, as ``payload`` is one
-    to its mass)."""
+    to its mass); ``dl0_1 ..`` (corrections to the cable lengths at zero reading)."""
     cables = range(1, robot.n + 1)
     names = {
         "payload": ["payload"],
@@ -276,6 +286,7 @@ def augmentation_names(robot: Robot, augment: str) -> tuple[str, ...]:
         "torque-bias": [f"torque_bias_{i}" for i in cables],
         "friction": [f"dfriction_coulomb_{i}" for i in cables]
         + [f"dfriction_viscous_{i}" for i in cables],
+        "cable-length": [f"dl0_{i}" for i in cables],
     }
     return tuple(n for p in augmentation_parts(augment) for n in names[p])
 
@@ -283,7 +294,8 @@ def augmentation_names(robot: Robot, augment: str) -> tuple[str, ...]:
 def augmentation_units(robot: Robot, augment: str) -> tuple[str, ...]:
     """Units of the augmented entries, as :func:`augmentation_names`."""
     units = {"payload": ["kg"], "force": ["N"] * robot.d, "torque-bias": ["N m"] * robot.n,
-             "friction": ["N m"] * robot.n + ["N m s/rad"] * robot.n}  # fmt: skip
+             "friction": ["N m"] * robot.n + ["N m s/rad"] * robot.n,
+             "cable-length": ["m"] * robot.n}  # fmt: skip
     return tuple(u for p in augmentation_parts(augment) for u in units[p])
 
 
@@ -390,6 +402,7 @@ def _augmentation_variances(robot: Robot, augment: str, dt) -> tuple[Array, Arra
     speed = VISCOUS_SPEED_RATIO * jnp.sqrt(
         jnp.linalg.norm(robot.gravity) * workspace_length(robot)
     ) / robot.winch_radius  # fmt: skip
+    length = jnp.full((robot.n,), LENGTH_PRIOR_RATIO * workspace_length(robot), dtype)
     parts = {
         "payload": (jnp.full((1,), Q_PAYLOAD, dtype), jnp.full((1,), P0_PAYLOAD, dtype)),
         "force": (jnp.full((robot.d,), Q_FORCE, dtype), jnp.full((robot.d,), P0_FORCE, dtype)),
@@ -398,6 +411,7 @@ def _augmentation_variances(robot: Robot, augment: str, dt) -> tuple[Array, Arra
             jnp.concatenate([torque, torque / speed]) ** 2 * dt / FRICTION_DRIFT_TIME,
             jnp.concatenate([torque, torque / speed]) ** 2,
         ),
+        "cable-length": (length**2 * dt / CALIBRATION_DRIFT_TIME, length**2),
     }
     chosen = [parts[p] for p in augmentation_parts(augment)]
     q = jnp.concatenate([jnp.zeros((0,), dtype)] + [c[0] for c in chosen])
@@ -426,7 +440,8 @@ def default_params(
     ``1e-6`` and ``4`` N^2 (force) per entry; for torque offsets and Coulomb coefficients a
     prior sd of a quarter of the robot's :func:`holding_torques` that a torque offset may move
     in 3 s (``TORQUE_BIAS_TIME``) and a friction coefficient in 100 s
-    (``FRICTION_DRIFT_TIME``), the viscous coefficients that over a fast winch speed.
+    (``FRICTION_DRIFT_TIME``), the viscous coefficients that over a fast winch speed; for
+    cable-length offsets a prior sd of 1 % of :func:`workspace_length`, drifting over 100 s.
 
     Args:
       formulation, q_diag, r_diag, P0: given values instead of the defaults (``q_diag`` on

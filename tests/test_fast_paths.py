@@ -226,7 +226,9 @@ def _augment_values(robot, augment, seed):
 
 
 @pytest.mark.parametrize("observer", list(OBSERVERS))
-@pytest.mark.parametrize("augment", ["none", "payload", "force", "torque-bias", "friction"])
+@pytest.mark.parametrize(
+    "augment", ["none", "payload", "force", "torque-bias", "friction", "cable-length"]
+)
 @pytest.mark.parametrize("linearization", ["exact", "approximate"])
 def test_transition_jacobian_equals_jacfwd(paper_robot, observer, augment, linearization):
     """``transition(...).jacobian.dense()``, augmented columns included, against jacfwd."""

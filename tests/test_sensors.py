@@ -229,9 +229,33 @@ def test_tracker_reduces_the_position_error_of_a_miscalibrated_model(paper_robot
     tracked = errors(bad, run(bad, cd.ObserverOptions(sensors=("position",)), truth, readings),
                      truth)  # fmt: skip
     # achieved: 0.2564 -> 0.2531 mm. Only a little: the filter trusts its encoders and
-    # geometry far more than a 0.5 mm tracker at 100 Hz (README; a calibration state would
-    # give the tracker the bias to estimate)
+    # geometry far more than a 0.5 mm tracker at 100 Hz; with a state for the calibration
+    # error (augment="cable-length": each cable's l0 offset) the tracker removes the drift.
     assert tracked[0] < 0.995 * enc[0], (enc, tracked)
+
+
+def test_tracker_with_cable_length_states_removes_a_calibration_error(paper_robot):
+    """A state for each cable's length offset gives the tracker the calibration error to
+    estimate: the 2 s validation motion at 1 kHz, the tracker at 100 Hz, exit points off by up
+    to 5 mm per axis."""
+    dt = 1e-3
+    plan = cd.plan_motion(paper_robot, cd.PAPER_START, (0.7, 1.05, 1.3), 2.0, dt)
+    truth = jax.jit(cd.simulate, static_argnames=("dt", "substeps"))(paper_robot, plan, dt=dt)
+    readings = only(true_readings(paper_robot, truth, position_every=10), ("position",))
+    bad = perturb_geometry(paper_robot, jax.random.PRNGKey(0), 5e-3, perturb="exit-points")
+
+    def late_position_error(augment):  # RMS over the last second
+        opts = cd.ObserverOptions(sensors=("position",), augment=augment)
+        params = cd.default_params(bad, opts, dt, sensor_noise=NOISE)
+        state = cd.filter_init(bad, opts, params, cd.rest_state(bad, truth.q[0, :3]))
+        means = _run(bad, opts, params, state, truth.theta_measured, truth.tau,
+                     sensors=readings)[1].means  # fmt: skip
+        err = np.asarray(means[-500:, 7:10]) - np.asarray(truth.q[-500:, :3])
+        return float(np.sqrt(np.mean(np.sum(err**2, axis=-1))))
+
+    plain, calibrated = late_position_error("none"), late_position_error("cable-length")
+    # achieved: 0.90 -> 0.31 mm (3D; 0.18 mm per axis, as benchmarks/sensors.py reports)
+    assert calibrated < 0.6 * plain and calibrated < 4e-4, (plain, calibrated)
 
 
 # -- multi-rate and missing ---------------------------------------------------------------

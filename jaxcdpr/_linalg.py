@@ -183,12 +183,26 @@ def _spd_inverse_cofactor(a: Array) -> tuple[Array, Array]:
     return inv, jnp.log(jnp.where(pd, det, jnp.nan))
 
 
+@jax.custom_jvp
 def _spd_inverse_small(a: Array) -> tuple[Array, Array]:
     # (An optimization barrier on the cofactor form's result, so that XLA writes it once rather
     # than fusing it into its consumers, measured 0.1 us slower per EKF step.)
     if a.shape[-1] <= UNROLL_COFACTOR:
         return _spd_inverse_cofactor(a)
     return _spd_inverse_unrolled(a)
+
+
+@_spd_inverse_small.defjvp
+def _spd_inverse_small_jvp(primals, tangents):
+    # The same rule as spd_inverse's, for a leading batch. Needed as well: inside lax.scan, a
+    # forward-mode derivative of a reverse-mode one (jax.hessian) differentiates the
+    # custom_vmap below spd_inverse through its rule, i.e. this arithmetic, whose terms in
+    # 1 / det^2 overflow float32 for a small matrix (an innovation covariance of ~1e-5 rad^2
+    # has det ~1e-20): NaN Hessians in float32.
+    (a,), (da,) = primals, tangents
+    inv, logdet = _spd_inverse_small(a)
+    da = 0.5 * (da + jnp.swapaxes(da, -1, -2))
+    return (inv, logdet), (-(inv @ da @ inv), jnp.sum(inv * da, axis=(-2, -1)))
 
 
 def _spd_inverse_lapack(a: Array) -> tuple[Array, Array]:

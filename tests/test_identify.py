@@ -3,7 +3,9 @@ exact gradients, refusal of what a log does not inform, the robot file writer, t
 
 import dataclasses
 import json
+import subprocess
 import sys
+import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -139,6 +141,33 @@ def test_loss_gradient_matches_central_differences(logs, loss):
     # Achieved: relative errors below 1.6e-7 (NLL) and 4.1e-6 (error loss; radii, h = 1e-8 m).
     np.testing.assert_allclose(grad, np.asarray(fd), rtol=1e-5, atol=1e-6 * np.max(np.abs(grad)))
     assert np.all(np.isfinite(grad))
+
+
+def test_float32_hessian_through_the_filter_is_finite():
+    # jax.hessian (forward over reverse) of a filter run inside lax.scan once met the raw
+    # cofactor inverse of the innovation covariance (det ~1e-20: 1 / det^2 overflows float32):
+    # NaN. The library must still run in float32.
+    script = textwrap.dedent("""
+        import dataclasses
+        import jax, jax.numpy as jnp
+        import jaxcdpr as cd
+        robot = cd.paper_robot()
+        opts = cd.ObserverOptions()
+        params = cd.default_params(robot, opts, 2e-3)
+        thetas, taus = jnp.full((3, 4), 1e-3), jnp.full((3, 4), -0.8)
+        def nll(z):
+            model = dataclasses.replace(robot, friction_viscous=z)
+            run = cd.filtering.run_from_rest(model, opts, params, jnp.asarray(cd.PAPER_START),
+                                             thetas, taus)
+            return -jnp.sum(run.log_likelihood)
+        h = jax.hessian(nll)(jnp.full(4, 0.01))
+        assert not jax.config.jax_enable_x64 and h.dtype == jnp.float32
+        assert bool(jnp.all(jnp.isfinite(h))), h
+        print("ok")
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr
 
 
 def test_parameter_names_and_bad_arguments(logs):

@@ -5,7 +5,7 @@ list, a payload, worn radii, exit points measured off) the innovations show it. 
 whole filter run is differentiated with respect to the robot's physical leaves (friction,
 mass, motor inertias, winch radii, exit points) and those are fitted by optax (L-BFGS by
 default), the observer itself (EKF-P, its default parameters from the initial robot) held
-fixed. Loss: the innovations' negative log-likelihood (no ground truth needed), or with a
+fixed but for a second stage that sharpens its process noise. Loss: the innovations' negative log-likelihood (no ground truth needed), or with a
 reference trajectory the squared position/velocity error in the units of
 :func:`jaxcdpr.tuning.loss_scales`.
 
@@ -435,37 +435,43 @@ def identify(
 ) -> IdentifyResult:
     """Fit physical parameters of the robot to a log by gradient through the whole filter.
 
-    The observer is EKF-P with :func:`jaxcdpr.options.default_params` of the initial robot at
-    ``dt`` (held fixed: only the robot changes; the fit runs in stages with its ``Q`` scaled by
-    ``q_scales``), no innovation gate, started at rest at the
-    forward kinematics of the first complete reading (re-located for each candidate robot, so
-    radii and exit points move the start with them). Training uses the first ``1 -
-    validation`` of the rows; the figures of both parts come from one run over the whole log.
+    The observer is EKF-P with ``params`` (default :func:`jaxcdpr.options.default_params` of
+    the initial robot at ``dt``; held fixed: only the robot changes), no innovation gate,
+    started at rest at the forward kinematics of the first complete reading (re-located for
+    each candidate robot, so radii and exit points move the start with them). Training uses
+    the first ``1 - validation`` of the rows; the reported figures of both parts come from one
+    run over the whole log of the observer with ``params``.
 
     Loss: without ``truth``, the innovations' negative log-likelihood per train row; with
     ``truth = (p, v)`` (``(T, d)`` each, m and m/s), the mean square of the position and
     velocity errors in the units of :func:`jaxcdpr.tuning.loss_scales` (1e-4 m and 1e-3 m/s on
-    the paper robot at 1 ms). The optimizer (``optax.lbfgs()`` by default; ``steps`` is its
-    iteration cap, it stops earlier when an iteration improves the objective by less than
-    1e-9 of its size) runs on unconstrained values: logs of ``m``, ``Jm_i``, ``r_i``
-    (``z = z0 e^u``); for friction ``z = s eps softplus(u / eps)`` (:data:`FRICTION_CORNER`:
-    linear above a small corner, zero reachable); exit points additive, ``z = z0 + s u``.
+    the paper robot at 1 ms). The fit runs in stages, one per entry of ``q_scales``, with the
+    observer's ``Q`` scaled by it, each from the last one's result (:data:`Q_SCALES`: the
+    default ``Q``, then ``Q / 100``). In each, the optimizer (``optax.lbfgs()`` by default;
+    ``steps`` caps its iterations, it stops earlier when an iteration gains less than 1e-6 of
+    log-likelihood) runs on unconstrained values: logs of ``m``, ``Jm_i``, ``r_i`` (``z = z0
+    e^u``); for friction ``z = s eps softplus(u / eps)`` (:data:`FRICTION_CORNER`: linear
+    above a small corner, zero reachable); exit points additive, ``z = z0 + s u`` (their
+    ``l0`` moving with them, as :func:`jaxcdpr.sweep.perturb_geometry`). It moves only the
+    combinations the log informs (eigenvectors of the scaled curvature ``H_ij s_i s_j`` above
+    :data:`MIN_CURVATURE`), each whitened by its curvature.
 
     Scales ``s``: friction ``c_i``: the RMS torque of winch ``i`` over the train rows;
     ``b_i``: that over the RMS winch speed the initial observer estimates (at least
     ``friction_speed``); ``m``, ``Jm_i``, ``r_i``: their initial values; exit points
     :data:`EXIT_POINT_SCALE` times the robot's size.
 
-    Curvature: ``H``, the Hessian of the total train loss in natural units. For the NLL, the
-    total NLL itself: ``sd = sqrt(diag(H^-1))`` (the inverse observed Fisher information). For
-    the error loss, the nonlinear least-squares form: with ``S`` the sum of squares of the
-    ``N`` normalised errors and ``P`` parameters, ``sigma^2 = S / (N - P)`` and ``cov = 2
-    sigma^2 H^-1`` (``H = 2 J^T J`` near the optimum). Both take successive rows as
-    independent, so they are lower bounds when the errors are correlated in time (the
-    filter's are). Before fitting, a parameter whose curvature at the start, scaled to
-    information like the ``sd`` (``H_ii`` or ``H_ii / (2 sigma^2)``), is below
-    :data:`MIN_CURVATURE` ``/ s^2`` is not informed by the log: it keeps its value and gets
-    no ``sd``.
+    Curvature: ``H``, the Hessian of the total train loss (of the observer with ``params``)
+    in natural units at the result. For the NLL, the total NLL itself: ``sd =
+    sqrt(diag(H^-1))`` (the inverse observed Fisher information). For the error loss, the
+    nonlinear least-squares form: with ``S`` the sum of squares of the ``N`` normalised
+    errors and ``P`` parameters, ``sigma^2 = S / (N - P)`` and ``cov = 2 sigma^2 H^-1`` (``H
+    = 2 J^T J`` near the optimum). Both take successive rows as independent, so they would be
+    optimistic where the errors are correlated in time. ``sd`` is ``nan`` where ``H`` is not
+    positive definite along a combination with the parameter. Before fitting, a parameter
+    whose curvature at the start, in units of information like the ``sd`` (``H_ii`` or
+    ``H_ii / (2 sigma^2)``), is below :data:`MIN_CURVATURE` ``/ s^2`` is not informed by the
+    log: it keeps its value and gets no ``sd``.
 
     Args:
       robot: the initial robot (e.g. the robot file).
@@ -476,7 +482,7 @@ def identify(
       what: entries of :data:`IDENTIFIABLE`.
       truth: ``None`` (NLL loss) or reference ``(p, v)`` arrays ``(T, d)``.
       validation: the fraction of the rows held out at the end, in ``(0, 1)``.
-      steps: optimizer iterations at most.
+      steps: optimizer iterations at most, per stage.
       encoders: the 0-based motors ``thetas`` holds (default all).
       p_start: ``(d,)`` where the robot starts at rest (default: located by forward
         kinematics as ``jaxcdpr estimate`` does; :func:`jaxcdpr.estimation.locate_start`).
@@ -486,7 +492,7 @@ def identify(
         stage starting from the last one's result (:data:`Q_SCALES`).
       optimizer: another optax transformation (e.g. ``optax.adam(0.05)``; then ``steps`` all
         run).
-      progress: called as ``progress(iteration, steps, objective)``.
+      progress: called as ``progress(iteration, iterations at most, objective per row)``.
 
     Returns:
       :class:`IdentifyResult`.

@@ -1,8 +1,20 @@
 """The observer as a filter you can step: ``filter_init``, ``filter_step``, ``filter_run``.
 
 One step, used by everything (a control loop, a chunked log, a sweep, tuning): update with the
-encoder angles of sample ``k`` (NaN components are missing), report the estimate after that
-measurement, then predict to ``k + 1`` under ``tau_k`` (SPEC sections 3 and 5).
+encoder angles of sample ``k`` (NaN components are missing) and with the other sensors of
+``opts.sensors`` (load cells, accelerometer, tracker: :mod:`jaxcdpr.measurements`), report the
+estimate after that measurement, then predict to ``k + 1`` under ``tau_k`` (SPEC sections 3
+and 5).
+
+The other sensors are fused in sequential updates after the encoders', all linearised at the
+prior ``x_{k|k-1}`` (each one's predicted reading carried to the updated mean by its
+Jacobian), in groups of at most ``UNROLL_COFACTOR`` rows (one per sensor on the paper robot;
+the tracker joins the encoders' selection update where it fits), so that each innovation
+covariance is inverted by its cofactors (a sensor of more rows, the load cells of a robot of
+more than 4 cables, is one update of its own: no LAPACK call in the step up to 8 cables). For
+independent noises that equals one joint update with the stacked measurement, to rounding
+(``tests/test_sensors.py``).
+
 :func:`filter_run` is a ``lax.scan`` of :func:`filter_step`; :class:`Estimator` wraps the step
 for a real-time loop (compiled once, NumPy in and out).
 
@@ -21,9 +33,27 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jaxcdpr.ekf import predict_covariance, update_selection
+from jaxcdpr._linalg import UNROLL_COFACTOR
+from jaxcdpr._linalg import small_matmul as _matmul
+from jaxcdpr._linalg import small_matvec as _matvec
+from jaxcdpr.ekf import Update, predict_covariance, update_linearized, update_selection
+from jaxcdpr.measurements import (
+    SensorModel,
+    SensorReadings,
+    sensor_model,
+    sensor_noise,
+    sensor_slices,
+    stack_readings,
+)
 from jaxcdpr.model import measurement_indices, rest_state, transition
-from jaxcdpr.options import ObserverOptions, ObserverParams, _check_params, state_size
+from jaxcdpr.options import (
+    SENSORS,
+    ObserverOptions,
+    ObserverParams,
+    _check_params,
+    sensor_sizes,
+    state_size,
+)
 from jaxcdpr.robot import Robot
 
 __all__ = [
@@ -32,6 +62,8 @@ __all__ = [
     "FilterRun",
     "filter_init",
     "filter_step",
+    "gate_readings",
+    "gate_sensors",
     "filter_run",
     "Estimator",
     "run_from_rest",
@@ -44,10 +76,15 @@ class FilterState(NamedTuple):
     Attributes:
       mean: ``(nx,)`` ``x_{k|k-1}``.
       covariance: ``(nx, nx)`` ``P_{k|k-1}``.
+      torque: ``(n,)`` the torques of the previous sample, N m, under which the load cells
+        and the accelerometer read the next sample (SPEC section 3); NaN before the first
+        sample (which then reads under its own torques). ``None`` for an observer without
+        those sensors (nothing reads it) or a state built by hand (as NaN).
     """
 
     mean: Array
     covariance: Array
+    torque: Array | None = None
 
 
 class Estimate(NamedTuple):
@@ -59,8 +96,9 @@ class Estimate(NamedTuple):
       nis: ``()`` normalised innovation squared (zero without a measurement).
       tensions: ``(n,)`` the model's cable tensions at ``x_{k|k}`` under ``tau_k``, N.
       log_likelihood: ``()`` log-density of the observed innovation.
-      used: ``(ne,)`` 1 for each encoder reading the update used, 0 where it was missing or
-        rejected by the innovation gate (``ObserverOptions.gate``).
+      used: ``(ne + ns,)`` 1 for each reading the update used, 0 where it was missing or
+        rejected by the innovation gate (``ObserverOptions.gate``): the encoders, then the
+        components of ``opts.sensors`` in their canonical order (``(ne,)`` without them).
     """
 
     mean: Array
@@ -100,7 +138,22 @@ def filter_init(
         base = 2 * robot.num_coordinates
         raise ValueError(f"x0: expected {base} or {nx} entries, got {x0.shape}")
     pad = jnp.zeros((nx - x0.shape[-1],), x0.dtype)
-    return FilterState(jnp.concatenate([x0, pad]), params.P0)
+    return _with_torque(robot, opts, FilterState(jnp.concatenate([x0, pad]), params.P0))
+
+
+def _with_torque(robot: Robot, opts: ObserverOptions, state: FilterState) -> FilterState:
+    # An observer with the other sensors carries the previous torques (NaN: none yet).
+    if opts.sensors and state.torque is None:
+        return state._replace(torque=jnp.full((robot.n,), jnp.nan, state.mean.dtype))
+    return state
+
+
+def _reading_torque(state: FilterState, tau: Array) -> Array:
+    """The torques the sensors read under: the previous sample's, on the first sample its own
+    (``where``, not arithmetic, on the NaN: no NaN reaches a gradient)."""
+    if state.torque is None:
+        return tau
+    return jnp.where(jnp.isnan(state.torque), tau, state.torque)
 
 
 def _readings(robot: Robot, opts: ObserverOptions, theta: Array) -> Array:
@@ -131,21 +184,103 @@ def gate_readings(theta: Array, mean: Array, cov: Array, idx, R: Array, gate) ->
     return jnp.where(z2 <= gate**2, theta, jnp.nan)
 
 
-def _step_parts(robot, opts, params, state, theta, tau):
+def gate_sensors(y: Array, model: SensorModel, cov: Array, R: Array, gate) -> Array:
+    """:func:`gate_readings` for the other sensors: each component of ``y`` NaN whose
+    innovation exceeds ``gate sqrt((H P H^T)_ii + R_ii)`` at the prior (``model``: the stacked
+    prediction and Jacobian, ``R`` the stacked noise); ``gate = None``: ``y`` unchanged."""
+    if gate is None:
+        return y
+    H = model.jacobian
+    variance = jnp.sum(H * _matmul(H, cov), axis=-1) + jnp.diagonal(R)
+    z2 = (y - model.value) ** 2 / variance
+    return jnp.where(z2 <= gate**2, y, jnp.nan)
+
+
+def _update_plan(robot: Robot, opts: ObserverOptions) -> tuple[bool, tuple[tuple[str, ...], ...]]:
+    """How the other sensors are fused (static): whether the tracker (a selection of the state,
+    like the encoders) joins the encoders' update, and the groups of the others updated
+    together, each of at most ``UNROLL_COFACTOR`` components, consecutive in canonical order.
+
+    The innovation covariance of each update is then inverted by its cofactors (no LAPACK
+    call in the step, see :mod:`jaxcdpr.estimation`, and no unrolled Cholesky): measured on
+    the paper robot, four updates of 3-4 rows cost less than two of 7 (whose 7 x 7 unrolled
+    Cholesky costs about three 4-row updates)."""
+    sizes = sensor_sizes(robot)
+    ne = len(opts.encoder_indices(robot))
+    joined = "position" in opts.sensors and ne + robot.d <= UNROLL_COFACTOR
+    groups, current, size = [], [], 0
+    for name in opts.sensors:
+        if name == "position" and joined:
+            continue
+        if current and size + sizes[name] > UNROLL_COFACTOR:
+            groups.append(tuple(current))
+            current, size = [], 0
+        current.append(name)
+        size += sizes[name]
+    return joined, tuple(groups) + ((tuple(current),) if current else ())
+
+
+def _fused_update(robot, opts, params, prior: FilterState, theta, y, model) -> Update:
+    """The encoders' and the other sensors' updates: first the selection update of the
+    encoders (with the tracker, when it fits), then one linearised update per group of the
+    others (:func:`_update_plan`), each linearised at the prior: the predicted reading
+    ``h(x_prior) + H (x - x_prior)``. For independent noises that is the joint update (to
+    rounding); NIS and log-likelihoods add up to the joint ones (the innovations' chain
+    rule)."""
+    idx = measurement_indices(robot, opts)
+    slices = sensor_slices(robot, opts)
+    joined, groups = _update_plan(robot, opts)
+    if joined:
+        k = robot.num_coordinates
+        idx = idx + tuple(range(k, k + robot.d))
+        theta = jnp.concatenate([theta, y[slices["position"]]])
+        R = jax.scipy.linalg.block_diag(params.R, params.R_position)
+    else:
+        R = params.R
+    up = update_selection(prior.mean, prior.covariance, theta, idx, R)
+    nis, ll = up.nis, up.log_likelihood
+    for group in groups:
+        rows = slice(slices[group[0]].start, slices[group[-1]].stop)
+        R = jax.scipy.linalg.block_diag(*(getattr(params, f"R_{name}") for name in group))
+        H = model.jacobian[rows]
+        y_hat = model.value[rows] + _matvec(H, up.mean - prior.mean)
+        up = update_linearized(up.mean, up.covariance, y[rows], y_hat, H, R)
+        nis, ll = nis + up.nis, ll + up.log_likelihood
+    return up._replace(nis=nis, log_likelihood=ll)
+
+
+def _step_parts(robot, opts, params, state, theta, tau, y=None):
     # The one filter step; also returns the transition's Jacobian (for the smoothers).
     idx = measurement_indices(robot, opts)
     theta = gate_readings(theta, state.mean, state.covariance, idx, params.R, opts.gate)
-    up = update_selection(state.mean, state.covariance, theta, idx, params.R)
+    if opts.sensors:
+        model = sensor_model(robot, opts, params, state.mean, _reading_torque(state, tau))
+        if opts.gate is not None:
+            # sensor by sensor: each one's test is then the same program whatever the others
+            # (a column with every cell empty gives the same numbers as no column, to the bit)
+            parts = []
+            for sl, R in zip(sensor_slices(robot, opts).values(), sensor_noise(params, opts),
+                             strict=True):  # fmt: skip
+                one = SensorModel(model.value[sl], model.jacobian[sl])
+                parts.append(gate_sensors(y[sl], one, state.covariance, R, opts.gate))
+            y = jnp.concatenate(parts)
+        up = _fused_update(robot, opts, params, state, theta, y, model)
+    else:
+        up = update_selection(state.mean, state.covariance, theta, idx, params.R)
     step = transition(robot, opts, params, up.mean, tau)
     cov = predict_covariance(step.jacobian, up.covariance, params.Q)
     used = jnp.isfinite(theta).astype(cov.dtype)
+    if opts.sensors:
+        used = jnp.concatenate([used, jnp.isfinite(y).astype(cov.dtype)])
     est = Estimate(up.mean, jnp.diagonal(up.covariance), up.nis, step.tensions,
                    up.log_likelihood, used)  # fmt: skip
-    return FilterState(step.mean, cov), est, up.covariance, step.jacobian.accel_jacobian
+    torque = None if state.torque is None and not opts.sensors else tau
+    new = FilterState(step.mean, cov, torque)
+    return new, est, up.covariance, step.jacobian.accel_jacobian
 
 
-def _step(robot, opts, params, state, theta, tau):
-    return _step_parts(robot, opts, params, state, theta, tau)[:3]
+def _step(robot, opts, params, state, theta, tau, y=None):
+    return _step_parts(robot, opts, params, state, theta, tau, y)[:3]
 
 
 def filter_step(
@@ -155,19 +290,31 @@ def filter_step(
     state: FilterState,
     theta: Array,
     tau: Array,
+    sensors: SensorReadings | None = None,
 ) -> tuple[FilterState, Estimate]:
-    """One sample: update with ``theta``, estimate, predict under ``tau`` (eqs. 25-27).
+    """One sample: update with ``theta`` (and ``sensors``), estimate, predict under ``tau``
+    (eqs. 25-27).
 
     Args:
       theta: encoder angles of this sample, rad: one per encoder read (``opts.encoders``), or
         one per motor (the unread ones are ignored); NaN components are missing.
       tau: ``(n,)`` motor torques of this sample, N m, acting until the next sample.
+      sensors: readings of the other sensors of this sample
+        (:class:`~jaxcdpr.measurements.SensorReadings`, NaN components missing), for the
+        sensors of ``opts.sensors`` (a sensor not given: missing); they read under the
+        previous sample's torques (``state.torque``).
 
     Returns:
       ``(state, estimate)``: the prior of the next sample and the :class:`Estimate` of this one.
+
+    Raises:
+      ValueError: readings of a sensor not in ``opts.sensors``.
     """
-    theta = _readings(robot, opts, jnp.asarray(theta, params.R.dtype))
-    return _step(robot, opts, params, state, theta, jnp.asarray(tau, params.R.dtype))[:2]
+    dtype = params.R.dtype
+    theta = _readings(robot, opts, jnp.asarray(theta, dtype))
+    y = stack_readings(robot, opts, sensors, dtype)
+    state = _with_torque(robot, opts, state)
+    return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype), y)[:2]
 
 
 def filter_run(
@@ -178,6 +325,7 @@ def filter_run(
     thetas: Array,
     taus: Array,
     *,
+    sensors: SensorReadings | None = None,
     checkpoint: bool = False,
     covariances: bool = False,
 ) -> tuple[FilterState, FilterRun]:
@@ -186,6 +334,8 @@ def filter_run(
     Args:
       thetas: ``(T, ne)`` or ``(T, n)`` encoder angles (as :func:`filter_step`), rad.
       taus: ``(T, n)`` torques, N m.
+      sensors: the other sensors' readings stacked over the run (``(T, n)``, ``(T, d)``;
+        NaN: missing, so a sensor slower than the log is NaN between its samples).
       checkpoint: ``jax.checkpoint`` each step, so a reverse-mode gradient stores only the
         carried state per step (static).
       covariances: also return the filtered covariances ``(T, nx, nx)`` (static).
@@ -194,9 +344,7 @@ def filter_run(
       ``(state, run)``: the prior of the sample after the last (to continue with the next
       chunk of a log) and the stacked :class:`FilterRun`.
     """
-    _check_params(robot, opts, params)
-    thetas = _readings(robot, opts, jnp.asarray(thetas, params.R.dtype))
-    taus = jnp.asarray(taus, params.R.dtype)
+    thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
 
     def body(carry, inputs):
         state, est, cov = _step(robot, opts, params, carry, *inputs)
@@ -205,9 +353,20 @@ def filter_run(
         return state, (row, cov) if covariances else (row,)
 
     body = jax.checkpoint(body) if checkpoint else body
-    state, out = jax.lax.scan(body, state, (thetas, taus))
+    state, out = jax.lax.scan(body, state, inputs)
     run = FilterRun(*_unpack(out[0], state.mean.shape[-1], robot.n))
     return state, run._replace(covariances=out[1] if covariances else None)
+
+
+def _run_inputs(robot, opts, params, state, thetas, taus, sensors):
+    # The scanned inputs of a run: (thetas, taus) and the stacked readings of opts.sensors.
+    _check_params(robot, opts, params)
+    dtype = params.R.dtype
+    thetas = _readings(robot, opts, jnp.asarray(thetas, dtype))
+    taus = jnp.asarray(taus, dtype)
+    y = stack_readings(robot, opts, sensors, dtype, batch=thetas.shape[:1])
+    inputs = (thetas, taus) if y is None else (thetas, taus, y)
+    return thetas, taus, inputs, _with_torque(robot, opts, state)
 
 
 def run_from_rest(
@@ -218,6 +377,7 @@ def run_from_rest(
     thetas: Array,
     taus: Array,
     *,
+    sensors: SensorReadings | None = None,
     checkpoint: bool = False,
 ) -> FilterRun:
     """Run an observer over a whole motion that starts at rest at ``p_start`` (traceable).
@@ -226,7 +386,8 @@ def run_from_rest(
     at zero, covariance ``params.P0``). Arguments as :func:`filter_run`.
     """
     state = filter_init(model, opts, params, rest_state(model, p_start))
-    return filter_run(model, opts, params, state, thetas, taus, checkpoint=checkpoint)[1]
+    return filter_run(model, opts, params, state, thetas, taus, sensors=sensors,
+                      checkpoint=checkpoint)[1]  # fmt: skip
 
 
 def _pack(est: Estimate) -> Array:
@@ -260,12 +421,11 @@ class _Linearisation(NamedTuple):
     accel_jacobian: Array
 
 
-def _forward_pass(robot, opts, params, state, thetas, taus, *, checkpoint=False):
+def _forward_pass(robot, opts, params, state, thetas, taus, *, sensors=None, checkpoint=False):
     """:func:`filter_run` (the same ``_step``) that also returns the :class:`_Linearisation`
-    of every step: ``(state, run, linearisation)``. ``thetas`` as :func:`filter_run`."""
-    _check_params(robot, opts, params)
-    thetas = _readings(robot, opts, jnp.asarray(thetas, params.R.dtype))
-    taus = jnp.asarray(taus, params.R.dtype)
+    of every step: ``(state, run, linearisation)``. ``thetas``, ``sensors`` as
+    :func:`filter_run`."""
+    thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
 
     def body(carry, inputs):
         state, est, cov, accel_jac = _step_parts(robot, opts, params, carry, *inputs)
@@ -273,7 +433,7 @@ def _forward_pass(robot, opts, params, state, thetas, taus, *, checkpoint=False)
         return state, (est, lin)
 
     body = jax.checkpoint(body) if checkpoint else body
-    state, (est, lin) = jax.lax.scan(body, state, (thetas, taus))
+    state, (est, lin) = jax.lax.scan(body, state, inputs)
     return state, FilterRun(*est), lin
 
 
@@ -297,18 +457,46 @@ class Estimator:
         self._enc = np.asarray(opts.encoder_indices(robot))
         self._dtype = np.dtype(params.R.dtype)
         self._nx = self.state.mean.shape[-1]
+        sizes = sensor_sizes(robot)
+        self._slices = {name: (sl, sizes[name]) for name, sl in
+                        sensor_slices(robot, opts).items()}  # fmt: skip
+        self._ns = sum(sizes[name] for name in opts.sensors)
 
-        def step(state, theta, tau):
-            state, est = _step(robot, opts, params, state, theta, tau)[:2]
+        def step(state, theta, tau, *y):
+            state, est = _step(robot, opts, params, state, theta, tau, *y)[:2]
             return state, _pack(est)
 
         self._step = jax.jit(step)
 
-    def update(self, theta, tau) -> Estimate:
-        """Filter one sample (``theta`` as :func:`filter_step`; NaN: missing); returns the
-        :class:`Estimate` of this sample as NumPy arrays and keeps the prior of the next."""
+    def _sensor_row(self, sensors: SensorReadings | None) -> tuple[np.ndarray, ...]:
+        # The stacked readings of opts.sensors on the host (NaN: missing), as stack_readings.
+        sensors = SensorReadings() if sensors is None else sensors
+        for name in SENSORS:
+            if getattr(sensors, name) is not None and name not in self._slices:
+                raise ValueError(
+                    f"sensors: readings of {name!r} given, but ObserverOptions.sensors is "
+                    f"{self.opts.sensors} (add {name!r} to fuse them)"
+                )
+        if not self._slices:
+            return ()
+        y = np.full((self._ns,), np.nan, self._dtype)
+        for name, (sl, size) in self._slices.items():
+            value = getattr(sensors, name)
+            if value is not None:
+                value = np.asarray(value, self._dtype)
+                if value.shape != (size,):
+                    raise ValueError(f"sensors.{name}: expected readings of shape {(size,)}, "
+                                     f"got {value.shape}")  # fmt: skip
+                y[sl] = value
+        return (y,)
+
+    def update(self, theta, tau, sensors: SensorReadings | None = None) -> Estimate:
+        """Filter one sample (``theta``, ``sensors`` as :func:`filter_step`; NaN: missing);
+        returns the :class:`Estimate` of this sample as NumPy arrays and keeps the prior of
+        the next."""
         theta = np.asarray(theta, self._dtype)
         if theta.shape[-1] != len(self._enc):
             theta = theta[self._enc] if theta.shape[-1] == self.robot.n else theta
-        self.state, row = self._step(self.state, theta, np.asarray(tau, self._dtype))
+        y = self._sensor_row(sensors)
+        self.state, row = self._step(self.state, theta, np.asarray(tau, self._dtype), *y)
         return _unpack(np.asarray(row), self._nx, self.robot.n)

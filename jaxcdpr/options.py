@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jaxcdpr._linalg import spd_solve
 from jaxcdpr.formulations import (
     PENALTY,
     UDWADIA_KALABA,
@@ -26,7 +27,8 @@ from jaxcdpr.formulations import (
     Formulation,
     PenaltyParams,
 )
-from jaxcdpr.robot import Robot
+from jaxcdpr.kinematics import unit_vectors
+from jaxcdpr.robot import Robot, SensorNoise
 from jaxcdpr.sensors import encoder_quantum, quantization_variance
 
 __all__ = [
@@ -41,18 +43,34 @@ __all__ = [
     "workspace_length",
     "unmodelled_acceleration",
     "augmentation_size",
+    "augmentation_parts",
+    "augmentation_names",
+    "augmentation_units",
+    "holding_torques",
     "state_size",
     "OBSERVER_NAMES",
     "options_for",
+    "SENSORS",
+    "sensor_sizes",
 ]
 
 #: The formulations an observer may be built on, by name.
 FORMULATIONS = ("penalty", "udwadia_kalaba")
-#: What an observer may estimate besides ``[qd; q]``: a payload mass offset (kg, one entry) or
-#: a constant external force on the end-effector (N, ``d`` entries).
-AUGMENTATIONS = ("none", "payload", "force")
+#: What an observer may estimate besides ``[qd; q]``: a payload mass offset (kg, one entry), a
+#: constant external force on the end-effector (N, ``d`` entries), a torque offset on each
+#: winch (N m, ``n`` entries: friction, motor-constant error) or corrections to each winch's
+#: Coulomb and viscous friction coefficients (``2 n`` entries, N m and N m s/rad) or offsets
+#: of each cable's length at zero reading ``l0`` (``n`` entries, m: a calibration error of
+#: the exit points or ``home``, a cable that slipped on its drum). Parts combine with commas
+#: (``"payload,friction"``), in this order in the state.
+AUGMENTATIONS = ("none", "payload", "force", "torque-bias", "friction", "cable-length")
 #: The observers by the names the paper and the command line use.
 OBSERVER_NAMES = ("EKF-P", "EKF-UK")
+#: The sensors an observer may fuse besides the encoders (SPEC section 3), in the canonical
+#: order of ``ObserverOptions.sensors`` and of the stacked measurement: load cells (cable
+#: tensions, N), an accelerometer (the end-effector's specific force ``pdd - g``, m/s^2) and a
+#: position tracker (the end-effector's position, m). See :mod:`jaxcdpr.measurements`.
+SENSORS = ("tension", "acceleration", "position")
 
 # The SPEC's starting Q for the paper robot at dt = 1 ms, written as dimensionless design numbers
 # so that it carries over to any robot and sample time (see unmodelled_acceleration):
@@ -69,6 +87,23 @@ ANGLE_RATIO = 0.05
 # Random-walk variance per step and prior variance of the augmented entries.
 Q_PAYLOAD, P0_PAYLOAD = 1e-8, 0.25  # kg^2
 Q_FORCE, P0_FORCE = 1e-6, 4.0  # N^2
+# Torque offsets and friction coefficients, in units of the robot's holding torques
+# (holding_torques): prior sd of either; the time over which a torque offset may change by its
+# prior sd, and over which the friction coefficients may (they are constants to the model).
+# Measured on a held-out 2 s friction log of the paper robot (velocity RMS, mm/s, for a bias
+# time of 0.1 / 1 / 3 / 10 s): 5.8 / 3.7 / 3.2 / 3.2 with friction, 6.2 / 3.8 / 3.1 / 2.7
+# without (plain EKF-P 1.9); friction drift 10 / 100 s: 1.89 / 1.77 with friction.
+TORQUE_PRIOR_RATIO = 0.25
+TORQUE_BIAS_TIME = 3.0  # s
+FRICTION_DRIFT_TIME = 100.0  # s
+# The winch speed that relates the viscous to the Coulomb prior: a cable moving at
+# VISCOUS_SPEED_RATIO sqrt(|g| L) (0.38 m/s on the paper robot, its fast moves).
+VISCOUS_SPEED_RATIO = 0.1
+# Cable-length offsets: prior sd as a fraction of the robot's size (workspace_length: 15 mm on
+# the paper robot, three times the 5 mm exit-point errors of the calibration benchmark), a
+# constant to the model (random walk over CALIBRATION_DRIFT_TIME).
+LENGTH_PRIOR_RATIO = 0.01
+CALIBRATION_DRIFT_TIME = 100.0  # s
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,10 +119,17 @@ class ObserverOptions:
       uk_method: EKF-UK's ``B^+``: ``"cholesky"`` (``B^T (B B^T)^-1``, equal while every cable
         is taut, analytic Jacobian) or ``"pinv"`` (the paper's SVD pseudoinverse).
       encoders: ``None`` (every motor) or a tuple of the 0-based motors that carry an encoder.
-      augment: ``"none"``, ``"payload"`` or ``"force"`` (:data:`AUGMENTATIONS`).
+      augment: ``"none"`` or one or more of ``"payload"``, ``"force"``, ``"torque-bias"``,
+        ``"friction"`` joined by commas (:data:`AUGMENTATIONS`); kept in that canonical order.
       gate: innovation gate in standard deviations per encoder (``None``: every reading is
         used): a reading whose innovation exceeds ``gate sqrt(P_ii + R_ii)`` is treated as
         missing (:func:`jaxcdpr.filtering.gate_readings`; ``jaxcdpr estimate`` uses 5).
+        It applies per component to the other sensors too.
+      sensors: the sensors fused besides the encoders, a tuple of names of :data:`SENSORS`
+        (or one comma-separated string), kept in that canonical order; ``()``: encoders only.
+        Each needs its noise in ``ObserverParams`` (``R_tension``, ``R_acceleration``,
+        ``R_position``; :func:`default_params` takes them from a
+        :class:`~jaxcdpr.robot.SensorNoise`).
     """
 
     formulation: str | Formulation = "penalty"
@@ -96,6 +138,7 @@ class ObserverOptions:
     encoders: tuple[int, ...] | None = None
     augment: str = "none"
     gate: float | None = None
+    sensors: tuple[str, ...] = ()
 
     def __post_init__(self):
         if not isinstance(self.formulation, Formulation) and self.formulation not in FORMULATIONS:
@@ -112,13 +155,13 @@ class ObserverOptions:
         if self.gate is not None and not (float(self.gate) > 0 and math.isfinite(self.gate)):
             raise ValueError(f"gate: expected a positive number of standard deviations or None, "
                              f"got {self.gate!r}")  # fmt: skip
-        if self.augment not in AUGMENTATIONS:
-            raise ValueError(f"augment: expected one of {AUGMENTATIONS}, got {self.augment!r}")
+        object.__setattr__(self, "augment", ",".join(augmentation_parts(self.augment)) or "none")
         if self.encoders is not None:
             enc = tuple(int(i) for i in self.encoders)
             if not enc or len(set(enc)) != len(enc) or min(enc) < 0:
                 raise ValueError(f"encoders: expected distinct 0-based motors, got {enc}")
             object.__setattr__(self, "encoders", enc)
+        object.__setattr__(self, "sensors", _canonical_sensors(self.sensors))
 
     @property
     def model(self) -> Formulation:
@@ -145,6 +188,24 @@ class ObserverOptions:
         return enc
 
 
+def _canonical_sensors(sensors) -> tuple[str, ...]:
+    """``sensors`` as a tuple of distinct names of :data:`SENSORS` in canonical order."""
+    names = sensors.split(",") if isinstance(sensors, str) else sensors
+    try:
+        names = [str(s).strip() for s in names if str(s).strip()]
+    except TypeError:
+        names = None
+    if names is None or any(s not in SENSORS for s in names) or len(set(names)) != len(names):
+        raise ValueError(f"sensors: expected distinct names of {SENSORS}, got {sensors!r}")
+    return tuple(s for s in SENSORS if s in names)
+
+
+def sensor_sizes(robot: Robot) -> dict[str, int]:
+    """Components of each sensor of :data:`SENSORS`: ``n`` load cells, ``d`` axes of the
+    accelerometer and of the tracker."""
+    return {"tension": robot.n, "acceleration": robot.d, "position": robot.d}
+
+
 def options_for(name: str, **kwargs) -> ObserverOptions:
     """:class:`ObserverOptions` of observer ``"EKF-P"`` or ``"EKF-UK"`` (other fields as given)."""
     if name not in OBSERVER_NAMES:
@@ -165,6 +226,10 @@ class ObserverParams:
       R: ``(ne, ne)`` encoder noise, rad^2, over the encoders read.
       P0: ``(nx, nx)`` covariance of the initial state.
       dt: ``()`` sample time, s.
+      R_tension: ``(n, n)`` load-cell noise, N^2; ``None`` without load cells
+        (``ObserverOptions.sensors``).
+      R_acceleration: ``(d, d)`` accelerometer noise, (m/s^2)^2; ``None`` without.
+      R_position: ``(d, d)`` position-tracker noise, m^2; ``None`` without.
     """
 
     formulation: PenaltyParams | BaumgarteParams
@@ -172,14 +237,66 @@ class ObserverParams:
     R: Array
     P0: Array
     dt: Array
+    R_tension: Array | None = None
+    R_acceleration: Array | None = None
+    R_position: Array | None = None
+
+
+def augmentation_parts(augment: str) -> tuple[str, ...]:
+    """The parts of an ``augment`` string in canonical order: ``"friction,payload"`` ->
+    ``("payload", "friction")``; ``"none"`` -> ``()``. Raises ValueError for an unknown or
+    repeated part."""
+    if not isinstance(augment, str):
+        raise ValueError(f"augment: expected a string such as 'payload,friction', got {augment!r}")
+    parts = [p.strip() for p in augment.split(",")]
+    if parts == ["none"]:
+        return ()
+    known = AUGMENTATIONS[1:]
+    bad = [p for p in parts if p not in known]
+    if bad or len(set(parts)) != len(parts):
+        raise ValueError(
+            f"augment: expected 'none' or distinct parts of {known} joined by commas, got "
+            f"{augment!r}"
+        )
+    return tuple(p for p in known if p in parts)
+
+
+def _part_size(robot: Robot, part: str) -> int:
+    sizes = {"payload": 1, "force": robot.d, "torque-bias": robot.n, "friction": 2 * robot.n,
+             "cable-length": robot.n}  # fmt: skip
+    return sizes[part]
 
 
 def augmentation_size(robot: Robot, augment: str) -> int:
-    """Extra state entries: 0 (``"none"``), 1 (``"payload"``, kg) or ``d`` (``"force"``, N)."""
-    sizes = {"none": 0, "payload": 1, "force": robot.d}
-    if augment not in sizes:
-        raise ValueError(f"augment: expected one of {AUGMENTATIONS}, got {augment!r}")
-    return sizes[augment]
+    """Extra state entries: 1 for ``"payload"`` (kg), ``d`` for ``"force"`` (N), ``n`` for
+    ``"torque-bias"`` (N m), ``2 n`` for ``"friction"``, ``n`` for ``"cable-length"`` (m),
+    summed over the parts."""
+    return sum(_part_size(robot, p) for p in augmentation_parts(augment))
+
+
+def augmentation_names(robot: Robot, augment: str) -> tuple[str, ...]:
+    """Names of the augmented entries, in state order (the estimate file's columns):
+    ``payload``; ``force_x ..``; ``torque_bias_1 ..``; ``dfriction_coulomb_1 ..,
+    dfriction_viscous_1 ..`` (corrections to the robot's coefficients, as ``payload`` is one
+    to its mass); ``dl0_1 ..`` (corrections to the cable lengths at zero reading)."""
+    cables = range(1, robot.n + 1)
+    names = {
+        "payload": ["payload"],
+        "force": [f"force_{a}" for a in "xyz"[: robot.d]],
+        "torque-bias": [f"torque_bias_{i}" for i in cables],
+        "friction": [f"dfriction_coulomb_{i}" for i in cables]
+        + [f"dfriction_viscous_{i}" for i in cables],
+        "cable-length": [f"dl0_{i}" for i in cables],
+    }
+    return tuple(n for p in augmentation_parts(augment) for n in names[p])
+
+
+def augmentation_units(robot: Robot, augment: str) -> tuple[str, ...]:
+    """Units of the augmented entries, as :func:`augmentation_names`."""
+    units = {"payload": ["kg"], "force": ["N"] * robot.d, "torque-bias": ["N m"] * robot.n,
+             "friction": ["N m"] * robot.n + ["N m s/rad"] * robot.n,
+             "cable-length": ["m"] * robot.n}  # fmt: skip
+    return tuple(u for p in augmentation_parts(augment) for u in units[p])
 
 
 def state_size(robot: Robot, opts: ObserverOptions) -> int:
@@ -266,11 +383,40 @@ def initial_covariance(robot: Robot) -> Array:
     return jnp.diag(diag)
 
 
-def _augmentation_variances(robot: Robot, augment: str) -> tuple[Array, Array]:
-    k = augmentation_size(robot, augment)
-    q, p = (Q_PAYLOAD, P0_PAYLOAD) if augment == "payload" else (Q_FORCE, P0_FORCE)
+def holding_torques(robot: Robot) -> Array:
+    """Torques ``r_i T_i`` that hold the robot at rest at ``robot.home``, ``(n,)``, N m: the
+    least-squares (minimum-norm) cable tensions ``T = U (U^T U)^-1 w`` that balance the
+    weight and external force ``w = m g + F`` (``sum_i T_i u_i = w``, ``U`` the ``(n, d)``
+    unit vectors from exit point to mass; 0.6 N m on the paper robot, whose planner's tension
+    distribution holds about 0.8 N m). The scale of the torque augmentations' priors."""
+    u = unit_vectors(robot, robot.home)  # (n, d), exit point -> mass
+    weight = robot.mass * robot.gravity + robot.external_force
+    tensions = u @ spd_solve(u.T @ u, weight)
+    return robot.winch_radius * jnp.abs(tensions)
+
+
+def _augmentation_variances(robot: Robot, augment: str, dt) -> tuple[Array, Array]:
+    """Per-step random-walk variances and prior variances of the augmented entries."""
     dtype = robot.mass.dtype
-    return jnp.full((k,), q, dtype), jnp.full((k,), p, dtype)
+    torque = TORQUE_PRIOR_RATIO * holding_torques(robot)  # prior sd, N m
+    speed = VISCOUS_SPEED_RATIO * jnp.sqrt(
+        jnp.linalg.norm(robot.gravity) * workspace_length(robot)
+    ) / robot.winch_radius  # fmt: skip
+    length = jnp.full((robot.n,), LENGTH_PRIOR_RATIO * workspace_length(robot), dtype)
+    parts = {
+        "payload": (jnp.full((1,), Q_PAYLOAD, dtype), jnp.full((1,), P0_PAYLOAD, dtype)),
+        "force": (jnp.full((robot.d,), Q_FORCE, dtype), jnp.full((robot.d,), P0_FORCE, dtype)),
+        "torque-bias": (torque**2 * dt / TORQUE_BIAS_TIME, torque**2),
+        "friction": (
+            jnp.concatenate([torque, torque / speed]) ** 2 * dt / FRICTION_DRIFT_TIME,
+            jnp.concatenate([torque, torque / speed]) ** 2,
+        ),
+        "cable-length": (length**2 * dt / CALIBRATION_DRIFT_TIME, length**2),
+    }
+    chosen = [parts[p] for p in augmentation_parts(augment)]
+    q = jnp.concatenate([jnp.zeros((0,), dtype)] + [c[0] for c in chosen])
+    p0 = jnp.concatenate([jnp.zeros((0,), dtype)] + [c[1] for c in chosen])
+    return q.astype(dtype), p0.astype(dtype)
 
 
 def default_params(
@@ -282,6 +428,7 @@ def default_params(
     q_diag=None,
     r_diag=None,
     P0=None,
+    sensor_noise: SensorNoise | None = None,
 ) -> ObserverParams:
     """Parameters of an observer of ``robot`` at sample time ``dt``, derived from the robot.
 
@@ -290,11 +437,23 @@ def default_params(
     :func:`initial_covariance` (a start located by forward kinematics), the formulation's
     defaults (``alpha = 1e5, xi = 1, omega = 50``; ``chi = phi = 50``), and for an augmented
     observer random-walk and prior variances of ``1e-8`` and ``0.25`` kg^2 (payload) or
-    ``1e-6`` and ``4`` N^2 (force) per entry.
+    ``1e-6`` and ``4`` N^2 (force) per entry; for torque offsets and Coulomb coefficients a
+    prior sd of a quarter of the robot's :func:`holding_torques` that a torque offset may move
+    in 3 s (``TORQUE_BIAS_TIME``) and a friction coefficient in 100 s
+    (``FRICTION_DRIFT_TIME``), the viscous coefficients that over a fast winch speed; for
+    cable-length offsets a prior sd of 1 % of :func:`workspace_length`, drifting over 100 s.
 
     Args:
       formulation, q_diag, r_diag, P0: given values instead of the defaults (``q_diag`` on
         ``[qd; q]`` only, ``P0`` on ``[qd; q]`` or the whole state).
+      sensor_noise: the standard deviations of the other sensors (a
+        :class:`~jaxcdpr.robot.SensorNoise`, e.g. :func:`jaxcdpr.robot.load_sensor_noise`):
+        ``R_tension``, ``R_acceleration``, ``R_position`` are their squares on the diagonal,
+        for the sensors in ``opts.sensors`` (the others stay ``None``).
+
+    Raises:
+      ValueError: a sensor of ``opts.sensors`` without its noise, naming the key (e.g.
+        ``sensors.tension_sd``), or a noise of the wrong length or not positive.
     """
     dtype = robot.mass.dtype
     dt = jnp.asarray(dt, dtype)
@@ -311,7 +470,7 @@ def default_params(
         raise ValueError(f"q_diag: expected {base} values for this robot, got {q.shape[0]}")
     if r.shape != (len(enc),):
         raise ValueError(f"r_diag: expected {len(enc)} values (one per encoder), got {r.shape}")
-    q_aug, p_aug = _augmentation_variances(robot, opts.augment)
+    q_aug, p_aug = _augmentation_variances(robot, opts.augment, dt)
     P0 = initial_covariance(robot) if P0 is None else jnp.asarray(P0, dtype)
     if P0.shape[0] == base and q_aug.shape[0]:
         P0 = jax.scipy.linalg.block_diag(P0, jnp.diag(p_aug))
@@ -319,7 +478,38 @@ def default_params(
     if P0.shape != (size, size):
         raise ValueError(f"P0: expected ({base}, {base}) or ({size}, {size}), got {P0.shape}")
     Q = jnp.diag(jnp.concatenate([q, q_aug]))
-    return ObserverParams(formulation, Q, jnp.diag(r), P0, dt)
+    noise = _sensor_variances(robot, opts, sensor_noise, dtype)
+    return ObserverParams(formulation, Q, jnp.diag(r), P0, dt, **noise)
+
+
+#: The ``SensorNoise`` field (robot file key under ``[sensors]``) of each sensor's noise.
+_NOISE_KEYS = {"tension": "tension_sd", "acceleration": "acceleration_sd",
+               "position": "position_sd"}  # fmt: skip
+_NOISE_UNITS = {"tension": "N", "acceleration": "m/s^2", "position": "m"}
+
+
+def _sensor_variances(robot, opts, noise, dtype) -> dict[str, Array]:
+    """``{"R_tension": diag(sd^2), ...}`` for the sensors of ``opts.sensors``."""
+    out = {}
+    sizes = sensor_sizes(robot)
+    for name in opts.sensors:
+        key = _NOISE_KEYS[name]
+        sd = None if noise is None else getattr(noise, key)
+        if sd is None:
+            raise ValueError(
+                f"sensors.{key}: ObserverOptions.sensors has {name!r} but no noise was given "
+                f"for it (default_params(..., sensor_noise=SensorNoise({key}=...)), "
+                f"{_NOISE_UNITS[name]})"
+            )
+        sd = np.broadcast_to(np.asarray(sd, float), (sizes[name],)) if np.ndim(sd) == 0 else sd
+        sd = np.asarray(sd, float)
+        if sd.shape != (sizes[name],) or not np.all(np.isfinite(sd)) or not np.all(sd > 0):
+            raise ValueError(
+                f"sensors.{key}: expected {sizes[name]} positive standard deviations "
+                f"({_NOISE_UNITS[name]}), got {sd.tolist()}"
+            )
+        out[f"R_{name}"] = jnp.diag(jnp.asarray(sd**2, dtype))
+    return out
 
 
 def _check_params(robot: Robot, opts: ObserverOptions, params: ObserverParams) -> None:
@@ -331,6 +521,14 @@ def _check_params(robot: Robot, opts: ObserverOptions, params: ObserverParams) -
             raise ValueError(
                 f"ObserverParams.{key}: expected shape {shape} for this robot and options, got "
                 f"{tuple(np.shape(value))}"
+            )
+    for name, size in sensor_sizes(robot).items():
+        value = getattr(params, f"R_{name}")
+        if name in opts.sensors and (value is None or tuple(np.shape(value))[-2:] != (size, size)):
+            shape = None if value is None else tuple(np.shape(value))
+            raise ValueError(
+                f"ObserverParams.R_{name}: expected shape {(size, size)} (ObserverOptions.sensors "
+                f"has {name!r}), got {shape}"
             )
     expected = PenaltyParams if opts.name == "EKF-P" else BaumgarteParams
     if isinstance(opts.formulation, str) and not isinstance(params.formulation, expected):

@@ -472,7 +472,7 @@ def _identify(args) -> int:
     from jaxcdpr.identify import IDENTIFIABLE, identify
     from jaxcdpr.logs import read_log
     from jaxcdpr.metrics import coordinate_names
-    from jaxcdpr.robot import load_robot, robot_to_toml
+    from jaxcdpr.robot import load_robot, load_sensor_noise, robot_to_toml
     from jaxcdpr.studies import read_truth
 
     what = [w.strip() for w in args.what.split(",") if w.strip()]
@@ -533,7 +533,8 @@ def _identify(args) -> int:
         f"Identified by jaxcdpr identify from {args.robot} and {args.log}\n"
         f"(what: {', '.join(what)}; loss: {loss}; held out: {args.validation:g}{kept})."
     )
-    text = robot_to_toml(res.robot, comment=comment)
+    # The file's [sensors] table is kept (the robot does not hold it).
+    text = robot_to_toml(res.robot, comment=comment, sensors=load_sensor_noise(args.robot))
     Path(args.save).parent.mkdir(parents=True, exist_ok=True)
     Path(args.save).write_text(text, encoding="utf-8")
     print(f"Robot saved to {args.save} (use with estimate --robot {args.save}).")

@@ -5,9 +5,9 @@ list, a payload, worn radii, exit points measured off) the innovations show it. 
 whole filter run is differentiated with respect to the robot's physical leaves (friction,
 mass, motor inertias, winch radii, exit points) and those are fitted by optax (L-BFGS by
 default), the observer itself (EKF-P, its default parameters from the initial robot) held
-fixed but for a second stage that sharpens its process noise. Loss: the innovations' negative log-likelihood (no ground truth needed), or with a
-reference trajectory the squared position/velocity error in the units of
-:func:`jaxcdpr.tuning.loss_scales`.
+fixed but for a second stage that sharpens its process noise. Loss: the innovations' negative
+log-likelihood (no ground truth needed), or with a reference trajectory the squared
+position/velocity error in the units of :func:`jaxcdpr.tuning.loss_scales`.
 
 The log's tail is held out and reported before and after; each parameter gets an
 approximate standard deviation from the curvature of the loss at the optimum, and a

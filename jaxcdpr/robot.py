@@ -681,7 +681,9 @@ def _toml_list(values, key: str) -> str:
     return "[" + ", ".join(_toml_float(v, key) for v in np.asarray(values).ravel()) + "]"
 
 
-def robot_to_toml(robot: Robot, *, comment: str | None = None) -> str:
+def robot_to_toml(
+    robot: Robot, *, comment: str | None = None, sensors: SensorNoise | None = None
+) -> str:
     """A robot description file (TOML, SPEC section 3) that :func:`load_robot` reads back as
     ``robot``, every number to the last bit.
 
@@ -695,6 +697,8 @@ def robot_to_toml(robot: Robot, *, comment: str | None = None) -> str:
       robot: one robot (not a batch), with no ``external_force`` (a robot file cannot hold
         one: it comes from an observer or :func:`scale_masses`).
       comment: lines written as ``#`` comments at the top.
+      sensors: the ``[sensors]`` table to write (e.g. :func:`load_sensor_noise` of the file
+        ``robot`` came from; a robot does not hold it); none if ``None`` or empty.
 
     Raises:
       ValueError: for a batched robot, an external force, non-integer counts per revolution
@@ -734,11 +738,23 @@ def robot_to_toml(robot: Robot, *, comment: str | None = None) -> str:
         ]
         lines += ["", "[[cables]]"]
         lines += [f"{k} = {v}" + (f"  # {unit}" if unit else "") for k, v, unit in cable]
+    noise = {} if sensors is None else {k: getattr(sensors, k) for k in _SENSOR_KEYS}
+    noise = {k: v for k, v in noise.items() if v is not None}
+    if noise:
+        lines += ["", "[sensors]"]
+        lines += [f"{k} = {_toml_list(v, 'sensors.' + k)}  # {_SENSOR_KEYS[k][0]}"
+                  for k, v in noise.items()]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
-def save_robot(robot: Robot, path: str | os.PathLike, *, comment: str | None = None) -> None:
+def save_robot(
+    robot: Robot,
+    path: str | os.PathLike,
+    *,
+    comment: str | None = None,
+    sensors: SensorNoise | None = None,
+) -> None:
     """Write ``robot`` as a robot description file (:func:`robot_to_toml`; the whole text is
-    checked before anything is written)."""
-    text = robot_to_toml(robot, comment=comment)
+    made before anything is written)."""
+    text = robot_to_toml(robot, comment=comment, sensors=sensors)
     pathlib.Path(path).write_text(text, encoding="utf-8")

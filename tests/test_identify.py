@@ -17,7 +17,15 @@ from jaxcdpr.cli import main
 from jaxcdpr.identify import IDENTIFIABLE, parameter_names
 from jaxcdpr.logs import write_log
 from jaxcdpr.options import ObserverOptions, default_params
-from jaxcdpr.robot import load_robot, make_robot, paper_robot, robot_to_toml, save_robot
+from jaxcdpr.robot import (
+    SensorNoise,
+    load_robot,
+    load_sensor_noise,
+    make_robot,
+    paper_robot,
+    robot_to_toml,
+    save_robot,
+)
 
 identify_module = sys.modules["jaxcdpr.identify"]  # (cd.identify is the function)
 
@@ -213,6 +221,11 @@ def test_robot_file_round_trip(tmp_path):
         back = load_robot(path)
         assert _leaves_equal(robot, back), robot.name  # every leaf to the last bit
         assert path.read_text().startswith("# a comment\n# of two lines\n")
+    # The [sensors] table, which the robot does not hold, is written when given.
+    noise = SensorNoise(tension_sd=(0.1, 0.2, 0.3), position_sd=(1e-3, 2e-3))
+    save_robot(odd, tmp_path / "s.toml", sensors=noise)
+    assert load_sensor_noise(tmp_path / "s.toml") == noise
+    assert _leaves_equal(load_robot(tmp_path / "s.toml"), odd)
     with pytest.raises(ValueError, match="external_force"):
         robot_to_toml(cd.robot.scale_masses(paper_robot(), 1.1, 1.0))
 

@@ -965,7 +965,7 @@ def _parser() -> argparse.ArgumentParser:
     idn.add_argument("--validation", type=POSITIVE, default=0.3,
                      help="fraction of the log held out at its end")  # fmt: skip
     idn.add_argument("--steps", type=NON_NEGATIVE_INT, default=50,
-                     help="L-BFGS iterations at most (it stops when converged)")  # fmt: skip
+                     help="L-BFGS iterations at most per stage (stops when converged)")  # fmt: skip
     idn.add_argument("--save", required=True, metavar="OUT.toml",
                      help="where the identified robot file goes")  # fmt: skip
     idn.add_argument("--json", metavar="FILE", help="write machine-readable results here")

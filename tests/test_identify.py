@@ -3,7 +3,9 @@ exact gradients, refusal of what a log does not inform, the robot file writer, t
 
 import dataclasses
 import json
+import subprocess
 import sys
+import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +17,15 @@ from jaxcdpr.cli import main
 from jaxcdpr.identify import IDENTIFIABLE, parameter_names
 from jaxcdpr.logs import write_log
 from jaxcdpr.options import ObserverOptions, default_params
-from jaxcdpr.robot import load_robot, make_robot, paper_robot, robot_to_toml, save_robot
+from jaxcdpr.robot import (
+    SensorNoise,
+    load_robot,
+    load_sensor_noise,
+    make_robot,
+    paper_robot,
+    robot_to_toml,
+    save_robot,
+)
 
 identify_module = sys.modules["jaxcdpr.identify"]  # (cd.identify is the function)
 
@@ -141,6 +151,33 @@ def test_loss_gradient_matches_central_differences(logs, loss):
     assert np.all(np.isfinite(grad))
 
 
+def test_float32_hessian_through_the_filter_is_finite():
+    # jax.hessian (forward over reverse) of a filter run inside lax.scan once met the raw
+    # cofactor inverse of the innovation covariance (det ~1e-20: 1 / det^2 overflows float32):
+    # NaN. The library must still run in float32.
+    script = textwrap.dedent("""
+        import dataclasses
+        import jax, jax.numpy as jnp
+        import jaxcdpr as cd
+        robot = cd.paper_robot()
+        opts = cd.ObserverOptions()
+        params = cd.default_params(robot, opts, 2e-3)
+        thetas, taus = jnp.full((3, 4), 1e-3), jnp.full((3, 4), -0.8)
+        def nll(z):
+            model = dataclasses.replace(robot, friction_viscous=z)
+            run = cd.filtering.run_from_rest(model, opts, params, jnp.asarray(cd.PAPER_START),
+                                             thetas, taus)
+            return -jnp.sum(run.log_likelihood)
+        h = jax.hessian(nll)(jnp.full(4, 0.01))
+        assert not jax.config.jax_enable_x64 and h.dtype == jnp.float32
+        assert bool(jnp.all(jnp.isfinite(h))), h
+        print("ok")
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr
+
+
 def test_parameter_names_and_bad_arguments(logs):
     robot, _, runs = logs
     names = parameter_names(robot, ["exit-points", "radius", "mass"])
@@ -184,6 +221,11 @@ def test_robot_file_round_trip(tmp_path):
         back = load_robot(path)
         assert _leaves_equal(robot, back), robot.name  # every leaf to the last bit
         assert path.read_text().startswith("# a comment\n# of two lines\n")
+    # The [sensors] table, which the robot does not hold, is written when given.
+    noise = SensorNoise(tension_sd=(0.1, 0.2, 0.3), position_sd=(1e-3, 2e-3))
+    save_robot(odd, tmp_path / "s.toml", sensors=noise)
+    assert load_sensor_noise(tmp_path / "s.toml") == noise
+    assert _leaves_equal(load_robot(tmp_path / "s.toml"), odd)
     with pytest.raises(ValueError, match="external_force"):
         robot_to_toml(cd.robot.scale_masses(paper_robot(), 1.1, 1.0))
 

@@ -6,13 +6,15 @@ Standalone: ``python benchmarks/friction.py [--out DIR]`` writes ``DIR/friction.
 The "real system" is the paper robot with winch friction unknown to the planner and to the
 observers' robot file: Coulomb ``COULOMB`` N m (15 % of the ~0.8 N m the planner's tension
 distribution holds) and viscous ``VISCOUS`` N m s/rad on every winch. Two logs are simulated,
-encoders and torques only, at 1 kHz: the paper's motion (``PAPER_START -> PAPER_END``, 2 s;
-``identify`` fits on it) and a held-out motion (``PAPER_START -> VALIDATION_END``, 2 s; every
-figure of the table is on it). Observers: EKF-P with the defaults derived from the robot
+encoders and torques only, at 1 kHz: a held-out motion (``PAPER_START -> VALIDATION_END``,
+2 s; every figure of the table is on it) and two training logs for ``identify``: a 3-leg log
+(rest to rest through ``PAPER_START + (0.15, 0, 0.1)`` and ``+ (0.15, 0.15, 0)`` m and back,
+2 s: every cable pays out and reels in) and the paper's straight line (``PAPER_START ->
+PAPER_END``, 2 s). Observers: EKF-P with the defaults derived from the robot
 (``default_params``), started at rest at ``PAPER_START``, on the friction-free file, with
-each augmentation; the same plain observer with the friction-free log (reference); and, when
-:func:`jaxcdpr.identify` is available, the plain observer on the robot that ``identify`` fitted
-to the paper-motion log (``what=("friction",)``, likelihood of the innovations).
+each augmentation; the same plain observer with the friction-free log (reference); and the
+plain observer on the robot that :func:`jaxcdpr.identify` fitted to each training log
+(``what=("friction",)``, likelihood of the innovations, its default held-out tail).
 
 Columns: velocity RMS over the three axes (m/s), its gain over filtered forward kinematics (the
 paper's 15 Hz baseline, same log), tension RMS against the true tensions (N), mean NIS (4
@@ -33,6 +35,7 @@ import numpy as np
 
 from jaxcdpr.baselines import forward_kinematics_baseline
 from jaxcdpr.filtering import run_from_rest
+from jaxcdpr.identify import identify
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.options import default_params, options_for
 from jaxcdpr.paper import VALIDATION_END
@@ -52,9 +55,9 @@ def with_friction(robot, coulomb=COULOMB, viscous=VISCOUS):
                                friction_viscous=jnp.full(n, viscous))  # fmt: skip
 
 
-def simulate_log(robot, end):
+def simulate_log(robot, end=None, plan=None):
     """The "real system" ``robot`` along the planned (friction-free) motion to ``end``."""
-    plan = plan_motion(paper_robot(), PAPER_START, end, DURATION, DT)
+    plan = plan_motion(paper_robot(), PAPER_START, end, DURATION, DT) if plan is None else plan
     log = jax.jit(simulate, static_argnames="dt")(robot, plan, dt=DT)
     check_taut(log)
     return log
@@ -77,12 +80,18 @@ def score(model, log, augment="none"):
             "final_augmented": np.asarray(run.means[-1, k:]).round(4).tolist()}  # fmt: skip
 
 
+def legs(robot, offsets, duration):
+    """Rest-to-rest legs through ``PAPER_START + offsets`` in ``duration`` s, one plan."""
+    points = [np.asarray(PAPER_START) + np.asarray(o) for o in offsets]
+    leg = duration / (len(points) - 1)
+    plans = [plan_motion(robot, a, b, leg, DT) for a, b in zip(points, points[1:], strict=False)]
+    plan = jax.tree.map(lambda *xs: jnp.concatenate([xs[0]] + [x[1:] for x in xs[1:]]), *plans)
+    t = jnp.arange(plan.tau.shape[0]) * DT
+    return plan._replace(trajectory=plan.trajectory._replace(t=t))
+
+
 def identified_robot(robot, log):
-    """The robot :func:`jaxcdpr.identify` fits to ``log`` (friction), or ``None`` if absent."""
-    try:
-        from jaxcdpr.identify import identify
-    except ImportError:
-        return None, None
+    """The robot :func:`jaxcdpr.identify` fits (friction) to ``log``, and the seconds taken."""
     start = time.perf_counter()
     result = identify(robot, log.theta_measured, log.tau, DT, what=("friction",))
     return result, time.perf_counter() - start
@@ -102,10 +111,14 @@ def main(argv=None) -> int:
         label = "plain EKF-P" if augment == "none" else f"--estimate {augment}"
         rows[f"with friction, {label}"] = score(nominal, held_out, augment)
     rows["with friction, true friction in the model"] = score(true, held_out)
-    fitted, seconds = identified_robot(nominal, simulate_log(true, PAPER_END))
-    if fitted is not None:
-        rows["with friction, after identify (paper motion)"] = score(fitted.robot, held_out)
-        rows["with friction, after identify (paper motion)"]["identify_seconds"] = seconds
+    three_legs = legs(nominal, ((0, 0, 0), (0.15, 0, 0.1), (0.15, 0.15, 0), (0, 0, 0)), DURATION)
+    for name, log in (("3-leg log", simulate_log(true, plan=three_legs)),
+                      ("straight line", simulate_log(true, PAPER_END))):  # fmt: skip
+        fitted, seconds = identified_robot(nominal, log)
+        row = score(fitted.robot, held_out)
+        row["identify_seconds"] = seconds
+        row["identified"] = {k: round(v.after, 4) for k, v in fitted.parameters.items()}
+        rows[f"with friction, after identify ({name})"] = row
     out = {"coulomb": COULOMB, "viscous": VISCOUS, "dt": DT, "duration": DURATION,
            "rows": rows, "seconds": time.perf_counter() - start}  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)

@@ -103,6 +103,8 @@ def spatial_log(tmp_path_factory):
     return log, truth
 
 
+# CI time: tune --log with truth and its CLI run below; the NLL loss in test_tuning.
+@pytest.mark.slow
 def test_tune_on_a_log_without_truth_lowers_the_held_out_nll(spatial_log, tmp_path, capsys):
     """NLL tuning on the first 70 %: the held-out NLL drops, the held-out velocity (against the
     simulator's truth, not used to tune) does not get worse; the file feeds estimate."""

@@ -225,11 +225,16 @@ def _augment_values(robot, augment, seed):
     return jnp.asarray(0.3 * rng.standard_normal(augmentation_size(robot, augment)))
 
 
-@pytest.mark.parametrize("observer", list(OBSERVERS))
-@pytest.mark.parametrize(
-    "augment", ["none", "payload", "force", "torque-bias", "friction", "cable-length"]
-)
-@pytest.mark.parametrize("linearization", ["exact", "approximate"])
+# Every observer with every augmentation, exactly linearised; the approximate linearisation
+# (the same Jacobian with its q columns dropped) with none and with one augmentation.
+JACOBIAN_CASES = [
+    (o, a, "exact")
+    for o in OBSERVERS
+    for a in ("none", "payload", "force", "torque-bias", "friction", "cable-length")
+] + [(o, a, "approximate") for o in OBSERVERS for a in ("none", "force")]
+
+
+@pytest.mark.parametrize(("observer", "augment", "linearization"), JACOBIAN_CASES)
 def test_transition_jacobian_equals_jacfwd(paper_robot, observer, augment, linearization):
     """``transition(...).jacobian.dense()``, augmented columns included, against jacfwd."""
     name, fields = OBSERVERS[observer]
@@ -298,9 +303,9 @@ def _assert_runs_equal(fast, generic):
     np.testing.assert_allclose(jnp.sum(run.log_likelihood), ref.log_likelihood, rtol=1e-12)
 
 
-# Every observer with every augmentation, exactly linearised; the approximate linearisation on
-# the plain observers (the augmented approximate cases differ only in the dropped q columns,
-# which the Jacobian test above covers for all 18 combinations).
+# Every observer with the first augmentations, exactly linearised; the approximate
+# linearisation on the plain observers (the augmented approximate cases differ only in the
+# dropped q columns, which the Jacobian test above covers).
 RUN_CASES = (
     [(o, a, "exact") for o in OBSERVERS for a in ("none", "payload", "force")]
     + [(o, "none", "approximate") for o in OBSERVERS]

@@ -151,6 +151,7 @@ def test_loss_gradient_matches_central_differences(logs, loss):
     assert np.all(np.isfinite(grad))
 
 
+@pytest.mark.slow  # float32 of the encoder-only filter runs in the default suite
 def test_float32_hessian_through_the_filter_is_finite():
     # jax.hessian (forward over reverse) of a filter run inside lax.scan once met the raw
     # cofactor inverse of the innovation covariance (det ~1e-20: 1 / det^2 overflows float32):

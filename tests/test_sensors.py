@@ -333,6 +333,7 @@ def test_grad_wrt_tension_noise_is_finite_and_matches_central_differences(paper_
     np.testing.assert_allclose(g, fd, rtol=3e-8)  # achieved 7e-9 (the differences' own error)
 
 
+@pytest.mark.slow  # CI time (vmap over params of the encoder-only filter: test_filtering)
 def test_vmap_over_params_equals_one_by_one(paper_robot, short_run):
     robot = paper_robot
     truth, readings = short_run
@@ -356,6 +357,7 @@ def test_vmap_over_params_equals_one_by_one(paper_robot, short_run):
     assert float(jnp.max(jnp.abs(batch[0] - batch[2]))) > 1e-9  # the noise matters
 
 
+@pytest.mark.slow  # float32 of the encoder-only filter runs in the default suite
 def test_float32_runs_with_every_sensor():
     script = textwrap.dedent("""
         import jax, jax.numpy as jnp, numpy as np

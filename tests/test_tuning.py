@@ -101,8 +101,13 @@ def test_gradient_matches_central_differences(setup, name):
             assert abs(analytic - float(fd)) <= 1e-4 * scale, (name, field, sub, analytic, fd)
 
 
-@pytest.mark.parametrize("name", ["EKF-P", "EKF-UK"])
-@pytest.mark.parametrize("start", ["default", "bad"])
+# Each observer once, and each start once (the other two combinations: ``--slow``).
+@pytest.mark.parametrize(
+    ("name", "start"),
+    [("EKF-P", "default"), ("EKF-UK", "bad"),
+     pytest.param("EKF-P", "bad", marks=pytest.mark.slow),
+     pytest.param("EKF-UK", "default", marks=pytest.mark.slow)],
+)  # fmt: skip
 def test_no_nan_gradient_along_a_tuning_run(setup, name, start):
     robot, data, models, dt = setup
     params = scenario_params(robot, OPTS[name], dt)
@@ -298,6 +303,8 @@ def test_bad_parameter_files_are_refused(tmp_path, paper_robot, content, needle)
     assert str(path) in str(err.value)
 
 
+# CI time: reproduce --params in test_paper and test_cli; the study's SPEC keys in test_paper.
+@pytest.mark.slow
 def test_tune_cli_json_save_and_params_round_trip(tmp_path):
     save, out = tmp_path / "p.json", tmp_path / "t.json"
     args = ["tune", "--steps", "1", "--draws", "1", "--no-figures"]

@@ -19,7 +19,11 @@ KEYS = {"planar_3cable": {"x", "y", "vx", "vy"},
         "spatial_8cable": {"x", "y", "z", "vx", "vy", "vz"}}  # fmt: skip
 
 
-@pytest.mark.parametrize("robot", sorted(ENDS))
+# CI time: the planar robot with --slow (the spatial one runs every perturbation by default).
+@pytest.mark.parametrize(
+    "robot", [r if r != "planar_3cable" else pytest.param(r, marks=pytest.mark.slow)
+              for r in sorted(ENDS)]
+)  # fmt: skip
 def test_sweep_cli_runs_every_perturbation_on_any_robot(robot, tmp_path, capsys):
     """Each --perturb prints its table (planar: x, y, vx, vy) and writes SPEC's JSON."""
     for perturb in PERTURBATIONS:

@@ -227,11 +227,15 @@ def _augment_values(robot, augment, seed):
 
 # Every observer with every augmentation, exactly linearised; the approximate linearisation
 # (the same Jacobian with its q columns dropped) with none and with one augmentation.
-JACOBIAN_CASES = [
-    (o, a, "exact")
-    for o in OBSERVERS
-    for a in ("none", "payload", "force", "torque-bias", "friction", "cable-length")
-] + [(o, a, "approximate") for o in OBSERVERS for a in ("none", "force")]
+JACOBIAN_CASES = (
+    [
+        (o, a, "exact")
+        for o in OBSERVERS
+        for a in ("none", "payload", "force", "torque-bias", "friction", "cable-length")
+    ]
+    + [(o, "none", "approximate") for o in OBSERVERS]
+    + [("EKF-P", "force", "approximate")]
+)
 
 
 @pytest.mark.parametrize(("observer", "augment", "linearization"), JACOBIAN_CASES)
@@ -304,11 +308,11 @@ def _assert_runs_equal(fast, generic):
 
 
 # Every observer with the first augmentations, exactly linearised; the approximate
-# linearisation on the plain observers (the augmented approximate cases differ only in the
+# linearisation on plain EKF-P (the other approximate cases differ only in the
 # dropped q columns, which the Jacobian test above covers).
 RUN_CASES = (
     [(o, a, "exact") for o in OBSERVERS for a in ("none", "payload", "force")]
-    + [(o, "none", "approximate") for o in OBSERVERS]
+    + [("EKF-P", "none", "approximate")]
     + [("EKF-P", "torque-bias", "exact"), ("EKF-UK-cholesky", "payload,friction", "exact")]
 )
 

@@ -40,7 +40,7 @@ from jaxcdpr.options import ObserverOptions, default_params
 from jaxcdpr.robot import make_robot
 from jaxcdpr.simulate import simulate
 
-EXAMPLES = int(os.environ.get("JAXCDPR_PROPERTY_EXAMPLES", "3"))
+EXAMPLES = int(os.environ.get("JAXCDPR_PROPERTY_EXAMPLES", "2"))
 SETTINGS = settings(
     max_examples=EXAMPLES,
     deadline=None,

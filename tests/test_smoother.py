@@ -112,7 +112,7 @@ def _paper_setup(paper_run, name="EKF-P", T=None, **fields):
     [
         ("EKF-P", {}),
         ("EKF-UK", {"uk_method": "cholesky"}),
-        ("EKF-P", {"augment": "payload"}),
+        pytest.param("EKF-P", {"augment": "payload"}, marks=pytest.mark.slow),  # CI time
         ("EKF-UK", {"uk_method": "cholesky", "augment": "force"}),
     ],  # fmt: skip
 )

@@ -101,10 +101,10 @@ def test_gradient_matches_central_differences(setup, name):
             assert abs(analytic - float(fd)) <= 1e-4 * scale, (name, field, sub, analytic, fd)
 
 
-# Each observer once, and each start once (the other two combinations: ``--slow``).
+# One combination by default, the other three with ``--slow`` (CI time).
 @pytest.mark.parametrize(
     ("name", "start"),
-    [("EKF-P", "default"), ("EKF-UK", "bad"),
+    [("EKF-P", "default"), pytest.param("EKF-UK", "bad", marks=pytest.mark.slow),
      pytest.param("EKF-P", "bad", marks=pytest.mark.slow),
      pytest.param("EKF-UK", "default", marks=pytest.mark.slow)],
 )  # fmt: skip
@@ -143,6 +143,7 @@ def test_tune_matches_the_old_code(setup):
     assert history["chi"][-1] == nat["chi"]
 
 
+@pytest.mark.slow  # CI time: the frozen-leaf mechanism is test_trainable_mask_freezes_...
 def test_rms_tuning_keeps_r_at_the_quantization_variance(setup):
     """The RMS loss cannot see the common scale of Q and R: R stays fixed by default."""
     robot, data, models, dt = setup

@@ -39,7 +39,10 @@ def paper_files(tmp_path_factory):
     return out, log, truth, est
 
 
-@pytest.mark.parametrize("robot_file", ["paper", "planar_3cable.toml", "spatial_8cable.toml"])
+@pytest.mark.parametrize(
+    "robot_file",
+    ["paper", pytest.param("planar_3cable.toml", marks=pytest.mark.slow), "spatial_8cable.toml"],
+)  # planar with --slow (CI time; planar robots: tests/test_any_robot.py)
 def test_round_trip_beats_forward_kinematics(tmp_path, robot_file, paper_files):
     if robot_file == "paper":
         _, log, truth, est = paper_files

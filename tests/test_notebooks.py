@@ -32,7 +32,16 @@ def test_notebook_is_stored_clean(path):
     assert 'os.environ.get("JAXCDPR_NOTEBOOK_SMALL") == "1"' in first
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+#: Run by default; the others (the paper's study and tuning, which tests/test_paper.py and
+#: tests/test_tuning.py exercise through the same calls) with ``--slow``, for CI time.
+DEFAULT_RUNS = ("02_sensitivity_sweep", "04_your_robot")
+
+
+@pytest.mark.parametrize(
+    "path",
+    [p if p.stem in DEFAULT_RUNS else pytest.param(p, marks=pytest.mark.slow) for p in NOTEBOOKS],
+    ids=lambda p: p.stem,
+)
 def test_notebook_runs(path, tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")

@@ -124,6 +124,7 @@ def test_no_nan_gradient_along_a_tuning_run(setup, name, start):
         assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in leaves), k
 
 
+@pytest.mark.slow  # CI time
 def test_tune_matches_the_old_code(setup):
     robot, data, models, dt = setup
     opts = OPTS["EKF-UK"]
@@ -194,6 +195,7 @@ def test_trainable_mask_freezes_the_other_parameters(setup):
         tune(uk, scenario_params(robot, uk, dt), models, data, steps=1, trainable=("alpha",))
 
 
+@pytest.mark.slow  # CI time (freezing: test_trainable_mask_freezes_the_other_parameters)
 def test_frozen_parameters_do_not_move_under_weight_decay(setup):
     robot, data, models, dt = setup
     opts = OPTS["EKF-UK"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -406,9 +407,24 @@ def _print_consistency(consistency: dict) -> None:
         print(f"held-out consistency {when}: " + "; ".join(parts))
 
 
+@contextlib.contextmanager
+def _fit_errors(log_path: str):
+    """Usage errors (exit 2) of a fit to a log (``tune --log``, ``identify``): a start that
+    forward kinematics cannot locate, a validation fraction that leaves a part empty."""
+    from jaxcdpr.estimation import StartNotLocatedError
+
+    try:
+        yield
+    except StartNotLocatedError as err:
+        raise UsageError(f"{log_path}: {err}") from None
+    except ValueError as err:
+        if "validation" in str(err):
+            raise UsageError(f"--validation: {err}") from None
+        raise
+
+
 def _tune_log(args) -> int:
     """``tune --robot R.toml --log L.csv [--truth T.csv]``: tuning on a user's own log."""
-    from jaxcdpr.estimation import StartNotLocatedError
     from jaxcdpr.metrics import coordinate_names
     from jaxcdpr.robot import load_robot
     from jaxcdpr.studies import log_tuning_study
@@ -420,18 +436,12 @@ def _tune_log(args) -> int:
         raise UsageError(f"--validation: expected a fraction in (0, 1), got {args.validation}")
     robot = load_robot(args.robot)
     names = _observer_names(args.filter)
-    try:
+    with _fit_errors(args.log):
         out = log_tuning_study(
             robot, args.log, args.truth, validation=args.validation, observers=names,
             steps=args.steps, learning_rate=args.learning_rate, uk_method=args.uk_method,
             progress=_progress, step_progress=lambda name: _bar(f"tune {name}"),
         )  # fmt: skip
-    except StartNotLocatedError as err:
-        raise UsageError(f"{args.log}: {err}") from None
-    except ValueError as err:
-        if "validation" in str(err):
-            raise UsageError(f"--validation: {err}") from None
-        raise
     rows = out["rows"]
     for name in names:
         res = out[name]
@@ -468,7 +478,6 @@ def _identify(args) -> int:
     robot's physical parameters to a log (:func:`jaxcdpr.identify.identify`)."""
     import numpy as np
 
-    from jaxcdpr.estimation import StartNotLocatedError
     from jaxcdpr.identify import IDENTIFIABLE, identify
     from jaxcdpr.logs import read_log
     from jaxcdpr.metrics import coordinate_names
@@ -488,18 +497,12 @@ def _identify(args) -> int:
     loss = "innovations' NLL" if truth is None else "RMS error against --truth"
     _progress(f"identifying {', '.join(what)} of {robot.name} from {len(log.t)} rows "
               f"({args.validation:g} held out; loss: {loss})")  # fmt: skip
-    try:
+    with _fit_errors(args.log):
         res = identify(
             robot, log.thetas, log.taus, log.dt, what=what, truth=truth,
             validation=args.validation, steps=args.steps, encoders=log.encoders,
             progress=_bar("identify"),
         )  # fmt: skip
-    except StartNotLocatedError as err:
-        raise UsageError(f"{args.log}: {err}") from None
-    except ValueError as err:
-        if "validation" in str(err):
-            raise UsageError(f"--validation: {err}") from None
-        raise
     values = [p.after for p in res.parameters.values()]
     losses = [v for part in res.after.values() for v in part.values()]
     if not (np.all(np.isfinite(values)) and np.all(np.isfinite(losses))):

@@ -1,8 +1,11 @@
-"""The robot description: a pytree of arrays (SPEC section 1).
+"""The robot description: a pytree of arrays (SPEC sections 1 and 6).
 
-A robot has ``n`` cables and a point-mass end-effector in ``d`` dimensions (``d = 3`` spatial,
-``d = 2`` planar). Every number a user may sweep or tune (masses, radii, exit points, ...) is an
-array leaf, so ``jax.vmap`` and ``jax.grad`` reach it; only the name is static.
+A robot has ``n`` cables and an end-effector in ``d`` dimensions (``d = 3`` spatial, ``d = 2``
+planar): a point mass, or a rigid platform (SPEC section 6) when it has ``attachments`` and an
+``inertia``. Every number a user may sweep or tune (masses, radii, exit points, attachments, ...)
+is an array leaf, so ``jax.vmap`` and ``jax.grad`` reach it; only the name is static. A point-mass
+robot holds ``None`` in the platform's fields (an empty pytree node), so its pytree is exactly
+what it was before rigid platforms existed.
 """
 
 from __future__ import annotations
@@ -81,6 +84,14 @@ class Robot:
         :func:`winch_friction`; zero: none).
       friction_viscous: ``(n,)`` viscous friction of each winch, N m s/rad.
       friction_speed: ``(n,)`` speed ``omega_s`` of the smooth Coulomb law, rad/s.
+      attachments: ``(n, d)`` attachment points ``b_i`` of the cables on a rigid platform, m, in
+        the platform frame (origin at the centre of mass); ``None`` for a point mass.
+      inertia: the platform's inertia about its centre of mass in the platform frame, kg m^2:
+        ``(3, 3)`` spatial, ``()`` planar (about the axis normal to the plane); ``None`` for a
+        point mass.
+      home_orientation: the platform's orientation at ``home`` (where the encoders read zero
+        unless ``l0`` was given): a unit quaternion ``(4,)`` ``[qw, qx, qy, qz]`` spatial, an
+        angle ``()`` (rad) planar; ``None`` for a point mass.
       name: a label (static metadata).
     """
 
@@ -96,6 +107,9 @@ class Robot:
     friction_coulomb: Array
     friction_viscous: Array
     friction_speed: Array
+    attachments: Array | None = None
+    inertia: Array | None = None
+    home_orientation: Array | None = None
     name: str = "robot"
 
     @property
@@ -109,9 +123,36 @@ class Robot:
         return self.exit_points.shape[-1]
 
     @property
+    def rigid(self) -> bool:
+        """Whether the end-effector is a rigid platform (SPEC section 6), static."""
+        return self.attachments is not None
+
+    @property
+    def pose_size(self) -> int:
+        """Size of a pose (static): ``d`` for a point mass, 7 (``[p; quaternion]``) for a spatial
+        platform, 3 (``[x, y, phi]``) for a planar one."""
+        if not self.rigid:
+            return self.d
+        return 7 if self.d == 3 else 3
+
+    @property
+    def twist_size(self) -> int:
+        """Size of a twist (static): ``d`` for a point mass, 6 (``[v; w]``) spatial, 3 planar."""
+        if not self.rigid:
+            return self.d
+        return 6 if self.d == 3 else 3
+
+    @property
     def num_coordinates(self) -> int:
-        """Size ``d + n`` of the redundant coordinates ``q = [p; theta]``."""
-        return self.d + self.n
+        """Size of the redundant coordinates ``q = [pose; theta]``: ``d + n`` for a point mass,
+        ``pose_size + n`` for a rigid platform."""
+        return self.pose_size + self.n
+
+    @property
+    def num_velocities(self) -> int:
+        """Size of the redundant velocities ``qd = [twist; thetad]``: ``twist_size + n`` (equal to
+        :attr:`num_coordinates` except on a spatial platform, ``6 + n`` against ``7 + n``)."""
+        return self.twist_size + self.n
 
 
 jax.tree_util.register_dataclass(
@@ -129,6 +170,9 @@ jax.tree_util.register_dataclass(
         "friction_coulomb",
         "friction_viscous",
         "friction_speed",
+        "attachments",
+        "inertia",
+        "home_orientation",
     ],
     meta_fields=["name"],
 )
@@ -152,6 +196,9 @@ def make_robot(
     friction_coulomb=0.0,
     friction_viscous=0.0,
     friction_speed=FRICTION_SPEED,
+    attachments=None,
+    inertia=None,
+    home_orientation=None,
     name: str = "robot",
 ) -> Robot:
     """Build and validate a :class:`Robot` from plain numbers.
@@ -170,6 +217,16 @@ def make_robot(
       friction_coulomb, friction_viscous: scalars or ``(n,)``, non-negative: winch friction,
         N m and N m s/rad (:func:`winch_friction`); default none.
       friction_speed: scalar or ``(n,)``, positive: the smooth Coulomb law's speed, rad/s.
+      attachments: ``(n, d)`` attachment points on a rigid platform, m, platform frame (origin
+        at the centre of mass); ``None`` (default) for a point mass. Needs ``inertia``.
+      inertia: the platform's inertia about its centre of mass, kg m^2, platform frame: a
+        ``(3, 3)`` symmetric positive-definite matrix whose principal moments satisfy the
+        triangle inequality, or its 3 principal values; planar: one positive number. Only with
+        ``attachments``.
+      home_orientation: the platform's orientation at ``home``: a quaternion ``[qw, qx, qy,
+        qz]`` (spatial; default identity; a norm within 1e-3 of 1 is normalised, others are
+        refused) or an angle in rad (planar; default 0). Only with ``attachments``. With a
+        platform, ``l0_i = ||a_i - home - R_home b_i||``.
       name: a label.
 
     Raises:
@@ -219,7 +276,13 @@ def make_robot(
     h = np.asarray(home, dtype=float)
     if h.shape != (d,) or not np.all(np.isfinite(h)):
         raise ValueError(f"home: expected {d} finite coordinates, got {np.asarray(home).tolist()}")
-    lengths = np.linalg.norm(h[None, :] - a, axis=-1)
+    platform = _platform_numbers(attachments, inertia, home_orientation, n, d)
+    if platform is None:
+        lengths = np.linalg.norm(h[None, :] - a, axis=-1)
+    else:
+        b, _, orientation = platform
+        rot = _home_rotation(orientation, d)
+        lengths = np.linalg.norm(a - h[None, :] - b @ rot.T, axis=-1)
     if np.any(lengths < 1e-9):
         raise ValueError("home: coincides with an exit point (a cable of zero length)")
     if l0 is None:
@@ -256,8 +319,122 @@ def make_robot(
         friction_coulomb=_float_array(coulomb),
         friction_viscous=_float_array(viscous),
         friction_speed=_float_array(speed),
+        attachments=None if platform is None else _float_array(platform[0]),
+        inertia=None if platform is None else _float_array(platform[1]),
+        home_orientation=None if platform is None else _float_array(platform[2]),
         name=name,
     )
+
+
+#: A home quaternion whose norm is within this of 1 is normalised; others are refused (they are
+#: more likely a typo or an axis-angle than rounded decimals).
+QUATERNION_NORM_TOLERANCE = 1e-3
+
+
+class _PlatformError(ValueError):
+    """A bad platform number; ``key`` is ``attachments``, ``inertia`` or ``home_orientation``."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(f"{key}: {message}")
+        self.key = key
+        self.detail = message
+
+
+def _check_inertia(inertia, d: int) -> np.ndarray:
+    """The inertia as an array (``(3, 3)`` or ``()``), or :class:`_PlatformError`."""
+    value = np.asarray(inertia, dtype=float)
+    if d == 2:
+        if value.shape not in ((), (1,)) or not (np.isfinite(value).all() and value > 0).all():
+            raise _PlatformError(
+                "inertia",
+                "expected one positive moment (kg m^2) for a planar platform, got "
+                f"{value.tolist()}",
+            )
+        return value.reshape(())
+    if value.shape == (3,):
+        value = np.diag(value)
+    if value.shape != (3, 3) or not np.all(np.isfinite(value)):
+        raise _PlatformError(
+            "inertia",
+            f"expected a 3x3 matrix or 3 principal moments (kg m^2), got {value.tolist()}",
+        )
+    scale = np.max(np.abs(value))
+    if np.max(np.abs(value - value.T)) > 1e-9 * scale:
+        raise _PlatformError("inertia", f"expected a symmetric matrix, got {value.tolist()}")
+    moments = np.linalg.eigvalsh(value)
+    if not moments[0] > 0:
+        raise _PlatformError(
+            "inertia",
+            f"expected a positive-definite matrix, its principal moments are {moments.tolist()}",
+        )
+    if moments[0] + moments[1] < moments[2] * (1.0 - 1e-9):
+        raise _PlatformError(
+            "inertia",
+            "expected principal moments that satisfy the triangle inequality (no moment larger "
+            f"than the sum of the other two: no rigid body has them), got {moments.tolist()}",
+        )
+    return value
+
+
+def _check_orientation(orientation, d: int) -> np.ndarray:
+    """The home orientation as an array (``(4,)`` unit quaternion or ``()`` angle)."""
+    if d == 2:
+        value = np.asarray(0.0 if orientation is None else orientation, dtype=float)
+        if value.shape not in ((), (1,)) or not np.all(np.isfinite(value)):
+            raise _PlatformError(
+                "home_orientation", f"expected one angle (rad) for a planar platform, got {value}"
+            )
+        return value.reshape(())
+    value = np.asarray([1.0, 0.0, 0.0, 0.0] if orientation is None else orientation, dtype=float)
+    if value.shape != (4,) or not np.all(np.isfinite(value)):
+        raise _PlatformError(
+            "home_orientation",
+            f"expected a quaternion [qw, qx, qy, qz] of 4 finite numbers, got {value.tolist()}",
+        )
+    norm = float(np.linalg.norm(value))
+    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+        raise _PlatformError(
+            "home_orientation",
+            f"expected a unit quaternion [qw, qx, qy, qz] (norm within "
+            f"{QUATERNION_NORM_TOLERANCE} of 1, then normalised), got norm {norm:.6g}",
+        )
+    # Normalised unless already unit to rounding (so a saved robot reads back bit for bit).
+    return value / norm if abs(norm - 1.0) > 1e-12 else value
+
+
+def _home_rotation(orientation: np.ndarray, d: int) -> np.ndarray:
+    """The rotation matrix (numpy) of a validated home orientation."""
+    if d == 2:
+        c, s = math.cos(float(orientation)), math.sin(float(orientation))
+        return np.array([[c, -s], [s, c]])
+    w, x, y, z = (float(v) for v in orientation)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _platform_numbers(attachments, inertia, orientation, n: int, d: int):
+    """Validated ``(attachments (n, d), inertia, home_orientation)``, or ``None`` (point mass)."""
+    if attachments is None:
+        for key, value in (("inertia", inertia), ("home_orientation", orientation)):
+            if value is not None:
+                raise _PlatformError(
+                    key, "only a rigid platform has one (give the cables' attachments too)"
+                )
+        return None
+    b = np.asarray(attachments, dtype=float)
+    if b.shape != (n, d) or not np.all(np.isfinite(b)):
+        raise _PlatformError(
+            "attachments",
+            f"expected an ({n}, {d}) array of finite coordinates (m), got shape {b.shape}",
+        )
+    if inertia is None:
+        raise _PlatformError("inertia", "a rigid platform needs its inertia (kg m^2)")
+    return b, _check_inertia(inertia, d), _check_orientation(orientation, d)
 
 
 def paper_robot() -> Robot:
@@ -354,7 +531,7 @@ def scale_masses(robot: Robot, mass_scale, inertia_scale, *, keep_weight: bool =
 # --------------------------------------------------------------------------------------------
 # Robot description files (SPEC section 3).
 
-_TOP_KEYS = ("name", "gravity", "mass", "home", "cables", "sensors")
+_TOP_KEYS = ("name", "gravity", "mass", "home", "cables", "sensors", "platform")
 _CABLE_KEYS = (
     "exit_point",
     "winch_radius",
@@ -365,7 +542,10 @@ _CABLE_KEYS = (
     "friction_coulomb",
     "friction_viscous",
     "friction_speed",
+    "attachment",
 )
+#: Keys of the ``[platform]`` table of a rigid platform (SPEC section 6), spatial and planar.
+_PLATFORM_KEYS = {3: ("inertia", "home_orientation"), 2: ("inertia", "home_angle")}
 #: Keys of the ``[sensors]`` table: the noise of each sensor besides the encoders, with its unit
 #: and what its list runs over (SPEC section 3).
 _SENSOR_KEYS = {
@@ -429,7 +609,12 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
         (a positive length overriding ``home`` for that cable), ``friction_coulomb`` (N m),
         ``friction_viscous`` (N m s/rad; both non-negative, default 0) and ``friction_speed``
         (rad/s, positive, default :data:`FRICTION_SPEED`); optionally ``sensors``, the noise of
-        the other sensors (validated here, read by :func:`sensor_noise_from_dict`).
+        the other sensors (validated here, read by :func:`sensor_noise_from_dict`). A rigid
+        platform (SPEC section 6) adds a ``platform`` table (``inertia``: a 3x3 list or 3
+        principal moments, planar one number, kg m^2; optional ``home_orientation``, a unit
+        quaternion ``[qw, qx, qy, qz]``, planar ``home_angle``, rad) and an ``attachment``
+        (``d`` numbers, m, platform frame) in every cable; without ``platform`` no cable may
+        give one. See :func:`make_robot` for what the values must satisfy.
       source: the file name used in error messages.
 
     Raises:
@@ -547,6 +732,7 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
             )
     l0 = None if all(math.isnan(x) for x in cols["l0"]) else cols["l0"]
     _sensor_table(data.get("sensors", {}), len(cables), d, source)
+    platform = _platform_table(data, cables, d, fail, vector, check_keys)
     try:
         return make_robot(
             a,
@@ -562,9 +748,73 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
             friction_viscous=cols["friction_viscous"],
             friction_speed=cols["friction_speed"],
             name=name,
+            **platform,
         )
+    except _PlatformError as e:
+        key = {"attachments": "cables", "inertia": "platform.inertia"}.get(
+            e.key, "platform." + ("home_orientation" if d == 3 else "home_angle")
+        )
+        raise RobotFileError(f"{source}: {key}: {e.detail}", source, key) from e
     except ValueError as e:
         raise RobotFileError(f"{source}: {e}", source) from e
+
+
+def _platform_table(data: dict, cables: list, d: int, fail, vector, check_keys) -> dict:
+    """``make_robot``'s platform arguments from ``[platform]`` and the cables' ``attachment``
+    (empty for a point mass), the keys' presence and shapes checked (values by make_robot)."""
+    has = ["attachment" in cable for cable in cables]
+    if "platform" not in data:
+        if any(has):
+            i = has.index(True) + 1
+            fail(
+                f"cables[{i}].attachment",
+                "only a rigid platform has attachments: add a [platform] table with its "
+                "inertia, or remove the attachments",
+            )
+        return {}
+    table = data["platform"]
+    if not isinstance(table, dict):
+        fail("platform", f"expected a table ([platform]), got {table!r}")
+    check_keys(table, _PLATFORM_KEYS[d], "platform.", f"in [platform] of a {d}D robot")
+    if not all(has):
+        i = has.index(False) + 1
+        fail(
+            f"cables[{i}].attachment",
+            f"missing required key (a [platform] robot gives every cable its attachment); "
+            f"expected a list of {d} numbers (m, platform frame)",
+        )
+    attachments = [
+        vector(cable["attachment"], f"cables[{i}].attachment", d)
+        for i, cable in enumerate(cables, start=1)
+    ]
+    if "inertia" not in table:
+        fail("platform.inertia", "missing required key; expected the inertia (kg m^2)")
+    inertia = table["inertia"]
+    if d == 3:
+        ok = isinstance(inertia, list) and (
+            (len(inertia) == 3 and all(_is_number(v) for v in inertia))
+            or (
+                len(inertia) == 3
+                and all(
+                    isinstance(row, list) and len(row) == 3 and all(_is_number(v) for v in row)
+                    for row in inertia
+                )
+            )
+        )
+        expected = "a 3x3 list or 3 principal moments [Ixx, Iyy, Izz] (kg m^2)"
+    else:
+        ok = _is_number(inertia)
+        expected = "one number (kg m^2, about the axis normal to the plane)"
+    if not ok:
+        fail("platform.inertia", f"expected {expected}, got {inertia!r}")
+    key = "home_orientation" if d == 3 else "home_angle"
+    orientation = table.get(key)
+    if orientation is not None:
+        if d == 3:
+            orientation = vector(orientation, "platform.home_orientation", 4, "[qw, qx, qy, qz]")
+        elif not (_is_number(orientation) and math.isfinite(orientation)):
+            fail("platform.home_angle", f"expected one angle (rad), got {orientation!r}")
+    return {"attachments": attachments, "inertia": inertia, "home_orientation": orientation}
 
 
 def _sensor_table(table, n: int, d: int, source: str) -> SensorNoise:
@@ -736,8 +986,22 @@ def robot_to_toml(
             ("friction_viscous", _toml_float(robot.friction_viscous[i], key), "N m s/rad"),
             ("friction_speed", _toml_float(robot.friction_speed[i], key), "rad/s"),
         ]
+        if robot.rigid:
+            cable.append(("attachment", _toml_list(robot.attachments[i], key), "m, platform frame"))
         lines += ["", "[[cables]]"]
         lines += [f"{k} = {v}" + (f"  # {unit}" if unit else "") for k, v, unit in cable]
+    if robot.rigid:
+        inertia = np.asarray(robot.inertia)
+        lines += ["", "[platform]"]
+        if robot.d == 3:
+            rows = ", ".join(_toml_list(row, "platform.inertia") for row in inertia)
+            lines.append(f"inertia = [{rows}]  # kg m^2, about the centre of mass")
+            orientation = _toml_list(robot.home_orientation, "platform.home_orientation")
+            lines.append(f"home_orientation = {orientation}  # [qw, qx, qy, qz]")
+        else:
+            lines.append(f"inertia = {_toml_float(inertia, 'platform.inertia')}  # kg m^2")
+            angle = _toml_float(robot.home_orientation, "platform.home_angle")
+            lines.append(f"home_angle = {angle}  # rad")
     noise = {} if sensors is None else {k: getattr(sensors, k) for k in _SENSOR_KEYS}
     noise = {k: v for k, v in noise.items() if v is not None}
     if noise:

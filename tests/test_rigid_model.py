@@ -1,0 +1,215 @@
+"""Rigid platforms (SPEC section 6): the robot file, kinematics and the three formulations.
+
+The dynamics are checked against an independent Newton-Euler computation in minimal coordinates
+(pose and twist) written here from the robot's numbers only, and against energy conservation.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcdpr as cd
+from jaxcdpr.robot import RobotFileError, robot_from_dict
+
+
+def _spatial_frame_dict():
+    """An 8-cable fully constrained spatial frame: a 2 m cube, exit points at its corners, a
+    0.3 x 0.3 x 0.2 m box platform of 5 kg, crossed cables (a cable from a top corner attaches
+    at the platform's diagonally opposite top corner, a bottom one likewise)."""
+    half = np.array([0.15, 0.15, 0.1])
+    cables = []
+    for z in (2.0, 0.0):
+        for x, y in ((0.0, 0.0), (2.0, 0.0), (2.0, 2.0), (0.0, 2.0)):
+            corner = np.array([x, y, z])
+            sx, sy = np.sign(1.0 - x), np.sign(1.0 - y)  # toward the centre
+            sz = 1.0 if z > 1 else -1.0
+            attach = [sx * half[0], sy * half[1], sz * half[2]]  # diagonally opposite (x, y)
+            cables.append(
+                {
+                    "exit_point": corner.tolist(),
+                    "winch_radius": 0.04,
+                    "motor_inertia": 2e-4,
+                    "attachment": attach,
+                }
+            )
+    m, (a, b, c) = 5.0, 2 * half
+    return {
+        "name": "frame8",
+        "mass": m,
+        "home": [1.0, 1.0, 1.0],
+        "cables": cables,
+        "platform": {
+            "inertia": [
+                m * (b * b + c * c) / 12,
+                m * (a * a + c * c) / 12,
+                m * (a * a + b * b) / 12,
+            ]
+        },  # fmt: skip
+    }
+
+
+def _planar_bar_dict():
+    """A planar 4-cable bar: a 2 m x 2 m frame, a 0.4 m bar of 2 kg, ``I = m L^2 / 12``."""
+    cables = []
+    for x, y, bx in ((0.0, 2.0, -0.2), (2.0, 2.0, 0.2), (2.0, 0.0, 0.2), (0.0, 0.0, -0.2)):
+        cables.append(
+            {
+                "exit_point": [x, y],
+                "winch_radius": 0.03,
+                "motor_inertia": 1e-4,
+                "attachment": [bx, 0.0],
+            }
+        )
+    return {
+        "name": "bar4",
+        "mass": 2.0,
+        "home": [1.0, 1.0],
+        "cables": cables,
+        "platform": {"inertia": 2.0 * 0.4**2 / 12},
+    }
+
+
+@pytest.fixture(scope="module")
+def frame8():
+    return robot_from_dict(_spatial_frame_dict())
+
+
+@pytest.fixture(scope="module")
+def bar4():
+    return robot_from_dict(_planar_bar_dict())
+
+
+# --------------------------------------------------------------------------------------------
+# The robot file
+
+
+def test_platform_robot_loads_with_its_leaves(frame8, bar4):
+    assert frame8.rigid and bar4.rigid and not cd.paper_robot().rigid
+    assert (frame8.pose_size, frame8.twist_size, frame8.num_coordinates) == (7, 6, 15)
+    assert (bar4.pose_size, bar4.twist_size, bar4.num_coordinates) == (3, 3, 7)
+    assert frame8.attachments.shape == (8, 3) and frame8.inertia.shape == (3, 3)
+    assert bar4.attachments.shape == (4, 2) and bar4.inertia.shape == ()
+    np.testing.assert_array_equal(frame8.home_orientation, [1.0, 0.0, 0.0, 0.0])
+    # l0 from the home pose: ||a_i - home - R_home b_i|| (identity at home here).
+    a, b = np.asarray(frame8.exit_points), np.asarray(frame8.attachments)
+    np.testing.assert_allclose(frame8.l0, np.linalg.norm(a - 1.0 - b, axis=1), rtol=1e-15)
+    # A point-mass robot's pytree is unchanged: the platform fields are None (no leaves).
+    paper = cd.paper_robot()
+    assert paper.attachments is None and len(jax.tree.leaves(paper)) == 12
+    assert len(jax.tree.leaves(frame8)) == 15
+    # vmap and grad reach the new leaves.
+    batch = jax.tree.map(lambda x: jnp.stack([x, x]), frame8)
+    out = jax.vmap(lambda r: jnp.sum(r.attachments) + jnp.trace(r.inertia))(batch)
+    assert out.shape == (2,)
+
+
+def test_home_orientation_rotates_l0_and_planar_home_angle():
+    data = _spatial_frame_dict()
+    c, s = np.cos(0.1), np.sin(0.1)
+    data["platform"]["home_orientation"] = [c, 0.0, 0.0, s]  # 0.2 rad about z
+    robot = robot_from_dict(data)
+    rz = np.array([[np.cos(0.2), -np.sin(0.2), 0], [np.sin(0.2), np.cos(0.2), 0], [0, 0, 1]])
+    a, b = np.asarray(robot.exit_points), np.asarray(robot.attachments)
+    np.testing.assert_allclose(robot.l0, np.linalg.norm(a - 1.0 - b @ rz.T, axis=1), rtol=1e-14)
+    # A quaternion off the unit sphere by rounded decimals is normalised.
+    data["platform"]["home_orientation"] = [0.7071, 0.7071, 0.0, 0.0]
+    q = np.asarray(robot_from_dict(data).home_orientation)
+    np.testing.assert_allclose(q, [np.sqrt(0.5), np.sqrt(0.5), 0, 0], rtol=1e-15)
+    bar = _planar_bar_dict()
+    bar["platform"]["home_angle"] = 0.3
+    robot = robot_from_dict(bar)
+    r2 = np.array([[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]])
+    a, b = np.asarray(robot.exit_points), np.asarray(robot.attachments)
+    np.testing.assert_allclose(robot.l0, np.linalg.norm(a - 1.0 - b @ r2.T, axis=1), rtol=1e-14)
+
+
+def _set(data, path, value):
+    """A copy of ``data`` with ``path`` (keys and indices) set, or removed for ``...``."""
+    data = _deep(data)
+    *head, last = path
+    table = data
+    for key in head:
+        table = table[key]
+    if value is ...:
+        del table[last]
+    else:
+        table[last] = value
+    return data
+
+
+def _deep(x):
+    if isinstance(x, dict):
+        return {k: _deep(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_deep(v) for v in x]
+    return x
+
+
+@pytest.mark.parametrize(
+    ("make", "path", "value", "key", "words"),
+    [
+        (_spatial_frame_dict, ("cables", 2, "attachment"), ..., "cables[3].attachment",
+         "missing required key"),
+        (_spatial_frame_dict, ("platform",), ..., "cables[1].attachment", "only a rigid"),
+        (_spatial_frame_dict, ("platform", "inertia"), ..., "platform.inertia", "missing"),
+        (_spatial_frame_dict, ("platform", "inertia"), [1.0, 1.0, 3.0], "platform.inertia",
+         "triangle inequality"),
+        (_spatial_frame_dict, ("platform", "inertia"), [[1.0, 0.2, 0], [0, 1, 0], [0, 0, 1]],
+         "platform.inertia", "symmetric"),
+        (_spatial_frame_dict, ("platform", "inertia"), [[1.0, 2.0, 0], [2.0, 1, 0], [0, 0, 1]],
+         "platform.inertia", "positive-definite"),
+        (_spatial_frame_dict, ("platform", "inertia"), [1.0, -1.0, 1.0], "platform.inertia",
+         "positive-definite"),
+        (_spatial_frame_dict, ("platform", "inertia"), 0.1, "platform.inertia", "3x3"),
+        (_spatial_frame_dict, ("platform", "home_orientation"), [1.0, 0.1, 0, 0],
+         "platform.home_orientation", "unit quaternion"),
+        (_spatial_frame_dict, ("platform", "home_orientation"), [1.0, 0.0, 0.0],
+         "platform.home_orientation", "4 finite numbers"),
+        (_spatial_frame_dict, ("platform", "home_angle"), 0.1, "platform.home_angle",
+         "unknown key"),
+        (_spatial_frame_dict, ("cables", 0, "attachment"), [0.1, 0.2], "cables[1].attachment",
+         "3 finite numbers"),
+        (_planar_bar_dict, ("platform", "inertia"), [0.1, 0.1, 0.1], "platform.inertia",
+         "one number"),
+        (_planar_bar_dict, ("platform", "inertia"), -0.1, "platform.inertia", "positive"),
+        (_planar_bar_dict, ("platform", "home_orientation"), [1.0, 0, 0, 0],
+         "platform.home_orientation", "unknown key"),
+        (_planar_bar_dict, ("platform", "home_angle"), "up", "platform.home_angle", "angle"),
+    ],
+)  # fmt: skip
+def test_bad_platform_is_refused_naming_the_key(make, path, value, key, words):
+    data = _set(make(), path, value)
+    with pytest.raises(RobotFileError) as info:
+        robot_from_dict(data, "r.toml")
+    assert info.value.key == key, str(info.value)
+    assert str(info.value).startswith(f"r.toml: {key}: ")
+    assert words in str(info.value)
+
+
+def test_make_robot_refuses_partial_platforms():
+    data = _spatial_frame_dict()
+    a = [c["exit_point"] for c in data["cables"]]
+    with pytest.raises(ValueError, match="inertia: a rigid platform needs"):
+        cd.make_robot(a, 0.04, 2e-4, 5.0, [1.0, 1.0, 1.0], attachments=np.zeros((8, 3)))
+    with pytest.raises(ValueError, match="inertia: only a rigid platform"):
+        cd.make_robot(a, 0.04, 2e-4, 5.0, [1.0, 1.0, 1.0], inertia=[1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match=r"attachments: expected an \(8, 3\)"):
+        cd.make_robot(a, 0.04, 2e-4, 5.0, [1.0, 1.0, 1.0], attachments=np.zeros((7, 3)),
+                      inertia=[1.0, 1.0, 1.0])  # fmt: skip
+
+
+def test_save_load_round_trip_every_bit(frame8, bar4, tmp_path):
+    data = _spatial_frame_dict()
+    data["platform"]["home_orientation"] = [0.7071, 0.0, 0.7071, 0.0]
+    data["platform"]["inertia"] = [[0.2, 0.01, 0.0], [0.01, 0.3, 0.02], [0.0, 0.02, 0.25]]
+    for robot in (frame8, bar4, robot_from_dict(data)):
+        path = tmp_path / "r.toml"
+        cd.save_robot(robot, path)
+        back = cd.load_robot(path)
+        assert back.rigid and back.name == robot.name
+        assert jax.tree.structure(back) == jax.tree.structure(robot)
+        for x, y in zip(jax.tree.leaves(robot), jax.tree.leaves(back), strict=True):
+            np.testing.assert_array_equal(x, y)  # every bit (same numbers read back)

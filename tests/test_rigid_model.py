@@ -12,21 +12,26 @@ import numpy as np
 import pytest
 
 import jaxcdpr as cd
+from jaxcdpr import platforms as pf
 from jaxcdpr.robot import RobotFileError, robot_from_dict
 
 
 def _spatial_frame_dict():
     """An 8-cable fully constrained spatial frame: a 2 m cube, exit points at its corners, a
-    0.3 x 0.3 x 0.2 m box platform of 5 kg, crossed cables (a cable from a top corner attaches
-    at the platform's diagonally opposite top corner, a bottom one likewise)."""
+    0.3 x 0.3 x 0.2 m box platform of 5 kg, crossed cables: a cable from a top corner attaches
+    at the platform's top corner on its own side in x and the opposite side in y, one from a
+    bottom corner at the bottom corner on the opposite side in x and its own side in y, so
+    neighbouring cables cross. (Attaching each cable at the diagonally opposite corner in both x
+    and y puts every cable in a vertical plane through the centre: no moment about z at home,
+    a singular wrench matrix there.)"""
     half = np.array([0.15, 0.15, 0.1])
     cables = []
     for z in (2.0, 0.0):
         for x, y in ((0.0, 0.0), (2.0, 0.0), (2.0, 2.0), (0.0, 2.0)):
             corner = np.array([x, y, z])
-            sx, sy = np.sign(1.0 - x), np.sign(1.0 - y)  # toward the centre
-            sz = 1.0 if z > 1 else -1.0
-            attach = [sx * half[0], sy * half[1], sz * half[2]]  # diagonally opposite (x, y)
+            sx, sy = np.sign(x - 1.0), np.sign(y - 1.0)  # the exit point's side
+            side = [sx, -sy, 1.0] if z > 1 else [-sx, sy, -1.0]
+            attach = (half * side).tolist()
             cables.append(
                 {
                     "exit_point": corner.tolist(),
@@ -213,3 +218,74 @@ def test_save_load_round_trip_every_bit(frame8, bar4, tmp_path):
         assert jax.tree.structure(back) == jax.tree.structure(robot)
         for x, y in zip(jax.tree.leaves(robot), jax.tree.leaves(back), strict=True):
             np.testing.assert_array_equal(x, y)  # every bit (same numbers read back)
+
+
+# --------------------------------------------------------------------------------------------
+# Kinematics
+
+
+def _random_pose(robot, rng, spread=0.2, angle=0.4):
+    p = np.asarray(robot.home) + rng.uniform(-spread, spread, robot.d)
+    if robot.d == 2:
+        return jnp.asarray(np.concatenate([p, [rng.uniform(-angle, angle)]]))
+    v = rng.normal(size=3)
+    v *= rng.uniform(0, angle) / np.linalg.norm(v)
+    return jnp.asarray(
+        np.concatenate([p, np.asarray(cd.rotations.quat_from_rotvec(jnp.asarray(v)))])
+    )
+
+
+def _random_twist(robot, rng):
+    return jnp.asarray(rng.normal(size=robot.twist_size) * 0.5)
+
+
+@pytest.mark.parametrize("name", ["frame8", "bar4"])
+def test_forward_kinematics_inverts_inverse_kinematics(name, request):
+    robot = request.getfixturevalue(name)
+    rng = np.random.default_rng(3)
+    poses = jnp.stack([_random_pose(robot, rng) for _ in range(8)])
+    thetas = jax.vmap(lambda x: pf.pose_inverse_kinematics(robot, x))(poses)
+    fk = jax.jit(jax.vmap(lambda t: pf.pose_forward_kinematics(robot, t)))
+    found, residual = fk(thetas)
+    err = jax.vmap(lambda a, b: pf.pose_error(robot, a, b))(found, poses)
+    assert float(jnp.max(residual)) < 1e-13  # achieved ~1e-16 m
+    assert float(jnp.max(jnp.abs(err))) < 1e-12  # achieved ~1e-15
+    if robot.d == 3:
+        np.testing.assert_allclose(jnp.linalg.norm(found[:, 3:], axis=1), 1.0, atol=1e-14)
+    # Missing encoders (NaN): 2 of 8 spatial (1 of 4 planar) left out, still located; too few
+    # encoders report an infinite residual.
+    drop = 2 if robot.d == 3 else 1
+    partial = thetas.at[:, :drop].set(jnp.nan)
+    found, residual = fk(partial)
+    err = jax.vmap(lambda a, b: pf.pose_error(robot, a, b))(found, poses)
+    assert float(jnp.max(jnp.abs(err))) < 1e-10 and float(jnp.max(residual)) < 1e-13
+    few = thetas.at[:, : robot.n - robot.twist_size + 1].set(jnp.nan)
+    assert bool(jnp.all(jnp.isinf(fk(few)[1])))
+
+
+@pytest.mark.parametrize("name", ["frame8", "bar4"])
+def test_wrench_matrix_is_the_length_jacobian(name, request):
+    robot = request.getfixturevalue(name)
+    rng = np.random.default_rng(4)
+    pose, twist = _random_pose(robot, rng), _random_twist(robot, rng)
+
+    def lengths_along(t):  # the lengths after moving t seconds along the twist (exact motion)
+        return pf.cable_geometry(robot, pf.integrate_pose(robot, pose, twist, t))[0]
+
+    ldot = jax.jit(jax.jacfwd(lengths_along))(0.0)
+    np.testing.assert_allclose(pf.length_rates(robot, pose, twist), ldot, rtol=1e-12, atol=1e-15)
+    a = pf.wrench_matrix(robot, pose)
+    np.testing.assert_allclose(-a.T @ twist, ldot, rtol=1e-12, atol=1e-15)  # achieved 1e-16
+    # Second derivative along the motion at constant twist: -Adot^T twist.
+    lddot = jax.jit(jax.jacfwd(jax.jacfwd(lengths_along)))(0.0)
+    np.testing.assert_allclose(pf.length_accel_bias(robot, pose, twist), lddot, rtol=1e-10,
+                               atol=1e-14)  # fmt: skip
+    # Units are unit and point from the attachment to the exit point.
+    lengths, units, arms = pf.cable_geometry(robot, pose)
+    rmat = np.asarray(pf.pose_rotation(robot, pose))
+    np.testing.assert_allclose(arms, np.asarray(robot.attachments) @ rmat.T, rtol=1e-14)
+    np.testing.assert_allclose(
+        np.asarray(robot.exit_points) - np.asarray(pose[: robot.d]) - arms,
+        lengths[:, None] * units,
+        rtol=1e-14,
+    )

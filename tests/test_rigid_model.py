@@ -6,6 +6,8 @@ The dynamics are checked against an independent Newton-Euler computation in mini
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -289,3 +291,187 @@ def test_wrench_matrix_is_the_length_jacobian(name, request):
         lengths[:, None] * units,
         rtol=1e-14,
     )
+
+
+# --------------------------------------------------------------------------------------------
+# Dynamics: an independent Newton-Euler computation in minimal coordinates (numpy, from the
+# robot's numbers only; no library dynamics or kinematics).
+
+
+def _numbers(robot):
+    return {k: np.asarray(getattr(robot, k), float) for k in (
+        "exit_points", "attachments", "l0", "winch_radius", "motor_inertia", "mass", "gravity",
+        "inertia", "friction_coulomb", "friction_viscous", "friction_speed")}  # fmt: skip
+
+
+def _np_rotation(pose):
+    if len(pose) == 3:
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        return np.array([[c, -s], [s, c]])
+    w, x, y, z = np.asarray(pose[3:7]) / np.linalg.norm(pose[3:7])
+    return np.array([
+        [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
+    ])  # fmt: skip
+
+
+def _wx(w, s):
+    """w x s: spatial, or planar with the scalar w about the normal."""
+    if np.ndim(w) == 0 or len(np.atleast_1d(w)) == 1:
+        w = float(np.atleast_1d(w)[0])
+        return w * np.stack([-s[..., 1], s[..., 0]], -1)
+    return np.cross(w, s)
+
+
+def _sx(s, u):
+    """s x u: spatial vectors, planar scalars (as (n, 1))."""
+    if s.shape[-1] == 2:
+        return (s[..., 0] * u[..., 1] - s[..., 1] * u[..., 0])[..., None]
+    return np.cross(s, u)
+
+
+def newton_euler(nums, pose, twist, tau):
+    """Newton-Euler of the platform and the winches, solved for ``[twistdot, T]`` together.
+
+    Platform: ``m pdd = m g + sum T_i u_i``, ``I_w wd + w x I_w w = sum s_i x T_i u_i``.
+    Winches: ``Jm_i thetadd_i = tau_i + r_i T_i - friction_i(thetad_i)``, with ``r_i thetadd_i``
+    the second derivative of the cable length ``|a_i - p - s_i|`` along the motion:
+    ``-u_i . alpha_i + (|c_i|^2 - (u_i . c_i)^2) / l_i``, ``c_i`` and ``alpha_i`` the velocity
+    and acceleration of the attachment point.
+    Returns ``(twistdot, thetad, thetadd, T)``.
+    """
+    pose, twist, tau = (np.asarray(x, float) for x in (pose, twist, tau))
+    d = nums["exit_points"].shape[1]
+    n = len(tau)
+    rot_dim = 3 if d == 3 else 1
+    p, v, w = pose[:d], twist[:d], twist[d:]
+    rmat = _np_rotation(pose)
+    s = nums["attachments"] @ rmat.T
+    e = nums["exit_points"] - p - s
+    lengths = np.linalg.norm(e, axis=1)
+    u = e / lengths[:, None]
+    c = v + _wx(w, s)
+    r, jm, m = nums["winch_radius"], nums["motor_inertia"], float(nums["mass"])
+    thetad = -np.sum(u * c, 1) / r
+    friction = (nums["friction_coulomb"] * np.tanh(thetad / nums["friction_speed"])
+                + nums["friction_viscous"] * thetad)  # fmt: skip
+    inertia_w = rmat @ nums["inertia"] @ rmat.T if d == 3 else np.reshape(nums["inertia"], (1, 1))
+    moment_arms = _sx(s, u)  # (n, rot_dim)
+    size = d + rot_dim + n
+    lhs, rhs = np.zeros((size, size)), np.zeros(size)
+    lhs[:d, :d] = m * np.eye(d)
+    lhs[:d, d + rot_dim :] = -u.T
+    rhs[:d] = m * nums["gravity"]
+    lhs[d : d + rot_dim, d : d + rot_dim] = inertia_w
+    lhs[d : d + rot_dim, d + rot_dim :] = -moment_arms.T
+    rhs[d : d + rot_dim] = -np.cross(w, inertia_w @ w) if d == 3 else 0.0
+    # Length accelerations: lddot = -u . (pdd + wd x s + w x (w x s)) + (|c|^2 - (u.c)^2) / l.
+    centripetal = -np.sum(u * _wx(w, _wx(w, s)), 1)
+    velocity_part = centripetal + (np.sum(c * c, 1) - np.sum(u * c, 1) ** 2) / lengths
+    for i in range(n):
+        row = d + rot_dim + i
+        k = jm[i] / r[i] ** 2  # Jm thetadd = (Jm / r) lddot / ... in tension units: divide by r
+        lhs[row, :d] = -k * u[i]
+        lhs[row, d : d + rot_dim] = -k * moment_arms[i]  # u . (wd x s) = wd . (s x u)
+        lhs[row, d + rot_dim + i] = -1.0
+        rhs[row] = (tau[i] - friction[i]) / r[i] - k * velocity_part[i]
+    sol = np.linalg.solve(lhs, rhs)
+    twistdot, tension = sol[: d + rot_dim], sol[d + rot_dim :]
+    thetadd = (-(u * (twistdot[:d] + _wx(twistdot[d:], s))).sum(1) + velocity_part) / r
+    return twistdot, thetad, thetadd, tension
+
+
+def _consistent_state(robot, rng):
+    """A random pose and twist lifted to ``(q, qd)`` with numpy geometry (theta from the lengths,
+    thetad from the attachment velocities)."""
+    nums = _numbers(robot)
+    pose = np.asarray(_random_pose(robot, rng, spread=0.15, angle=0.3))
+    twist = np.asarray(_random_twist(robot, rng))
+    d = robot.d
+    s = nums["attachments"] @ _np_rotation(pose).T
+    e = nums["exit_points"] - pose[:d] - s
+    lengths = np.linalg.norm(e, axis=1)
+    theta = (lengths - nums["l0"]) / nums["winch_radius"]
+    thetad = newton_euler(nums, pose, twist, np.zeros(robot.n))[1]
+    return (
+        pose,
+        twist,
+        jnp.asarray(np.concatenate([pose, theta])),
+        jnp.asarray(np.concatenate([twist, thetad])),
+    )
+
+
+def _torques(robot, rng):
+    """Torques about those that hold the weight, with some spread (N m)."""
+    return jnp.asarray(-robot.winch_radius * (20.0 + 10.0 * rng.uniform(-1, 1, robot.n)))
+
+
+_FORMULATIONS = {
+    "projection": (cd.projection_accel, None),
+    "penalty": (cd.penalty_accel, cd.PenaltyParams(alpha=1e11, xi=1.0, omega=50.0)),
+    "udwadia_kalaba": (cd.udwadia_kalaba_accel, cd.BaumgarteParams(50.0, 50.0)),
+}
+
+
+@pytest.mark.parametrize("name", ["frame8", "bar4"])
+def test_formulations_match_newton_euler(name, request):
+    robot = request.getfixturevalue(name)
+    robot = dataclasses.replace(  # some winch friction, so its sign is checked too
+        robot,
+        friction_coulomb=jnp.full(robot.n, 0.02),
+        friction_viscous=jnp.full(robot.n, 0.003),
+    )
+    nums = _numbers(robot)
+    rng = np.random.default_rng(5)
+    t = robot.twist_size
+    accels = {
+        key: jax.jit(lambda q, qd, tau, f=f, p=p: f(robot, p, q, qd, tau))
+        for key, (f, p) in _FORMULATIONS.items()
+    }
+    accels["udwadia_kalaba_pinv"] = jax.jit(
+        lambda q, qd, tau: cd.udwadia_kalaba_accel(
+            robot, cd.BaumgarteParams(50.0, 50.0), q, qd, tau, method="pinv"
+        )  # fmt: skip
+    )
+    tensions = jax.jit(lambda q, qd, qdd, tau: cd.cable_tensions(robot, q, qd, qdd, tau))
+    worst = {}
+    for _ in range(4):
+        pose, twist, q, qd = _consistent_state(robot, rng)
+        tau = _torques(robot, rng)
+        twistdot, _, thetadd, tension = newton_euler(nums, pose, twist, tau)
+        ref = np.concatenate([twistdot, thetadd])
+        for key, accel in accels.items():
+            qdd = np.asarray(accel(q, qd, tau))
+            err = np.max(np.abs(qdd - ref)) / np.max(np.abs(ref))
+            worst[key] = max(worst.get(key, 0.0), err)
+            tens = np.asarray(tensions(q, qd, jnp.asarray(qdd), tau))
+            terr = np.max(np.abs(tens - tension)) / np.max(np.abs(tension))
+            worst[key + " T"] = max(worst.get(key + " T", 0.0), terr)
+        # The lift of the library agrees with the test's own lift.
+        q2, qd2 = pf.rigid_lift(robot, jnp.asarray(pose), jnp.asarray(twist))
+        np.testing.assert_allclose(q2, q, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(qd2, qd, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(
+            pf.rigid_minimal_accel(robot, jnp.asarray(pose), jnp.asarray(twist), tau),
+            twistdot, rtol=1e-10, atol=1e-12 * np.max(np.abs(ref)))  # fmt: skip
+    # Achieved (relative): projection 2e-15 (tensions 4e-16), Udwadia-Kalaba and its pinv form
+    # 7e-14 (4e-15), penalty with alpha = 1e11 5e-12 (2e-13, the penalty's own 1 / alpha).
+    tolerance = {"projection": 1e-12, "udwadia_kalaba": 1e-12, "penalty": 1e-10}
+    for key, err in worst.items():
+        assert err < tolerance[key.split(" ")[0].replace("_pinv", "")], worst
+    assert qdd.shape == (t + robot.n,)
+
+
+def test_penalty_tends_to_the_constraint_as_alpha_grows(frame8):
+    rng = np.random.default_rng(6)
+    pose, twist, q, qd = _consistent_state(frame8, rng)
+    tau = _torques(frame8, rng)
+    twistdot, _, thetadd, _ = newton_euler(_numbers(frame8), pose, twist, tau)
+    ref = np.concatenate([twistdot, thetadd])
+    errs = []
+    for alpha in (1e5, 1e7):
+        qdd = cd.penalty_accel(frame8, cd.PenaltyParams(alpha, 1.0, 50.0), q, qd, tau)
+        errs.append(np.max(np.abs(np.asarray(qdd) - ref)))
+    # A penalty force of finite stiffness: the error falls as 1 / alpha (achieved ratio ~100).
+    assert 50 < errs[0] / errs[1] < 200, errs

@@ -3,7 +3,8 @@
 The observers' formulations as :class:`Formulation` values (accelerations with their analytic
 Jacobians): :data:`PENALTY` (EKF-P), :data:`UDWADIA_KALABA` (EKF-UK, Cholesky form) and
 :data:`UDWADIA_KALABA_PINV` (EKF-UK with the paper's SVD pseudoinverse, linearised by
-``jax.jacfwd``).
+``jax.jacfwd``). Each takes a point-mass robot or a rigid platform (SPEC section 6): the
+latter is handed once, at the top of each function, to :mod:`jaxcdpr.formulations.rigid`.
 """
 
 import functools
@@ -28,6 +29,22 @@ from jaxcdpr.formulations.projection import (
     projection_accel,
     projection_minimal_accel,
     winch_accel,
+)
+from jaxcdpr.formulations.rigid import (
+    quaternion_norm_error,
+    rigid_cable_tensions,
+    rigid_constraint_jacobian,
+    rigid_constraint_velocity_term,
+    rigid_constraints,
+    rigid_coordinate_rates,
+    rigid_integrate_coordinates,
+    rigid_linearize,
+    rigid_multipliers,
+    rigid_penalty_accel,
+    rigid_projection_accel,
+    rigid_udwadia_kalaba_accel,
+    rigid_vector_field,
+    split_rigid,
 )
 from jaxcdpr.formulations.udwadia_kalaba import (
     baumgarte_rhs,
@@ -65,6 +82,20 @@ __all__ = [
     "penalty_multipliers",
     "projection_accel",
     "projection_minimal_accel",
+    "quaternion_norm_error",
+    "rigid_cable_tensions",
+    "rigid_constraint_jacobian",
+    "rigid_constraint_velocity_term",
+    "rigid_constraints",
+    "rigid_coordinate_rates",
+    "rigid_integrate_coordinates",
+    "rigid_linearize",
+    "rigid_multipliers",
+    "rigid_penalty_accel",
+    "rigid_projection_accel",
+    "rigid_udwadia_kalaba_accel",
+    "rigid_vector_field",
+    "split_rigid",
     "split_state",
     "udwadia_kalaba_accel",
     "udwadia_kalaba_accel_and_jacobian",

@@ -26,6 +26,7 @@ from jax import Array
 
 from jaxcdpr._linalg import small_matmul as _outer_sum
 from jaxcdpr._linalg import spd_inverse
+from jaxcdpr.formulations import rigid
 from jaxcdpr.kinematics import cable_lengths, split_coordinates
 from jaxcdpr.robot import Robot, free_acceleration, winch_friction, winch_friction_slope
 
@@ -92,8 +93,11 @@ def vector_field(accel: Accel, robot: Robot, params) -> Callable[[Array, Array],
     """First-order form ``xdot = F(x, tau) = [qdd; qd]`` of a formulation (eq. 19).
 
     Returns:
-      ``F(x, tau)`` with ``x = [qd; q]`` of size ``2 (d + n)`` and ``tau (n,)``.
+      ``F(x, tau)`` with ``x = [qd; q]`` of size ``2 (d + n)`` and ``tau (n,)``. A rigid
+      platform: :func:`jaxcdpr.formulations.rigid.rigid_vector_field` (``qdot = N(q) qd``).
     """
+    if robot.rigid:
+        return rigid.rigid_vector_field(accel, robot, params)
 
     def field(x: Array, tau: Array) -> Array:
         qd, q = split_state(x)
@@ -110,8 +114,11 @@ def multipliers(robot: Robot, q: Array, qd: Array, qdd: Array, tau: Array) -> Ar
     friction ``tau_f`` at ``thetad`` (:func:`jaxcdpr.winch_friction`), so ``lambda_i = (Jm_i
     thetadd_i - tau_i + tau_f,i) / (2 r_i w_i)``. That is exact for every formulation here (their
     constraint forces are ``J^T lambda``), needs no linear solve, and holds for massless winches
-    too; it needs every cable of positive length.
+    too; it needs every cable of positive length. A rigid platform:
+    :func:`jaxcdpr.formulations.rigid.rigid_multipliers`.
     """
+    if robot.rigid:
+        return rigid.rigid_multipliers(robot, q, qd, qdd, tau)
     _, theta = split_coordinates(robot, q)
     _, thetad = split_coordinates(robot, qd)
     _, thetadd = split_coordinates(robot, qdd)
@@ -123,8 +130,11 @@ def multipliers(robot: Robot, q: Array, qd: Array, qdd: Array, tau: Array) -> Ar
 def cable_tensions(robot: Robot, q: Array, qd: Array, qdd: Array, tau: Array) -> Array:
     """Cable tensions ``T_i = 2 lambda_i ||p - a_i||``, ``(n,)``, N (SPEC section 1).
 
-    Positive when the cable pulls the mass toward its exit point.
+    Positive when the cable pulls the mass toward its exit point. A rigid platform:
+    :func:`jaxcdpr.formulations.rigid.rigid_cable_tensions` (``2 lambda_i ||a_i - p - R b_i||``).
     """
+    if robot.rigid:
+        return rigid.rigid_cable_tensions(robot, q, qd, qdd, tau)
     p, _ = split_coordinates(robot, q)
     return 2.0 * multipliers(robot, q, qd, qdd, tau) * cable_lengths(robot, p)
 
@@ -242,10 +252,11 @@ class Formulation(NamedTuple):
         self, robot: Robot, params, q: Array, qd: Array, tau: Array
     ) -> tuple[Array, Array]:
         """``(qdd, d qdd / d [qd, q])``: the analytic form if there is one, else one
-        ``jax.jacfwd`` of the accelerations (``d + n`` outputs over ``2 (d + n)`` inputs)."""
+        ``jax.jacfwd`` of the accelerations (``d + n`` outputs over ``2 (d + n)`` inputs; on a
+        rigid platform ``twist_size + n`` over ``twist_size + pose_size + 2 n``)."""
         if self.accel_and_jacobian is not None:
             return self.accel_and_jacobian(robot, params, q, qd, tau)
-        k = q.shape[-1]
+        k = qd.shape[-1]
 
         def acc(x):
             value = self.accel(robot, params, x[k:], x[:k], tau)

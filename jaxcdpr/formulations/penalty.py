@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcdpr._linalg import spd_solve
+from jaxcdpr.formulations import rigid
 from jaxcdpr.formulations.base import (
     PenaltyParams,
     multiplier_accel_and_jacobian,
@@ -33,6 +34,9 @@ def penalty_multipliers(
     robot: Robot, params: PenaltyParams, q: Array, qd: Array, tau: Array
 ) -> Array:
     """Multipliers ``lambda`` of the penalty formulation (eq. 6 solved with eq. 8), ``(n,)``."""
+    if robot.rigid:
+        qdd = rigid.rigid_penalty_accel(robot, params, q, qd, tau)
+        return rigid.rigid_multipliers(robot, q, qd, qdd, tau)
     alpha, xi, omega = params
     jac = constraint_jacobian(robot, q)
     minv = 1.0 / mass_diagonal(robot)
@@ -54,7 +58,11 @@ def penalty_accel(robot: Robot, params: PenaltyParams, q: Array, qd: Array, tau:
       params: :class:`PenaltyParams` ``(alpha, xi, omega)``.
       q, qd: ``(d + n,)`` coordinates ``[p; theta]`` (m, rad) and their rates.
       tau: ``(n,)`` motor torques, N m.
+
+    A rigid platform goes to :func:`jaxcdpr.formulations.rigid.rigid_penalty_accel`.
     """
+    if robot.rigid:
+        return rigid.rigid_penalty_accel(robot, params, q, qd, tau)
     lam = penalty_multipliers(robot, params, q, qd, tau)
     jac = constraint_jacobian(robot, q)
     return (generalized_force(robot, tau, qd[robot.d :]) - jac.T @ lam) / mass_diagonal(robot)
@@ -68,6 +76,9 @@ def penalty_accel_and_jacobian(
     Equal to ``penalty_accel`` and its ``jax.jacfwd`` to rounding, at about a tenth of the
     work (one Cholesky factor of the ``n x n`` multiplier system serves the value and all
     ``2 (d + n)`` columns); see :func:`jaxcdpr.formulations.base.multiplier_accel_and_jacobian`.
+    A rigid platform: ``jax.jacfwd`` of its accelerations (:func:`rigid.rigid_linearize`).
     """
+    if robot.rigid:
+        return rigid.rigid_linearize(rigid.rigid_penalty_accel, robot, params, q, qd, tau)
     alpha, xi, omega = params
     return multiplier_accel_and_jacobian(robot, q, qd, tau, 2.0 * xi * omega, omega**2, 1.0 / alpha)

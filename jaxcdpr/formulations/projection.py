@@ -16,6 +16,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import Array
 
+from jaxcdpr.formulations import rigid
 from jaxcdpr.kinematics import cable_lengths, split_coordinates, unit_vectors
 from jaxcdpr.robot import Robot, winch_friction
 
@@ -56,8 +57,11 @@ def projection_accel(robot: Robot, params, q: Array, qd: Array, tau: Array) -> A
     """The projection model in the shared signature: ``qdd`` lifted to ``(d + n,)`` coordinates.
 
     Only ``p`` and ``pd`` are read (the angles are dependent coordinates here), so the result
-    satisfies the acceleration-level constraints exactly. ``params`` is ignored.
+    satisfies the acceleration-level constraints exactly. ``params`` is ignored. A rigid
+    platform goes to :func:`jaxcdpr.formulations.rigid.rigid_projection_accel`.
     """
+    if robot.rigid:
+        return rigid.rigid_projection_accel(robot, params, q, qd, tau)
     del params
     p, _ = split_coordinates(robot, q)
     pd, _ = split_coordinates(robot, qd)

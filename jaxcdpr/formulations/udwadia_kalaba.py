@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcdpr._linalg import spd_solve
+from jaxcdpr.formulations import rigid
 from jaxcdpr.formulations.base import (
     BaumgarteParams,
     multiplier_accel_and_jacobian,
@@ -73,8 +74,11 @@ def udwadia_kalaba_accel(
         cheaper when ``B`` has full row rank (always here while every cable has positive length).
 
     Returns:
-      ``(d + n,)`` accelerations ``qdd``. Needs a positive-definite ``M``.
+      ``(d + n,)`` accelerations ``qdd``. Needs a positive-definite ``M``. A rigid platform
+      goes to :func:`jaxcdpr.formulations.rigid.rigid_udwadia_kalaba_accel`.
     """
+    if robot.rigid:
+        return rigid.rigid_udwadia_kalaba_accel(robot, params, q, qd, tau, method=method)
     jac = constraint_jacobian(robot, q)
     mdiag = mass_diagonal(robot)
     free = generalized_force(robot, tau, qd[robot.d :]) / mdiag
@@ -97,7 +101,10 @@ def udwadia_kalaba_phohomsiri_accel(
 
     Solves ``[(I - J^+ J) M; J] qdd = [(I - J^+ J) f; b]`` by pseudoinverse; equals
     :func:`udwadia_kalaba_accel` when ``M`` is positive definite, and handles ``Jm_i = 0``.
+    Point mass only (not yet written for a rigid platform).
     """
+    if robot.rigid:
+        raise NotImplementedError("udwadia_kalaba_phohomsiri_accel: point-mass robots only")
     jac = constraint_jacobian(robot, q)
     size = robot.num_coordinates
     null_proj = jnp.eye(size, dtype=q.dtype) - jnp.linalg.pinv(jac) @ jac
@@ -124,7 +131,11 @@ def udwadia_kalaba_accel_and_jacobian(
     ``B = J M^-1/2`` has full row rank, which holds whenever every cable has a positive length.
 
     Returns:
-      ``qdd (d + n,)`` and ``(d + n, 2 (d + n))``.
+      ``qdd (d + n,)`` and ``(d + n, 2 (d + n))``. A rigid platform: ``jax.jacfwd`` of its
+      accelerations (:func:`jaxcdpr.formulations.rigid.rigid_linearize`).
     """
+    if robot.rigid:
+        accel = rigid.rigid_udwadia_kalaba_accel
+        return rigid.rigid_linearize(accel, robot, params, q, qd, tau)
     chi, phi = params
     return multiplier_accel_and_jacobian(robot, q, qd, tau, 2.0 * chi, phi**2, 0.0)

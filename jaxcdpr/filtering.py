@@ -129,8 +129,11 @@ def filter_init(
 
     Args:
       x0: ``(2 (d + n),)`` prior mean of ``[qd; q]`` (e.g. :func:`jaxcdpr.rest_state`), the
-        augmented entries then start at zero; or the whole ``(nx,)`` state.
+        augmented entries then start at zero; or the whole ``(nx,)`` state. A rigid platform:
+        :func:`jaxcdpr.rigid_observer.rigid_filter_init` (``x0`` a ``rigid_state``).
     """
+    if robot.rigid:  # the error-state filter of a rigid platform (static)
+        return _rigid().rigid_filter_init(robot, opts, params, x0)
     _check_params(robot, opts, params)
     nx = state_size(robot, opts)
     x0 = jnp.asarray(x0, params.P0.dtype)
@@ -139,6 +142,13 @@ def filter_init(
         raise ValueError(f"x0: expected {base} or {nx} entries, got {x0.shape}")
     pad = jnp.zeros((nx - x0.shape[-1],), x0.dtype)
     return _with_torque(robot, opts, FilterState(jnp.concatenate([x0, pad]), params.P0))
+
+
+def _rigid():
+    # the rigid platform's error-state filter (imported here: it builds on this module)
+    from jaxcdpr import rigid_observer
+
+    return rigid_observer
 
 
 def _with_torque(robot: Robot, opts: ObserverOptions, state: FilterState) -> FilterState:
@@ -309,7 +319,13 @@ def filter_step(
 
     Raises:
       ValueError: readings of a sensor not in ``opts.sensors``.
+
+    A rigid platform: :func:`jaxcdpr.rigid_observer.rigid_filter_step`.
     """
+    if robot.rigid:
+        if sensors is not None:
+            raise ValueError("sensors: not yet fused on a rigid platform")
+        return _rigid().rigid_filter_step(robot, opts, params, state, theta, tau)
     dtype = params.R.dtype
     theta = _readings(robot, opts, jnp.asarray(theta, dtype))
     y = stack_readings(robot, opts, sensors, dtype)
@@ -342,8 +358,15 @@ def filter_run(
 
     Returns:
       ``(state, run)``: the prior of the sample after the last (to continue with the next
-      chunk of a log) and the stacked :class:`FilterRun`.
+      chunk of a log) and the stacked :class:`FilterRun`. A rigid platform:
+      :func:`jaxcdpr.rigid_observer.rigid_filter_run`.
     """
+    if robot.rigid:
+        if sensors is not None:
+            raise ValueError("sensors: not yet fused on a rigid platform")
+        run = _rigid().rigid_filter_run
+        return run(robot, opts, params, state, thetas, taus, checkpoint=checkpoint,
+                   covariances=covariances)  # fmt: skip
     thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
 
     def body(carry, inputs):

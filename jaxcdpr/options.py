@@ -455,6 +455,13 @@ def default_params(
       ValueError: a sensor of ``opts.sensors`` without its noise, naming the key (e.g.
         ``sensors.tension_sd``), or a noise of the wrong length or not positive.
     """
+    if robot.rigid:  # a rigid platform: Q and P0 on the tangent space of its error-state filter
+        from jaxcdpr.rigid_observer import rigid_default_params
+
+        if sensor_noise is not None:
+            raise ValueError("sensor_noise: no other sensors on a rigid platform yet")
+        return rigid_default_params(robot, opts, dt, formulation=formulation, q_diag=q_diag,
+                                    r_diag=r_diag, P0=P0)  # fmt: skip
     dtype = robot.mass.dtype
     dt = jnp.asarray(dt, dtype)
     if formulation is None:

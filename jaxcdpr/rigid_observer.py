@@ -1,0 +1,463 @@
+"""EKF-P and EKF-UK on a rigid platform (SPEC section 6, issue 24): an error-state filter.
+
+**Mean and covariance live in different spaces.** The mean is the redundant state of
+:mod:`jaxcdpr.formulations.rigid`, ``x = [qd; q] = [twist; thetad; pose; theta]`` (spatial
+``pose = [p; quaternion]``, ``7 + n`` coordinates against ``6 + n`` velocities), so the
+formulations run on it unchanged. The covariance is on the tangent space at the mean,
+``delta = [twist; thetad; dp; dphi; theta]`` (``2 (twist_size + n)`` entries), with ``dphi``
+the rotation vector of a WORLD-frame orientation error: the state ``x (+) delta`` has the
+quaternion ``exp(dphi) (x) quaternion`` (:func:`retract`), and ``x (-) y`` is
+:func:`jaxcdpr.platforms.pose_error` on the pose (:func:`state_difference`). On a planar
+platform the angle is already a vector space: the tangent space is the state and ``(+)`` is
+``+`` (the angle is not wrapped).
+
+**Why the multiplicative (error-state) form**, not the redundant quaternion with its
+constraint: the quaternion has 3 degrees of freedom, a 4-dimensional covariance on it is
+singular along the quaternion itself (or, if not, describes norm changes that mean nothing,
+and a linear update moves the mean off the unit sphere, to be renormalised by hand with a
+covariance projection to match). The error state has no such direction: its covariance is
+full rank, the update is the textbook one on ``delta``, and the mean is put back on the
+manifold by the exponential map, a unit quaternion after every update (then normalised, so it
+stays unit to one rounding whatever the number of steps, in float32 too). The world-frame
+error matches the library's convention (``w`` in the world frame, ``orientation_error`` of
+SPEC section 6), so the ``sd_rx..`` of a log are the errors users compare.
+
+**Prediction** (``x_{k+1} = f(x_k, tau_k)``): the formulation's accelerations
+(``opts.model``: penalty or Udwadia-Kalaba, :mod:`jaxcdpr.formulations.rigid`), forward Euler
+on the twist and the winch speeds, the pose by the exponential map at the sample time with the
+twist of the sample (:func:`jaxcdpr.formulations.rigid.rigid_integrate_coordinates`; as the
+point-mass model's ``q + dt qd``). Its Jacobian is taken in tangent coordinates, ``F = d
+(f(x (+) delta) (-) f(x)) / d delta`` at ``delta = 0``, by one ``jax.jacfwd``; the covariance
+``F P F^T + Q``. ``opts.linearization="approximate"`` drops the accelerations' dependence on
+the coordinates (the paper's eq. 21), as on a point mass.
+
+**Update**: the encoders select ``theta`` (linear, Euclidean: ``H`` is a selection of the
+tangent space, :func:`jaxcdpr.ekf.update_selection` on ``delta`` with the prior's error
+``0``), then ``x (+) delta``. The covariance is not transported by the reset (the Jacobian of
+``exp(dphi) (x) exp(-dphi_hat)`` is ``I - [dphi_hat]x / 2``, ``dphi_hat`` of the size of one
+encoder count over the platform size: a relative change below 1e-3 per step, dropped as most
+multiplicative EKFs do).
+
+Crossed-cable platforms are unstable in rotation under the logged torques (disturbances grow
+e-fold in 0.1-0.4 s): the prediction carries those modes, the encoders hold them (8 cable
+lengths observe the 6 degrees of freedom of the pose), and the default process noise on the
+angular rates (:func:`rigid_process_noise`) lets the updates do so.
+
+``FilterState``, ``Estimate`` and ``FilterRun`` are those of :mod:`jaxcdpr.filtering`, with the
+sizes above: ``mean (nx,)`` with ``nx = num_velocities + num_coordinates``, ``covariance
+(nt, nt)`` and ``variance (nt,)`` with ``nt = 2 num_velocities`` (equal on a planar platform).
+:func:`jaxcdpr.filter_init`, :func:`jaxcdpr.filter_step`, :func:`jaxcdpr.filter_run` and
+:func:`jaxcdpr.default_params` hand a rigid robot here. Not yet on a rigid platform: the
+augmentations, the other sensors (``ObserverOptions.sensors``), the smoothers and
+:class:`jaxcdpr.Estimator`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from jaxcdpr import platforms as pf
+from jaxcdpr import rotations as rot
+from jaxcdpr._linalg import small_matmul as _matmul
+from jaxcdpr.ekf import symmetrize, update_selection
+from jaxcdpr.filtering import Estimate, FilterRun, FilterState
+from jaxcdpr.formulations import BaumgarteParams, PenaltyParams, cable_tensions
+from jaxcdpr.formulations.rigid import rigid_integrate_coordinates
+from jaxcdpr.options import (
+    ANGLE_RATIO,
+    MOTOR_RATIO,
+    ObserverOptions,
+    ObserverParams,
+    unmodelled_acceleration,
+    workspace_length,
+)
+from jaxcdpr.robot import Robot
+from jaxcdpr.sensors import encoder_quantum, quantization_variance
+
+__all__ = [
+    "mean_size",
+    "tangent_size",
+    "rigid_state",
+    "retract",
+    "state_difference",
+    "platform_span",
+    "angular_acceleration_noise",
+    "rigid_process_noise",
+    "rigid_initial_covariance",
+    "rigid_default_params",
+    "rigid_transition",
+    "RigidUpdate",
+    "rigid_update",
+    "rigid_filter_init",
+    "rigid_filter_step",
+    "rigid_filter_run",
+]
+
+
+def mean_size(robot: Robot) -> int:
+    """Size of the mean ``[twist; thetad; pose; theta]``: ``num_velocities + num_coordinates``."""
+    return robot.num_velocities + robot.num_coordinates
+
+
+def tangent_size(robot: Robot) -> int:
+    """Size of the covariance's space ``[twist; thetad; dp; dphi; theta]``: ``2 num_velocities``."""
+    return 2 * robot.num_velocities
+
+
+def _theta_tangent(robot: Robot, enc) -> tuple[int, ...]:
+    # tangent indices of the encoder angles read
+    k = robot.num_velocities + robot.twist_size
+    return tuple(k + i for i in enc)
+
+
+def _theta_mean(robot: Robot, enc) -> tuple[int, ...]:
+    k = robot.num_velocities + robot.pose_size
+    return tuple(k + i for i in enc)
+
+
+def rigid_state(robot: Robot, pose: Array, twist: Array | None = None) -> Array:
+    """The consistent state ``[twist; thetad; pose; theta]`` at a pose and twist (default at
+    rest), ``(nx,)``: the winch angles and speeds from the cables
+    (:func:`jaxcdpr.platforms.rigid_lift`).
+
+    Args:
+      pose: ``(pose_size,)`` (a unit quaternion, e.g. from
+        :func:`jaxcdpr.platforms.pose_forward_kinematics`); twist: ``(twist_size,)``.
+    """
+    pose = jnp.asarray(pose, robot.mass.dtype)
+    twist = jnp.zeros((robot.twist_size,), pose.dtype) if twist is None else twist
+    q, qd = pf.rigid_lift(robot, pose, jnp.asarray(twist, pose.dtype))
+    return jnp.concatenate([qd, q])
+
+
+def retract(robot: Robot, x: Array, delta: Array) -> Array:
+    """``x (+) delta``: the state moved by a tangent vector, ``(nx,)``.
+
+    Velocities, position and angles add; the quaternion becomes ``exp(dphi) (x) quaternion``
+    (world-frame error), normalised. Planar: ``x + delta``.
+    """
+    if robot.d == 2:
+        return x + delta
+    nv = robot.num_velocities
+    quat = x[nv + 3 : nv + 7]
+    turned = rot.quat_normalize(
+        rot.quat_multiply(rot.quat_from_rotvec(delta[nv + 3 : nv + 6]), quat)
+    )
+    return jnp.concatenate([
+        x[: nv + 3] + delta[: nv + 3], turned, x[nv + 7 :] + delta[nv + 6 :]
+    ])  # fmt: skip
+
+
+def state_difference(robot: Robot, x: Array, y: Array) -> Array:
+    """``x (-) y``, the tangent vector with ``y (+) (x (-) y) = x``, ``(nt,)``: differences of
+    velocities, position and angles, and the rotation vector of ``R_x R_y^T`` (world frame,
+    :func:`jaxcdpr.platforms.pose_error`). Planar: ``x - y`` (angles not wrapped)."""
+    if robot.d == 2:
+        return x - y
+    nv, k = robot.num_velocities, robot.pose_size
+    pose = pf.pose_error(robot, x[nv : nv + k], y[nv : nv + k])
+    return jnp.concatenate([x[:nv] - y[:nv], pose, x[nv + k :] - y[nv + k :]])
+
+
+def platform_span(robot: Robot) -> Array:
+    """RMS distance of the attachments from the centre of mass, ``sqrt(mean |b_i|^2)``, m: the
+    lever arm of the cables on the platform."""
+    return jnp.sqrt(jnp.mean(jnp.sum(robot.attachments**2, axis=-1)))
+
+
+def _gyration_squared(robot: Robot) -> Array:
+    # rho^2 = mean principal moment / m (m^2): the platform's radius of gyration squared
+    inertia = jnp.trace(robot.inertia) / 3.0 if robot.d == 3 else robot.inertia
+    return inertia / robot.mass
+
+
+def angular_acceleration_noise(robot: Robot, dt) -> Array:
+    """The default angular acceleration noise ``sigma_alpha``, rad/s^2: the linear one
+    (:func:`jaxcdpr.options.unmodelled_acceleration`) carried to the rotation through the
+    platform, ``sigma_alpha = sigma_a b / rho^2``.
+
+    An unmodelled force ``m sigma_a`` spread over the cables acts at their lever arm ``b``
+    (:func:`platform_span`), a moment ``m sigma_a b`` on the inertia ``m rho^2`` (``rho`` the
+    radius of gyration from the mean principal moment). For a box whose attachments are its
+    corners ``b / rho^2`` is within 30 % of ``1 / rho``; it grows where the inertia is small
+    for its size (a light frame with far attachments turns more per newton of error).
+    """
+    return unmodelled_acceleration(robot, dt) * platform_span(robot) / _gyration_squared(robot)
+
+
+def rigid_process_noise(robot: Robot, dt) -> Array:
+    """Diagonal of ``Q`` per step on the tangent space ``[twist; thetad; dp; dphi; theta]``,
+    ``(nt,)``, as :func:`jaxcdpr.options.default_process_noise` does on a point mass:
+
+    ``(sigma_a dt)^2`` on the velocity, ``(sigma_alpha dt)^2`` on the angular velocity
+    (:func:`angular_acceleration_noise`), ``(MOTOR_RATIO sigma_a dt / r_i)^2`` on the motor
+    speeds; ``2 (sigma_a dt^2)^2`` on the position, ``2 (sigma_alpha dt^2)^2`` on the
+    orientation (rad^2) and ``2 (ANGLE_RATIO sigma_a dt^2 / r_i)^2`` on the angles.
+    """
+    r = robot.winch_radius
+    dt = jnp.asarray(dt, r.dtype)
+    sigma_a = unmodelled_acceleration(robot, dt)
+    sigma_w = angular_acceleration_noise(robot, dt)
+    d, nr = robot.d, robot.twist_size - robot.d
+    lin, ang = jnp.ones((d,), r.dtype), jnp.ones((nr,), r.dtype)
+    return jnp.concatenate([
+        lin * (sigma_a * dt) ** 2, ang * (sigma_w * dt) ** 2, (MOTOR_RATIO * sigma_a * dt / r) ** 2,
+        lin * 2.0 * (sigma_a * dt**2) ** 2, ang * 2.0 * (sigma_w * dt**2) ** 2,
+        2.0 * (ANGLE_RATIO * sigma_a * dt**2 / r) ** 2,
+    ])  # fmt: skip
+
+
+def rigid_initial_covariance(robot: Robot) -> Array:
+    """``P0`` on the tangent space for a platform at rest located by quantized forward
+    kinematics, ``(nt, nt)``, as :func:`jaxcdpr.options.initial_covariance`: position ``s_p =
+    2 max_i r_i Delta_i``, orientation ``s_p / b`` rad (a length error over the lever arm
+    :func:`platform_span`), velocity ``s_v = s_p sqrt(|g| / L)``, angular velocity ``s_v / b``,
+    motor speeds ``s_v / r_i``, angles ``Delta_i``."""
+    quantum = encoder_quantum(robot)
+    r = robot.winch_radius
+    s_p = 2.0 * jnp.max(r * quantum)
+    g = jnp.linalg.norm(robot.gravity)
+    s_v = s_p * jnp.sqrt(jnp.maximum(g, 1e-12) / workspace_length(robot))
+    span = platform_span(robot)
+    d, nr = robot.d, robot.twist_size - robot.d
+    lin, ang = jnp.ones((d,), r.dtype), jnp.ones((nr,), r.dtype)
+    diag = jnp.concatenate([
+        lin * s_v**2, ang * (s_v / span) ** 2, (s_v / r) ** 2,
+        lin * s_p**2, ang * (s_p / span) ** 2, quantum**2,
+    ])  # fmt: skip
+    return jnp.diag(diag)
+
+
+def _check(robot: Robot, opts: ObserverOptions, params: ObserverParams | None = None) -> None:
+    """Static checks: a rigid robot, options this observer has, shapes of ``params``."""
+    if not robot.rigid:
+        raise ValueError("robot: the rigid observer needs a rigid platform (attachments, inertia)")
+    if opts.augment != "none":
+        raise ValueError(f"augment: not yet on a rigid platform (got {opts.augment!r}); use 'none'")
+    if opts.sensors:
+        raise ValueError(
+            f"sensors: the other sensors are not yet fused on a rigid platform (got "
+            f"{opts.sensors}); use ()"
+        )
+    if params is None:
+        return
+    nt, ne = tangent_size(robot), len(opts.encoder_indices(robot))
+    for key, value, shape in (("Q", params.Q, (nt, nt)), ("R", params.R, (ne, ne)),
+                              ("P0", params.P0, (nt, nt))):  # fmt: skip
+        if tuple(jnp.shape(value))[-2:] != shape:
+            raise ValueError(
+                f"ObserverParams.{key}: expected shape {shape} on the tangent space of this rigid "
+                f"robot, got {tuple(jnp.shape(value))}"
+            )
+
+
+def rigid_default_params(
+    robot: Robot,
+    opts: ObserverOptions,
+    dt,
+    *,
+    formulation: PenaltyParams | BaumgarteParams | None = None,
+    q_diag=None,
+    r_diag=None,
+    P0=None,
+) -> ObserverParams:
+    """Parameters of a rigid-platform observer at sample time ``dt``, derived from the robot
+    (:func:`jaxcdpr.default_params` on a rigid robot comes here).
+
+    ``Q`` from :func:`rigid_process_noise`, ``R = Delta_i^2 / 12`` per encoder read, ``P0`` from
+    :func:`rigid_initial_covariance`, the formulation's defaults (``alpha = 1e5, xi = 1, omega =
+    50``; ``chi = phi = 50``).
+
+    Args:
+      q_diag: ``(nt,)`` instead of the default ``Q`` diagonal; r_diag: ``(ne,)``; P0: ``(nt,
+        nt)``; formulation: the formulation's parameters.
+    """
+    _check(robot, opts)
+    dtype = robot.mass.dtype
+    dt = jnp.asarray(dt, dtype)
+    if formulation is None:
+        default_penalty = isinstance(opts.formulation, str) and opts.formulation == "penalty"
+        formulation = PenaltyParams() if default_penalty else BaumgarteParams()
+    formulation = jax.tree.map(lambda v: jnp.asarray(v, dtype), formulation)
+    nt = tangent_size(robot)
+    q = rigid_process_noise(robot, dt) if q_diag is None else jnp.asarray(q_diag, dtype)
+    enc = opts.encoder_indices(robot)
+    r = quantization_variance(robot)[jnp.asarray(enc)] if r_diag is None else r_diag
+    r = jnp.asarray(r, dtype)
+    if q.shape != (nt,):
+        raise ValueError(f"q_diag: expected {nt} values (the tangent space), got {q.shape}")
+    if r.shape != (len(enc),):
+        raise ValueError(f"r_diag: expected {len(enc)} values (one per encoder), got {r.shape}")
+    P0 = rigid_initial_covariance(robot) if P0 is None else jnp.asarray(P0, dtype)
+    if P0.shape != (nt, nt):
+        raise ValueError(f"P0: expected ({nt}, {nt}), got {P0.shape}")
+    return ObserverParams(formulation, jnp.diag(q), jnp.diag(r), P0, dt)
+
+
+def _predict(robot, opts, params, x, tau):
+    """``f(x, tau)`` and the tensions at ``x``."""
+    nv = robot.num_velocities
+    qd, q = x[:nv], x[nv:]
+    qdd = opts.model.accel(robot, params.formulation, q, qd, tau)
+    mean = jnp.concatenate(
+        [qd + params.dt * qdd, rigid_integrate_coordinates(robot, q, qd, params.dt)]
+    )
+    return mean, cable_tensions(robot, q, qd, qdd, tau)
+
+
+def rigid_transition(
+    robot: Robot, opts: ObserverOptions, params: ObserverParams, x: Array, tau: Array
+) -> tuple[Array, Array, Array]:
+    """One prediction step from ``x`` under ``tau``.
+
+    Returns:
+      ``(mean, F, tensions)``: ``f(x, tau) (nx,)``, the tangent Jacobian ``F = d (f(x (+)
+      delta) (-) f(x)) / d delta`` at ``delta = 0`` ``(nt, nt)`` (one ``jax.jacfwd``), and the
+      model's cable tensions at ``x`` under ``tau`` ``(n,)``, N.
+    """
+    nt, nv = tangent_size(robot), robot.num_velocities
+    mean, tensions = _predict(robot, opts, params, x, tau)
+    fixed = jax.lax.stop_gradient(mean)
+
+    def moved(delta):
+        return state_difference(
+            robot, _predict(robot, opts, params, retract(robot, x, delta), tau)[0], fixed
+        )
+
+    F = jax.jacfwd(moved)(jnp.zeros((nt,), x.dtype))
+    if opts.linearization == "approximate":  # eq. 21: the accelerations' q columns dropped
+        F = F.at[:nv, nv:].set(0.0)
+    return mean, F, tensions
+
+
+class RigidUpdate(NamedTuple):
+    """:class:`jaxcdpr.ekf.Update` on the tangent space (``mean`` is the correction
+    ``delta``) and ``used (ne,)``: 1 for each reading given and within the gate."""
+
+    mean: Array
+    covariance: Array
+    innovation: Array
+    innovation_covariance: Array
+    log_likelihood: Array
+    nis: Array
+    used: Array
+
+
+def rigid_update(
+    robot: Robot, opts: ObserverOptions, params: ObserverParams, x: Array, cov: Array, theta: Array
+):
+    """The encoders' update of a prior ``(x (nx,), cov (nt, nt))``: ``theta (ne,)`` (rad, NaN:
+    missing, gated by ``opts.gate`` as :func:`jaxcdpr.filtering.gate_readings`).
+
+    Returns:
+      ``(mean, update)``: the filtered mean ``x (+) delta`` and the :class:`RigidUpdate` of
+      the tangent error (``update.mean = delta``, ``update.covariance`` the filtered
+      covariance, NIS, log-likelihood, ``used``).
+    """
+    enc = opts.encoder_indices(robot)
+    idx_t, idx_m = _theta_tangent(robot, enc), _theta_mean(robot, enc)
+    residual = theta - x[jnp.asarray(idx_m)]
+    if opts.gate is not None:
+        variance = jnp.diagonal(cov)[jnp.asarray(idx_t)] + jnp.diagonal(params.R)
+        residual = jnp.where(residual**2 <= opts.gate**2 * variance, residual, jnp.nan)
+    up = update_selection(jnp.zeros((cov.shape[-1],), x.dtype), cov, residual, idx_t, params.R)
+    return retract(robot, x, up.mean), RigidUpdate(*up, jnp.isfinite(residual).astype(cov.dtype))
+
+
+def rigid_filter_init(
+    robot: Robot, opts: ObserverOptions, params: ObserverParams, x0: Array
+) -> FilterState:
+    """The filter's state before the first sample: mean ``x0`` (``(nx,)``, e.g.
+    :func:`rigid_state` at the forward kinematics of the first reading), covariance
+    ``params.P0``."""
+    _check(robot, opts, params)
+    x0 = jnp.asarray(x0, params.P0.dtype)
+    if x0.shape[-1] != mean_size(robot):
+        raise ValueError(
+            f"x0: expected {mean_size(robot)} entries [twist; thetad; pose; theta] (rigid_state), "
+            f"got {x0.shape}"
+        )
+    return FilterState(x0, params.P0)
+
+
+def _readings(robot: Robot, opts: ObserverOptions, theta: Array) -> Array:
+    enc = opts.encoder_indices(robot)
+    if theta.shape[-1] == len(enc):
+        return theta
+    if theta.shape[-1] == robot.n:
+        return theta[..., jnp.asarray(enc)]
+    raise ValueError(f"theta: expected {len(enc)} readings (the encoders {enc}) or {robot.n}, "
+                     f"got {theta.shape[-1]}")  # fmt: skip
+
+
+def _step(robot, opts, params, state: FilterState, theta, tau):
+    mean, up = rigid_update(robot, opts, params, state.mean, state.covariance, theta)
+    nxt, F, tensions = rigid_transition(robot, opts, params, mean, tau)
+    cov = symmetrize(_matmul(_matmul(F, up.covariance), F.T) + params.Q)
+    used = up.used
+    est = Estimate(mean, jnp.diagonal(up.covariance), up.nis, tensions, up.log_likelihood, used)
+    return FilterState(nxt, cov, state.torque), est, up.covariance
+
+
+def rigid_filter_step(
+    robot: Robot,
+    opts: ObserverOptions,
+    params: ObserverParams,
+    state: FilterState,
+    theta: Array,
+    tau: Array,
+) -> tuple[FilterState, Estimate]:
+    """One sample on a rigid platform: update with ``theta``, estimate, predict under ``tau``.
+
+    Args:
+      theta: encoder angles, rad, one per encoder read or one per motor; NaN: missing.
+      tau: ``(n,)`` motor torques, N m, acting until the next sample.
+
+    Returns:
+      ``(state, estimate)`` as :func:`jaxcdpr.filter_step`; ``estimate.mean (nx,)`` the
+      filtered ``[twist; thetad; pose; theta]`` (unit quaternion), ``estimate.variance (nt,)``
+      on the tangent space.
+    """
+    dtype = params.R.dtype
+    theta = _readings(robot, opts, jnp.asarray(theta, dtype))
+    return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype))[:2]
+
+
+def rigid_filter_run(
+    robot: Robot,
+    opts: ObserverOptions,
+    params: ObserverParams,
+    state: FilterState,
+    thetas: Array,
+    taus: Array,
+    *,
+    checkpoint: bool = False,
+    covariances: bool = False,
+) -> tuple[FilterState, FilterRun]:
+    """:func:`rigid_filter_step` over ``T`` samples, as a ``lax.scan``.
+
+    Args:
+      thetas: ``(T, ne)`` or ``(T, n)`` encoder angles, rad; taus: ``(T, n)`` N m.
+      checkpoint: ``jax.checkpoint`` each step (static); covariances: also return the filtered
+        covariances ``(T, nt, nt)`` (static).
+
+    Returns:
+      ``(state, run)``: the prior of the sample after the last, the stacked
+      :class:`~jaxcdpr.filtering.FilterRun`.
+    """
+    _check(robot, opts, params)
+    dtype = params.R.dtype
+    thetas = _readings(robot, opts, jnp.asarray(thetas, dtype))
+    taus = jnp.asarray(taus, dtype)
+
+    def body(carry, inputs):
+        new, est, cov = _step(robot, opts, params, carry, *inputs)
+        return new, (est, cov) if covariances else (est,)
+
+    body = jax.checkpoint(body) if checkpoint else body
+    state, out = jax.lax.scan(body, state, (thetas, taus))
+    return state, FilterRun(*out[0], covariances=out[1] if covariances else None)

@@ -169,24 +169,20 @@ def platform_span(robot: Robot) -> Array:
     return jnp.sqrt(jnp.mean(jnp.sum(robot.attachments**2, axis=-1)))
 
 
-def _gyration_squared(robot: Robot) -> Array:
-    # rho^2 = mean principal moment / m (m^2): the platform's radius of gyration squared
-    inertia = jnp.trace(robot.inertia) / 3.0 if robot.d == 3 else robot.inertia
-    return inertia / robot.mass
-
-
 def angular_acceleration_noise(robot: Robot, dt) -> Array:
-    """The default angular acceleration noise ``sigma_alpha``, rad/s^2: the linear one
-    (:func:`jaxcdpr.options.unmodelled_acceleration`) carried to the rotation through the
-    platform, ``sigma_alpha = sigma_a b / rho^2``.
+    """The default angular acceleration noise ``sigma_alpha = sigma_a / b``, rad/s^2: the
+    linear one (:func:`jaxcdpr.options.unmodelled_acceleration`) over the cables' lever arm
+    ``b`` (:func:`platform_span`).
 
-    An unmodelled force ``m sigma_a`` spread over the cables acts at their lever arm ``b``
-    (:func:`platform_span`), a moment ``m sigma_a b`` on the inertia ``m rho^2`` (``rho`` the
-    radius of gyration from the mean principal moment). For a box whose attachments are its
-    corners ``b / rho^2`` is within 30 % of ``1 / rho``; it grows where the inertia is small
-    for its size (a light frame with far attachments turns more per newton of error).
+    The encoders see the platform through its attachments: an angular acceleration ``alpha``
+    moves them by ``alpha b``, so this is the same unmodelled acceleration at the attachments
+    as ``sigma_a`` at the centre of mass (the tracking-index balance of the linear default,
+    carried to the rotation). The alternative ``sigma_a b / rho^2`` (an unmodelled force
+    ``m sigma_a`` at the lever arm ``b`` on the inertia ``m rho^2``) is ``(b / rho)^2``
+    larger, 4.5 on the box platform of the tests: measured there (1 s, EKF-P, after 0.2 s), its
+    angular-velocity RMS was 2.9 times this one's (19 against 6.5 mrad/s).
     """
-    return unmodelled_acceleration(robot, dt) * platform_span(robot) / _gyration_squared(robot)
+    return unmodelled_acceleration(robot, dt) / platform_span(robot)
 
 
 def rigid_process_noise(robot: Robot, dt) -> Array:

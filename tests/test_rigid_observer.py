@@ -202,11 +202,17 @@ def _errors(out):
 
 
 def _nees(out):
-    """Mean NEES per tangent dimension of the filtered estimates against the simulated truth."""
+    """Mean NEES per dimension of the filtered pose and twist against the simulated truth, on
+    their marginal covariance (the tangent entries ``[twist; dp; dphi]``). The whole redundant
+    state is not used: its covariance is nearly singular across the cable constraints, which
+    the truth meets exactly and the estimate to the penalty's tolerance."""
     robot, run = out["robot"], out["run"]
-    e = jax.vmap(lambda a, b: ro.state_difference(robot, a, b))(out["truth"], run.means)
-    nees = jnp.einsum("ti,tij,tj->t", e, jnp.linalg.inv(run.covariances), e)
-    return float(jnp.mean(nees)) / e.shape[1]
+    t, nv = robot.twist_size, robot.num_velocities
+    idx = np.r_[0:t, nv : nv + t]
+    e = jax.vmap(lambda a, b: ro.state_difference(robot, a, b))(out["truth"], run.means)[:, idx]
+    cov = run.covariances[:, idx][:, :, idx]
+    nees = jnp.einsum("ti,tij,tj->t", e, jnp.linalg.inv(cov), e)
+    return float(jnp.mean(nees)) / len(idx)
 
 
 def _quat_norm_error(out):
@@ -218,15 +224,15 @@ def _quat_norm_error(out):
 @pytest.mark.slow
 def test_spatial_unit_quaternion_bounded_and_better_than_fk():
     """8-cable crossed frame, EKF-P, 0.4 s: a unit quaternion after every update, velocity and
-    angular velocity several times better than filtered forward kinematics, orientation no
-    worse, NEES of order one (the unstable rotation held)."""
+    angular velocity 5x better than filtered forward kinematics, orientation no worse, NEES of
+    the pose and twist of order one (the unstable rotation held)."""
     out = _run("frame8", "EKF-P", 400)
     assert _quat_norm_error(out) < 1e-12  # achieved 2.2e-16
     (v, w, p, o), (v_fk, w_fk, p_fk, o_fk) = _errors(out)
-    assert v < 0.3 * v_fk  # achieved 0.11
-    assert w < 0.5 * w_fk  # achieved 0.27
-    assert o < 1.0 * o_fk  # achieved 0.59
-    assert 0.1 < _nees(out) < 10.0  # achieved 3.7
+    assert v < 0.2 * v_fk  # achieved 0.10
+    assert w < 0.2 * w_fk  # achieved 0.10
+    assert o < 1.0 * o_fk  # achieved 0.49
+    assert 0.1 < _nees(out) < 3.0  # achieved 0.47
 
 
 def test_planar_bar_better_than_fk():
@@ -234,10 +240,10 @@ def test_planar_bar_better_than_fk():
     NEES of order one."""
     out = _run("bar4", "EKF-UK", 400)
     (v, w, p, o), (v_fk, w_fk, p_fk, o_fk) = _errors(out)
-    assert v < 0.3 * v_fk  # achieved 0.07
-    assert w < 0.5 * w_fk  # achieved 0.33
-    assert o < 1.0 * o_fk  # achieved 0.9
-    assert 0.1 < _nees(out) < 10.0  # achieved 6.4
+    assert v < 0.2 * v_fk  # achieved 0.07
+    assert w < 0.4 * w_fk  # achieved 0.28 (the first 0.2 s included)
+    assert o < 1.0 * o_fk  # achieved 0.81
+    assert 0.1 < _nees(out) < 3.0  # achieved 0.32
 
 
 def _quat(v):
@@ -409,3 +415,35 @@ def test_float32_run_close_to_float64():
     e32 = np.sqrt(np.mean((np.asarray(run.means[:, :t], float) - out["twists"]) ** 2))
     e64 = np.sqrt(np.mean((np.asarray(out["run"].means[:, :t]) - out["twists"]) ** 2))
     assert e32 < 1.05 * e64  # achieved 1.0
+
+
+@pytest.mark.slow
+def test_spatial_two_seconds_bounded_ekf_uk():
+    """The crossed frame over 2 s with EKF-UK (unstable in rotation under the logged torques):
+    bounded, unit quaternion, velocities 5x better than forward kinematics, NEES of order one."""
+    out = _run("frame8", "EKF-UK", 2000)
+    assert bool(jnp.all(jnp.isfinite(out["run"].means)))
+    assert _quat_norm_error(out) < 1e-12  # achieved 2.2e-16
+    (v, w, p, o), (v_fk, w_fk, p_fk, o_fk) = _errors(out)
+    assert v < 0.2 * v_fk  # achieved 0.096 (benchmarks/rigid.py)
+    assert w < 0.2 * w_fk  # achieved 0.092
+    assert o < o_fk  # achieved 0.38
+    assert 0.1 < _nees(out) < 3.0
+
+
+@pytest.mark.slow
+def test_spatial_float32_unit_quaternion():
+    """The crossed frame in float32: finite, the quaternion unit to float32 rounding, the
+    velocity error within 20 % of the float64 one's."""
+    out = _run("frame8", "EKF-P", 400)
+    robot, opts = _float32(out["robot"]), out["opts"]
+    params, state = _float32(out["params"]), _float32(out["state"])
+    run = _jit_run(robot, opts, params, state, _float32(out["thetas"]), _float32(out["taus"]))[1]
+    assert bool(jnp.all(jnp.isfinite(run.means)))
+    nv = robot.num_velocities
+    norm = np.linalg.norm(np.asarray(run.means[:, nv + 3 : nv + 7], float), axis=-1)
+    assert np.max(np.abs(norm - 1.0)) < 1e-6  # achieved
+    t = robot.twist_size
+    e32 = np.sqrt(np.mean((np.asarray(run.means[:, :t], float) - out["twists"]) ** 2))
+    e64 = np.sqrt(np.mean((np.asarray(out["run"].means[:, :t]) - out["twists"]) ** 2))
+    assert e32 < 1.2 * e64  # achieved

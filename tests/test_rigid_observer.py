@@ -351,20 +351,18 @@ def test_vmap_over_params_matches_single_runs():
     """``vmap`` over the process noise scale equals the runs one by one (planar bar)."""
     out = _run("bar4", "EKF-UK", 400)
     robot, opts, params = out["robot"], out["opts"], out["params"]
-    scales = jnp.asarray([1.0, 4.0])
+    args = (out["state"], out["thetas"], out["taus"])
 
     def one(scale):
         p = dataclasses.replace(params, Q=params.Q * scale)
-        return cd.filter_run(robot, opts, p, out["state"], out["thetas"][:100], out["taus"][:100])[
-            1
-        ]
+        return cd.filter_run(robot, opts, p, *args)[1].means
 
-    batch = jax.jit(jax.vmap(one))(scales)
-    single = jax.jit(one)(scales[1])
-    ref0 = out["run"].means[:100]
-    e0 = np.max(np.abs(np.asarray(batch.means[0]) - ref0) / (np.abs(ref0) + 1e-3))
-    e1 = np.max(np.abs(np.asarray(batch.means[1] - single.means)) / (np.abs(single.means) + 1e-3))
-    assert max(e0, e1) < 1e-10  # achieved 3e-14
+    batch = jax.jit(jax.vmap(one))(jnp.asarray([1.0, 4.0]))
+    other = dataclasses.replace(params, Q=params.Q * 4.0)
+    refs = (out["run"].means, _jit_run(robot, opts, other, *args)[1].means)
+    pairs = zip(batch, refs, strict=True)
+    err = max(np.max(np.abs(np.asarray(b - r)) / (np.abs(r) + 1e-3)) for b, r in pairs)
+    assert err < 1e-10  # achieved 3e-14
 
 
 @pytest.mark.slow

@@ -7,6 +7,7 @@ The dynamics are checked against an independent Newton-Euler computation in mini
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -230,26 +231,30 @@ def _random_pose(robot, rng, spread=0.2, angle=0.4):
     p = np.asarray(robot.home) + rng.uniform(-spread, spread, robot.d)
     if robot.d == 2:
         return jnp.asarray(np.concatenate([p, [rng.uniform(-angle, angle)]]))
-    v = rng.normal(size=3)
-    v *= rng.uniform(0, angle) / np.linalg.norm(v)
-    return jnp.asarray(
-        np.concatenate([p, np.asarray(cd.rotations.quat_from_rotvec(jnp.asarray(v)))])
-    )
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    half = 0.5 * rng.uniform(0, angle)
+    return jnp.asarray(np.concatenate([p, [np.cos(half)], np.sin(half) * axis]))
 
 
 def _random_twist(robot, rng):
     return jnp.asarray(rng.normal(size=robot.twist_size) * 0.5)
 
 
-@pytest.mark.parametrize("name", ["frame8", "bar4"])
+@pytest.mark.parametrize("name", ["frame8", pytest.param("bar4", marks=pytest.mark.slow)])
 def test_forward_kinematics_inverts_inverse_kinematics(name, request):
     robot = request.getfixturevalue(name)
     rng = np.random.default_rng(3)
     poses = jnp.stack([_random_pose(robot, rng) for _ in range(8)])
-    thetas = jax.vmap(lambda x: pf.pose_inverse_kinematics(robot, x))(poses)
-    fk = jax.jit(jax.vmap(lambda t: pf.pose_forward_kinematics(robot, t)))
-    found, residual = fk(thetas)
-    err = jax.vmap(lambda a, b: pf.pose_error(robot, a, b))(found, poses)
+    thetas = jax.jit(jax.vmap(lambda x: pf.pose_inverse_kinematics(robot, x)))(poses)
+
+    @jax.jit
+    @jax.vmap
+    def fk(theta, pose):
+        found, residual = pf.pose_forward_kinematics(robot, theta)
+        return found, residual, pf.pose_error(robot, found, pose)
+
+    found, residual, err = fk(thetas, poses)
     assert float(jnp.max(residual)) < 1e-13  # achieved ~1e-16 m
     assert float(jnp.max(jnp.abs(err))) < 1e-12  # achieved ~1e-15
     if robot.d == 3:
@@ -258,11 +263,10 @@ def test_forward_kinematics_inverts_inverse_kinematics(name, request):
     # encoders report an infinite residual.
     drop = 2 if robot.d == 3 else 1
     partial = thetas.at[:, :drop].set(jnp.nan)
-    found, residual = fk(partial)
-    err = jax.vmap(lambda a, b: pf.pose_error(robot, a, b))(found, poses)
+    found, residual, err = fk(partial, poses)
     assert float(jnp.max(jnp.abs(err))) < 1e-10 and float(jnp.max(residual)) < 1e-13
     few = thetas.at[:, : robot.n - robot.twist_size + 1].set(jnp.nan)
-    assert bool(jnp.all(jnp.isinf(fk(few)[1])))
+    assert bool(jnp.all(jnp.isinf(fk(few, poses)[1])))
 
 
 @pytest.mark.parametrize("name", ["frame8", "bar4"])
@@ -274,17 +278,21 @@ def test_wrench_matrix_is_the_length_jacobian(name, request):
     def lengths_along(t):  # the lengths after moving t seconds along the twist (exact motion)
         return pf.cable_geometry(robot, pf.integrate_pose(robot, pose, twist, t))[0]
 
-    ldot = jax.jit(jax.jacfwd(lengths_along))(0.0)
-    np.testing.assert_allclose(pf.length_rates(robot, pose, twist), ldot, rtol=1e-12, atol=1e-15)
-    a = pf.wrench_matrix(robot, pose)
+    @jax.jit
+    def everything():
+        ldot = jax.jacfwd(lengths_along)(0.0)
+        lddot = jax.jacfwd(jax.jacfwd(lengths_along))(0.0)
+        library = (pf.length_rates(robot, pose, twist), pf.wrench_matrix(robot, pose),
+                   pf.length_accel_bias(robot, pose, twist))  # fmt: skip
+        return ldot, lddot, library, pf.cable_geometry(robot, pose), pf.pose_rotation(robot, pose)
+
+    ldot, lddot, (rates, a, bias), (lengths, units, arms), rmat = everything()
+    np.testing.assert_allclose(rates, ldot, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(-a.T @ twist, ldot, rtol=1e-12, atol=1e-15)  # achieved 1e-16
     # Second derivative along the motion at constant twist: -Adot^T twist.
-    lddot = jax.jit(jax.jacfwd(jax.jacfwd(lengths_along)))(0.0)
-    np.testing.assert_allclose(pf.length_accel_bias(robot, pose, twist), lddot, rtol=1e-10,
-                               atol=1e-14)  # fmt: skip
+    np.testing.assert_allclose(bias, lddot, rtol=1e-10, atol=1e-14)
     # Units are unit and point from the attachment to the exit point.
-    lengths, units, arms = pf.cable_geometry(robot, pose)
-    rmat = np.asarray(pf.pose_rotation(robot, pose))
+    rmat = np.asarray(rmat)
     np.testing.assert_allclose(arms, np.asarray(robot.attachments) @ rmat.T, rtol=1e-14)
     np.testing.assert_allclose(
         np.asarray(robot.exit_points) - np.asarray(pose[: robot.d]) - arms,
@@ -414,8 +422,15 @@ _FORMULATIONS = {
 }
 
 
-@pytest.mark.parametrize("name", ["frame8", "bar4"])
-def test_formulations_match_newton_euler(name, request):
+@pytest.mark.parametrize(
+    ("name", "pinv"),
+    [
+        ("frame8", False),
+        pytest.param("frame8", True, marks=pytest.mark.slow),
+        pytest.param("bar4", True, marks=pytest.mark.slow),
+    ],
+)
+def test_formulations_match_newton_euler(name, pinv, request):
     robot = request.getfixturevalue(name)
     robot = dataclasses.replace(  # some winch friction, so its sign is checked too
         robot,
@@ -425,44 +440,50 @@ def test_formulations_match_newton_euler(name, request):
     nums = _numbers(robot)
     rng = np.random.default_rng(5)
     t = robot.twist_size
-    accels = {
-        key: jax.jit(lambda q, qd, tau, f=f, p=p: f(robot, p, q, qd, tau))
-        for key, (f, p) in _FORMULATIONS.items()
-    }
-    accels["udwadia_kalaba_pinv"] = jax.jit(
-        lambda q, qd, tau: cd.udwadia_kalaba_accel(
-            robot, cd.BaumgarteParams(50.0, 50.0), q, qd, tau, method="pinv"
-        )  # fmt: skip
-    )
-    tensions = jax.jit(lambda q, qd, qdd, tau: cd.cable_tensions(robot, q, qd, qdd, tau))
+    models = dict(_FORMULATIONS)
+    if pinv:  # the paper's SVD form of Udwadia-Kalaba too
+        models["udwadia_kalaba_pinv"] = (
+            lambda *a: cd.udwadia_kalaba_accel(*a, method="pinv"),
+            cd.BaumgarteParams(50.0, 50.0),
+        )
+
+    @jax.jit
+    @functools.partial(jax.vmap, in_axes=(0, 0, 0, 0, 0))
+    def library(pose, twist, q, qd, tau):  # every model, its tensions, the lift: one program
+        out = {}
+        for key, (accel, params) in models.items():
+            qdd = accel(robot, params, q, qd, tau)
+            out[key] = (qdd, cd.cable_tensions(robot, q, qd, qdd, tau))
+        lifted = pf.rigid_lift(robot, pose, twist)
+        return out, lifted, pf.rigid_minimal_accel(robot, pose, twist, tau)
+
+    states = [_consistent_state(robot, rng) for _ in range(4)]
+    taus = [_torques(robot, rng) for _ in range(4)]
+    out, (q2, qd2), minimal = library(*(jnp.stack(x) for x in zip(*states, strict=True)),
+                                      jnp.stack(taus))  # fmt: skip
     worst = {}
-    for _ in range(4):
-        pose, twist, q, qd = _consistent_state(robot, rng)
-        tau = _torques(robot, rng)
+    for i, ((pose, twist, q, qd), tau) in enumerate(zip(states, taus, strict=True)):
         twistdot, _, thetadd, tension = newton_euler(nums, pose, twist, tau)
         ref = np.concatenate([twistdot, thetadd])
-        for key, accel in accels.items():
-            qdd = np.asarray(accel(q, qd, tau))
-            err = np.max(np.abs(qdd - ref)) / np.max(np.abs(ref))
+        for key, (qdd, tens) in out.items():
+            err = np.max(np.abs(qdd[i] - ref)) / np.max(np.abs(ref))
             worst[key] = max(worst.get(key, 0.0), err)
-            tens = np.asarray(tensions(q, qd, jnp.asarray(qdd), tau))
-            terr = np.max(np.abs(tens - tension)) / np.max(np.abs(tension))
+            terr = np.max(np.abs(tens[i] - tension)) / np.max(np.abs(tension))
             worst[key + " T"] = max(worst.get(key + " T", 0.0), terr)
         # The lift of the library agrees with the test's own lift.
-        q2, qd2 = pf.rigid_lift(robot, jnp.asarray(pose), jnp.asarray(twist))
-        np.testing.assert_allclose(q2, q, rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(qd2, qd, rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(
-            pf.rigid_minimal_accel(robot, jnp.asarray(pose), jnp.asarray(twist), tau),
-            twistdot, rtol=1e-10, atol=1e-12 * np.max(np.abs(ref)))  # fmt: skip
+        np.testing.assert_allclose(q2[i], q, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(qd2[i], qd, rtol=1e-12, atol=1e-14)
+        scale = np.max(np.abs(ref))
+        np.testing.assert_allclose(minimal[i], twistdot, rtol=1e-12, atol=1e-12 * scale)
     # Achieved (relative): projection 2e-15 (tensions 4e-16), Udwadia-Kalaba and its pinv form
     # 7e-14 (4e-15), penalty with alpha = 1e11 5e-12 (2e-13, the penalty's own 1 / alpha).
     tolerance = {"projection": 1e-12, "udwadia_kalaba": 1e-12, "penalty": 1e-10}
     for key, err in worst.items():
         assert err < tolerance[key.split(" ")[0].replace("_pinv", "")], worst
-    assert qdd.shape == (t + robot.n,)
+    assert out["penalty"][0].shape == (4, t + robot.n)
 
 
+@pytest.mark.slow
 def test_penalty_tends_to_the_constraint_as_alpha_grows(frame8):
     rng = np.random.default_rng(6)
     pose, twist, q, qd = _consistent_state(frame8, rng)
@@ -475,3 +496,164 @@ def test_penalty_tends_to_the_constraint_as_alpha_grows(frame8):
         errs.append(np.max(np.abs(np.asarray(qdd) - ref)))
     # A penalty force of finite stiffness: the error falls as 1 / alpha (achieved ratio ~100).
     assert 50 < errs[0] / errs[1] < 200, errs
+
+
+def _energy(nums, q, qd):
+    """Kinetic (platform and winches) plus potential energy, J, from the robot's numbers."""
+    d = nums["exit_points"].shape[1]
+    k = 7 if d == 3 else 3
+    v, w, thetad = qd[:d], qd[d : d + (3 if d == 3 else 1)], qd[-len(nums["l0"]) :]
+    if d == 3:
+        quat = q[3:7] / jnp.linalg.norm(q[3:7])
+        rmat = cd.rotations.quat_to_matrix(quat)
+        spin = w @ (rmat @ nums["inertia"] @ rmat.T) @ w
+    else:
+        spin = nums["inertia"] * w[0] ** 2
+    del k
+    m = nums["mass"]
+    kinetic = 0.5 * m * v @ v + 0.5 * spin + 0.5 * jnp.sum(nums["motor_inertia"] * thetad**2)
+    return kinetic - m * nums["gravity"] @ q[:d]
+
+
+def _energy_run(robot, key, steps, dt=1e-3):
+    """RK4 on x = [qd; q; W] (W the work of the torques) with sinusoidal torques; returns the
+    energy gained, the work done, the kinetic energy's range, and the worst quaternion norm
+    and cable constraint errors."""
+    accel, params = _FORMULATIONS[key]
+    nums = _numbers(robot)
+    rng = np.random.default_rng(7)
+    _, _, q0, qd0 = _consistent_state(robot, rng)
+    tau0, tau1 = _torques(robot, rng), 0.3 * _torques(robot, rng)
+    field = cd.formulations.vector_field(accel, robot, params)
+    k = robot.num_velocities
+
+    def rhs(x, t):
+        tau = tau0 + tau1 * jnp.sin(2 * jnp.pi * 5.0 * t)
+        xdot = field(x[:-1], tau)
+        return jnp.concatenate([xdot, (tau @ x[robot.twist_size : k])[None]])
+
+    def step(x, t):
+        k1 = rhs(x, t)
+        k2 = rhs(x + 0.5 * dt * k1, t + 0.5 * dt)
+        k3 = rhs(x + 0.5 * dt * k2, t + 0.5 * dt)
+        k4 = rhs(x + dt * k3, t + dt)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        q = x[k:-1]
+        norm = jnp.linalg.norm(q[3:7]) - 1.0 if robot.d == 3 else 0.0
+        return x, (norm, cd.formulations.rigid_constraints(robot, q), _energy(nums, q, x[:k]))
+
+    @jax.jit
+    def run():
+        x0 = jnp.concatenate([qd0, q0, jnp.zeros(1)])
+        x, (norm, phi, energy) = jax.lax.scan(step, x0, dt * jnp.arange(steps))
+        return x[-1], norm, phi, energy
+
+    work, norm, phi, energy = run()
+    gained = energy[-1] - _energy(nums, q0, qd0)
+    return float(gained), float(work), float(jnp.ptp(energy)), float(jnp.max(jnp.abs(norm))), \
+        float(jnp.max(jnp.abs(phi)))  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("name", "key"),
+    [
+        pytest.param("frame8", "udwadia_kalaba", marks=pytest.mark.slow),
+        pytest.param("frame8", "projection", marks=pytest.mark.slow),
+        pytest.param("frame8", "penalty", marks=pytest.mark.slow),
+        ("bar4", "projection"),
+        pytest.param("bar4", "penalty", marks=pytest.mark.slow),
+        pytest.param("bar4", "udwadia_kalaba", marks=pytest.mark.slow),
+    ],
+)
+def test_energy_balance_without_friction(name, key, request):
+    robot = request.getfixturevalue(name)
+    gained, work, swing, norm, phi = _energy_run(robot, key, steps=150)
+    # Energy gained = work of the torques (tensions of inextensible cables do no work).
+    # Achieved |gained - work| / swing, RK4 at 1 ms over 0.15 s: projection 6e-11, penalty and
+    # Udwadia-Kalaba 6e-9 spatial, 2e-9 planar (their Baumgarte terms damp the integrator's
+    # constraint drift).
+    assert abs(gained - work) < (1e-9 if key == "projection" else 5e-8) * swing, (gained, work)
+    assert swing > 1.0  # the run does move the platform (J; 4.0 spatial, 1.4 planar)
+    assert norm < 1e-10  # quaternion norm (spatial): exact kinematics, RK4 (achieved 2e-12)
+    assert phi < 1e-8  # cable constraints held (m^2; achieved 3e-11 projection, 3e-9 others)
+
+
+def test_exponential_map_keeps_the_quaternion_unit(frame8):
+    rng = np.random.default_rng(8)
+    twists = jnp.asarray(rng.normal(size=(2000, 6)) * 3.0)
+
+    def step(pose, twist):
+        pose = pf.integrate_pose(frame8, pose, twist, 1e-2)
+        return pose, jnp.linalg.norm(pose[3:7]) - 1.0
+
+    _, drift = jax.jit(lambda: jax.lax.scan(step, pf.rest_pose(frame8), twists))()
+    assert float(jnp.max(jnp.abs(drift))) < 1e-13  # 2000 steps, achieved ~4e-16
+
+
+@pytest.mark.parametrize("d", [2, pytest.param(3, marks=pytest.mark.slow)])
+def test_vanishing_platform_tends_to_the_point_mass(d, frame8, bar4):
+    rigid_robot = frame8 if d == 3 else bar4
+    point = dataclasses.replace(rigid_robot, attachments=None, inertia=None,
+                                home_orientation=None)  # fmt: skip
+    tiny = dataclasses.replace(
+        rigid_robot,
+        attachments=jnp.zeros_like(rigid_robot.attachments),
+        inertia=1e-12 * (jnp.eye(3) if d == 3 else jnp.ones(())),
+        l0=point.l0,
+    )
+    rng = np.random.default_rng(9)
+    p = jnp.asarray(np.asarray(point.home) + rng.uniform(-0.15, 0.15, d))
+    v = jnp.asarray(rng.normal(size=d) * 0.5)
+    pose = jnp.concatenate([p, jnp.asarray([0.9, 0.1, -0.3, 0.2]) / jnp.sqrt(0.95)]) if d == 3 \
+        else jnp.concatenate([p, jnp.asarray([0.3])])  # fmt: skip
+    twist = jnp.concatenate([v, jnp.zeros(tiny.twist_size - d)])
+    tau = _torques(point, rng)
+
+    @jax.jit
+    def both_models():
+        q, qd = pf.rigid_lift(tiny, pose, twist)
+        qp, qdp = cd.kinematics.lift(point, p, v)
+        return {
+            key: (accel(tiny, params, q, qd, tau), accel(point, params, qp, qdp, tau))
+            for key, (accel, params) in _FORMULATIONS.items()
+        }
+
+    for key, (rigid_qdd, point_qdd) in both_models().items():
+        both = jnp.concatenate([rigid_qdd[:d], rigid_qdd[tiny.twist_size :]])
+        # Achieved ~1e-14 relative (the same physics by two different codes).
+        np.testing.assert_allclose(both, point_qdd, rtol=1e-11, atol=1e-11, err_msg=key)
+        # No moment on the platform: no angular acceleration (achieved ~1e-9 rad/s^2, rounding
+        # over an inertia of 1e-12 kg m^2).
+        np.testing.assert_allclose(rigid_qdd[d : tiny.twist_size], 0.0, atol=1e-7)
+
+
+@pytest.mark.parametrize("name", ["bar4", pytest.param("frame8", marks=pytest.mark.slow)])
+def test_linearize_is_the_jacobian_of_the_accelerations(name, request):
+    frame8 = request.getfixturevalue(name)  # the robot
+    rng = np.random.default_rng(10)
+    _, _, q, qd = _consistent_state(frame8, rng)
+    tau = _torques(frame8, rng)
+    form = cd.formulations.UDWADIA_KALABA
+    params = cd.BaumgarteParams(50.0, 50.0)
+    k = frame8.num_velocities
+    x = jnp.concatenate([qd, q])
+    h = 1e-6
+    p = frame8.pose_size
+    cols = jnp.asarray([0, frame8.d, k, k + p - 1, k + p])  # v, w, p, orientation, theta
+
+    @jax.jit
+    def both():
+        qdd, jac = form.linearize(frame8, params, q, qd, tau)
+        accel = jax.vmap(lambda x: form.accel(frame8, params, x[k:], x[:k], tau))
+        steps = h * jnp.eye(x.shape[0])[cols]
+        values = accel(jnp.concatenate([x[None], x + steps, x - steps]))  # one batch
+        m = len(cols)
+        return qdd, jac, values[0], (values[1 : m + 1] - values[m + 1 :]) / (2 * h)
+
+    qdd, jac, value, fd = both()
+    assert jac.shape == (k, k + frame8.num_coordinates)
+    np.testing.assert_allclose(qdd, value, rtol=1e-12)
+    for i, c in enumerate(np.asarray(cols)):
+        scale = float(jnp.max(jnp.abs(jac[:, c]))) + 1.0
+        fd_c = fd[i]
+        np.testing.assert_allclose(jac[:, c], fd_c, atol=1e-5 * scale)  # achieved ~1e-7

@@ -60,19 +60,24 @@ def test_hamilton_product_composes_matrices_and_rate_is_the_derivative():
 def test_gradients_finite_at_zero_rotation():
     zero = jnp.zeros(3)
     ident = jnp.asarray([1.0, 0.0, 0.0, 0.0])
-    jac = jax.jit(jax.jacfwd(rot.quat_from_rotvec))(zero)
+
+    @jax.jit
+    def derivatives():
+        def round_trip(v):
+            return jnp.sum(rot.rotvec_from_quat(rot.quat_from_rotvec(v)) ** 2)
+
+        def error(v):
+            return jnp.sum(rot.orientation_error(rot.quat_from_rotvec(v), ident))
+
+        return (jax.jacfwd(rot.quat_from_rotvec)(zero), jax.jacfwd(rot.rotvec_from_quat)(ident),
+                jax.grad(round_trip)(zero), jax.grad(error)(zero))  # fmt: skip
+
+    jac, jlog, g_round, g_error = derivatives()
     np.testing.assert_allclose(jac, np.vstack([np.zeros((1, 3)), 0.5 * np.eye(3)]), atol=0)
-    jlog = jax.jit(jax.jacfwd(rot.rotvec_from_quat))(ident)
     assert np.all(np.isfinite(jlog))
     np.testing.assert_allclose(jlog[:, 1:], 2.0 * np.eye(3), atol=0)
-    g = jax.jit(jax.grad(lambda v: jnp.sum(rot.rotvec_from_quat(rot.quat_from_rotvec(v)) ** 2)))(
-        zero
-    )
-    assert np.all(np.isfinite(g))
-    g = jax.jit(jax.grad(lambda v: jnp.sum(rot.orientation_error(rot.quat_from_rotvec(v), ident))))(
-        zero
-    )
-    np.testing.assert_allclose(g, np.ones(3), atol=1e-15)
+    assert np.all(np.isfinite(g_round))
+    np.testing.assert_allclose(g_error, np.ones(3), atol=1e-15)
     # The series and the closed form agree across the switch (continuity of exp and log).
     a = np.sqrt([0.99e-4, 1.01e-4])
     v = jnp.asarray(np.stack([a, 0 * a, 0 * a], 1))
@@ -99,6 +104,12 @@ def test_orientation_error_against_a_hand_rotation():
 
 def test_vmap_and_jit():
     vs = jnp.asarray(np.random.default_rng(1).normal(size=(5, 3)))
-    qs = jax.jit(jax.vmap(rot.quat_from_rotvec))(vs)
-    np.testing.assert_allclose(jax.vmap(rot.rotvec_from_quat)(qs), vs, rtol=1e-12)
-    assert jax.vmap(rot.quat_to_matrix)(qs).shape == (5, 3, 3)
+
+    @jax.jit
+    def batch(vs):
+        qs = jax.vmap(rot.quat_from_rotvec)(vs)
+        return jax.vmap(rot.rotvec_from_quat)(qs), jax.vmap(rot.quat_to_matrix)(qs)
+
+    back, mats = batch(vs)
+    np.testing.assert_allclose(back, vs, rtol=1e-12)
+    assert mats.shape == (5, 3, 3)

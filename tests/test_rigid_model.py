@@ -657,3 +657,31 @@ def test_linearize_is_the_jacobian_of_the_accelerations(name, request):
         scale = float(jnp.max(jnp.abs(jac[:, c]))) + 1.0
         fd_c = fd[i]
         np.testing.assert_allclose(jac[:, c], fd_c, atol=1e-5 * scale)  # achieved ~1e-7
+
+
+@pytest.mark.slow
+def test_grad_reaches_the_platform_leaves_and_float32_runs(bar4):
+    rng = np.random.default_rng(11)
+    _, _, q, qd = _consistent_state(bar4, rng)
+    tau = _torques(bar4, rng)
+
+    def loss(attachments, inertia):
+        robot = dataclasses.replace(bar4, attachments=attachments, inertia=inertia)
+        return jnp.sum(cd.projection_accel(robot, None, q, qd, tau) ** 2)
+
+    h = 1e-6
+
+    @jax.jit
+    def everything(attachments, inertia):
+        grads = jax.grad(loss, argnums=(0, 1))(attachments, inertia)
+        fd = (loss(attachments.at[0, 0].add(h), inertia)
+              - loss(attachments.at[0, 0].add(-h), inertia)) / (2 * h)  # fmt: skip
+        robot32 = jax.tree.map(lambda x: x.astype(jnp.float32), bar4)
+        f32 = [x.astype(jnp.float32) for x in (q, qd, tau)]
+        qdd32 = cd.udwadia_kalaba_accel(robot32, cd.BaumgarteParams(50.0, 50.0), *f32)
+        return grads, fd, qdd32
+
+    grads, fd, qdd32 = everything(bar4.attachments, bar4.inertia)
+    np.testing.assert_allclose(grads[0][0, 0], fd, rtol=1e-6)  # achieved ~1e-9
+    assert np.isfinite(float(grads[1]))
+    assert qdd32.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(qdd32)))

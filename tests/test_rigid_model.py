@@ -255,8 +255,8 @@ def test_forward_kinematics_inverts_inverse_kinematics(name, request):
         return found, residual, pf.pose_error(robot, found, pose)
 
     found, residual, err = fk(thetas, poses)
-    assert float(jnp.max(residual)) < 1e-13  # achieved ~1e-16 m
-    assert float(jnp.max(jnp.abs(err))) < 1e-12  # achieved ~1e-15
+    assert float(jnp.max(residual)) < 1e-13  # achieved 2e-16 m
+    assert float(jnp.max(jnp.abs(err))) < 1e-12  # achieved 1.4e-15
     if robot.d == 3:
         np.testing.assert_allclose(jnp.linalg.norm(found[:, 3:], axis=1), 1.0, atol=1e-14)
     # Missing encoders (NaN): 2 of 8 spatial (1 of 4 planar) left out, still located; too few
@@ -264,7 +264,8 @@ def test_forward_kinematics_inverts_inverse_kinematics(name, request):
     drop = 2 if robot.d == 3 else 1
     partial = thetas.at[:, :drop].set(jnp.nan)
     found, residual, err = fk(partial, poses)
-    assert float(jnp.max(jnp.abs(err))) < 1e-10 and float(jnp.max(residual)) < 1e-13
+    # achieved 3e-15 and 2e-16
+    assert float(jnp.max(jnp.abs(err))) < 1e-12 and float(jnp.max(residual)) < 1e-13
     few = thetas.at[:, : robot.n - robot.twist_size + 1].set(jnp.nan)
     assert bool(jnp.all(jnp.isinf(fk(few, poses)[1])))
 
@@ -587,7 +588,7 @@ def test_exponential_map_keeps_the_quaternion_unit(frame8):
         return pose, jnp.linalg.norm(pose[3:7]) - 1.0
 
     _, drift = jax.jit(lambda: jax.lax.scan(step, pf.rest_pose(frame8), twists))()
-    assert float(jnp.max(jnp.abs(drift))) < 1e-13  # 2000 steps, achieved ~4e-16
+    assert float(jnp.max(jnp.abs(drift))) < 1e-13  # 2000 steps, achieved 2e-15
 
 
 @pytest.mark.parametrize("d", [2, pytest.param(3, marks=pytest.mark.slow)])
@@ -620,7 +621,7 @@ def test_vanishing_platform_tends_to_the_point_mass(d, frame8, bar4):
 
     for key, (rigid_qdd, point_qdd) in both_models().items():
         both = jnp.concatenate([rigid_qdd[:d], rigid_qdd[tiny.twist_size :]])
-        # Achieved ~1e-14 relative (the same physics by two different codes).
+        # Achieved 1e-13 relative (the same physics by two different codes).
         np.testing.assert_allclose(both, point_qdd, rtol=1e-11, atol=1e-11, err_msg=key)
         # No moment on the platform: no angular acceleration (achieved ~1e-9 rad/s^2, rounding
         # over an inertia of 1e-12 kg m^2).
@@ -656,7 +657,7 @@ def test_linearize_is_the_jacobian_of_the_accelerations(name, request):
     for i, c in enumerate(np.asarray(cols)):
         scale = float(jnp.max(jnp.abs(jac[:, c]))) + 1.0
         fd_c = fd[i]
-        np.testing.assert_allclose(jac[:, c], fd_c, atol=1e-5 * scale)  # achieved ~1e-7
+        np.testing.assert_allclose(jac[:, c], fd_c, atol=1e-7 * scale)  # achieved 3e-9
 
 
 @pytest.mark.slow
@@ -682,6 +683,6 @@ def test_grad_reaches_the_platform_leaves_and_float32_runs(bar4):
         return grads, fd, qdd32
 
     grads, fd, qdd32 = everything(bar4.attachments, bar4.inertia)
-    np.testing.assert_allclose(grads[0][0, 0], fd, rtol=1e-6)  # achieved ~1e-9
+    np.testing.assert_allclose(grads[0][0, 0], fd, rtol=1e-8)  # achieved 3e-10
     assert np.isfinite(float(grads[1]))
     assert qdd32.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(qdd32)))

@@ -65,7 +65,8 @@ PAPER_END = (1.0, 1.0, 1.5)
 
 @dataclasses.dataclass(frozen=True)
 class Robot:
-    """A cable-driven parallel robot with a point-mass end-effector.
+    """A cable-driven parallel robot: a point-mass end-effector, or a rigid platform (SPEC
+    section 6) when ``attachments`` is given.
 
     Attributes:
       exit_points: ``(n, d)`` exit points ``a_i`` of the cables on the frame, m.
@@ -939,9 +940,10 @@ def robot_to_toml(
 
     Every cable gets its ``l0`` (so the lengths at zero reading survive a change of exit
     points or radii) and its ``friction_coulomb``, ``friction_viscous`` and
-    ``friction_speed``. Encoder counts per revolution ``N`` are written as ``encoder_ppr = N /
-    4`` in 4x mode where ``N`` is a multiple of 4, else as ``encoder_ppr = N`` and
-    ``encoder_mult = 1``.
+    ``friction_speed``; a rigid platform its ``[platform]`` table (the inertia as a 3x3 list,
+    ``home_orientation`` or planar ``home_angle``) and every cable's ``attachment``. Encoder
+    counts per revolution ``N`` are written as ``encoder_ppr = N / 4`` in 4x mode where ``N``
+    is a multiple of 4, else as ``encoder_ppr = N`` and ``encoder_mult = 1``.
 
     Args:
       robot: one robot (not a batch), with no ``external_force`` (a robot file cannot hold

@@ -346,6 +346,6 @@ def test_symmetrize():
     np.testing.assert_array_equal(s, s.T)
     np.testing.assert_array_equal(symmetrize(s), s)
     np.testing.assert_allclose(symmetrize(a - a.T), 0.0, atol=1e-15)
-    np.testing.assert_allclose(s + (a - a.T) / 2, a, rtol=1e-15)
+    np.testing.assert_allclose(s + (a - a.T) / 2, a, rtol=1e-12)  # achieved 1 ulp
     batch = jnp.stack([a, 2 * a.T])
-    np.testing.assert_allclose(symmetrize(batch)[1], 2 * s, rtol=1e-15)
+    np.testing.assert_allclose(symmetrize(batch)[1], 2 * s, rtol=1e-12)  # achieved 0

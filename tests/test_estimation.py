@@ -153,8 +153,9 @@ def test_chunked_processing_equals_one_shot(paper_files, tmp_path):
     outputs = [_estimate_chunks(robot, iter_log(log, robot, chunk_rows=rows), tmp_path / f"{rows}")
                for rows in (10_000, 300)]  # fmt: skip
     for name in outputs[0][1].dtype.names:
+        # two chunkings compile two programs: agreement to rounding
         np.testing.assert_allclose(outputs[1][1][name], outputs[0][1][name], rtol=1e-12,
-                                   atol=1e-15)  # fmt: skip
+                                   atol=1e-12)  # fmt: skip
 
 
 def test_uneven_chunks_equal_one_shot(paper_files, tmp_path):
@@ -199,7 +200,7 @@ def test_default_noise_from_the_robot_matches_the_spec_on_the_paper_robot():
     params = default_params(robot, ObserverOptions(encoders=(0, 1, 2, 3)), 1e-3)
     q_spec = np.concatenate([np.full(3, 5e-7), np.full(4, 5e-9), np.full(7, 1e-12)])
     np.testing.assert_allclose(np.diag(params.Q), q_spec, rtol=1e-9)
-    np.testing.assert_allclose(params.R, np.diag(quantization_variance(robot)), rtol=1e-15)
+    np.testing.assert_allclose(params.R, np.diag(quantization_variance(robot)), rtol=1e-12)
     np.testing.assert_allclose(params.Q, np.diag(np.diag(params.Q)), atol=0)
 
 

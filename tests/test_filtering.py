@@ -48,7 +48,8 @@ def test_the_spec_example_runs_as_written(data):
     live = cd.Estimator(robot, opts, params, cd.rest_state(robot, jnp.asarray(cd.PAPER_START)))
     est2 = live.update(np.asarray(theta_k), np.asarray(tau_k))
     assert isinstance(est2.mean, np.ndarray)
-    np.testing.assert_allclose(est2.mean, est.mean, rtol=0, atol=1e-15)
+    # Estimator's own compiled step vs filter_step: two programs, agreement to rounding.
+    np.testing.assert_allclose(est2.mean, est.mean, rtol=0, atol=1e-12)
     assert res.means.shape == (SHORT, 14) and res.tensions.shape == (SHORT, 4)
     assert res.log_likelihood.shape == (SHORT,) and res.nis.shape == (SHORT,)
     assert est.variance.shape == (14,) and est.tensions.shape == (4,)

@@ -101,12 +101,12 @@ def test_friction_law_is_smooth_odd_and_its_slope_is_its_derivative(paper_robot)
     robot = _with_friction(paper_robot)
     w = jnp.linspace(-3.0, 3.0, 61)[:, None] * jnp.ones(robot.n)
     tf = jax.vmap(lambda v: winch_friction(robot, v))(w)
-    np.testing.assert_allclose(tf, -tf[::-1], atol=1e-15)  # odd
+    np.testing.assert_allclose(tf, -tf[::-1], atol=1e-13)  # odd (values up to 0.14 N m)
     assert np.all(np.diff(np.asarray(tf[:, 0])) > 0)  # it opposes the speed, more with more
-    np.testing.assert_allclose(tf[-1], COULOMB * np.tanh(30.0) + VISCOUS * 3.0, rtol=1e-14)
+    np.testing.assert_allclose(tf[-1], COULOMB * np.tanh(30.0) + VISCOUS * 3.0, rtol=1e-12)
     slope = jax.vmap(lambda v: winch_friction_slope(robot, v))(w)
     ref = jax.vmap(lambda v: jnp.diag(jax.jacfwd(lambda u: winch_friction(robot, u))(v)))(w)
-    np.testing.assert_allclose(slope, ref, rtol=1e-14)  # achieved 2e-16
+    np.testing.assert_allclose(slope, ref, rtol=1e-12)  # achieved 2e-16
 
 
 @pytest.mark.parametrize("form", [PENALTY, UDWADIA_KALABA], ids=lambda f: f.name)

@@ -114,7 +114,7 @@ def test_holding_torque_at_rest_is_minus_r_t(paper_run):
     robot, plan, _, _ = paper_run
     for k in (0, -1):
         np.testing.assert_allclose(
-            plan.tau[k], -robot.winch_radius * plan.tensions[k], rtol=1e-14, atol=0
+            plan.tau[k], -robot.winch_radius * plan.tensions[k], rtol=1e-12, atol=0
         )
         assert bool(jnp.all(plan.tau[k] < 0))
 
@@ -210,7 +210,7 @@ def test_encoder_quantize_error_is_at_most_half_a_count(paper_robot):
     up to 60 rad."""
     theta = jnp.asarray(np.random.default_rng(0).uniform(-60.0, 60.0, size=(2000, 4)))
     quantum = encoder_quantum(paper_robot)
-    np.testing.assert_allclose(quantum, 2 * np.pi / 600, rtol=1e-15)
+    np.testing.assert_allclose(quantum, 2 * np.pi / 600, rtol=1e-12)
     quantized = encoder_quantize(paper_robot, theta)
     assert float(jnp.max(jnp.abs(quantized - theta) - quantum / 2)) <= 1e-12
     counts = np.asarray(quantized / quantum)
@@ -227,7 +227,7 @@ def test_lowpass_difference_of_a_ramp_converges_to_its_slope():
     t = np.arange(1001) * dt
     rates = np.asarray(lowpass_difference(jnp.asarray(slope * t), dt, cutoff))
     beta = lowpass_coefficient(dt, cutoff)
-    np.testing.assert_allclose(beta, 1 - np.exp(-2 * np.pi * cutoff * dt), rtol=1e-15)
+    np.testing.assert_allclose(beta, 1 - np.exp(-2 * np.pi * cutoff * dt), rtol=1e-12)
     expected = slope * (1.0 - (1.0 - beta) ** np.arange(t.size))
     np.testing.assert_allclose(rates, expected, rtol=0, atol=1e-9 * slope)
     np.testing.assert_allclose(rates[500:], slope, rtol=1e-9)

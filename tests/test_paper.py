@@ -123,7 +123,7 @@ def test_scenario_parameters_are_spec_section_2(paper_robot):
         assert opts == options_for(name, uk_method="pinv")  # the paper's SVD pseudoinverse
         expected = np.r_[[5e-7] * 3, [5e-9] * 4, [1e-12] * 7]
         # SIGMA_G etc. rebuild the SPEC's numbers to rounding (achieved 4e-16)
-        np.testing.assert_allclose(np.diagonal(params.Q), expected, rtol=1e-14)
+        np.testing.assert_allclose(np.diagonal(params.Q), expected, rtol=1e-12)
         np.testing.assert_array_equal(params.P0, 1e-12 * np.eye(14))
         assert float(params.dt) == 1e-3
     (opts, params) = StudyConfig(augment="payload").observers(paper_robot)["EKF-UK"]

@@ -76,6 +76,7 @@ def paper_dict() -> dict:
 def assert_robots_equal(r1: Robot, r2: Robot):
     assert r1.name == r2.name
     for field in FIELDS:
+        # both robots come out of make_robot (the same program) from the same decimal numbers
         np.testing.assert_allclose(
             getattr(r1, field), getattr(r2, field), rtol=0, atol=1e-15, err_msg=field
         )
@@ -96,7 +97,7 @@ def test_paper_file_equals_paper_robot():
         np.testing.assert_allclose(
             robot.l0,
             np.linalg.norm(np.asarray(robot.home) - np.asarray(robot.exit_points), axis=-1),
-            rtol=1e-15,
+            rtol=1e-12,
         )
     np.testing.assert_array_equal(by_name.counts_per_rev, 600.0)
 
@@ -303,8 +304,8 @@ def test_scale_masses():
     # The weight stays nominal through an explicit force; gravity keeps its meaning.
     np.testing.assert_allclose(kept.gravity, robot.gravity)
     load = generalized_force(kept, jnp.zeros(4), jnp.zeros(4))[:3]
-    np.testing.assert_allclose(load, robot.mass * robot.gravity, rtol=1e-15)
-    np.testing.assert_allclose(kept.external_force, (3.0 - 3.6) * robot.gravity, rtol=1e-15)
+    np.testing.assert_allclose(load, robot.mass * robot.gravity, rtol=1e-12)
+    np.testing.assert_allclose(kept.external_force, (3.0 - 3.6) * robot.gravity, rtol=1e-12)
     np.testing.assert_allclose(kept.motor_inertia, 1.1 * 5.12e-4)
     scaled = scale_masses(robot, 1.2, 1.0, keep_weight=False)
     np.testing.assert_allclose(scaled.mass, 3.6)

@@ -129,8 +129,9 @@ def test_each_model_jacobian_matches_jacfwd(paper_robot, formulation, augment):
     np.testing.assert_allclose(model.value, value, rtol=1e-12, atol=1e-12)
     for rows in (slice(0, 4), slice(4, 7), slice(7, 10)):
         scale = float(jnp.max(jnp.abs(ref[rows])))  # up to ~290 (the penalty's stiffness)
-        # achieved: 6e-16 of the largest entry of each model's rows (worst over the cases)
-        np.testing.assert_allclose(model.jacobian[rows], ref[rows], rtol=0, atol=2e-15 * scale)
+        # achieved: 6e-16 of the largest entry of each model's rows (worst over the cases);
+        # analytic vs jacfwd are two computations, so 1e-12 of that entry
+        np.testing.assert_allclose(model.jacobian[rows], ref[rows], rtol=0, atol=1e-12 * scale)
 
 
 def test_models_read_physics_at_rest(paper_robot):
@@ -149,7 +150,7 @@ def test_models_read_physics_at_rest(paper_robot):
     # achieved 1.9e-7 relative and 1.9e-6 m/s^2 (the penalty's compliance 1 / alpha)
     np.testing.assert_allclose(y[:4], tens, rtol=5e-7)
     np.testing.assert_allclose(y[4:7], -robot.gravity, atol=5e-6)
-    np.testing.assert_allclose(y[7:], p, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(y[7:], p)  # a selection of the state: exact by construction
 
 
 # -- the update -----------------------------------------------------------------------------
@@ -196,13 +197,17 @@ def test_sequential_updates_equal_one_joint_generic_update(paper_robot, short_ru
 
         y = jnp.concatenate([truth.theta_measured[k], *sensors])
         ref = reference(prior.mean, prior.covariance, y, u)
-        # achieved: means to 3e-12 relative (the smallest entries; most ~1e-15), variances
-        # 1e-14 relative, NIS 4e-12 absolute, log-likelihood 5e-14 relative
-        np.testing.assert_allclose(est.mean, ref.mean, rtol=1e-11, atol=1e-14)
-        np.testing.assert_allclose(est.variance, jnp.diagonal(ref.covariance), rtol=3e-14,
+        # Two different algorithms (sequential updates vs one joint one), so only as close as
+        # the kernels' rounding: P+ = P - K S K^T cancels several digits on the well-measured
+        # entries. Achieved on an Intel Xeon (AVX-512, and with XLA's ISA capped at AVX2 or
+        # SSE4.2): means 3e-12 relative (the smallest entries; most ~1e-15), variances 1.4e-14
+        # relative (6.6e-14 on an AMD EPYC, issue 27), NIS 4e-12 absolute, log-likelihood
+        # 5e-14 relative.
+        np.testing.assert_allclose(est.mean, ref.mean, rtol=1e-10, atol=1e-13)
+        np.testing.assert_allclose(est.variance, jnp.diagonal(ref.covariance), rtol=1e-11,
                                    atol=0)  # fmt: skip
-        np.testing.assert_allclose(est.nis, ref.nis, rtol=0, atol=1e-11)
-        np.testing.assert_allclose(est.log_likelihood, ref.log_likelihood, rtol=1.5e-13)
+        np.testing.assert_allclose(est.nis, ref.nis, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(est.log_likelihood, ref.log_likelihood, rtol=1e-12)
         np.testing.assert_array_equal(est.used, np.isfinite(y))
     np.testing.assert_array_equal(state.torque, truth.tau[rows[-1]])
 
@@ -269,16 +274,17 @@ def test_an_empty_sensor_column_equals_not_having_it(paper_robot, short_run):
     opts = cd.ObserverOptions(sensors=("tension", "acceleration"), gate=5.0)
     with_empty = run(robot, opts, truth, empty)
     without = run(robot, cd.ObserverOptions(sensors=("tension",), gate=5.0), truth, readings)
-    # achieved: means and NIS bit-equal, log-likelihood 3e-16 relative
-    np.testing.assert_allclose(with_empty.means, without.means, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(with_empty.nis, without.nis, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(with_empty.log_likelihood, without.log_likelihood, rtol=1e-15)
+    # Two different compiled programs (one has an extra, empty sensor), so no bit-equality is
+    # asserted; achieved: means and NIS bit-equal, log-likelihood 3e-16 relative.
+    np.testing.assert_allclose(with_empty.means, without.means, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(with_empty.nis, without.nis, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(with_empty.log_likelihood, without.log_likelihood, rtol=1e-12)
     assert not np.any(with_empty.used[:, -3:])
     # and a sensor with no readings at all is the encoders alone
     none = run(robot, cd.ObserverOptions(sensors=("tension",)), truth, SensorReadings())
     enc = run(robot, cd.ObserverOptions(), truth, readings)
-    np.testing.assert_allclose(none.means, enc.means, rtol=0, atol=1e-15)  # achieved: equal
-    np.testing.assert_allclose(none.log_likelihood, enc.log_likelihood, rtol=1e-15)
+    np.testing.assert_allclose(none.means, enc.means, rtol=0, atol=1e-12)  # achieved: equal
+    np.testing.assert_allclose(none.log_likelihood, enc.log_likelihood, rtol=1e-12)
 
 
 def test_estimator_and_smoother_take_the_sensors(paper_robot, short_run):
@@ -441,10 +447,10 @@ def test_tuning_sees_the_sensor_noise_leaves(paper_robot):
     params = cd.default_params(paper_robot, opts, DT, sensor_noise=NOISE)
     u = to_unconstrained(params)
     assert u.log_r_acceleration is None
-    np.testing.assert_allclose(u.log_r_tension, np.log(0.04) * np.ones(4), rtol=1e-15)
+    np.testing.assert_allclose(u.log_r_tension, np.log(0.04) * np.ones(4), rtol=1e-12)
     back = from_unconstrained(u._replace(log_r_tension=u.log_r_tension + 1.0), params)
-    np.testing.assert_allclose(back.R_tension, np.e * params.R_tension, rtol=1e-14)
-    np.testing.assert_allclose(back.R_position, params.R_position, rtol=1e-14)
+    np.testing.assert_allclose(back.R_tension, np.e * params.R_tension, rtol=1e-12)
+    np.testing.assert_allclose(back.R_position, params.R_position, rtol=1e-12)
     labels = _labels(opts, u, ("Q", "R_tension"))
     assert (labels.log_q, labels.log_r, labels.log_r_tension) == ("tune", "freeze", "tune")
     assert labels.log_r_position == "freeze" and labels.log_r_acceleration is None

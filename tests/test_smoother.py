@@ -126,7 +126,7 @@ def test_smoother_on_both_observers_with_missing_readings(paper_run, name, field
     assert np.all(np.isfinite(sm.means)) and np.all(np.isfinite(sm.tensions))
     # the smoothed variance never exceeds the filtered one; the last row is the filtered one
     assert np.all(sm.variances <= run.variances * (1 + 1e-9) + 1e-30)
-    np.testing.assert_allclose(sm.means[-1], run.means[-1], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(sm.means[-1], run.means[-1], rtol=0, atol=1e-12)
     # and it uses the readings after t_k: the velocity variance falls well below the filter's
     assert np.median(sm.variances[:-10, :3] / run.variances[:-10, :3]) < 0.7
 

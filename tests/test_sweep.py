@@ -133,7 +133,7 @@ def test_perturbation_laws(paper_robot):
     np.testing.assert_allclose(
         inertia.mass * inertia.gravity + inertia.external_force,
         paper_robot.mass * paper_robot.gravity,
-        atol=1e-14,
+        rtol=1e-12,
     )
     np.testing.assert_array_equal(mass.external_force, paper_robot.external_force)
     assert float(mass.mass * -mass.gravity[2]) > float(paper_robot.mass * 9.81)

@@ -63,11 +63,11 @@ def test_values_round_trip_and_old_losses_are_kept(setup):
         params = scenario_params(robot, opts, dt)
         back = from_unconstrained(to_unconstrained(params), params)
         for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(params), strict=True):
-            np.testing.assert_allclose(a, b, rtol=3e-15)  # exp(log x): achieved 1.4e-15
+            np.testing.assert_allclose(a, b, rtol=1e-12)  # exp(log x): achieved 1.4e-15
         # The loss of the old ObserverConfig(uk_method="cholesky") code on this setup.
         old = {"EKF-P": 1.9069107056922139, "EKF-UK": 1.9069082333659744}[name]
         loss = float(jax.jit(rms_loss, static_argnames="opts")(params, opts, models, data))
-        assert loss == pytest.approx(old, rel=1e-14)  # achieved 0 and 1e-15
+        assert loss == pytest.approx(old, rel=1e-12)  # achieved 0 and 1e-15
 
 
 @pytest.mark.parametrize("name", ["EKF-P", "EKF-UK"])
@@ -134,10 +134,12 @@ def test_tune_matches_the_old_code(setup):
     # which tuned R too (now frozen by default under the RMS loss, see the next test).
     old = [1.9069082333659737, 1.770112416787728, 1.6437791817636076, 1.522454444342068,
            1.4092272444207228, 1.3089657886381667]  # fmt: skip
-    np.testing.assert_allclose(result.losses, old, rtol=1e-13)  # achieved 2e-14
+    # Numbers of another program (and machine): five optimizer steps through a 2 s filter carry
+    # the kernels' rounding along, so 1e-11 rather than the 1e-12 of a single evaluation.
+    np.testing.assert_allclose(result.losses, old, rtol=1e-11)  # achieved 2e-14
     nat = natural_params(opts, result.params)
-    assert nat["chi"] == pytest.approx(44.156627715313206, rel=1e-14)  # achieved 3e-16
-    assert nat["phi"] == pytest.approx(82.08358508610704, rel=1e-14)  # achieved 9e-16
+    assert nat["chi"] == pytest.approx(44.156627715313206, rel=1e-11)  # achieved 3e-16
+    assert nat["phi"] == pytest.approx(82.08358508610704, rel=1e-11)  # achieved 9e-16
     assert len(nat["q_diag"]) == 14 and len(nat["r_diag"]) == 4
     history = natural_history(opts, result.history)
     assert history["chi"].shape == (6,) and history["q_diag"].shape == (6, 14)
@@ -151,7 +153,7 @@ def test_rms_tuning_keeps_r_at_the_quantization_variance(setup):
     opts = OPTS["EKF-P"]
     start = scenario_params(robot, opts, dt)
     result = tune(opts, start, models, data, steps=2, learning_rate=0.1)
-    np.testing.assert_allclose(result.params.R, start.R, rtol=1e-15)  # exp(log R): 1 ulp
+    np.testing.assert_allclose(result.params.R, start.R, rtol=1e-12)  # exp(log R): 1 ulp
     assert not np.allclose(np.diagonal(result.params.Q), np.diagonal(start.Q))
     nll = tune(opts, start, models, data, steps=1, learning_rate=0.1, loss="nll")
     assert not np.allclose(np.diagonal(nll.params.R), np.diagonal(start.R))

@@ -49,10 +49,21 @@ __all__ = [
     "locate_start",
     "estimate_log",
     "smooth_log",
+    "windowed_nis",
+    "WindowedNIS",
+    "NIS_WINDOW",
+    "NIS_FACTOR",
+    "SLACK_THRESHOLD",
 ]
 
 #: Steps of the forward kinematics that locate the start (from ``robot.home``).
 START_ITERATIONS = 30
+#: The "slack" warning: an estimated tension below this, N.
+SLACK_THRESHOLD = 1.0
+#: The "inconsistent" warning: the NIS averaged over this long (s) ...
+NIS_WINDOW = 0.2
+#: ... above this many times its degrees of freedom.
+NIS_FACTOR = 3.0
 
 
 class EstimationDivergedError(RuntimeError):
@@ -146,6 +157,48 @@ def start_tolerance(robot: Robot, encoders: tuple[int, ...]) -> float:
     return float(2.0 * np.max(r * np.asarray(encoder_quantum(robot))[idx]))
 
 
+class WindowedNIS(NamedTuple):
+    """The NIS averaged over a trailing window (:func:`windowed_nis`), per row.
+
+    Attributes:
+      mean: ``(T,)`` mean NIS of the window's measured rows (NaN where fewer than half the
+        window's rows were measured). dof: ``(T,)`` mean degrees of freedom per measured row.
+      rows: ``(T,)`` measured rows in the window. flag: ``(T,)`` the window's NIS sum exceeds
+        ``factor`` times its degrees of freedom (the ``"inconsistent"`` warning).
+    """
+
+    mean: np.ndarray
+    dof: np.ndarray
+    rows: np.ndarray
+    flag: np.ndarray
+
+
+def windowed_nis(nis, observed, dof, window: int, factor: float = NIS_FACTOR) -> WindowedNIS:
+    """The trailing-window NIS behind the ``"inconsistent"`` warning of :func:`estimate_log`.
+
+    Args:
+      nis: ``(T,)`` NIS per row. observed: ``(T,)`` 1 where every encoder read, else 0 (only
+        those rows count). dof: ``(T,)`` the readings of each row (encoders plus the other
+        sensors' finite components): the NIS's degrees of freedom.
+      window: rows per window (``round(NIS_WINDOW / dt)``, at least 1).
+      factor: the warning's threshold, times the degrees of freedom.
+
+    Returns:
+      :class:`WindowedNIS`. The window's NIS sum is chi-square with ``rows * dof`` degrees of
+      freedom for a consistent filter; a full window (at least half its rows measured) is
+      flagged above ``factor`` times that.
+    """
+    nis, observed = np.asarray(nis, dtype=float), np.asarray(observed, dtype=float)
+    dof = np.asarray(dof, dtype=float)
+    kernel = np.ones(window)
+    total = np.convolve(np.where(observed > 0, nis, 0.0), kernel)[: len(nis)]
+    n_obs = np.convolve(observed, kernel)[: len(observed)]
+    dofs = np.convolve(dof * observed, kernel)[: len(observed)]
+    full = n_obs >= window / 2
+    mean = np.where(full, total / np.maximum(n_obs, 1), np.nan)
+    return WindowedNIS(mean, dofs / np.maximum(n_obs, 1), n_obs, full & (total > factor * dofs))
+
+
 class _Events:
     """Runs of a condition over time, tracked across chunks; runs closer than ``gap`` merge."""
 
@@ -231,9 +284,9 @@ def estimate_log(
     opts: ObserverOptions,
     params: ObserverParams | None = None,
     writer: EstimateWriter | None = None,
-    slack_threshold: float = 1.0,
-    nis_window: float = 0.2,
-    nis_factor: float = 3.0,
+    slack_threshold: float = SLACK_THRESHOLD,
+    nis_window: float = NIS_WINDOW,
+    nis_factor: float = NIS_FACTOR,
     merge_gap: float = 0.1,
     stuck_time: float = 0.1,
     lost_time: float = 0.5,
@@ -341,13 +394,8 @@ def estimate_log(
         nis_all = np.concatenate([nis_tail, nis])
         obs_all = np.concatenate([obs_tail, observed])
         dof_all = np.concatenate([dof_tail, len(enc) + extra_dof])
-        kernel = np.ones(window)
-        total = np.convolve(nis_all * obs_all, kernel)[: len(nis_all)]
-        n_obs = np.convolve(obs_all, kernel)[: len(obs_all)]
-        dofs = np.convolve(dof_all * obs_all, kernel)[: len(obs_all)]
-        mean_nis = np.where(n_obs >= window / 2, total / np.maximum(n_obs, 1), 0.0)
-        flag = (n_obs >= window / 2) & (total > nis_factor * dofs)
-        mean_nis, flag = mean_nis[len(nis_tail) :], flag[len(nis_tail) :]
+        win = windowed_nis(nis_all, obs_all, dof_all, window, nis_factor)
+        mean_nis, flag = win.mean[len(nis_tail) :], win.flag[len(nis_tail) :]
         inconsistent.feed(log.t, flag, mean_nis, worst=np.max)
         keep = len(nis_all) - (window - 1)
         nis_tail, obs_tail, dof_tail = nis_all[keep:], obs_all[keep:], dof_all[keep:]
@@ -468,14 +516,9 @@ class _Monitor:
         nis_all = np.concatenate([self.nis_tail, nis])
         obs_all = np.concatenate([self.obs_tail, observed])
         dof_all = np.concatenate([self.dof_tail, self.n_enc + extra_dof])
-        kernel = np.ones(self.window)
-        total = np.convolve(nis_all * obs_all, kernel)[: len(nis_all)]
-        n_obs = np.convolve(obs_all, kernel)[: len(obs_all)]
-        dofs = np.convolve(dof_all * obs_all, kernel)[: len(obs_all)]
-        mean_nis = np.where(n_obs >= self.window / 2, total / np.maximum(n_obs, 1), 0.0)
-        flag = (n_obs >= self.window / 2) & (total > self.factor * dofs)
+        win = windowed_nis(nis_all, obs_all, dof_all, self.window, self.factor)
         start = len(self.nis_tail)
-        self.inconsistent.feed(log.t, flag[start:], mean_nis[start:], worst=np.max)
+        self.inconsistent.feed(log.t, win.flag[start:], win.mean[start:], worst=np.max)
         keep = len(nis_all) - (self.window - 1)
         self.nis_tail, self.obs_tail = nis_all[keep:], obs_all[keep:]
         self.dof_tail = dof_all[keep:]
@@ -549,9 +592,9 @@ def smooth_log(
     params: ObserverParams | None = None,
     writer: EstimateWriter | None = None,
     lag: float | None = None,
-    slack_threshold: float = 1.0,
-    nis_window: float = 0.2,
-    nis_factor: float = 3.0,
+    slack_threshold: float = SLACK_THRESHOLD,
+    nis_window: float = NIS_WINDOW,
+    nis_factor: float = NIS_FACTOR,
     merge_gap: float = 0.1,
     block_rows: int = SMOOTH_BLOCK_ROWS,
     progress: Callable[[str, int], None] | None = None,

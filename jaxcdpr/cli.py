@@ -789,7 +789,50 @@ def _estimate(args) -> int:
             "final": report.final_extra, "final_sd": report.final_extra_sd,
             "smoothed": bool(args.smooth or args.lag is not None),
             "lag": args.lag, "sensors": list(report.sensors),
+            "slack_threshold": args.slack_threshold,
         })  # fmt: skip
+    if args.plot:
+        _estimate_figure(args, name, report)
+    return 0
+
+
+# --- jaxcdpr plot, estimate --plot ----------------------------------------------------------
+_FIGURE_SUFFIXES = (".png", ".pdf", ".svg")  # as jaxcdpr.plotting.FIGURE_SUFFIXES (no import)
+
+
+def _figure_path(text: str) -> str:
+    """An argparse ``type``: a figure file name ending in .png, .pdf or .svg."""
+    if Path(text).suffix.lower() not in _FIGURE_SUFFIXES:
+        ends = ", ".join(_FIGURE_SUFFIXES)
+        raise argparse.ArgumentTypeError(f"expected a figure file ending in {ends}, got {text!r}")
+    return text
+
+
+def _estimate_figure(args, name: str, report) -> None:
+    """``estimate --plot``: the figure of the estimate just written, with the run's warnings."""
+    from jaxcdpr.plotting import plot_estimate, save_figure
+
+    summary = {"observer": name, "dt": report.dt, "warnings": report.warnings,
+               "encoders": [i + 1 for i in report.encoders], "sensors": list(report.sensors),
+               "smoothed": bool(args.smooth or args.lag is not None), "lag": args.lag,
+               "slack_threshold": args.slack_threshold}  # fmt: skip
+    fig = plot_estimate(args.out, log=args.log, report=summary)
+    print(f"wrote the figure to {save_figure(fig, args.plot)}")
+
+
+def _plot(args) -> int:
+    from jaxcdpr.plotting import PlotInputError, plot_estimate, save_figure
+
+    each = "{what}" in args.out
+    try:
+        figures = plot_estimate(args.estimate, truth=args.truth, log=args.log,
+                                report=args.json, what=args.what, separate=each)  # fmt: skip
+    except PlotInputError as err:
+        text = str(err)
+        raise UsageError("--" + text if text.startswith("what:") else text) from None
+    for what, fig in figures.items() if each else [(None, figures)]:
+        out = args.out.replace("{what}", what) if each else args.out
+        print(f"wrote {save_figure(fig, out)}")
     return 0
 
 
@@ -1030,6 +1073,9 @@ def _parser() -> argparse.ArgumentParser:
     est.add_argument("--params", metavar="P.json", help="tuned parameters (from tune --save)")
     est.add_argument("--out", required=True, metavar="EST.csv", help="where the estimates go")
     est.add_argument("--json", metavar="FILE", help="write a summary with the warnings here")
+    est.add_argument("--plot", type=_figure_path, metavar="FIG.png",
+                     help="also write a figure of the estimate (jaxcdpr plot with the log and "
+                     "the run's warnings): .png, .pdf or .svg")  # fmt: skip
     est.add_argument(
         "--slack-threshold",
         type=NON_NEGATIVE,
@@ -1080,6 +1126,38 @@ def _parser() -> argparse.ArgumentParser:
     )
     augment(est)
     est.set_defaults(run=_estimate)
+
+    plo = sub.add_parser(
+        "plot", help="a figure of an estimate file (PNG, PDF or SVG)",
+        description="A figure of an estimate file (estimate --out, or a truth in its format): "
+        "per axis the estimate and its +-2 sd band (filtered or smoothed, as --json says), "
+        "the truth and the error against it (--truth), the cable tensions with the slack "
+        "threshold, the windowed NIS with its chi-square band, the other sensors' readings "
+        "minus the estimate's predictions (--log), and the run's warnings (--json) shaded on "
+        "the shared time axis. Every --what entry asked for goes into ONE figure, a block of "
+        "panels per entry, unless --out contains {what}: then one file per entry, e.g. --out "
+        "fig_{what}.png writes fig_pose.png, fig_nis.png, ... Bad input (a missing or "
+        "unreadable file, a file without the columns needed, a truth or log on other times, "
+        "an unknown --what) exits 2 naming it, with nothing written.",
+    )  # fmt: skip
+    plo.add_argument("estimate", metavar="EST.csv", help="the estimate file")
+    plo.add_argument("--truth", metavar="TRUTH.csv",
+                     help="the true states (estimate format: simulate --truth), same "
+                     "times")  # fmt: skip
+    plo.add_argument("--log", metavar="LOG.csv",
+                     help="the measurement log of the estimate: sensors' panels, and the "
+                     "encoders read per row for the NIS band")  # fmt: skip
+    plo.add_argument("--json", metavar="EST.json",
+                     help="estimate --json's summary: warnings shaded, filtered or "
+                     "smoothed")  # fmt: skip
+    plo.add_argument("--out", required=True, type=_figure_path, metavar="FIG.png",
+                     help="the figure: .png, .pdf or .svg (with {what} in it: one per "
+                     "entry)")  # fmt: skip
+    plo.add_argument("--what", metavar="LIST",
+                     help="comma-separated: pose, velocity, augmented (payload, force, ... of "
+                     "estimate --estimate), tensions, nis, sensors; default: all the files "
+                     "allow")  # fmt: skip
+    plo.set_defaults(run=_plot)
     return parser
 
 

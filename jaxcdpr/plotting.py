@@ -395,6 +395,8 @@ def plot_estimate(
       PlotInputError: a missing or unreadable file, a file without the columns needed, a
         truth or log whose times do not match the estimate's, an unknown ``what``.
     """
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
     from jaxcdpr.estimation import NIS_FACTOR, NIS_WINDOW, SLACK_THRESHOLD, windowed_nis
 
     src, est = _columns(estimate, "estimate file")
@@ -598,6 +600,11 @@ def plot_estimate(
             if true_t:
                 ax.plot([], [], color="0.3", ls="--", lw=0.8, label="truth (dashed)")
             ax.set_ylabel("tension [N]")
+            values = np.concatenate([est[c][np.isfinite(est[c])] for c in tensions])
+            lo, hi = min(0.0, threshold, *values[:1]), max(threshold, *values[:1])
+            if values.size:
+                lo, hi = min(lo, values.min()), max(hi, values.max())
+            ax.set_ylim(lo - 0.05 * (hi - lo), hi + 0.5 * (hi - lo))  # room for the legend
 
         def error_tensions(ax):
             ax.axhline(0.0, color="0.3", lw=0.6)
@@ -650,6 +657,9 @@ def plot_estimate(
             ax.plot(tt, thin(win.mean), color="C0", lw=1.3,
                     label=f"windowed NIS ({NIS_WINDOW:g} s)")  # fmt: skip
             ax.set_yscale("log")
+            ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+            ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+            ax.yaxis.set_minor_formatter(NullFormatter())
             positive = np.concatenate([v[np.isfinite(v) & (v > 0)] for v in (win.mean, lo)])
             if positive.size:
                 top = np.nanmax(np.concatenate([positive, hi[np.isfinite(hi)],
@@ -739,10 +749,13 @@ def _sensor_panels(est, lg, rigid, planar_rigid, axes, tensions, gravity, dt):
     panels = []
     present = _sensor_columns_in(lg, rigid, planar_rigid)
     if "tension" in present:
-        lines = [(f"{c} - estimate", lg[c] - est[c], ".") for c in present["tension"]
+        # a load cell at t_k reads the tension under tau_{k-1} (SPEC section 3): the estimate
+        # file's row k-1 (its tensions are under the torques of their row)
+        lines = [(f"{c} - estimate", lg[c] - _previous(est[c]), ".") for c in present["tension"]
                  if c in est]  # fmt: skip
         if lines:
-            panels.append(("load cells: reading - estimated tension", "residual [N]", lines))
+            panels.append(("load cells: reading - estimated tension (under the previous row's "
+                           "torques, as the cells read)", "residual [N]", lines))  # fmt: skip
     if "position" in present:
         lines = [(f"pos_{a} - {a}", (lg[f"pos_{a}"] - est[a]) * 1e3, ".")
                  for a in axes if f"pos_{a}" in lg]  # fmt: skip
@@ -752,11 +765,12 @@ def _sensor_panels(est, lg, rigid, planar_rigid, axes, tensions, gravity, dt):
         body = rigid or planar_rigid
         if gravity is not None and not body and all(f"v{c[-1]}" in est for c in cols):
             g = np.asarray(gravity, dtype=float).reshape(-1)
+            # the acceleration over the previous interval (under tau_{k-1}, as it reads)
             lines = [(f"{c} - (dv{c[-1]}/dt - g_{c[-1]})",
-                      lg[c] - (np.gradient(est[f"v{c[-1]}"], est["t"]) - g[i]), ".")
+                      lg[c] - (_backward_rate(est[f"v{c[-1]}"], est["t"]) - g[i]), ".")
                      for i, c in enumerate(cols)]  # fmt: skip
             panels.append(("accelerometer: reading - specific force of the estimate "
-                           "(finite differences)", "residual [m/s^2]", lines))  # fmt: skip
+                           "(backward differences)", "residual [m/s^2]", lines))  # fmt: skip
         else:
             why = "platform frame" if body else "pass gravity= to predict it"
             panels.append((f"accelerometer: reading (no prediction: {why})",
@@ -787,6 +801,17 @@ def _sensor_panels(est, lg, rigid, planar_rigid, axes, tensions, gravity, dt):
     return panels
 
 
+def _previous(a: np.ndarray) -> np.ndarray:
+    """Row ``k`` holds row ``k - 1`` of ``a`` (row 0 its own)."""
+    return np.concatenate([a[:1], a[:-1]])
+
+
+def _backward_rate(a: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``(a_k - a_{k-1}) / (t_k - t_{k-1})`` (row 0: the first interval's)."""
+    rate = np.diff(a) / np.diff(t)
+    return np.concatenate([rate[:1], rate])
+
+
 def _compose(panels: list[_Panel], t: np.ndarray, events: list, dt: float, title: str):
     """Lay the panels out on a shared time axis (a right-hand error column when any panel
     has one), shade the warnings, and return the Figure."""
@@ -811,7 +836,8 @@ def _compose(panels: list[_Panel], t: np.ndarray, events: list, dt: float, title
         if new_section or panel.section in ("augmented", "sensors", "tensions", "nis"):
             handles, _ = ax.get_legend_handles_labels()
             if handles:
-                ax.legend(fontsize=7, loc="best", ncol=min(5, len(handles)),
+                where = "upper right" if panel.section == "tensions" else "best"
+                ax.legend(fontsize=7, loc=where, ncol=min(5, len(handles)),
                           framealpha=0.8)  # fmt: skip
         all_axes.append((r, ax))
         if two and panel.error is not None:

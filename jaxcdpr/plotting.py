@@ -898,8 +898,8 @@ def _shade_warnings(axes, events: list, dt: float) -> list[tuple[str, str]]:
     return legend
 
 
-def save_figure(fig, path) -> Path:
-    """Write ``fig`` to ``path`` (``.png`` at 110 dpi, ``.pdf`` or ``.svg``, by its suffix),
+def save_figure(fig, path, dpi: float = 110) -> Path:
+    """Write ``fig`` to ``path`` (``.png`` at ``dpi``, ``.pdf`` or ``.svg``, by its suffix),
     atomically (a temporary file moved into place); return the path.
 
     Raises:
@@ -914,7 +914,7 @@ def save_figure(fig, path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".partial")
     try:
-        fig.savefig(tmp, format=suffix[1:], dpi=110)
+        fig.savefig(tmp, format=suffix[1:], dpi=dpi)
         tmp.replace(out)
     finally:
         tmp.unlink(missing_ok=True)

@@ -568,7 +568,7 @@ def plot_estimate(
     # --- augmented ------------------------------------------------------------------------
     if "augmented" in entries:
         for family, names in _families(extras).items():
-            what_it_is, unit = _FAMILIES.get(family, (family, "unit not known"))
+            what_it_is, unit = _FAMILIES.get(family, (family, _guess_unit(family)))
 
             def draw(ax, names=names, what_it_is=what_it_is, unit=unit, family=family):
                 for j, name in enumerate(names):
@@ -720,6 +720,15 @@ def _families(extras: list[str]) -> dict[str, list[str]]:
         family = re.sub(r"_(\d+|[xyz])$", "", name)
         groups.setdefault(family, []).append(name)
     return groups
+
+
+def _guess_unit(family: str) -> str:
+    """The unit of a state the estimate file names but :data:`_FAMILIES` does not list (e.g.
+    an inertial observer's sensor biases), from its name."""
+    for part, unit in (("acc", "m/s^2"), ("gyro", "rad/s"), ("torque", "N m"), ("force", "N")):
+        if part in family:
+            return unit
+    return "unit not known"
 
 
 def _sensor_columns_in(lg, rigid: bool, planar_rigid: bool) -> dict[str, list[str]]:

@@ -224,6 +224,11 @@ def test_augmented_and_smoothed(tmp_path, paper_robot):
     lag = plot_estimate(tmp_path / "est.csv", report={"smoothed": True, "lag": 0.05},
                         what="pose")  # fmt: skip
     assert "fixed-lag smoothed (0.05 s) estimate" in _legend_texts(lag)
+    # a state column the library does not know yet (e.g. an inertial observer's bias) still
+    # gets its panel and band, its unit guessed from its name
+    cols = _table(tmp_path / "est.csv")
+    cols |= {"acc_bias_x": 0 * cols["t"], "sd_acc_bias_x": 0.1 + 0 * cols["t"]}
+    assert _ylabels(plot_estimate(cols, what="augmented"))[-1] == "acc_bias [m/s^2]"
     with pytest.raises(PlotInputError, match="needs an augmented observer"):
         plot_estimate(_synthetic(paper_robot, tmp_path / "plain.csv"), what="augmented")
 

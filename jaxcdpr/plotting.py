@@ -627,7 +627,7 @@ def plot_estimate(
             for sensor, cols in _sensor_columns_in(lg, rigid, planar_rigid).items():
                 if fused is None or sensor in fused:
                     dof = dof + np.sum([np.isfinite(lg[c]) for c in cols], axis=0)
-            dof_note = "encoders and sensors read per row"
+            dof_note = "readings per row"
         else:
             n_enc = len(rep.get("encoders") or _indexed(est, "theta_")) or 1
             observed = np.isfinite(nis).astype(float)
@@ -846,7 +846,7 @@ def _compose(panels: list[_Panel], t: np.ndarray, events: list, dt: float, title
             handles, _ = ax.get_legend_handles_labels()
             if handles:
                 where = "upper right" if panel.section == "tensions" else "best"
-                ax.legend(fontsize=7, loc=where, ncol=min(5, len(handles)),
+                ax.legend(fontsize=7, loc=where, ncol=min(5 if two else 3, len(handles)),
                           framealpha=0.8)  # fmt: skip
         all_axes.append((r, ax))
         if two and panel.error is not None:

@@ -312,3 +312,21 @@ def test_save_figure_refuses_other_formats(tmp_path, paper_robot):
         save_figure(fig, tmp_path / "fig.jpg")
     assert not list(tmp_path.glob("fig*"))
     assert b"<svg" in save_figure(fig, tmp_path / "sub" / "fig.svg").read_bytes()[:1000]
+
+
+def test_windowed_nis_against_a_loop():
+    from jaxcdpr.estimation import windowed_nis
+
+    rng = np.random.default_rng(0)
+    nis, dof = rng.chisquare(4, 60), rng.integers(3, 6, 60).astype(float)
+    observed = (rng.random(60) > 0.3).astype(float)
+    win = windowed_nis(nis, observed, dof, window=8, factor=1.2)
+    for k in range(60):
+        rows = [j for j in range(max(0, k - 7), k + 1) if observed[j]]
+        if len(rows) < 4:  # fewer than half the window measured: no value, no warning
+            assert np.isnan(win.mean[k]) and not win.flag[k]
+            continue
+        total, dofs = sum(nis[j] for j in rows), sum(dof[j] for j in rows)
+        np.testing.assert_allclose(win.mean[k], total / len(rows), rtol=1e-12)  # ~1e-16
+        np.testing.assert_allclose(win.dof[k], dofs / len(rows), rtol=1e-12)
+        assert win.rows[k] == len(rows) and win.flag[k] == (total > 1.2 * dofs)

@@ -21,7 +21,8 @@ _QUIET = False
 #: The robots shipped in ``jaxcdpr/robots`` (names that ``--robot`` and ``load_robot`` take).
 ROBOT_HELP = (
     "robot file (TOML), or a shipped robot by name: paper (= paper_cspr, the paper's 4-cable "
-    "robot), planar_3cable, spatial_8cable"
+    "robot), planar_3cable, spatial_8cable; with a rigid platform: spatial_8cable_rigid, "
+    "planar_4cable_bar"
 )
 
 
@@ -557,6 +558,11 @@ def _simulate(args) -> int:
 
     robot = load_robot(args.robot)
     noise = load_sensor_noise(args.robot)
+    if robot.rigid:
+        return _simulate_platform(args, robot, noise)
+    if args.rotate is not None:
+        raise UsageError(f"--rotate: {args.robot} has a point-mass end-effector (no [platform] "
+                         f"table), which cannot rotate; drop --rotate")  # fmt: skip
     start = np.asarray(robot.home)
     end = start + 0.1 if args.to is None else np.asarray(args.to, dtype=float)
     if end.shape != start.shape:
@@ -600,7 +606,88 @@ def _simulate(args) -> int:
 
 #: The sensors besides the encoders, as a user calls them.
 _SENSOR_WHAT = {"tension": "load cells", "acceleration": "accelerometer",
-                "position": "position tracker"}  # fmt: skip
+                "position": "position tracker", "orientation": "orientation tracker",
+                "gyroscope": "gyroscope"}  # fmt: skip
+
+
+def _rotation(values, robot, source) -> tuple:
+    """``--rotate``: ``(axis, angle in rad)``; spatial ``AX AY AZ DEG``, planar ``DEG``."""
+    if values is None:
+        return None, 0.0
+    want = "AX AY AZ DEG (an axis in the world frame and an angle in degrees)" if robot.d == 3 \
+        else "DEG (an angle in degrees)"  # fmt: skip
+    if len(values) != (4 if robot.d == 3 else 1) or not all(math.isfinite(v) for v in values):
+        raise UsageError(f"--rotate: expected {want} for {source}, a {robot.d}D platform; got "
+                         f"{' '.join(f'{v:g}' for v in values)}")  # fmt: skip
+    if robot.d == 2:
+        return None, math.radians(values[0])
+    axis = values[:3]
+    if math.hypot(*axis) < 1e-12:
+        raise UsageError(f"--rotate: expected a non-zero axis AX AY AZ, got {axis}")
+    return axis, math.radians(values[3])
+
+
+def _simulate_platform(args, robot, noise) -> int:
+    """``simulate`` for a robot with a rigid platform (SPEC section 6)."""
+    import jax
+    import numpy as np
+
+    from jaxcdpr.logs import EstimateWriter, sensor_columns, write_log
+    from jaxcdpr.motion import plan_motion
+    from jaxcdpr.platforms import rest_pose
+    from jaxcdpr.simulate import check_taut, measure_sensors, simulate
+
+    start = np.asarray(rest_pose(robot))
+    home = np.asarray(robot.home)
+    end = home + 0.1 if args.to is None else np.asarray(args.to, dtype=float)
+    if end.shape != home.shape:
+        raise UsageError(f"--to: expected {robot.d} coordinates (the centre of mass) for this "
+                         f"robot, got {len(end)}")  # fmt: skip
+    axis, angle = _rotation(args.rotate, robot, args.robot)
+    encoders = _encoders(args.encoders, robot)
+    if len(encoders) < robot.twist_size:
+        raise UsageError(f"--encoders: a {robot.d}D platform needs at least {robot.twist_size} "
+                         f"motors with an encoder, got {len(encoders)}")  # fmt: skip
+    tracked = noise.position_sd is not None or noise.orientation_sd is not None or \
+        noise.angle_sd is not None  # fmt: skip
+    if tracked and args.position_rate > (1 + 1e-9) / args.dt:
+        raise UsageError(f"--position-rate: expected at most one sample per row, {1 / args.dt:g} "
+                         f"Hz at --dt {args.dt:g} s, got {args.position_rate:g} Hz")  # fmt: skip
+    turn = f", turning {math.degrees(angle):g} deg" if angle else ""
+    _progress(f"planning {robot.name}: {home.tolist()} -> {end.tolist()}{turn} in "
+              f"{args.duration} s")  # fmt: skip
+    limits = {"t_min": args.t_min}
+    if getattr(args, "t_max", None) is not None:
+        limits["t_max"] = args.t_max
+    plan = plan_motion(robot, start, end, args.duration, args.dt, hold=args.hold, axis=axis,
+                       angle=angle, **limits)  # fmt: skip
+    _progress("simulating the real system (Newton-Euler on the pose, RK4)")
+    truth = jax.jit(simulate, static_argnames=("dt",))(robot, plan, dt=args.dt)
+    lowest = float(np.min(np.asarray(truth.tensions)))
+    if not args.allow_slack:
+        lowest = check_taut(truth)
+    sensors = measure_sensors(jax.random.key(args.seed), truth, noise, args.dt,
+                              position_rate=args.position_rate)  # fmt: skip
+    sensors = {name: np.asarray(values) for name, values in sensors.items()}
+    write_log(args.log, robot, np.asarray(truth.t),
+              np.asarray(truth.theta_measured)[:, list(encoders)], np.asarray(truth.tau),
+              encoders=encoders, counts=args.counts, sensors=sensors)  # fmt: skip
+    print(f"wrote {len(truth.t)} samples to {args.log} (lowest true tension {lowest:.2f} N)")
+    for name in sensors:
+        columns = sensor_columns(robot, name)
+        rate = args.position_rate if name in ("position", "orientation") else 1 / args.dt
+        print(f"  with {columns[0]} .. {columns[-1]} ({_SENSOR_WHAT[name]}, {rate:g} Hz, "
+              f"noise seed {args.seed})")  # fmt: skip
+    if args.truth:
+        q, qd = np.asarray(truth.q), np.asarray(truth.qd)
+        ps, ts = robot.pose_size, robot.twist_size
+        zeros = np.zeros((len(truth.t), ts))
+        with EstimateWriter(args.truth, robot) as out:
+            out.write(truth.t, q[:, :ps], qd[:, :ts], q[:, ps:], qd[:, ts:], truth.tensions,
+                      zeros, zeros)  # fmt: skip
+            out.commit()
+        print(f"wrote the true states to {args.truth}")
+    return 0
 
 
 def _encoders(chosen, robot) -> tuple[int, ...]:
@@ -988,6 +1075,9 @@ def _parser() -> argparse.ArgumentParser:
         metavar="X",
         help="end point (default: home + 0.1 m on every axis)",
     )
+    sim.add_argument("--rotate", type=float, nargs="+", metavar="V",
+                     help="a rigid platform's rotation during the motion: AX AY AZ DEG about a "
+                     "world axis through the centre of mass (planar: DEG)")  # fmt: skip
     sim.add_argument("--duration", type=POSITIVE, default=2.0, help="motion time, s")
     sim.add_argument("--hold", type=NON_NEGATIVE, default=0.0, help="time at rest at the end, s")
     sim.add_argument("--dt", type=POSITIVE, default=1e-3, help="sample time, s")

@@ -12,6 +12,11 @@ The other sensors have optional columns (:func:`sensor_columns`): ``tension_1 ..
 (N, load cells), ``acc_x, acc_y[, acc_z]`` (m/s^2, an accelerometer's specific force) and
 ``pos_x, pos_y[, pos_z]`` (m, a position tracker), all of a sensor's columns together; an empty
 cell is a missing sample of that sensor alone (sensors run at their own rates).
+
+A robot with a rigid platform (SPEC section 6) has two more (:data:`PLATFORM_SENSORS`): an
+orientation tracker ``quat_w, quat_x, quat_y, quat_z`` (planar ``phi``) and a gyroscope
+``gyro_x, gyro_y, gyro_z`` (planar ``gyro_z``), which ``jaxcdpr simulate`` writes; its truth
+and estimate files carry the pose and twist (:func:`estimate_columns`, :func:`read_pose_truth`).
 """
 
 from __future__ import annotations
@@ -35,10 +40,13 @@ __all__ = [
     "iter_log",
     "log_columns",
     "LOG_SENSORS",
+    "PLATFORM_SENSORS",
     "sensor_columns",
     "write_log",
     "estimate_columns",
     "EstimateWriter",
+    "PoseTruth",
+    "read_pose_truth",
 ]
 
 _SENSOR = re.compile(r"^(theta|count|tau)_(\d+)$")
@@ -51,9 +59,13 @@ LOG_SENSORS = {
     "acceleration": "acceleration_sd",
     "position": "position_sd",
 }
+#: The sensors only a rigid platform has (SPEC section 6), with their noise's field of
+#: :class:`~jaxcdpr.robot.SensorNoise` (spatial; a planar platform's tracker: ``angle_sd``).
+PLATFORM_SENSORS = {"orientation": "orientation_sd", "gyroscope": "gyro_sd"}
 _WHAT = {"tension": "load cells", "acceleration": "accelerometer", "position": "position tracker"}
 _UNIT = {"tension": " N", "acceleration": " m/s^2", "position": " m"}
 _NO_SENSORS = types.MappingProxyType({})
+_ALL_SENSORS = (*LOG_SENSORS, *PLATFORM_SENSORS)
 
 #: Largest angle (rad) or torque (N m) a log may hold: 1e6 rad is 160 000 winch turns and 1e6
 #: N m no cable winch's torque; a larger number is a corrupted cell, not a measurement.
@@ -90,9 +102,18 @@ class Log(NamedTuple):
 
 def sensor_columns(robot: Robot, sensor: str) -> list[str]:
     """Log columns of a sensor: ``tension_1 .. tension_n`` (``"tension"``), ``acc_x, acc_y[,
-    acc_z]`` (``"acceleration"``) or ``pos_x, pos_y[, pos_z]`` (``"position"``)."""
+    acc_z]`` (``"acceleration"``) or ``pos_x, pos_y[, pos_z]`` (``"position"``); on a rigid
+    platform also ``quat_w .. quat_z`` / planar ``phi`` (``"orientation"``) and ``gyro_x ..
+    gyro_z`` / planar ``gyro_z`` (``"gyroscope"``)."""
     if sensor == "tension":
         return [f"tension_{i + 1}" for i in range(robot.n)]
+    if sensor in PLATFORM_SENSORS:
+        if not robot.rigid:
+            raise ValueError(f"sensor {sensor!r}: only a robot with a rigid platform has one")
+        if robot.d == 2:
+            return ["phi"] if sensor == "orientation" else ["gyro_z"]
+        prefix, axes = ("quat", "wxyz") if sensor == "orientation" else ("gyro", "xyz")
+        return [f"{prefix}_{a}" for a in axes]
     if sensor not in LOG_SENSORS:
         raise ValueError(f"sensor: expected one of {', '.join(LOG_SENSORS)}, got {sensor!r}")
     prefix = "acc" if sensor == "acceleration" else "pos"
@@ -106,7 +127,7 @@ def log_columns(robot: Robot, encoders: Sequence[int] | None = None, counts=Fals
     enc = range(robot.n) if encoders is None else encoders
     kind = "count" if counts else "theta"
     names = ["t"] + [f"{kind}_{i + 1}" for i in enc] + [f"tau_{i + 1}" for i in range(robot.n)]
-    return names + [c for s in LOG_SENSORS if s in sensors for c in sensor_columns(robot, s)]
+    return names + [c for s in _ALL_SENSORS if s in sensors for c in sensor_columns(robot, s)]
 
 
 def _sensor_header(src: str, seen: dict[str, int], robot: Robot) -> dict[str, list[int]]:
@@ -332,11 +353,11 @@ def write_log(path, robot: Robot, t, thetas, taus, *, encoders=None, counts=Fals
         quantum = 2.0 * np.pi / np.asarray(robot.counts_per_rev, dtype=float)[list(enc)]
         thetas = np.round(thetas / quantum)
     sensors = {} if sensors is None else sensors
-    unknown = [s for s in sensors if s not in LOG_SENSORS]
+    unknown = [s for s in sensors if s not in _ALL_SENSORS]
     if unknown:
-        raise ValueError(f"sensors: expected names among {', '.join(LOG_SENSORS)}, got {unknown}")
+        raise ValueError(f"sensors: expected names among {', '.join(_ALL_SENSORS)}, got {unknown}")
     other = []
-    for sensor in (s for s in LOG_SENSORS if s in sensors):
+    for sensor in (s for s in _ALL_SENSORS if s in sensors):
         values = np.asarray(sensors[sensor], dtype=float)
         if values.shape != (len(t), len(sensor_columns(robot, sensor))):
             raise ValueError(f"sensors[{sensor!r}]: expected shape "
@@ -357,9 +378,27 @@ def write_log(path, robot: Robot, t, thetas, taus, *, encoders=None, counts=Fals
 
 
 def estimate_columns(robot: Robot, extra: Sequence[str] = ()) -> list[str]:
-    """Header of an estimate file (SPEC section 3), planar robots without ``z, vz``."""
+    """Header of an estimate file (SPEC section 3), planar robots without ``z, vz``.
+
+    A rigid platform (SPEC section 6): ``t, x, y, z, qw, qx, qy, qz, vx, vy, vz, wx, wy, wz``
+    (planar ``t, x, y, phi, vx, vy, wz``), the motors, then ``sd_x .. sd_z, sd_rx .. sd_rz``
+    and ``sd_vx .. sd_vz, sd_wx .. sd_wz`` (planar ``sd_phi``, ``sd_wz``)."""
     axes = ("x", "y", "z")[: robot.d]
     n = range(1, robot.n + 1)
+    if robot.rigid:
+        spatial = robot.d == 3
+        pose = [*axes, *(("qw", "qx", "qy", "qz") if spatial else ("phi",))]
+        turn = ("wx", "wy", "wz") if spatial else ("wz",)
+        sd_turn = ("rx", "ry", "rz") if spatial else ("phi",)
+        return (
+            ["t", *pose, *("v" + a for a in axes), *turn]
+            + [f"theta_{i}" for i in n]
+            + [f"omega_{i}" for i in n]
+            + [f"tension_{i}" for i in n]
+            + [f"sd_{a}" for a in (*axes, *sd_turn)]
+            + [f"sd_{a}" for a in (*("v" + a for a in axes), *turn)]
+            + list(extra)
+        )
     return (
         ["t", *axes, *("v" + a for a in axes)]
         + [f"theta_{i}" for i in n]
@@ -411,3 +450,53 @@ class EstimateWriter:
         if self.tmp.exists():
             self.tmp.unlink()
         return False
+
+
+class PoseTruth(NamedTuple):
+    """The true states of a rigid platform's run (a ``simulate --truth`` file), stacked over time.
+
+    Attributes: ``t (T,)`` s; ``pose (T, 7)`` ``[p; quaternion]`` (planar ``(T, 3)`` ``[x, y,
+    phi]``); ``twist (T, 6)`` ``[pd; w]`` (world frame; planar ``(T, 3)``); ``theta, omega,
+    tension (T, n)`` in rad, rad/s and N.
+    """
+
+    t: np.ndarray
+    pose: np.ndarray
+    twist: np.ndarray
+    theta: np.ndarray
+    omega: np.ndarray
+    tension: np.ndarray
+
+
+def read_pose_truth(path, robot: Robot) -> PoseTruth:
+    """Read a rigid platform's truth (or estimate) file in the SPEC section 6 columns.
+
+    Raises:
+      LogFileError: naming the file and the missing column or the line.
+    """
+    src = str(path)
+    columns = estimate_columns(robot)
+    size = 1 + robot.pose_size + robot.twist_size + 3 * robot.n
+    names = columns[:size]
+    try:
+        handle = open(path, newline="")  # noqa: SIM115 - closed below
+    except (FileNotFoundError, IsADirectoryError):
+        raise LogFileError(f"{src}: no such truth file") from None
+    with handle:
+        reader = csv.reader(handle)
+        header = [h.strip() for h in next(reader, [])]
+        missing = [c for c in names if c not in header]
+        if missing:
+            raise LogFileError(f"{src}: line 1: missing column(s) {', '.join(missing)}")
+        cols = [header.index(c) for c in names]
+        rows = []
+        for line, fields in enumerate(reader, start=2):
+            try:
+                rows.append([float(fields[c]) for c in cols])
+            except (ValueError, IndexError):
+                raise LogFileError(f"{src}: line {line}: expected numbers in columns "
+                                   f"{', '.join(names)}") from None  # fmt: skip
+    data = np.asarray(rows, dtype=float).reshape(-1, size)
+    cuts = np.cumsum([1, robot.pose_size, robot.twist_size, robot.n, robot.n])
+    t, pose, twist, theta, omega, tension = np.split(data, cuts, axis=1)
+    return PoseTruth(t[:, 0], pose, twist, theta, omega, tension)

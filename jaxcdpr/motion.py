@@ -1,12 +1,20 @@
-"""Planned motions and the torques that realise them (paper Section 4.1, SPEC section 2).
+"""Planned motions and the torques that realise them (paper Section 4.1, SPEC sections 2, 6).
 
 A rest-to-rest straight line with a 5th-degree polynomial time law; inverse dynamics through
 the projection model; a closed-form tension distribution keeping every tension in
 ``[T_min, T_max]``; the feed-forward motor torques ``tau = Jm thetadd - r T``.
+
+Rigid platforms (SPEC section 6) get the same recipe on the pose: the quintic line for the
+centre of mass plus a rotation about a fixed world axis with the same time law
+(:func:`quintic_pose`), the wrench Newton-Euler requires (:func:`platform_wrench`), tensions
+realising it within the limits for any redundancy (:func:`distribute_tensions`), winch
+references from the pose's inverse kinematics. :func:`plan_motion` picks the path statically
+from ``robot.rigid``.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -16,16 +24,33 @@ from jax import Array
 
 from jaxcdpr.formulations.projection import winch_accel
 from jaxcdpr.kinematics import inverse_kinematics, inverse_kinematics_velocity, unit_vectors
-from jaxcdpr.robot import Robot
+from jaxcdpr.platforms import (
+    platform_bias,
+    platform_mass_matrix,
+    pose_inverse_kinematics,
+    rest_pose,
+    rigid_winch_accel,
+    rigid_winch_speeds,
+    wrench_matrix,
+)
+from jaxcdpr.robot import Robot, winch_friction
+from jaxcdpr.rotations import quat_from_rotvec, quat_multiply, quat_rate
 
 __all__ = [
     "Trajectory",
+    "PoseTrajectory",
     "TorquePlan",
     "MotionInfeasibleError",
     "quintic_line",
+    "quintic_pose",
     "tension_distribution",
+    "distribute_tensions",
     "inverse_dynamics",
+    "pose_rate",
+    "platform_wrench",
+    "pose_inverse_dynamics",
     "plan_motion",
+    "plan_pose_motion",
 ]
 
 
@@ -45,11 +70,28 @@ class Trajectory(NamedTuple):
     pdd: Array
 
 
+class PoseTrajectory(NamedTuple):
+    """A sampled rigid-platform motion (SPEC section 6); every field stacked over time.
+
+    Attributes:
+      t: ``(T,)`` s.
+      pose: ``(T, 7)`` ``[p; quaternion]`` (m; unit, scalar first), planar ``(T, 3)``
+        ``[x, y, phi]`` (m, rad).
+      twist: ``(T, 6)`` ``[pd; w]`` (m/s; rad/s, world frame), planar ``[vx, vy, wz]``.
+      twistdot: its time derivative ``[pdd; wd]``, m/s^2 and rad/s^2.
+    """
+
+    t: Array
+    pose: Array
+    twist: Array
+    twistdot: Array
+
+
 class TorquePlan(NamedTuple):
     """Inverse dynamics of a trajectory: references and feed-forward torques, ``(T, ...)``.
 
     Attributes:
-      trajectory: the planned :class:`Trajectory`.
+      trajectory: the planned :class:`Trajectory` (a rigid platform's: :class:`PoseTrajectory`).
       theta, thetad: ``(T, n)`` reference winch angles (rad) and speeds (rad/s).
       tensions: ``(T, n)`` planned cable tensions, N.
       tau: ``(T, n)`` feed-forward motor torques, N m.
@@ -137,6 +179,211 @@ def inverse_dynamics(robot: Robot, traj: Trajectory, t_min=5.0, t_max=200.0) -> 
     return TorquePlan(traj, theta, thetad, tensions, tau)
 
 
+def quintic_pose(
+    start_pose, end_position, duration: float, dt: float, *, axis=None, angle=0.0,
+    hold: float = 0.0,
+) -> PoseTrajectory:  # fmt: skip
+    """Rest-to-rest pose motion: the quintic line for the centre of mass and a rotation about a
+    fixed world axis through it by ``angle``, both with the law ``s(t)`` of :func:`quintic_line`.
+
+    Spatial: ``R(t) = Rot(axis, s(t) angle) R_0``, so ``w = s' angle axis`` and ``wd = s''
+    angle axis``; planar: ``phi(t) = phi_0 + s(t) angle``.
+
+    Args:
+      start_pose: ``(7,)`` ``[p; quaternion]`` or planar ``(3,)`` ``[x, y, phi]``.
+      end_position: ``(3,)`` or ``(2,)`` end point of the centre of mass, m.
+      duration, dt, hold: as :func:`quintic_line`, s.
+      axis: ``(3,)`` rotation axis in the world frame (any non-zero length; spatial only).
+      angle: rotation angle, rad.
+
+    Returns:
+      A :class:`PoseTrajectory` on ``t_k = k dt``.
+    """
+    if not duration > 0 or not dt > 0 or hold < 0:
+        raise ValueError(
+            f"quintic_pose: expected duration > 0, dt > 0, hold >= 0; got {duration}, {dt}, {hold}"
+        )
+    start_pose = jnp.asarray(start_pose, dtype=jnp.result_type(float))
+    axis = jnp.asarray([1.0, 0.0, 0.0] if axis is None else axis, dtype=start_pose.dtype)
+    return _quintic_pose(start_pose, jnp.asarray(end_position, dtype=start_pose.dtype),
+                         float(duration), float(dt), float(hold), axis, angle)  # fmt: skip
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4))
+def _quintic_pose(start_pose, end_position, duration, dt, hold, axis, angle) -> PoseTrajectory:
+    d = 3 if start_pose.shape[-1] == 7 else 2
+    line = quintic_line(start_pose[:d], end_position, duration, dt, hold)
+    law = quintic_line(jnp.zeros(1, start_pose.dtype), jnp.ones(1, start_pose.dtype),
+                       duration, dt, hold)  # fmt: skip
+    angle = jnp.asarray(angle, dtype=start_pose.dtype)
+    if d == 2:
+        phi = start_pose[2] + law.p * angle
+        return PoseTrajectory(line.t, jnp.concatenate([line.p, phi], axis=1),
+                              jnp.concatenate([line.pd, law.pd * angle], axis=1),
+                              jnp.concatenate([line.pdd, law.pdd * angle], axis=1))  # fmt: skip
+    axis = axis / jnp.linalg.norm(axis)
+    turn = jax.vmap(quat_from_rotvec)(law.p * (angle * axis))
+    quat = jax.vmap(quat_multiply, in_axes=(0, None))(turn, start_pose[3:])
+    turn = angle * axis
+    return PoseTrajectory(line.t, jnp.concatenate([line.p, quat], axis=1),
+                          jnp.concatenate([line.pd, law.pd * turn], axis=1),
+                          jnp.concatenate([line.pdd, law.pdd * turn], axis=1))  # fmt: skip
+
+
+def distribute_tensions(a: Array, wrench: Array, t_min, t_max, iterations: int = 200) -> Array:
+    """Tensions ``T`` with ``A T = wrench`` closest to ``T_m = (T_min + T_max) / 2`` within the
+    limits, for any redundancy ``n - rows(A) >= 0``, ``(n,)``, N.
+
+    The improved closed form of Pott, ``T = T_m + A^+ (w - A T_m)``, is the answer whenever it
+    lies in ``[T_min, T_max]``; otherwise Dykstra's alternating projections between the
+    solutions of ``A T = w`` and the box converge to the feasible tensions nearest ``T_m``
+    (a fixed number of ``iterations``, static; jit-, vmap- and grad-safe), and a last step
+    solves the closed form again with the cables Dykstra left at a limit held there (exact
+    when that active set is the optimum's; kept only if it stays within the limits). The
+    result always realises the wrench; its bounds are to be checked (infeasible wrenches
+    leave them).
+
+    Args:
+      a: ``(k, n)`` wrench matrix (``k = 6`` spatial platform, ``3`` planar, ``d`` point mass).
+      wrench: ``(k,)`` the wrench the cables must exert, N and N m.
+      t_min, t_max: tension limits, N.
+      iterations: Dykstra sweeps (each one projection on either set).
+    """
+    pinv = jnp.linalg.pinv(a)
+
+    def onto_solutions(x):
+        return x - pinv @ (a @ x - wrench)
+
+    def sweep(_, carry):
+        x, p, q, _y = carry
+        y = onto_solutions(x + p)
+        p = x + p - y
+        x_new = jnp.clip(y + q, t_min, t_max)
+        return x_new, p, y + q - x_new, y
+
+    t_mid = jnp.full(a.shape[-1:], 0.5 * (t_min + t_max), dtype=wrench.dtype)
+    zero = jnp.zeros_like(t_mid)
+    x, _, _, y = jax.lax.fori_loop(0, iterations, sweep, (t_mid, zero, zero, t_mid))
+    # polish: the box iterate sits exactly at the limits of the active cables
+    held = (x <= t_min) | (x >= t_max)
+    a_free = jnp.where(held[None, :], 0.0, a)
+    fixed = jnp.where(held, x, t_mid)
+    polished = fixed + jnp.linalg.pinv(a_free) @ (wrench - a @ fixed)
+    span = t_max - t_min
+    ok = (jnp.all(polished >= t_min - 1e-12 * span) & jnp.all(polished <= t_max + 1e-12 * span)
+          & (jnp.max(jnp.abs(a @ polished - wrench)) <= jnp.max(jnp.abs(a @ y - wrench)) + 1e-9
+             * (1.0 + jnp.max(jnp.abs(wrench)))))  # fmt: skip
+    return jnp.where(ok, polished, y)
+
+
+def pose_rate(robot: Robot, pose: Array, twist: Array) -> Array:
+    """Time derivative of a pose under a twist, ``(pose_size,)``: spatial ``[pd; 0.5 [0, w] (x)
+    quat]`` (SPEC 6), planar ``[vx, vy, wz]`` (and a point mass's velocity)."""
+    if robot.rigid and robot.d == 3:
+        return jnp.concatenate([twist[:3], quat_rate(pose[3:7], twist[3:])])
+    return twist
+
+
+def platform_wrench(robot: Robot, pose: Array, twist: Array, twistdot: Array) -> Array:
+    """The wrench the cables must exert for an acceleration, by Newton-Euler (SPEC 6).
+
+    ``M twistdot + bias - [m g + f_ext; 0]`` (:func:`jaxcdpr.platforms.platform_mass_matrix`,
+    :func:`~jaxcdpr.platforms.platform_bias`), i.e. ``[m (pdd - g) - f_ext; I_w wd + w x I_w w]``
+    with ``I_w = R I_b R^T`` (planar ``[m (pdd - g) - f_ext; I wz']``): force in N, moment about
+    the centre of mass in N m, world frame, ``(twist_size,)``.
+    """
+    d = robot.d
+    inertial = platform_mass_matrix(robot, pose) @ twistdot + platform_bias(robot, pose, twist)
+    return inertial.at[:d].add(-(robot.mass * robot.gravity + robot.external_force))
+
+
+def pose_inverse_dynamics(robot: Robot, traj: PoseTrajectory, t_min=5.0, t_max=200.0) -> TorquePlan:
+    """Feed-forward torques for a rigid platform's motion (jit-safe), SPEC sections 1 and 6.
+
+    Tensions from :func:`distribute_tensions` of :func:`platform_wrench` on the wrench matrix,
+    winch references from the pose's inverse kinematics and its rates
+    (:func:`jaxcdpr.platforms.rigid_winch_speeds`, :func:`~jaxcdpr.platforms.rigid_winch_accel`),
+    and
+    ``tau = Jm thetadd - r T + tau_f(thetad)`` (``Jm thetadd = tau + r T - tau_f``).
+    """
+
+    def one(pose, twist, twistdot):
+        a = wrench_matrix(robot, pose)
+        tensions = distribute_tensions(a, platform_wrench(robot, pose, twist, twistdot), t_min,
+                                       t_max)  # fmt: skip
+        thetad = rigid_winch_speeds(robot, pose, twist)
+        thetadd = rigid_winch_accel(robot, pose, twist, twistdot)
+        tau = (robot.motor_inertia * thetadd - robot.winch_radius * tensions
+               + winch_friction(robot, thetad))  # fmt: skip
+        return pose_inverse_kinematics(robot, pose), thetad, tensions, tau
+
+    theta, thetad, tensions, tau = jax.vmap(one)(traj.pose, traj.twist, traj.twistdot)
+    return TorquePlan(traj, theta, thetad, tensions, tau)
+
+
+#: Compiled once per robot and trajectory shape (traced op by op, the tension distribution's
+#: iterations would dispatch one by one).
+_pose_inverse_dynamics = jax.jit(pose_inverse_dynamics)
+
+
+def _refuse_infeasible(plan: TorquePlan, t_min, t_max, motion: str) -> TorquePlan:
+    tensions = np.asarray(plan.tensions)
+    tol = 1e-6 * max(1.0, t_max)
+    bad = ~np.isfinite(tensions) | (tensions < t_min - tol) | (tensions > t_max + tol)
+    if bad.any():
+        k, i = np.argwhere(bad)[0]
+        raise MotionInfeasibleError(
+            f"{motion} is not feasible: at "
+            f"t = {float(plan.trajectory.t[k]):.3f} s cable {i + 1} needs a tension of "
+            f"{tensions[k, i]:.3g} N, outside [{t_min}, {t_max}] N (try a slower motion or "
+            f"an end point inside the workspace)"
+        )
+    return plan
+
+
+def _check_bounds(t_min, t_max) -> None:
+    if not 0 <= t_min < t_max:
+        raise ValueError(f"tension bounds: expected 0 <= t_min < t_max, got {t_min}, {t_max}")
+
+
+def plan_pose_motion(
+    robot: Robot,
+    start_pose,
+    end_position,
+    duration: float,
+    dt: float,
+    *,
+    axis=None,
+    angle: float = 0.0,
+    hold: float = 0.0,
+    t_min: float = 5.0,
+    t_max: float = 200.0,
+) -> TorquePlan:
+    """Plan a rigid platform's pose motion (:func:`quintic_pose`) and its feed-forward torques.
+
+    Args:
+      robot: a robot with a platform (``robot.rigid``).
+      start_pose: ``(7,)`` / planar ``(3,)`` start pose; ``None``: the robot's rest pose.
+      end_position: ``(d,)`` end point of the centre of mass, m.
+      duration, dt, hold: s. axis, angle: the rotation (world axis, rad; planar: ``angle``).
+      t_min, t_max: tension limits, N.
+
+    Raises:
+      MotionInfeasibleError: naming the first time at which a tension leaves
+        ``[t_min, t_max]`` (N), and the cable.
+    """
+    _check_bounds(t_min, t_max)
+    start_pose = rest_pose(robot) if start_pose is None else jnp.asarray(start_pose)
+    traj = quintic_pose(start_pose, end_position, duration, dt, axis=axis, angle=angle,
+                        hold=hold)  # fmt: skip
+    plan = _pose_inverse_dynamics(robot, traj, t_min, t_max)
+    start_m = np.round(np.asarray(start_pose, dtype=float)[: robot.d], 4).tolist()
+    end_m = np.round(np.asarray(end_position, dtype=float), 4).tolist()
+    turn = f" turning {np.degrees(float(angle)):.4g} deg" if float(angle) else ""
+    motion = f"motion from {start_m} to {end_m}{turn} in {duration} s"
+    return _refuse_infeasible(plan, t_min, t_max, motion)
+
+
 def plan_motion(
     robot: Robot,
     start,
@@ -147,28 +394,30 @@ def plan_motion(
     hold: float = 0.0,
     t_min: float = 5.0,
     t_max: float = 200.0,
+    axis=None,
+    angle: float = 0.0,
 ) -> TorquePlan:
     """Plan a quintic line and its feed-forward torques; refuse an infeasible motion.
+
+    A robot with a rigid platform (``robot.rigid``) gets :func:`plan_pose_motion`: ``start``
+    is then its start pose (``None``: the rest pose), ``end`` the end of the centre of mass,
+    and ``axis``, ``angle`` (rad) the rotation; a point mass cannot rotate.
 
     Raises:
       MotionInfeasibleError: naming the first time at which a tension leaves
         ``[t_min, t_max]`` (N), and the cable.
     """
-    if not 0 <= t_min < t_max:
-        raise ValueError(f"tension bounds: expected 0 <= t_min < t_max, got {t_min}, {t_max}")
+    if robot.rigid:
+        return plan_pose_motion(robot, start, end, duration, dt, axis=axis, angle=angle,
+                                hold=hold, t_min=t_min, t_max=t_max)  # fmt: skip
+    if axis is not None or angle:
+        raise ValueError("plan_motion: a rotation needs a robot with a rigid platform; this "
+                         "one has a point-mass end-effector")  # fmt: skip
+    _check_bounds(t_min, t_max)
     plan = inverse_dynamics(robot, quintic_line(start, end, duration, dt, hold), t_min, t_max)
-    tensions = np.asarray(plan.tensions)
-    tol = 1e-6 * max(1.0, t_max)
-    bad = ~np.isfinite(tensions) | (tensions < t_min - tol) | (tensions > t_max + tol)
-    if bad.any():
-        k, i = np.argwhere(bad)[0]
-        # .tolist(): plain floats in the message (a list of NumPy scalars prints np.float64(..)).
-        start_m = np.round(np.asarray(start, dtype=float), 4).tolist()
-        end_m = np.round(np.asarray(end, dtype=float), 4).tolist()
-        raise MotionInfeasibleError(
-            f"motion from {start_m} to {end_m} in {duration} s is not feasible: at "
-            f"t = {float(plan.trajectory.t[k]):.3f} s cable {i + 1} needs a tension of "
-            f"{tensions[k, i]:.3g} N, outside [{t_min}, {t_max}] N (try a slower motion or "
-            f"an end point inside the workspace)"
-        )
-    return plan
+    # .tolist(): plain floats in the message (a list of NumPy scalars prints np.float64(..)).
+    start_m = np.round(np.asarray(start, dtype=float), 4).tolist()
+    end_m = np.round(np.asarray(end, dtype=float), 4).tolist()
+    return _refuse_infeasible(
+        plan, t_min, t_max, f"motion from {start_m} to {end_m} in {duration} s"
+    )

@@ -552,13 +552,21 @@ _SENSOR_KEYS = {
     "tension_sd": ("N", "cable"),
     "acceleration_sd": ("m/s^2", "axis"),
     "position_sd": ("m", "axis"),
+    # rigid platforms only (SPEC section 6): "turn" runs over the 3 axes of rotation (planar: 1)
+    "orientation_sd": ("rad", "turn"),
+    "angle_sd": ("rad", "turn"),
+    "gyro_sd": ("rad/s", "turn"),
 }
+#: Which platforms a rigid platform's sensor key belongs to: spatial (3) or planar (2) ones.
+_PLATFORM_SENSOR_KEYS = {"orientation_sd": (3,), "angle_sd": (2,), "gyro_sd": (2, 3)}
 #: Robots shipped in ``jaxcdpr/robots/``, loadable by name with :func:`load_robot`.
 _SHIPPED = {
     "paper": "paper_cspr.toml",
     "paper_cspr": "paper_cspr.toml",
     "planar_3cable": "planar_3cable.toml",
     "spatial_8cable": "spatial_8cable.toml",
+    "spatial_8cable_rigid": "spatial_8cable_rigid.toml",
+    "planar_4cable_bar": "planar_4cable_bar.toml",
 }
 
 
@@ -571,13 +579,21 @@ class SensorNoise:
 
     Attributes:
       tension_sd: ``(n,)`` load-cell noise per cable, N.
-      acceleration_sd: ``(d,)`` accelerometer noise per world axis, m/s^2.
+      acceleration_sd: ``(d,)`` accelerometer noise per world axis (a rigid platform's: per
+        body axis), m/s^2.
       position_sd: ``(d,)`` position-tracker noise per world axis, m.
+      orientation_sd: ``(3,)`` a spatial platform's orientation tracker, rad per world axis
+        (the rotation vector of its error, SPEC section 6).
+      angle_sd: ``(1,)`` a planar platform's orientation tracker, rad.
+      gyro_sd: ``(3,)`` (planar ``(1,)``) a platform's gyroscope, rad/s per body axis.
     """
 
     tension_sd: tuple[float, ...] | None = None
     acceleration_sd: tuple[float, ...] | None = None
     position_sd: tuple[float, ...] | None = None
+    orientation_sd: tuple[float, ...] | None = None
+    angle_sd: tuple[float, ...] | None = None
+    gyro_sd: tuple[float, ...] | None = None
 
 
 class RobotFileError(ValueError):
@@ -731,7 +747,7 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
                 f"cables[{i + 1}].exit_point {a[i].tolist()}",
             )
     l0 = None if all(math.isnan(x) for x in cols["l0"]) else cols["l0"]
-    _sensor_table(data.get("sensors", {}), len(cables), d, source)
+    _sensor_table(data.get("sensors", {}), len(cables), d, source, "platform" in data)
     platform = _platform_table(data, cables, d, fail, vector, check_keys)
     try:
         return make_robot(
@@ -817,8 +833,9 @@ def _platform_table(data: dict, cables: list, d: int, fail, vector, check_keys) 
     return {"attachments": attachments, "inertia": inertia, "home_orientation": orientation}
 
 
-def _sensor_table(table, n: int, d: int, source: str) -> SensorNoise:
-    """The ``[sensors]`` table of a robot with ``n`` cables in ``d`` dimensions, validated."""
+def _sensor_table(table, n: int, d: int, source: str, rigid: bool = False) -> SensorNoise:
+    """The ``[sensors]`` table of a robot with ``n`` cables in ``d`` dimensions (``rigid``: with
+    a platform), validated."""
 
     def fail(key, message):
         raise RobotFileError(f"{source}: {key}: {message}", source, key)
@@ -831,7 +848,16 @@ def _sensor_table(table, n: int, d: int, source: str) -> SensorNoise:
             fail(f"sensors.{key}", "unknown key; the keys allowed in [sensors] are "
                  + ", ".join(_SENSOR_KEYS))  # fmt: skip
         unit, per = _SENSOR_KEYS[key]
-        size = n if per == "cable" else d
+        if key in _PLATFORM_SENSOR_KEYS and not (rigid and d in _PLATFORM_SENSOR_KEYS[key]):
+            kind = "spatial " if _PLATFORM_SENSOR_KEYS[key] == (3,) else (
+                "planar " if _PLATFORM_SENSOR_KEYS[key] == (2,) else "")  # fmt: skip
+            have = f"a {d}D rigid platform" if rigid else "a point-mass end-effector"
+            other = {"orientation_sd": "; a planar platform's tracker is angle_sd",
+                     "angle_sd": "; a spatial platform's tracker is orientation_sd"}  # fmt: skip
+            fail(f"sensors.{key}", f"only a {kind}rigid platform ([platform] table) has this "
+                 f"sensor; this robot has {have}{other.get(key, '') if rigid else ''}")  # fmt: skip
+        size = n if per == "cable" else (d if per == "axis" else (3 if d == 3 else 1))
+        per = "axis of rotation" if per == "turn" else per
         expected = (f"a positive standard deviation ({unit}) or a list of {size} (one per "
                     f"{per})")  # fmt: skip
         items = value if isinstance(value, list) else [value] * size
@@ -849,7 +875,9 @@ def sensor_noise_from_dict(data: dict, source: str = "<dict>") -> SensorNoise:
       data: the robot's table (SPEC section 3), validated whole by :func:`robot_from_dict`;
         its optional ``[sensors]`` table holds ``tension_sd`` (N, per cable),
         ``acceleration_sd`` (m/s^2, per world axis) and ``position_sd`` (m, per world axis),
-        each a positive number (every cable or axis alike) or a list of ``n`` or ``d``.
+        each a positive number (every cable or axis alike) or a list of ``n`` or ``d``; a
+        rigid platform's also ``orientation_sd`` (rad, 3 world axes; planar ``angle_sd``, one)
+        and ``gyro_sd`` (rad/s, 3 body axes; planar one), SPEC section 6.
       source: the file name used in error messages.
 
     Returns:
@@ -859,7 +887,7 @@ def sensor_noise_from_dict(data: dict, source: str = "<dict>") -> SensorNoise:
       RobotFileError: naming ``source`` and the key (e.g. ``sensors.tension_sd``).
     """
     robot = robot_from_dict(data, source)
-    return _sensor_table(data.get("sensors", {}), robot.n, robot.d, source)
+    return _sensor_table(data.get("sensors", {}), robot.n, robot.d, source, robot.rigid)
 
 
 def _read_robot_file(path) -> tuple[dict, str]:

@@ -6,6 +6,12 @@ the torque is held over the sample. The observers are given the torques actually
 The other sensors (load cells, an accelerometer, a position tracker) are read at each sample
 together with the encoders, before the new torque acts (SPEC section 3):
 :func:`measure_sensors` adds their noise.
+
+A robot with a rigid platform (SPEC section 6) is simulated in its minimal coordinates, pose
+and twist, by Newton-Euler with the winches' reflected inertia
+(:func:`jaxcdpr.platforms.rigid_minimal_accel`): RK4 with substeps, the quaternion renormalised
+after each; the same PD, encoders and sensors, plus an orientation tracker and a gyroscope
+(:func:`simulate` picks the path statically from ``robot.rigid``).
 """
 
 from __future__ import annotations
@@ -22,8 +28,16 @@ from jaxcdpr.formulations.base import cable_tensions
 from jaxcdpr.formulations.projection import projection_accel, projection_minimal_accel
 from jaxcdpr.integrators import rk4
 from jaxcdpr.kinematics import inverse_kinematics, lift
-from jaxcdpr.motion import TorquePlan
-from jaxcdpr.robot import Robot, SensorNoise
+from jaxcdpr.motion import TorquePlan, pose_rate
+from jaxcdpr.platforms import (
+    pose_inverse_kinematics,
+    pose_rotation,
+    rigid_minimal_accel,
+    rigid_winch_accel,
+    rigid_winch_speeds,
+)
+from jaxcdpr.robot import Robot, SensorNoise, winch_friction
+from jaxcdpr.rotations import quat_from_rotvec, quat_multiply
 from jaxcdpr.sensors import encoder_quantize, lowpass_difference_step
 
 __all__ = [
@@ -32,6 +46,7 @@ __all__ = [
     "SlackCableError",
     "pd_gains",
     "simulate",
+    "platform_tensions",
     "check_taut",
     "tracker_rows",
     "measure_sensors",
@@ -86,6 +101,13 @@ class SimulationResult(NamedTuple):
       specific_force: ``(T, d)`` what an ideal world-aligned accelerometer reads at ``t_k``,
         ``pdd - g`` under ``tau_{k-1}`` (on the first row under ``tau_0``), m/s^2.
       position: ``(T, d)`` the true end-effector position at ``t_k`` (an ideal tracker), m.
+      orientation: rigid platforms: ``(T, 4)`` the true quaternion (planar ``(T, 1)`` angle,
+        rad) at ``t_k`` (an ideal orientation tracker); ``None`` for a point mass.
+      angular_rate: rigid platforms: ``(T, 3)`` what an ideal gyroscope reads, ``R^T w`` in the
+        body frame (planar ``(T, 1)``, ``wz``), rad/s; ``None`` for a point mass.
+
+    On a rigid platform ``q, qd`` are ``[pose; theta]`` and ``[twist; thetad]`` (SPEC 6) and
+    ``specific_force`` is in the body frame, ``R^T (pdd - g)``.
     """
 
     t: Array
@@ -97,6 +119,8 @@ class SimulationResult(NamedTuple):
     sensed_tensions: Array | None = None
     specific_force: Array | None = None
     position: Array | None = None
+    orientation: Array | None = None
+    angular_rate: Array | None = None
 
 
 def simulate(
@@ -121,11 +145,16 @@ def simulate(
 
     Returns:
       :class:`SimulationResult`. Use :func:`check_taut` to refuse a run with a slack cable.
+
+    A rigid platform (``robot.rigid``): ``p0, pd0`` are its initial pose and twist, default
+    the plan's first sample (see :func:`_simulate_platform`).
     """
+    controller = Controller() if controller is None else controller
+    if robot.rigid:
+        return _simulate_platform(robot, plan, dt, substeps, controller, p0, pd0)
     traj = plan.trajectory
     p0 = traj.p[0] if p0 is None else p0
     pd0 = traj.pd[0] if pd0 is None else pd0
-    controller = Controller() if controller is None else controller
     kp, kd = pd_gains(robot, controller)
     d = robot.d
 
@@ -160,6 +189,89 @@ def simulate(
         body, init, (plan.tau, plan.theta, plan.thetad)
     )
     return SimulationResult(traj.t, q, qd, tau, theta_meas, tensions, sensed, force, q[:, :d])
+
+
+def platform_tensions(robot: Robot, pose: Array, twist: Array, twistdot: Array,
+                      tau: Array) -> Array:  # fmt: skip
+    """True cable tensions of a rigid platform from its motion and the torques, ``(n,)``, N.
+
+    From each winch's equation ``Jm thetadd = tau + r T - tau_f(thetad)`` (SPEC sections 1, 6),
+    with the winch rates of the platform's motion (:func:`jaxcdpr.platforms.rigid_winch_speeds`,
+    :func:`~jaxcdpr.platforms.rigid_winch_accel`).
+    """
+    thetad = rigid_winch_speeds(robot, pose, twist)
+    thetadd = rigid_winch_accel(robot, pose, twist, twistdot)
+    jm, r = robot.motor_inertia, robot.winch_radius
+    return (jm * thetadd - tau + winch_friction(robot, thetad)) / r
+
+
+def _unit_quaternion(s: Array, at: int) -> Array:
+    """``s`` with its quaternion ``s[at : at + 4]`` renormalised (RK4 keeps it unit to O(h^5))."""
+    quat = s[at : at + 4]
+    return s.at[at : at + 4].set(quat / jnp.linalg.norm(quat))
+
+
+def _simulate_platform(robot, plan, dt, substeps, controller, pose0, twist0) -> SimulationResult:
+    """:func:`simulate` for a rigid platform: state ``[twist; pose]``, the same PD and sensors.
+
+    Newton-Euler in minimal coordinates (:func:`jaxcdpr.platforms.rigid_minimal_accel`), RK4
+    with ``substeps`` per sample and the quaternion renormalised after each substep; the torque
+    is held over the sample. Load cells and the accelerometer read under ``tau_{k-1}``.
+    """
+    traj = plan.trajectory
+    pose0 = traj.pose[0] if pose0 is None else pose0
+    twist0 = traj.twist[0] if twist0 is None else twist0
+    kp, kd = pd_gains(robot, controller)
+    k, d = robot.twist_size, robot.d
+    spatial = d == 3
+
+    def field(s, tau):
+        twist, pose = s[:k], s[k:]
+        return jnp.concatenate([rigid_minimal_accel(robot, pose, twist, tau),
+                                pose_rate(robot, pose, twist)])  # fmt: skip
+
+    one = rk4(field, dt / substeps)
+
+    def substep(_, s_tau):
+        s, tau = s_tau
+        s = one(s, tau)
+        return (_unit_quaternion(s, k + 3) if spatial else s), tau
+
+    def step(s, tau):
+        return jax.lax.fori_loop(0, substeps, substep, (s, tau))[0]
+
+    theta0 = encoder_quantize(robot, pose_inverse_kinematics(robot, pose0))
+
+    def body(carry, ref):
+        s, filt, tau_prev, first = carry
+        tau_ff, theta_ref, thetad_ref = ref
+        twist, pose = s[:k], s[k:]
+        theta = pose_inverse_kinematics(robot, pose)
+        theta_meas = encoder_quantize(robot, theta)
+        filt, rate = lowpass_difference_step(filt, theta_meas, dt, controller.derivative_cutoff_hz)
+        tau = tau_ff + kp * (theta_ref - theta_meas) + kd * (thetad_ref - rate)
+        twistdot = rigid_minimal_accel(robot, pose, twist, tau)
+        tensions = platform_tensions(robot, pose, twist, twistdot, tau)
+        # the other sensors read before tau acts: under the torque held since t_{k-1}
+        tau_read = jnp.where(first, tau, tau_prev)
+        twistdot_read = rigid_minimal_accel(robot, pose, twist, tau_read)
+        sensed = platform_tensions(robot, pose, twist, twistdot_read, tau_read)
+        # the accelerometer and the gyroscope read in the platform (body) frame
+        rot = pose_rotation(robot, pose)
+        force = rot.T @ (twistdot_read[:d] - robot.gravity)
+        gyro = rot.T @ twist[3:] if spatial else twist[2:]
+        thetad = rigid_winch_speeds(robot, pose, twist)
+        q, qd = jnp.concatenate([pose, theta]), jnp.concatenate([twist, thetad])
+        out = (q, qd, tau, theta_meas, tensions, sensed, force, gyro)
+        return (step(s, tau), filt, tau, jnp.zeros_like(first)), out
+
+    s0 = jnp.concatenate([twist0, pose0])
+    init = (s0, (theta0, jnp.zeros_like(theta0)), jnp.zeros_like(theta0), jnp.asarray(True))
+    _, (q, qd, tau, theta_meas, tensions, sensed, force, gyro) = jax.lax.scan(
+        body, init, (plan.tau, plan.theta, plan.thetad)
+    )
+    return SimulationResult(traj.t, q, qd, tau, theta_meas, tensions, sensed, force, q[:, :d],
+                            q[:, d : robot.pose_size], gyro)  # fmt: skip
 
 
 def check_taut(result: SimulationResult, min_tension: float = 0.0) -> float:
@@ -221,7 +333,10 @@ def measure_sensors(
 
     Returns:
       ``{"tension": (T, n) N, "acceleration": (T, d) m/s^2, "position": (T, d) m}``, the
-      sensors with noise only (the :attr:`jaxcdpr.logs.Log.sensors` of a log).
+      sensors with noise only (the :attr:`jaxcdpr.logs.Log.sensors` of a log). A rigid
+      platform's run adds ``"orientation"`` (``(T, 4)`` quaternions, planar ``(T, 1)`` rad,
+      on the tracker's rows) and ``"gyroscope"`` (``(T, 3)`` / ``(T, 1)`` rad/s, body frame),
+      and its accelerometer reads in the body frame (SPEC section 6).
     """
     signals = {
         "tension": (result.sensed_tensions, noise.tension_sd),
@@ -235,7 +350,42 @@ def measure_sensors(
             continue
         sd = jnp.asarray(sd, dtype=truth.dtype)
         out[name] = truth + sd * jax.random.normal(k, truth.shape, truth.dtype)
+
+    def sampled():
+        return jnp.asarray(tracker_rows(len(result.t), dt, position_rate))[:, None]
+
     if "position" in out:
-        sampled = jnp.asarray(tracker_rows(len(result.t), dt, position_rate))
-        out["position"] = jnp.where(sampled[:, None], out["position"], jnp.nan)
+        out["position"] = jnp.where(sampled(), out["position"], jnp.nan)
+    if result.orientation is not None:
+        # keys of their own: a point mass's noise stays what it was
+        out.update(_platform_sensors(jax.random.fold_in(key, len(signals)), result, noise,
+                                     sampled))  # fmt: skip
+    return out
+
+
+def _platform_sensors(key, result: SimulationResult, noise: SensorNoise, sampled) -> dict:
+    """The orientation tracker (on the position tracker's rows, ``sampled()``) and the
+    gyroscope, with noise.
+
+    The tracker's error is a rotation vector ``delta`` in the world frame, ``R_meas = Rot(delta)
+    R_true`` (SPEC 6: the orientation error is the rotation vector of ``R_true R_est^T``);
+    planar ``phi + delta``.
+    """
+    out = {}
+    k_orient, k_gyro = jax.random.split(key)
+    orient, rate = result.orientation, result.angular_rate
+    spatial = orient.shape[-1] == 4
+    sd = noise.orientation_sd if spatial else noise.angle_sd
+    if sd is not None:
+        sd = jnp.asarray(sd, dtype=orient.dtype)
+        delta = sd * jax.random.normal(k_orient, (orient.shape[0], sd.shape[-1]), orient.dtype)
+        if spatial:
+            turn = jax.vmap(quat_from_rotvec)(delta)
+            measured = jax.vmap(quat_multiply)(turn, orient)
+        else:
+            measured = orient + delta
+        out["orientation"] = jnp.where(sampled(), measured, jnp.nan)
+    if noise.gyro_sd is not None:
+        sd = jnp.asarray(noise.gyro_sd, dtype=rate.dtype)
+        out["gyroscope"] = rate + sd * jax.random.normal(k_gyro, rate.shape, rate.dtype)
     return out

@@ -666,8 +666,10 @@ def _simulate_platform(args, robot, noise) -> int:
     lowest = float(np.min(np.asarray(truth.tensions)))
     if not args.allow_slack:
         lowest = check_taut(truth)
-    sensors = measure_sensors(jax.random.key(args.seed), truth, noise, args.dt,
-                              position_rate=args.position_rate)  # fmt: skip
+    # one compiled program (op by op, each random draw and rotation compiles on its own)
+    measure = jax.jit(measure_sensors, static_argnames=("noise", "dt", "position_rate"))
+    sensors = measure(jax.random.key(args.seed), truth, noise, args.dt,
+                      position_rate=args.position_rate)  # fmt: skip
     sensors = {name: np.asarray(values) for name, values in sensors.items()}
     write_log(args.log, robot, np.asarray(truth.t),
               np.asarray(truth.theta_measured)[:, list(encoders)], np.asarray(truth.tau),

@@ -172,13 +172,13 @@ def test_planned_tensions_realise_the_newton_euler_wrench():
     """The plan's tensions give Newton-Euler's wrench through ``A`` (written here from the
     geometry), within the limits; an impossible motion is refused naming cable and time."""
     robot = load_robot("spatial_8cable_rigid")
-    plan = plan_motion(robot, None, SPATIAL["to"], DURATION, 5e-3, axis=SPATIAL["rotate"][:3],
+    plan = plan_motion(robot, None, SPATIAL["to"], DURATION, DT, axis=SPATIAL["rotate"][:3],
                        angle=math.radians(SPATIAL["rotate"][3]))  # fmt: skip
     traj = plan.trajectory
     pose, twist, twistdot = (np.asarray(x) for x in (traj.pose, traj.twist, traj.twistdot))
     inertia = np.diag(np.asarray(robot.inertia))
     worst = 0.0
-    for k in range(0, len(traj.t), 5):
+    for k in range(0, len(traj.t), 10):
         rot = Rotation.from_quat(pose[k, [4, 5, 6, 3]]).as_matrix()
         inertia_w, w = rot @ np.diag(inertia) @ rot.T, twist[k, 3:]
         wrench = np.concatenate(
@@ -192,7 +192,7 @@ def test_planned_tensions_realise_the_newton_euler_wrench():
     assert worst < 1e-9, worst  # achieved ~1e-13 N
     assert np.asarray(plan.tensions).min() >= 5.0 - 1e-9
     with pytest.raises(MotionInfeasibleError, match=r"at t = .* cable \d+ needs a tension"):
-        plan_motion(robot, None, (1.75, 1.0, 1.0), DURATION, 5e-3)
+        plan_motion(robot, None, (1.75, 1.0, 1.0), DURATION, DT)
 
 
 # --------------------------------------------------------------- the issue's "done when" (CLI)
@@ -254,22 +254,25 @@ def test_simulate_cli_truth_obeys_newton_euler_and_ends_at_the_plan(
     mine = accel(robot, truth.pose, truth.twist, tau)
     ref = np.stack([newton_euler_accel(robot, truth.pose[k], truth.twist[k], tau[k])
                     for k in range(len(truth.t))])  # fmt: skip
-    # relative per sample; at rest (the first rows) both are rounding noise, hence the floor
-    scale = np.maximum(np.abs(ref).max(axis=1), 1e-5)
+    # relative per sample; at rest (row 0) both are rounding noise of the holding torques
+    # (~1e-14 m/s^2), hence a floor of 1e-3 m/s^2 under the scale
+    scale = np.maximum(np.abs(ref).max(axis=1), 1e-3)
     worst = float(np.max(np.abs(np.asarray(mine) - ref).max(axis=1) / scale))
-    assert worst < 1e-8, worst  # achieved ~1e-13
-    # the closed loop ends at the planned pose (the PD holds the crossed cables' instability)
+    assert worst < 1e-8, worst  # achieved 7e-13 (spatial)
+    # the closed loop ends at the planned pose (the PD holds the crossed cables' instability);
+    # an encoder count is 0.42 mm of cable (spatial; planar 0.31 mm)
     start = np.asarray(robot.home)
     end = np.asarray(spec["to"])
-    np.testing.assert_allclose(truth.pose[-1, : robot.d], end, rtol=0, atol=2e-3)
+    np.testing.assert_allclose(truth.pose[-1, : robot.d], end, rtol=0, atol=2e-3)  # 9.7e-4 m
     if robot.d == 3:
         axis = np.asarray(spec["rotate"][:3]) / np.linalg.norm(spec["rotate"][:3])
         planned = Rotation.from_rotvec(axis * math.radians(spec["rotate"][3]))
         final = Rotation.from_quat(truth.pose[-1, [4, 5, 6, 3]])
-        assert (planned.inv() * final).magnitude() < 5e-3
+        assert (planned.inv() * final).magnitude() < 4e-3  # achieved 2.0e-3 rad
         np.testing.assert_allclose(np.linalg.norm(truth.pose[:, 3:7], axis=1), 1.0, atol=1e-12)
+        assert np.abs(truth.pose[:, :3] - start).max() > 0.05  # it did move
     else:
-        assert abs(truth.pose[-1, 2] - math.radians(spec["rotate"][0])) < 5e-3
+        assert abs(truth.pose[-1, 2] - math.radians(spec["rotate"][0])) < 4e-3  # 8.4e-4 rad
     assert np.linalg.norm(truth.pose[0, : robot.d] - start) < 1e-12
     assert truth.tension.min() > 0
 

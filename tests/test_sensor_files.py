@@ -122,7 +122,8 @@ def test_sensor_noise_from_the_robot_file(tmp_path):
         ("acceleration_sd = [0.05, 0.05]", "sensors.acceleration_sd", "list of 3 (one per axis)"),
         ("position_sd = 'small'", "sensors.position_sd", "(m)"),
         ("position_sd = true", "sensors.position_sd", "got True"),
-        ("gyro_sd = 0.1", "sensors.gyro_sd", "unknown key; the keys allowed in [sensors] are"),
+        ("compass_sd = 1", "sensors.compass_sd", "unknown key; the keys allowed in [sensors] are"),
+        ("gyro_sd = 0.1", "sensors.gyro_sd", "only a rigid platform ([platform] table) has"),
     ],
 )
 def test_bad_sensors_table_names_the_file_and_key_and_exits_2(tmp_path, capsys, body, key,

@@ -670,7 +670,8 @@ def _simulate_platform(args, robot, noise) -> int:
     measure = jax.jit(measure_sensors, static_argnames=("noise", "dt", "position_rate"))
     sensors = measure(jax.random.key(args.seed), truth, noise, args.dt,
                       position_rate=args.position_rate)  # fmt: skip
-    sensors = {name: np.asarray(values) for name, values in sensors.items()}
+    # in the log's order (a compiled program returns its dict sorted by name)
+    sensors = {name: np.asarray(sensors[name]) for name in _SENSOR_WHAT if name in sensors}
     write_log(args.log, robot, np.asarray(truth.t),
               np.asarray(truth.theta_measured)[:, list(encoders)], np.asarray(truth.tau),
               encoders=encoders, counts=args.counts, sensors=sensors)  # fmt: skip

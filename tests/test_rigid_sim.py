@@ -129,7 +129,8 @@ def test_tension_distribution_is_the_nearest_feasible_to_the_middle():
         wrench = a @ feasible
         t_mid = np.full(robot.n, 0.5 * (t_min + t_max))
         closed = t_mid + np.linalg.pinv(a) @ (wrench - a @ t_mid)
-        outside += bool(np.any((closed < t_min) | (closed > t_max)))
+        if np.any((closed < t_min) | (closed > t_max)):
+            outside, binding = outside + 1, wrench
         got = np.asarray(solve(a, wrench, t_min, t_max))
         ref = minimize(lambda x, tm=t_mid: 0.5 * np.sum((x - tm) ** 2), t_mid,
                        jac=lambda x, tm=t_mid: x - tm, method="SLSQP",
@@ -140,9 +141,20 @@ def test_tension_distribution_is_the_nearest_feasible_to_the_middle():
         worst = [max(worst[0], np.abs(a @ got - wrench).max()),
                  max(worst[1], np.abs(got - ref).max())]  # fmt: skip
         assert got.min() >= t_min - 1e-9 and got.max() <= t_max + 1e-9
-    print(worst, outside)
-    assert worst[0] < 1e-10 and worst[1] < 1e-6, worst  # achieved ~5e-14 N and ~1e-9 N
+    assert worst[0] < 1e-10 and worst[1] < 1e-7, worst  # achieved 4e-14 N and 5e-9 N
     assert outside >= 3  # the projection was exercised, not only the closed form
+    # differentiable where the limits bind: the gradient against central differences
+    direction = rng.normal(size=6)
+
+    @jax.jit
+    def loss(w):
+        return jnp.sum(distribute_tensions(a, w, t_min, t_max) ** 2)
+
+    grad = np.asarray(jax.jit(jax.grad(loss))(binding))
+    h = 1e-5
+    fd = (loss(binding + h * direction) - loss(binding - h * direction)) / (2 * h)
+    assert np.all(np.isfinite(grad))
+    np.testing.assert_allclose(grad @ direction, fd, rtol=1e-7)  # achieved 2e-10
 
 
 def test_quintic_pose_rates_are_the_derivatives_of_the_pose():
@@ -189,7 +201,7 @@ def test_planned_tensions_realise_the_newton_euler_wrench():
         )
         a = _wrench_matrix(robot, pose[k])
         worst = max(worst, np.abs(a @ np.asarray(plan.tensions[k]) - wrench).max())
-    assert worst < 1e-9, worst  # achieved ~1e-13 N
+    assert worst < 1e-9, worst  # achieved 2e-13 N
     assert np.asarray(plan.tensions).min() >= 5.0 - 1e-9
     with pytest.raises(MotionInfeasibleError, match=r"at t = .* cable \d+ needs a tension"):
         plan_motion(robot, None, (1.75, 1.0, 1.0), DURATION, DT)
@@ -301,7 +313,7 @@ def test_newton_euler_reference_with_friction_and_a_full_inertia():
             mine = np.asarray(accel(robot, jnp.asarray(pose), jnp.asarray(twist),
                                     jnp.asarray(tau)))  # fmt: skip
             ref = newton_euler_accel(robot, pose, twist, tau)
-            assert _relative(mine, ref) < 1e-8  # achieved ~1e-15
+            assert _relative(mine, ref) < 1e-8  # achieved 2e-15
 
 
 # --------------------------------------------------------------------------------- bad input

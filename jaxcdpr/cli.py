@@ -1069,14 +1069,17 @@ def _parser() -> argparse.ArgumentParser:
                          "(projection model, RK4; winch inertias may be 0) and writes the "
                          "encoder/torque log that estimate reads, with the columns of the load "
                          "cells, accelerometer and position tracker whose noise the robot "
-                         "file's [sensors] table gives (seeded Gaussian noise).")  # fmt: skip
+                         "file's [sensors] table gives (seeded Gaussian noise). A rigid platform "
+                         "(a [platform] table) is simulated by Newton-Euler on its pose, may "
+                         "turn (--rotate), and adds an orientation tracker and a "
+                         "gyroscope.")  # fmt: skip
     sim.add_argument("--robot", required=True, metavar="ROBOT.toml", help=ROBOT_HELP)
     sim.add_argument(
         "--to",
         type=float,
         nargs="+",
         metavar="X",
-        help="end point (default: home + 0.1 m on every axis)",
+        help="end point, a platform's centre of mass (default: home + 0.1 m on every axis)",
     )
     sim.add_argument("--rotate", type=float, nargs="+", metavar="V",
                      help="a rigid platform's rotation during the motion: AX AY AZ DEG about a "

@@ -287,6 +287,19 @@ def test_simulate_cli_truth_obeys_newton_euler_and_ends_at_the_plan(
         assert abs(truth.pose[-1, 2] - math.radians(spec["rotate"][0])) < 4e-3  # 8.4e-4 rad
     assert np.linalg.norm(truth.pose[0, : robot.d] - start) < 1e-12
     assert truth.tension.min() > 0
+    # and it stays near the plan all along (the planner's program is compiled already)
+    rotate = spec["rotate"]
+    plan = plan_motion(robot, None, spec["to"], DURATION, DT, axis=rotate[:3] if robot.d == 3
+                       else None, angle=math.radians(rotate[-1])).trajectory.pose  # fmt: skip
+    plan = np.asarray(plan)
+    off = np.abs(truth.pose[:, : robot.d] - plan[:, : robot.d]).max()
+    if robot.d == 3:
+        turn = Rotation.from_quat(truth.pose[:, [4, 5, 6, 3]]) * Rotation.from_quat(
+            plan[:, [4, 5, 6, 3]]).inv()  # fmt: skip
+        turn = turn.magnitude().max()
+    else:
+        turn = np.abs(truth.pose[:, 2] - plan[:, 2]).max()
+    assert off < 2e-3 and turn < 4e-3, (off, turn)  # achieved 1.0e-3 m, 2.7e-3 rad (spatial)
 
 
 def test_newton_euler_reference_with_friction_and_a_full_inertia():

@@ -250,12 +250,15 @@ def _simulate_platform(robot, plan, dt, substeps, controller, pose0, twist0) -> 
         theta_meas = encoder_quantize(robot, theta)
         filt, rate = lowpass_difference_step(filt, theta_meas, dt, controller.derivative_cutoff_hz)
         tau = tau_ff + kp * (theta_ref - theta_meas) + kd * (thetad_ref - rate)
-        twistdot = rigid_minimal_accel(robot, pose, twist, tau)
-        tensions = platform_tensions(robot, pose, twist, twistdot, tau)
         # the other sensors read before tau acts: under the torque held since t_{k-1}
         tau_read = jnp.where(first, tau, tau_prev)
-        twistdot_read = rigid_minimal_accel(robot, pose, twist, tau_read)
-        sensed = platform_tensions(robot, pose, twist, twistdot_read, tau_read)
+
+        def under(u):
+            accel = rigid_minimal_accel(robot, pose, twist, u)
+            return accel, platform_tensions(robot, pose, twist, accel, u)
+
+        # both torques in one traced call (half the program to compile)
+        (_, twistdot_read), (tensions, sensed) = jax.vmap(under)(jnp.stack([tau, tau_read]))
         # the accelerometer and the gyroscope read in the platform (body) frame
         rot = pose_rotation(robot, pose)
         force = rot.T @ (twistdot_read[:d] - robot.gravity)

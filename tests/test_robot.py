@@ -102,8 +102,10 @@ def test_paper_file_equals_paper_robot():
 
 
 @pytest.mark.parametrize(
-    "file, n, d", [("planar_3cable.toml", 3, 2), ("spatial_8cable.toml", 8, 3)]
-)
+    "file, n, d",
+    [("planar_3cable.toml", 3, 2), ("spatial_8cable.toml", 8, 3),
+     ("spatial_8cable_rigid.toml", 8, 3), ("planar_4cable_bar.toml", 4, 2)],
+)  # fmt: skip
 def test_example_files_load(file, n, d):
     with importlib.resources.as_file(SHIPPED / file) as path:
         robot = load_robot(path)
@@ -111,7 +113,11 @@ def test_example_files_load(file, n, d):
     assert robot.gravity.shape == (d,) and float(robot.gravity[-1]) == -9.81
     a, home = np.asarray(robot.exit_points), np.asarray(robot.home)
     assert np.all(home > a.min(0)) and np.all(home < a.max(0))  # home inside the frame
-    np.testing.assert_allclose(robot.l0, np.linalg.norm(home - a, axis=-1))
+    b = 0.0  # a platform's attachments; the shipped ones are at rest unturned at home
+    if robot.rigid:
+        b = np.asarray(robot.attachments)
+        assert np.allclose(np.ravel(robot.home_orientation), [1.0, 0, 0, 0] if d == 3 else [0])
+    np.testing.assert_allclose(robot.l0, np.linalg.norm(a - home - b, axis=-1))
 
 
 # ---------------------------------------------------------------------------- bad files

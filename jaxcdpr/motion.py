@@ -221,13 +221,12 @@ def _quintic_pose(start_pose, end_position, duration, dt, hold, axis, angle) -> 
         return PoseTrajectory(line.t, jnp.concatenate([line.p, phi], axis=1),
                               jnp.concatenate([line.pd, law.pd * angle], axis=1),
                               jnp.concatenate([line.pdd, law.pdd * angle], axis=1))  # fmt: skip
-    axis = axis / jnp.linalg.norm(axis)
-    turn = jax.vmap(quat_from_rotvec)(law.p * (angle * axis))
-    quat = jax.vmap(quat_multiply, in_axes=(0, None))(turn, start_pose[3:])
-    turn = angle * axis
+    spin = angle * axis / jnp.linalg.norm(axis)  # rotation vector of the whole turn, rad
+    turns = jax.vmap(quat_from_rotvec)(law.p * spin)
+    quat = jax.vmap(quat_multiply, in_axes=(0, None))(turns, start_pose[3:])
     return PoseTrajectory(line.t, jnp.concatenate([line.p, quat], axis=1),
-                          jnp.concatenate([line.pd, law.pd * turn], axis=1),
-                          jnp.concatenate([line.pdd, law.pdd * turn], axis=1))  # fmt: skip
+                          jnp.concatenate([line.pd, law.pd * spin], axis=1),
+                          jnp.concatenate([line.pdd, law.pdd * spin], axis=1))  # fmt: skip
 
 
 def distribute_tensions(a: Array, wrench: Array, t_min, t_max, iterations: int = 200) -> Array:

@@ -380,3 +380,21 @@ def test_platform_sensor_keys_are_validated():
             robot_from_dict(data, "R.toml")
         with pytest.raises(RobotFileError, match=key.replace(".", r"\.")):
             sensor_noise_from_dict(data, "R.toml")
+
+
+@pytest.mark.slow
+def test_platform_integration_converges_at_fourth_order():
+    """RK4 with the quaternion renormalised: halving the substep divides the error by ~16
+    (open loop, 0.3 s of the planned motion; the reference is 40 substeps)."""
+    from jaxcdpr.simulate import Controller, simulate
+
+    robot = load_robot("spatial_8cable_rigid")
+    plan = plan_motion(robot, None, SPATIAL["to"], 0.3, DT, axis=SPATIAL["rotate"][:3],
+                       angle=math.radians(SPATIAL["rotate"][3]))  # fmt: skip
+    run = jax.jit(simulate, static_argnames=("dt", "substeps"))
+    off = Controller(enabled=False)
+    poses = {s: np.asarray(run(robot, plan, dt=DT, substeps=s, controller=off).q[:, :7])
+             for s in (1, 2, 40)}  # fmt: skip
+    err = {s: np.abs(poses[s] - poses[40]).max() for s in (1, 2)}
+    assert 10 < err[1] / err[2] < 22, err  # achieved 16.0 (errors 2.8e-9 and 1.8e-10 m)
+    assert err[1] < 1e-8

@@ -282,6 +282,7 @@ def _sweep(args) -> int:
     motion = {}
     if args.robot:
         robot = load_robot(args.robot)
+        _point_mass_only(robot, args.robot, "sweep")
         if args.to is None:
             raise UsageError("--to: expected the motion's end point with --robot")
         start = robot.home if args.from_ is None else _point(args.from_, robot, "--from")
@@ -436,6 +437,7 @@ def _tune_log(args) -> int:
     if not 0.0 < args.validation < 1.0:
         raise UsageError(f"--validation: expected a fraction in (0, 1), got {args.validation}")
     robot = load_robot(args.robot)
+    _point_mass_only(robot, args.robot, "tune")
     names = _observer_names(args.filter)
     with _fit_errors(args.log):
         out = log_tuning_study(
@@ -493,6 +495,7 @@ def _identify(args) -> int:
     if not 0.0 < args.validation < 1.0:
         raise UsageError(f"--validation: expected a fraction in (0, 1), got {args.validation}")
     robot = load_robot(args.robot)
+    _point_mass_only(robot, args.robot, "identify")
     log = read_log(args.log, robot)
     truth = None if args.truth is None else read_truth(args.truth, robot, np.asarray(log.t))
     loss = "innovations' NLL" if truth is None else "RMS error against --truth"
@@ -608,6 +611,14 @@ def _simulate(args) -> int:
 _SENSOR_WHAT = {"tension": "load cells", "acceleration": "accelerometer",
                 "position": "position tracker", "orientation": "orientation tracker",
                 "gyroscope": "gyroscope"}  # fmt: skip
+
+
+def _point_mass_only(robot, source, command) -> None:
+    """Refuse a rigid platform where only point-mass observers exist yet (exit status 2)."""
+    if robot.rigid:
+        raise UsageError(f"{command}: {source} has a rigid platform ([platform] table); the "
+                         f"observers and studies take point-mass robots only so far (simulate "
+                         f"takes both)")  # fmt: skip
 
 
 def _rotation(values, robot, source) -> tuple:
@@ -768,6 +779,7 @@ def _estimate(args) -> int:
     from jaxcdpr.tuning import ParamsFileError, load_params
 
     robot = load_robot(args.robot)
+    _point_mass_only(robot, args.robot, "estimate")
     noise = load_sensor_noise(args.robot)
     require_winch_inertias(robot, args.robot)
     name = args.filter.upper()

@@ -350,6 +350,23 @@ def test_simulate_refuses_bad_rotations(tmp_path, capsys):
         assert not log.exists()
 
 
+def test_observer_commands_refuse_a_platform_for_now(tmp_path, capsys):
+    """Observers on rigid platforms come later: estimate, sweep, tune --log and identify say so
+    (exit status 2) instead of failing on forward kinematics."""
+    log = tmp_path / "L.csv"
+    log.write_text("t\n")
+    robot = ["--robot", "spatial_8cable_rigid"]
+    for argv in (
+        ["estimate", *robot, "--log", str(log), "--out", str(tmp_path / "E.csv")],
+        ["sweep", *robot, "--to", "1.1", "1.0", "1.0", "--draws", "1"],
+        ["tune", *robot, "--log", str(log)],
+        ["identify", *robot, "--log", str(log), "--save", str(tmp_path / "R.toml")],
+    ):
+        assert main(argv) == 2, argv
+        assert "has a rigid platform" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["L.csv"]
+
+
 def test_platform_sensor_keys_are_validated():
     """``orientation_sd``, ``angle_sd`` and ``gyro_sd`` belong to platforms of their kind, with
     one value or one per axis; else the file's key is named."""

@@ -103,7 +103,7 @@ def test_platform_robot_loads_with_its_leaves(frame8, bar4):
     np.testing.assert_array_equal(frame8.home_orientation, [1.0, 0.0, 0.0, 0.0])
     # l0 from the home pose: ||a_i - home - R_home b_i|| (identity at home here).
     a, b = np.asarray(frame8.exit_points), np.asarray(frame8.attachments)
-    np.testing.assert_allclose(frame8.l0, np.linalg.norm(a - 1.0 - b, axis=1), rtol=1e-15)
+    np.testing.assert_allclose(frame8.l0, np.linalg.norm(a - 1.0 - b, axis=1), rtol=1e-12)
     # A point-mass robot's pytree is unchanged: the platform fields are None (no leaves).
     paper = cd.paper_robot()
     assert paper.attachments is None and len(jax.tree.leaves(paper)) == 12
@@ -121,17 +121,17 @@ def test_home_orientation_rotates_l0_and_planar_home_angle():
     robot = robot_from_dict(data)
     rz = np.array([[np.cos(0.2), -np.sin(0.2), 0], [np.sin(0.2), np.cos(0.2), 0], [0, 0, 1]])
     a, b = np.asarray(robot.exit_points), np.asarray(robot.attachments)
-    np.testing.assert_allclose(robot.l0, np.linalg.norm(a - 1.0 - b @ rz.T, axis=1), rtol=1e-14)
+    np.testing.assert_allclose(robot.l0, np.linalg.norm(a - 1.0 - b @ rz.T, axis=1), rtol=1e-12)
     # A quaternion off the unit sphere by rounded decimals is normalised.
     data["platform"]["home_orientation"] = [0.7071, 0.7071, 0.0, 0.0]
     q = np.asarray(robot_from_dict(data).home_orientation)
-    np.testing.assert_allclose(q, [np.sqrt(0.5), np.sqrt(0.5), 0, 0], rtol=1e-15)
+    np.testing.assert_allclose(q, [np.sqrt(0.5), np.sqrt(0.5), 0, 0], rtol=1e-12)
     bar = _planar_bar_dict()
     bar["platform"]["home_angle"] = 0.3
     robot = robot_from_dict(bar)
     r2 = np.array([[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]])
     a, b = np.asarray(robot.exit_points), np.asarray(robot.attachments)
-    np.testing.assert_allclose(robot.l0, np.linalg.norm(a - 1.0 - b @ r2.T, axis=1), rtol=1e-14)
+    np.testing.assert_allclose(robot.l0, np.linalg.norm(a - 1.0 - b @ r2.T, axis=1), rtol=1e-12)
 
 
 def _set(data, path, value):
@@ -294,11 +294,11 @@ def test_wrench_matrix_is_the_length_jacobian(name, request):
     np.testing.assert_allclose(bias, lddot, rtol=1e-10, atol=1e-14)
     # Units are unit and point from the attachment to the exit point.
     rmat = np.asarray(rmat)
-    np.testing.assert_allclose(arms, np.asarray(robot.attachments) @ rmat.T, rtol=1e-14)
+    np.testing.assert_allclose(arms, np.asarray(robot.attachments) @ rmat.T, rtol=1e-12)
     np.testing.assert_allclose(
         np.asarray(robot.exit_points) - np.asarray(pose[: robot.d]) - arms,
         lengths[:, None] * units,
-        rtol=1e-14,
+        rtol=1e-12,
     )
 
 

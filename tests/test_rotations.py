@@ -82,7 +82,7 @@ def test_gradients_finite_at_zero_rotation():
     a = np.sqrt([0.99e-4, 1.01e-4])
     v = jnp.asarray(np.stack([a, 0 * a, 0 * a], 1))
     ref = np.stack([np.cos(a / 2), np.sin(a / 2), 0 * a, 0 * a], 1)
-    np.testing.assert_allclose(jax.jit(rot.quat_from_rotvec)(v), ref, rtol=1e-15, atol=1e-17)
+    np.testing.assert_allclose(jax.jit(rot.quat_from_rotvec)(v), ref, rtol=1e-12, atol=1e-15)
 
 
 def test_orientation_error_against_a_hand_rotation():

@@ -301,6 +301,7 @@ def _sweep(args) -> int:
         estimate=args.estimate,
         progress=_progress,
         chunk_progress=_bar("sweep"),
+        dtype=args.dtype,
         **motion,
     )
     low = f"-{args.spread:g}" if args.law == "symmetric" else "0"
@@ -917,6 +918,8 @@ def _parser() -> argparse.ArgumentParser:
         help="U[0, spread] (the paper) or U[-spread, spread]",
     )
     swp.add_argument("--chunk-size", type=POSITIVE_INT, default=256, help="draws per compiled call")
+    swp.add_argument("--dtype", choices=("float64", "float32"), default="float64",
+                     help="precision of the observers (float32: see docs/performance.md)")  # fmt: skip
     swp.add_argument("--robot", metavar="ROBOT.toml", help=f"{ROBOT_HELP} (default: the paper's)")
     swp.add_argument("--to", type=float, nargs="+", metavar="X", help="end of the motion, m")
     swp.add_argument("--from", dest="from_", type=float, nargs="+", metavar="X",

@@ -23,6 +23,7 @@ value is its auxiliary output), not from a Jacobian and a second call of ``f``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -195,8 +196,9 @@ def _log_likelihood(R: Array, logdet, quad, observed):
     # Gaussian log-density of the observed components only: the unobserved rows of S are the
     # diagonal of R and their innovation is zero, so remove their share.
     logdet_missing = jnp.sum(jnp.where(observed, 0.0, jnp.log(jnp.diagonal(R))))
-    log2pi = jnp.log(2.0 * jnp.pi)
-    return -0.5 * (quad + logdet - logdet_missing + jnp.sum(observed) * log2pi)
+    # (The count in R's dtype and log 2 pi a Python float: a float32 filter stays float32.)
+    log2pi = math.log(2.0 * math.pi)
+    return -0.5 * (quad + logdet - logdet_missing + jnp.sum(observed, dtype=R.dtype) * log2pi)
 
 
 def _effective_r(R: Array, observed: Array) -> Array:

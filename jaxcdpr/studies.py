@@ -111,6 +111,7 @@ def sweep_study(
     duration: float | None = None,
     progress: Callable[[str], None] = lambda _: None,
     chunk_progress: Callable[[int, int], None] | None = None,
+    dtype: str = "float64",
 ) -> dict:
     """Table 3 as a distribution: RMS statistics over ``draws`` perturbed observer models.
 
@@ -122,6 +123,9 @@ def sweep_study(
     forward kinematics on the same readings under ``"FK"``. ``perturb`` is any of
     :data:`jaxcdpr.sweep.PERTURBATIONS` (``spread`` relative for the masses and radii, in m for
     ``"exit-points"``).
+
+    ``dtype``: ``"float32"`` runs the observers in single precision (:func:`jaxcdpr.sweep.sweep`;
+    the truth is simulated in float64 either way), recorded as ``"dtype"``.
 
     The nominal model runs in the same compiled program (as draw 0). With ``estimate``
     (``"payload"`` or ``"force"``) the plain observers run, and the same draws also run through
@@ -166,13 +170,14 @@ def sweep_study(
         obs = (config.observers(robot, observers, augment=augment) if paper
                else _robot_observers(robot, config, observers, config.dt, augment))  # fmt: skip
         rms_draws = sweep(models, truth, p_start, obs, taus=taus, chunk_size=chunk_size,
-                          progress=chunk_progress)  # fmt: skip
+                          progress=chunk_progress, dtype=dtype)  # fmt: skip
         table = {"nominal": {n: dict(zip(keys, map(float, rms_draws[n][0]), strict=True))
                              for n in observers}}  # fmt: skip
         table.update({name: summarize(rms_draws[name][1:], robot.d) for name in observers})
         return table
 
-    out = {"draws": draws, "perturb": perturb, "spread": spread, "law": law, "seed": seed}
+    out = {"draws": draws, "perturb": perturb, "spread": spread, "law": law, "seed": seed,
+           "dtype": str(np.dtype(dtype))}  # fmt: skip
     out.update(run(config.augment if estimate is None else "none"))
     if estimate not in (None, "none"):
         progress(f"the same draws with the augmented observers (estimate {estimate})")

@@ -13,6 +13,12 @@ core *before JAX initialises its backend*::
     import jax
 
 The ``jaxcdpr`` command line does this for you unless ``XLA_FLAGS`` is already set.
+
+``sweep(..., dtype="float32")`` runs the draws in single precision without touching JAX's
+configuration: the models, parameters and readings are cast (:func:`cast_floating`) and the
+program is traced for float32 arrays (with ``jax_enable_x64`` on, float32 inputs stay float32).
+The RMS errors it measures differ from float64's by about 1e-4 of themselves on the paper
+scenario (``benchmarks/batched.py``, ``docs/performance.md``).
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ __all__ = [
     "draw_models",
     "stack_robots",
     "concat_robots",
+    "cast_floating",
     "sweep",
     "summarize",
 ]
@@ -148,6 +155,41 @@ def concat_robots(a: Robot, b: Robot) -> Robot:
     return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, b)
 
 
+def cast_floating(tree, dtype):
+    """``tree`` with every floating-point array leaf cast to ``dtype`` (others unchanged).
+
+    Args:
+      tree: any pytree (a :class:`~jaxcdpr.robot.Robot`, batched or not, an
+        :class:`~jaxcdpr.options.ObserverParams`, readings).
+      dtype: a floating dtype (``"float32"``, ``"float64"``, ``jnp.float32``, ...); ``None``
+        returns ``tree`` unchanged.
+
+    Raises:
+      ValueError: ``dtype`` is not a floating-point type.
+    """
+    if dtype is None:
+        return tree
+    dtype = _floating_dtype(dtype)
+
+    def cast(x):
+        if isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating):
+            return jnp.asarray(x, dtype)
+        return x
+
+    return jax.tree.map(cast, tree)
+
+
+def _floating_dtype(dtype) -> np.dtype:
+    try:
+        dt = np.dtype(dtype)
+    except TypeError:
+        dt = None
+    if dt is None or not np.issubdtype(dt, np.floating):
+        raise ValueError(f"dtype: expected a floating-point type such as 'float32' or "
+                         f"'float64', got {dtype!r}")  # fmt: skip
+    return dt
+
+
 def _batch_size(models: Robot) -> int:
     return int(jax.tree.leaves(models)[0].shape[0])
 
@@ -199,6 +241,7 @@ def sweep(
     chunk_size: int = 256,
     devices: Sequence | None = None,
     progress: Callable[[int, int], None] | None = None,
+    dtype=None,
 ) -> dict[str, np.ndarray]:
     """RMS errors of each observer for each model in a batch of robots.
 
@@ -219,9 +262,14 @@ def sweep(
         memory grows with it, speed saturates around a few hundred on a CPU.
       devices: devices to split the draws over; default ``jax.devices()``.
       progress: called as ``progress(done, total)`` after each chunk (chunks of all observers).
+      dtype: ``"float32"`` or ``"float64"`` (any floating dtype): the models, the parameters,
+        the readings and the truth are cast to it (:func:`cast_floating`) and the filter runs
+        in it; ``None`` (default): as given (float64 with ``jax_enable_x64``). JAX's
+        configuration is not changed.
 
     Returns:
-      ``{label: (draws, 2 d) array}`` of RMS errors per coordinate (``x, y, z, vx, vy, vz``).
+      ``{label: (draws, 2 d) array}`` of RMS errors per coordinate (``x, y, z, vx, vy, vz``),
+      in ``dtype``.
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size: expected a positive integer, got {chunk_size}")
@@ -232,6 +280,8 @@ def sweep(
                 f"observers[{label!r}]: expected (ObserverOptions, ObserverParams), got "
                 f"{type(pair).__name__}"
             )
+    if dtype is not None:
+        dtype = _floating_dtype(dtype)
     thetas = truth.theta_measured
     taus = truth.tau if taus is None else taus
     devices = list(jax.devices() if devices is None else devices)
@@ -241,10 +291,13 @@ def sweep(
     n_chunks = -(-total // chunk)
     d = truth.q.shape[-1] - thetas.shape[-1]
     data = (thetas, taus, truth.q[:, :d], truth.qd[:, :d], jnp.asarray(p_start))
+    data = cast_floating(tuple(jnp.asarray(x) for x in data), dtype)
+    models = cast_floating(models, dtype)
 
     results = {}
     done = 0
     for label, (opts, params) in observers.items():
+        params = cast_floating(params, dtype)
         run = _program(opts, tuple(devices))
         parts = []
         for c in range(n_chunks):

@@ -16,7 +16,15 @@ from jaxcdpr.metrics import rms
 from jaxcdpr.model import rest_state, split_estimate
 from jaxcdpr.options import ObserverParams, default_params, options_for
 from jaxcdpr.robot import PAPER_START
-from jaxcdpr.sweep import _program, draw_models, perturb_masses, stack_robots, summarize, sweep
+from jaxcdpr.sweep import (
+    _program,
+    cast_floating,
+    draw_models,
+    perturb_masses,
+    stack_robots,
+    summarize,
+    sweep,
+)
 
 STEPS = 300  # a short horizon: the start of the paper motion (0.3 s)
 
@@ -68,6 +76,52 @@ def test_chunking_and_padding_do_not_change_results(short):
     chunked = run_sweep(models, truth, obs, chunk_size=2)
     assert chunked["EKF-P"].shape == (5, 6)
     np.testing.assert_allclose(chunked["EKF-P"], whole["EKF-P"], rtol=1e-12)
+
+
+def _dtypes(jaxpr, out=None) -> set[str]:
+    """The dtypes of every value a jaxpr (and the jaxprs inside it) computes or reads, but the
+    weakly typed Python scalars (``jnp.where(c, x, 0.0)``'s 0.0, cast to ``x``'s dtype)."""
+    out = set() if out is None else out
+    for eqn in jaxpr.eqns:
+        for v in (*eqn.invars, *eqn.outvars):
+            if hasattr(v.aval, "dtype") and not getattr(v.aval, "weak_type", False):
+                out.add(str(v.aval.dtype))
+        for param in eqn.params.values():
+            for inner in param if isinstance(param, (tuple, list)) else (param,):
+                inner = getattr(inner, "jaxpr", inner)
+                if hasattr(inner, "eqns"):
+                    _dtypes(inner, out)
+    return out
+
+
+def test_float32_sweep_is_float32_end_to_end_and_agrees_with_float64(short):
+    """``dtype="float32"`` with x64 enabled: every array of the sweep's program is float32
+    (no float64 value or operation in its jaxpr, scan body included), and its RMS errors
+    agree with the float64 sweep's to float32 rounding accumulated over the run."""
+    robot, truth, dt = short
+    models = draw_models(robot, jax.random.PRNGKey(1), 2, 0.1)  # test 1's draws and shapes
+    obs = observers(robot, dt, ("EKF-P",))
+    f64 = run_sweep(models, truth, obs, chunk_size=2)
+    f32 = run_sweep(models, truth, obs, chunk_size=2, dtype="float32")
+    ((opts, params),) = obs.values()
+    assert f32["EKF-P"].dtype == np.float32 and f64["EKF-P"].dtype == np.float64
+    data = (truth.theta_measured, truth.tau, truth.q[:, :3], truth.qd[:, :3],
+            jnp.asarray(PAPER_START))  # fmt: skip
+    args = cast_floating((models, params, *data), "float32")
+    assert {str(x.dtype) for x in jax.tree.leaves(args) if x.dtype.kind == "f"} == {"float32"}
+    dtypes = _dtypes(jax.make_jaxpr(_program(opts, tuple(jax.devices())))(*args).jaxpr)
+    assert "float32" in dtypes and "float64" not in dtypes, dtypes
+    # 300 steps: achieved max relative difference 4.7e-4 (EKF-UK too; 5.1e-4 over 2001
+    # steps), of RMS errors of 6e-5 m and more: float32's 6e-8 rounding over the run.
+    np.testing.assert_allclose(f32["EKF-P"], f64["EKF-P"], rtol=2e-3)
+
+
+def test_sweep_dtype_must_be_floating(short):
+    robot, truth, _ = short
+    with pytest.raises(ValueError, match="dtype: expected a floating-point type"):
+        cast_floating(robot, "int32")
+    with pytest.raises(ValueError, match="dtype: expected a floating-point type"):
+        run_sweep(stack_robots([robot]), truth, {}, dtype="int32")
 
 
 def test_new_parameters_reuse_the_compiled_program(short):

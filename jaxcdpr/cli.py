@@ -919,7 +919,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     swp.add_argument("--chunk-size", type=POSITIVE_INT, default=256, help="draws per compiled call")
     swp.add_argument("--dtype", choices=("float64", "float32"), default="float64",
-                     help="precision of the observers (float32: see docs/performance.md)")  # fmt: skip
+                     help="the observers' precision (see docs/performance.md)")  # fmt: skip
     swp.add_argument("--robot", metavar="ROBOT.toml", help=f"{ROBOT_HELP} (default: the paper's)")
     swp.add_argument("--to", type=float, nargs="+", metavar="X", help="end of the motion, m")
     swp.add_argument("--from", dest="from_", type=float, nargs="+", metavar="X",

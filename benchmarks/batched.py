@@ -2,14 +2,28 @@
 
 The per-draw program is what a Monte-Carlo sweep runs (``jaxcdpr.sweep``): the observer on one
 perturbed model, reduced to the RMS errors of position and velocity; ``vmap`` over the draws,
-``shard_map`` over the host devices, in chunks of 256 draws.
+``shard_map`` over the host devices, in chunks of 256 draws; in float64 and, side by side in
+the same rounds, float32 (``jaxcdpr.sweep(..., dtype="float32")``: the models, parameters and
+readings cast, JAX's configuration unchanged).
+
+    python -m benchmarks.batched [--sizes 1,16,256,4096] [--merge benchmarks/results.json]
+
+re-measures this section alone (float64 and float32 at each size, the floor ratio, the tuning
+gradient) and writes it into an existing ``results.json`` (and its ``results.md``), recording
+when, under what load and with which command in ``batched_run``.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import datetime
 import functools
+import json
+import os
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -28,20 +42,25 @@ from benchmarks.scenario import (
 )
 from jaxcdpr.formulations import PenaltyParams
 from jaxcdpr.metrics import rms
+from jaxcdpr.sweep import cast_floating
 
-__all__ = ["CHUNK", "per_draw_program", "batched", "gradient_cost"]
+__all__ = ["CHUNK", "DTYPES", "per_draw_program", "batched", "gradient_cost", "main"]
 
 CHUNK = 256
 SPREAD = 0.1
+#: The precisions timed side by side: float64 (the key ``batched_filter_steps_per_s``) and
+#: float32 (``batched_filter_steps_per_s_float32``).
+DTYPES = ("float64", "float32")
 
 
-def per_draw_program(sc: Scenario, means_fn, params):
+def per_draw_program(sc: Scenario, means_fn, params, dtype=None):
     """Jitted ``models -> (draws, 2 d)`` RMS of ``p`` and ``pd``: ``vmap`` and ``shard_map``.
 
-    The number of draws must be a multiple of the device count (:func:`_run_chunked` pads).
+    The number of draws must be a multiple of the device count (:func:`_run_chunked` pads);
+    ``dtype``: the truth's precision (the models and readings are cast by the caller).
     """
     d = sc.robot.d
-    p_true, v_true = sc.truth.q[:, :d], sc.truth.qd[:, :d]
+    p_true, v_true = cast_floating((sc.truth.q[:, :d], sc.truth.qd[:, :d]), dtype)
     k = sc.robot.num_coordinates
 
     def per_draw(model, ys, us):
@@ -64,7 +83,7 @@ def _pad(models, size: int):
                         models)  # fmt: skip
 
 
-def _run_chunked(program, models, draws: int, sc: Scenario) -> np.ndarray:
+def _run_chunked(program, models, draws: int, ys, us) -> np.ndarray:
     """The program over ``draws`` models in chunks of :data:`CHUNK` (the last padded)."""
     devices = len(jax.devices())
     outs = []
@@ -72,34 +91,79 @@ def _run_chunked(program, models, draws: int, sc: Scenario) -> np.ndarray:
         chunk = jax.tree.map(lambda a, s=start: a[s : s + CHUNK], models)
         n = min(CHUNK, draws - start)
         size = -(-n // devices) * devices
-        outs.append(np.asarray(program(_pad(chunk, size), sc.ys, sc.us))[:n])
+        outs.append(np.asarray(program(_pad(chunk, size), ys, us))[:n])
     return np.concatenate(outs)
 
 
-def batched(sc: Scenario, sizes: tuple[int, ...], repeats: int, variants=None) -> dict:
-    """Filter-steps per second of the fast per-draw program for each number of draws, and the
-    generic and structured programs against it at one chunk of 256 draws (or the largest of
-    ``sizes``); ``variants``: the names of those to run (None: all)."""
-    out = {"batched_filter_steps_per_s": {}, "batched_seconds": {}}
+def _chunks(program, models, sc: Scenario, dtype: str, draws: int) -> np.ndarray:
+    """:func:`_run_chunked` of ``draws`` models, the models and readings cast to ``dtype``."""
+    models, ys, us = cast_floating((models, sc.ys, sc.us), dtype)
+    return _run_chunked(program, models, draws, ys, us)
+
+
+def _key(dtype: str) -> str:
+    return "" if dtype == "float64" else f"_{dtype}"
+
+
+def batched(
+    sc: Scenario, sizes: tuple[int, ...], repeats: int, variants=None, dtypes=DTYPES
+) -> dict:
+    """Filter-steps per second of the fast per-draw program for each number of draws, each of
+    ``dtypes`` timed in the same rounds; the largest size's RMS errors in each dtype against
+    float64's; and the generic and structured programs against the fast one at one chunk of
+    256 draws (or the largest of ``sizes``), float64; ``variants``: the names of those to run
+    (None: all)."""
+    out = {}
+    for dt in dtypes:
+        out[f"batched_filter_steps_per_s{_key(dt)}"] = {}
+        out[f"batched_seconds{_key(dt)}"] = {}
+    out["batched_dtype_rms_diff"] = {}
     for name in OBSERVERS:
         opts, params = observer(sc, name)
-        program = per_draw_program(sc, fast_program(sc, opts), params)
-        out["batched_filter_steps_per_s"][name] = {}
-        out["batched_seconds"][name] = {}
+        programs = {dt: per_draw_program(sc, fast_program(sc, opts), cast_floating(params, dt),
+                                         dt) for dt in dtypes}  # fmt: skip
+        for dt in dtypes:
+            out[f"batched_filter_steps_per_s{_key(dt)}"][name] = {}
+            out[f"batched_seconds{_key(dt)}"][name] = {}
         for size in sizes:
             models = draw_models(sc.robot, jax.random.PRNGKey(0), size, SPREAD)
-            run = functools.partial(_run_chunked, program, models, size, sc)
+            cast = {dt: cast_floating((models, sc.ys, sc.us), dt) for dt in dtypes}
+            runs = {dt: functools.partial(_run_chunked, programs[dt], m, size, ys, us)
+                    for dt, (m, ys, us) in cast.items()}  # fmt: skip
             if size <= CHUNK:
-                best = race({"run": run}, repeats)["run"]["min"]
-            else:  # the chunks have the 256 run's shape, compiled already: time once
-                t0 = time.perf_counter()
-                run()
-                best = time.perf_counter() - t0
-            rate = size * sc.steps / best
-            out["batched_filter_steps_per_s"][name][str(size)] = rate
-            out["batched_seconds"][name][str(size)] = best
-            log(f"[batched] {name} {size:5d} draws: {rate / 1e3:7.1f}k filter-steps/s "
-                f"({best:.2f} s)")  # fmt: skip
+                t = race(runs, repeats)
+                best = {dt: t[dt]["min"] for dt in dtypes}
+            else:  # many chunks of one compiled shape: compiled first, then timed once each
+                for dt, (m, ys, us) in cast.items():
+                    _run_chunked(programs[dt], m, CHUNK, ys, us)
+                best = {}
+                for dt in dtypes:
+                    t0 = time.perf_counter()
+                    runs[dt]()
+                    best[dt] = time.perf_counter() - t0
+            for dt in dtypes:
+                rate = size * sc.steps / best[dt]
+                out[f"batched_filter_steps_per_s{_key(dt)}"][name][str(size)] = rate
+                out[f"batched_seconds{_key(dt)}"][name][str(size)] = best[dt]
+                load = os.getloadavg()[0]
+                log(f"[batched] {name} {dt} {size:5d} draws: {rate / 1e3:7.1f}k "
+                    f"filter-steps/s ({best[dt]:.2f} s, load {load:.1f})")  # fmt: skip
+        size = min(CHUNK, max(sizes))
+        models = draw_models(sc.robot, jax.random.PRNGKey(0), size, SPREAD)
+        ref = _chunks(programs["float64"], models, sc, "float64", size) if "float64" in dtypes \
+            else None  # fmt: skip
+        for dt in dtypes:
+            if ref is None or dt == "float64":
+                continue
+            got = _chunks(programs[dt], models, sc, dt, size).astype(np.float64)
+            diff = np.abs(got - ref)
+            out["batched_dtype_rms_diff"].setdefault(dt, {})[name] = {
+                "draws": size, "max_abs": float(diff.max()),
+                "max_rel": float(np.max(diff / ref)), "min_rms": float(ref.min()),
+            }  # fmt: skip
+            log(f"[batched] {name} {dt} vs float64, {size} draws: RMS max rel diff "
+                f"{np.max(diff / ref):.1e} (max abs {diff.max():.1e}, smallest RMS "
+                f"{ref.min():.1e})")  # fmt: skip
 
     # Before/after on the same per-draw program, one chunk.
     size = min(CHUNK, max(sizes))
@@ -167,6 +231,9 @@ def gradient_cost(sc: Scenario, repeats: int, draws: int = 8) -> dict:
     for tag in ("generic", "fast"):
         res[f"gradient_over_forward_{tag}"] = best[f"gradient {tag}"] / best[f"forward {tag}"]
     res["gradient_speedup_fast_over_generic"] = best["gradient generic"] / best["gradient fast"]
+    res["gradient_filter_steps_per_s"] = {
+        tag: draws * sc.steps / best[f"gradient {tag}"] for tag in programs
+    }
     res["gradient_max_rel_diff"] = float(
         np.max(np.abs(g_fast - g_gen) / np.maximum(np.abs(g_gen), 1e-300))
     )
@@ -177,3 +244,55 @@ def gradient_cost(sc: Scenario, repeats: int, draws: int = 8) -> dict:
         f"{res['gradient_speedup_fast_over_generic']:.1f}x faster"
     )
     return {"gradient": res}
+
+
+def main(argv=None) -> None:
+    """Re-measure the batched section into an existing ``results.json`` (see the docstring)."""
+    parser = argparse.ArgumentParser(description="the batched section of benchmarks/run.py")
+    parser.add_argument("--sizes", default="1,16,256,4096", help="numbers of draws, ascending")
+    parser.add_argument("--repeats", type=int, default=4, help="rounds per size up to a chunk")
+    parser.add_argument("--draws", type=int, default=8, help="draws of the tuning gradient")
+    parser.add_argument("--merge", default=str(Path(__file__).resolve().parent / "results.json"),
+                        help="results.json to update (its results.md is rewritten)")  # fmt: skip
+    parser.add_argument("--note", default="", help="a line on the run, kept in batched_run")
+    parser.add_argument("--rates-only", action="store_true",
+                        help="only the rates by size and dtype: the generic/fast comparison and "
+                        "the gradient's timings are kept from the file")  # fmt: skip
+    args = parser.parse_args(argv)
+    from benchmarks import report, run
+    from benchmarks.scenario import paper_scenario
+
+    run.configure_jax()
+    load_before, t0 = os.getloadavg()[0], time.perf_counter()
+    path = Path(args.merge)
+    results = json.loads(path.read_text())
+    sc = paper_scenario()
+    sizes = tuple(int(x) for x in args.sizes.split(","))
+    part = batched(sc, sizes, args.repeats, variants=() if args.rates_only else None)
+    if args.rates_only:
+        del part["batched_before_after_256"]
+    results.update(part)
+    cores = os.cpu_count() or 1
+    results["batched_time_over_floor"] = {
+        name: 1e6 * cores / max(rates.values()) / results["floor_us"][name]
+        for name, rates in results["batched_filter_steps_per_s"].items()
+    }
+    if not args.rates_only:
+        results.update(gradient_cost(sc, 4 * args.repeats, args.draws))
+    g = results["gradient"]
+    g.setdefault("gradient_filter_steps_per_s", {
+        tag: g["draws"] * g["steps"] / g[f"gradient {tag}_s"] for tag in ("generic", "fast")
+    })  # fmt: skip
+    results["batched_run"] = {
+        "when": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "command": "python -m benchmarks.batched " + " ".join(argv or sys.argv[1:]),
+        "load_before": load_before, "load_after": os.getloadavg()[0],
+        "seconds": time.perf_counter() - t0, "note": args.note,
+    }  # fmt: skip
+    results["targets"] = report.targets_table(results)
+    json_path, md_path = report.write(results, path.parent)
+    log(f"wrote {json_path} and {md_path}")
+
+
+if __name__ == "__main__":
+    main()

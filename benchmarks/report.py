@@ -139,17 +139,35 @@ def markdown(r: dict) -> str:
         "## Batched: a sweep's per-draw program (vmap over draws, shard_map over devices, chunks "
         "of 256)",
         "",
-        "| draws | " + " | ".join(r["batched_filter_steps_per_s"]) + " |",
-        "| --- | " + " | ".join("---" for _ in r["batched_filter_steps_per_s"]) + " |",
+    ]
+    cols = [(name, "", v) for name, v in r["batched_filter_steps_per_s"].items()]
+    cols += [(name, " float32", v) for name, v in
+             r.get("batched_filter_steps_per_s_float32", {}).items()]  # fmt: skip
+    lines += [
+        "| draws | " + " | ".join(f"{name}{tag}" for name, tag, _ in cols) + " |",
+        "| --- | " + " | ".join("---" for _ in cols) + " |",
     ]
     sizes = list(next(iter(r["batched_filter_steps_per_s"].values())))
     for s in sizes:
-        cells = [f"{v[s] / 1e3:.0f}k" for v in r["batched_filter_steps_per_s"].values()]
+        cells = [f"{v[s] / 1e3:.0f}k" if s in v else "" for _, _, v in cols]
         lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    lines += ["", f"Filter-steps per second (draws x {steps} steps / wall time)."]
+    run = r.get("batched_run")
+    if run:
+        lines += ["", f"This section: {run['when']}, `{run['command']}`, load average "
+                  f"{run['load_before']:.1f} before and {run['load_after']:.1f} after "
+                  f"({run['seconds']:.0f} s); {run.get('note', '')}"]  # fmt: skip
+    if "batched_time_over_floor" in r:
+        lines.append("Best batched rate over the floor (both cores at the single-core DGEMM "
+                     "peak): " + ", ".join(f"{k} {v:.1f}x" for k, v in
+                                           r["batched_time_over_floor"].items()) + ".")  # fmt: skip
+    for dt, by in r.get("batched_dtype_rms_diff", {}).items():
+        lines.append(f"{dt} against float64, the RMS errors of the same draws: " + ", ".join(
+            f"{k} max rel diff {v['max_rel']:.1e} (max abs {v['max_abs']:.1e} m or m/s, "
+            f"smallest RMS {v['min_rms']:.1e})" for k, v in by.items()) + ".")  # fmt: skip
     lines += [
         "",
-        f"Filter-steps per second (draws x {steps} steps / wall time). The generic path "
-        "against the fast one on the same per-draw program, one chunk:",
+        "The generic path against the fast one on the same per-draw program, one chunk, float64:",
         "",
     ]
     for k, v in r["batched_before_after_256"].items():
@@ -201,6 +219,10 @@ def markdown(r: dict) -> str:
             f"| {tag} | {g[f'forward {tag}_s']:.3f} | {g[f'gradient {tag}_s']:.3f} | "
             f"{g[f'gradient_over_forward_{tag}']:.1f} |"
         )
+    if "gradient_filter_steps_per_s" in g:
+        lines += ["", "Gradient throughput (draws x steps / value-and-gradient time): " + ", ".join(
+            f"{k} {v / 1e3:.0f}k filter-steps/s" for k, v in
+            g["gradient_filter_steps_per_s"].items()) + "."]  # fmt: skip
     lines += [
         "",
         "## Targets",

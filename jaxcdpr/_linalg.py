@@ -10,7 +10,8 @@ trajectory or under ``vmap``:
   reduction and its neighbours' elementwise work into it, and materialises the result once.
   (Written as a sum of outer products it would be plain elementwise work, which XLA fuses into
   every consumer, recomputing each entry once per consumer element that reads it: on the EKF's
-  update and predict about 1.5x slower.) Batched (``custom_vmap``), it is one batched dot.
+  update and predict about 1.5x slower.) Batched (``custom_vmap``), it is one batched dot of
+  operands materialised behind an optimization barrier.
 - :func:`spd_inverse`: up to ``UNROLL_COFACTOR`` rows the inverse is the adjugate over the
   determinant (one division), up to ``UNROLL_SOLVE`` the Cholesky factorisation is unrolled;
   both are scalar (or, under ``vmap``, vector) arithmetic that XLA fuses into a few kernels
@@ -60,7 +61,13 @@ def _product_sum_vmap(axis_size, in_batched, a, b):
     # Batched, a dot is the better kernel: one call for the whole batch (matmul broadcasts
     # whichever operand is not batched). Neither may be: JAX calls the rule so for the primal
     # of a forward-mode derivative under vmap (jax.hessian), whose output is then unbatched.
+    # The operands pass an optimization barrier: XLA:CPU then materialises each in its own
+    # (row-major) layout instead of folding a transpose (K^T, A^T) into the dot's dimension
+    # numbers or fusing its producers into a YNNPACK dot fusion, both of which it runs far
+    # slower on batches of tiny matrices (docs/performance.md: the paper's sweep 1.2-1.8x
+    # faster, float32 too; the same numbers to rounding, 7e-15 relative).
     del axis_size
+    a, b = jax.lax.optimization_barrier((a, b))
     return jnp.matmul(a, b), bool(any(in_batched))
 
 

@@ -246,6 +246,19 @@ def gradient_cost(sc: Scenario, repeats: int, draws: int = 8) -> dict:
     return {"gradient": res}
 
 
+def _without_note(argv: list[str]) -> list[str]:
+    out, skip = [], False
+    for a in argv:
+        if skip or a.startswith("--note="):
+            skip = False
+            continue
+        if a == "--note":
+            skip = True
+            continue
+        out.append(a)
+    return out
+
+
 def main(argv=None) -> None:
     """Re-measure the batched section into an existing ``results.json`` (see the docstring)."""
     parser = argparse.ArgumentParser(description="the batched section of benchmarks/run.py")
@@ -285,7 +298,7 @@ def main(argv=None) -> None:
     })  # fmt: skip
     results["batched_run"] = {
         "when": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        "command": "python -m benchmarks.batched " + " ".join(argv or sys.argv[1:]),
+        "command": "python -m benchmarks.batched " + " ".join(_without_note(argv or sys.argv[1:])),
         "load_before": load_before, "load_after": os.getloadavg()[0],
         "seconds": time.perf_counter() - t0, "note": args.note,
     }  # fmt: skip

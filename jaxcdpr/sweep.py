@@ -17,7 +17,7 @@ The ``jaxcdpr`` command line does this for you unless ``XLA_FLAGS`` is already s
 ``sweep(..., dtype="float32")`` runs the draws in single precision without touching JAX's
 configuration: the models, parameters and readings are cast (:func:`cast_floating`) and the
 program is traced for float32 arrays (with ``jax_enable_x64`` on, float32 inputs stay float32).
-The RMS errors it measures differ from float64's by about 1e-4 of themselves on the paper
+The RMS errors it measures differ from float64's by at most about 1e-3 of themselves on the paper
 scenario (``benchmarks/batched.py``, ``docs/performance.md``).
 """
 

@@ -12,8 +12,9 @@ steps, float64), on the CPU unless JAX sees a GPU, with one host device per core
    analytic Jacobian, raced against jaxcdpr (:mod:`benchmarks.peers`);
 3. a floor: the step's flops (by hand, cross-checked against XLA's count of the compiled step)
    over the single-core DGEMM rate measured in the run (:mod:`benchmarks.flops`);
-4. the batched throughput of a sweep's per-draw program and the cost of a tuning gradient
-   (:mod:`benchmarks.batched`);
+4. the batched throughput of a sweep's per-draw program, float64 and float32 side by side, and
+   the cost of a tuning gradient (:mod:`benchmarks.batched`; ``python -m benchmarks.batched``
+   re-measures that section alone);
 5. the smoother's step from ``benchmarks/smoothing.py`` when it provides it (else null).
 
 Timings are the minimum over interleaved repeats (:mod:`benchmarks.harness`). It writes

@@ -57,6 +57,7 @@ from jaxcdpr.options import (
 from jaxcdpr.robot import Robot
 
 __all__ = [
+    "READMIT_TIME",
     "FilterState",
     "Estimate",
     "FilterRun",
@@ -70,6 +71,11 @@ __all__ = [
 ]
 
 
+#: How long an encoder's readings may be rejected in a row by the innovation gate while
+#: another encoder is used before they are re-admitted (with the covariance re-located), s.
+READMIT_TIME = 0.25
+
+
 class FilterState(NamedTuple):
     """What the filter carries from sample to sample: the prior of the next sample.
 
@@ -80,11 +86,18 @@ class FilterState(NamedTuple):
         and the accelerometer read the next sample (SPEC section 3); NaN before the first
         sample (which then reads under its own torques). ``None`` for an observer without
         those sensors (nothing reads it) or a state built by hand (as NaN).
+      accel: ``(2, d)`` for ``motion="inertial"``: the last accelerometer sample (held while
+        the rows have none) and the previous row's (NaN if it had none), m/s^2
+        (:mod:`jaxcdpr.inertial`); ``None`` otherwise.
+      rejected: ``(ne,)`` with an innovation gate: for how long each encoder's readings have
+        been rejected in a row, s (:data:`READMIT_TIME`); ``None`` without a gate.
     """
 
     mean: Array
     covariance: Array
     torque: Array | None = None
+    accel: Array | None = None
+    rejected: Array | None = None
 
 
 class Estimate(NamedTuple):
@@ -142,9 +155,17 @@ def filter_init(
 
 
 def _with_torque(robot: Robot, opts: ObserverOptions, state: FilterState) -> FilterState:
-    # An observer with the other sensors carries the previous torques (NaN: none yet).
+    # An observer with the other sensors carries the previous torques (NaN: none yet), an
+    # inertial one the last accelerometer samples (NaN: none yet), a gated one for how long
+    # each encoder has been rejected.
+    dtype = state.mean.dtype
     if opts.sensors and state.torque is None:
-        return state._replace(torque=jnp.full((robot.n,), jnp.nan, state.mean.dtype))
+        state = state._replace(torque=jnp.full((robot.n,), jnp.nan, dtype))
+    if opts.motion == "inertial" and state.accel is None:
+        state = state._replace(accel=jnp.full((2, robot.d), jnp.nan, dtype))
+    if opts.gate is not None and state.rejected is None:
+        ne = len(opts.encoder_indices(robot))
+        state = state._replace(rejected=jnp.zeros((ne,), dtype))
     return state
 
 
@@ -220,24 +241,86 @@ def _update_plan(robot: Robot, opts: ObserverOptions) -> tuple[bool, tuple[tuple
     return joined, tuple(groups) + ((tuple(current),) if current else ())
 
 
-def _fused_update(robot, opts, params, prior: FilterState, theta, y, model) -> Update:
-    """The encoders' and the other sensors' updates: first the selection update of the
-    encoders (with the tracker, when it fits), then one linearised update per group of the
-    others (:func:`_update_plan`), each linearised at the prior: the predicted reading
-    ``h(x_prior) + H (x - x_prior)``. For independent noises that is the joint update (to
-    rounding); NIS and log-likelihoods add up to the joint ones (the innovations' chain
-    rule)."""
+def _encoder_update(robot, opts, params, state, theta, y=None) -> tuple[Update, Array, Array]:
+    """The encoders' selection update (with the tracker when it joins, :func:`_update_plan`),
+    gated so that a reading is judged against the other sensors (the rule of
+    ``docs/inertial.md``):
+
+    1. each reading against the prior (:func:`gate_readings`), the accepted ones update it;
+    2. each reading rejected in 1 again against that posterior: a reading the other encoders
+       (and the tracker) now agree with is used (it was the prior that was off, e.g. after a
+       model error, not the reading);
+    3. a reading still rejected after ``READMIT_TIME`` s of rejections in a row while another
+       encoder is used is re-admitted with the covariance of ``[qd; q]`` inflated by
+       ``params.P0``'s (the observer re-locates: the start's tolerance).
+
+    Returns ``(update, readings used (NaN: missing or rejected), rejected times (ne,) or
+    None)``. Without a gate, one update with every reading.
+    """
     idx = measurement_indices(robot, opts)
     slices = sensor_slices(robot, opts)
-    joined, groups = _update_plan(robot, opts)
+    joined = opts.sensors and _update_plan(robot, opts)[0]
+    R = params.R
+    extra = ()
     if joined:
         k = robot.num_coordinates
-        idx = idx + tuple(range(k, k + robot.d))
-        theta = jnp.concatenate([theta, y[slices["position"]]])
+        extra = tuple(range(k, k + robot.d))
         R = jax.scipy.linalg.block_diag(params.R, params.R_position)
-    else:
-        R = params.R
-    up = update_selection(prior.mean, prior.covariance, theta, idx, R)
+
+    def update(mean, cov, readings):
+        full = jnp.concatenate([readings, y[slices["position"]]]) if joined else readings
+        if not joined:
+            return update_selection(mean, cov, full, idx, R)
+        return update_selection(mean, cov, full, idx + extra, R)
+
+    if opts.gate is None:
+        return update(state.mean, state.covariance, theta), theta, None
+    first = gate_readings(theta, state.mean, state.covariance, idx, params.R, opts.gate)
+    up = update(state.mean, state.covariance, first)
+    rejected = jnp.isfinite(theta) & ~jnp.isfinite(first)
+    second = gate_readings(jnp.where(rejected, theta, jnp.nan), up.mean, up.covariance, idx,
+                           params.R, opts.gate)  # fmt: skip
+    others = jnp.sum(jnp.isfinite(first)) - jnp.isfinite(first) > 0  # another encoder used
+    readmit = rejected & ~jnp.isfinite(second) & others
+    readmit = readmit & (state.rejected + params.dt >= READMIT_TIME)
+    base = 2 * robot.num_coordinates
+    relocate = jnp.zeros_like(params.P0).at[:base, :base].set(params.P0[:base, :base])
+    cov = up.covariance + jnp.where(jnp.any(readmit), 1.0, 0.0) * relocate
+    late = jnp.where(jnp.isfinite(second) | readmit, theta, jnp.nan)
+    nan_extra = jnp.full((len(extra),), jnp.nan, theta.dtype)
+    full = jnp.concatenate([late, nan_extra]) if joined else late
+    up2 = update_selection(up.mean, cov, full, idx + extra, R)
+    used = jnp.where(jnp.isfinite(first), first, late)
+    still = jnp.isfinite(theta) & ~jnp.isfinite(used)
+    times = jnp.where(still, state.rejected + params.dt,
+                      jnp.where(jnp.isfinite(theta), 0.0, state.rejected))  # fmt: skip
+    up2 = up2._replace(nis=up.nis + up2.nis, log_likelihood=up.log_likelihood + up2.log_likelihood)
+    return up2, used, times
+
+
+def _fused_update(robot, opts, params, prior: FilterState, up: Update, y, model):
+    """The other sensors' updates after the encoders' (``up``): one linearised update per
+    group (:func:`_update_plan`), each linearised at the prior: the predicted reading
+    ``h(x_prior) + H (x - x_prior)``. For independent noises that is the joint update (to
+    rounding); NIS and log-likelihoods add up to the joint ones (the innovations' chain
+    rule). With a gate, the model-derived readings (load cells, accelerometer: ``h(x, u)``
+    of the model) are gated against the state after the encoders' update, sensor by sensor:
+    they never judge the encoders. Returns ``(update, y gated)``."""
+    slices = sensor_slices(robot, opts)
+    _, groups = _update_plan(robot, opts)
+    if opts.gate is not None:
+        # sensor by sensor: each one's test is then the same program whatever the others
+        # (a column with every cell empty gives the same numbers as no column, to the bit)
+        parts = []
+        for name, sl in slices.items():
+            if name == "position":  # model-free: gated at the prior already (_step_parts)
+                parts.append(y[sl])
+                continue
+            H = model.jacobian[sl]
+            one = SensorModel(model.value[sl] + _matvec(H, up.mean - prior.mean), H)
+            R = getattr(params, f"R_{name}")
+            parts.append(gate_sensors(y[sl], one, up.covariance, R, opts.gate))
+        y = jnp.concatenate(parts)
     nis, ll = up.nis, up.log_likelihood
     for group in groups:
         rows = slice(slices[group[0]].start, slices[group[-1]].stop)
@@ -246,27 +329,27 @@ def _fused_update(robot, opts, params, prior: FilterState, theta, y, model) -> U
         y_hat = model.value[rows] + _matvec(H, up.mean - prior.mean)
         up = update_linearized(up.mean, up.covariance, y[rows], y_hat, H, R)
         nis, ll = nis + up.nis, ll + up.log_likelihood
-    return up._replace(nis=nis, log_likelihood=ll)
+    return up._replace(nis=nis, log_likelihood=ll), y
 
 
 def _step_parts(robot, opts, params, state, theta, tau, y=None):
     # The one filter step; also returns the transition's Jacobian (for the smoothers).
-    idx = measurement_indices(robot, opts)
-    theta = gate_readings(theta, state.mean, state.covariance, idx, params.R, opts.gate)
+    if opts.motion == "inertial":
+        from jaxcdpr.inertial import inertial_step
+
+        return inertial_step(robot, opts, params, state, theta, tau, y)
     if opts.sensors:
         model = sensor_model(robot, opts, params, state.mean, _reading_torque(state, tau))
-        if opts.gate is not None:
-            # sensor by sensor: each one's test is then the same program whatever the others
-            # (a column with every cell empty gives the same numbers as no column, to the bit)
-            parts = []
-            for sl, R in zip(sensor_slices(robot, opts).values(), sensor_noise(params, opts),
-                             strict=True):  # fmt: skip
-                one = SensorModel(model.value[sl], model.jacobian[sl])
-                parts.append(gate_sensors(y[sl], one, state.covariance, R, opts.gate))
-            y = jnp.concatenate(parts)
-        up = _fused_update(robot, opts, params, state, theta, y, model)
+        if opts.gate is not None and "position" in opts.sensors:
+            # the tracker (model-free) is gated at the prior before it joins the encoders
+            sl = sensor_slices(robot, opts)["position"]
+            one = SensorModel(model.value[sl], model.jacobian[sl])
+            y = y.at[sl].set(gate_sensors(y[sl], one, state.covariance, params.R_position,
+                                          opts.gate))  # fmt: skip
+        up, theta, rejected = _encoder_update(robot, opts, params, state, theta, y)
+        up, y = _fused_update(robot, opts, params, state, up, y, model)
     else:
-        up = update_selection(state.mean, state.covariance, theta, idx, params.R)
+        up, theta, rejected = _encoder_update(robot, opts, params, state, theta)
     step = transition(robot, opts, params, up.mean, tau)
     cov = predict_covariance(step.jacobian, up.covariance, params.Q)
     used = jnp.isfinite(theta).astype(cov.dtype)
@@ -275,7 +358,7 @@ def _step_parts(robot, opts, params, state, theta, tau, y=None):
     est = Estimate(up.mean, jnp.diagonal(up.covariance), up.nis, step.tensions,
                    up.log_likelihood, used)  # fmt: skip
     torque = None if state.torque is None and not opts.sensors else tau
-    new = FilterState(step.mean, cov, torque)
+    new = FilterState(step.mean, cov, torque, None, rejected)
     return new, est, up.covariance, step.jacobian.accel_jacobian
 
 

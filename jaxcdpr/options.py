@@ -52,6 +52,7 @@ __all__ = [
     "options_for",
     "SENSORS",
     "sensor_sizes",
+    "MOTIONS",
 ]
 
 #: The formulations an observer may be built on, by name.
@@ -71,6 +72,9 @@ OBSERVER_NAMES = ("EKF-P", "EKF-UK")
 #: tensions, N), an accelerometer (the end-effector's specific force ``pdd - g``, m/s^2) and a
 #: position tracker (the end-effector's position, m). See :mod:`jaxcdpr.measurements`.
 SENSORS = ("tension", "acceleration", "position")
+#: What predicts the motion: the formulation under the torques, or the accelerometer
+#: (:mod:`jaxcdpr.inertial`).
+MOTIONS = ("dynamic", "inertial")
 
 # The SPEC's starting Q for the paper robot at dt = 1 ms, written as dimensionless design numbers
 # so that it carries over to any robot and sample time (see unmodelled_acceleration):
@@ -130,6 +134,10 @@ class ObserverOptions:
         Each needs its noise in ``ObserverParams`` (``R_tension``, ``R_acceleration``,
         ``R_position``; :func:`default_params` takes them from a
         :class:`~jaxcdpr.robot.SensorNoise`).
+      motion: ``"dynamic"`` (the formulation under the torques predicts the motion) or
+        ``"inertial"`` (the accelerometer drives the prediction of position and velocity, with
+        a bias state per axis at the end of the state; needs ``"acceleration"`` in
+        ``sensors``, no load cells and no augmentation: :mod:`jaxcdpr.inertial`).
     """
 
     formulation: str | Formulation = "penalty"
@@ -139,6 +147,7 @@ class ObserverOptions:
     augment: str = "none"
     gate: float | None = None
     sensors: tuple[str, ...] = ()
+    motion: str = "dynamic"
 
     def __post_init__(self):
         if not isinstance(self.formulation, Formulation) and self.formulation not in FORMULATIONS:
@@ -162,6 +171,17 @@ class ObserverOptions:
                 raise ValueError(f"encoders: expected distinct 0-based motors, got {enc}")
             object.__setattr__(self, "encoders", enc)
         object.__setattr__(self, "sensors", _canonical_sensors(self.sensors))
+        if self.motion not in MOTIONS:
+            raise ValueError(f"motion: expected one of {MOTIONS}, got {self.motion!r}")
+        if self.motion == "inertial" and (
+            "acceleration" not in self.sensors or "tension" in self.sensors
+            or self.augment != "none"
+        ):  # fmt: skip
+            raise ValueError(
+                f"motion='inertial': needs the accelerometer in sensors and takes neither load "
+                f"cells nor an augmentation (got sensors={self.sensors}, augment="
+                f"{self.augment!r}; jaxcdpr.inertial)"
+            )
 
     @property
     def model(self) -> Formulation:
@@ -300,8 +320,10 @@ def augmentation_units(robot: Robot, augment: str) -> tuple[str, ...]:
 
 
 def state_size(robot: Robot, opts: ObserverOptions) -> int:
-    """Size of the observer's state ``[qd; q; a]``: ``2 (d + n)`` plus the augmentation."""
-    return 2 * robot.num_coordinates + augmentation_size(robot, opts.augment)
+    """Size of the observer's state ``[qd; q; a]``: ``2 (d + n)`` plus the augmentation (plus
+    ``d`` accelerometer biases with ``motion="inertial"``)."""
+    inertial = robot.d if opts.motion == "inertial" else 0
+    return 2 * robot.num_coordinates + augmentation_size(robot, opts.augment) + inertial
 
 
 def length_quantum(robot: Robot) -> Array:
@@ -479,6 +501,10 @@ def default_params(
         raise ValueError(f"P0: expected ({base}, {base}) or ({size}, {size}), got {P0.shape}")
     Q = jnp.diag(jnp.concatenate([q, q_aug]))
     noise = _sensor_variances(robot, opts, sensor_noise, dtype)
+    if opts.motion == "inertial":  # Q and P0 from the accelerometer's noise (jaxcdpr.inertial)
+        from jaxcdpr.inertial import inertial_noise
+
+        Q, P0 = inertial_noise(robot, dt, noise["R_acceleration"], q_diag, P0)
     return ObserverParams(formulation, Q, jnp.diag(r), P0, dt, **noise)
 
 

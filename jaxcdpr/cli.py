@@ -688,9 +688,22 @@ def _estimate(args) -> int:
     if not args.no_plausibility_check:
         check_log(robot, first, args.log)  # units off by orders of magnitude: exit 2
     sensors = log_sensors(first, noise)
+    if args.motion == "inertial":  # the accelerometer drives the motion (jaxcdpr.inertial)
+        problem = None
+        if "acceleration" not in sensors:
+            problem = ("needs accelerometer columns (acc_x ..) in the log and "
+                       "sensors.acceleration_sd in the robot file")  # fmt: skip
+        elif args.estimate != "none":
+            problem = f"takes no --estimate (got {args.estimate})"
+        if problem:
+            print(f"jaxcdpr: error: {args.log}: --motion inertial {problem}", file=sys.stderr)
+            return 2
+        if "tension" in sensors:
+            _progress("--motion inertial: the load cells are not fused")
+            sensors = tuple(s for s in sensors if s != "tension")
     opts = options_for(name, uk_method=args.uk_method, augment=args.estimate,
                        encoders=tuple(first.encoders), gate=args.gate or None,
-                       sensors=sensors)  # fmt: skip
+                       sensors=sensors, motion=args.motion)  # fmt: skip
     params = default_params(robot, opts, first.dt, sensor_noise=noise)
     if args.params:
         tuned = load_params(args.params, robot, {name: params})
@@ -706,7 +719,7 @@ def _estimate(args) -> int:
     _progress(f"estimating with {name} on {robot.name} ({robot.n} cables, encoders "
               f"{[i + 1 for i in first.encoders]}{also}, dt = {first.dt:g} s)")  # fmt: skip
     try:
-        columns = extra_columns(robot, args.estimate)
+        columns = extra_columns(robot, args.estimate, args.motion)
         with (
             EstimateWriter(args.out, robot, extra=columns) as writer,
             _Watchdog(args.stall_timeout, "the estimate", cleanup=(writer.tmp,)) as watchdog,
@@ -758,6 +771,8 @@ def _estimate(args) -> int:
                     f"winch moved)")  # fmt: skip
         else:
             what = f"innovations inconsistent (windowed NIS up to {event['value']:.3g})"
+        if event.get("hint"):
+            what += f" [{event['hint']}]"
         print(f"jaxcdpr: warning: {what}, t = {event['t_start']:.3f} .. {event['t_end']:.3f} s",
               file=sys.stderr)  # fmt: skip
     empty = [s for s in sensors if s not in report.sensors]
@@ -780,6 +795,12 @@ def _estimate(args) -> int:
             )  # fmt: skip
         )
         print(f"estimated {args.estimate} at the end of the log: {values}")
+    if args.motion == "inertial":
+        from jaxcdpr.inertial import bias_names
+
+        values = ", ".join(f"{n} {v:.4g} +- {sd:.2g} m/s^2" for n, v, sd in zip(
+            bias_names(robot), report.final_extra, report.final_extra_sd, strict=True))  # fmt: skip
+        print(f"accelerometer bias at the end of the log: {values}")
     if args.json:
         _write_json(args.json, {
             "observer": name, "rows": report.rows, "duration": report.duration,
@@ -1057,6 +1078,9 @@ def _parser() -> argparse.ArgumentParser:
         help="treat an encoder reading as missing when its innovation exceeds SIGMA standard "
         "deviations of its prediction (a glitch); 0: use every reading (default: %(default)s)",
     )
+    est.add_argument("--motion", choices=("dynamic", "inertial"), default="dynamic",
+                     help="what predicts the motion: the robot's model under the torques, or "
+                     "the accelerometer (acc_* columns; a bias state per axis; docs/inertial.md)")  # fmt: skip
     est.add_argument(
         "--stall-timeout",
         type=NON_NEGATIVE,

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcdpr.filtering import _forward_pass, filter_init, filter_run
+from jaxcdpr.filtering import READMIT_TIME, _forward_pass, filter_init, filter_run
 from jaxcdpr.kinematics import forward_kinematics_solve
 from jaxcdpr.logs import LOG_SENSORS, EstimateWriter, Log
 from jaxcdpr.measurements import SensorReadings
@@ -49,6 +49,7 @@ __all__ = [
     "locate_start",
     "estimate_log",
     "smooth_log",
+    "remedy",
 ]
 
 #: Steps of the forward kinematics that locate the start (from ``robot.home``).
@@ -123,13 +124,18 @@ def _sensor_counts(opts: ObserverOptions, log: Log) -> tuple[np.ndarray, set]:
     return count, sampled
 
 
-def extra_columns(robot: Robot, estimate: str = "none") -> tuple[str, ...]:
+def extra_columns(robot: Robot, estimate: str = "none", motion: str = "dynamic") -> tuple[str, ...]:
     """Columns an estimate file has beyond SPEC's: ``nis``, then the augmented estimates and
     their standard deviations (``payload, sd_payload`` in kg, ``force_x .. sd_force_z`` in N,
     ``torque_bias_i`` in N m, ``dfriction_coulomb_i``, ``dfriction_viscous_i``: see
     :func:`jaxcdpr.options.augmentation_names`); ``estimate`` is an
-    :attr:`ObserverOptions.augment <jaxcdpr.options.ObserverOptions>`."""
+    :attr:`ObserverOptions.augment <jaxcdpr.options.ObserverOptions>`; with ``motion =
+    "inertial"`` the accelerometer biases ``accel_bias_x ..`` (m/s^2) instead."""
     names = augmentation_names(robot, estimate)
+    if motion == "inertial":
+        from jaxcdpr.inertial import bias_names
+
+        names = bias_names(robot)
     return ("nis", *names, *(f"sd_{n}" for n in names))
 
 
@@ -276,7 +282,7 @@ def estimate_log(
       EstimationDivergedError: at the first non-finite estimate, naming its time.
     """
     slack = [_Events("slack", merge_gap, cable=i + 1) for i in range(robot.n)]
-    inconsistent = _Events("inconsistent", merge_gap)
+    inconsistent = _Events("inconsistent", merge_gap, hint=remedy(opts))
     faults = []  # per encoder read: (_Events rejected, _Events stuck)
     stuck_tail = None
     blind = 0  # consecutive rows whose readings were all rejected
@@ -330,6 +336,15 @@ def estimate_log(
                 f"reading for {lost_time:g} s. Check the torque units and signs and the "
                 f"robot file, or widen the gate (--gate)."
             )
+        for j, (rejected, _) in enumerate(faults):  # the encoders lost: no drifting estimate
+            span = [e["t_end"] - e["t_start"] for e in rejected.events + [rejected.open or {
+                "t_end": 0.0, "t_start": 0.0}]]  # fmt: skip
+            if max(span) >= lost_time:
+                raise EstimationDivergedError(
+                    f"the {opts.name} observer lost encoder {enc[j] + 1}: the innovation gate "
+                    f"rejected its readings for {max(span):.3g} s although re-admitted every "
+                    f"{READMIT_TIME:g} s; the estimate would drift. {remedy(opts)}"
+                )
         angles = q[:, d:][:, list(enc)]
         stuck, stuck_tail = _stuck(log.thetas, angles, stuck_tail, stuck_rows, 3.0 * quantum)
         for j, (rejected, frozen) in enumerate(faults):
@@ -362,11 +377,26 @@ def estimate_log(
         raise ValueError("estimate_log: the log has no samples")
     events = [e for tracker in slack for e in tracker.close()] + inconsistent.close()
     events += [e for pair in faults for tracker in pair for e in tracker.close()]
+    for e in events:  # an encoder re-admitted after READMIT_TIME: the model or its sensors
+        if e["kind"] == "rejected" and e["t_end"] - e["t_start"] >= READMIT_TIME - 1.5 * dt:
+            e["hint"] = f"re-admitted after {READMIT_TIME:g} s of rejections: {remedy(opts)}"
     events.sort(key=lambda e: e["t_start"])
     return EstimationReport(rows, t_last - t_first, dt, enc, events, min_tension,
                             nis_sum / max(nis_count, 1), opts, params, extra[-1].tolist(),
                             np.sqrt(vextra[-1]).tolist(),
                             tuple(s for s in opts.sensors if s in fused))  # fmt: skip
+
+
+def remedy(opts: ObserverOptions) -> str:
+    """What a persistent contradiction between the sensors likely means and what to do (the
+    ``"hint"`` of :func:`estimate_log`'s warnings)."""
+    if opts.motion == "inertial":
+        return ("likely a calibration error (exit points, radii, the accelerometer's axes or "
+                "scale) or an accelerometer bias drifting faster than the default: check the "
+                "robot file and its [sensors], or run jaxcdpr identify")  # fmt: skip
+    return ("likely an unmodelled force or friction, or a calibration error: try --estimate "
+            "torque-bias, friction or force, --motion inertial (with an accelerometer), or "
+            "jaxcdpr identify")  # fmt: skip
 
 
 def _blind_run(read, used, carried: int, limit: int):
@@ -453,7 +483,7 @@ class _Monitor:
 
     def __init__(self, robot, opts, dt, slack_threshold, nis_window, nis_factor, merge_gap):
         self.slack = [_Events("slack", merge_gap, cable=i + 1) for i in range(robot.n)]
-        self.inconsistent = _Events("inconsistent", merge_gap)
+        self.inconsistent = _Events("inconsistent", merge_gap, hint=remedy(opts))
         self.opts, self.n_enc, self.factor = opts, len(opts.encoders), nis_factor
         self.threshold = slack_threshold
         self.window = max(1, int(round(nis_window / dt)))

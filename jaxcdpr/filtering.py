@@ -298,14 +298,16 @@ def _encoder_update(robot, opts, params, state, theta, y=None) -> tuple[Update, 
     return up2, used, times
 
 
-def _fused_update(robot, opts, params, prior: FilterState, up: Update, y, model):
+def _fused_update(robot, opts, params, prior: FilterState, up: Update, y, model, rejected=None):
     """The other sensors' updates after the encoders' (``up``): one linearised update per
     group (:func:`_update_plan`), each linearised at the prior: the predicted reading
     ``h(x_prior) + H (x - x_prior)``. For independent noises that is the joint update (to
     rounding); NIS and log-likelihoods add up to the joint ones (the innovations' chain
     rule). With a gate, the model-derived readings (load cells, accelerometer: ``h(x, u)``
     of the model) are gated against the state after the encoders' update, sensor by sensor:
-    they never judge the encoders. Returns ``(update, y gated)``."""
+    they never judge the encoders, and while an encoder is being rejected (``rejected``, the
+    times of :func:`_encoder_update`, above zero) they are not used: a contradiction between
+    the encoders and the model's prediction is the model's. Returns ``(update, y gated)``."""
     slices = sensor_slices(robot, opts)
     _, groups = _update_plan(robot, opts)
     if opts.gate is not None:
@@ -319,7 +321,10 @@ def _fused_update(robot, opts, params, prior: FilterState, up: Update, y, model)
             H = model.jacobian[sl]
             one = SensorModel(model.value[sl] + _matvec(H, up.mean - prior.mean), H)
             R = getattr(params, f"R_{name}")
-            parts.append(gate_sensors(y[sl], one, up.covariance, R, opts.gate))
+            gated = gate_sensors(y[sl], one, up.covariance, R, opts.gate)
+            if rejected is not None:
+                gated = jnp.where(jnp.any(rejected > 0), jnp.nan, gated)
+            parts.append(gated)
         y = jnp.concatenate(parts)
     nis, ll = up.nis, up.log_likelihood
     for group in groups:
@@ -347,7 +352,7 @@ def _step_parts(robot, opts, params, state, theta, tau, y=None):
             y = y.at[sl].set(gate_sensors(y[sl], one, state.covariance, params.R_position,
                                           opts.gate))  # fmt: skip
         up, theta, rejected = _encoder_update(robot, opts, params, state, theta, y)
-        up, y = _fused_update(robot, opts, params, state, up, y, model)
+        up, y = _fused_update(robot, opts, params, state, up, y, model, rejected)
     else:
         up, theta, rejected = _encoder_update(robot, opts, params, state, theta)
     step = transition(robot, opts, params, up.mean, tau)

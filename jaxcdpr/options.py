@@ -53,6 +53,7 @@ __all__ = [
     "SENSORS",
     "sensor_sizes",
     "MOTIONS",
+    "model_error_variance",
 ]
 
 #: The formulations an observer may be built on, by name.
@@ -471,7 +472,9 @@ def default_params(
       sensor_noise: the standard deviations of the other sensors (a
         :class:`~jaxcdpr.robot.SensorNoise`, e.g. :func:`jaxcdpr.robot.load_sensor_noise`):
         ``R_tension``, ``R_acceleration``, ``R_position`` are their squares on the diagonal,
-        for the sensors in ``opts.sensors`` (the others stay ``None``).
+        for the sensors in ``opts.sensors`` (the others stay ``None``); without an
+        augmentation, plus :func:`model_error_variance` on the model-derived ones (load
+        cells, accelerometer).
 
     Raises:
       ValueError: a sensor of ``opts.sensors`` without its noise, naming the key (e.g.
@@ -497,15 +500,42 @@ def default_params(
     if P0.shape[0] == base and q_aug.shape[0]:
         P0 = jax.scipy.linalg.block_diag(P0, jnp.diag(p_aug))
     size = base + q_aug.shape[0]
+    if opts.motion == "inertial" and P0.shape == (size + robot.d,) * 2:
+        size += robot.d  # a whole inertial P0 (with the biases)
     if P0.shape != (size, size):
         raise ValueError(f"P0: expected ({base}, {base}) or ({size}, {size}), got {P0.shape}")
     Q = jnp.diag(jnp.concatenate([q, q_aug]))
     noise = _sensor_variances(robot, opts, sensor_noise, dtype)
+    if opts.augment == "none" and opts.motion == "dynamic":
+        # a model-derived reading measures the model's prediction: its variance about it
+        # includes the model's own error (docs/inertial.md, "A sensor never hurts")
+        for name, var in model_error_variance(robot, dt).items():
+            if f"R_{name}" in noise:
+                noise[f"R_{name}"] = noise[f"R_{name}"] + jnp.diag(var.astype(dtype))
     if opts.motion == "inertial":  # Q and P0 from the accelerometer's noise (jaxcdpr.inertial)
         from jaxcdpr.inertial import inertial_noise
 
         Q, P0 = inertial_noise(robot, dt, noise["R_acceleration"], q_diag, P0)
     return ObserverParams(formulation, Q, jnp.diag(r), P0, dt, **noise)
+
+
+def model_error_variance(robot: Robot, dt) -> dict[str, Array]:
+    """The model's own error in what a model-derived sensor reads, per component:
+    ``{"acceleration": (d,) sigma_a^2`` ((m/s^2)^2, :func:`unmodelled_acceleration`, the
+    acceleration noise ``Q`` already assumes), ``"tension": (n,) (TORQUE_PRIOR_RATIO
+    holding_torques / r)^2`` (N^2, the torque error the ``"torque-bias"`` prior allows, at
+    the drum)``}``.
+
+    :func:`default_params` adds it to ``R_acceleration`` and ``R_tension`` of an observer
+    without an augmentation (nothing in its state can explain a model error, so a load cell
+    or an accelerometer read against the model must not pull the geometry the encoders
+    measure: with it, neither is worse than the encoders alone on the friction and clean
+    benchmarks, ``benchmarks/inertial.py``); an augmented observer models the error and gets
+    the sensors' own noise.
+    """
+    sigma_a = unmodelled_acceleration(robot, dt)
+    tension = TORQUE_PRIOR_RATIO * holding_torques(robot) / robot.winch_radius
+    return {"acceleration": jnp.full((robot.d,), 1.0) * sigma_a**2, "tension": tension**2}
 
 
 #: The ``SensorNoise`` field (robot file key under ``[sensors]``) of each sensor's noise.

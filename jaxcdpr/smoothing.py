@@ -224,12 +224,23 @@ def fixed_lag_backward(
     return means, jnp.diagonal(covs, axis1=-2, axis2=-1)
 
 
-def _dense_jacobians(lin: _Linearisation, dt) -> EulerJacobian:
-    # the structured form (stacked): F P is then P + dt [[A P], [P_v], [0]], never dense
-    return EulerJacobian(lin.accel_jacobian, dt)
+def _dense_jacobians(lin: _Linearisation, dt) -> EulerJacobian | Array:
+    # the structured form (stacked): F P is then P + dt [[A P], [P_v], [0]], never dense; an
+    # inertial observer's (jaxcdpr.inertial) are dense (T, nx, nx) already
+    a = lin.accel_jacobian
+    if a.shape[-2] == a.shape[-1]:
+        return a
+    return EulerJacobian(a, dt)
 
 
 def _tensions(robot, opts, params, means, taus):
+    if opts.motion == "inertial":  # the acceleration: differences of the smoothed velocities
+        from jaxcdpr.inertial import inertial_tensions
+
+        pd = means[:, : robot.d]
+        pdd = jnp.diff(pd, axis=0, append=pd[-1:]) / params.dt
+        pdd = pdd.at[-1].set(pdd[-2]) if pd.shape[0] > 1 else pdd
+        return jax.vmap(lambda x, a, tau: inertial_tensions(robot, x, a, tau))(means, pdd, taus)
     return jax.vmap(lambda x, tau: transition(robot, opts, params, x, tau).tensions)(means, taus)
 
 

@@ -27,7 +27,7 @@ from jaxcdpr.measurements import (
     sensor_model,
     stack_readings,
 )
-from jaxcdpr.options import AUGMENTATIONS
+from jaxcdpr.options import AUGMENTATIONS, model_error_variance
 from jaxcdpr.sweep import perturb_geometry
 
 DT = 1e-3
@@ -409,7 +409,8 @@ def test_options_and_params_validate_the_sensors(paper_robot):
         short = dataclasses.replace(NOISE, tension_sd=(0.2,) * 3)
         cd.default_params(robot, opts, DT, sensor_noise=short)
     params = cd.default_params(robot, opts, DT, sensor_noise=NOISE)
-    np.testing.assert_allclose(params.R_tension, 0.04 * np.eye(4))
+    floor = model_error_variance(robot, DT)["tension"]  # no augmentation
+    np.testing.assert_allclose(params.R_tension, np.diag(0.04 + floor), rtol=1e-15)
     np.testing.assert_allclose(params.R_position, 2.5e-7 * np.eye(3))
     assert params.R_acceleration is None  # not in opts.sensors
     plain = cd.default_params(robot, cd.ObserverOptions(), DT, sensor_noise=NOISE)

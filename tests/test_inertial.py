@@ -102,12 +102,13 @@ def test_inertial_filter_and_smoother_equal_a_textbook_kalman_filter(paper_robot
     np.testing.assert_allclose(np.asarray(run.variances)[:, sel], var, rtol=1e-10)
     np.testing.assert_allclose(np.asarray(sm.means)[:, sel], smoothed, rtol=1e-10,
                                atol=1e-10 * np.abs(smoothed).max())  # fmt: skip
-    # the winch angles follow the kinematics of the predicted position
+    # the winch angles follow the kinematics of the position (no encoder here moves them)
     k = robot.num_coordinates
-    theta = np.asarray(run.means)[1:, k + 3 : 2 * k]
-    prior_p = np.asarray(run.means)[:-1, k : k + 3]  # not the same: updated; check the model
-    del prior_p
-    assert np.all(np.isfinite(theta))
+    means = np.asarray(run.means)
+    ik = jax.vmap(lambda p: cd.inverse_kinematics(robot, p))(means[1:, k : k + 3])
+    # achieved 1.5e-6 rad (a hundredth of a count): the tracker's update moves them through
+    # the linearised covariance, and the angles carry the dynamic model's small process noise
+    np.testing.assert_allclose(means[1:, k + 3 : 2 * k], ik, atol=1e-5)
 
 
 def test_accel_input_holds_and_carries_half_a_sample():
@@ -123,6 +124,35 @@ def test_accel_input_holds_and_carries_half_a_sample():
     np.testing.assert_array_equal(u, a0)  # after a gap: no extrapolation across it
 
 
+def _contract_case(robot, T=30):
+    thetas, taus, readings, p0 = _kinematic_case(robot, T=T)
+    opts = cd.ObserverOptions(sensors=("acceleration", "position"), motion="inertial",
+                              gate=5.0)  # fmt: skip
+    base = cd.default_params(robot, opts, DT, sensor_noise=NOISE)
+    x0 = cd.rest_state(robot, p0)
+
+    def run(s):
+        params = dataclasses.replace(base, R_position=jnp.exp(s) * base.R_position)
+        state = cd.filter_init(robot, opts, params, x0)
+        return cd.filter_run(robot, opts, params, state, thetas, taus, sensors=readings)[1]
+
+    def loss(s):
+        return jnp.sum(run(s).means[:, robot.num_coordinates : robot.num_coordinates + 3] ** 2)
+
+    return run, loss
+
+
+def test_inertial_grad_matches_central_differences(paper_robot):
+    _, loss = _contract_case(paper_robot)
+    g = jax.jit(jax.grad(loss))(0.3)
+    h = 1e-4
+    value = jax.jit(loss)
+    fd = (value(0.3 + h) - value(0.3 - h)) / (2 * h)
+    assert np.isfinite(g) and g != 0
+    np.testing.assert_allclose(g, fd, rtol=1e-5)
+
+
+@pytest.mark.slow  # CI time: grad above, filter and smoother in the textbook test
 def test_inertial_contract_step_equals_run_vmap_and_grad(paper_robot):
     robot = paper_robot
     thetas, taus, readings, p0 = _kinematic_case(robot, T=30)
@@ -218,3 +248,33 @@ def test_inertial_recovers_a_constant_accelerometer_bias(paper_robot, friction_l
     enc = _filter(paper_robot, cd.ObserverOptions(gate=5.0), truth, acc)
     # whatever the friction: achieved 0.1x the encoders-alone velocity RMS on this log
     assert _velocity_rms(run, truth) < 0.5 * _velocity_rms(enc, truth)
+
+
+@pytest.mark.slow  # CI time (a simulate and two estimate runs)
+def test_estimate_motion_inertial_from_the_command_line(tmp_path):
+    """``jaxcdpr estimate --motion inertial``: the bias columns, a clean log's velocity close
+    to the truth; without accelerometer columns exit 2, nothing written."""
+    from pathlib import Path
+
+    from jaxcdpr.cli import main
+
+    text = (Path(cd.__file__).parent / "robots" / "paper_cspr.toml").read_text()
+    robot = tmp_path / "robot.toml"
+    robot.write_text(text + "\n[sensors]\nacceleration_sd = 0.05\n")
+    log, truth, out = tmp_path / "log.csv", tmp_path / "truth.csv", tmp_path / "est.csv"
+    assert main(["simulate", "--robot", str(robot), "--duration", "0.5", "--to", "0.9", "0.86",
+                 "0.96", "--log", str(log), "--truth", str(truth)]) == 0  # fmt: skip
+    assert main(["estimate", "--robot", str(robot), "--log", str(log), "--out", str(out),
+                 "--motion", "inertial"]) == 0  # fmt: skip
+    est = np.genfromtxt(out, delimiter=",", names=True)
+    ref = np.genfromtxt(truth, delimiter=",", names=True)
+    assert "accel_bias_x" in est.dtype.names and "sd_accel_bias_z" in est.dtype.names
+    err = np.sqrt(np.mean([(est[a] - ref[a]) ** 2 for a in ("vx", "vy", "vz")]))
+    assert err < 2e-3  # achieved 5e-4 m/s per axis
+    plain = tmp_path / "plain.csv"
+    plain.write_text("\n".join(",".join(line.split(",")[:9]) for line in
+                                log.read_text().splitlines()) + "\n")  # fmt: skip
+    bad = tmp_path / "bad.csv"
+    assert main(["estimate", "--robot", str(robot), "--log", str(plain), "--out", str(bad),
+                 "--motion", "inertial"]) == 2  # fmt: skip
+    assert not bad.exists()

@@ -118,7 +118,7 @@ def main(argv=None) -> int:
                 f"longest rejection {row['longest_rejection_s']:.3f} s")  # fmt: skip
             rows.append(row)
         result[key] = rows
-    enc_f, enc_c = result["friction"][0], result["clean"][0]
+    enc_c = result["clean"][0]
     targets = {}
     for key in ("friction", "clean"):
         enc = result[key][0]
@@ -135,10 +135,10 @@ def main(argv=None) -> int:
         ratio = inertial_c["velocity"] / enc_c["velocity"]
         targets["clean: inertial / encoders alone, velocity"] = {
             "ratio": ratio, "target": 0.6, "met": bool(ratio <= 0.6)}  # fmt: skip
-    del enc_f
     result["targets"] = targets
     for name, t in targets.items():
-        log(f"target {name}: {t['ratio']:.2f} (<= {t['target']}: {'met' if t['met'] else 'NOT met'})")
+        met = "met" if t["met"] else "NOT met"
+        log(f"target {name}: {t['ratio']:.2f} (<= {t['target']}: {met})")
     result["seconds"] = time.perf_counter() - t0
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))

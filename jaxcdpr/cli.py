@@ -1080,7 +1080,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     est.add_argument("--motion", choices=("dynamic", "inertial"), default="dynamic",
                      help="what predicts the motion: the robot's model under the torques, or "
-                     "the accelerometer (acc_* columns; a bias state per axis; docs/inertial.md)")  # fmt: skip
+                     "the accelerometer (acc_* columns; a bias state per axis; "
+                     "docs/inertial.md)")  # fmt: skip
     est.add_argument(
         "--stall-timeout",
         type=NON_NEGATIVE,

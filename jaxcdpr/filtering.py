@@ -41,7 +41,6 @@ from jaxcdpr.measurements import (
     SensorModel,
     SensorReadings,
     sensor_model,
-    sensor_noise,
     sensor_slices,
     stack_readings,
 )

@@ -101,20 +101,38 @@ def inertial_transition(robot: Robot, x: Array, u: Array, dt) -> tuple[Array, Ar
       dt: the interval to the next row, s (explicit: per-row intervals need no change).
 
     Returns:
-      ``(x_next, F)``: ``F = d x_next / d x``, ``(nx, nx)`` (forward mode).
+      ``(x_next, F)``: ``F = d x_next / d x``, ``(nx, nx)``, analytic (equal to
+      ``jax.jacfwd`` to rounding, ``tests/test_inertial.py``): with ``u_i`` the unit vector
+      from exit point ``i`` to the mass, ``L_i`` the cable length, ``d theta_i / dp =
+      u_i^T / r_i`` and ``d thetad_i / dp = (pd - u_i (u_i . pd))^T / (L_i r_i)``.
     """
     d, k = robot.d, robot.num_coordinates
-
-    def f(x):
-        pd, p, b = x[:d], x[k : k + d], x[2 * k :]
-        acc = jnp.where(jnp.isfinite(u), u - b + robot.gravity, 0.0)
-        pd1 = pd + acc * dt
-        p1 = p + pd * dt + 0.5 * acc * dt * dt
-        theta1, thetad1 = _kinematic_rates(robot, p1, pd1)
-        out = jnp.concatenate([pd1, thetad1, p1, theta1, b])
-        return out, out
-
-    F, mean = jax.jacfwd(f, has_aux=True)(x)
+    nx = x.shape[-1]
+    dtype = x.dtype
+    pd, p, b = x[:d], x[k : k + d], x[2 * k :]
+    have = jnp.isfinite(u)
+    acc = jnp.where(have, u - b + robot.gravity, 0.0)
+    pd1 = pd + acc * dt
+    p1 = p + pd * dt + 0.5 * acc * dt * dt
+    theta1, thetad1 = _kinematic_rates(robot, p1, pd1)
+    mean = jnp.concatenate([pd1, thetad1, p1, theta1, b])
+    # rows of d pd1 / dx and d p1 / dx, (d, nx)
+    eye = jnp.eye(d, dtype=dtype)
+    zeros_n = jnp.zeros((d, robot.n), dtype)
+    db = -jnp.where(have, 1.0, 0.0)[:, None] * eye
+    dpd1 = jnp.concatenate([eye, zeros_n, jnp.zeros((d, d), dtype), zeros_n, db * dt], axis=1)
+    dp1 = jnp.concatenate([eye * dt, zeros_n, eye, zeros_n, db * (0.5 * dt * dt)], axis=1)
+    v = p1[None, :] - robot.exit_points  # (n, d)
+    length = jnp.linalg.norm(v, axis=-1)
+    unit = v / length[:, None]
+    r = robot.winch_radius[:, None]
+    j_p = unit / r  # d theta / dp, (n, d)
+    j_v = (pd1[None, :] - unit * (unit @ pd1)[:, None]) / (length[:, None] * r)
+    dtheta1 = j_p @ dp1
+    dthetad1 = j_p @ dpd1 + j_v @ dp1
+    m = nx - 2 * k
+    rest = jnp.concatenate([jnp.zeros((m, 2 * k), dtype), jnp.eye(m, dtype=dtype)], axis=1)
+    F = jnp.concatenate([dpd1, dthetad1, dp1, dtheta1, rest], axis=0)
     return mean, F
 
 
@@ -206,9 +224,11 @@ def inertial_step(robot: Robot, opts: ObserverOptions, params: ObserverParams, s
         # the tracker did not join the encoders' update (too many rows): one of its own
         track = update_selection(up.mean, up.covariance, y[slices["position"]],
                                  tuple(range(k, k + d)), params.R_position)  # fmt: skip
-        up = track._replace(nis=up.nis + track.nis,
-                            log_likelihood=up.log_likelihood + track.log_likelihood)
-    up = up._replace(nis=up.nis + start.nis, log_likelihood=up.log_likelihood + start.log_likelihood)
+        up = track._replace(
+            nis=up.nis + track.nis, log_likelihood=up.log_likelihood + track.log_likelihood
+        )
+    up = up._replace(nis=up.nis + start.nis,
+                     log_likelihood=up.log_likelihood + start.log_likelihood)  # fmt: skip
     u, accel = accel_input(state.accel, a)
     mean, F = inertial_transition(robot, up.mean, u, params.dt)
     cov = predict_covariance(F, up.covariance, params.Q)
@@ -220,4 +240,3 @@ def inertial_step(robot: Robot, opts: ObserverOptions, params: ObserverParams, s
                    used)  # fmt: skip
     new = FilterState(mean, cov, tau if state.torque is not None else None, accel, rejected)
     return new, est, up.covariance, F
-

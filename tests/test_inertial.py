@@ -91,8 +91,8 @@ def test_inertial_filter_and_smoother_equal_a_textbook_kalman_filter(paper_robot
     opts = cd.ObserverOptions(sensors=("acceleration", "position"), motion="inertial")
     params = cd.default_params(robot, opts, DT, sensor_noise=NOISE)
     state = cd.filter_init(robot, opts, params, cd.rest_state(robot, p0))
-    sm = cd.smoother_run(robot, opts, params, state, thetas, taus, sensors=readings,
-                         covariances=False)  # fmt: skip
+    smoother = jax.jit(cd.smoother_run, static_argnums=1)
+    sm = smoother(robot, opts, params, state, thetas, taus, sensors=readings)
     run = sm.filtered
     sel, means, covs, smoothed = _textbook(robot, params, readings, p0, np.asarray(params.P0))
     got = np.asarray(run.means)[:, sel]
@@ -109,6 +109,24 @@ def test_inertial_filter_and_smoother_equal_a_textbook_kalman_filter(paper_robot
     # achieved 1.5e-6 rad (a hundredth of a count): the tracker's update moves them through
     # the linearised covariance, and the angles carry the dynamic model's small process noise
     np.testing.assert_allclose(means[1:, k + 3 : 2 * k], ik, atol=1e-5)
+
+
+def test_inertial_transition_jacobian_matches_jacfwd(paper_robot):
+    from jaxcdpr.inertial import inertial_transition
+
+    robot = paper_robot
+    x = cd.rest_state(robot, jnp.asarray(cd.PAPER_START) + 0.05)
+    x = jnp.concatenate([x.at[:3].set(jnp.array([0.3, -0.2, 0.1])), jnp.array([0.02, 0.0, -0.01])])
+    u = jnp.array([0.5, -0.4, 10.3])
+
+    @jax.jit
+    def both(x, inp):
+        ref = jax.jacfwd(lambda x_: inertial_transition(robot, x_, inp, DT)[0])(x)
+        return inertial_transition(robot, x, inp, DT)[1], ref
+
+    for inp in (u, jnp.full(3, jnp.nan)):
+        F, ref = both(x, inp)
+        np.testing.assert_allclose(F, ref, rtol=1e-12, atol=1e-15)  # achieved 2e-16
 
 
 def test_accel_input_holds_and_carries_half_a_sample():

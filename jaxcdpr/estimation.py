@@ -336,15 +336,6 @@ def estimate_log(
                 f"reading for {lost_time:g} s. Check the torque units and signs and the "
                 f"robot file, or widen the gate (--gate)."
             )
-        for j, (rejected, _) in enumerate(faults):  # the encoders lost: no drifting estimate
-            span = [e["t_end"] - e["t_start"] for e in rejected.events + [rejected.open or {
-                "t_end": 0.0, "t_start": 0.0}]]  # fmt: skip
-            if max(span) >= lost_time:
-                raise EstimationDivergedError(
-                    f"the {opts.name} observer lost encoder {enc[j] + 1}: the innovation gate "
-                    f"rejected its readings for {max(span):.3g} s although re-admitted every "
-                    f"{READMIT_TIME:g} s; the estimate would drift. {remedy(opts)}"
-                )
         angles = q[:, d:][:, list(enc)]
         stuck, stuck_tail = _stuck(log.thetas, angles, stuck_tail, stuck_rows, 3.0 * quantum)
         for j, (rejected, frozen) in enumerate(faults):
@@ -352,6 +343,17 @@ def estimate_log(
             rejected.feed(log.t, np.isfinite(reading) & ~used[:, j], reading - angles[:, j],
                           worst=lambda v: max(v, key=abs))  # fmt: skip
             frozen.feed(log.t, stuck[:, j], reading)
+        # encoders rejected for lost_time in spite of the re-admissions: with fewer than d
+        # left the encoders no longer locate the robot, and the estimate would drift
+        lost_enc = [enc[j] + 1 for j, (rejected, _) in enumerate(faults)
+                    if _longest(rejected) >= lost_time]  # fmt: skip
+        if lost_enc and len(enc) - len(lost_enc) < robot.d:
+            raise EstimationDivergedError(
+                f"the {opts.name} observer lost encoders {lost_enc}: the innovation gate "
+                f"rejected their readings for {lost_time:g} s or more although re-admitted "
+                f"every {READMIT_TIME:g} s, and the others cannot locate the robot; the "
+                f"estimate would drift. {remedy(opts)}"
+            )
         observed = np.all(np.isfinite(log.thetas), axis=1).astype(float)
         nis_all = np.concatenate([nis_tail, nis])
         obs_all = np.concatenate([obs_tail, observed])
@@ -385,6 +387,14 @@ def estimate_log(
                             nis_sum / max(nis_count, 1), opts, params, extra[-1].tolist(),
                             np.sqrt(vextra[-1]).tolist(),
                             tuple(s for s in opts.sensors if s in fused))  # fmt: skip
+
+
+def _longest(tracker: _Events) -> float:
+    """The longest event of a tracker so far, open or closed, s."""
+    spans = [e["t_end"] - e["t_start"] for e in tracker.events]
+    if tracker.open is not None:
+        spans.append(tracker.open["t_end"] - tracker.open["t_start"])
+    return max(spans, default=0.0)
 
 
 def remedy(opts: ObserverOptions) -> str:

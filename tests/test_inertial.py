@@ -296,3 +296,39 @@ def test_estimate_motion_inertial_from_the_command_line(tmp_path):
     assert main(["estimate", "--robot", str(robot), "--log", str(plain), "--out", str(bad),
                  "--motion", "inertial"]) == 2  # fmt: skip
     assert not bad.exists()
+
+
+def test_estimate_log_warns_with_a_hint_and_stops_when_the_encoders_are_lost(
+    paper_robot, friction_log
+):
+    """One encoder slipped for good (+40 counts from 0.05 s): rejected, re-admitted, warned
+    about with a hint, the run goes on (three encoders locate the robot); two gone wild (50-100
+    counts off at random): rejected in spite of the re-admissions, the others cannot locate the
+    robot: exit (EstimationDivergedError) instead of a drifting estimate."""
+    from jaxcdpr.estimation import EstimationDivergedError, estimate_log
+    from jaxcdpr.logs import Log
+
+    truth, _ = friction_log
+    t = np.asarray(truth.t)
+    quantum = 2 * np.pi / np.asarray(paper_robot.counts_per_rev)
+    opts = cd.ObserverOptions(gate=5.0)
+
+    def slipped(cols, noisy=False):
+        thetas = np.array(truth.theta_measured)
+        rng = np.random.default_rng(0)
+        for j in cols:
+            late = t >= 0.05
+            counts = rng.choice([-1, 1], late.sum()) * rng.uniform(50, 100, late.sum())
+            thetas[late, j] += (counts if noisy else 40) * quantum[j]
+        return [Log(t, thetas, np.asarray(truth.tau), (0, 1, 2, 3), DT, 2, {})]
+
+    report = estimate_log(paper_robot, slipped([1]), opts=opts)
+    rejected = [w for w in report.warnings if w["kind"] == "rejected" and w["encoder"] == 2]
+    assert rejected and "hint" in rejected[0] and "--estimate" in rejected[0]["hint"]
+    try:
+        report = estimate_log(paper_robot, slipped([1, 2], noisy=True), opts=opts,
+                              lost_time=0.4)  # fmt: skip
+    except EstimationDivergedError as err:
+        assert "lost encoders [2, 3]" in str(err)
+    else:
+        raise AssertionError(report.warnings)

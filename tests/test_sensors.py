@@ -315,6 +315,8 @@ def test_grad_wrt_tension_noise_is_finite_and_matches_central_differences(paper_
     T = 120
     opts = cd.ObserverOptions(sensors=("tension", "position"))
     base = cd.default_params(robot, opts, DT, sensor_noise=NOISE)
+    # the load cells' own noise (without default_params' model-error floor they matter more)
+    base = dataclasses.replace(base, R_tension=jnp.diag(jnp.asarray(NOISE.tension_sd) ** 2))
     cut = only(jax.tree.map(lambda v: v[:T], readings), opts.sensors)
     x0 = cd.rest_state(robot, truth.q[0, :3])
 
@@ -442,7 +444,8 @@ def test_tuning_sees_the_sensor_noise_leaves(paper_robot):
     params = cd.default_params(paper_robot, opts, DT, sensor_noise=NOISE)
     u = to_unconstrained(params)
     assert u.log_r_acceleration is None
-    np.testing.assert_allclose(u.log_r_tension, np.log(0.04) * np.ones(4), rtol=1e-15)
+    floor = model_error_variance(paper_robot, DT)["tension"]  # no augmentation
+    np.testing.assert_allclose(u.log_r_tension, np.log(0.04 + floor), rtol=1e-15)
     back = from_unconstrained(u._replace(log_r_tension=u.log_r_tension + 1.0), params)
     np.testing.assert_allclose(back.R_tension, np.e * params.R_tension, rtol=1e-14)
     np.testing.assert_allclose(back.R_position, params.R_position, rtol=1e-14)

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcdpr.filtering import _forward_pass, filter_init, filter_run
+from jaxcdpr.filtering import READMIT_TIME, _forward_pass, filter_init, filter_run
 from jaxcdpr.kinematics import forward_kinematics_solve
 from jaxcdpr.logs import LOG_SENSORS, EstimateWriter, Log
 from jaxcdpr.measurements import SensorReadings
@@ -54,6 +54,7 @@ __all__ = [
     "NIS_WINDOW",
     "NIS_FACTOR",
     "SLACK_THRESHOLD",
+    "remedy",
 ]
 
 #: Steps of the forward kinematics that locate the start (from ``robot.home``).
@@ -134,13 +135,18 @@ def _sensor_counts(opts: ObserverOptions, log: Log) -> tuple[np.ndarray, set]:
     return count, sampled
 
 
-def extra_columns(robot: Robot, estimate: str = "none") -> tuple[str, ...]:
+def extra_columns(robot: Robot, estimate: str = "none", motion: str = "dynamic") -> tuple[str, ...]:
     """Columns an estimate file has beyond SPEC's: ``nis``, then the augmented estimates and
     their standard deviations (``payload, sd_payload`` in kg, ``force_x .. sd_force_z`` in N,
     ``torque_bias_i`` in N m, ``dfriction_coulomb_i``, ``dfriction_viscous_i``: see
     :func:`jaxcdpr.options.augmentation_names`); ``estimate`` is an
-    :attr:`ObserverOptions.augment <jaxcdpr.options.ObserverOptions>`."""
+    :attr:`ObserverOptions.augment <jaxcdpr.options.ObserverOptions>`; with ``motion =
+    "inertial"`` the accelerometer biases ``accel_bias_x ..`` (m/s^2) instead."""
     names = augmentation_names(robot, estimate)
+    if motion == "inertial":
+        from jaxcdpr.inertial import bias_names
+
+        names = bias_names(robot)
     return ("nis", *names, *(f"sd_{n}" for n in names))
 
 
@@ -329,7 +335,7 @@ def estimate_log(
       EstimationDivergedError: at the first non-finite estimate, naming its time.
     """
     slack = [_Events("slack", merge_gap, cable=i + 1) for i in range(robot.n)]
-    inconsistent = _Events("inconsistent", merge_gap)
+    inconsistent = _Events("inconsistent", merge_gap, hint=remedy(opts))
     faults = []  # per encoder read: (_Events rejected, _Events stuck)
     stuck_tail = None
     blind = 0  # consecutive rows whose readings were all rejected
@@ -390,6 +396,17 @@ def estimate_log(
             rejected.feed(log.t, np.isfinite(reading) & ~used[:, j], reading - angles[:, j],
                           worst=lambda v: max(v, key=abs))  # fmt: skip
             frozen.feed(log.t, stuck[:, j], reading)
+        # encoders rejected for lost_time in spite of the re-admissions: with fewer than d
+        # left the encoders no longer locate the robot, and the estimate would drift
+        lost_enc = [enc[j] + 1 for j, (rejected, _) in enumerate(faults)
+                    if _longest(rejected) >= lost_time]  # fmt: skip
+        if lost_enc and len(enc) - len(lost_enc) < robot.d:
+            raise EstimationDivergedError(
+                f"the {opts.name} observer lost encoders {lost_enc}: the innovation gate "
+                f"rejected their readings for {lost_time:g} s or more although re-admitted "
+                f"every {READMIT_TIME:g} s, and the others cannot locate the robot; the "
+                f"estimate would drift. {remedy(opts)}"
+            )
         observed = np.all(np.isfinite(log.thetas), axis=1).astype(float)
         nis_all = np.concatenate([nis_tail, nis])
         obs_all = np.concatenate([obs_tail, observed])
@@ -410,11 +427,34 @@ def estimate_log(
         raise ValueError("estimate_log: the log has no samples")
     events = [e for tracker in slack for e in tracker.close()] + inconsistent.close()
     events += [e for pair in faults for tracker in pair for e in tracker.close()]
+    for e in events:  # an encoder re-admitted after READMIT_TIME: the model or its sensors
+        if e["kind"] == "rejected" and e["t_end"] - e["t_start"] >= READMIT_TIME - 1.5 * dt:
+            e["hint"] = f"re-admitted after {READMIT_TIME:g} s of rejections: {remedy(opts)}"
     events.sort(key=lambda e: e["t_start"])
     return EstimationReport(rows, t_last - t_first, dt, enc, events, min_tension,
                             nis_sum / max(nis_count, 1), opts, params, extra[-1].tolist(),
                             np.sqrt(vextra[-1]).tolist(),
                             tuple(s for s in opts.sensors if s in fused))  # fmt: skip
+
+
+def _longest(tracker: _Events) -> float:
+    """The longest event of a tracker so far, open or closed, s."""
+    spans = [e["t_end"] - e["t_start"] for e in tracker.events]
+    if tracker.open is not None:
+        spans.append(tracker.open["t_end"] - tracker.open["t_start"])
+    return max(spans, default=0.0)
+
+
+def remedy(opts: ObserverOptions) -> str:
+    """What a persistent contradiction between the sensors likely means and what to do (the
+    ``"hint"`` of :func:`estimate_log`'s warnings)."""
+    if opts.motion == "inertial":
+        return ("likely a calibration error (exit points, radii, the accelerometer's axes or "
+                "scale) or an accelerometer bias drifting faster than the default: check the "
+                "robot file and its [sensors], or run jaxcdpr identify")  # fmt: skip
+    return ("likely an unmodelled force or friction, or a calibration error: try --estimate "
+            "torque-bias, friction or force, --motion inertial (with an accelerometer), or "
+            "jaxcdpr identify")  # fmt: skip
 
 
 def _blind_run(read, used, carried: int, limit: int):
@@ -501,7 +541,7 @@ class _Monitor:
 
     def __init__(self, robot, opts, dt, slack_threshold, nis_window, nis_factor, merge_gap):
         self.slack = [_Events("slack", merge_gap, cable=i + 1) for i in range(robot.n)]
-        self.inconsistent = _Events("inconsistent", merge_gap)
+        self.inconsistent = _Events("inconsistent", merge_gap, hint=remedy(opts))
         self.opts, self.n_enc, self.factor = opts, len(opts.encoders), nis_factor
         self.threshold = slack_threshold
         self.window = max(1, int(round(nis_window / dt)))

@@ -52,6 +52,8 @@ __all__ = [
     "options_for",
     "SENSORS",
     "sensor_sizes",
+    "MOTIONS",
+    "model_error_variance",
 ]
 
 #: The formulations an observer may be built on, by name.
@@ -71,6 +73,9 @@ OBSERVER_NAMES = ("EKF-P", "EKF-UK")
 #: tensions, N), an accelerometer (the end-effector's specific force ``pdd - g``, m/s^2) and a
 #: position tracker (the end-effector's position, m). See :mod:`jaxcdpr.measurements`.
 SENSORS = ("tension", "acceleration", "position")
+#: What predicts the motion: the formulation under the torques, or the accelerometer
+#: (:mod:`jaxcdpr.inertial`).
+MOTIONS = ("dynamic", "inertial")
 
 # The SPEC's starting Q for the paper robot at dt = 1 ms, written as dimensionless design numbers
 # so that it carries over to any robot and sample time (see unmodelled_acceleration):
@@ -130,6 +135,10 @@ class ObserverOptions:
         Each needs its noise in ``ObserverParams`` (``R_tension``, ``R_acceleration``,
         ``R_position``; :func:`default_params` takes them from a
         :class:`~jaxcdpr.robot.SensorNoise`).
+      motion: ``"dynamic"`` (the formulation under the torques predicts the motion) or
+        ``"inertial"`` (the accelerometer drives the prediction of position and velocity, with
+        a bias state per axis at the end of the state; needs ``"acceleration"`` in
+        ``sensors``, no load cells and no augmentation: :mod:`jaxcdpr.inertial`).
     """
 
     formulation: str | Formulation = "penalty"
@@ -139,6 +148,7 @@ class ObserverOptions:
     augment: str = "none"
     gate: float | None = None
     sensors: tuple[str, ...] = ()
+    motion: str = "dynamic"
 
     def __post_init__(self):
         if not isinstance(self.formulation, Formulation) and self.formulation not in FORMULATIONS:
@@ -162,6 +172,17 @@ class ObserverOptions:
                 raise ValueError(f"encoders: expected distinct 0-based motors, got {enc}")
             object.__setattr__(self, "encoders", enc)
         object.__setattr__(self, "sensors", _canonical_sensors(self.sensors))
+        if self.motion not in MOTIONS:
+            raise ValueError(f"motion: expected one of {MOTIONS}, got {self.motion!r}")
+        if self.motion == "inertial" and (
+            "acceleration" not in self.sensors or "tension" in self.sensors
+            or self.augment != "none"
+        ):  # fmt: skip
+            raise ValueError(
+                f"motion='inertial': needs the accelerometer in sensors and takes neither load "
+                f"cells nor an augmentation (got sensors={self.sensors}, augment="
+                f"{self.augment!r}; jaxcdpr.inertial)"
+            )
 
     @property
     def model(self) -> Formulation:
@@ -300,8 +321,10 @@ def augmentation_units(robot: Robot, augment: str) -> tuple[str, ...]:
 
 
 def state_size(robot: Robot, opts: ObserverOptions) -> int:
-    """Size of the observer's state ``[qd; q; a]``: ``2 (d + n)`` plus the augmentation."""
-    return 2 * robot.num_coordinates + augmentation_size(robot, opts.augment)
+    """Size of the observer's state ``[qd; q; a]``: ``2 (d + n)`` plus the augmentation (plus
+    ``d`` accelerometer biases with ``motion="inertial"``)."""
+    inertial = robot.d if opts.motion == "inertial" else 0
+    return 2 * robot.num_coordinates + augmentation_size(robot, opts.augment) + inertial
 
 
 def length_quantum(robot: Robot) -> Array:
@@ -449,7 +472,9 @@ def default_params(
       sensor_noise: the standard deviations of the other sensors (a
         :class:`~jaxcdpr.robot.SensorNoise`, e.g. :func:`jaxcdpr.robot.load_sensor_noise`):
         ``R_tension``, ``R_acceleration``, ``R_position`` are their squares on the diagonal,
-        for the sensors in ``opts.sensors`` (the others stay ``None``).
+        for the sensors in ``opts.sensors`` (the others stay ``None``); without an
+        augmentation, plus :func:`model_error_variance` on the model-derived ones (load
+        cells, accelerometer).
 
     Raises:
       ValueError: a sensor of ``opts.sensors`` without its noise, naming the key (e.g.
@@ -475,11 +500,42 @@ def default_params(
     if P0.shape[0] == base and q_aug.shape[0]:
         P0 = jax.scipy.linalg.block_diag(P0, jnp.diag(p_aug))
     size = base + q_aug.shape[0]
+    if opts.motion == "inertial" and P0.shape == (size + robot.d,) * 2:
+        size += robot.d  # a whole inertial P0 (with the biases)
     if P0.shape != (size, size):
         raise ValueError(f"P0: expected ({base}, {base}) or ({size}, {size}), got {P0.shape}")
     Q = jnp.diag(jnp.concatenate([q, q_aug]))
     noise = _sensor_variances(robot, opts, sensor_noise, dtype)
+    if opts.augment == "none" and opts.motion == "dynamic":
+        # a model-derived reading measures the model's prediction: its variance about it
+        # includes the model's own error (docs/inertial.md, "A sensor never hurts")
+        for name, var in model_error_variance(robot, dt).items():
+            if f"R_{name}" in noise:
+                noise[f"R_{name}"] = noise[f"R_{name}"] + jnp.diag(var.astype(dtype))
+    if opts.motion == "inertial":  # Q and P0 from the accelerometer's noise (jaxcdpr.inertial)
+        from jaxcdpr.inertial import inertial_noise
+
+        Q, P0 = inertial_noise(robot, dt, noise["R_acceleration"], q_diag, P0)
     return ObserverParams(formulation, Q, jnp.diag(r), P0, dt, **noise)
+
+
+def model_error_variance(robot: Robot, dt) -> dict[str, Array]:
+    """The model's own error in what a model-derived sensor reads, per component:
+    ``{"acceleration": (d,) sigma_a^2`` ((m/s^2)^2, :func:`unmodelled_acceleration`, the
+    acceleration noise ``Q`` already assumes), ``"tension": (n,) (TORQUE_PRIOR_RATIO
+    holding_torques / r)^2`` (N^2, the torque error the ``"torque-bias"`` prior allows, at
+    the drum)``}``.
+
+    :func:`default_params` adds it to ``R_acceleration`` and ``R_tension`` of an observer
+    without an augmentation (nothing in its state can explain a model error, so a load cell
+    or an accelerometer read against the model must not pull the geometry the encoders
+    measure: with it, neither is worse than the encoders alone on the friction and clean
+    benchmarks, ``benchmarks/inertial.py``); an augmented observer models the error and gets
+    the sensors' own noise.
+    """
+    sigma_a = unmodelled_acceleration(robot, dt)
+    tension = TORQUE_PRIOR_RATIO * holding_torques(robot) / robot.winch_radius
+    return {"acceleration": jnp.full((robot.d,), 1.0) * sigma_a**2, "tension": tension**2}
 
 
 #: The ``SensorNoise`` field (robot file key under ``[sensors]``) of each sensor's noise.

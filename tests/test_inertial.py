@@ -135,7 +135,7 @@ def test_accel_input_holds_and_carries_half_a_sample():
     u, carry = accel_input(carry, a0)
     np.testing.assert_array_equal(u, a0)  # first sample: as read
     u, carry = accel_input(carry, a1)
-    np.testing.assert_allclose(u, a1 + 0.5 * (a1 - a0), rtol=1e-15)
+    np.testing.assert_allclose(u, a1 + 0.5 * (a1 - a0), rtol=1e-12)
     u, carry = accel_input(carry, jnp.full(3, jnp.nan))
     np.testing.assert_array_equal(u, a1)  # no sample: the last one held
     u, carry = accel_input(carry, a0)

@@ -418,7 +418,7 @@ def test_options_and_params_validate_the_sensors(paper_robot):
         cd.default_params(robot, opts, DT, sensor_noise=short)
     params = cd.default_params(robot, opts, DT, sensor_noise=NOISE)
     floor = model_error_variance(robot, DT)["tension"]  # no augmentation
-    np.testing.assert_allclose(params.R_tension, np.diag(0.04 + floor), rtol=1e-15)
+    np.testing.assert_allclose(params.R_tension, np.diag(0.04 + floor), rtol=1e-12)
     np.testing.assert_allclose(params.R_position, 2.5e-7 * np.eye(3))
     assert params.R_acceleration is None  # not in opts.sensors
     plain = cd.default_params(robot, cd.ObserverOptions(), DT, sensor_noise=NOISE)

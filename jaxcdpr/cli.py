@@ -302,6 +302,7 @@ def _sweep(args) -> int:
         progress=_progress,
         chunk_progress=_bar("sweep"),
         **motion,
+        **_tension_flags(args, robot),
     )
     low = f"-{args.spread:g}" if args.law == "symmetric" else "0"
     laws = {
@@ -546,6 +547,21 @@ def _identify(args) -> int:
     return 0
 
 
+def _tension_flags(args, robot) -> dict:
+    """``--t-min`` / ``--t-max`` for the planner (``plan_motion``'s keywords), checked against
+    the robot's own limits (a flag against the other limit from the file: exit 2)."""
+    from jaxcdpr.motion import tension_limits
+    from jaxcdpr.robot import paper_robot
+
+    override = ("--t-min", "--t-max")
+    try:
+        tension_limits(paper_robot() if robot is None else robot, args.t_min, args.t_max,
+                       override=override)  # fmt: skip
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    return dict(t_min=args.t_min, t_max=args.t_max, override=override)
+
+
 def _simulate(args) -> int:
     import jax
     import numpy as np
@@ -567,7 +583,7 @@ def _simulate(args) -> int:
                          f"Hz at --dt {args.dt:g} s, got {args.position_rate:g} Hz")  # fmt: skip
     _progress(f"planning {robot.name}: {start.tolist()} -> {end.tolist()} in {args.duration} s")
     plan = plan_motion(robot, start, end, args.duration, args.dt, hold=args.hold,
-                       t_min=args.t_min)  # fmt: skip
+                       **_tension_flags(args, robot))  # fmt: skip
     _progress("simulating the real system (projection model, RK4)")
     truth = jax.jit(simulate, static_argnames=("dt",))(robot, plan, dt=args.dt)
     lowest = float(np.min(np.asarray(truth.tensions)))
@@ -868,6 +884,13 @@ def _parser() -> argparse.ArgumentParser:
             help="the observer(s): EKF-P (penalty), EKF-UK (Udwadia-Kalaba)",
         )
 
+    def tension_flags(p):  # the planner's limits (SPEC section 3), over the robot file's
+        for flag, key in (("--t-min", "tension_min"), ("--t-max", "tension_max")):
+            p.add_argument(flag, type=NON_NEGATIVE, default=None, metavar="N",
+                           help=f"{'lowest' if key == 'tension_min' else 'highest'} planned "
+                           f"tension, N (default: the robot file's {key}, else derived from "
+                           "the weight)")  # fmt: skip
+
     def augment(p):
         p.add_argument(
             "--estimate",
@@ -925,6 +948,7 @@ def _parser() -> argparse.ArgumentParser:
     swp.add_argument("--dt", type=POSITIVE, default=None, help="sample time, s (1e-3)")
     swp.add_argument("--encoders", type=int, nargs="+", metavar="I",
                      help="motors (1-based) that carry an encoder; default all")  # fmt: skip
+    tension_flags(swp)
     augment(swp)
     swp.set_defaults(run=_sweep)
 
@@ -1003,7 +1027,7 @@ def _parser() -> argparse.ArgumentParser:
         metavar="I",
         help="motors (1-based) with an encoder; default all",
     )
-    sim.add_argument("--t-min", type=NON_NEGATIVE, default=5.0, help="lowest planned tension, N")
+    tension_flags(sim)
     sim.add_argument("--seed", type=int, default=0,
                      help="seed of the sensors' noise (robot file [sensors])")  # fmt: skip
     sim.add_argument("--position-rate", type=POSITIVE, default=100.0, metavar="HZ",

@@ -3,10 +3,15 @@
 A rest-to-rest straight line with a 5th-degree polynomial time law; inverse dynamics through
 the projection model; a closed-form tension distribution keeping every tension in
 ``[T_min, T_max]``; the feed-forward motor torques ``tau = Jm thetadd - r T``.
+
+The limits ``[T_min, T_max]`` come from the robot (its file's ``tension_min`` and
+``tension_max``, SPEC section 3) or, where it gives none, from its weight and number of cables
+(:func:`tension_limits`); a caller (the ``--t-min`` / ``--t-max`` flags) may override both.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -22,6 +27,11 @@ __all__ = [
     "Trajectory",
     "TorquePlan",
     "MotionInfeasibleError",
+    "TensionLimits",
+    "TENSION_MIN_SHARE",
+    "TENSION_MAX_WEIGHTS",
+    "STANDARD_GRAVITY",
+    "tension_limits",
     "quintic_line",
     "tension_distribution",
     "inverse_dynamics",
@@ -29,8 +39,87 @@ __all__ = [
 ]
 
 
+#: Default lowest tension: this fraction of the share of the weight one cable carries when
+#: all share it equally, ``T_min = 0.5 m |g| / n``. Large enough that every cable stays taut
+#: with a margin of the size of the tension errors a model error of tens of percent on the mass
+#: makes (they scale with the weight), small enough that it does not by itself shrink the
+#: wrench-feasible workspace (a floor of the order of the static tensions would).
+TENSION_MIN_SHARE = 0.5
+#: Default highest tension: this many times the weight, ``T_max = 10 m |g|``. The static
+#: tension of one cable reaches a few times the weight near the workspace's border and the
+#: motion's accelerations (up to about ``g``) add as much again, so the default refuses only
+#: what is near the border. With more than one redundant cable the closed form centres the
+#: tensions on ``(T_min + T_max) / 2``, about 5 weights: a preload that keeps every cable taut
+#: under the dynamic part. A real winch's rating belongs in the robot file (``tension_max``).
+TENSION_MAX_WEIGHTS = 10.0
+#: m/s^2: the weight of a robot without gravity in its plane (a horizontal planar robot) is
+#: taken at standard gravity, so its default limits still scale with its mass.
+STANDARD_GRAVITY = 9.80665
+
+
 class MotionInfeasibleError(ValueError):
     """The planned motion needs a cable tension outside ``[T_min, T_max]``."""
+
+
+class TensionLimits(NamedTuple):
+    """The planner's tension limits and where each came from (for messages).
+
+    Attributes:
+      low, high: ``T_min``, ``T_max``, N (``0 <= low < high``).
+      low_origin, high_origin: how each was set, in words (the robot file's key, the default
+        derived from the weight, or the caller's override, e.g. a command-line flag).
+    """
+
+    low: float
+    high: float
+    low_origin: str
+    high_origin: str
+
+
+def _weight(robot: Robot) -> float:
+    g = float(np.linalg.norm(np.asarray(robot.gravity, dtype=float)))
+    return float(np.asarray(robot.mass, dtype=float)) * (g if g > 0 else STANDARD_GRAVITY)
+
+
+def tension_limits(
+    robot: Robot, t_min: float | None = None, t_max: float | None = None, *,
+    override: tuple[str, str] = ("t_min", "t_max"),
+) -> TensionLimits:  # fmt: skip
+    """The planner's lowest and highest cable tension for ``robot``, N, with their origins.
+
+    In order of precedence: ``t_min`` / ``t_max`` (a caller's override, e.g. ``--t-min``);
+    the robot's ``tension_min`` / ``tension_max`` (its file's keys); the defaults derived from
+    its weight ``W = m |g|`` and its ``n`` cables, ``T_min = TENSION_MIN_SHARE W / n`` and
+    ``T_max = TENSION_MAX_WEIGHTS W`` (see those constants for why).
+
+    Args:
+      robot: one robot (not a batch).
+      t_min, t_max: overrides, N, or ``None``.
+      override: the names of the overrides in messages (e.g. ``("--t-min", "--t-max")``).
+
+    Raises:
+      ValueError: unless ``0 <= T_min < T_max``, both finite.
+    """
+    weight = _weight(robot)
+    low, low_origin = t_min, override[0]
+    if low is None:
+        low, low_origin = robot.tension_min, "the robot file's tension_min"
+    if low is None:
+        low = TENSION_MIN_SHARE * weight / robot.n
+        low_origin = f"the default {TENSION_MIN_SHARE:g} m g / n derived from the weight"
+    high, high_origin = t_max, override[1]
+    if high is None:
+        high, high_origin = robot.tension_max, "the robot file's tension_max"
+    if high is None:
+        high = TENSION_MAX_WEIGHTS * weight
+        high_origin = f"the default {TENSION_MAX_WEIGHTS:g} m g derived from the weight"
+    low, high = float(low), float(high)
+    if not (math.isfinite(low) and math.isfinite(high) and 0 <= low < high):
+        raise ValueError(
+            f"tension bounds: expected finite 0 <= T_min < T_max, got T_min = {low:g} N "
+            f"({low_origin}) and T_max = {high:g} N ({high_origin})"
+        )
+    return TensionLimits(low, high, low_origin, high_origin)
 
 
 class Trajectory(NamedTuple):
@@ -114,12 +203,17 @@ def tension_distribution(robot: Robot, p: Array, wrench: Array, t_min, t_max) ->
     return particular + 0.5 * (lo + hi) * null
 
 
-def inverse_dynamics(robot: Robot, traj: Trajectory, t_min=5.0, t_max=200.0) -> TorquePlan:
+def inverse_dynamics(robot: Robot, traj: Trajectory, t_min=None, t_max=None) -> TorquePlan:
     """Feed-forward torques for a trajectory through the projection model (jit-safe).
 
     ``Jm thetadd = tau + r T`` on each winch, so ``tau = Jm thetadd - r T`` with ``thetadd``
-    from the kinematics of the planned motion and ``T`` from :func:`tension_distribution`.
+    from the kinematics of the planned motion and ``T`` from :func:`tension_distribution`
+    within ``[t_min, t_max]`` (N; ``None``: the robot's, :func:`tension_limits`).
     """
+    if t_min is None or t_max is None:
+        limits = tension_limits(robot)
+        t_min = limits.low if t_min is None else t_min
+        t_max = limits.high if t_max is None else t_max
 
     def one(p, pd, pdd):
         wrench = robot.mass * (robot.gravity - pdd) + robot.external_force
@@ -145,17 +239,26 @@ def plan_motion(
     dt: float,
     *,
     hold: float = 0.0,
-    t_min: float = 5.0,
-    t_max: float = 200.0,
+    t_min: float | None = None,
+    t_max: float | None = None,
+    override: tuple[str, str] = ("t_min", "t_max"),
 ) -> TorquePlan:
     """Plan a quintic line and its feed-forward torques; refuse an infeasible motion.
 
+    Args:
+      robot: one robot; start, end: ``(d,)`` m; duration, dt, hold: s (:func:`quintic_line`).
+      t_min, t_max: tension limits overriding the robot's, N (``None``: the robot file's
+        ``tension_min`` / ``tension_max``, else the defaults from its weight; see
+        :func:`tension_limits`).
+      override: the names of ``t_min`` / ``t_max`` in messages (the CLI: its flags).
+
     Raises:
+      ValueError: limits not ``0 <= T_min < T_max``.
       MotionInfeasibleError: naming the first time at which a tension leaves
-        ``[t_min, t_max]`` (N), and the cable.
+        ``[T_min, T_max]`` (N), the cable, where the limits came from and how to change them.
     """
-    if not 0 <= t_min < t_max:
-        raise ValueError(f"tension bounds: expected 0 <= t_min < t_max, got {t_min}, {t_max}")
+    limits = tension_limits(robot, t_min, t_max, override=override)
+    t_min, t_max = limits.low, limits.high
     plan = inverse_dynamics(robot, quintic_line(start, end, duration, dt, hold), t_min, t_max)
     tensions = np.asarray(plan.tensions)
     tol = 1e-6 * max(1.0, t_max)
@@ -168,7 +271,9 @@ def plan_motion(
         raise MotionInfeasibleError(
             f"motion from {start_m} to {end_m} in {duration} s is not feasible: at "
             f"t = {float(plan.trajectory.t[k]):.3f} s cable {i + 1} needs a tension of "
-            f"{tensions[k, i]:.3g} N, outside [{t_min}, {t_max}] N (try a slower motion or "
-            f"an end point inside the workspace)"
+            f"{tensions[k, i]:.3g} N, outside [{t_min:.4g}, {t_max:.4g}] N (T_min from "
+            f"{limits.low_origin}, T_max from {limits.high_origin}; try a slower motion or an "
+            f"end point inside the workspace, or set the limits with tension_min / tension_max "
+            f"in the robot file or {override[0]} / {override[1]})"
         )
     return plan

@@ -230,11 +230,13 @@ class StudyResult(NamedTuple):
 
 
 def simulate_paper_motion(
-    robot: Robot, config: StudyConfig, start=PAPER_START, end=PAPER_END
+    robot: Robot, config: StudyConfig, start=PAPER_START, end=PAPER_END, **limits
 ) -> SimulationResult:
     """Plan the paper's motion (or ``start -> end`` on another robot), simulate the "real
-    system" (the caller refuses a slack cable with :func:`jaxcdpr.simulate.check_taut`)."""
-    plan = plan_motion(robot, start, end, config.duration, config.dt)
+    system" (the caller refuses a slack cable with :func:`jaxcdpr.simulate.check_taut`).
+    ``limits``: ``t_min``, ``t_max``, ``override`` of :func:`jaxcdpr.motion.plan_motion` (by
+    default the robot's tension limits: ``[5, 200]`` N for the paper's)."""
+    plan = plan_motion(robot, start, end, config.duration, config.dt, **limits)
     sim = jax.jit(simulate, static_argnames=("dt", "substeps"))
     return sim(robot, plan, dt=config.dt, substeps=config.substeps)
 

@@ -82,6 +82,9 @@ class Robot:
       friction_viscous: ``(n,)`` viscous friction of each winch, N m s/rad.
       friction_speed: ``(n,)`` speed ``omega_s`` of the smooth Coulomb law, rad/s.
       name: a label (static metadata).
+      tension_min, tension_max: the lowest and highest cable tension the motion planner keeps
+        (N, static metadata: a planner's setting, not swept); ``None``: derived from the
+        weight (:func:`jaxcdpr.motion.tension_limits`).
     """
 
     exit_points: Array
@@ -97,6 +100,8 @@ class Robot:
     friction_viscous: Array
     friction_speed: Array
     name: str = "robot"
+    tension_min: float | None = None
+    tension_max: float | None = None
 
     @property
     def n(self) -> int:
@@ -130,7 +135,7 @@ jax.tree_util.register_dataclass(
         "friction_viscous",
         "friction_speed",
     ],
-    meta_fields=["name"],
+    meta_fields=["name", "tension_min", "tension_max"],
 )
 
 
@@ -153,6 +158,8 @@ def make_robot(
     friction_viscous=0.0,
     friction_speed=FRICTION_SPEED,
     name: str = "robot",
+    tension_min: float | None = None,
+    tension_max: float | None = None,
 ) -> Robot:
     """Build and validate a :class:`Robot` from plain numbers.
 
@@ -171,6 +178,8 @@ def make_robot(
         N m and N m s/rad (:func:`winch_friction`); default none.
       friction_speed: scalar or ``(n,)``, positive: the smooth Coulomb law's speed, rad/s.
       name: a label.
+      tension_min, tension_max: the planner's tension limits, N (finite, ``0 <= tension_min
+        < tension_max`` where both are given); ``None``: derived from the weight.
 
     Raises:
       ValueError: with a message naming the offending argument and what was expected.
@@ -243,6 +252,7 @@ def make_robot(
             raise ValueError(f"{key}: expected non-negative friction, got {v.tolist()}")
     if np.any(speed <= 0):
         raise ValueError(f"friction_speed: expected positive speeds (rad/s), got {speed.tolist()}")
+    limits = _tension_limits(tension_min, tension_max)
     return Robot(
         exit_points=_float_array(a),
         winch_radius=_float_array(r),
@@ -257,7 +267,24 @@ def make_robot(
         friction_viscous=_float_array(viscous),
         friction_speed=_float_array(speed),
         name=name,
+        tension_min=limits[0],
+        tension_max=limits[1],
     )
+
+
+def _tension_limits(low, high) -> tuple[float | None, float | None]:
+    """``(tension_min, tension_max)`` as plain floats (static metadata), validated."""
+    out = []
+    for key, value in (("tension_min", low), ("tension_max", high)):
+        if value is not None:
+            value = float(value)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{key}: expected a finite tension >= 0 (N), got {value!r}")
+        out.append(value)
+    if out[0] is not None and out[1] is not None and not out[0] < out[1]:
+        raise ValueError(f"tension_max: expected more than tension_min = {out[0]!r} N, got "
+                         f"{out[1]!r}")  # fmt: skip
+    return out[0], out[1]
 
 
 def paper_robot() -> Robot:
@@ -265,7 +292,8 @@ def paper_robot() -> Robot:
 
     Frame ``l x w x h = 1.775 x 1.69 x 1.89`` m (``l`` along x), exit points at the upper
     vertices, ``m = 3`` kg, ``Jm = 5.12e-4`` kg m^2, ``r = 0.05`` m, 150 ppr encoders in 4x mode,
-    reading zero at the start of the paper's motion. The same robot ships as
+    reading zero at the start of the paper's motion, tensions planned within ``[5, 200]`` N
+    (SPEC section 2). The same robot ships as
     ``jaxcdpr/robots/paper_cspr.toml``.
     """
     length, width, height = 1.775, 1.69, 1.89
@@ -283,6 +311,8 @@ def paper_robot() -> Robot:
         home=PAPER_START,
         gravity=(0.0, 0.0, -9.81),
         name="paper-cspr",
+        tension_min=5.0,
+        tension_max=200.0,
     )
 
 
@@ -354,7 +384,7 @@ def scale_masses(robot: Robot, mass_scale, inertia_scale, *, keep_weight: bool =
 # --------------------------------------------------------------------------------------------
 # Robot description files (SPEC section 3).
 
-_TOP_KEYS = ("name", "gravity", "mass", "home", "cables", "sensors")
+_TOP_KEYS = ("name", "gravity", "mass", "home", "tension_min", "tension_max", "cables", "sensors")
 _CABLE_KEYS = (
     "exit_point",
     "winch_radius",
@@ -423,7 +453,9 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
 
     Args:
       data: the table: ``name`` (str, optional), ``gravity`` (optional, ``d`` numbers), ``mass``,
-        ``home`` (``d`` numbers, ``d`` = 2 or 3) and ``cables``, a list of at least ``d`` tables
+        ``home`` (``d`` numbers, ``d`` = 2 or 3), optionally ``tension_min`` and
+        ``tension_max`` (N, the planner's limits: finite, ``0 <= tension_min < tension_max``)
+        and ``cables``, a list of at least ``d`` tables
         with ``exit_point`` (``d`` numbers), ``winch_radius``, ``motor_inertia`` and optionally
         ``encoder_ppr``, ``encoder_mult`` (positive integers, default 150 and 4), ``l0``
         (a positive length overriding ``home`` for that cable), ``friction_coulomb`` (N m),
@@ -490,6 +522,12 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
     home = vector(home, "home", d)
     gravity = vector(data["gravity"], "gravity", d, "m/s^2") if "gravity" in data else None
     mass = number(data, "mass", "mass", "a positive number (kg)", lambda v: v > 0)
+    t_low = number(data, "tension_min", "tension_min", "a finite tension >= 0 (N)",
+                   lambda v: v >= 0, False)  # fmt: skip
+    t_high = number(data, "tension_max", "tension_max", "a finite tension > 0 (N)",
+                    lambda v: v > 0, False)  # fmt: skip
+    if t_low is not None and t_high is not None and not t_low < t_high:
+        fail("tension_max", f"expected more than tension_min = {t_low!r} N, got {t_high!r}")
     cables = data["cables"]
     if not (isinstance(cables, (list, tuple)) and all(isinstance(c, dict) for c in cables)):
         fail("cables", f"expected an array of [[cables]] tables, got {cables!r}")
@@ -562,6 +600,8 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
             friction_viscous=cols["friction_viscous"],
             friction_speed=cols["friction_speed"],
             name=name,
+            tension_min=t_low,
+            tension_max=t_high,
         )
     except ValueError as e:
         raise RobotFileError(f"{source}: {e}", source) from e
@@ -689,7 +729,8 @@ def robot_to_toml(
 
     Every cable gets its ``l0`` (so the lengths at zero reading survive a change of exit
     points or radii) and its ``friction_coulomb``, ``friction_viscous`` and
-    ``friction_speed``. Encoder counts per revolution ``N`` are written as ``encoder_ppr = N /
+    ``friction_speed``; the planner's ``tension_min`` / ``tension_max`` where the robot has
+    them. Encoder counts per revolution ``N`` are written as ``encoder_ppr = N /
     4`` in 4x mode where ``N`` is a multiple of 4, else as ``encoder_ppr = N`` and
     ``encoder_mult = 1``.
 
@@ -718,6 +759,10 @@ def robot_to_toml(
         f"mass = {_toml_float(robot.mass, 'mass')}  # kg",
         f"home = {_toml_list(robot.home, 'home')}  # m",
     ]
+    for key in ("tension_min", "tension_max"):
+        value = getattr(robot, key)
+        if value is not None:
+            lines.append(f"{key} = {_toml_float(value, key)}  # N, the planner's limit")
     counts = np.asarray(robot.counts_per_rev, dtype=float)
     for i in range(robot.n):
         key = f"cables[{i + 1}]"

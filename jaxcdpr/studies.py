@@ -75,10 +75,12 @@ def _robot_observers(robot: Robot, config: StudyConfig, names, dt, augment: str)
     return out
 
 
-def simulate_motion(robot: Robot, start, end, duration: float, dt: float, substeps: int = 10):
+def simulate_motion(robot: Robot, start, end, duration: float, dt: float, substeps: int = 10,
+                    **limits):  # fmt: skip
     """Plan a rest-to-rest line on ``robot`` (:func:`jaxcdpr.motion.plan_motion`), simulate the
-    "real system" (:func:`jaxcdpr.simulate.simulate`) and refuse a slack cable."""
-    plan = plan_motion(robot, start, end, duration, dt)
+    "real system" (:func:`jaxcdpr.simulate.simulate`) and refuse a slack cable. ``limits``:
+    ``t_min``, ``t_max`` (N), ``override`` of ``plan_motion`` (default: the robot's limits)."""
+    plan = plan_motion(robot, start, end, duration, dt, **limits)
     sim = jax.jit(simulate, static_argnames=("dt", "substeps"))
     truth = sim(robot, plan, dt=dt, substeps=substeps)
     check_taut(truth)
@@ -111,6 +113,9 @@ def sweep_study(
     duration: float | None = None,
     progress: Callable[[str], None] = lambda _: None,
     chunk_progress: Callable[[int, int], None] | None = None,
+    t_min: float | None = None,
+    t_max: float | None = None,
+    override: tuple[str, str] = ("t_min", "t_max"),
 ) -> dict:
     """Table 3 as a distribution: RMS statistics over ``draws`` perturbed observer models.
 
@@ -121,7 +126,8 @@ def sweep_study(
     from it (:func:`jaxcdpr.options.default_params`, or ``config.tuned``), and the filtered
     forward kinematics on the same readings under ``"FK"``. ``perturb`` is any of
     :data:`jaxcdpr.sweep.PERTURBATIONS` (``spread`` relative for the masses and radii, in m for
-    ``"exit-points"``).
+    ``"exit-points"``). ``t_min``, ``t_max`` (N) override the robot's tension limits for the
+    planner (:func:`jaxcdpr.motion.tension_limits`; ``override``: their names in messages).
 
     The nominal model runs in the same compiled program (as draw 0). With ``estimate``
     (``"payload"`` or ``"force"``) the plain observers run, and the same draws also run through
@@ -133,10 +139,11 @@ def sweep_study(
     start_time = time.perf_counter()
     config = StudyConfig() if config is None else config
     paper = robot is None
+    limits = dict(t_min=t_min, t_max=t_max, override=override)
     if paper:
         robot = paper_robot()
         progress("simulating the real system (projection model, RK4)")
-        truth = simulate_paper_motion(robot, config)
+        truth = simulate_paper_motion(robot, config, **limits)
         check_taut(truth)
         p_start = jnp.asarray(PAPER_START)
         taus = measured_torques(truth, config)
@@ -152,7 +159,8 @@ def sweep_study(
         duration = config.duration if duration is None else duration
         a, b = (np.round(np.asarray(x), 4).tolist() for x in (p_start, p_end))
         progress(f"planning {robot.name}: {a} -> {b} in {duration:g} s, simulating")
-        truth = simulate_motion(robot, p_start, p_end, duration, config.dt, config.substeps)
+        truth = simulate_motion(robot, p_start, p_end, duration, config.dt, config.substeps,
+                                **limits)  # fmt: skip
         taus = measured_torques(truth, config)
     models = _nominal_and_draws(robot, jax.random.PRNGKey(seed), draws, spread, law, perturb)
     devices = jax.devices()

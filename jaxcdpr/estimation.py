@@ -190,8 +190,9 @@ class _Events:
 # `filter_run` is compiled once per distinct chunk length (no padding): `iter_log` gives at most
 # two lengths, the full chunks and the last one.
 @functools.partial(jax.jit, static_argnames="opts")
-def _filter_chunk(robot, opts, params, state, thetas, taus, sensors):
-    return filter_run(robot, opts, params, state, thetas, taus, sensors=sensors)
+def _filter_chunk(robot, opts, params, state, thetas, taus, sensors, dts=None):
+    # dts: each row's interval to the next (a real controller's jittered log), Log.intervals
+    return filter_run(robot, opts, params, state, thetas, taus, sensors=sensors, dts=dts)
 
 
 @functools.partial(jax.jit, static_argnames=("iterations", "encoders"))
@@ -304,7 +305,8 @@ def estimate_log(
             quantum = np.asarray(encoder_quantum(robot))[list(enc)]
             stuck_tail = (np.zeros((0, len(enc))), np.zeros((0, len(enc))))
         state, run = _filter_chunk(robot, opts, params, state, jnp.asarray(log.thetas),
-                                   jnp.asarray(log.taus), _readings(opts, log))  # fmt: skip
+                                   jnp.asarray(log.taus), _readings(opts, log),
+                                   jnp.asarray(log.intervals()))  # fmt: skip
         extra_dof, sampled = _sensor_counts(opts, log)
         fused |= sampled
         means, variances = np.asarray(run.means), np.asarray(run.variances)
@@ -433,19 +435,22 @@ def _blocks(chunks: Iterable[Log], rows: int):
 
 def _join(parts) -> Log:
     first, a, _ = parts[0]
+    last, _, end = parts[-1]
     return Log(
         np.concatenate([log.t[i:j] for log, i, j in parts]),
         np.concatenate([log.thetas[i:j] for log, i, j in parts]),
         np.concatenate([log.taus[i:j] for log, i, j in parts]),
         first.encoders, first.dt, first.first_line + a,
         {s: np.concatenate([log.sensors[s][i:j] for log, i, j in parts]) for s in first.sensors},
+        float(last.t[end]) if end < len(last.t) else last.t_next,
     )  # fmt: skip
 
 
 def _tail(log: Log, rows: int) -> Log:
     # The log without its first ``rows`` rows.
     return Log(log.t[rows:], log.thetas[rows:], log.taus[rows:], log.encoders, log.dt,
-               log.first_line + rows, {s: v[rows:] for s, v in log.sensors.items()})  # fmt: skip
+               log.first_line + rows, {s: v[rows:] for s, v in log.sensors.items()},
+               log.t_next)  # fmt: skip
 
 
 class _Monitor:
@@ -494,15 +499,16 @@ class _Monitor:
 
 
 @functools.partial(jax.jit, static_argnames="opts")
-def _smooth_block(robot, opts, params, state, thetas, taus, sensors, terminal):
+def _smooth_block(robot, opts, params, state, thetas, taus, sensors, terminal, dts):
     # Forward pass of one block from its stored prior (recomputed, so nothing per step is kept
     # between the passes), then the RTS backward pass from the smoothed moments of the next
     # block's first row. The LAPACK factorisations of the backward pass depend on the forward
     # pass and on each other: they never run side by side.
     from jaxcdpr.smoothing import _dense_jacobians, _tensions, rts_backward
 
-    _, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors)
-    F = _dense_jacobians(lin, params.dt)
+    _, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
+                                dts=dts)  # fmt: skip
+    F = _dense_jacobians(lin, params.dt, dts)
     means, variances, first = rts_backward(lin.filtered_mean, lin.filtered_cov,
                                            lin.predicted_mean, lin.predicted_cov, F,
                                            terminal)  # fmt: skip
@@ -510,18 +516,19 @@ def _smooth_block(robot, opts, params, state, thetas, taus, sensors, terminal):
 
 
 @functools.partial(jax.jit, static_argnames="opts")
-def _forward_moments(robot, opts, params, state, thetas, taus, sensors):
-    state, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors)
+def _forward_moments(robot, opts, params, state, thetas, taus, sensors, dts):
+    state, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
+                                    dts=dts)  # fmt: skip
     return state, run.nis, lin
 
 
 @functools.partial(jax.jit, static_argnames=("opts", "lag", "rows"))
-def _lag_block(robot, opts, params, lin, taus, lag, rows):
+def _lag_block(robot, opts, params, lin, taus, dts, lag, rows):
     # Fixed-lag outputs of the first ``rows`` rows of a buffer of moments (all of it if the
-    # log ends there).
+    # log ends there); dts: the buffer's rows' intervals.
     from jaxcdpr.smoothing import _dense_jacobians, _tensions, fixed_lag_backward
 
-    F = _dense_jacobians(lin, params.dt)
+    F = _dense_jacobians(lin, params.dt, dts)
     means, variances = fixed_lag_backward(
         lin.filtered_mean, lin.filtered_cov, lin.predicted_mean, lin.predicted_cov, F, lag
     )
@@ -619,7 +626,8 @@ def smooth_log(
         for log in blocks:
             state, nis, lin = _forward_moments(robot, opts, params, state,
                                                jnp.asarray(log.thetas), jnp.asarray(log.taus),
-                                               _readings(opts, log))  # fmt: skip
+                                               _readings(opts, log),
+                                               jnp.asarray(log.intervals()))  # fmt: skip
             nis, lin = np.asarray(nis), jax.tree.map(np.asarray, lin)
             _check_finite(opts, log, lin.filtered_mean, np.diagonal(lin.filtered_cov, 0, 1, 2))
             monitor.innovations(log, nis)
@@ -647,7 +655,8 @@ def smooth_log(
                 priors.append(state)
                 # the filter alone, the program of estimate_log (compiled once for both)
                 state, run = _filter_chunk(robot, opts, params, state, jnp.asarray(log.thetas),
-                                           jnp.asarray(log.taus), _readings(opts, log))  # fmt: skip
+                                           jnp.asarray(log.taus), _readings(opts, log),
+                                           jnp.asarray(log.intervals()))  # fmt: skip
                 means, variances, nis = (np.asarray(a) for a in (run.means, run.variances,
                                                                  run.nis))  # fmt: skip
                 _check_finite(opts, log, means, variances)
@@ -675,10 +684,12 @@ def smooth_log(
             at, readings = 1 + n_enc + robot.n, {}
             for s, w in zip(stored, widths, strict=True):
                 readings[s], at = block[:, at : at + w], at + w
-            view = Log(block[:, 0], thetas, taus, enc, dt, first.first_line + start, readings)
+            t_next = float(data[end, 0]) if end < rows else math.nan
+            view = Log(block[:, 0], thetas, taus, enc, dt, first.first_line + start, readings,
+                       t_next)  # fmt: skip
             means, variances, tensions, nis, terminal = _smooth_block(
                 robot, opts, params, priors[b], jnp.asarray(thetas), jnp.asarray(taus),
-                _readings(opts, view), terminal,
+                _readings(opts, view), terminal, jnp.asarray(view.intervals()),
             )  # fmt: skip
             means, variances = np.asarray(means), np.asarray(variances)
             _check_finite(opts, view, means, variances)
@@ -716,7 +727,7 @@ def _drop(buffer, rows: int):
 def _emit_lag(robot, opts, params, buffer, steps, rows, write):
     log, nis, lin = buffer
     means, variances, tensions = _lag_block(robot, opts, params, lin, jnp.asarray(log.taus),
-                                            steps, rows)  # fmt: skip
+                                            jnp.asarray(log.intervals()), steps, rows)  # fmt: skip
     means, variances = np.asarray(means), np.asarray(variances)
     _check_finite(opts, log, means, variances)
     return write(log.t[:rows], means, variances, np.asarray(tensions), nis[:rows])

@@ -67,6 +67,7 @@ __all__ = [
     "filter_run",
     "Estimator",
     "run_from_rest",
+    "process_noise",
 ]
 
 
@@ -249,8 +250,30 @@ def _fused_update(robot, opts, params, prior: FilterState, theta, y, model) -> U
     return up._replace(nis=nis, log_likelihood=ll)
 
 
-def _step_parts(robot, opts, params, state, theta, tau, y=None):
+def process_noise(params: ObserverParams, dt=None) -> Array:
+    """The process noise of one step of length ``dt`` (s): ``Q dt / params.dt``.
+
+    ``params.Q`` is the noise of one nominal step ``params.dt``; a step ``m`` times as long (a
+    log row after a dropped one, jitter) gets ``m`` times as much, so a gap of ``m`` nominal
+    steps predicts with the noise of ``m`` of them. That is exact for the random walks (the
+    augmented entries, and any white-noise rate: their variance grows linearly with time) and
+    the first order for the velocity and position blocks, whose ``m`` steps would also couple
+    through the transition (a relative difference of ``O(dt)`` in those blocks, below the
+    margin of their defaults; ``tests/test_real_logs.py`` checks the estimates of a jittered
+    log against those of exact steps). ``dt=None``: ``params.Q`` itself (unchanged numbers).
+
+    Args:
+      params: the observer's parameters (``Q (nx, nx)``, ``dt ()`` the nominal step, s).
+      dt: ``()`` the step's actual length, s, or ``None``.
+    """
+    if dt is None:
+        return params.Q
+    return params.Q * (jnp.asarray(dt, params.Q.dtype) / params.dt)
+
+
+def _step_parts(robot, opts, params, state, theta, tau, y=None, dt=None):
     # The one filter step; also returns the transition's Jacobian (for the smoothers).
+    # dt: this row's interval to the next (None: params.dt), the prediction's length.
     idx = measurement_indices(robot, opts)
     theta = gate_readings(theta, state.mean, state.covariance, idx, params.R, opts.gate)
     if opts.sensors:
@@ -267,8 +290,8 @@ def _step_parts(robot, opts, params, state, theta, tau, y=None):
         up = _fused_update(robot, opts, params, state, theta, y, model)
     else:
         up = update_selection(state.mean, state.covariance, theta, idx, params.R)
-    step = transition(robot, opts, params, up.mean, tau)
-    cov = predict_covariance(step.jacobian, up.covariance, params.Q)
+    step = transition(robot, opts, params, up.mean, tau, dt)
+    cov = predict_covariance(step.jacobian, up.covariance, process_noise(params, dt))
     used = jnp.isfinite(theta).astype(cov.dtype)
     if opts.sensors:
         used = jnp.concatenate([used, jnp.isfinite(y).astype(cov.dtype)])
@@ -279,8 +302,8 @@ def _step_parts(robot, opts, params, state, theta, tau, y=None):
     return new, est, up.covariance, step.jacobian.accel_jacobian
 
 
-def _step(robot, opts, params, state, theta, tau, y=None):
-    return _step_parts(robot, opts, params, state, theta, tau, y)[:3]
+def _step(robot, opts, params, state, theta, tau, y=None, dt=None):
+    return _step_parts(robot, opts, params, state, theta, tau, y, dt)[:3]
 
 
 def filter_step(
@@ -291,6 +314,7 @@ def filter_step(
     theta: Array,
     tau: Array,
     sensors: SensorReadings | None = None,
+    dt: Array | float | None = None,
 ) -> tuple[FilterState, Estimate]:
     """One sample: update with ``theta`` (and ``sensors``), estimate, predict under ``tau``
     (eqs. 25-27).
@@ -303,6 +327,9 @@ def filter_step(
         (:class:`~jaxcdpr.measurements.SensorReadings`, NaN components missing), for the
         sensors of ``opts.sensors`` (a sensor not given: missing); they read under the
         previous sample's torques (``state.torque``).
+      dt: ``()`` the time to the next sample, s, over which ``tau`` is held (a real
+        controller's log: jitter, dropped rows); ``None``: the nominal ``params.dt``. The
+        prediction steps by it and its process noise is :func:`process_noise`.
 
     Returns:
       ``(state, estimate)``: the prior of the next sample and the :class:`Estimate` of this one.
@@ -314,7 +341,8 @@ def filter_step(
     theta = _readings(robot, opts, jnp.asarray(theta, dtype))
     y = stack_readings(robot, opts, sensors, dtype)
     state = _with_torque(robot, opts, state)
-    return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype), y)[:2]
+    dt = None if dt is None else jnp.asarray(dt, dtype)
+    return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype), y, dt)[:2]
 
 
 def filter_run(
@@ -326,6 +354,7 @@ def filter_run(
     taus: Array,
     *,
     sensors: SensorReadings | None = None,
+    dts: Array | None = None,
     checkpoint: bool = False,
     covariances: bool = False,
 ) -> tuple[FilterState, FilterRun]:
@@ -336,6 +365,9 @@ def filter_run(
       taus: ``(T, n)`` torques, N m.
       sensors: the other sensors' readings stacked over the run (``(T, n)``, ``(T, d)``;
         NaN: missing, so a sensor slower than the log is NaN between its samples).
+      dts: ``(T,)`` each sample's interval to the next, s (``t_{k+1} - t_k``; the last: to
+        the sample after the run), as :func:`filter_step`'s ``dt``; ``None``: every step
+        ``params.dt``.
       checkpoint: ``jax.checkpoint`` each step, so a reverse-mode gradient stores only the
         carried state per step (static).
       covariances: also return the filtered covariances ``(T, nx, nx)`` (static).
@@ -345,15 +377,17 @@ def filter_run(
       chunk of a log) and the stacked :class:`FilterRun`.
     """
     thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
+    dts = _intervals(dts, thetas, params)
 
-    def body(carry, inputs):
-        state, est, cov = _step(robot, opts, params, carry, *inputs)
+    def body(carry, xs):
+        inputs, dt = xs
+        state, est, cov = _step(robot, opts, params, carry, *inputs, dt=dt)
         # One row per step (one write into the stacked outputs, not five), split after.
         row = _pack(est)
         return state, (row, cov) if covariances else (row,)
 
     body = jax.checkpoint(body) if checkpoint else body
-    state, out = jax.lax.scan(body, state, inputs)
+    state, out = jax.lax.scan(body, state, (inputs, dts))
     run = FilterRun(*_unpack(out[0], state.mean.shape[-1], robot.n))
     return state, run._replace(covariances=out[1] if covariances else None)
 
@@ -367,6 +401,17 @@ def _run_inputs(robot, opts, params, state, thetas, taus, sensors):
     y = stack_readings(robot, opts, sensors, dtype, batch=thetas.shape[:1])
     inputs = (thetas, taus) if y is None else (thetas, taus, y)
     return thetas, taus, inputs, _with_torque(robot, opts, state)
+
+
+def _intervals(dts, thetas, params):
+    # The per-row intervals of a run, (T,) in the filter's dtype; None stays None.
+    if dts is None:
+        return None
+    dts = jnp.asarray(dts, params.R.dtype)
+    if dts.shape != thetas.shape[:1]:
+        raise ValueError(f"dts: expected one interval per sample, shape {thetas.shape[:1]}, "
+                         f"got {dts.shape}")  # fmt: skip
+    return dts
 
 
 def run_from_rest(
@@ -411,7 +456,8 @@ class _Linearisation(NamedTuple):
       predicted_mean, predicted_cov: ``x_{k+1|k}`` and ``P_{k+1|k}``, the prediction under
         ``tau_k`` (of the last row: the prior of the sample after the run).
       accel_jacobian: ``(T, k, nx)`` the transition's ``A_k`` (an
-        :class:`~jaxcdpr.ekf.EulerJacobian` at ``x_{k|k}``, with step ``params.dt``).
+        :class:`~jaxcdpr.ekf.EulerJacobian` at ``x_{k|k}``, with step ``params.dt`` or the
+        run's ``dts``).
     """
 
     filtered_mean: Array
@@ -421,19 +467,22 @@ class _Linearisation(NamedTuple):
     accel_jacobian: Array
 
 
-def _forward_pass(robot, opts, params, state, thetas, taus, *, sensors=None, checkpoint=False):
+def _forward_pass(robot, opts, params, state, thetas, taus, *, sensors=None, checkpoint=False,
+                  dts=None):  # fmt: skip
     """:func:`filter_run` (the same ``_step``) that also returns the :class:`_Linearisation`
-    of every step: ``(state, run, linearisation)``. ``thetas``, ``sensors`` as
+    of every step: ``(state, run, linearisation)``. ``thetas``, ``sensors``, ``dts`` as
     :func:`filter_run`."""
     thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
+    dts = _intervals(dts, thetas, params)
 
-    def body(carry, inputs):
-        state, est, cov, accel_jac = _step_parts(robot, opts, params, carry, *inputs)
+    def body(carry, xs):
+        inputs, dt = xs
+        state, est, cov, accel_jac = _step_parts(robot, opts, params, carry, *inputs, dt=dt)
         lin = _Linearisation(est.mean, cov, state.mean, state.covariance, accel_jac)
         return state, (est, lin)
 
     body = jax.checkpoint(body) if checkpoint else body
-    state, (est, lin) = jax.lax.scan(body, state, inputs)
+    state, (est, lin) = jax.lax.scan(body, state, (inputs, dts))
     return state, FilterRun(*est), lin
 
 
@@ -462,8 +511,8 @@ class Estimator:
                         sensor_slices(robot, opts).items()}  # fmt: skip
         self._ns = sum(sizes[name] for name in opts.sensors)
 
-        def step(state, theta, tau, *y):
-            state, est = _step(robot, opts, params, state, theta, tau, *y)[:2]
+        def step(state, theta, tau, *y, dt=None):
+            state, est = _step(robot, opts, params, state, theta, tau, *y, dt=dt)[:2]
             return state, _pack(est)
 
         self._step = jax.jit(step)
@@ -490,13 +539,15 @@ class Estimator:
                 y[sl] = value
         return (y,)
 
-    def update(self, theta, tau, sensors: SensorReadings | None = None) -> Estimate:
-        """Filter one sample (``theta``, ``sensors`` as :func:`filter_step`; NaN: missing);
-        returns the :class:`Estimate` of this sample as NumPy arrays and keeps the prior of
-        the next."""
+    def update(self, theta, tau, sensors: SensorReadings | None = None, dt=None) -> Estimate:
+        """Filter one sample (``theta``, ``sensors``, ``dt`` as :func:`filter_step`; NaN:
+        missing); returns the :class:`Estimate` of this sample as NumPy arrays and keeps the
+        prior of the next. ``dt``: the time to the next sample, s, if known (``None``: the
+        nominal ``params.dt``; giving it compiles a second program, once)."""
         theta = np.asarray(theta, self._dtype)
         if theta.shape[-1] != len(self._enc):
             theta = theta[self._enc] if theta.shape[-1] == self.robot.n else theta
         y = self._sensor_row(sensors)
-        self.state, row = self._step(self.state, theta, np.asarray(tau, self._dtype), *y)
+        dt = None if dt is None else np.asarray(dt, self._dtype)
+        self.state, row = self._step(self.state, theta, np.asarray(tau, self._dtype), *y, dt=dt)
         return _unpack(np.asarray(row), self._nx, self.robot.n)

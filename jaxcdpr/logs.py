@@ -1,12 +1,18 @@
 """Measurement logs and estimate files in CSV (SPEC section 3).
 
-A log has a header row, then one row per sample: ``t`` (s, uniform steps), the encoder
+A log has a header row, then one row per sample: ``t`` (s, increasing), the encoder
 readings of any subset of the motors as ``theta_i`` (rad) or ``count_i`` (integer counts), and
 ``tau_1 .. tau_n`` (N m), in any column order (``t`` usually first). Extra columns are ignored;
 a UTF-8 byte-order mark (Excel's "CSV UTF-8") is accepted. An empty or non-finite reading means
 "no measurement at that step"; an empty or non-finite torque is an error, and so is a finite
 but absurd number (an angle or torque above :data:`MAX_MAGNITUDE` in size). Logs are read in chunks
 (:func:`iter_log`), so a log of millions of rows is processed in bounded memory.
+
+The steps of ``t`` may vary, as a real controller's logger writes them (jitter of a
+non-real-time logger, dropped rows): the observer steps by each row's actual interval
+(:meth:`Log.intervals`), with the log's median step as its nominal one (:attr:`Log.dt`). A time
+that goes backwards or repeats, or a step more than :data:`MAX_STEP_FACTOR` times the median
+(a gap, or two logs concatenated), is refused naming the line.
 
 The other sensors have optional columns (:func:`sensor_columns`): ``tension_1 .. tension_n``
 (N, load cells), ``acc_x, acc_y[, acc_z]`` (m/s^2, an accelerometer's specific force) and
@@ -31,6 +37,7 @@ from jaxcdpr.robot import Robot, SensorNoise
 __all__ = [
     "LogFileError",
     "Log",
+    "MAX_STEP_FACTOR",
     "read_log",
     "iter_log",
     "log_columns",
@@ -59,6 +66,14 @@ _NO_SENSORS = types.MappingProxyType({})
 #: N m no cable winch's torque; a larger number is a corrupted cell, not a measurement.
 MAX_MAGNITUDE = 1e6
 
+#: Largest step of ``t`` a log may have, in multiples of its median step: four dropped rows
+#: in a row; a longer gap is a pause of the logger or two logs joined, which the observer's
+#: prediction over one step (the torque held throughout) would not model.
+MAX_STEP_FACTOR = 5.0
+#: Steps within this relative distance of the median are the median itself: the rounding of
+#: the times as a CSV writes them (``repr`` of ``k dt``), not jitter.
+STEP_ROUNDING = 1e-6
+
 
 class LogFileError(ValueError):
     """A log that cannot be used; the message names the file, the line or column, and why."""
@@ -72,11 +87,13 @@ class Log(NamedTuple):
       thetas: ``(T, n_e)`` encoder angles of the motors in ``encoders``, rad (NaN: missing).
       taus: ``(T, n)`` motor torques, N m.
       encoders: 0-based indices of the motors whose readings the log carries.
-      dt: the (uniform) sample time, s.
+      dt: the nominal sample time, s: the median step of the log (of its first chunk, for a
+        log longer than one), the observer's ``params.dt``.
       first_line: file line number of the chunk's first row (for messages).
       sensors: the other sensors whose columns the log has, by name (:data:`LOG_SENSORS`):
         ``(T, n)`` tensions (N), ``(T, d)`` specific forces (m/s^2) or positions (m), NaN
         where that sensor gave no sample.
+      t_next: the time of the row after the chunk, s (NaN: the log ends here, or unknown).
     """
 
     t: np.ndarray
@@ -86,6 +103,16 @@ class Log(NamedTuple):
     dt: float
     first_line: int
     sensors: Mapping[str, np.ndarray] = _NO_SENSORS
+    t_next: float = math.nan
+
+    def intervals(self) -> np.ndarray:
+        """``(T,)`` each row's interval to the next, ``h_k = t_{k+1} - t_k``, s: the time its
+        torques are held; the last row's to :attr:`t_next`, or :attr:`dt` where that is NaN.
+        Steps within :data:`STEP_ROUNDING` of ``dt`` are ``dt`` exactly (CSV rounding)."""
+        t = np.asarray(self.t, dtype=float)
+        last = self.t_next if math.isfinite(self.t_next) else t[-1] + self.dt
+        h = np.diff(np.append(t, last))
+        return np.where(np.abs(h - self.dt) <= STEP_ROUNDING * self.dt, self.dt, h)
 
 
 def sensor_columns(robot: Robot, sensor: str) -> list[str]:
@@ -207,6 +234,10 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
         the missing key (a column with every cell empty is then the same as none).
       robot_source: the robot file's name, for that message.
 
+    The chunks' :attr:`Log.dt` is the median step of the first chunk, against which every
+    step is checked (at most :data:`MAX_STEP_FACTOR` times it); each chunk knows the time of
+    the row after it (:attr:`Log.t_next`), so its last row's interval is known.
+
     Raises:
       LogFileError: on the first problem, naming the file, the line and the column.
     """
@@ -231,14 +262,29 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
         names = [h.strip() for h in header]
         scale = quantum[list(encoders)]
         t_prev, dt, line, rows, total = None, None, 1, [], 0
+        row_lines = []  # the file line of each row in rows
         n_enc, n = len(encoders), robot.n
         # per sensor column: (column, sensor, a sample is an error: the robot file's key)
         sensor_cells = [(col, sensor, f"sensors.{LOG_SENSORS[sensor]}" if noise is not None
                          and getattr(noise, LOG_SENSORS[sensor]) is None else None)
                         for sensor, cols in sensor_cols.items() for col in cols]  # fmt: skip
 
-        def chunk(first_line):
+        def chunk(first_line, t_next=math.nan):
+            nonlocal dt
             data = np.asarray(rows, dtype=float).reshape(len(rows), -1)
+            times = np.append(data[:, 0], t_next) if math.isfinite(t_next) else data[:, 0]
+            steps = np.diff(times)
+            if dt is None:
+                dt = float(np.median(steps))
+            big = np.flatnonzero(steps > MAX_STEP_FACTOR * dt * (1 + STEP_ROUNDING))
+            if big.size:
+                k = int(big[0])
+                raise LogFileError(
+                    f"{src}: line {row_lines[k + 1]}: column t: a step of {steps[k]:.6g} s "
+                    f"after {times[k]:.9g} s, more than {MAX_STEP_FACTOR:g} times the log's "
+                    f"median step of {dt:.6g} s (a gap in the log, or two logs joined; split "
+                    f"it there)"
+                )
             thetas = data[:, 1 : 1 + n_enc]
             if counts:
                 thetas = thetas * scale
@@ -247,7 +293,7 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
                 sensors[sensor] = data[:, at : at + len(cols)]
                 at += len(cols)
             return Log(data[:, 0], thetas, data[:, 1 + n_enc : 1 + n_enc + n], encoders, dt,
-                       first_line, types.MappingProxyType(sensors))  # fmt: skip
+                       first_line, types.MappingProxyType(sensors), float(t_next))  # fmt: skip
 
         first = 2
         for fields in reader:
@@ -258,16 +304,10 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
                 raise LogFileError(f"{src}: line {line}: expected {len(header)} fields (as the "
                                    f"header), got {len(fields)}")  # fmt: skip
             t = _number(src, line, "t", fields[t_col], required=True)
-            if t_prev is not None:
-                step = t - t_prev
-                if dt is None:
-                    if not step > 0:
-                        raise LogFileError(f"{src}: line {line}: column t: expected increasing "
-                                           f"times, got {t} after {t_prev}")  # fmt: skip
-                    dt = step
-                elif abs(step - dt) > 1e-6 * dt:
-                    raise LogFileError(f"{src}: line {line}: column t: expected uniform steps "
-                                       f"of {dt:.6g} s, got {step:.6g} s")  # fmt: skip
+            if t_prev is not None and not t > t_prev:
+                what = "repeats" if t == t_prev else "goes backwards"
+                raise LogFileError(f"{src}: line {line}: column t: expected increasing times, "
+                                   f"got {t} after {t_prev} (time {what})")  # fmt: skip
             t_prev = t
             row = [t]
             for col, q in zip(enc_cols, scale, strict=True):
@@ -291,10 +331,12 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
                     )
                 row.append(value if math.isfinite(value) else math.nan)
             rows.append(row)
+            row_lines.append(line)
             total += 1
-            if len(rows) == chunk_rows:
-                yield chunk(first)
-                rows, first = [], line + 1
+            if len(rows) == chunk_rows + 1:  # one row ahead: the chunk's last interval
+                last, last_line = rows.pop(), row_lines[-1]
+                yield chunk(first, last[0])
+                rows, row_lines, first = [last], [last_line], last_line
         if total < 2:
             raise LogFileError(f"{src}: expected at least 2 samples, got {total}")
         if rows:

@@ -103,13 +103,20 @@ def measurement_indices(robot: Robot, opts: ObserverOptions) -> tuple[int, ...]:
 
 
 def transition(
-    robot: Robot, opts: ObserverOptions, params: ObserverParams, x: Array, tau: Array
+    robot: Robot,
+    opts: ObserverOptions,
+    params: ObserverParams,
+    x: Array,
+    tau: Array,
+    dt: Array | float | None = None,
 ) -> Transition:
     """The observer model's step ``x_next = x + dt [qdd; qd; 0]``, its Jacobian and tensions.
 
     Args:
       robot: the observer's model of the robot.
       x: ``[qd; q; a]``; tau: ``(n,)`` torques acting over the step, N m.
+      dt: ``()`` the step's length, s (a log row's actual interval ``t_{k+1} - t_k``, the
+        torque held over it); ``None``: the nominal ``params.dt``.
     """
     base = 2 * robot.num_coordinates
     k = robot.num_coordinates
@@ -129,7 +136,7 @@ def transition(
         jac = jnp.concatenate([jac, d_da], axis=1)
     if opts.linearization == "approximate":  # eq. 21: the q columns are dropped
         jac = jac.at[:, k:base].set(0.0)
-    dt = params.dt
+    dt = params.dt if dt is None else jnp.asarray(dt, x.dtype)
     mean = jnp.concatenate([x[:base] + dt * join_state(qdd, qd), a])
     tensions = cable_tensions(model, q, qd, qdd, torque)
     return Transition(mean, EulerJacobian(jac, dt), tensions)

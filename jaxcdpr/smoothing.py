@@ -224,8 +224,11 @@ def fixed_lag_backward(
     return means, jnp.diagonal(covs, axis1=-2, axis2=-1)
 
 
-def _dense_jacobians(lin: _Linearisation, dt) -> EulerJacobian:
-    # the structured form (stacked): F P is then P + dt [[A P], [P_v], [0]], never dense
+def _dense_jacobians(lin: _Linearisation, dt, dts=None) -> EulerJacobian:
+    # the structured form (stacked): F P is then P + dt [[A P], [P_v], [0]], never dense;
+    # with per-row intervals dts (T,) each F_k has its own step
+    if dts is not None:
+        dt = jnp.asarray(dts, lin.accel_jacobian.dtype)[:, None, None]
     return EulerJacobian(lin.accel_jacobian, dt)
 
 
@@ -242,6 +245,7 @@ def smoother_run(
     taus: Array,
     *,
     sensors: SensorReadings | None = None,
+    dts: Array | None = None,
     lag: int | None = None,
     covariances: bool = False,
     terminal: tuple[Array, Array] | None = None,
@@ -258,6 +262,9 @@ def smoother_run(
       sensors: the other sensors' readings over the run (as
         :func:`jaxcdpr.filtering.filter_run`): they enter the forward pass; the backward pass
         needs only its moments and transition Jacobians.
+      dts: ``(T,)`` each sample's interval to the next, s (as
+        :func:`jaxcdpr.filtering.filter_run`); ``None``: ``params.dt``. The backward pass
+        uses each step's own transition.
       lag: ``None``: fixed-interval (row ``k`` from every reading of the run); an ``int`` ``L``
         (static, samples): fixed-lag, row ``k`` from the readings up to row ``k + L``.
       covariances: also return the full smoothed covariances (fixed-interval only; static).
@@ -268,8 +275,9 @@ def smoother_run(
       :class:`SmootherRun`.
     """
     taus = jnp.asarray(taus, params.R.dtype)
-    _, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors)
-    F = _dense_jacobians(lin, params.dt)
+    _, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
+                                dts=dts)  # fmt: skip
+    F = _dense_jacobians(lin, params.dt, dts)
     moments = (lin.filtered_mean, lin.filtered_cov, lin.predicted_mean, lin.predicted_cov, F)
     full = None
     if lag is None:

@@ -280,8 +280,12 @@ BAD_LOGS = [
         ROW.format(t=k * 1e-3) for k in range(3)), "mixes theta_i and count_i"),
     ("too few encoders", "t,theta_1,theta_2,tau_1,tau_2,tau_3,tau_4\n0,0,0,1,1,1,1\n"
      "0.001,0,0,1,1,1,1\n", "at least 3 encoder columns"),
-    ("non-uniform t", rows(l3="0.0025,0,0,0,0,-0.6,-0.6,-0.6,-0.6"), "line 4: column t: expected "
-     "uniform steps"),
+    # jitter and dropped rows are accepted (tests/test_real_logs.py); a gap beyond
+    # MAX_STEP_FACTOR median steps, or a repeated time, is not
+    ("gap in t", rows(l5="0.011,0,0,0,0,-0.6,-0.6,-0.6,-0.6"), "line 6: column t: a step of "
+     "0.008 s"),
+    ("repeated t", rows(l3="0.001,0,0,0,0,-0.6,-0.6,-0.6,-0.6"), "line 4: column t: expected "
+     "increasing times, got 0.001 after 0.001 (time repeats)"),
     ("decreasing t", rows(l2="-0.001,0,0,0,0,-0.6,-0.6,-0.6,-0.6"), "increasing"),
     ("empty torque", rows(l3="0.002,0,0,0,0,-0.6,,-0.6,-0.6"), "line 4: column tau_2"),
     ("nan torque", rows(l3="0.002,0,0,0,0,-0.6,-0.6,nan,-0.6"), "column tau_3: expected a finite"),

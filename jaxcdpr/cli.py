@@ -776,6 +776,8 @@ def _estimate(args) -> int:
             what = f"innovations inconsistent (windowed NIS up to {event['value']:.3g})"
         print(f"jaxcdpr: warning: {what}, t = {event['t_start']:.3f} .. {event['t_end']:.3f} s",
               file=sys.stderr)  # fmt: skip
+        if event.get("hint"):  # the likely cause and the remedy (estimation._REMEDY)
+            print(f"jaxcdpr:   hint: {event['hint']}", file=sys.stderr)
     empty = [s for s in sensors if s not in report.sensors]
     if empty:
         _progress(f"not fused (every cell empty): {described(empty)}")

@@ -147,30 +147,201 @@ def start_tolerance(robot: Robot, encoders: tuple[int, ...]) -> float:
 
 
 class _Events:
-    """Runs of a condition over time, tracked across chunks; runs closer than ``gap`` merge."""
+    """Runs of a condition over time, tracked across chunks; runs closer than ``gap`` merge.
 
-    def __init__(self, kind: str, gap: float, **fields):
-        self.kind, self.gap, self.fields = kind, gap, fields
+    ``finish``: applied to each event when it closes (e.g. :func:`_inconsistency_hint`, from
+    the sums of the ``evidence`` fed with its rows, kept under ``"_sums"`` until then)."""
+
+    def __init__(self, kind: str, gap: float, finish=None, **fields):
+        self.kind, self.gap, self.fields, self.finish = kind, gap, fields, finish
         self.events, self.open = [], None
 
-    def feed(self, t: np.ndarray, flag: np.ndarray, value: np.ndarray, worst=np.min) -> None:
+    def feed(self, t: np.ndarray, flag: np.ndarray, value: np.ndarray, worst=np.min,
+             evidence: dict | None = None) -> None:  # fmt: skip
         for k in np.flatnonzero(flag):
             tk, vk = float(t[k]), float(value[k])
             if self.open is not None and tk - self.open["t_end"] > self.gap:
-                self.events.append(self.open)
-                self.open = None
+                self._close_open()
             if self.open is None:
                 self.open = {"kind": self.kind, **self.fields, "t_start": tk, "t_end": tk,
                              "value": vk}  # fmt: skip
             else:
                 self.open["t_end"] = tk
                 self.open["value"] = float(worst([self.open["value"], vk]))
+            if evidence is not None:
+                sums = self.open.setdefault("_sums", {})
+                for key, v in evidence.items():
+                    sums[key] = sums.get(key, 0.0) + v[k]
+
+    def _close_open(self) -> None:
+        event = self.open
+        if self.finish is not None:
+            event = self.finish(event)
+        event.pop("_sums", None)
+        self.events.append(event)
+        self.open = None
 
     def close(self) -> list:
         if self.open is not None:
-            self.events.append(self.open)
-            self.open = None
+            self._close_open()
         return self.events
+
+
+_SLACK = (
+    "if cable {0} really went slack, plan with a higher tension_min (robot file) or "
+    "--t-min; if not, the model's tensions are off: check the mass and the torques' "
+    "units, or try --estimate payload or --estimate torque-bias"
+)
+_REJECTED = (
+    "isolated rejections are harmless (the gate kept the estimate); if they persist, "
+    "check encoder {0}'s counts per revolution (encoder_ppr, encoder_mult) and its "
+    "wiring, or widen the gate with --gate"
+)
+_STUCK = (
+    "check encoder {0}'s wiring and counter; with its cells left empty the observer "
+    "runs on the other encoders"
+)
+
+
+def _slack_events(robot: Robot, gap: float) -> list:
+    return [_Events("slack", gap, cable=i + 1, hint=_SLACK.format(i + 1)) for i in range(robot.n)]
+
+
+# --- Hints: what an inconsistency likely means, and the remedy the library has -------------
+#: A sensor sampled on only some rows (a tracker at 100 Hz in a 1 kHz log) carries an
+#: inconsistency when the mean NIS of its rows exceeds that of the other rows by more than
+#: this many per degree of freedom it adds (a consistent sensor adds 1 per degree of freedom,
+#: whatever the encoders' own NIS: the difference of the two means removes theirs).
+HINT_SHARE = 2.0
+#: A persistent pattern in a sensor's residuals (reading minus estimate, in standard deviations
+#: of its noise, averaged over the event): a mean above this is an offset, not noise.
+HINT_OFFSET = 0.5
+
+_REMEDY = {
+    "position": (
+        "the position tracker disagrees with where the encoders and the robot file's "
+        "geometry put the end-effector ({evidence}): likely a calibration error of "
+        "the exit points or cable lengths; estimate it with --estimate cable-length, "
+        "or fit the geometry with `jaxcdpr identify --what exit-points`"
+    ),
+    "tension": (
+        "the load cells disagree with the tensions the model predicts under the "
+        "logged torques ({evidence}): likely a torque error (an offset, or winch "
+        "friction the robot file lacks); try --estimate torque-bias or --estimate "
+        "friction, or `jaxcdpr identify --what friction`"
+    ),
+    "acceleration": (
+        "the accelerometer disagrees with the model's acceleration ({evidence}): "
+        "likely a mass or external-force error (or the sensor's axes or units); "
+        "try --estimate payload or --estimate force, or `jaxcdpr identify --what "
+        "mass`"
+    ),
+    "encoders": (
+        "the encoders' residuals show {evidence}: the logged torques do not move "
+        "the model as the winches moved, likely a torque error ({which}); try "
+        "--estimate torque-bias or --estimate friction, or `jaxcdpr identify --what "
+        "friction`"
+    ),
+    "noise": (
+        "no pattern points to one cause ({evidence}): the innovations are larger than "
+        "the noise the observer assumes; tune Q and R on this log (`jaxcdpr tune "
+        "--robot ROBOT.toml --log LOG.csv --save P.json`, then --params P.json)"
+    ),
+}
+_SENSOR_DOF_NAME = {"position": "axis", "tension": "cable", "acceleration": "axis"}
+
+
+def _evidence(robot, opts, params, log, nis, means, tensions=None, previous=None) -> dict:
+    """Per row of a chunk, the numbers a hint is made of (summed over an event's rows):
+    ``nis`` and a count; per sensor of ``opts.sensors`` its rows (``n_<s>``) and their NIS;
+    the encoders' residuals ``theta - theta_est`` in standard deviations of ``R`` (their sum,
+    and their sum times the sign of the winch speed: friction follows it); with load cells and
+    ``tensions`` (the estimate's, row by row; ``previous``: the row before the chunk), their
+    residuals against the previous row's estimated tension (they read under its torques)."""
+    rows = len(log.t)
+    k, d = robot.num_coordinates, robot.d
+    enc = list(opts.encoders)
+    ev = {"nis": nis, "one": np.ones(rows)}
+    for s in opts.sensors:
+        has = (np.any(np.isfinite(log.sensors[s]), axis=1) if s in log.sensors
+               else np.zeros(rows, bool))  # fmt: skip
+        ev[f"n_{s}"], ev[f"nis_{s}"] = has.astype(float), nis * has
+    sd = np.sqrt(np.diagonal(np.asarray(params.R)))
+    r = (log.thetas - means[:, k + d : 2 * k][:, enc]) / sd
+    ok = np.isfinite(r)
+    r = np.where(ok, r, 0.0)
+    ev["enc_n"], ev["enc_r"] = ok.astype(float), r
+    ev["enc_rs"] = r * np.sign(means[:, d:k][:, enc])
+    if "tension" in opts.sensors and "tension" in log.sensors and tensions is not None:
+        before = tensions[:1] if previous is None else previous[None]
+        model = np.concatenate([before, tensions[:-1]])
+        e = (log.sensors["tension"] - model) / np.sqrt(np.diagonal(np.asarray(params.R_tension)))
+        ok = np.isfinite(e)
+        ev["lc_n"], ev["lc_e"] = ok.astype(float), np.where(ok, e, 0.0)
+    return ev
+
+
+def _inconsistency_hint(event: dict, robot: Robot) -> dict:
+    """The likely cause of an ``"inconsistent"`` event and the library's remedy, from the
+    sums of :func:`_evidence` over its rows, as ``event["hint"]`` (and ``"suspect"``: the
+    sensor blamed, ``"encoders"`` or ``"noise"``). In order:
+
+    1. a sensor sampled on some of the rows whose rows' NIS exceed the others' by more than
+       :data:`HINT_SHARE` per degree of freedom (a tracker against a mis-calibrated
+       geometry);
+    2. load cells whose residual has a mean above :data:`HINT_OFFSET` standard deviations on
+       some cable (a torque error: an offset or friction);
+    3. encoders whose residual has such a mean, or such a mean once multiplied by the sign of
+       the winch speed (friction follows the speed's sign, an offset does not);
+    4. none of those: the noise levels (tuning).
+    """
+    sums = event.get("_sums")
+    if not sums:
+        return event
+    n_enc = max(1, len(np.atleast_1d(sums["enc_n"])))
+    best = None
+    for key in sums:
+        if not key.startswith("n_"):
+            continue
+        s = key[2:]
+        with_rows, rows = float(sums[key]), float(sums["one"])
+        if with_rows < 1 or rows - with_rows < 1:
+            continue
+        dof = robot.n if s == "tension" else robot.d
+        mean_with = float(sums[f"nis_{s}"]) / with_rows
+        mean_without = (float(sums["nis"]) - float(sums[f"nis_{s}"])) / (rows - with_rows)
+        share, base = (mean_with - mean_without) / dof, mean_without / n_enc
+        if share > HINT_SHARE and (best is None or share > best[1]):
+            best = (s, share, base)
+    if best is not None:
+        s, share, base = best
+        evidence = (f"its rows' NIS exceed the others' by {share:.3g} per "
+                    f"{_SENSOR_DOF_NAME[s]}, the encoders' {base:.3g} per encoder")  # fmt: skip
+        return {**event, "suspect": s, "hint": _REMEDY[s].format(evidence=evidence)}
+    if "lc_n" in sums:
+        mean = np.asarray(sums["lc_e"]) / np.maximum(np.asarray(sums["lc_n"]), 1)
+        i = int(np.argmax(np.abs(mean)))
+        if abs(mean[i]) > HINT_OFFSET:
+            evidence = f"cable {i + 1} reads {mean[i]:+.3g} sd off the model on average"
+            return {**event, "suspect": "tension",
+                    "hint": _REMEDY["tension"].format(evidence=evidence)}  # fmt: skip
+    count = np.maximum(np.asarray(sums["enc_n"]), 1)
+    offset = np.asarray(sums["enc_r"]) / count
+    signed = np.asarray(sums["enc_rs"]) / count
+    i, j = int(np.argmax(np.abs(offset))), int(np.argmax(np.abs(signed)))
+    if max(abs(offset[i]), abs(signed[j])) > HINT_OFFSET:
+        if abs(signed[j]) > abs(offset[i]):
+            evidence = (f"a pattern following the winch speed's sign ({signed[j]:+.3g} sd on "
+                        f"encoder {j + 1})")  # fmt: skip
+            which = "likely friction the robot file lacks"
+        else:
+            evidence = f"a persistent offset ({offset[i]:+.3g} sd on encoder {i + 1})"
+            which = "likely a torque offset"
+        return {**event, "suspect": "encoders",
+                "hint": _REMEDY["encoders"].format(evidence=evidence, which=which)}  # fmt: skip
+    evidence = (f"no sensor's rows stand out, the encoders' mean residual at most "
+                f"{max(abs(offset[i]), abs(signed[j])):.2g} sd")  # fmt: skip
+    return {**event, "suspect": "noise", "hint": _REMEDY["noise"].format(evidence=evidence)}
 
 
 # One XLA program per chunk, the filter, and nothing beside it. Two LAPACK kernels side by side
@@ -276,8 +447,10 @@ def estimate_log(
       StartNotLocatedError: the first complete reading fits no position (naming its line).
       EstimationDivergedError: at the first non-finite estimate, naming its time.
     """
-    slack = [_Events("slack", merge_gap, cable=i + 1) for i in range(robot.n)]
-    inconsistent = _Events("inconsistent", merge_gap)
+    slack = _slack_events(robot, merge_gap)
+    inconsistent = _Events("inconsistent", merge_gap,
+                           functools.partial(_inconsistency_hint, robot=robot))  # fmt: skip
+    last_tension = None  # the previous chunk's last estimated tensions (the hints' evidence)
     faults = []  # per encoder read: (_Events rejected, _Events stuck)
     stuck_tail = None
     blind = 0  # consecutive rows whose readings were all rejected
@@ -299,8 +472,9 @@ def estimate_log(
             t_first = float(log.t[0])
             window = max(1, int(round(nis_window / dt)))
             nis_tail, obs_tail, dof_tail = np.zeros(0), np.zeros(0), np.zeros(0)
-            faults = [(_Events("rejected", merge_gap, encoder=i + 1),
-                       _Events("stuck", merge_gap, encoder=i + 1)) for i in enc]  # fmt: skip
+            faults = [(_Events("rejected", merge_gap, encoder=i + 1, hint=_REJECTED.format(i + 1)),
+                       _Events("stuck", merge_gap, encoder=i + 1, hint=_STUCK.format(i + 1)))
+                      for i in enc]  # fmt: skip
             stuck_rows = max(2, int(round(stuck_time / dt)))
             quantum = np.asarray(encoder_quantum(robot))[list(enc)]
             stuck_tail = (np.zeros((0, len(enc))), np.zeros((0, len(enc))))
@@ -350,7 +524,9 @@ def estimate_log(
         mean_nis = np.where(n_obs >= window / 2, total / np.maximum(n_obs, 1), 0.0)
         flag = (n_obs >= window / 2) & (total > nis_factor * dofs)
         mean_nis, flag = mean_nis[len(nis_tail) :], flag[len(nis_tail) :]
-        inconsistent.feed(log.t, flag, mean_nis, worst=np.max)
+        evidence = _evidence(robot, opts, params, log, nis, means, tensions, last_tension)
+        inconsistent.feed(log.t, flag, mean_nis, worst=np.max, evidence=evidence)
+        last_tension = tensions[-1]
         keep = len(nis_all) - (window - 1)
         nis_tail, obs_tail, dof_tail = nis_all[keep:], obs_all[keep:], dof_all[keep:]
         nis_sum += float(np.sum(nis * observed))
@@ -457,8 +633,10 @@ class _Monitor:
     """The warnings and summaries of :func:`estimate_log`, fed in time order (smoothing)."""
 
     def __init__(self, robot, opts, dt, slack_threshold, nis_window, nis_factor, merge_gap):
-        self.slack = [_Events("slack", merge_gap, cable=i + 1) for i in range(robot.n)]
-        self.inconsistent = _Events("inconsistent", merge_gap)
+        self.slack = _slack_events(robot, merge_gap)
+        self.robot, self.params, self.last_tension = robot, None, None
+        hint = functools.partial(_inconsistency_hint, robot=robot)
+        self.inconsistent = _Events("inconsistent", merge_gap, hint)
         self.opts, self.n_enc, self.factor = opts, len(opts.encoders), nis_factor
         self.threshold = slack_threshold
         self.window = max(1, int(round(nis_window / dt)))
@@ -466,7 +644,8 @@ class _Monitor:
         self.nis_sum, self.nis_count, self.min_tension = 0.0, 0, math.inf
         self.fused = set()
 
-    def innovations(self, log: Log, nis) -> None:
+    def innovations(self, log: Log, nis, means=None, tensions=None) -> None:
+        # means, tensions: the filtered estimates of these rows, the hints' evidence
         observed = np.all(np.isfinite(log.thetas), axis=1).astype(float)
         extra_dof, sampled = _sensor_counts(self.opts, log)
         self.fused |= sampled
@@ -480,7 +659,13 @@ class _Monitor:
         mean_nis = np.where(n_obs >= self.window / 2, total / np.maximum(n_obs, 1), 0.0)
         flag = (n_obs >= self.window / 2) & (total > self.factor * dofs)
         start = len(self.nis_tail)
-        self.inconsistent.feed(log.t, flag[start:], mean_nis[start:], worst=np.max)
+        evidence = None
+        if means is not None and self.params is not None:
+            evidence = _evidence(self.robot, self.opts, self.params, log, nis, means, tensions,
+                                 self.last_tension)  # fmt: skip
+            self.last_tension = None if tensions is None else tensions[-1]
+        self.inconsistent.feed(log.t, flag[start:], mean_nis[start:], worst=np.max,
+                               evidence=evidence)  # fmt: skip
         keep = len(nis_all) - (self.window - 1)
         self.nis_tail, self.obs_tail = nis_all[keep:], obs_all[keep:]
         self.dof_tail = dof_all[keep:]
@@ -605,6 +790,7 @@ def smooth_log(
         params = default_params(robot, opts, dt, sensor_noise=sensor_noise)
     state = filter_init(robot, opts, params, rest_state(robot, locate_start(robot, first)))
     monitor = _Monitor(robot, opts, dt, slack_threshold, nis_window, nis_factor, merge_gap)
+    monitor.params = params
     blocks = itertools.chain([first], blocks)
     report = functools.partial(_smooth_report, robot, opts, params, enc, monitor, first)
     d = robot.d
@@ -630,7 +816,7 @@ def smooth_log(
                                                jnp.asarray(log.intervals()))  # fmt: skip
             nis, lin = np.asarray(nis), jax.tree.map(np.asarray, lin)
             _check_finite(opts, log, lin.filtered_mean, np.diagonal(lin.filtered_cov, 0, 1, 2))
-            monitor.innovations(log, nis)
+            monitor.innovations(log, nis, lin.filtered_mean)
             item = (log, nis, lin)
             buffer = item if buffer is None else _concat(buffer, item)
             while len(buffer[0].t) >= block_rows + steps:
@@ -660,7 +846,7 @@ def smooth_log(
                 means, variances, nis = (np.asarray(a) for a in (run.means, run.variances,
                                                                  run.nis))  # fmt: skip
                 _check_finite(opts, log, means, variances)
-                monitor.innovations(log, nis)
+                monitor.innovations(log, nis, means, np.asarray(run.tensions))
                 readings = [log.sensors[s] for s in stored]
                 np.column_stack([log.t, log.thetas, log.taus, *readings]).astype(
                     np.float64).tofile(rows_file)  # fmt: skip

@@ -190,17 +190,25 @@ def inertial_tensions(robot: Robot, x: Array, pdd: Array, tau: Array) -> Array:
 
 
 def inertial_step(robot: Robot, opts: ObserverOptions, params: ObserverParams, state, theta,
-                  tau, y):  # fmt: skip
+                  tau, y, dt=None):  # fmt: skip
     """The filter step of ``motion="inertial"`` (called by :func:`jaxcdpr.filtering.filter_step`
     and the runs; same inputs and outputs as the dynamic step).
 
     Update with the encoders (and the tracker), gated as the dynamic observer's
     (:func:`jaxcdpr.filtering._encoder_update`: the prior here comes from the accelerometer,
     not from the model); on the first accelerometer sample the rest update of the bias; then
-    predict with :func:`inertial_transition`. ``Estimate.tensions``: :func:`inertial_tensions`
+    predict with :func:`inertial_transition` over ``dt`` (this row's interval to the next, s;
+    ``None``: ``params.dt``), ``Q`` scaled with it as the dynamic step's
+    (:func:`jaxcdpr.filtering.process_noise`). ``Estimate.tensions``: :func:`inertial_tensions`
     with the acceleration of the coming interval, ``u - b + g``, under ``tau_k``.
     """
-    from jaxcdpr.filtering import Estimate, FilterState, _encoder_update, _update_plan
+    from jaxcdpr.filtering import (
+        Estimate,
+        FilterState,
+        _encoder_update,
+        _update_plan,
+        process_noise,
+    )
     from jaxcdpr.measurements import sensor_slices
 
     d, k = robot.d, robot.num_coordinates
@@ -230,8 +238,8 @@ def inertial_step(robot: Robot, opts: ObserverOptions, params: ObserverParams, s
     up = up._replace(nis=up.nis + start.nis,
                      log_likelihood=up.log_likelihood + start.log_likelihood)  # fmt: skip
     u, accel = accel_input(state.accel, a)
-    mean, F = inertial_transition(robot, up.mean, u, params.dt)
-    cov = predict_covariance(F, up.covariance, params.Q)
+    mean, F = inertial_transition(robot, up.mean, u, params.dt if dt is None else dt)
+    cov = predict_covariance(F, up.covariance, process_noise(params, dt))
     b = up.mean[2 * k :]
     pdd = jnp.where(jnp.isfinite(u), u - b + robot.gravity, 0.0)
     tensions = inertial_tensions(robot, up.mean, pdd, tau)

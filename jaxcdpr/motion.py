@@ -10,11 +10,16 @@ centre of mass plus a rotation about a fixed world axis with the same time law
 realising it within the limits for any redundancy (:func:`distribute_tensions`), winch
 references from the pose's inverse kinematics. :func:`plan_motion` picks the path statically
 from ``robot.rigid``.
+
+The limits ``[T_min, T_max]`` come from the robot (its file's ``tension_min`` and
+``tension_max``, SPEC section 3) or, where it gives none, from its weight and number of cables
+(:func:`tension_limits`); a caller (the ``--t-min`` / ``--t-max`` flags) may override both.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -41,6 +46,11 @@ __all__ = [
     "PoseTrajectory",
     "TorquePlan",
     "MotionInfeasibleError",
+    "TensionLimits",
+    "TENSION_MIN_SHARE",
+    "TENSION_MAX_WEIGHTS",
+    "STANDARD_GRAVITY",
+    "tension_limits",
     "quintic_line",
     "quintic_pose",
     "tension_distribution",
@@ -54,8 +64,87 @@ __all__ = [
 ]
 
 
+#: Default lowest tension: this fraction of the share of the weight one cable carries when
+#: all share it equally, ``T_min = 0.5 m |g| / n``. Large enough that every cable stays taut
+#: with a margin of the size of the tension errors a model error of tens of percent on the mass
+#: makes (they scale with the weight), small enough that it does not by itself shrink the
+#: wrench-feasible workspace (a floor of the order of the static tensions would).
+TENSION_MIN_SHARE = 0.5
+#: Default highest tension: this many times the weight, ``T_max = 10 m |g|``. The static
+#: tension of one cable reaches a few times the weight near the workspace's border and the
+#: motion's accelerations (up to about ``g``) add as much again, so the default refuses only
+#: what is near the border. With more than one redundant cable the closed form centres the
+#: tensions on ``(T_min + T_max) / 2``, about 5 weights: a preload that keeps every cable taut
+#: under the dynamic part. A real winch's rating belongs in the robot file (``tension_max``).
+TENSION_MAX_WEIGHTS = 10.0
+#: m/s^2: the weight of a robot without gravity in its plane (a horizontal planar robot) is
+#: taken at standard gravity, so its default limits still scale with its mass.
+STANDARD_GRAVITY = 9.80665
+
+
 class MotionInfeasibleError(ValueError):
     """The planned motion needs a cable tension outside ``[T_min, T_max]``."""
+
+
+class TensionLimits(NamedTuple):
+    """The planner's tension limits and where each came from (for messages).
+
+    Attributes:
+      low, high: ``T_min``, ``T_max``, N (``0 <= low < high``).
+      low_origin, high_origin: how each was set, in words (the robot file's key, the default
+        derived from the weight, or the caller's override, e.g. a command-line flag).
+    """
+
+    low: float
+    high: float
+    low_origin: str
+    high_origin: str
+
+
+def _weight(robot: Robot) -> float:
+    g = float(np.linalg.norm(np.asarray(robot.gravity, dtype=float)))
+    return float(np.asarray(robot.mass, dtype=float)) * (g if g > 0 else STANDARD_GRAVITY)
+
+
+def tension_limits(
+    robot: Robot, t_min: float | None = None, t_max: float | None = None, *,
+    override: tuple[str, str] = ("t_min", "t_max"),
+) -> TensionLimits:  # fmt: skip
+    """The planner's lowest and highest cable tension for ``robot``, N, with their origins.
+
+    In order of precedence: ``t_min`` / ``t_max`` (a caller's override, e.g. ``--t-min``);
+    the robot's ``tension_min`` / ``tension_max`` (its file's keys); the defaults derived from
+    its weight ``W = m |g|`` and its ``n`` cables, ``T_min = TENSION_MIN_SHARE W / n`` and
+    ``T_max = TENSION_MAX_WEIGHTS W`` (see those constants for why).
+
+    Args:
+      robot: one robot (not a batch).
+      t_min, t_max: overrides, N, or ``None``.
+      override: the names of the overrides in messages (e.g. ``("--t-min", "--t-max")``).
+
+    Raises:
+      ValueError: unless ``0 <= T_min < T_max``, both finite.
+    """
+    weight = _weight(robot)
+    low, low_origin = t_min, override[0]
+    if low is None:
+        low, low_origin = robot.tension_min, "the robot file's tension_min"
+    if low is None:
+        low = TENSION_MIN_SHARE * weight / robot.n
+        low_origin = f"the default {TENSION_MIN_SHARE:g} m g / n derived from the weight"
+    high, high_origin = t_max, override[1]
+    if high is None:
+        high, high_origin = robot.tension_max, "the robot file's tension_max"
+    if high is None:
+        high = TENSION_MAX_WEIGHTS * weight
+        high_origin = f"the default {TENSION_MAX_WEIGHTS:g} m g derived from the weight"
+    low, high = float(low), float(high)
+    if not (math.isfinite(low) and math.isfinite(high) and 0 <= low < high):
+        raise ValueError(
+            f"tension bounds: expected finite 0 <= T_min < T_max, got T_min = {low:g} N "
+            f"({low_origin}) and T_max = {high:g} N ({high_origin})"
+        )
+    return TensionLimits(low, high, low_origin, high_origin)
 
 
 class Trajectory(NamedTuple):
@@ -156,12 +245,17 @@ def tension_distribution(robot: Robot, p: Array, wrench: Array, t_min, t_max) ->
     return particular + 0.5 * (lo + hi) * null
 
 
-def inverse_dynamics(robot: Robot, traj: Trajectory, t_min=5.0, t_max=200.0) -> TorquePlan:
+def inverse_dynamics(robot: Robot, traj: Trajectory, t_min=None, t_max=None) -> TorquePlan:
     """Feed-forward torques for a trajectory through the projection model (jit-safe).
 
     ``Jm thetadd = tau + r T`` on each winch, so ``tau = Jm thetadd - r T`` with ``thetadd``
-    from the kinematics of the planned motion and ``T`` from :func:`tension_distribution`.
+    from the kinematics of the planned motion and ``T`` from :func:`tension_distribution`
+    within ``[t_min, t_max]`` (N; ``None``: the robot's, :func:`tension_limits`).
     """
+    if t_min is None or t_max is None:
+        limits = tension_limits(robot)
+        t_min = limits.low if t_min is None else t_min
+        t_max = limits.high if t_max is None else t_max
 
     def one(p, pd, pdd):
         wrench = robot.mass * (robot.gravity - pdd) + robot.external_force
@@ -325,7 +419,10 @@ def pose_inverse_dynamics(robot: Robot, traj: PoseTrajectory, t_min=5.0, t_max=2
 _pose_inverse_dynamics = jax.jit(pose_inverse_dynamics)
 
 
-def _refuse_infeasible(plan: TorquePlan, t_min, t_max, motion: str) -> TorquePlan:
+def _refuse_infeasible(
+    plan: TorquePlan, limits: TensionLimits, motion: str, override: tuple[str, str]
+) -> TorquePlan:
+    t_min, t_max = limits.low, limits.high
     tensions = np.asarray(plan.tensions)
     tol = 1e-6 * max(1.0, t_max)
     bad = ~np.isfinite(tensions) | (tensions < t_min - tol) | (tensions > t_max + tol)
@@ -334,15 +431,12 @@ def _refuse_infeasible(plan: TorquePlan, t_min, t_max, motion: str) -> TorquePla
         raise MotionInfeasibleError(
             f"{motion} is not feasible: at "
             f"t = {float(plan.trajectory.t[k]):.3f} s cable {i + 1} needs a tension of "
-            f"{tensions[k, i]:.3g} N, outside [{t_min}, {t_max}] N (try a slower motion or "
-            f"an end point inside the workspace)"
+            f"{tensions[k, i]:.3g} N, outside [{t_min:.4g}, {t_max:.4g}] N (T_min from "
+            f"{limits.low_origin}, T_max from {limits.high_origin}; try a slower motion or an "
+            f"end point inside the workspace, or set the limits with tension_min / tension_max "
+            f"in the robot file or {override[0]} / {override[1]})"
         )
     return plan
-
-
-def _check_bounds(t_min, t_max) -> None:
-    if not 0 <= t_min < t_max:
-        raise ValueError(f"tension bounds: expected 0 <= t_min < t_max, got {t_min}, {t_max}")
 
 
 def plan_pose_motion(
@@ -355,8 +449,9 @@ def plan_pose_motion(
     axis=None,
     angle: float = 0.0,
     hold: float = 0.0,
-    t_min: float = 5.0,
-    t_max: float = 200.0,
+    t_min: float | None = None,
+    t_max: float | None = None,
+    override: tuple[str, str] = ("t_min", "t_max"),
 ) -> TorquePlan:
     """Plan a rigid platform's pose motion (:func:`quintic_pose`) and its feed-forward torques.
 
@@ -365,13 +460,16 @@ def plan_pose_motion(
       start_pose: ``(7,)`` / planar ``(3,)`` start pose; ``None``: the robot's rest pose.
       end_position: ``(d,)`` end point of the centre of mass, m.
       duration, dt, hold: s. axis, angle: the rotation (world axis, rad; planar: ``angle``).
-      t_min, t_max: tension limits, N.
+      t_min, t_max, override: tension limits overriding the robot's, N, and their names in
+        messages, as :func:`plan_motion`.
 
     Raises:
+      ValueError: limits not ``0 <= T_min < T_max``.
       MotionInfeasibleError: naming the first time at which a tension leaves
-        ``[t_min, t_max]`` (N), and the cable.
+        ``[T_min, T_max]`` (N), the cable, where the limits came from and how to change them.
     """
-    _check_bounds(t_min, t_max)
+    limits = tension_limits(robot, t_min, t_max, override=override)
+    t_min, t_max = limits.low, limits.high
     start_pose = rest_pose(robot) if start_pose is None else jnp.asarray(start_pose)
     traj = quintic_pose(start_pose, end_position, duration, dt, axis=axis, angle=angle,
                         hold=hold)  # fmt: skip
@@ -380,7 +478,7 @@ def plan_pose_motion(
     end_m = np.round(np.asarray(end_position, dtype=float), 4).tolist()
     turn = f" turning {np.degrees(float(angle)):.4g} deg" if float(angle) else ""
     motion = f"motion from {start_m} to {end_m}{turn} in {duration} s"
-    return _refuse_infeasible(plan, t_min, t_max, motion)
+    return _refuse_infeasible(plan, limits, motion, override)
 
 
 def plan_motion(
@@ -391,8 +489,9 @@ def plan_motion(
     dt: float,
     *,
     hold: float = 0.0,
-    t_min: float = 5.0,
-    t_max: float = 200.0,
+    t_min: float | None = None,
+    t_max: float | None = None,
+    override: tuple[str, str] = ("t_min", "t_max"),
     axis=None,
     angle: float = 0.0,
 ) -> TorquePlan:
@@ -402,21 +501,32 @@ def plan_motion(
     is then its start pose (``None``: the rest pose), ``end`` the end of the centre of mass,
     and ``axis``, ``angle`` (rad) the rotation; a point mass cannot rotate.
 
+    Args:
+      robot: one robot; start, end: ``(d,)`` m; duration, dt, hold: s (:func:`quintic_line`).
+      t_min, t_max: tension limits overriding the robot's, N (``None``: the robot file's
+        ``tension_min`` / ``tension_max``, else the defaults from its weight; see
+        :func:`tension_limits`).
+      override: the names of ``t_min`` / ``t_max`` in messages (the CLI: its flags).
+      axis, angle: a rigid platform's rotation (world axis; rad).
+
     Raises:
+      ValueError: limits not ``0 <= T_min < T_max``.
       MotionInfeasibleError: naming the first time at which a tension leaves
-        ``[t_min, t_max]`` (N), and the cable.
+        ``[T_min, T_max]`` (N), the cable, where the limits came from and how to change them.
     """
     if robot.rigid:
         return plan_pose_motion(robot, start, end, duration, dt, axis=axis, angle=angle,
-                                hold=hold, t_min=t_min, t_max=t_max)  # fmt: skip
+                                hold=hold, t_min=t_min, t_max=t_max, override=override)  # fmt: skip
     if axis is not None or angle:
         raise ValueError("plan_motion: a rotation needs a robot with a rigid platform; this "
                          "one has a point-mass end-effector")  # fmt: skip
-    _check_bounds(t_min, t_max)
-    plan = inverse_dynamics(robot, quintic_line(start, end, duration, dt, hold), t_min, t_max)
+    limits = tension_limits(robot, t_min, t_max, override=override)
+    plan = inverse_dynamics(
+        robot, quintic_line(start, end, duration, dt, hold), limits.low, limits.high
+    )
     # .tolist(): plain floats in the message (a list of NumPy scalars prints np.float64(..)).
     start_m = np.round(np.asarray(start, dtype=float), 4).tolist()
     end_m = np.round(np.asarray(end, dtype=float), 4).tolist()
     return _refuse_infeasible(
-        plan, t_min, t_max, f"motion from {start_m} to {end_m} in {duration} s"
+        plan, limits, f"motion from {start_m} to {end_m} in {duration} s", override
     )

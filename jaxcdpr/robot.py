@@ -94,6 +94,9 @@ class Robot:
         unless ``l0`` was given): a unit quaternion ``(4,)`` ``[qw, qx, qy, qz]`` spatial, an
         angle ``()`` (rad) planar; ``None`` for a point mass.
       name: a label (static metadata).
+      tension_min, tension_max: the lowest and highest cable tension the motion planner keeps
+        (N, static metadata: a planner's setting, not swept); ``None``: derived from the
+        weight (:func:`jaxcdpr.motion.tension_limits`).
     """
 
     exit_points: Array
@@ -112,6 +115,8 @@ class Robot:
     inertia: Array | None = None
     home_orientation: Array | None = None
     name: str = "robot"
+    tension_min: float | None = None
+    tension_max: float | None = None
 
     @property
     def n(self) -> int:
@@ -175,7 +180,7 @@ jax.tree_util.register_dataclass(
         "inertia",
         "home_orientation",
     ],
-    meta_fields=["name"],
+    meta_fields=["name", "tension_min", "tension_max"],
 )
 
 
@@ -201,6 +206,8 @@ def make_robot(
     inertia=None,
     home_orientation=None,
     name: str = "robot",
+    tension_min: float | None = None,
+    tension_max: float | None = None,
 ) -> Robot:
     """Build and validate a :class:`Robot` from plain numbers.
 
@@ -229,6 +236,8 @@ def make_robot(
         refused) or an angle in rad (planar; default 0). Only with ``attachments``. With a
         platform, ``l0_i = ||a_i - home - R_home b_i||``.
       name: a label.
+      tension_min, tension_max: the planner's tension limits, N (finite, ``0 <= tension_min
+        < tension_max`` where both are given); ``None``: derived from the weight.
 
     Raises:
       ValueError: with a message naming the offending argument and what was expected.
@@ -307,6 +316,7 @@ def make_robot(
             raise ValueError(f"{key}: expected non-negative friction, got {v.tolist()}")
     if np.any(speed <= 0):
         raise ValueError(f"friction_speed: expected positive speeds (rad/s), got {speed.tolist()}")
+    limits = _tension_limits(tension_min, tension_max)
     return Robot(
         exit_points=_float_array(a),
         winch_radius=_float_array(r),
@@ -324,6 +334,8 @@ def make_robot(
         inertia=None if platform is None else _float_array(platform[1]),
         home_orientation=None if platform is None else _float_array(platform[2]),
         name=name,
+        tension_min=limits[0],
+        tension_max=limits[1],
     )
 
 
@@ -436,6 +448,19 @@ def _platform_numbers(attachments, inertia, orientation, n: int, d: int):
     if inertia is None:
         raise _PlatformError("inertia", "a rigid platform needs its inertia (kg m^2)")
     return b, _check_inertia(inertia, d), _check_orientation(orientation, d)
+def _tension_limits(low, high) -> tuple[float | None, float | None]:
+    """``(tension_min, tension_max)`` as plain floats (static metadata), validated."""
+    out = []
+    for key, value in (("tension_min", low), ("tension_max", high)):
+        if value is not None:
+            value = float(value)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{key}: expected a finite tension >= 0 (N), got {value!r}")
+        out.append(value)
+    if out[0] is not None and out[1] is not None and not out[0] < out[1]:
+        raise ValueError(f"tension_max: expected more than tension_min = {out[0]!r} N, got "
+                         f"{out[1]!r}")  # fmt: skip
+    return out[0], out[1]
 
 
 def paper_robot() -> Robot:
@@ -443,7 +468,8 @@ def paper_robot() -> Robot:
 
     Frame ``l x w x h = 1.775 x 1.69 x 1.89`` m (``l`` along x), exit points at the upper
     vertices, ``m = 3`` kg, ``Jm = 5.12e-4`` kg m^2, ``r = 0.05`` m, 150 ppr encoders in 4x mode,
-    reading zero at the start of the paper's motion. The same robot ships as
+    reading zero at the start of the paper's motion, tensions planned within ``[5, 200]`` N
+    (SPEC section 2). The same robot ships as
     ``jaxcdpr/robots/paper_cspr.toml``.
     """
     length, width, height = 1.775, 1.69, 1.89
@@ -461,6 +487,8 @@ def paper_robot() -> Robot:
         home=PAPER_START,
         gravity=(0.0, 0.0, -9.81),
         name="paper-cspr",
+        tension_min=5.0,
+        tension_max=200.0,
     )
 
 
@@ -532,7 +560,8 @@ def scale_masses(robot: Robot, mass_scale, inertia_scale, *, keep_weight: bool =
 # --------------------------------------------------------------------------------------------
 # Robot description files (SPEC section 3).
 
-_TOP_KEYS = ("name", "gravity", "mass", "home", "cables", "sensors", "platform")
+_TOP_KEYS = ("name", "gravity", "mass", "home", "tension_min", "tension_max", "cables", "sensors",
+             "platform")  # fmt: skip
 _CABLE_KEYS = (
     "exit_point",
     "winch_radius",
@@ -620,7 +649,9 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
 
     Args:
       data: the table: ``name`` (str, optional), ``gravity`` (optional, ``d`` numbers), ``mass``,
-        ``home`` (``d`` numbers, ``d`` = 2 or 3) and ``cables``, a list of at least ``d`` tables
+        ``home`` (``d`` numbers, ``d`` = 2 or 3), optionally ``tension_min`` and
+        ``tension_max`` (N, the planner's limits: finite, ``0 <= tension_min < tension_max``)
+        and ``cables``, a list of at least ``d`` tables
         with ``exit_point`` (``d`` numbers), ``winch_radius``, ``motor_inertia`` and optionally
         ``encoder_ppr``, ``encoder_mult`` (positive integers, default 150 and 4), ``l0``
         (a positive length overriding ``home`` for that cable), ``friction_coulomb`` (N m),
@@ -692,6 +723,12 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
     home = vector(home, "home", d)
     gravity = vector(data["gravity"], "gravity", d, "m/s^2") if "gravity" in data else None
     mass = number(data, "mass", "mass", "a positive number (kg)", lambda v: v > 0)
+    t_low = number(data, "tension_min", "tension_min", "a finite tension >= 0 (N)",
+                   lambda v: v >= 0, False)  # fmt: skip
+    t_high = number(data, "tension_max", "tension_max", "a finite tension > 0 (N)",
+                    lambda v: v > 0, False)  # fmt: skip
+    if t_low is not None and t_high is not None and not t_low < t_high:
+        fail("tension_max", f"expected more than tension_min = {t_low!r} N, got {t_high!r}")
     cables = data["cables"]
     if not (isinstance(cables, (list, tuple)) and all(isinstance(c, dict) for c in cables)):
         fail("cables", f"expected an array of [[cables]] tables, got {cables!r}")
@@ -765,6 +802,8 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
             friction_viscous=cols["friction_viscous"],
             friction_speed=cols["friction_speed"],
             name=name,
+            tension_min=t_low,
+            tension_max=t_high,
             **platform,
         )
     except _PlatformError as e:
@@ -969,9 +1008,10 @@ def robot_to_toml(
     Every cable gets its ``l0`` (so the lengths at zero reading survive a change of exit
     points or radii) and its ``friction_coulomb``, ``friction_viscous`` and
     ``friction_speed``; a rigid platform its ``[platform]`` table (the inertia as a 3x3 list,
-    ``home_orientation`` or planar ``home_angle``) and every cable's ``attachment``. Encoder
-    counts per revolution ``N`` are written as ``encoder_ppr = N / 4`` in 4x mode where ``N``
-    is a multiple of 4, else as ``encoder_ppr = N`` and ``encoder_mult = 1``.
+    ``home_orientation`` or planar ``home_angle``) and every cable's ``attachment``; the
+    planner's ``tension_min`` / ``tension_max`` where the robot has them. Encoder counts per
+    revolution ``N`` are written as ``encoder_ppr = N / 4`` in 4x mode where ``N`` is a
+    multiple of 4, else as ``encoder_ppr = N`` and ``encoder_mult = 1``.
 
     Args:
       robot: one robot (not a batch), with no ``external_force`` (a robot file cannot hold
@@ -998,6 +1038,10 @@ def robot_to_toml(
         f"mass = {_toml_float(robot.mass, 'mass')}  # kg",
         f"home = {_toml_list(robot.home, 'home')}  # m",
     ]
+    for key in ("tension_min", "tension_max"):
+        value = getattr(robot, key)
+        if value is not None:
+            lines.append(f"{key} = {_toml_float(value, key)}  # N, the planner's limit")
     counts = np.asarray(robot.counts_per_rev, dtype=float)
     for i in range(robot.n):
         key = f"cables[{i + 1}]"

@@ -224,12 +224,15 @@ def fixed_lag_backward(
     return means, jnp.diagonal(covs, axis1=-2, axis2=-1)
 
 
-def _dense_jacobians(lin: _Linearisation, dt) -> EulerJacobian | Array:
-    # the structured form (stacked): F P is then P + dt [[A P], [P_v], [0]], never dense; an
-    # inertial observer's (jaxcdpr.inertial) are dense (T, nx, nx) already
+def _dense_jacobians(lin: _Linearisation, dt, dts=None) -> EulerJacobian | Array:
+    # the structured form (stacked): F P is then P + dt [[A P], [P_v], [0]], never dense; with
+    # per-row intervals dts (T,) each F_k has its own step; an inertial observer's
+    # (jaxcdpr.inertial) are dense (T, nx, nx) already
     a = lin.accel_jacobian
     if a.shape[-2] == a.shape[-1]:
         return a
+    if dts is not None:
+        dt = jnp.asarray(dts, a.dtype)[:, None, None]
     return EulerJacobian(a, dt)
 
 
@@ -253,6 +256,7 @@ def smoother_run(
     taus: Array,
     *,
     sensors: SensorReadings | None = None,
+    dts: Array | None = None,
     lag: int | None = None,
     covariances: bool = False,
     terminal: tuple[Array, Array] | None = None,
@@ -269,6 +273,9 @@ def smoother_run(
       sensors: the other sensors' readings over the run (as
         :func:`jaxcdpr.filtering.filter_run`): they enter the forward pass; the backward pass
         needs only its moments and transition Jacobians.
+      dts: ``(T,)`` each sample's interval to the next, s (as
+        :func:`jaxcdpr.filtering.filter_run`); ``None``: ``params.dt``. The backward pass
+        uses each step's own transition.
       lag: ``None``: fixed-interval (row ``k`` from every reading of the run); an ``int`` ``L``
         (static, samples): fixed-lag, row ``k`` from the readings up to row ``k + L``.
       covariances: also return the full smoothed covariances (fixed-interval only; static).
@@ -279,8 +286,9 @@ def smoother_run(
       :class:`SmootherRun`.
     """
     taus = jnp.asarray(taus, params.R.dtype)
-    _, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors)
-    F = _dense_jacobians(lin, params.dt)
+    _, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
+                                dts=dts)  # fmt: skip
+    F = _dense_jacobians(lin, params.dt, dts)
     moments = (lin.filtered_mean, lin.filtered_cov, lin.predicted_mean, lin.predicted_cov, F)
     full = None
     if lag is None:

@@ -684,11 +684,8 @@ def _simulate_platform(args, robot, noise) -> int:
     turn = f", turning {math.degrees(angle):g} deg" if angle else ""
     _progress(f"planning {robot.name}: {home.tolist()} -> {end.tolist()}{turn} in "
               f"{args.duration} s")  # fmt: skip
-    limits = {"t_min": args.t_min}
-    if getattr(args, "t_max", None) is not None:
-        limits["t_max"] = args.t_max
     plan = plan_motion(robot, start, end, args.duration, args.dt, hold=args.hold, axis=axis,
-                       angle=angle, **limits)  # fmt: skip
+                       angle=angle, **_tension_flags(args, robot))  # fmt: skip
     _progress("simulating the real system (Newton-Euler on the pose, RK4)")
     truth = jax.jit(simulate, static_argnames=("dt",))(robot, plan, dt=args.dt)
     lowest = float(np.min(np.asarray(truth.tensions)))

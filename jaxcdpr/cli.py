@@ -21,7 +21,8 @@ _QUIET = False
 #: The robots shipped in ``jaxcdpr/robots`` (names that ``--robot`` and ``load_robot`` take).
 ROBOT_HELP = (
     "robot file (TOML), or a shipped robot by name: paper (= paper_cspr, the paper's 4-cable "
-    "robot), planar_3cable, spatial_8cable"
+    "robot), planar_3cable, spatial_8cable; with a rigid platform: spatial_8cable_rigid, "
+    "planar_4cable_bar"
 )
 
 
@@ -281,6 +282,7 @@ def _sweep(args) -> int:
     motion = {}
     if args.robot:
         robot = load_robot(args.robot)
+        _point_mass_only(robot, args.robot, "sweep")
         if args.to is None:
             raise UsageError("--to: expected the motion's end point with --robot")
         start = robot.home if args.from_ is None else _point(args.from_, robot, "--from")
@@ -301,7 +303,9 @@ def _sweep(args) -> int:
         estimate=args.estimate,
         progress=_progress,
         chunk_progress=_bar("sweep"),
+        dtype=args.dtype,
         **motion,
+        **_tension_flags(args, robot),
     )
     low = f"-{args.spread:g}" if args.law == "symmetric" else "0"
     laws = {
@@ -435,6 +439,7 @@ def _tune_log(args) -> int:
     if not 0.0 < args.validation < 1.0:
         raise UsageError(f"--validation: expected a fraction in (0, 1), got {args.validation}")
     robot = load_robot(args.robot)
+    _point_mass_only(robot, args.robot, "tune")
     names = _observer_names(args.filter)
     with _fit_errors(args.log):
         out = log_tuning_study(
@@ -492,6 +497,7 @@ def _identify(args) -> int:
     if not 0.0 < args.validation < 1.0:
         raise UsageError(f"--validation: expected a fraction in (0, 1), got {args.validation}")
     robot = load_robot(args.robot)
+    _point_mass_only(robot, args.robot, "identify")
     log = read_log(args.log, robot)
     truth = None if args.truth is None else read_truth(args.truth, robot, np.asarray(log.t))
     loss = "innovations' NLL" if truth is None else "RMS error against --truth"
@@ -546,6 +552,21 @@ def _identify(args) -> int:
     return 0
 
 
+def _tension_flags(args, robot) -> dict:
+    """``--t-min`` / ``--t-max`` for the planner (``plan_motion``'s keywords), checked against
+    the robot's own limits (a flag against the other limit from the file: exit 2)."""
+    from jaxcdpr.motion import tension_limits
+    from jaxcdpr.robot import paper_robot
+
+    override = ("--t-min", "--t-max")
+    try:
+        tension_limits(paper_robot() if robot is None else robot, args.t_min, args.t_max,
+                       override=override)  # fmt: skip
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    return dict(t_min=args.t_min, t_max=args.t_max, override=override)
+
+
 def _simulate(args) -> int:
     import jax
     import numpy as np
@@ -557,6 +578,11 @@ def _simulate(args) -> int:
 
     robot = load_robot(args.robot)
     noise = load_sensor_noise(args.robot)
+    if robot.rigid:
+        return _simulate_platform(args, robot, noise)
+    if args.rotate is not None:
+        raise UsageError(f"--rotate: {args.robot} has a point-mass end-effector (no [platform] "
+                         f"table), which cannot rotate; drop --rotate")  # fmt: skip
     start = np.asarray(robot.home)
     end = start + 0.1 if args.to is None else np.asarray(args.to, dtype=float)
     if end.shape != start.shape:
@@ -567,7 +593,7 @@ def _simulate(args) -> int:
                          f"Hz at --dt {args.dt:g} s, got {args.position_rate:g} Hz")  # fmt: skip
     _progress(f"planning {robot.name}: {start.tolist()} -> {end.tolist()} in {args.duration} s")
     plan = plan_motion(robot, start, end, args.duration, args.dt, hold=args.hold,
-                       t_min=args.t_min)  # fmt: skip
+                       **_tension_flags(args, robot))  # fmt: skip
     _progress("simulating the real system (projection model, RK4)")
     truth = jax.jit(simulate, static_argnames=("dt",))(robot, plan, dt=args.dt)
     lowest = float(np.min(np.asarray(truth.tensions)))
@@ -600,7 +626,96 @@ def _simulate(args) -> int:
 
 #: The sensors besides the encoders, as a user calls them.
 _SENSOR_WHAT = {"tension": "load cells", "acceleration": "accelerometer",
-                "position": "position tracker"}  # fmt: skip
+                "position": "position tracker", "orientation": "orientation tracker",
+                "gyroscope": "gyroscope"}  # fmt: skip
+
+
+def _point_mass_only(robot, source, command) -> None:
+    """Refuse a rigid platform where only point-mass observers exist yet (exit status 2)."""
+    if robot.rigid:
+        raise UsageError(f"{command}: {source} has a rigid platform ([platform] table); the "
+                         f"observers and studies take point-mass robots only so far (simulate "
+                         f"takes both)")  # fmt: skip
+
+
+def _rotation(values, robot, source) -> tuple:
+    """``--rotate``: ``(axis, angle in rad)``; spatial ``AX AY AZ DEG``, planar ``DEG``."""
+    if values is None:
+        return None, 0.0
+    want = "AX AY AZ DEG (an axis in the world frame and an angle in degrees)" if robot.d == 3 \
+        else "DEG (an angle in degrees)"  # fmt: skip
+    if len(values) != (4 if robot.d == 3 else 1) or not all(math.isfinite(v) for v in values):
+        raise UsageError(f"--rotate: expected {want} for {source}, a {robot.d}D platform; got "
+                         f"{' '.join(f'{v:g}' for v in values)}")  # fmt: skip
+    if robot.d == 2:
+        return None, math.radians(values[0])
+    axis = values[:3]
+    if math.hypot(*axis) < 1e-12:
+        raise UsageError(f"--rotate: expected a non-zero axis AX AY AZ, got {axis}")
+    return axis, math.radians(values[3])
+
+
+def _simulate_platform(args, robot, noise) -> int:
+    """``simulate`` for a robot with a rigid platform (SPEC section 6)."""
+    import jax
+    import numpy as np
+
+    from jaxcdpr.logs import EstimateWriter, sensor_columns, write_log
+    from jaxcdpr.motion import plan_motion
+    from jaxcdpr.platforms import rest_pose
+    from jaxcdpr.simulate import check_taut, measure_sensors, simulate
+
+    start = np.asarray(rest_pose(robot))
+    home = np.asarray(robot.home)
+    end = home + 0.1 if args.to is None else np.asarray(args.to, dtype=float)
+    if end.shape != home.shape:
+        raise UsageError(f"--to: expected {robot.d} coordinates (the centre of mass) for this "
+                         f"robot, got {len(end)}")  # fmt: skip
+    axis, angle = _rotation(args.rotate, robot, args.robot)
+    encoders = _encoders(args.encoders, robot)
+    if len(encoders) < robot.twist_size:
+        raise UsageError(f"--encoders: a {robot.d}D platform needs at least {robot.twist_size} "
+                         f"motors with an encoder, got {len(encoders)}")  # fmt: skip
+    tracked = noise.position_sd is not None or noise.orientation_sd is not None or \
+        noise.angle_sd is not None  # fmt: skip
+    if tracked and args.position_rate > (1 + 1e-9) / args.dt:
+        raise UsageError(f"--position-rate: expected at most one sample per row, {1 / args.dt:g} "
+                         f"Hz at --dt {args.dt:g} s, got {args.position_rate:g} Hz")  # fmt: skip
+    turn = f", turning {math.degrees(angle):g} deg" if angle else ""
+    _progress(f"planning {robot.name}: {home.tolist()} -> {end.tolist()}{turn} in "
+              f"{args.duration} s")  # fmt: skip
+    plan = plan_motion(robot, start, end, args.duration, args.dt, hold=args.hold, axis=axis,
+                       angle=angle, **_tension_flags(args, robot))  # fmt: skip
+    _progress("simulating the real system (Newton-Euler on the pose, RK4)")
+    truth = jax.jit(simulate, static_argnames=("dt",))(robot, plan, dt=args.dt)
+    lowest = float(np.min(np.asarray(truth.tensions)))
+    if not args.allow_slack:
+        lowest = check_taut(truth)
+    # one compiled program (op by op, each random draw and rotation compiles on its own)
+    measure = jax.jit(measure_sensors, static_argnames=("noise", "dt", "position_rate"))
+    sensors = measure(jax.random.key(args.seed), truth, noise, args.dt,
+                      position_rate=args.position_rate)  # fmt: skip
+    # in the log's order (a compiled program returns its dict sorted by name)
+    sensors = {name: np.asarray(sensors[name]) for name in _SENSOR_WHAT if name in sensors}
+    write_log(args.log, robot, np.asarray(truth.t),
+              np.asarray(truth.theta_measured)[:, list(encoders)], np.asarray(truth.tau),
+              encoders=encoders, counts=args.counts, sensors=sensors)  # fmt: skip
+    print(f"wrote {len(truth.t)} samples to {args.log} (lowest true tension {lowest:.2f} N)")
+    for name in sensors:
+        columns = sensor_columns(robot, name)
+        rate = args.position_rate if name in ("position", "orientation") else 1 / args.dt
+        print(f"  with {columns[0]} .. {columns[-1]} ({_SENSOR_WHAT[name]}, {rate:g} Hz, "
+              f"noise seed {args.seed})")  # fmt: skip
+    if args.truth:
+        q, qd = np.asarray(truth.q), np.asarray(truth.qd)
+        ps, ts = robot.pose_size, robot.twist_size
+        zeros = np.zeros((len(truth.t), ts))
+        with EstimateWriter(args.truth, robot) as out:
+            out.write(truth.t, q[:, :ps], qd[:, :ts], q[:, ps:], qd[:, ts:], truth.tensions,
+                      zeros, zeros)  # fmt: skip
+            out.commit()
+        print(f"wrote the true states to {args.truth}")
+    return 0
 
 
 def _encoders(chosen, robot) -> tuple[int, ...]:
@@ -678,6 +793,7 @@ def _estimate(args) -> int:
     from jaxcdpr.tuning import ParamsFileError, load_params
 
     robot = load_robot(args.robot)
+    _point_mass_only(robot, args.robot, "estimate")
     noise = load_sensor_noise(args.robot)
     require_winch_inertias(robot, args.robot)
     name = args.filter.upper()
@@ -688,9 +804,22 @@ def _estimate(args) -> int:
     if not args.no_plausibility_check:
         check_log(robot, first, args.log)  # units off by orders of magnitude: exit 2
     sensors = log_sensors(first, noise)
+    if args.motion == "inertial":  # the accelerometer drives the motion (jaxcdpr.inertial)
+        problem = None
+        if "acceleration" not in sensors:
+            problem = ("needs accelerometer columns (acc_x ..) in the log and "
+                       "sensors.acceleration_sd in the robot file")  # fmt: skip
+        elif args.estimate != "none":
+            problem = f"takes no --estimate (got {args.estimate})"
+        if problem:
+            print(f"jaxcdpr: error: {args.log}: --motion inertial {problem}", file=sys.stderr)
+            return 2
+        if "tension" in sensors:
+            _progress("--motion inertial: the load cells are not fused")
+            sensors = tuple(s for s in sensors if s != "tension")
     opts = options_for(name, uk_method=args.uk_method, augment=args.estimate,
                        encoders=tuple(first.encoders), gate=args.gate or None,
-                       sensors=sensors)  # fmt: skip
+                       sensors=sensors, motion=args.motion)  # fmt: skip
     params = default_params(robot, opts, first.dt, sensor_noise=noise)
     if args.params:
         tuned = load_params(args.params, robot, {name: params})
@@ -706,7 +835,7 @@ def _estimate(args) -> int:
     _progress(f"estimating with {name} on {robot.name} ({robot.n} cables, encoders "
               f"{[i + 1 for i in first.encoders]}{also}, dt = {first.dt:g} s)")  # fmt: skip
     try:
-        columns = extra_columns(robot, args.estimate)
+        columns = extra_columns(robot, args.estimate, args.motion)
         with (
             EstimateWriter(args.out, robot, extra=columns) as writer,
             _Watchdog(args.stall_timeout, "the estimate", cleanup=(writer.tmp,)) as watchdog,
@@ -758,8 +887,12 @@ def _estimate(args) -> int:
                     f"winch moved)")  # fmt: skip
         else:
             what = f"innovations inconsistent (windowed NIS up to {event['value']:.3g})"
+        if event.get("hint"):
+            what += f" [{event['hint']}]"
         print(f"jaxcdpr: warning: {what}, t = {event['t_start']:.3f} .. {event['t_end']:.3f} s",
               file=sys.stderr)  # fmt: skip
+        if event.get("hint"):  # the likely cause and the remedy (estimation._REMEDY)
+            print(f"jaxcdpr:   hint: {event['hint']}", file=sys.stderr)
     empty = [s for s in sensors if s not in report.sensors]
     if empty:
         _progress(f"not fused (every cell empty): {described(empty)}")
@@ -780,6 +913,12 @@ def _estimate(args) -> int:
             )  # fmt: skip
         )
         print(f"estimated {args.estimate} at the end of the log: {values}")
+    if args.motion == "inertial":
+        from jaxcdpr.inertial import bias_names
+
+        values = ", ".join(f"{n} {v:.4g} +- {sd:.2g} m/s^2" for n, v, sd in zip(
+            bias_names(robot), report.final_extra, report.final_extra_sd, strict=True))  # fmt: skip
+        print(f"accelerometer bias at the end of the log: {values}")
     if args.json:
         _write_json(args.json, {
             "observer": name, "rows": report.rows, "duration": report.duration,
@@ -789,7 +928,50 @@ def _estimate(args) -> int:
             "final": report.final_extra, "final_sd": report.final_extra_sd,
             "smoothed": bool(args.smooth or args.lag is not None),
             "lag": args.lag, "sensors": list(report.sensors),
+            "slack_threshold": args.slack_threshold,
         })  # fmt: skip
+    if args.plot:
+        _estimate_figure(args, name, report)
+    return 0
+
+
+# --- jaxcdpr plot, estimate --plot ----------------------------------------------------------
+_FIGURE_SUFFIXES = (".png", ".pdf", ".svg")  # as jaxcdpr.plotting.FIGURE_SUFFIXES (no import)
+
+
+def _figure_path(text: str) -> str:
+    """An argparse ``type``: a figure file name ending in .png, .pdf or .svg."""
+    if Path(text).suffix.lower() not in _FIGURE_SUFFIXES:
+        ends = ", ".join(_FIGURE_SUFFIXES)
+        raise argparse.ArgumentTypeError(f"expected a figure file ending in {ends}, got {text!r}")
+    return text
+
+
+def _estimate_figure(args, name: str, report) -> None:
+    """``estimate --plot``: the figure of the estimate just written, with the run's warnings."""
+    from jaxcdpr.plotting import plot_estimate, save_figure
+
+    summary = {"observer": name, "dt": report.dt, "warnings": report.warnings,
+               "encoders": [i + 1 for i in report.encoders], "sensors": list(report.sensors),
+               "smoothed": bool(args.smooth or args.lag is not None), "lag": args.lag,
+               "slack_threshold": args.slack_threshold}  # fmt: skip
+    fig = plot_estimate(args.out, log=args.log, report=summary)
+    print(f"wrote the figure to {save_figure(fig, args.plot)}")
+
+
+def _plot(args) -> int:
+    from jaxcdpr.plotting import PlotInputError, plot_estimate, save_figure
+
+    each = "{what}" in args.out
+    try:
+        figures = plot_estimate(args.estimate, truth=args.truth, log=args.log,
+                                report=args.json, what=args.what, separate=each)  # fmt: skip
+    except PlotInputError as err:
+        text = str(err)
+        raise UsageError("--" + text if text.startswith("what:") else text) from None
+    for what, fig in figures.items() if each else [(None, figures)]:
+        out = args.out.replace("{what}", what) if each else args.out
+        print(f"wrote {save_figure(fig, out)}")
     return 0
 
 
@@ -868,6 +1050,13 @@ def _parser() -> argparse.ArgumentParser:
             help="the observer(s): EKF-P (penalty), EKF-UK (Udwadia-Kalaba)",
         )
 
+    def tension_flags(p):  # the planner's limits (SPEC section 3), over the robot file's
+        for flag, key in (("--t-min", "tension_min"), ("--t-max", "tension_max")):
+            p.add_argument(flag, type=NON_NEGATIVE, default=None, metavar="N",
+                           help=f"{'lowest' if key == 'tension_min' else 'highest'} planned "
+                           f"tension, N (default: the robot file's {key}, else derived from "
+                           "the weight)")  # fmt: skip
+
     def augment(p):
         p.add_argument(
             "--estimate",
@@ -917,6 +1106,8 @@ def _parser() -> argparse.ArgumentParser:
         help="U[0, spread] (the paper) or U[-spread, spread]",
     )
     swp.add_argument("--chunk-size", type=POSITIVE_INT, default=256, help="draws per compiled call")
+    swp.add_argument("--dtype", choices=("float64", "float32"), default="float64",
+                     help="the observers' precision (see docs/performance.md)")  # fmt: skip
     swp.add_argument("--robot", metavar="ROBOT.toml", help=f"{ROBOT_HELP} (default: the paper's)")
     swp.add_argument("--to", type=float, nargs="+", metavar="X", help="end of the motion, m")
     swp.add_argument("--from", dest="from_", type=float, nargs="+", metavar="X",
@@ -925,6 +1116,7 @@ def _parser() -> argparse.ArgumentParser:
     swp.add_argument("--dt", type=POSITIVE, default=None, help="sample time, s (1e-3)")
     swp.add_argument("--encoders", type=int, nargs="+", metavar="I",
                      help="motors (1-based) that carry an encoder; default all")  # fmt: skip
+    tension_flags(swp)
     augment(swp)
     swp.set_defaults(run=_sweep)
 
@@ -979,15 +1171,21 @@ def _parser() -> argparse.ArgumentParser:
                          "(projection model, RK4; winch inertias may be 0) and writes the "
                          "encoder/torque log that estimate reads, with the columns of the load "
                          "cells, accelerometer and position tracker whose noise the robot "
-                         "file's [sensors] table gives (seeded Gaussian noise).")  # fmt: skip
+                         "file's [sensors] table gives (seeded Gaussian noise). A rigid platform "
+                         "(a [platform] table) is simulated by Newton-Euler on its pose, may "
+                         "turn (--rotate), and adds an orientation tracker and a "
+                         "gyroscope.")  # fmt: skip
     sim.add_argument("--robot", required=True, metavar="ROBOT.toml", help=ROBOT_HELP)
     sim.add_argument(
         "--to",
         type=float,
         nargs="+",
         metavar="X",
-        help="end point (default: home + 0.1 m on every axis)",
+        help="end point, a platform's centre of mass (default: home + 0.1 m on every axis)",
     )
+    sim.add_argument("--rotate", type=float, nargs="+", metavar="V",
+                     help="a rigid platform's rotation during the motion: AX AY AZ DEG about a "
+                     "world axis through the centre of mass (planar: DEG)")  # fmt: skip
     sim.add_argument("--duration", type=POSITIVE, default=2.0, help="motion time, s")
     sim.add_argument("--hold", type=NON_NEGATIVE, default=0.0, help="time at rest at the end, s")
     sim.add_argument("--dt", type=POSITIVE, default=1e-3, help="sample time, s")
@@ -1003,7 +1201,7 @@ def _parser() -> argparse.ArgumentParser:
         metavar="I",
         help="motors (1-based) with an encoder; default all",
     )
-    sim.add_argument("--t-min", type=NON_NEGATIVE, default=5.0, help="lowest planned tension, N")
+    tension_flags(sim)
     sim.add_argument("--seed", type=int, default=0,
                      help="seed of the sensors' noise (robot file [sensors])")  # fmt: skip
     sim.add_argument("--position-rate", type=POSITIVE, default=100.0, metavar="HZ",
@@ -1030,6 +1228,9 @@ def _parser() -> argparse.ArgumentParser:
     est.add_argument("--params", metavar="P.json", help="tuned parameters (from tune --save)")
     est.add_argument("--out", required=True, metavar="EST.csv", help="where the estimates go")
     est.add_argument("--json", metavar="FILE", help="write a summary with the warnings here")
+    est.add_argument("--plot", type=_figure_path, metavar="FIG.png",
+                     help="also write a figure of the estimate (jaxcdpr plot with the log and "
+                     "the run's warnings): .png, .pdf or .svg")  # fmt: skip
     est.add_argument(
         "--slack-threshold",
         type=NON_NEGATIVE,
@@ -1057,6 +1258,10 @@ def _parser() -> argparse.ArgumentParser:
         help="treat an encoder reading as missing when its innovation exceeds SIGMA standard "
         "deviations of its prediction (a glitch); 0: use every reading (default: %(default)s)",
     )
+    est.add_argument("--motion", choices=("dynamic", "inertial"), default="dynamic",
+                     help="what predicts the motion: the robot's model under the torques, or "
+                     "the accelerometer (acc_* columns; a bias state per axis; "
+                     "docs/inertial.md)")  # fmt: skip
     est.add_argument(
         "--stall-timeout",
         type=NON_NEGATIVE,
@@ -1080,6 +1285,38 @@ def _parser() -> argparse.ArgumentParser:
     )
     augment(est)
     est.set_defaults(run=_estimate)
+
+    plo = sub.add_parser(
+        "plot", help="a figure of an estimate file (PNG, PDF or SVG)",
+        description="A figure of an estimate file (estimate --out, or a truth in its format): "
+        "per axis the estimate and its +-2 sd band (filtered or smoothed, as --json says), "
+        "the truth and the error against it (--truth), the cable tensions with the slack "
+        "threshold, the windowed NIS with its chi-square band, the other sensors' readings "
+        "minus the estimate's predictions (--log), and the run's warnings (--json) shaded on "
+        "the shared time axis. Every --what entry asked for goes into ONE figure, a block of "
+        "panels per entry, unless --out contains {what}: then one file per entry, e.g. --out "
+        "fig_{what}.png writes fig_pose.png, fig_nis.png, ... Bad input (a missing or "
+        "unreadable file, a file without the columns needed, a truth or log on other times, "
+        "an unknown --what) exits 2 naming it, with nothing written.",
+    )  # fmt: skip
+    plo.add_argument("estimate", metavar="EST.csv", help="the estimate file")
+    plo.add_argument("--truth", metavar="TRUTH.csv",
+                     help="the true states (estimate format: simulate --truth), same "
+                     "times")  # fmt: skip
+    plo.add_argument("--log", metavar="LOG.csv",
+                     help="the measurement log of the estimate: sensors' panels, and the "
+                     "encoders read per row for the NIS band")  # fmt: skip
+    plo.add_argument("--json", metavar="EST.json",
+                     help="estimate --json's summary: warnings shaded, filtered or "
+                     "smoothed")  # fmt: skip
+    plo.add_argument("--out", required=True, type=_figure_path, metavar="FIG.png",
+                     help="the figure: .png, .pdf or .svg (with {what} in it: one per "
+                     "entry)")  # fmt: skip
+    plo.add_argument("--what", metavar="LIST",
+                     help="comma-separated: pose, velocity, augmented (payload, force, ... of "
+                     "estimate --estimate), tensions, nis, sensors; default: all the files "
+                     "allow")  # fmt: skip
+    plo.set_defaults(run=_plot)
     return parser
 
 

@@ -41,7 +41,6 @@ from jaxcdpr.measurements import (
     SensorModel,
     SensorReadings,
     sensor_model,
-    sensor_noise,
     sensor_slices,
     stack_readings,
 )
@@ -57,6 +56,7 @@ from jaxcdpr.options import (
 from jaxcdpr.robot import Robot
 
 __all__ = [
+    "READMIT_TIME",
     "FilterState",
     "Estimate",
     "FilterRun",
@@ -67,7 +67,13 @@ __all__ = [
     "filter_run",
     "Estimator",
     "run_from_rest",
+    "process_noise",
 ]
+
+
+#: How long an encoder's readings may be rejected in a row by the innovation gate while
+#: another encoder is used before they are re-admitted (with the covariance re-located), s.
+READMIT_TIME = 0.25
 
 
 class FilterState(NamedTuple):
@@ -80,11 +86,18 @@ class FilterState(NamedTuple):
         and the accelerometer read the next sample (SPEC section 3); NaN before the first
         sample (which then reads under its own torques). ``None`` for an observer without
         those sensors (nothing reads it) or a state built by hand (as NaN).
+      accel: ``(2, d)`` for ``motion="inertial"``: the last accelerometer sample (held while
+        the rows have none) and the previous row's (NaN if it had none), m/s^2
+        (:mod:`jaxcdpr.inertial`); ``None`` otherwise.
+      rejected: ``(ne,)`` with an innovation gate: for how long each encoder's readings have
+        been rejected in a row, s (:data:`READMIT_TIME`); ``None`` without a gate.
     """
 
     mean: Array
     covariance: Array
     torque: Array | None = None
+    accel: Array | None = None
+    rejected: Array | None = None
 
 
 class Estimate(NamedTuple):
@@ -152,9 +165,17 @@ def _rigid():
 
 
 def _with_torque(robot: Robot, opts: ObserverOptions, state: FilterState) -> FilterState:
-    # An observer with the other sensors carries the previous torques (NaN: none yet).
+    # An observer with the other sensors carries the previous torques (NaN: none yet), an
+    # inertial one the last accelerometer samples (NaN: none yet), a gated one for how long
+    # each encoder has been rejected.
+    dtype = state.mean.dtype
     if opts.sensors and state.torque is None:
-        return state._replace(torque=jnp.full((robot.n,), jnp.nan, state.mean.dtype))
+        state = state._replace(torque=jnp.full((robot.n,), jnp.nan, dtype))
+    if opts.motion == "inertial" and state.accel is None:
+        state = state._replace(accel=jnp.full((2, robot.d), jnp.nan, dtype))
+    if opts.gate is not None and state.rejected is None:
+        ne = len(opts.encoder_indices(robot))
+        state = state._replace(rejected=jnp.zeros((ne,), dtype))
     return state
 
 
@@ -230,24 +251,91 @@ def _update_plan(robot: Robot, opts: ObserverOptions) -> tuple[bool, tuple[tuple
     return joined, tuple(groups) + ((tuple(current),) if current else ())
 
 
-def _fused_update(robot, opts, params, prior: FilterState, theta, y, model) -> Update:
-    """The encoders' and the other sensors' updates: first the selection update of the
-    encoders (with the tracker, when it fits), then one linearised update per group of the
-    others (:func:`_update_plan`), each linearised at the prior: the predicted reading
-    ``h(x_prior) + H (x - x_prior)``. For independent noises that is the joint update (to
-    rounding); NIS and log-likelihoods add up to the joint ones (the innovations' chain
-    rule)."""
+def _encoder_update(robot, opts, params, state, theta, y=None) -> tuple[Update, Array, Array]:
+    """The encoders' selection update (with the tracker when it joins, :func:`_update_plan`),
+    gated so that a reading is judged against the other sensors (the rule of
+    ``docs/inertial.md``):
+
+    1. each reading against the prior (:func:`gate_readings`), the accepted ones update it;
+    2. each reading rejected in 1 again against that posterior: a reading the other encoders
+       (and the tracker) now agree with is used (it was the prior that was off, e.g. after a
+       model error, not the reading);
+    3. a reading still rejected after ``READMIT_TIME`` s of rejections in a row while another
+       encoder is used is re-admitted with the covariance of ``[qd; q]`` inflated by
+       ``params.P0``'s (the observer re-locates: the start's tolerance).
+
+    Returns ``(update, readings used (NaN: missing or rejected), rejected times (ne,) or
+    None)``. Without a gate, one update with every reading.
+    """
     idx = measurement_indices(robot, opts)
     slices = sensor_slices(robot, opts)
-    joined, groups = _update_plan(robot, opts)
+    joined = opts.sensors and _update_plan(robot, opts)[0]
+    R = params.R
+    extra = ()
     if joined:
         k = robot.num_coordinates
-        idx = idx + tuple(range(k, k + robot.d))
-        theta = jnp.concatenate([theta, y[slices["position"]]])
+        extra = tuple(range(k, k + robot.d))
         R = jax.scipy.linalg.block_diag(params.R, params.R_position)
-    else:
-        R = params.R
-    up = update_selection(prior.mean, prior.covariance, theta, idx, R)
+
+    def update(mean, cov, readings):
+        full = jnp.concatenate([readings, y[slices["position"]]]) if joined else readings
+        if not joined:
+            return update_selection(mean, cov, full, idx, R)
+        return update_selection(mean, cov, full, idx + extra, R)
+
+    if opts.gate is None:
+        return update(state.mean, state.covariance, theta), theta, None
+    first = gate_readings(theta, state.mean, state.covariance, idx, params.R, opts.gate)
+    up = update(state.mean, state.covariance, first)
+    rejected = jnp.isfinite(theta) & ~jnp.isfinite(first)
+    second = gate_readings(jnp.where(rejected, theta, jnp.nan), up.mean, up.covariance, idx,
+                           params.R, opts.gate)  # fmt: skip
+    others = jnp.sum(jnp.isfinite(first)) - jnp.isfinite(first) > 0  # another encoder used
+    readmit = rejected & ~jnp.isfinite(second) & others
+    readmit = readmit & (state.rejected + params.dt >= READMIT_TIME)
+    base = 2 * robot.num_coordinates
+    relocate = jnp.zeros_like(params.P0).at[:base, :base].set(params.P0[:base, :base])
+    cov = up.covariance + jnp.where(jnp.any(readmit), 1.0, 0.0) * relocate
+    late = jnp.where(jnp.isfinite(second) | readmit, theta, jnp.nan)
+    nan_extra = jnp.full((len(extra),), jnp.nan, theta.dtype)
+    full = jnp.concatenate([late, nan_extra]) if joined else late
+    up2 = update_selection(up.mean, cov, full, idx + extra, R)
+    used = jnp.where(jnp.isfinite(first), first, late)
+    still = jnp.isfinite(theta) & ~jnp.isfinite(used)
+    times = jnp.where(still, state.rejected + params.dt,
+                      jnp.where(jnp.isfinite(theta), 0.0, state.rejected))  # fmt: skip
+    up2 = up2._replace(nis=up.nis + up2.nis, log_likelihood=up.log_likelihood + up2.log_likelihood)
+    return up2, used, times
+
+
+def _fused_update(robot, opts, params, prior: FilterState, up: Update, y, model, rejected=None):
+    """The other sensors' updates after the encoders' (``up``): one linearised update per
+    group (:func:`_update_plan`), each linearised at the prior: the predicted reading
+    ``h(x_prior) + H (x - x_prior)``. For independent noises that is the joint update (to
+    rounding); NIS and log-likelihoods add up to the joint ones (the innovations' chain
+    rule). With a gate, the model-derived readings (load cells, accelerometer: ``h(x, u)``
+    of the model) are gated against the state after the encoders' update, sensor by sensor:
+    they never judge the encoders, and while an encoder is being rejected (``rejected``, the
+    times of :func:`_encoder_update`, above zero) they are not used: a contradiction between
+    the encoders and the model's prediction is the model's. Returns ``(update, y gated)``."""
+    slices = sensor_slices(robot, opts)
+    _, groups = _update_plan(robot, opts)
+    if opts.gate is not None:
+        # sensor by sensor: each one's test is then the same program whatever the others
+        # (a column with every cell empty gives the same numbers as no column, to the bit)
+        parts = []
+        for name, sl in slices.items():
+            if name == "position":  # model-free: gated at the prior already (_step_parts)
+                parts.append(y[sl])
+                continue
+            H = model.jacobian[sl]
+            one = SensorModel(model.value[sl] + _matvec(H, up.mean - prior.mean), H)
+            R = getattr(params, f"R_{name}")
+            gated = gate_sensors(y[sl], one, up.covariance, R, opts.gate)
+            if rejected is not None:
+                gated = jnp.where(jnp.any(rejected > 0), jnp.nan, gated)
+            parts.append(gated)
+        y = jnp.concatenate(parts)
     nis, ll = up.nis, up.log_likelihood
     for group in groups:
         rows = slice(slices[group[0]].start, slices[group[-1]].stop)
@@ -256,41 +344,63 @@ def _fused_update(robot, opts, params, prior: FilterState, theta, y, model) -> U
         y_hat = model.value[rows] + _matvec(H, up.mean - prior.mean)
         up = update_linearized(up.mean, up.covariance, y[rows], y_hat, H, R)
         nis, ll = nis + up.nis, ll + up.log_likelihood
-    return up._replace(nis=nis, log_likelihood=ll)
+    return up._replace(nis=nis, log_likelihood=ll), y
 
 
-def _step_parts(robot, opts, params, state, theta, tau, y=None):
+def process_noise(params: ObserverParams, dt=None) -> Array:
+    """The process noise of one step of length ``dt`` (s): ``Q dt / params.dt``.
+
+    ``params.Q`` is the noise of one nominal step ``params.dt``; a step ``m`` times as long (a
+    log row after a dropped one, jitter) gets ``m`` times as much, so a gap of ``m`` nominal
+    steps predicts with the noise of ``m`` of them. That is exact for the random walks (the
+    augmented entries, and any white-noise rate: their variance grows linearly with time) and
+    the first order for the velocity and position blocks, whose ``m`` steps would also couple
+    through the transition (a relative difference of ``O(dt)`` in those blocks, below the
+    margin of their defaults; ``tests/test_real_logs.py`` checks the estimates of a jittered
+    log against those of exact steps). ``dt=None``: ``params.Q`` itself (unchanged numbers).
+
+    Args:
+      params: the observer's parameters (``Q (nx, nx)``, ``dt ()`` the nominal step, s).
+      dt: ``()`` the step's actual length, s, or ``None``.
+    """
+    if dt is None:
+        return params.Q
+    return params.Q * (jnp.asarray(dt, params.Q.dtype) / params.dt)
+
+
+def _step_parts(robot, opts, params, state, theta, tau, y=None, dt=None):
     # The one filter step; also returns the transition's Jacobian (for the smoothers).
-    idx = measurement_indices(robot, opts)
-    theta = gate_readings(theta, state.mean, state.covariance, idx, params.R, opts.gate)
+    # dt: this row's interval to the next (None: params.dt), the prediction's length.
+    if opts.motion == "inertial":
+        from jaxcdpr.inertial import inertial_step
+
+        return inertial_step(robot, opts, params, state, theta, tau, y, dt)
     if opts.sensors:
         model = sensor_model(robot, opts, params, state.mean, _reading_torque(state, tau))
-        if opts.gate is not None:
-            # sensor by sensor: each one's test is then the same program whatever the others
-            # (a column with every cell empty gives the same numbers as no column, to the bit)
-            parts = []
-            for sl, R in zip(sensor_slices(robot, opts).values(), sensor_noise(params, opts),
-                             strict=True):  # fmt: skip
-                one = SensorModel(model.value[sl], model.jacobian[sl])
-                parts.append(gate_sensors(y[sl], one, state.covariance, R, opts.gate))
-            y = jnp.concatenate(parts)
-        up = _fused_update(robot, opts, params, state, theta, y, model)
+        if opts.gate is not None and "position" in opts.sensors:
+            # the tracker (model-free) is gated at the prior before it joins the encoders
+            sl = sensor_slices(robot, opts)["position"]
+            one = SensorModel(model.value[sl], model.jacobian[sl])
+            y = y.at[sl].set(gate_sensors(y[sl], one, state.covariance, params.R_position,
+                                          opts.gate))  # fmt: skip
+        up, theta, rejected = _encoder_update(robot, opts, params, state, theta, y)
+        up, y = _fused_update(robot, opts, params, state, up, y, model, rejected)
     else:
-        up = update_selection(state.mean, state.covariance, theta, idx, params.R)
-    step = transition(robot, opts, params, up.mean, tau)
-    cov = predict_covariance(step.jacobian, up.covariance, params.Q)
+        up, theta, rejected = _encoder_update(robot, opts, params, state, theta)
+    step = transition(robot, opts, params, up.mean, tau, dt)
+    cov = predict_covariance(step.jacobian, up.covariance, process_noise(params, dt))
     used = jnp.isfinite(theta).astype(cov.dtype)
     if opts.sensors:
         used = jnp.concatenate([used, jnp.isfinite(y).astype(cov.dtype)])
     est = Estimate(up.mean, jnp.diagonal(up.covariance), up.nis, step.tensions,
                    up.log_likelihood, used)  # fmt: skip
     torque = None if state.torque is None and not opts.sensors else tau
-    new = FilterState(step.mean, cov, torque)
+    new = FilterState(step.mean, cov, torque, None, rejected)
     return new, est, up.covariance, step.jacobian.accel_jacobian
 
 
-def _step(robot, opts, params, state, theta, tau, y=None):
-    return _step_parts(robot, opts, params, state, theta, tau, y)[:3]
+def _step(robot, opts, params, state, theta, tau, y=None, dt=None):
+    return _step_parts(robot, opts, params, state, theta, tau, y, dt)[:3]
 
 
 def filter_step(
@@ -301,6 +411,7 @@ def filter_step(
     theta: Array,
     tau: Array,
     sensors: SensorReadings | None = None,
+    dt: Array | float | None = None,
 ) -> tuple[FilterState, Estimate]:
     """One sample: update with ``theta`` (and ``sensors``), estimate, predict under ``tau``
     (eqs. 25-27).
@@ -313,6 +424,9 @@ def filter_step(
         (:class:`~jaxcdpr.measurements.SensorReadings`, NaN components missing), for the
         sensors of ``opts.sensors`` (a sensor not given: missing); they read under the
         previous sample's torques (``state.torque``).
+      dt: ``()`` the time to the next sample, s, over which ``tau`` is held (a real
+        controller's log: jitter, dropped rows); ``None``: the nominal ``params.dt``. The
+        prediction steps by it and its process noise is :func:`process_noise`.
 
     Returns:
       ``(state, estimate)``: the prior of the next sample and the :class:`Estimate` of this one.
@@ -330,7 +444,8 @@ def filter_step(
     theta = _readings(robot, opts, jnp.asarray(theta, dtype))
     y = stack_readings(robot, opts, sensors, dtype)
     state = _with_torque(robot, opts, state)
-    return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype), y)[:2]
+    dt = None if dt is None else jnp.asarray(dt, dtype)
+    return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype), y, dt)[:2]
 
 
 def filter_run(
@@ -342,6 +457,7 @@ def filter_run(
     taus: Array,
     *,
     sensors: SensorReadings | None = None,
+    dts: Array | None = None,
     checkpoint: bool = False,
     covariances: bool = False,
 ) -> tuple[FilterState, FilterRun]:
@@ -352,6 +468,9 @@ def filter_run(
       taus: ``(T, n)`` torques, N m.
       sensors: the other sensors' readings stacked over the run (``(T, n)``, ``(T, d)``;
         NaN: missing, so a sensor slower than the log is NaN between its samples).
+      dts: ``(T,)`` each sample's interval to the next, s (``t_{k+1} - t_k``; the last: to
+        the sample after the run), as :func:`filter_step`'s ``dt``; ``None``: every step
+        ``params.dt``.
       checkpoint: ``jax.checkpoint`` each step, so a reverse-mode gradient stores only the
         carried state per step (static).
       covariances: also return the filtered covariances ``(T, nx, nx)`` (static).
@@ -368,15 +487,17 @@ def filter_run(
         return run(robot, opts, params, state, thetas, taus, checkpoint=checkpoint,
                    covariances=covariances)  # fmt: skip
     thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
+    dts = _intervals(dts, thetas, params)
 
-    def body(carry, inputs):
-        state, est, cov = _step(robot, opts, params, carry, *inputs)
+    def body(carry, xs):
+        inputs, dt = xs
+        state, est, cov = _step(robot, opts, params, carry, *inputs, dt=dt)
         # One row per step (one write into the stacked outputs, not five), split after.
         row = _pack(est)
         return state, (row, cov) if covariances else (row,)
 
     body = jax.checkpoint(body) if checkpoint else body
-    state, out = jax.lax.scan(body, state, inputs)
+    state, out = jax.lax.scan(body, state, (inputs, dts))
     run = FilterRun(*_unpack(out[0], state.mean.shape[-1], robot.n))
     return state, run._replace(covariances=out[1] if covariances else None)
 
@@ -390,6 +511,17 @@ def _run_inputs(robot, opts, params, state, thetas, taus, sensors):
     y = stack_readings(robot, opts, sensors, dtype, batch=thetas.shape[:1])
     inputs = (thetas, taus) if y is None else (thetas, taus, y)
     return thetas, taus, inputs, _with_torque(robot, opts, state)
+
+
+def _intervals(dts, thetas, params):
+    # The per-row intervals of a run, (T,) in the filter's dtype; None stays None.
+    if dts is None:
+        return None
+    dts = jnp.asarray(dts, params.R.dtype)
+    if dts.shape != thetas.shape[:1]:
+        raise ValueError(f"dts: expected one interval per sample, shape {thetas.shape[:1]}, "
+                         f"got {dts.shape}")  # fmt: skip
+    return dts
 
 
 def run_from_rest(
@@ -434,7 +566,8 @@ class _Linearisation(NamedTuple):
       predicted_mean, predicted_cov: ``x_{k+1|k}`` and ``P_{k+1|k}``, the prediction under
         ``tau_k`` (of the last row: the prior of the sample after the run).
       accel_jacobian: ``(T, k, nx)`` the transition's ``A_k`` (an
-        :class:`~jaxcdpr.ekf.EulerJacobian` at ``x_{k|k}``, with step ``params.dt``).
+        :class:`~jaxcdpr.ekf.EulerJacobian` at ``x_{k|k}``, with step ``params.dt`` or the
+        run's ``dts``).
     """
 
     filtered_mean: Array
@@ -444,19 +577,22 @@ class _Linearisation(NamedTuple):
     accel_jacobian: Array
 
 
-def _forward_pass(robot, opts, params, state, thetas, taus, *, sensors=None, checkpoint=False):
+def _forward_pass(robot, opts, params, state, thetas, taus, *, sensors=None, checkpoint=False,
+                  dts=None):  # fmt: skip
     """:func:`filter_run` (the same ``_step``) that also returns the :class:`_Linearisation`
-    of every step: ``(state, run, linearisation)``. ``thetas``, ``sensors`` as
+    of every step: ``(state, run, linearisation)``. ``thetas``, ``sensors``, ``dts`` as
     :func:`filter_run`."""
     thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
+    dts = _intervals(dts, thetas, params)
 
-    def body(carry, inputs):
-        state, est, cov, accel_jac = _step_parts(robot, opts, params, carry, *inputs)
+    def body(carry, xs):
+        inputs, dt = xs
+        state, est, cov, accel_jac = _step_parts(robot, opts, params, carry, *inputs, dt=dt)
         lin = _Linearisation(est.mean, cov, state.mean, state.covariance, accel_jac)
         return state, (est, lin)
 
     body = jax.checkpoint(body) if checkpoint else body
-    state, (est, lin) = jax.lax.scan(body, state, inputs)
+    state, (est, lin) = jax.lax.scan(body, state, (inputs, dts))
     return state, FilterRun(*est), lin
 
 
@@ -485,8 +621,8 @@ class Estimator:
                         sensor_slices(robot, opts).items()}  # fmt: skip
         self._ns = sum(sizes[name] for name in opts.sensors)
 
-        def step(state, theta, tau, *y):
-            state, est = _step(robot, opts, params, state, theta, tau, *y)[:2]
+        def step(state, theta, tau, *y, dt=None):
+            state, est = _step(robot, opts, params, state, theta, tau, *y, dt=dt)[:2]
             return state, _pack(est)
 
         self._step = jax.jit(step)
@@ -513,13 +649,15 @@ class Estimator:
                 y[sl] = value
         return (y,)
 
-    def update(self, theta, tau, sensors: SensorReadings | None = None) -> Estimate:
-        """Filter one sample (``theta``, ``sensors`` as :func:`filter_step`; NaN: missing);
-        returns the :class:`Estimate` of this sample as NumPy arrays and keeps the prior of
-        the next."""
+    def update(self, theta, tau, sensors: SensorReadings | None = None, dt=None) -> Estimate:
+        """Filter one sample (``theta``, ``sensors``, ``dt`` as :func:`filter_step`; NaN:
+        missing); returns the :class:`Estimate` of this sample as NumPy arrays and keeps the
+        prior of the next. ``dt``: the time to the next sample, s, if known (``None``: the
+        nominal ``params.dt``; giving it compiles a second program, once)."""
         theta = np.asarray(theta, self._dtype)
         if theta.shape[-1] != len(self._enc):
             theta = theta[self._enc] if theta.shape[-1] == self.robot.n else theta
         y = self._sensor_row(sensors)
-        self.state, row = self._step(self.state, theta, np.asarray(tau, self._dtype), *y)
+        dt = None if dt is None else np.asarray(dt, self._dtype)
+        self.state, row = self._step(self.state, theta, np.asarray(tau, self._dtype), *y, dt=dt)
         return _unpack(np.asarray(row), self._nx, self.robot.n)

@@ -1,6 +1,6 @@
 """Measurement logs and estimate files in CSV (SPEC section 3).
 
-A log has a header row, then one row per sample: ``t`` (s, uniform steps), the encoder
+A log has a header row, then one row per sample: ``t`` (s, increasing), the encoder
 readings of any subset of the motors as ``theta_i`` (rad) or ``count_i`` (integer counts), and
 ``tau_1 .. tau_n`` (N m), in any column order (``t`` usually first). Extra columns are ignored;
 a UTF-8 byte-order mark (Excel's "CSV UTF-8") is accepted. An empty or non-finite reading means
@@ -8,10 +8,21 @@ a UTF-8 byte-order mark (Excel's "CSV UTF-8") is accepted. An empty or non-finit
 but absurd number (an angle or torque above :data:`MAX_MAGNITUDE` in size). Logs are read in chunks
 (:func:`iter_log`), so a log of millions of rows is processed in bounded memory.
 
+The steps of ``t`` may vary, as a real controller's logger writes them (jitter of a
+non-real-time logger, dropped rows): the observer steps by each row's actual interval
+(:meth:`Log.intervals`), with the log's median step as its nominal one (:attr:`Log.dt`). A time
+that goes backwards or repeats, or a step more than :data:`MAX_STEP_FACTOR` times the median
+(a gap, or two logs concatenated), is refused naming the line.
+
 The other sensors have optional columns (:func:`sensor_columns`): ``tension_1 .. tension_n``
 (N, load cells), ``acc_x, acc_y[, acc_z]`` (m/s^2, an accelerometer's specific force) and
 ``pos_x, pos_y[, pos_z]`` (m, a position tracker), all of a sensor's columns together; an empty
 cell is a missing sample of that sensor alone (sensors run at their own rates).
+
+A robot with a rigid platform (SPEC section 6) has two more (:data:`PLATFORM_SENSORS`): an
+orientation tracker ``quat_w, quat_x, quat_y, quat_z`` (planar ``phi``) and a gyroscope
+``gyro_x, gyro_y, gyro_z`` (planar ``gyro_z``), which ``jaxcdpr simulate`` writes; its truth
+and estimate files carry the pose and twist (:func:`estimate_columns`, :func:`read_pose_truth`).
 """
 
 from __future__ import annotations
@@ -31,14 +42,18 @@ from jaxcdpr.robot import Robot, SensorNoise
 __all__ = [
     "LogFileError",
     "Log",
+    "MAX_STEP_FACTOR",
     "read_log",
     "iter_log",
     "log_columns",
     "LOG_SENSORS",
+    "PLATFORM_SENSORS",
     "sensor_columns",
     "write_log",
     "estimate_columns",
     "EstimateWriter",
+    "PoseTruth",
+    "read_pose_truth",
 ]
 
 _SENSOR = re.compile(r"^(theta|count|tau)_(\d+)$")
@@ -51,13 +66,25 @@ LOG_SENSORS = {
     "acceleration": "acceleration_sd",
     "position": "position_sd",
 }
+#: The sensors only a rigid platform has (SPEC section 6), with their noise's field of
+#: :class:`~jaxcdpr.robot.SensorNoise` (spatial; a planar platform's tracker: ``angle_sd``).
+PLATFORM_SENSORS = {"orientation": "orientation_sd", "gyroscope": "gyro_sd"}
 _WHAT = {"tension": "load cells", "acceleration": "accelerometer", "position": "position tracker"}
 _UNIT = {"tension": " N", "acceleration": " m/s^2", "position": " m"}
 _NO_SENSORS = types.MappingProxyType({})
+_ALL_SENSORS = (*LOG_SENSORS, *PLATFORM_SENSORS)
 
 #: Largest angle (rad) or torque (N m) a log may hold: 1e6 rad is 160 000 winch turns and 1e6
 #: N m no cable winch's torque; a larger number is a corrupted cell, not a measurement.
 MAX_MAGNITUDE = 1e6
+
+#: Largest step of ``t`` a log may have, in multiples of its median step: four dropped rows
+#: in a row; a longer gap is a pause of the logger or two logs joined, which the observer's
+#: prediction over one step (the torque held throughout) would not model.
+MAX_STEP_FACTOR = 5.0
+#: Steps within this relative distance of the median are the median itself: the rounding of
+#: the times as a CSV writes them (``repr`` of ``k dt``), not jitter.
+STEP_ROUNDING = 1e-6
 
 
 class LogFileError(ValueError):
@@ -72,11 +99,13 @@ class Log(NamedTuple):
       thetas: ``(T, n_e)`` encoder angles of the motors in ``encoders``, rad (NaN: missing).
       taus: ``(T, n)`` motor torques, N m.
       encoders: 0-based indices of the motors whose readings the log carries.
-      dt: the (uniform) sample time, s.
+      dt: the nominal sample time, s: the median step of the log (of its first chunk, for a
+        log longer than one), the observer's ``params.dt``.
       first_line: file line number of the chunk's first row (for messages).
       sensors: the other sensors whose columns the log has, by name (:data:`LOG_SENSORS`):
         ``(T, n)`` tensions (N), ``(T, d)`` specific forces (m/s^2) or positions (m), NaN
         where that sensor gave no sample.
+      t_next: the time of the row after the chunk, s (NaN: the log ends here, or unknown).
     """
 
     t: np.ndarray
@@ -86,13 +115,32 @@ class Log(NamedTuple):
     dt: float
     first_line: int
     sensors: Mapping[str, np.ndarray] = _NO_SENSORS
+    t_next: float = math.nan
+
+    def intervals(self) -> np.ndarray:
+        """``(T,)`` each row's interval to the next, ``h_k = t_{k+1} - t_k``, s: the time its
+        torques are held; the last row's to :attr:`t_next`, or :attr:`dt` where that is NaN.
+        Steps within :data:`STEP_ROUNDING` of ``dt`` are ``dt`` exactly (CSV rounding)."""
+        t = np.asarray(self.t, dtype=float)
+        last = self.t_next if math.isfinite(self.t_next) else t[-1] + self.dt
+        h = np.diff(np.append(t, last))
+        return np.where(np.abs(h - self.dt) <= STEP_ROUNDING * self.dt, self.dt, h)
 
 
 def sensor_columns(robot: Robot, sensor: str) -> list[str]:
     """Log columns of a sensor: ``tension_1 .. tension_n`` (``"tension"``), ``acc_x, acc_y[,
-    acc_z]`` (``"acceleration"``) or ``pos_x, pos_y[, pos_z]`` (``"position"``)."""
+    acc_z]`` (``"acceleration"``) or ``pos_x, pos_y[, pos_z]`` (``"position"``); on a rigid
+    platform also ``quat_w .. quat_z`` / planar ``phi`` (``"orientation"``) and ``gyro_x ..
+    gyro_z`` / planar ``gyro_z`` (``"gyroscope"``)."""
     if sensor == "tension":
         return [f"tension_{i + 1}" for i in range(robot.n)]
+    if sensor in PLATFORM_SENSORS:
+        if not robot.rigid:
+            raise ValueError(f"sensor {sensor!r}: only a robot with a rigid platform has one")
+        if robot.d == 2:
+            return ["phi"] if sensor == "orientation" else ["gyro_z"]
+        prefix, axes = ("quat", "wxyz") if sensor == "orientation" else ("gyro", "xyz")
+        return [f"{prefix}_{a}" for a in axes]
     if sensor not in LOG_SENSORS:
         raise ValueError(f"sensor: expected one of {', '.join(LOG_SENSORS)}, got {sensor!r}")
     prefix = "acc" if sensor == "acceleration" else "pos"
@@ -106,7 +154,7 @@ def log_columns(robot: Robot, encoders: Sequence[int] | None = None, counts=Fals
     enc = range(robot.n) if encoders is None else encoders
     kind = "count" if counts else "theta"
     names = ["t"] + [f"{kind}_{i + 1}" for i in enc] + [f"tau_{i + 1}" for i in range(robot.n)]
-    return names + [c for s in LOG_SENSORS if s in sensors for c in sensor_columns(robot, s)]
+    return names + [c for s in _ALL_SENSORS if s in sensors for c in sensor_columns(robot, s)]
 
 
 def _sensor_header(src: str, seen: dict[str, int], robot: Robot) -> dict[str, list[int]]:
@@ -207,6 +255,10 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
         the missing key (a column with every cell empty is then the same as none).
       robot_source: the robot file's name, for that message.
 
+    The chunks' :attr:`Log.dt` is the median step of the first chunk, against which every
+    step is checked (at most :data:`MAX_STEP_FACTOR` times it); each chunk knows the time of
+    the row after it (:attr:`Log.t_next`), so its last row's interval is known.
+
     Raises:
       LogFileError: on the first problem, naming the file, the line and the column.
     """
@@ -231,14 +283,29 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
         names = [h.strip() for h in header]
         scale = quantum[list(encoders)]
         t_prev, dt, line, rows, total = None, None, 1, [], 0
+        row_lines = []  # the file line of each row in rows
         n_enc, n = len(encoders), robot.n
         # per sensor column: (column, sensor, a sample is an error: the robot file's key)
         sensor_cells = [(col, sensor, f"sensors.{LOG_SENSORS[sensor]}" if noise is not None
                          and getattr(noise, LOG_SENSORS[sensor]) is None else None)
                         for sensor, cols in sensor_cols.items() for col in cols]  # fmt: skip
 
-        def chunk(first_line):
+        def chunk(first_line, t_next=math.nan):
+            nonlocal dt
             data = np.asarray(rows, dtype=float).reshape(len(rows), -1)
+            times = np.append(data[:, 0], t_next) if math.isfinite(t_next) else data[:, 0]
+            steps = np.diff(times)
+            if dt is None:
+                dt = float(np.median(steps))
+            big = np.flatnonzero(steps > MAX_STEP_FACTOR * dt * (1 + STEP_ROUNDING))
+            if big.size:
+                k = int(big[0])
+                raise LogFileError(
+                    f"{src}: line {row_lines[k + 1]}: column t: a step of {steps[k]:.6g} s "
+                    f"after {times[k]:.9g} s, more than {MAX_STEP_FACTOR:g} times the log's "
+                    f"median step of {dt:.6g} s (a gap in the log, or two logs joined; split "
+                    f"it there)"
+                )
             thetas = data[:, 1 : 1 + n_enc]
             if counts:
                 thetas = thetas * scale
@@ -247,7 +314,7 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
                 sensors[sensor] = data[:, at : at + len(cols)]
                 at += len(cols)
             return Log(data[:, 0], thetas, data[:, 1 + n_enc : 1 + n_enc + n], encoders, dt,
-                       first_line, types.MappingProxyType(sensors))  # fmt: skip
+                       first_line, types.MappingProxyType(sensors), float(t_next))  # fmt: skip
 
         first = 2
         for fields in reader:
@@ -258,16 +325,10 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
                 raise LogFileError(f"{src}: line {line}: expected {len(header)} fields (as the "
                                    f"header), got {len(fields)}")  # fmt: skip
             t = _number(src, line, "t", fields[t_col], required=True)
-            if t_prev is not None:
-                step = t - t_prev
-                if dt is None:
-                    if not step > 0:
-                        raise LogFileError(f"{src}: line {line}: column t: expected increasing "
-                                           f"times, got {t} after {t_prev}")  # fmt: skip
-                    dt = step
-                elif abs(step - dt) > 1e-6 * dt:
-                    raise LogFileError(f"{src}: line {line}: column t: expected uniform steps "
-                                       f"of {dt:.6g} s, got {step:.6g} s")  # fmt: skip
+            if t_prev is not None and not t > t_prev:
+                what = "repeats" if t == t_prev else "goes backwards"
+                raise LogFileError(f"{src}: line {line}: column t: expected increasing times, "
+                                   f"got {t} after {t_prev} (time {what})")  # fmt: skip
             t_prev = t
             row = [t]
             for col, q in zip(enc_cols, scale, strict=True):
@@ -291,10 +352,12 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
                     )
                 row.append(value if math.isfinite(value) else math.nan)
             rows.append(row)
+            row_lines.append(line)
             total += 1
-            if len(rows) == chunk_rows:
-                yield chunk(first)
-                rows, first = [], line + 1
+            if len(rows) == chunk_rows + 1:  # one row ahead: the chunk's last interval
+                last, last_line = rows.pop(), row_lines[-1]
+                yield chunk(first, last[0])
+                rows, row_lines, first = [last], [last_line], last_line
         if total < 2:
             raise LogFileError(f"{src}: expected at least 2 samples, got {total}")
         if rows:
@@ -332,11 +395,11 @@ def write_log(path, robot: Robot, t, thetas, taus, *, encoders=None, counts=Fals
         quantum = 2.0 * np.pi / np.asarray(robot.counts_per_rev, dtype=float)[list(enc)]
         thetas = np.round(thetas / quantum)
     sensors = {} if sensors is None else sensors
-    unknown = [s for s in sensors if s not in LOG_SENSORS]
+    unknown = [s for s in sensors if s not in _ALL_SENSORS]
     if unknown:
-        raise ValueError(f"sensors: expected names among {', '.join(LOG_SENSORS)}, got {unknown}")
+        raise ValueError(f"sensors: expected names among {', '.join(_ALL_SENSORS)}, got {unknown}")
     other = []
-    for sensor in (s for s in LOG_SENSORS if s in sensors):
+    for sensor in (s for s in _ALL_SENSORS if s in sensors):
         values = np.asarray(sensors[sensor], dtype=float)
         if values.shape != (len(t), len(sensor_columns(robot, sensor))):
             raise ValueError(f"sensors[{sensor!r}]: expected shape "
@@ -357,9 +420,27 @@ def write_log(path, robot: Robot, t, thetas, taus, *, encoders=None, counts=Fals
 
 
 def estimate_columns(robot: Robot, extra: Sequence[str] = ()) -> list[str]:
-    """Header of an estimate file (SPEC section 3), planar robots without ``z, vz``."""
+    """Header of an estimate file (SPEC section 3), planar robots without ``z, vz``.
+
+    A rigid platform (SPEC section 6): ``t, x, y, z, qw, qx, qy, qz, vx, vy, vz, wx, wy, wz``
+    (planar ``t, x, y, phi, vx, vy, wz``), the motors, then ``sd_x .. sd_z, sd_rx .. sd_rz``
+    and ``sd_vx .. sd_vz, sd_wx .. sd_wz`` (planar ``sd_phi``, ``sd_wz``)."""
     axes = ("x", "y", "z")[: robot.d]
     n = range(1, robot.n + 1)
+    if robot.rigid:
+        spatial = robot.d == 3
+        pose = [*axes, *(("qw", "qx", "qy", "qz") if spatial else ("phi",))]
+        turn = ("wx", "wy", "wz") if spatial else ("wz",)
+        sd_turn = ("rx", "ry", "rz") if spatial else ("phi",)
+        return (
+            ["t", *pose, *("v" + a for a in axes), *turn]
+            + [f"theta_{i}" for i in n]
+            + [f"omega_{i}" for i in n]
+            + [f"tension_{i}" for i in n]
+            + [f"sd_{a}" for a in (*axes, *sd_turn)]
+            + [f"sd_{a}" for a in (*("v" + a for a in axes), *turn)]
+            + list(extra)
+        )
     return (
         ["t", *axes, *("v" + a for a in axes)]
         + [f"theta_{i}" for i in n]
@@ -411,3 +492,53 @@ class EstimateWriter:
         if self.tmp.exists():
             self.tmp.unlink()
         return False
+
+
+class PoseTruth(NamedTuple):
+    """The true states of a rigid platform's run (a ``simulate --truth`` file), stacked over time.
+
+    Attributes: ``t (T,)`` s; ``pose (T, 7)`` ``[p; quaternion]`` (planar ``(T, 3)`` ``[x, y,
+    phi]``); ``twist (T, 6)`` ``[pd; w]`` (world frame; planar ``(T, 3)``); ``theta, omega,
+    tension (T, n)`` in rad, rad/s and N.
+    """
+
+    t: np.ndarray
+    pose: np.ndarray
+    twist: np.ndarray
+    theta: np.ndarray
+    omega: np.ndarray
+    tension: np.ndarray
+
+
+def read_pose_truth(path, robot: Robot) -> PoseTruth:
+    """Read a rigid platform's truth (or estimate) file in the SPEC section 6 columns.
+
+    Raises:
+      LogFileError: naming the file and the missing column or the line.
+    """
+    src = str(path)
+    columns = estimate_columns(robot)
+    size = 1 + robot.pose_size + robot.twist_size + 3 * robot.n
+    names = columns[:size]
+    try:
+        handle = open(path, newline="")  # noqa: SIM115 - closed below
+    except (FileNotFoundError, IsADirectoryError):
+        raise LogFileError(f"{src}: no such truth file") from None
+    with handle:
+        reader = csv.reader(handle)
+        header = [h.strip() for h in next(reader, [])]
+        missing = [c for c in names if c not in header]
+        if missing:
+            raise LogFileError(f"{src}: line 1: missing column(s) {', '.join(missing)}")
+        cols = [header.index(c) for c in names]
+        rows = []
+        for line, fields in enumerate(reader, start=2):
+            try:
+                rows.append([float(fields[c]) for c in cols])
+            except (ValueError, IndexError):
+                raise LogFileError(f"{src}: line {line}: expected numbers in columns "
+                                   f"{', '.join(names)}") from None  # fmt: skip
+    data = np.asarray(rows, dtype=float).reshape(-1, size)
+    cuts = np.cumsum([1, robot.pose_size, robot.twist_size, robot.n, robot.n])
+    t, pose, twist, theta, omega, tension = np.split(data, cuts, axis=1)
+    return PoseTruth(t[:, 0], pose, twist, theta, omega, tension)

@@ -94,6 +94,9 @@ class Robot:
         unless ``l0`` was given): a unit quaternion ``(4,)`` ``[qw, qx, qy, qz]`` spatial, an
         angle ``()`` (rad) planar; ``None`` for a point mass.
       name: a label (static metadata).
+      tension_min, tension_max: the lowest and highest cable tension the motion planner keeps
+        (N, static metadata: a planner's setting, not swept); ``None``: derived from the
+        weight (:func:`jaxcdpr.motion.tension_limits`).
     """
 
     exit_points: Array
@@ -112,6 +115,8 @@ class Robot:
     inertia: Array | None = None
     home_orientation: Array | None = None
     name: str = "robot"
+    tension_min: float | None = None
+    tension_max: float | None = None
 
     @property
     def n(self) -> int:
@@ -175,7 +180,7 @@ jax.tree_util.register_dataclass(
         "inertia",
         "home_orientation",
     ],
-    meta_fields=["name"],
+    meta_fields=["name", "tension_min", "tension_max"],
 )
 
 
@@ -201,6 +206,8 @@ def make_robot(
     inertia=None,
     home_orientation=None,
     name: str = "robot",
+    tension_min: float | None = None,
+    tension_max: float | None = None,
 ) -> Robot:
     """Build and validate a :class:`Robot` from plain numbers.
 
@@ -229,6 +236,8 @@ def make_robot(
         refused) or an angle in rad (planar; default 0). Only with ``attachments``. With a
         platform, ``l0_i = ||a_i - home - R_home b_i||``.
       name: a label.
+      tension_min, tension_max: the planner's tension limits, N (finite, ``0 <= tension_min
+        < tension_max`` where both are given); ``None``: derived from the weight.
 
     Raises:
       ValueError: with a message naming the offending argument and what was expected.
@@ -307,6 +316,7 @@ def make_robot(
             raise ValueError(f"{key}: expected non-negative friction, got {v.tolist()}")
     if np.any(speed <= 0):
         raise ValueError(f"friction_speed: expected positive speeds (rad/s), got {speed.tolist()}")
+    limits = _tension_limits(tension_min, tension_max)
     return Robot(
         exit_points=_float_array(a),
         winch_radius=_float_array(r),
@@ -324,6 +334,8 @@ def make_robot(
         inertia=None if platform is None else _float_array(platform[1]),
         home_orientation=None if platform is None else _float_array(platform[2]),
         name=name,
+        tension_min=limits[0],
+        tension_max=limits[1],
     )
 
 
@@ -436,6 +448,19 @@ def _platform_numbers(attachments, inertia, orientation, n: int, d: int):
     if inertia is None:
         raise _PlatformError("inertia", "a rigid platform needs its inertia (kg m^2)")
     return b, _check_inertia(inertia, d), _check_orientation(orientation, d)
+def _tension_limits(low, high) -> tuple[float | None, float | None]:
+    """``(tension_min, tension_max)`` as plain floats (static metadata), validated."""
+    out = []
+    for key, value in (("tension_min", low), ("tension_max", high)):
+        if value is not None:
+            value = float(value)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{key}: expected a finite tension >= 0 (N), got {value!r}")
+        out.append(value)
+    if out[0] is not None and out[1] is not None and not out[0] < out[1]:
+        raise ValueError(f"tension_max: expected more than tension_min = {out[0]!r} N, got "
+                         f"{out[1]!r}")  # fmt: skip
+    return out[0], out[1]
 
 
 def paper_robot() -> Robot:
@@ -443,7 +468,8 @@ def paper_robot() -> Robot:
 
     Frame ``l x w x h = 1.775 x 1.69 x 1.89`` m (``l`` along x), exit points at the upper
     vertices, ``m = 3`` kg, ``Jm = 5.12e-4`` kg m^2, ``r = 0.05`` m, 150 ppr encoders in 4x mode,
-    reading zero at the start of the paper's motion. The same robot ships as
+    reading zero at the start of the paper's motion, tensions planned within ``[5, 200]`` N
+    (SPEC section 2). The same robot ships as
     ``jaxcdpr/robots/paper_cspr.toml``.
     """
     length, width, height = 1.775, 1.69, 1.89
@@ -461,6 +487,8 @@ def paper_robot() -> Robot:
         home=PAPER_START,
         gravity=(0.0, 0.0, -9.81),
         name="paper-cspr",
+        tension_min=5.0,
+        tension_max=200.0,
     )
 
 
@@ -532,7 +560,8 @@ def scale_masses(robot: Robot, mass_scale, inertia_scale, *, keep_weight: bool =
 # --------------------------------------------------------------------------------------------
 # Robot description files (SPEC section 3).
 
-_TOP_KEYS = ("name", "gravity", "mass", "home", "cables", "sensors", "platform")
+_TOP_KEYS = ("name", "gravity", "mass", "home", "tension_min", "tension_max", "cables", "sensors",
+             "platform")  # fmt: skip
 _CABLE_KEYS = (
     "exit_point",
     "winch_radius",
@@ -553,13 +582,21 @@ _SENSOR_KEYS = {
     "tension_sd": ("N", "cable"),
     "acceleration_sd": ("m/s^2", "axis"),
     "position_sd": ("m", "axis"),
+    # rigid platforms only (SPEC section 6): "turn" runs over the 3 axes of rotation (planar: 1)
+    "orientation_sd": ("rad", "turn"),
+    "angle_sd": ("rad", "turn"),
+    "gyro_sd": ("rad/s", "turn"),
 }
+#: Which platforms a rigid platform's sensor key belongs to: spatial (3) or planar (2) ones.
+_PLATFORM_SENSOR_KEYS = {"orientation_sd": (3,), "angle_sd": (2,), "gyro_sd": (2, 3)}
 #: Robots shipped in ``jaxcdpr/robots/``, loadable by name with :func:`load_robot`.
 _SHIPPED = {
     "paper": "paper_cspr.toml",
     "paper_cspr": "paper_cspr.toml",
     "planar_3cable": "planar_3cable.toml",
     "spatial_8cable": "spatial_8cable.toml",
+    "spatial_8cable_rigid": "spatial_8cable_rigid.toml",
+    "planar_4cable_bar": "planar_4cable_bar.toml",
 }
 
 
@@ -572,13 +609,21 @@ class SensorNoise:
 
     Attributes:
       tension_sd: ``(n,)`` load-cell noise per cable, N.
-      acceleration_sd: ``(d,)`` accelerometer noise per world axis, m/s^2.
+      acceleration_sd: ``(d,)`` accelerometer noise per world axis (a rigid platform's: per
+        body axis), m/s^2.
       position_sd: ``(d,)`` position-tracker noise per world axis, m.
+      orientation_sd: ``(3,)`` a spatial platform's orientation tracker, rad per world axis
+        (the rotation vector of its error, SPEC section 6).
+      angle_sd: ``(1,)`` a planar platform's orientation tracker, rad.
+      gyro_sd: ``(3,)`` (planar ``(1,)``) a platform's gyroscope, rad/s per body axis.
     """
 
     tension_sd: tuple[float, ...] | None = None
     acceleration_sd: tuple[float, ...] | None = None
     position_sd: tuple[float, ...] | None = None
+    orientation_sd: tuple[float, ...] | None = None
+    angle_sd: tuple[float, ...] | None = None
+    gyro_sd: tuple[float, ...] | None = None
 
 
 class RobotFileError(ValueError):
@@ -604,7 +649,9 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
 
     Args:
       data: the table: ``name`` (str, optional), ``gravity`` (optional, ``d`` numbers), ``mass``,
-        ``home`` (``d`` numbers, ``d`` = 2 or 3) and ``cables``, a list of at least ``d`` tables
+        ``home`` (``d`` numbers, ``d`` = 2 or 3), optionally ``tension_min`` and
+        ``tension_max`` (N, the planner's limits: finite, ``0 <= tension_min < tension_max``)
+        and ``cables``, a list of at least ``d`` tables
         with ``exit_point`` (``d`` numbers), ``winch_radius``, ``motor_inertia`` and optionally
         ``encoder_ppr``, ``encoder_mult`` (positive integers, default 150 and 4), ``l0``
         (a positive length overriding ``home`` for that cable), ``friction_coulomb`` (N m),
@@ -676,6 +723,12 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
     home = vector(home, "home", d)
     gravity = vector(data["gravity"], "gravity", d, "m/s^2") if "gravity" in data else None
     mass = number(data, "mass", "mass", "a positive number (kg)", lambda v: v > 0)
+    t_low = number(data, "tension_min", "tension_min", "a finite tension >= 0 (N)",
+                   lambda v: v >= 0, False)  # fmt: skip
+    t_high = number(data, "tension_max", "tension_max", "a finite tension > 0 (N)",
+                    lambda v: v > 0, False)  # fmt: skip
+    if t_low is not None and t_high is not None and not t_low < t_high:
+        fail("tension_max", f"expected more than tension_min = {t_low!r} N, got {t_high!r}")
     cables = data["cables"]
     if not (isinstance(cables, (list, tuple)) and all(isinstance(c, dict) for c in cables)):
         fail("cables", f"expected an array of [[cables]] tables, got {cables!r}")
@@ -732,7 +785,7 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
                 f"cables[{i + 1}].exit_point {a[i].tolist()}",
             )
     l0 = None if all(math.isnan(x) for x in cols["l0"]) else cols["l0"]
-    _sensor_table(data.get("sensors", {}), len(cables), d, source)
+    _sensor_table(data.get("sensors", {}), len(cables), d, source, "platform" in data)
     platform = _platform_table(data, cables, d, fail, vector, check_keys)
     try:
         return make_robot(
@@ -749,6 +802,8 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
             friction_viscous=cols["friction_viscous"],
             friction_speed=cols["friction_speed"],
             name=name,
+            tension_min=t_low,
+            tension_max=t_high,
             **platform,
         )
     except _PlatformError as e:
@@ -818,8 +873,9 @@ def _platform_table(data: dict, cables: list, d: int, fail, vector, check_keys) 
     return {"attachments": attachments, "inertia": inertia, "home_orientation": orientation}
 
 
-def _sensor_table(table, n: int, d: int, source: str) -> SensorNoise:
-    """The ``[sensors]`` table of a robot with ``n`` cables in ``d`` dimensions, validated."""
+def _sensor_table(table, n: int, d: int, source: str, rigid: bool = False) -> SensorNoise:
+    """The ``[sensors]`` table of a robot with ``n`` cables in ``d`` dimensions (``rigid``: with
+    a platform), validated."""
 
     def fail(key, message):
         raise RobotFileError(f"{source}: {key}: {message}", source, key)
@@ -832,7 +888,16 @@ def _sensor_table(table, n: int, d: int, source: str) -> SensorNoise:
             fail(f"sensors.{key}", "unknown key; the keys allowed in [sensors] are "
                  + ", ".join(_SENSOR_KEYS))  # fmt: skip
         unit, per = _SENSOR_KEYS[key]
-        size = n if per == "cable" else d
+        if key in _PLATFORM_SENSOR_KEYS and not (rigid and d in _PLATFORM_SENSOR_KEYS[key]):
+            kind = "spatial " if _PLATFORM_SENSOR_KEYS[key] == (3,) else (
+                "planar " if _PLATFORM_SENSOR_KEYS[key] == (2,) else "")  # fmt: skip
+            have = f"a {d}D rigid platform" if rigid else "a point-mass end-effector"
+            other = {"orientation_sd": "; a planar platform's tracker is angle_sd",
+                     "angle_sd": "; a spatial platform's tracker is orientation_sd"}  # fmt: skip
+            fail(f"sensors.{key}", f"only a {kind}rigid platform ([platform] table) has this "
+                 f"sensor; this robot has {have}{other.get(key, '') if rigid else ''}")  # fmt: skip
+        size = n if per == "cable" else (d if per == "axis" else (3 if d == 3 else 1))
+        per = "axis of rotation" if per == "turn" else per
         expected = (f"a positive standard deviation ({unit}) or a list of {size} (one per "
                     f"{per})")  # fmt: skip
         items = value if isinstance(value, list) else [value] * size
@@ -850,7 +915,9 @@ def sensor_noise_from_dict(data: dict, source: str = "<dict>") -> SensorNoise:
       data: the robot's table (SPEC section 3), validated whole by :func:`robot_from_dict`;
         its optional ``[sensors]`` table holds ``tension_sd`` (N, per cable),
         ``acceleration_sd`` (m/s^2, per world axis) and ``position_sd`` (m, per world axis),
-        each a positive number (every cable or axis alike) or a list of ``n`` or ``d``.
+        each a positive number (every cable or axis alike) or a list of ``n`` or ``d``; a
+        rigid platform's also ``orientation_sd`` (rad, 3 world axes; planar ``angle_sd``, one)
+        and ``gyro_sd`` (rad/s, 3 body axes; planar one), SPEC section 6.
       source: the file name used in error messages.
 
     Returns:
@@ -860,7 +927,7 @@ def sensor_noise_from_dict(data: dict, source: str = "<dict>") -> SensorNoise:
       RobotFileError: naming ``source`` and the key (e.g. ``sensors.tension_sd``).
     """
     robot = robot_from_dict(data, source)
-    return _sensor_table(data.get("sensors", {}), robot.n, robot.d, source)
+    return _sensor_table(data.get("sensors", {}), robot.n, robot.d, source, robot.rigid)
 
 
 def _read_robot_file(path) -> tuple[dict, str]:
@@ -941,9 +1008,10 @@ def robot_to_toml(
     Every cable gets its ``l0`` (so the lengths at zero reading survive a change of exit
     points or radii) and its ``friction_coulomb``, ``friction_viscous`` and
     ``friction_speed``; a rigid platform its ``[platform]`` table (the inertia as a 3x3 list,
-    ``home_orientation`` or planar ``home_angle``) and every cable's ``attachment``. Encoder
-    counts per revolution ``N`` are written as ``encoder_ppr = N / 4`` in 4x mode where ``N``
-    is a multiple of 4, else as ``encoder_ppr = N`` and ``encoder_mult = 1``.
+    ``home_orientation`` or planar ``home_angle``) and every cable's ``attachment``; the
+    planner's ``tension_min`` / ``tension_max`` where the robot has them. Encoder counts per
+    revolution ``N`` are written as ``encoder_ppr = N / 4`` in 4x mode where ``N`` is a
+    multiple of 4, else as ``encoder_ppr = N`` and ``encoder_mult = 1``.
 
     Args:
       robot: one robot (not a batch), with no ``external_force`` (a robot file cannot hold
@@ -970,6 +1038,10 @@ def robot_to_toml(
         f"mass = {_toml_float(robot.mass, 'mass')}  # kg",
         f"home = {_toml_list(robot.home, 'home')}  # m",
     ]
+    for key in ("tension_min", "tension_max"):
+        value = getattr(robot, key)
+        if value is not None:
+            lines.append(f"{key} = {_toml_float(value, key)}  # N, the planner's limit")
     counts = np.asarray(robot.counts_per_rev, dtype=float)
     for i in range(robot.n):
         key = f"cables[{i + 1}]"

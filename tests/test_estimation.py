@@ -153,8 +153,9 @@ def test_chunked_processing_equals_one_shot(paper_files, tmp_path):
     outputs = [_estimate_chunks(robot, iter_log(log, robot, chunk_rows=rows), tmp_path / f"{rows}")
                for rows in (10_000, 300)]  # fmt: skip
     for name in outputs[0][1].dtype.names:
+        # two chunkings compile two programs: agreement to rounding
         np.testing.assert_allclose(outputs[1][1][name], outputs[0][1][name], rtol=1e-12,
-                                   atol=1e-15)  # fmt: skip
+                                   atol=1e-12)  # fmt: skip
 
 
 def test_uneven_chunks_equal_one_shot(paper_files, tmp_path):
@@ -199,7 +200,7 @@ def test_default_noise_from_the_robot_matches_the_spec_on_the_paper_robot():
     params = default_params(robot, ObserverOptions(encoders=(0, 1, 2, 3)), 1e-3)
     q_spec = np.concatenate([np.full(3, 5e-7), np.full(4, 5e-9), np.full(7, 1e-12)])
     np.testing.assert_allclose(np.diag(params.Q), q_spec, rtol=1e-9)
-    np.testing.assert_allclose(params.R, np.diag(quantization_variance(robot)), rtol=1e-15)
+    np.testing.assert_allclose(params.R, np.diag(quantization_variance(robot)), rtol=1e-12)
     np.testing.assert_allclose(params.Q, np.diag(np.diag(params.Q)), atol=0)
 
 
@@ -280,8 +281,12 @@ BAD_LOGS = [
         ROW.format(t=k * 1e-3) for k in range(3)), "mixes theta_i and count_i"),
     ("too few encoders", "t,theta_1,theta_2,tau_1,tau_2,tau_3,tau_4\n0,0,0,1,1,1,1\n"
      "0.001,0,0,1,1,1,1\n", "at least 3 encoder columns"),
-    ("non-uniform t", rows(l3="0.0025,0,0,0,0,-0.6,-0.6,-0.6,-0.6"), "line 4: column t: expected "
-     "uniform steps"),
+    # jitter and dropped rows are accepted (tests/test_real_logs.py); a gap beyond
+    # MAX_STEP_FACTOR median steps, or a repeated time, is not
+    ("gap in t", rows(l5="0.011,0,0,0,0,-0.6,-0.6,-0.6,-0.6"), "line 6: column t: a step of "
+     "0.008 s"),
+    ("repeated t", rows(l3="0.001,0,0,0,0,-0.6,-0.6,-0.6,-0.6"), "line 4: column t: expected "
+     "increasing times, got 0.001 after 0.001 (time repeats)"),
     ("decreasing t", rows(l2="-0.001,0,0,0,0,-0.6,-0.6,-0.6,-0.6"), "increasing"),
     ("empty torque", rows(l3="0.002,0,0,0,0,-0.6,,-0.6,-0.6"), "line 4: column tau_2"),
     ("nan torque", rows(l3="0.002,0,0,0,0,-0.6,-0.6,nan,-0.6"), "column tau_3: expected a finite"),

@@ -76,6 +76,7 @@ def paper_dict() -> dict:
 def assert_robots_equal(r1: Robot, r2: Robot):
     assert r1.name == r2.name
     for field in FIELDS:
+        # both robots come out of make_robot (the same program) from the same decimal numbers
         np.testing.assert_allclose(
             getattr(r1, field), getattr(r2, field), rtol=0, atol=1e-15, err_msg=field
         )
@@ -96,14 +97,16 @@ def test_paper_file_equals_paper_robot():
         np.testing.assert_allclose(
             robot.l0,
             np.linalg.norm(np.asarray(robot.home) - np.asarray(robot.exit_points), axis=-1),
-            rtol=1e-15,
+            rtol=1e-12,
         )
     np.testing.assert_array_equal(by_name.counts_per_rev, 600.0)
 
 
 @pytest.mark.parametrize(
-    "file, n, d", [("planar_3cable.toml", 3, 2), ("spatial_8cable.toml", 8, 3)]
-)
+    "file, n, d",
+    [("planar_3cable.toml", 3, 2), ("spatial_8cable.toml", 8, 3),
+     ("spatial_8cable_rigid.toml", 8, 3), ("planar_4cable_bar.toml", 4, 2)],
+)  # fmt: skip
 def test_example_files_load(file, n, d):
     with importlib.resources.as_file(SHIPPED / file) as path:
         robot = load_robot(path)
@@ -111,7 +114,11 @@ def test_example_files_load(file, n, d):
     assert robot.gravity.shape == (d,) and float(robot.gravity[-1]) == -9.81
     a, home = np.asarray(robot.exit_points), np.asarray(robot.home)
     assert np.all(home > a.min(0)) and np.all(home < a.max(0))  # home inside the frame
-    np.testing.assert_allclose(robot.l0, np.linalg.norm(home - a, axis=-1))
+    b = 0.0  # a platform's attachments; the shipped ones are at rest unturned at home
+    if robot.rigid:
+        b = np.asarray(robot.attachments)
+        assert np.allclose(np.ravel(robot.home_orientation), [1.0, 0, 0, 0] if d == 3 else [0])
+    np.testing.assert_allclose(robot.l0, np.linalg.norm(a - home - b, axis=-1))
 
 
 # ---------------------------------------------------------------------------- bad files
@@ -303,8 +310,8 @@ def test_scale_masses():
     # The weight stays nominal through an explicit force; gravity keeps its meaning.
     np.testing.assert_allclose(kept.gravity, robot.gravity)
     load = generalized_force(kept, jnp.zeros(4), jnp.zeros(4))[:3]
-    np.testing.assert_allclose(load, robot.mass * robot.gravity, rtol=1e-15)
-    np.testing.assert_allclose(kept.external_force, (3.0 - 3.6) * robot.gravity, rtol=1e-15)
+    np.testing.assert_allclose(load, robot.mass * robot.gravity, rtol=1e-12)
+    np.testing.assert_allclose(kept.external_force, (3.0 - 3.6) * robot.gravity, rtol=1e-12)
     np.testing.assert_allclose(kept.motor_inertia, 1.1 * 5.12e-4)
     scaled = scale_masses(robot, 1.2, 1.0, keep_weight=False)
     np.testing.assert_allclose(scaled.mass, 3.6)

@@ -122,7 +122,8 @@ def test_sensor_noise_from_the_robot_file(tmp_path):
         ("acceleration_sd = [0.05, 0.05]", "sensors.acceleration_sd", "list of 3 (one per axis)"),
         ("position_sd = 'small'", "sensors.position_sd", "(m)"),
         ("position_sd = true", "sensors.position_sd", "got True"),
-        ("gyro_sd = 0.1", "sensors.gyro_sd", "unknown key; the keys allowed in [sensors] are"),
+        ("compass_sd = 1", "sensors.compass_sd", "unknown key; the keys allowed in [sensors] are"),
+        ("gyro_sd = 0.1", "sensors.gyro_sd", "only a rigid platform ([platform] table) has"),
     ],
 )
 def test_bad_sensors_table_names_the_file_and_key_and_exits_2(tmp_path, capsys, body, key,
@@ -347,8 +348,10 @@ def test_estimate_fuses_the_load_cells_and_says_so(estimated):
     assert summary["sensors"] == ["tension"] and summary["rows"] == 401
     assert "fused: encoders 1, 2, 3, 4, load cells" in err, err
     assert not [w for w in summary["warnings"] if w["kind"] == "inconsistent"]
-    # NIS over the 4 encoders and 4 load cells of every row: near its 8 degrees of freedom
-    assert 4.0 < summary["mean_nis"] < 12.0  # achieved 7.6
+    # NIS over the 4 encoders and 4 load cells of every row, 8 degrees of freedom; without an
+    # augmentation the load cells' default R includes the model's error (model_error_variance),
+    # so their share is small: near the encoders' 4
+    assert 2.0 < summary["mean_nis"] < 12.0  # achieved 3.94 (7.6 without the floor)
     assert np.isfinite(columns(read_csv(est), ["x", "vx", "tension_1"])).all()
 
 

@@ -439,7 +439,7 @@ def filter_step(
     if robot.rigid:
         if sensors is not None:
             raise ValueError("sensors: not yet fused on a rigid platform")
-        return _rigid().rigid_filter_step(robot, opts, params, state, theta, tau)
+        return _rigid().rigid_filter_step(robot, opts, params, state, theta, tau, dt)
     dtype = params.R.dtype
     theta = _readings(robot, opts, jnp.asarray(theta, dtype))
     y = stack_readings(robot, opts, sensors, dtype)
@@ -485,7 +485,7 @@ def filter_run(
             raise ValueError("sensors: not yet fused on a rigid platform")
         run = _rigid().rigid_filter_run
         return run(robot, opts, params, state, thetas, taus, checkpoint=checkpoint,
-                   covariances=covariances)  # fmt: skip
+                   covariances=covariances, dts=dts)  # fmt: skip
     thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
     dts = _intervals(dts, thetas, params)
 

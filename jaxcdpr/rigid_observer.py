@@ -64,7 +64,7 @@ from jaxcdpr import platforms as pf
 from jaxcdpr import rotations as rot
 from jaxcdpr._linalg import small_matmul as _matmul
 from jaxcdpr.ekf import symmetrize, update_selection
-from jaxcdpr.filtering import Estimate, FilterRun, FilterState
+from jaxcdpr.filtering import Estimate, FilterRun, FilterState, _intervals, process_noise
 from jaxcdpr.formulations import BaumgarteParams, PenaltyParams, cable_tensions
 from jaxcdpr.formulations.rigid import rigid_integrate_coordinates
 from jaxcdpr.options import (
@@ -294,21 +294,20 @@ def rigid_default_params(
     return ObserverParams(formulation, jnp.diag(q), jnp.diag(r), P0, dt)
 
 
-def _predict(robot, opts, params, x, tau):
-    """``f(x, tau)`` and the tensions at ``x``."""
+def _predict(robot, opts, params, x, tau, dt=None):
+    """``f(x, tau)`` over ``dt`` (s; ``None``: ``params.dt``) and the tensions at ``x``."""
     nv = robot.num_velocities
+    dt = params.dt if dt is None else dt
     qd, q = x[:nv], x[nv:]
     qdd = opts.model.accel(robot, params.formulation, q, qd, tau)
-    mean = jnp.concatenate(
-        [qd + params.dt * qdd, rigid_integrate_coordinates(robot, q, qd, params.dt)]
-    )
+    mean = jnp.concatenate([qd + dt * qdd, rigid_integrate_coordinates(robot, q, qd, dt)])
     return mean, cable_tensions(robot, q, qd, qdd, tau)
 
 
 def rigid_transition(
-    robot: Robot, opts: ObserverOptions, params: ObserverParams, x: Array, tau: Array
+    robot: Robot, opts: ObserverOptions, params: ObserverParams, x: Array, tau: Array, dt=None
 ) -> tuple[Array, Array, Array]:
-    """One prediction step from ``x`` under ``tau``.
+    """One prediction step from ``x`` under ``tau``, of ``dt`` s (``None``: ``params.dt``).
 
     Returns:
       ``(mean, F, tensions)``: ``f(x, tau) (nx,)``, the tangent Jacobian ``F = d (f(x (+)
@@ -316,12 +315,12 @@ def rigid_transition(
       model's cable tensions at ``x`` under ``tau`` ``(n,)``, N.
     """
     nt, nv = tangent_size(robot), robot.num_velocities
-    mean, tensions = _predict(robot, opts, params, x, tau)
+    mean, tensions = _predict(robot, opts, params, x, tau, dt)
     fixed = jax.lax.stop_gradient(mean)
 
     def moved(delta):
         return state_difference(
-            robot, _predict(robot, opts, params, retract(robot, x, delta), tau)[0], fixed
+            robot, _predict(robot, opts, params, retract(robot, x, delta), tau, dt)[0], fixed
         )
 
     F = jax.jacfwd(moved)(jnp.zeros((nt,), x.dtype))
@@ -390,10 +389,10 @@ def _readings(robot: Robot, opts: ObserverOptions, theta: Array) -> Array:
                      f"got {theta.shape[-1]}")  # fmt: skip
 
 
-def _step(robot, opts, params, state: FilterState, theta, tau):
+def _step(robot, opts, params, state: FilterState, theta, tau, dt=None):
     mean, up = rigid_update(robot, opts, params, state.mean, state.covariance, theta)
-    nxt, F, tensions = rigid_transition(robot, opts, params, mean, tau)
-    cov = symmetrize(_matmul(_matmul(F, up.covariance), F.T) + params.Q)
+    nxt, F, tensions = rigid_transition(robot, opts, params, mean, tau, dt)
+    cov = symmetrize(_matmul(_matmul(F, up.covariance), F.T) + process_noise(params, dt))
     used = up.used
     est = Estimate(mean, jnp.diagonal(up.covariance), up.nis, tensions, up.log_likelihood, used)
     return FilterState(nxt, cov, state.torque), est, up.covariance
@@ -406,12 +405,15 @@ def rigid_filter_step(
     state: FilterState,
     theta: Array,
     tau: Array,
+    dt=None,
 ) -> tuple[FilterState, Estimate]:
     """One sample on a rigid platform: update with ``theta``, estimate, predict under ``tau``.
 
     Args:
       theta: encoder angles, rad, one per encoder read or one per motor; NaN: missing.
       tau: ``(n,)`` motor torques, N m, acting until the next sample.
+      dt: this sample's interval to the next, s (``None``: ``params.dt``), ``Q`` scaled with it
+        (:func:`jaxcdpr.filtering.process_noise`).
 
     Returns:
       ``(state, estimate)`` as :func:`jaxcdpr.filter_step`; ``estimate.mean (nx,)`` the
@@ -420,7 +422,8 @@ def rigid_filter_step(
     """
     dtype = params.R.dtype
     theta = _readings(robot, opts, jnp.asarray(theta, dtype))
-    return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype))[:2]
+    dt = None if dt is None else jnp.asarray(dt, dtype)
+    return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype), dt)[:2]
 
 
 def rigid_filter_run(
@@ -433,13 +436,15 @@ def rigid_filter_run(
     *,
     checkpoint: bool = False,
     covariances: bool = False,
+    dts: Array | None = None,
 ) -> tuple[FilterState, FilterRun]:
     """:func:`rigid_filter_step` over ``T`` samples, as a ``lax.scan``.
 
     Args:
       thetas: ``(T, ne)`` or ``(T, n)`` encoder angles, rad; taus: ``(T, n)`` N m.
       checkpoint: ``jax.checkpoint`` each step (static); covariances: also return the filtered
-        covariances ``(T, nt, nt)`` (static).
+        covariances ``(T, nt, nt)`` (static); dts: ``(T,)`` each sample's interval to the
+        next, s (``None``: ``params.dt``).
 
     Returns:
       ``(state, run)``: the prior of the sample after the last, the stacked
@@ -449,11 +454,12 @@ def rigid_filter_run(
     dtype = params.R.dtype
     thetas = _readings(robot, opts, jnp.asarray(thetas, dtype))
     taus = jnp.asarray(taus, dtype)
+    dts = _intervals(dts, thetas, params)
 
     def body(carry, inputs):
         new, est, cov = _step(robot, opts, params, carry, *inputs)
         return new, (est, cov) if covariances else (est,)
 
     body = jax.checkpoint(body) if checkpoint else body
-    state, out = jax.lax.scan(body, state, (thetas, taus))
+    state, out = jax.lax.scan(body, state, (thetas, taus, dts))
     return state, FilterRun(*out[0], covariances=out[1] if covariances else None)

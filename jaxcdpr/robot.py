@@ -448,6 +448,8 @@ def _platform_numbers(attachments, inertia, orientation, n: int, d: int):
     if inertia is None:
         raise _PlatformError("inertia", "a rigid platform needs its inertia (kg m^2)")
     return b, _check_inertia(inertia, d), _check_orientation(orientation, d)
+
+
 def _tension_limits(low, high) -> tuple[float | None, float | None]:
     """``(tension_min, tension_max)`` as plain floats (static metadata), validated."""
     out = []

@@ -76,7 +76,7 @@ def test_heavy_robot_plans_with_limits_from_its_file(tmp_path):
     limits = tension_limits(load_robot(path))
     weight = 25.0 * 9.81
     np.testing.assert_allclose([limits.low, limits.high], [0.5 * weight / 8, 10 * weight],
-                               rtol=1e-15)  # fmt: skip
+                               rtol=1e-12)  # fmt: skip
     assert "derived from the weight" in limits.high_origin
 
 

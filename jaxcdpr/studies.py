@@ -215,7 +215,7 @@ def resolution_study(
     (:func:`jaxcdpr.sweep.draw_models`), and the filtered forward kinematics.
 
     Returns:
-      ``{"counts": [..], "dt": [..], name: {"median": grid, "p95": grid, "nominal": grid},
+      dict: ``{"counts": [..], "dt": [..], name: {"median": grid, "p95": grid, "nominal": grid},
       "FK": grid, "seconds": ..}`` with ``grid[i][j]`` the velocity RMS norm
       ``sqrt(sum_k v_k^2)`` (m/s) at ``counts[i]``, ``dts[j]``.
     """

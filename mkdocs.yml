@@ -57,7 +57,9 @@ nav:
   - Getting started: getting-started.md
   - Tasks:
       - Your robot and its log: your-robot.md
+      # from branch real-logs (on main): - Real robots, real logs: real-logs.md
       - More sensors: sensors.md
+      # from branch inertial (on main): - The accelerometer as the motion model: inertial.md
       - Smoothing a log: smoothing.md
       - Payload, force and friction: friction.md
       - Identifying the robot: identification.md
@@ -73,6 +75,8 @@ nav:
       - File formats: file-formats.md
       - The model: model.md
       - Performance: benchmarks.md
+      # from branch batched (on main): - What bounds the batched rate: performance.md
+      # rigid observers: under "Rigid platforms" above, e.g. - Observers: rigid-observers.md
       - The paper's reproduction: paper.md
   - Notebooks:
       - The paper's reproduction: notebooks/01_paper_reproduction.ipynb

@@ -88,7 +88,8 @@ class Log(NamedTuple):
       taus: ``(T, n)`` motor torques, N m.
       encoders: 0-based indices of the motors whose readings the log carries.
       dt: the nominal sample time, s: the median step of the log (of its first chunk, for a
-        log longer than one), the observer's ``params.dt``.
+        log longer than one; the first step where every step is within
+        :data:`STEP_ROUNDING` of it), the observer's ``params.dt``.
       first_line: file line number of the chunk's first row (for messages).
       sensors: the other sensors whose columns the log has, by name (:data:`LOG_SENSORS`):
         ``(T, n)`` tensions (N), ``(T, d)`` specific forces (m/s^2) or positions (m), NaN
@@ -275,7 +276,10 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
             times = np.append(data[:, 0], t_next) if math.isfinite(t_next) else data[:, 0]
             steps = np.diff(times)
             if dt is None:
-                dt = float(np.median(steps))
+                # a uniform log (to the CSV's rounding) keeps its first step, exactly as
+                # before jitter was accepted; otherwise the median step
+                uniform = np.all(np.abs(steps - steps[0]) <= STEP_ROUNDING * steps[0])
+                dt = float(steps[0] if uniform else np.median(steps))
             big = np.flatnonzero(steps > MAX_STEP_FACTOR * dt * (1 + STEP_ROUNDING))
             if big.size:
                 k = int(big[0])

@@ -638,6 +638,20 @@ def _point_mass_only(robot, source, command) -> None:
                          f"takes both)")  # fmt: skip
 
 
+def _rigid_estimate_only(args, robot) -> None:
+    """``estimate`` on a rigid platform: refuse what its observer lacks yet (exit status 2)."""
+    if not robot.rigid:
+        return
+    lacking = [flag for flag, used in (("--smooth", args.smooth), ("--lag", args.lag is not None),
+                                       (f"--estimate {args.estimate}", args.estimate != "none"),
+                                       ("--motion inertial", args.motion == "inertial"))
+               if used]  # fmt: skip
+    if lacking:
+        raise UsageError(f"estimate: {args.robot} has a rigid platform ([platform] table), whose "
+                         f"observer (encoders only, filtering) does not take "
+                         f"{', '.join(lacking)} yet")  # fmt: skip
+
+
 def _rotation(values, robot, source) -> tuple:
     """``--rotate``: ``(axis, angle in rad)``; spatial ``AX AY AZ DEG``, planar ``DEG``."""
     if values is None:
@@ -793,7 +807,7 @@ def _estimate(args) -> int:
     from jaxcdpr.tuning import ParamsFileError, load_params
 
     robot = load_robot(args.robot)
-    _point_mass_only(robot, args.robot, "estimate")
+    _rigid_estimate_only(args, robot)
     noise = load_sensor_noise(args.robot)
     require_winch_inertias(robot, args.robot)
     name = args.filter.upper()
@@ -804,6 +818,12 @@ def _estimate(args) -> int:
     if not args.no_plausibility_check:
         check_log(robot, first, args.log)  # units off by orders of magnitude: exit 2
     sensors = log_sensors(first, noise)
+    if robot.rigid and first.sensors:  # the rigid observer reads the encoders only so far
+        ignored = ", ".join(f"{_SENSOR_WHAT[s]} ({sensor_columns(robot, s)[0]} ..)"
+                            for s in first.sensors)  # fmt: skip
+        print(f"jaxcdpr: warning: {args.log}: the observer of a rigid platform fuses the "
+              f"encoders only so far; ignoring the columns of the {ignored}", file=sys.stderr)
+        sensors = ()
     if args.motion == "inertial":  # the accelerometer drives the motion (jaxcdpr.inertial)
         problem = None
         if "acceleration" not in sensors:

@@ -36,6 +36,7 @@ from jaxcdpr.options import (
     augmentation_names,
     default_params,
 )
+from jaxcdpr.platforms import pose_forward_kinematics, rest_pose
 from jaxcdpr.robot import Robot, SensorNoise
 from jaxcdpr.sensors import encoder_quantum
 
@@ -47,6 +48,8 @@ __all__ = [
     "log_sensors",
     "start_tolerance",
     "locate_start",
+    "start_state",
+    "estimate_rows",
     "estimate_log",
     "smooth_log",
     "windowed_nis",
@@ -318,7 +321,7 @@ def _evidence(robot, opts, params, log, nis, means, tensions=None, previous=None
     ``tensions`` (the estimate's, row by row; ``previous``: the row before the chunk), their
     residuals against the previous row's estimated tension (they read under its torques)."""
     rows = len(log.t)
-    k, d = robot.num_coordinates, robot.d
+    k = robot.num_coordinates
     enc = list(opts.encoders)
     ev = {"nis": nis, "one": np.ones(rows)}
     for s in opts.sensors:
@@ -326,11 +329,12 @@ def _evidence(robot, opts, params, log, nis, means, tensions=None, previous=None
                else np.zeros(rows, bool))  # fmt: skip
         ev[f"n_{s}"], ev[f"nis_{s}"] = has.astype(float), nis * has
     sd = np.sqrt(np.diagonal(np.asarray(params.R)))
-    r = (log.thetas - means[:, k + d : 2 * k][:, enc]) / sd
+    nv, ps = robot.num_velocities, robot.pose_size
+    r = (log.thetas - means[:, nv + ps : nv + k][:, enc]) / sd  # theta of [qd; q]
     ok = np.isfinite(r)
     r = np.where(ok, r, 0.0)
     ev["enc_n"], ev["enc_r"] = ok.astype(float), r
-    ev["enc_rs"] = r * np.sign(means[:, d:k][:, enc])
+    ev["enc_rs"] = r * np.sign(means[:, robot.twist_size : nv][:, enc])  # thetad
     if "tension" in opts.sensors and "tension" in log.sensors and tensions is not None:
         before = tensions[:1] if previous is None else previous[None]
         model = np.concatenate([before, tensions[:-1]])
@@ -427,12 +431,47 @@ def _filter_chunk(robot, opts, params, state, thetas, taus, sensors, dts=None):
 
 @functools.partial(jax.jit, static_argnames=("iterations", "encoders"))
 def _locate(robot, theta, *, iterations, encoders):
-    return forward_kinematics_solve(robot, theta, iterations=iterations, encoders=encoders)
+    if robot.rigid:  # the pose from rest (static): NaN marks the motors without an encoder
+        full = jnp.full((robot.n,), jnp.nan, theta.dtype).at[jnp.asarray(encoders)].set(theta)
+        fk = pose_forward_kinematics(robot, full, rest_pose(robot), iterations=iterations)
+        return fk.pose, fk.residual
+    fk = forward_kinematics_solve(robot, theta, iterations=iterations, encoders=encoders)
+    return fk.position, fk.residual
+
+
+def start_state(robot: Robot, start: jnp.ndarray) -> jnp.ndarray:
+    """The observer's first mean, at rest at ``start`` (:func:`locate_start`): ``rest_state``
+    on a point mass, :func:`jaxcdpr.rigid_observer.rigid_state` on a rigid platform."""
+    if robot.rigid:
+        from jaxcdpr.rigid_observer import rigid_state
+
+        return rigid_state(robot, start)
+    return rest_state(robot, start)
+
+
+def estimate_rows(robot: Robot, means, variances) -> tuple[np.ndarray, ...]:
+    """The estimate file's columns (:func:`jaxcdpr.logs.estimate_columns`) of stacked filtered
+    states ``means (T, nx)`` ``[qd; q; extra]`` and their variances ``(T, nt)``.
+
+    Returns ``(pose, twist, theta, omega, sd_pose, sd_twist, extra, sd_extra)``: a point mass's
+    position and velocity (``d`` each), a rigid platform's ``[p; quaternion]`` and ``[v; w]``
+    (planar ``[x, y, phi]``, ``[vx, vy, wz]``), with the standard deviations of the tangent
+    errors ``[dp; dphi]`` and of the twist (the variances' layout of
+    :mod:`jaxcdpr.rigid_observer`, the same as the mean's on a point mass).
+    """
+    nv, nc = robot.num_velocities, robot.num_coordinates
+    ps, ts = robot.pose_size, robot.twist_size
+    means, sd = np.asarray(means), np.sqrt(np.asarray(variances))
+    qd, q, extra = means[:, :nv], means[:, nv : nv + nc], means[:, nv + nc :]
+    sqd, sq, sextra = sd[:, :nv], sd[:, nv : 2 * nv], sd[:, 2 * nv :]
+    return q[:, :ps], qd[:, :ts], q[:, ps:], qd[:, ts:], sq[:, :ts], sqd[:, :ts], extra, sextra
 
 
 def locate_start(robot: Robot, log: Log) -> jnp.ndarray:
     """Where the robot starts: forward kinematics of the first complete reading of ``log``
-    (a chunk), checked against :func:`start_tolerance`; raises :class:`StartNotLocatedError`."""
+    (a chunk), checked against :func:`start_tolerance`; raises :class:`StartNotLocatedError`.
+    Returns the position ``(d,)``, on a rigid platform the pose ``(pose_size,)``
+    (:func:`jaxcdpr.platforms.pose_forward_kinematics` from ``rest_pose``)."""
     complete = np.flatnonzero(np.all(np.isfinite(log.thetas), axis=1))
     if complete.size == 0:
         raise EstimationDivergedError(
@@ -440,19 +479,20 @@ def locate_start(robot: Robot, log: Log) -> jnp.ndarray:
             "locate the robot to start the observer"
         )
     k = int(complete[0])
-    fk = _locate(robot, jnp.asarray(log.thetas[k]), iterations=START_ITERATIONS,
-                 encoders=tuple(log.encoders))  # fmt: skip
-    residual, limit = float(fk.residual), start_tolerance(robot, log.encoders)
+    start, residual = _locate(robot, jnp.asarray(log.thetas[k]), iterations=START_ITERATIONS,
+                              encoders=tuple(log.encoders))  # fmt: skip
+    residual, limit = float(residual), start_tolerance(robot, log.encoders)
     if not residual <= limit:
+        what = "platform pose" if robot.rigid else "end-effector position"
         raise StartNotLocatedError(
-            f"line {log.first_line + k}: the encoder angles fit no end-effector position "
+            f"line {log.first_line + k}: the encoder angles fit no {what} "
             f"(forward kinematics from home leaves an RMS cable-length residual of "
             f"{residual * 1e3:.3g} mm, more than the encoder resolution allows, "
             f"{limit * 1e3:.3g} mm). Check that the encoders read zero at the robot file's "
             f"home, the angle signs (theta_i > 0 pays cable out) and units (rad or counts), "
             f"and that the log belongs to this robot file."
         )
-    return fk.position
+    return start
 
 
 def estimate_log(
@@ -526,8 +566,7 @@ def estimate_log(
             opts = dataclasses.replace(opts, encoders=enc)
             if params is None:
                 params = default_params(robot, opts, dt, sensor_noise=sensor_noise)
-            p0 = locate_start(robot, log)
-            state = filter_init(robot, opts, params, rest_state(robot, p0))
+            state = filter_init(robot, opts, params, start_state(robot, locate_start(robot, log)))
             t_first = float(log.t[0])
             window = max(1, int(round(nis_window / dt)))
             nis_tail, obs_tail, dof_tail = np.zeros(0), np.zeros(0), np.zeros(0)
@@ -545,13 +584,10 @@ def estimate_log(
         means, variances = np.asarray(run.means), np.asarray(run.variances)
         tensions, nis = np.asarray(run.tensions), np.asarray(run.nis)
         _check_finite(opts, log, means, variances)
-        qd, q, extra = split_estimate(robot, means)
-        vqd, vq, vextra = split_estimate(robot, variances)
-        d = robot.d
+        columns = estimate_rows(robot, means, variances)
+        angles, extra, sd_extra = columns[2][:, list(enc)], columns[-2], columns[-1]
         if writer is not None:
-            writer.write(log.t, q[:, :d], qd[:, :d], q[:, d:], qd[:, d:], tensions,
-                         np.sqrt(vq[:, :d]), np.sqrt(vqd[:, :d]), nis, extra,
-                         np.sqrt(vextra))  # fmt: skip
+            writer.write(log.t, *columns[:4], tensions, *columns[4:6], nis, extra, sd_extra)
         for i in range(robot.n):
             slack[i].feed(log.t, tensions[:, i] < slack_threshold, tensions[:, i])
         used = np.asarray(run.used) > 0  # the encoders, then the other sensors' components
@@ -565,7 +601,6 @@ def estimate_log(
                 f"reading for {lost_time:g} s. Check the torque units and signs and the "
                 f"robot file, or widen the gate (--gate)."
             )
-        angles = q[:, d:][:, list(enc)]
         stuck, stuck_tail = _stuck(log.thetas, angles, stuck_tail, stuck_rows, 3.0 * quantum)
         for j, (rejected, frozen) in enumerate(faults):
             reading = log.thetas[:, j]
@@ -576,7 +611,7 @@ def estimate_log(
         # left the encoders no longer locate the robot, and the estimate would drift
         lost_enc = [enc[j] + 1 for j, (rejected, _) in enumerate(faults)
                     if _longest(rejected) >= lost_time]  # fmt: skip
-        if lost_enc and len(enc) - len(lost_enc) < robot.d:
+        if lost_enc and len(enc) - len(lost_enc) < robot.twist_size:
             raise EstimationDivergedError(
                 f"the {opts.name} observer lost encoders {lost_enc}: the innovation gate "
                 f"rejected their readings for {lost_time:g} s or more although re-admitted "
@@ -611,7 +646,7 @@ def estimate_log(
     events.sort(key=lambda e: e["t_start"])
     return EstimationReport(rows, t_last - t_first, dt, enc, events, min_tension,
                             nis_sum / max(nis_count, 1), opts, params, extra[-1].tolist(),
-                            np.sqrt(vextra[-1]).tolist(),
+                            sd_extra[-1].tolist(),
                             tuple(s for s in opts.sensors if s in fused))  # fmt: skip
 
 
@@ -861,6 +896,8 @@ def smooth_log(
     """
     import tempfile
 
+    if robot.rigid:
+        raise ValueError("smooth_log: not yet on a rigid platform (filter it: estimate_log)")
     if lag is not None and not (math.isfinite(lag) and lag >= 0):
         raise ValueError(f"lag: expected a time >= 0 in s, got {lag}")
     blocks = _blocks(chunks, block_rows)

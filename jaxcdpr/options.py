@@ -483,8 +483,7 @@ def default_params(
     if robot.rigid:  # a rigid platform: Q and P0 on the tangent space of its error-state filter
         from jaxcdpr.rigid_observer import rigid_default_params
 
-        if sensor_noise is not None:
-            raise ValueError("sensor_noise: no other sensors on a rigid platform yet")
+        # sensor_noise unused: no other sensors on a rigid platform yet (it refuses opts.sensors)
         return rigid_default_params(robot, opts, dt, formulation=formulation, q_diag=q_diag,
                                     r_diag=r_diag, P0=P0)  # fmt: skip
     dtype = robot.mass.dtype

@@ -72,7 +72,16 @@ def require_winch_inertias(robot: Robot, source: str) -> None:
 
 def fk_position(robot: Robot, theta, encoders, iterations: int = 30):
     """Least-squares position of angles ``theta`` of cables ``encoders`` (Gauss-Newton from
-    ``robot.home``) and its RMS cable-length residual, m."""
+    ``robot.home``) and its RMS cable-length residual, m. A rigid platform: its pose
+    (:func:`jaxcdpr.platforms.pose_forward_kinematics` from the rest pose) and residual."""
+    if robot.rigid:  # the cables end at the attachments (static)
+        import jax.numpy as jnp
+
+        from jaxcdpr.estimation import _locate
+
+        pose, res = _locate(robot, jnp.asarray(theta, robot.home.dtype), iterations=iterations,
+                            encoders=tuple(int(i) for i in encoders))  # fmt: skip
+        return np.asarray(pose), float(res)
     idx = np.asarray(encoders, dtype=int)
     a = np.asarray(robot.exit_points, dtype=float)[idx]
     lengths = np.asarray(robot.l0, dtype=float)[idx] + np.asarray(robot.winch_radius)[idx] * theta
@@ -118,8 +127,10 @@ def check_torques(robot: Robot, log: Log, src: str) -> None:
     p, _ = fk_position(robot, log.thetas[k], log.encoders)
     rows = log.taus[k : k + 10]  # a few rows' mean: the torque noise averages out
     tension = -np.mean(rows, axis=0) / np.asarray(robot.winch_radius, dtype=float)
-    a = np.asarray(robot.exit_points, dtype=float)
-    u = (a - p) / np.linalg.norm(a - p, axis=1)[:, None]
+    from jaxcdpr.platforms import cable_geometry
+
+    # the cables' directions at the position (a rigid platform: at the pose, from attachments)
+    u = np.asarray(cable_geometry(robot, np.asarray(p, dtype=float))[1], dtype=float)
     force = tension @ u
     ratio = float(np.linalg.norm(force) / np.linalg.norm(weight))
     line = log.first_line + k
@@ -150,8 +161,9 @@ def check_torques(robot: Robot, log: Log, src: str) -> None:
 
 def check_angles(robot: Robot, log: Log, src: str) -> None:
     """Refuse angles that fit no end-effector position (sampled rows of ``log``, see the
-    module docstring), naming the likely unit. Skipped when no more than ``d`` encoders read."""
-    if len(log.encoders) <= robot.d:
+    module docstring), naming the likely unit. Skipped when no more encoders read than the
+    degrees of freedom (``d``; a rigid platform's ``twist_size``)."""
+    if len(log.encoders) <= robot.twist_size:
         return
     complete = np.flatnonzero(np.all(np.isfinite(log.thetas), axis=1))
     if complete.size == 0:

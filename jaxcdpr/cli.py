@@ -822,7 +822,8 @@ def _estimate(args) -> int:
         ignored = ", ".join(f"{_SENSOR_WHAT[s]} ({sensor_columns(robot, s)[0]} ..)"
                             for s in first.sensors)  # fmt: skip
         print(f"jaxcdpr: warning: {args.log}: the observer of a rigid platform fuses the "
-              f"encoders only so far; ignoring the columns of the {ignored}", file=sys.stderr)
+              f"encoders only so far; ignoring the columns of the {ignored}",
+              file=sys.stderr)  # fmt: skip
         sensors = ()
     if args.motion == "inertial":  # the accelerometer drives the motion (jaxcdpr.inertial)
         problem = None

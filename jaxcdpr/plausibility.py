@@ -127,10 +127,15 @@ def check_torques(robot: Robot, log: Log, src: str) -> None:
     p, _ = fk_position(robot, log.thetas[k], log.encoders)
     rows = log.taus[k : k + 10]  # a few rows' mean: the torque noise averages out
     tension = -np.mean(rows, axis=0) / np.asarray(robot.winch_radius, dtype=float)
-    from jaxcdpr.platforms import cable_geometry
+    if robot.rigid:  # the cables' directions at the pose, from the attachments (static)
+        import jax
 
-    # the cables' directions at the position (a rigid platform: at the pose, from attachments)
-    u = np.asarray(cable_geometry(robot, np.asarray(p, dtype=float))[1], dtype=float)
+        from jaxcdpr.platforms import cable_geometry
+
+        u = np.asarray(jax.jit(cable_geometry)(robot, p)[1], dtype=float)
+    else:
+        a = np.asarray(robot.exit_points, dtype=float)
+        u = (a - p) / np.linalg.norm(a - p, axis=1)[:, None]
     force = tension @ u
     ratio = float(np.linalg.norm(force) / np.linalg.norm(weight))
     line = log.first_line + k

@@ -1,41 +1,54 @@
 """``jaxcdpr estimate`` on a rigid platform (SPEC section 6, issue 24): encoders only.
 
-The reference is the simulator's truth (``simulate --truth``: Newton-Euler on the pose, RK4),
-independent of the observer; the log is quantized encoders and the torques.
+The reference is the simulator's truth (:func:`jaxcdpr.simulate.simulate`: Newton-Euler on the
+pose, RK4, what ``simulate --rotate --truth`` writes), independent of the observer; the log is
+its quantized encoders and the torques.
 """
 
 from __future__ import annotations
 
 import json
 
+import jax
 import numpy as np
 import pytest
 
 from jaxcdpr import platforms as pf
 from jaxcdpr.cli import main
-from jaxcdpr.logs import estimate_columns, read_pose_truth
+from jaxcdpr.logs import estimate_columns, read_pose_truth, write_log
+from jaxcdpr.motion import plan_motion
 from jaxcdpr.robot import load_robot
+from jaxcdpr.simulate import simulate
 
 ROBOT = "spatial_8cable_rigid"
-DURATION, DT = 0.4, 2e-3
+DURATION, DT = 0.3, 2e-3
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    """A short simulated log of the shipped 8-cable platform, moving and turning, and its
-    estimate through the CLI in chunks of 67 rows (the state carried across them)."""
+    """A short simulated log of the shipped 8-cable platform moving and turning (encoders and
+    torques, as ``simulate --rotate`` writes them), and its estimate through the CLI in chunks
+    of 50 rows (the state carried across them)."""
+    import math
+
+    robot = load_robot(ROBOT)
+    plan = plan_motion(robot, pf.rest_pose(robot), np.asarray(robot.home) + [0.05, -0.02, 0.04],
+                       DURATION, DT, axis=(1.0, 1.0, 2.0), angle=math.radians(8.0))  # fmt: skip
+    truth = jax.jit(simulate, static_argnames=("dt",))(robot, plan, dt=DT)
     tmp = tmp_path_factory.mktemp("rigid-estimate")
-    log, truth, out, report = (tmp / n for n in ("L.csv", "T.csv", "E.csv", "E.json"))
-    argv = ["simulate", "--robot", ROBOT, "--to", "1.05", "0.98", "1.04", "--rotate", "1", "1",
-            "2", "8", "--duration", str(DURATION), "--dt", str(DT), "--log", str(log),
-            "--truth", str(truth)]  # fmt: skip
-    assert main(argv) == 0
+    log, out, report = tmp / "L.csv", tmp / "E.csv", tmp / "E.json"
+    rows = 150  # three chunks of 50: one compiled length
+    t, pose = np.asarray(truth.t)[:rows], np.asarray(truth.q)[:rows, : robot.pose_size]
+    write_log(log, robot, t, np.asarray(truth.theta_measured)[:rows],
+              np.asarray(truth.tau)[:rows])  # fmt: skip
     argv = ["estimate", "--robot", ROBOT, "--log", str(log), "--out", str(out), "--json",
-            str(report), "--chunk-rows", "67"]  # fmt: skip
+            str(report), "--chunk-rows", "50"]  # fmt: skip
     status = main(argv)
-    return {"status": status, "log": log, "truth": truth, "out": out, "report": report}
+    return {"status": status, "log": log, "t": t, "pose": pose, "out": out,
+            "report": report}  # fmt: skip
 
 
+@pytest.mark.slow  # ~20 s CPU: the simulator's and the rigid filter's compilations
 def test_estimate_on_a_rigid_platform_follows_the_true_pose(run, capsys):
     """Section 6's columns; unit quaternions; the filtered pose within 0.5 mm and 1.5 mrad of
     the simulated truth at every row, from the forward-kinematics start."""
@@ -43,28 +56,54 @@ def test_estimate_on_a_rigid_platform_follows_the_true_pose(run, capsys):
     robot = load_robot(ROBOT)
     header = run["out"].read_text().splitlines()[0].split(",")
     assert header == estimate_columns(robot, ("nis",))
-    est, truth = read_pose_truth(run["out"], robot), read_pose_truth(run["truth"], robot)
-    np.testing.assert_allclose(est.t, truth.t, atol=1e-9)
+    est = read_pose_truth(run["out"], robot)
+    np.testing.assert_allclose(est.t, run["t"], atol=1e-9)
     norm = np.linalg.norm(est.pose[:, 3:], axis=1)
     assert np.abs(norm - 1).max() < 1e-12  # achieved 2e-16 (renormalised each update)
     error = np.array([np.asarray(pf.pose_error(robot, a, b))
-                      for a, b in zip(truth.pose, est.pose, strict=True)])  # fmt: skip
+                      for a, b in zip(run["pose"], est.pose, strict=True)])  # fmt: skip
     position, turn = np.abs(error[:, :3]).max(), np.linalg.norm(error[:, 3:], axis=1).max()
     assert position < 1e-3, position  # achieved 0.42 mm (max over 201 rows; RMS 0.07 mm)
     assert turn < 3e-3, turn  # achieved 1.2 mrad (RMS 0.23 mrad)
     sd = np.genfromtxt(run["out"], delimiter=",", names=True)
     assert np.all(np.isfinite([sd[f"sd_r{a}"] for a in "xyz"]))
     report = json.loads(run["report"].read_text())
-    assert report["rows"] == len(truth.t) and report["smoothed"] is False
+    assert report["rows"] == len(run["t"]) and report["smoothed"] is False
     assert report["min_tension"] > 0 and np.isfinite(report["mean_nis"])
 
 
-def test_estimate_refuses_smoothing_on_a_rigid_platform(run, tmp_path, capsys):
-    """``--smooth`` (the smoothers are point-mass only so far): exit 2, nothing written."""
-    out = tmp_path / "E.csv"
-    status = main(["estimate", "--robot", ROBOT, "--log", str(run["log"]), "--out", str(out),
-                   "--smooth"])  # fmt: skip
-    assert status == 2
+def _log_at_rest(path, robot, theta):
+    # 10 rows at constant angles and zero torques
+    t = np.arange(10) * DT
+    write_log(path, robot, t, np.tile(theta, (10, 1)), np.zeros((10, robot.n)))
+
+
+def test_estimate_refuses_smoothing_on_a_rigid_platform(tmp_path, capsys):
+    """``--smooth``, ``--lag``, ``--estimate``, ``--motion inertial`` (point-mass only so far):
+    exit 2 naming them, nothing written."""
+    robot = load_robot(ROBOT)
+    log, out = tmp_path / "L.csv", tmp_path / "E.csv"
+    _log_at_rest(log, robot, np.zeros(robot.n))
+    base = ["estimate", "--robot", ROBOT, "--log", str(log), "--out", str(out)]
+    for flags in (["--smooth"], ["--lag", "0.1", "--estimate", "payload"],
+                  ["--motion", "inertial"]):  # fmt: skip
+        assert main([*base, *flags]) == 2
+        err = capsys.readouterr().err
+        assert "rigid platform" in err and flags[0] in err, err
+        assert not out.exists()
+
+
+def test_estimate_refuses_a_rigid_start_it_cannot_locate(tmp_path, capsys):
+    """Angles that fit no pose (cable 1 paid out by 0.2 m, the others at home): exit 2 naming
+    the log's first data line, from the pose forward kinematics' residual."""
+    robot = load_robot(ROBOT)
+    log, out = tmp_path / "L.csv", tmp_path / "E.csv"
+    theta = np.zeros(robot.n)
+    theta[0] = 0.2 / float(robot.winch_radius[0])
+    _log_at_rest(log, robot, theta)
+    argv = ["estimate", "--robot", ROBOT, "--log", str(log), "--out", str(out),
+            "--no-plausibility-check"]  # fmt: skip
+    assert main(argv) == 2
     err = capsys.readouterr().err
-    assert "rigid platform" in err and "--smooth" in err, err
+    assert "line 2" in err and "fit no platform pose" in err, err
     assert not out.exists()

@@ -50,8 +50,8 @@ def run(tmp_path_factory):
 
 @pytest.mark.slow  # ~20 s CPU: the simulator's and the rigid filter's compilations
 def test_estimate_on_a_rigid_platform_follows_the_true_pose(run, capsys):
-    """Section 6's columns; unit quaternions; the filtered pose within 0.5 mm and 1.5 mrad of
-    the simulated truth at every row, from the forward-kinematics start."""
+    """Section 6's columns; unit quaternions; the filtered pose within 1 mm and 3 mrad of the
+    simulated truth at every row (150 rows, 0.3 s), from the forward-kinematics start."""
     assert run["status"] == 0
     robot = load_robot(ROBOT)
     header = run["out"].read_text().splitlines()[0].split(",")
@@ -63,8 +63,8 @@ def test_estimate_on_a_rigid_platform_follows_the_true_pose(run, capsys):
     error = np.array([np.asarray(pf.pose_error(robot, a, b))
                       for a, b in zip(run["pose"], est.pose, strict=True)])  # fmt: skip
     position, turn = np.abs(error[:, :3]).max(), np.linalg.norm(error[:, 3:], axis=1).max()
-    assert position < 1e-3, position  # achieved 0.42 mm (max over 201 rows; RMS 0.07 mm)
-    assert turn < 3e-3, turn  # achieved 1.2 mrad (RMS 0.23 mrad)
+    assert position < 1e-3, position  # achieved 0.43 mm (max over the rows; RMS 0.074 mm)
+    assert turn < 3e-3, turn  # achieved 1.75 mrad (RMS 0.53 mrad)
     sd = np.genfromtxt(run["out"], delimiter=",", names=True)
     assert np.all(np.isfinite([sd[f"sd_r{a}"] for a in "xyz"]))
     report = json.loads(run["report"].read_text())

@@ -107,3 +107,32 @@ def test_estimate_refuses_a_rigid_start_it_cannot_locate(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "line 2" in err and "fit no platform pose" in err, err
     assert not out.exists()
+
+
+def test_estimate_rows_map_the_rigid_mean_and_tangent_variances_to_section_6():
+    """:func:`estimate_rows` on a rigid state (:func:`rigid_state` at a turned pose and a
+    twist): the pose, twist, the winch angles of the inverse kinematics and the cable length
+    rates over the radii; the ``sd_*`` of ``[dp; dphi]`` and of the twist from the tangent
+    variances ``[twist; thetad; dp; dphi; theta]`` (docs/rigid-observers.md)."""
+    from jaxcdpr import rotations as rot
+    from jaxcdpr.estimation import estimate_rows
+    from jaxcdpr.rigid_observer import rigid_state, tangent_size
+
+    robot = load_robot(ROBOT)
+    quat = np.asarray(rot.quat_from_rotvec(np.array([0.05, -0.02, 0.1])))
+    pose = np.concatenate([np.asarray(robot.home) + [0.02, 0.01, -0.03], quat])
+    twist = np.array([0.1, -0.2, 0.05, 0.3, -0.1, 0.2])
+    mean = np.asarray(rigid_state(robot, pose, twist))[None]
+    nv, n = robot.num_velocities, robot.n
+    variances = np.arange(1.0, tangent_size(robot) + 1.0)[None]  # distinct entries
+    p, v, theta, omega, sd_p, sd_v, extra, sd_extra = estimate_rows(robot, mean, variances)
+    np.testing.assert_allclose(p[0], pose, rtol=0, atol=1e-15)  # a copy
+    np.testing.assert_allclose(v[0], twist, rtol=0, atol=1e-15)
+    ik = np.asarray(pf.pose_inverse_kinematics(robot, pose))
+    np.testing.assert_allclose(theta[0], ik, rtol=1e-12, atol=1e-12)
+    rates = np.asarray(pf.length_rates(robot, pose, twist)) / np.asarray(robot.winch_radius)
+    np.testing.assert_allclose(omega[0], rates, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(sd_p[0], np.sqrt(variances[0, nv : nv + 6]))
+    np.testing.assert_array_equal(sd_v[0], np.sqrt(variances[0, :6]))
+    assert extra.shape == (1, 0) and sd_extra.shape == (1, 0)
+    assert theta.shape == omega.shape == (1, n)

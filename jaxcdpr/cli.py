@@ -652,6 +652,23 @@ def _rigid_estimate_only(args, robot) -> None:
                          f"{', '.join(lacking)} yet")  # fmt: skip
 
 
+def _ignored_sensors(path, robot, log) -> None:
+    """``estimate`` on a rigid platform: warn of the log's sensor columns besides the encoders
+    (:attr:`Log.sensors <jaxcdpr.logs.Log>` and the platform's ``quat_*``, ``gyro_*``), which
+    its observer does not read yet."""
+    import csv
+
+    from jaxcdpr.logs import PLATFORM_SENSORS, sensor_columns
+
+    with open(path, newline="", encoding="utf-8-sig") as handle:
+        header = {h.strip() for h in next(csv.reader(handle), [])}
+    names = [*log.sensors, *(s for s in PLATFORM_SENSORS if header & set(sensor_columns(robot, s)))]
+    if names:
+        ignored = ", ".join(f"{_SENSOR_WHAT[s]} ({sensor_columns(robot, s)[0]} ..)" for s in names)
+        print(f"jaxcdpr: warning: {path}: the observer of a rigid platform fuses the encoders "
+              f"only so far; ignoring the columns of the {ignored}", file=sys.stderr)  # fmt: skip
+
+
 def _rotation(values, robot, source) -> tuple:
     """``--rotate``: ``(axis, angle in rad)``; spatial ``AX AY AZ DEG``, planar ``DEG``."""
     if values is None:
@@ -818,12 +835,8 @@ def _estimate(args) -> int:
     if not args.no_plausibility_check:
         check_log(robot, first, args.log)  # units off by orders of magnitude: exit 2
     sensors = log_sensors(first, noise)
-    if robot.rigid and first.sensors:  # the rigid observer reads the encoders only so far
-        ignored = ", ".join(f"{_SENSOR_WHAT[s]} ({sensor_columns(robot, s)[0]} ..)"
-                            for s in first.sensors)  # fmt: skip
-        print(f"jaxcdpr: warning: {args.log}: the observer of a rigid platform fuses the "
-              f"encoders only so far; ignoring the columns of the {ignored}",
-              file=sys.stderr)  # fmt: skip
+    if robot.rigid:  # the rigid observer reads the encoders only so far
+        _ignored_sensors(args.log, robot, first)
         sensors = ()
     if args.motion == "inertial":  # the accelerometer drives the motion (jaxcdpr.inertial)
         problem = None

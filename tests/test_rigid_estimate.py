@@ -72,10 +72,10 @@ def test_estimate_on_a_rigid_platform_follows_the_true_pose(run, capsys):
     assert report["min_tension"] > 0 and np.isfinite(report["mean_nis"])
 
 
-def _log_at_rest(path, robot, theta):
+def _log_at_rest(path, robot, theta, sensors=None):
     # 10 rows at constant angles and zero torques
     t = np.arange(10) * DT
-    write_log(path, robot, t, np.tile(theta, (10, 1)), np.zeros((10, robot.n)))
+    write_log(path, robot, t, np.tile(theta, (10, 1)), np.zeros((10, robot.n)), sensors=sensors)
 
 
 def test_estimate_refuses_smoothing_on_a_rigid_platform(tmp_path, capsys):
@@ -95,17 +95,20 @@ def test_estimate_refuses_smoothing_on_a_rigid_platform(tmp_path, capsys):
 
 def test_estimate_refuses_a_rigid_start_it_cannot_locate(tmp_path, capsys):
     """Angles that fit no pose (cable 1 paid out by 0.2 m, the others at home): exit 2 naming
-    the log's first data line, from the pose forward kinematics' residual."""
+    the log's first data line, from the pose forward kinematics' residual (after a warning that
+    the orientation tracker's and gyroscope's columns are not read)."""
     robot = load_robot(ROBOT)
     log, out = tmp_path / "L.csv", tmp_path / "E.csv"
     theta = np.zeros(robot.n)
     theta[0] = 0.2 / float(robot.winch_radius[0])
-    _log_at_rest(log, robot, theta)
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (10, 1))  # the platform's sensors: not read yet
+    _log_at_rest(log, robot, theta, {"orientation": quat, "gyroscope": np.zeros((10, 3))})
     argv = ["estimate", "--robot", ROBOT, "--log", str(log), "--out", str(out),
             "--no-plausibility-check"]  # fmt: skip
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "line 2" in err and "fit no platform pose" in err, err
+    assert "ignoring the columns of the orientation tracker (quat_w ..), gyroscope" in err, err
     assert not out.exists()
 
 

@@ -235,6 +235,7 @@ def test_spatial_unit_quaternion_bounded_and_better_than_fk():
     assert 0.1 < _nees(out) < 3.0  # achieved 0.47
 
 
+@pytest.mark.slow  # CI time (13 s): the update, step = run and vmap checks stay by default
 def test_planar_bar_better_than_fk():
     """Planar 4-cable bar, EKF-UK, 0.4 s: velocities better than filtered forward kinematics,
     NEES of order one."""

@@ -64,7 +64,14 @@ from jaxcdpr import platforms as pf
 from jaxcdpr import rotations as rot
 from jaxcdpr._linalg import small_matmul as _matmul
 from jaxcdpr.ekf import symmetrize, update_selection
-from jaxcdpr.filtering import Estimate, FilterRun, FilterState, _intervals, process_noise
+from jaxcdpr.filtering import (
+    Estimate,
+    FilterRun,
+    FilterState,
+    _intervals,
+    _readings,
+    process_noise,
+)
 from jaxcdpr.formulations import BaumgarteParams, PenaltyParams, cable_tensions
 from jaxcdpr.formulations.rigid import rigid_integrate_coordinates
 from jaxcdpr.options import (
@@ -377,16 +384,6 @@ def rigid_filter_init(
             f"got {x0.shape}"
         )
     return FilterState(x0, params.P0)
-
-
-def _readings(robot: Robot, opts: ObserverOptions, theta: Array) -> Array:
-    enc = opts.encoder_indices(robot)
-    if theta.shape[-1] == len(enc):
-        return theta
-    if theta.shape[-1] == robot.n:
-        return theta[..., jnp.asarray(enc)]
-    raise ValueError(f"theta: expected {len(enc)} readings (the encoders {enc}) or {robot.n}, "
-                     f"got {theta.shape[-1]}")  # fmt: skip
 
 
 def _step(robot, opts, params, state: FilterState, theta, tau, dt=None):

@@ -54,6 +54,7 @@ __all__ = [
     "EstimateWriter",
     "PoseTruth",
     "read_pose_truth",
+    "read_truth_columns",
 ]
 
 _SENSOR = re.compile(r"^(theta|count|tau)_(\d+)$")
@@ -514,16 +515,18 @@ class PoseTruth(NamedTuple):
     tension: np.ndarray
 
 
-def read_pose_truth(path, robot: Robot) -> PoseTruth:
-    """Read a rigid platform's truth (or estimate) file in the SPEC section 6 columns.
+def read_truth_columns(path, names: Sequence[str], missing_note: str = "") -> np.ndarray:
+    """The columns ``names`` of a truth (or estimate) CSV as a ``(rows, len(names))`` array;
+    other columns are ignored, blank rows skipped.
+
+    Args:
+      path: the file. names: the columns to read, in order.
+      missing_note: appended to the message naming missing columns (e.g. the format expected).
 
     Raises:
       LogFileError: naming the file and the missing column or the line.
     """
     src = str(path)
-    columns = estimate_columns(robot)
-    size = 1 + robot.pose_size + robot.twist_size + 3 * robot.n
-    names = columns[:size]
     try:
         handle = open(path, newline="")  # noqa: SIM115 - closed below
     except (FileNotFoundError, IsADirectoryError):
@@ -533,16 +536,29 @@ def read_pose_truth(path, robot: Robot) -> PoseTruth:
         header = [h.strip() for h in next(reader, [])]
         missing = [c for c in names if c not in header]
         if missing:
-            raise LogFileError(f"{src}: line 1: missing column(s) {', '.join(missing)}")
+            raise LogFileError(f"{src}: line 1: missing column(s) {', '.join(missing)}"
+                               f"{missing_note}")  # fmt: skip
         cols = [header.index(c) for c in names]
         rows = []
         for line, fields in enumerate(reader, start=2):
+            if not fields or all(f.strip() == "" for f in fields):
+                continue
             try:
                 rows.append([float(fields[c]) for c in cols])
             except (ValueError, IndexError):
                 raise LogFileError(f"{src}: line {line}: expected numbers in columns "
                                    f"{', '.join(names)}") from None  # fmt: skip
-    data = np.asarray(rows, dtype=float).reshape(-1, size)
+    return np.asarray(rows, dtype=float).reshape(-1, len(names))
+
+
+def read_pose_truth(path, robot: Robot) -> PoseTruth:
+    """Read a rigid platform's truth (or estimate) file in the SPEC section 6 columns.
+
+    Raises:
+      LogFileError: naming the file and the missing column or the line.
+    """
+    size = 1 + robot.pose_size + robot.twist_size + 3 * robot.n
+    data = read_truth_columns(path, estimate_columns(robot)[:size])
     cuts = np.cumsum([1, robot.pose_size, robot.twist_size, robot.n, robot.n])
     t, pose, twist, theta, omega, tension = np.split(data, cuts, axis=1)
     return PoseTruth(t[:, 0], pose, twist, theta, omega, tension)

@@ -365,34 +365,11 @@ def read_truth(path, robot: Robot, t: np.ndarray) -> tuple[np.ndarray, np.ndarra
     Raises:
       jaxcdpr.logs.LogFileError: naming the file, and the column or line.
     """
-    import csv
-
-    from jaxcdpr.logs import LogFileError
+    from jaxcdpr.logs import LogFileError, read_truth_columns
 
     src = str(path)
     names = ["t", *coordinate_names(robot.d)]
-    try:
-        handle = open(path, newline="")  # noqa: SIM115 - closed below
-    except (FileNotFoundError, IsADirectoryError):
-        raise LogFileError(f"{src}: no such truth file") from None
-    with handle:
-        reader = csv.reader(handle)
-        header = [h.strip() for h in next(reader, [])]
-        missing = [n for n in names if n not in header]
-        if missing:
-            raise LogFileError(f"{src}: line 1: missing column(s) {', '.join(missing)} (the "
-                               f"estimate format of a {robot.d}D robot)")  # fmt: skip
-        cols = [header.index(n) for n in names]
-        rows = []
-        for line, fields in enumerate(reader, start=2):
-            if not fields or all(f.strip() == "" for f in fields):
-                continue
-            try:
-                rows.append([float(fields[c]) for c in cols])
-            except (ValueError, IndexError):
-                raise LogFileError(f"{src}: line {line}: expected numbers in columns "
-                                   f"{', '.join(names)}") from None  # fmt: skip
-    data = np.asarray(rows, dtype=float).reshape(-1, len(names))
+    data = read_truth_columns(path, names, f" (the estimate format of a {robot.d}D robot)")
     if data.shape[0] != len(t):
         raise LogFileError(f"{src}: expected {len(t)} rows (one per row of the log), got "
                            f"{data.shape[0]}")  # fmt: skip

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _no_cache_and_loud(monkeypatch):
     """In-process runs leave JAX's cache configuration alone, and restore ``--quiet``."""
     monkeypatch.setenv("JAXCDPR_NO_CACHE", "1")
-    monkeypatch.setattr(cli, "_QUIET", False)
+    monkeypatch.setattr(cli.common, "QUIET", False)
 
 
 def _static(robot, p):
@@ -80,7 +80,7 @@ def test_help_imports_no_jax_and_version_answers():
 
 
 def _subparsers():
-    parser = cli._parser()
+    parser = cli.build_parser()
     action = next(a for a in parser._actions if a.dest == "command")
     return parser, action.choices
 
@@ -114,9 +114,11 @@ def test_robot_help_names_every_shipped_robot():
 
 
 def test_quiet_and_global_options_after_the_command():
-    args = cli._parser().parse_args(["estimate", "--robot", "r", "--log", "l", "--out", "o", "-q"])
+    args = cli.build_parser().parse_args(
+        ["estimate", "--robot", "r", "--log", "l", "--out", "o", "-q"]
+    )
     assert args.quiet and not args.no_cache
-    args = cli._parser().parse_args(["--no-cache", "simulate", "--robot", "r", "--log", "l"])
+    args = cli.build_parser().parse_args(["--no-cache", "simulate", "--robot", "r", "--log", "l"])
     assert args.no_cache and not args.quiet
 
 
@@ -124,7 +126,7 @@ def test_quiet_and_global_options_after_the_command():
 
 
 def test_bar_prints_plain_lines_when_stderr_is_not_a_terminal(capsys):
-    show = cli._bar("sweep")
+    show = cli.common.bar("sweep")
     for done in range(101):
         show(done, 100)
     err = capsys.readouterr().err
@@ -134,9 +136,9 @@ def test_bar_prints_plain_lines_when_stderr_is_not_a_terminal(capsys):
 
 
 def test_quiet_silences_progress(capsys, monkeypatch):
-    monkeypatch.setattr(cli, "_QUIET", True)
-    cli._progress("hello")
-    cli._bar("tune")(1, 1, 0.5)
+    monkeypatch.setattr(cli.common, "QUIET", True)
+    cli.common.progress("hello")
+    cli.common.bar("tune")(1, 1, 0.5)
     assert capsys.readouterr().err == ""
 
 
@@ -147,12 +149,12 @@ def test_cache_folder_and_its_switches(monkeypatch, tmp_path):
     monkeypatch.delenv("JAXCDPR_NO_CACHE")
     monkeypatch.delenv("JAXCDPR_CACHE_DIR", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    assert cli._cache_dir() == tmp_path / "jaxcdpr" / "jax"
-    assert cli._cache_dir(no_cache=True) is None
+    assert cli.cache_dir() == tmp_path / "jaxcdpr" / "jax"
+    assert cli.cache_dir(no_cache=True) is None
     monkeypatch.setenv("JAXCDPR_CACHE_DIR", str(tmp_path / "elsewhere"))
-    assert cli._cache_dir() == tmp_path / "elsewhere"
+    assert cli.cache_dir() == tmp_path / "elsewhere"
     monkeypatch.setenv("JAXCDPR_NO_CACHE", "1")
-    assert cli._cache_dir() is None
+    assert cli.cache_dir() is None
 
 
 def test_estimate_fills_the_cache_quietly(tmp_path):
@@ -172,7 +174,7 @@ def test_estimate_fills_the_cache_quietly(tmp_path):
 
 def test_observers_run_says_tuned_or_default_and_augmented():
     config = types.SimpleNamespace(tuned={"EKF-P": None}, augment="force")
-    text = cli._observers_run(config, "P.json")
+    text = cli.reproduce.observers_run(config, "P.json")
     assert "EKF-P (tuned, P.json; augmented: + force estimation)" in text
     assert "EKF-UK (default parameters; augmented: + force estimation)" in text
 

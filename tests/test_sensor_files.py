@@ -35,7 +35,7 @@ MOTION = ["--to", "0.9", "0.86", "0.96", "--duration", "0.4"]
 
 @pytest.fixture(autouse=True)
 def _loud(monkeypatch):
-    monkeypatch.setattr(cli, "_QUIET", False)
+    monkeypatch.setattr(cli.common, "QUIET", False)
 
 
 def robot_file(path: Path, sensors: str | None = None, base: str = PAPER) -> Path:

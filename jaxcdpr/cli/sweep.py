@@ -1,0 +1,127 @@
+"""``jaxcdpr sweep``: the Monte-Carlo model-error study (vmapped, sharded)."""
+
+from __future__ import annotations
+
+from jaxcdpr.cli import common
+
+
+def add_parser(sub) -> None:
+    """The ``sweep`` subcommand and its options."""
+    swp = sub.add_parser("sweep", help="Monte-Carlo model-error study (vmapped, sharded)")
+    common.add_study_options(swp, "cholesky", ("inertia", "mass", "radius", "exit-points"))
+    common.add_observers(swp)
+    swp.add_argument("--draws", type=common.POSITIVE_INT, default=1000,
+                     help="number of random models")  # fmt: skip
+    swp.add_argument("--spread", type=common.NON_NEGATIVE, default=0.1,
+                     help="masses x 1+U[0,spread]")  # fmt: skip
+    swp.add_argument(
+        "--law",
+        choices=("uniform", "symmetric"),
+        default="uniform",
+        help="U[0, spread] (the paper) or U[-spread, spread]",
+    )
+    swp.add_argument("--chunk-size", type=common.POSITIVE_INT, default=256,
+                     help="draws per compiled call")  # fmt: skip
+    swp.add_argument("--dtype", choices=("float64", "float32"), default="float64",
+                     help="the observers' precision (see docs/performance.md)")  # fmt: skip
+    common.add_robot(swp, f"{common.ROBOT_HELP} (default: the paper's)")
+    swp.add_argument("--to", type=float, nargs="+", metavar="X", help="end of the motion, m")
+    swp.add_argument("--from", dest="from_", type=float, nargs="+", metavar="X",
+                     help="start of the motion, m (default: the robot's home)")  # fmt: skip
+    swp.add_argument("--duration", type=common.POSITIVE, default=None,
+                     help="motion time, s (2)")  # fmt: skip
+    swp.add_argument("--dt", type=common.POSITIVE, default=None, help="sample time, s (1e-3)")
+    common.add_encoders(swp)
+    common.add_tension_limits(swp)
+    common.add_augmentation(swp)
+    swp.set_defaults(run=run)
+
+
+def _point(values, robot, flag: str):
+    import numpy as np
+
+    point = np.asarray(values, dtype=float)
+    if point.shape != (robot.d,):
+        raise common.UsageError(f"{flag}: expected {robot.d} coordinates for this robot, got "
+                                f"{len(values)}")  # fmt: skip
+    return point
+
+
+def _motion(args) -> tuple:
+    """``(robot or None, the sweep_study keywords of --robot, --to, --from)``."""
+    from jaxcdpr.robot import load_robot
+
+    if not args.robot:
+        if args.to is not None or args.from_ is not None:
+            raise common.UsageError("--to/--from: give --robot too (without it, the paper's "
+                                    "motion)")  # fmt: skip
+        return None, {}
+    robot = load_robot(args.robot)
+    common.point_mass_only(robot, args.robot, "sweep")
+    if args.to is None:
+        raise common.UsageError("--to: expected the motion's end point with --robot")
+    start = robot.home if args.from_ is None else _point(args.from_, robot, "--from")
+    return robot, dict(robot=robot, start=start, end=_point(args.to, robot, "--to"))
+
+
+def run(args) -> int:
+    """Runs the sweep, prints the RMS statistics per observer, writes ``--json``."""
+    from jaxcdpr.studies import sweep_study
+
+    names = common.observer_names(args.filter)
+    robot, motion = _motion(args)
+    if args.perturb == "exit-points" and args.spread > 0.05:
+        common.progress(f"exit points moved by up to {args.spread:g} m per axis (--spread is in "
+                        f"m here)")  # fmt: skip
+    out = sweep_study(
+        common.study_config(args, robot),
+        draws=args.draws,
+        spread=args.spread,
+        law=args.law,
+        perturb=args.perturb,
+        seed=args.seed,
+        observers=names,
+        chunk_size=min(args.chunk_size, args.draws + 1),  # + the nominal model: what runs
+        estimate=args.estimate,
+        progress=common.progress,
+        chunk_progress=common.bar("sweep"),
+        dtype=args.dtype,
+        **motion,
+        **common.tension_flags(args, robot),
+    )
+    _print_tables(args, names, robot, out)
+    print(f"\nDone in {common.elapsed():.1f} s, all included (the sweep {out['seconds']:.1f} s).")
+    if args.json:
+        common.write_json(args.json, out)
+    return 0
+
+
+def _print_tables(args, names, robot, out) -> None:
+    """Per observer (and augmented observer): the RMS over the draws, nominal to max."""
+    from jaxcdpr.metrics import coordinate_names
+
+    low = f"-{args.spread:g}" if args.law == "symmetric" else "0"
+    laws = {
+        "inertia": f"m and Jm x 1+U[{low}, {args.spread:g}] (inertia only)",
+        "mass": f"m and Jm x 1+U[{low}, {args.spread:g}] (weight too)",
+        "radius": f"winch radii x 1+U[-{args.spread:g}, {args.spread:g}]",
+        "exit-points": f"exit points + U[-{args.spread:g}, {args.spread:g}] m per axis",
+    }
+    tables = [("", out)]
+    if "augmented" in out:
+        tables.append((f" + {args.estimate} estimation", out["augmented"]))
+    d = 3 if robot is None else robot.d
+    paper = out.get("paper_table3")
+    for name in names:
+        for label, table in tables:
+            where = "" if robot is None else f" on {robot.name}"
+            print(f"\n{name}{label}{where}: RMS over {args.draws} draws, {laws[args.perturb]}")
+            last = "paper T3" if paper else "FK"
+            heads = ("nominal", "mean", "median", "p95", "max", last)
+            print(f"{'':<9}" + "".join(f"{h:>11}" for h in heads))
+            for k in coordinate_names(d):
+                unit = "m/s" if k.startswith("v") else "m"
+                stats = [table[name][s][k] for s in ("mean", "median", "p95", "max")]
+                ref = paper[name][k] if paper else out["FK"][k]
+                row = [table["nominal"][name][k], *stats, ref]
+                print(common.rms_line(f"{k} [{unit}]", row))

@@ -1,0 +1,159 @@
+"""``jaxcdpr tune``: the observers' parameters by gradient, on the paper's scenario or a log."""
+
+from __future__ import annotations
+
+from jaxcdpr.cli import common
+
+
+def add_parser(sub) -> None:
+    """The ``tune`` subcommand and its options."""
+    tun = sub.add_parser("tune", help="tune the observers' parameters by gradient (optax)")
+    common.add_study_options(tun, "cholesky")
+    common.add_observers(tun)
+    common.add_figures(tun)
+    tun.add_argument("--steps", type=common.NON_NEGATIVE_INT, default=60,
+                     help="Adam steps per observer")  # fmt: skip
+    tun.add_argument("--learning-rate", type=common.POSITIVE, default=0.05,
+                     help="on the log parameters")  # fmt: skip
+    tun.add_argument("--draws", type=common.POSITIVE_INT, default=8,
+                     help="perturbed models per loss")  # fmt: skip
+    tun.add_argument(
+        "--loss",
+        choices=("rms", "nll"),
+        default="rms",
+        help="RMS error (needs truth) or innovations' negative log-likelihood",
+    )
+    tun.add_argument("--save", metavar="P.json", help="write the tuned parameters here")
+    common.add_robot(tun, f"the log's robot: {common.ROBOT_HELP}")
+    common.add_log(tun, "the log to tune on (with --robot)")
+    common.add_truth(tun)
+    common.add_validation(tun, "fraction of the log held out at its end (%(default)s)")
+    tun.set_defaults(run=run)
+
+
+def run(args) -> int:
+    """``tune`` on the paper's scenario, or on a log with ``--robot``, ``--log``, ``--truth``."""
+    if args.log or args.robot or args.truth:
+        return run_log(args)
+    from jaxcdpr.paper import PAPER_TABLE2
+    from jaxcdpr.plotting import plot_tuning
+    from jaxcdpr.robot import paper_robot
+    from jaxcdpr.studies import tuning_study
+    from jaxcdpr.tuning import save_params
+
+    names = common.observer_names(args.filter)
+    out = tuning_study(
+        common.study_config(args),
+        observers=names,
+        steps=args.steps,
+        learning_rate=args.learning_rate,
+        draws=args.draws,
+        perturb=args.perturb,
+        seed=args.seed,
+        loss=args.loss,
+        progress=common.progress,
+        step_progress=lambda name: common.bar(f"tune {name}"),
+    )
+    for name in names:
+        res = out[name]
+        print(f"\n{name}: held-out RMS (validation motion and draws) before and after tuning, "
+              f"mean over {args.draws} perturbed models; in-sample (the motion and draws tuned "
+              f"on) for reference")  # fmt: skip
+        heads = ("valid.", "-> after", "in-sample", "-> after", "paper T2")
+        _print_rms(res, heads, 3, extra=PAPER_TABLE2[name])
+        params = ", ".join(f"{k} = {v:.4g}" for k, v in res["params"].items()
+                           if not isinstance(v, list))  # fmt: skip
+        print(f"tuned: {params}; training loss {res['losses'][0]:.4f} -> "
+              f"{res['losses'][-1]:.4f}")  # fmt: skip
+        print_consistency(res["consistency"])
+    print(f"\nDone in {common.elapsed():.1f} s, all included (the tuning {out['seconds']:.1f} s).")
+    if args.save:
+        save_params(args.save, {name: out[name]["tuned"] for name in names}, paper_robot())
+        print(f"Parameters saved to {args.save} (use with --params).")
+    if not args.no_figures:
+        paths = plot_tuning({name: out[name] for name in names}, args.out)
+        print(f"Figures written to {', '.join(str(p) for p in paths)}")
+    if args.json:
+        payload = {
+            name: {k: v for k, v in out[name].items() if k not in ("options", "tuned")}
+            for name in names
+        }  # fmt: skip
+        payload["seconds"] = out["seconds"]
+        common.write_json(args.json, payload)
+    return 0
+
+
+def _print_rms(res, heads, d, extra=None, loss="rms") -> None:
+    """The table of one observer: held-out and in-sample, before and after (and ``extra``)."""
+    from jaxcdpr.metrics import coordinate_names
+
+    print(f"{'':<9}" + "".join(f"{h:>11}" for h in heads))
+    for k in coordinate_names(d) if loss == "rms" else ("nll",):
+        row = [res["before"]["validation"][k], res["after"]["validation"][k],
+               res["before"]["train"][k], res["after"]["train"][k]]  # fmt: skip
+        if extra is not None:  # the paper's scenario: units in brackets, without a space
+            unit = "m/s" if k.startswith("v") else "m"
+            print(common.rms_line(f"{k} [{unit}]", [*row, extra[k]]))
+            continue
+        unit = "" if k == "nll" else (" [m/s]" if k.startswith("v") else " [m]")
+        print(common.rms_line(f"{k}{unit}", row))
+
+
+def print_consistency(consistency: dict) -> None:
+    """The held-out NIS and NEES before and after tuning, against their chi-square bands."""
+    for when in ("before", "after"):
+        cons = consistency[when]
+        parts = []
+        for stat in ("nis", "nees"):
+            if stat in cons:
+                c = cons[stat]
+                inside = c["band"][0] <= c["mean"] <= c["band"][1]
+                parts.append(f"mean {stat.upper()} {c['mean']:.3g} (expected {c['dof']}, "
+                             f"95 % band {c['band'][0]:.3g}..{c['band'][1]:.3g}: "
+                             f"{'consistent' if inside else 'outside'})")  # fmt: skip
+        print(f"held-out consistency {when}: " + "; ".join(parts))
+
+
+def run_log(args) -> int:
+    """``tune --robot R.toml --log L.csv [--truth T.csv]``: tuning on a user's own log."""
+    from jaxcdpr.robot import load_robot
+    from jaxcdpr.studies import log_tuning_study
+    from jaxcdpr.tuning import save_params
+
+    if not (args.robot and args.log):
+        raise common.UsageError("--robot and --log: expected both to tune on a log (--truth "
+                                "optional)")  # fmt: skip
+    if not 0.0 < args.validation < 1.0:
+        raise common.UsageError(f"--validation: expected a fraction in (0, 1), got "
+                                f"{args.validation}")  # fmt: skip
+    robot = load_robot(args.robot)
+    common.point_mass_only(robot, args.robot, "tune")
+    names = common.observer_names(args.filter)
+    with common.fit_errors(args.log):
+        out = log_tuning_study(
+            robot, args.log, args.truth, validation=args.validation, observers=names,
+            steps=args.steps, learning_rate=args.learning_rate, uk_method=args.uk_method,
+            progress=common.progress, step_progress=lambda name: common.bar(f"tune {name}"),
+        )  # fmt: skip
+    rows = out["rows"]
+    for name in names:
+        print(f"\n{name} on {robot.name}: held-out tail ({rows['validation']} rows, "
+              f"{args.validation:g} of the log) before and after tuning on the first "
+              f"{rows['train']} rows; in-sample for reference")  # fmt: skip
+        heads = ("held-out", "-> after", "in-sample", "-> after")
+        _print_rms(out[name], heads, robot.d, loss=out["loss"])
+        print_consistency(out[name]["consistency"])
+    what = "RMS error against --truth" if out["loss"] == "rms" else "innovations NLL"
+    print(f"\nDone in {common.elapsed():.1f} s (the tuning {out['seconds']:.1f} s; loss: {what}).")
+    if args.save:
+        save_params(args.save, {name: out[name]["tuned"] for name in names}, robot)
+        print(f"Parameters saved to {args.save} (use with estimate --robot {args.robot} "
+              f"--params).")  # fmt: skip
+    if args.json:
+        payload = {"loss": out["loss"], "rows": rows, "dt": out["dt"],
+                   "encoders": out["encoders"]}  # fmt: skip
+        for name in names:
+            payload[name] = {k: v for k, v in out[name].items() if k not in ("options", "tuned")}
+        payload["seconds"] = out["seconds"]
+        common.write_json(args.json, payload)
+    return 0

@@ -37,7 +37,7 @@ from jaxcdpr.metrics import coordinate_names, rms
 from jaxcdpr.model import split_estimate
 from jaxcdpr.options import ObserverOptions, ObserverParams, default_params, workspace_length
 from jaxcdpr.robot import Robot
-from jaxcdpr.tuning import loss_scales
+from jaxcdpr.tuning import ValidationSplitError, loss_scales
 
 __all__ = [
     "IDENTIFIABLE",
@@ -498,8 +498,9 @@ def identify(
       :class:`IdentifyResult`.
 
     Raises:
-      ValueError: for an unknown ``what``, ``validation`` outside ``(0, 1)``, too few rows,
-        a zero mass, inertia or radius to fit by its logarithm, or shapes that do not match.
+      ValueError: for an unknown ``what``, ``validation`` outside ``(0, 1)``, too few rows
+        (``jaxcdpr.tuning.ValidationSplitError``), a zero mass, inertia or radius to fit by
+        its logarithm, or shapes that do not match.
       jaxcdpr.estimation.StartNotLocatedError: when the start cannot be located.
     """
     t_start = time.perf_counter()
@@ -518,9 +519,9 @@ def identify(
                          f"got {thetas.shape} and {taus.shape}")  # fmt: skip
     split = int(round((1.0 - validation) * rows))
     if split < 2 or rows - split < 2:
-        raise ValueError(f"validation {validation}: the log's {rows} rows leave {split} to "
-                         f"train on and {rows - split} to hold out; expected at least 2 "
-                         f"each")  # fmt: skip
+        raise ValidationSplitError(f"validation {validation}: the log's {rows} rows leave "
+                                   f"{split} to train on and {rows - split} to hold out; "
+                                   f"expected at least 2 each")  # fmt: skip
     for kind in set(what) & {"mass", "inertia", "radius"}:
         value = np.asarray(_get(robot, kind))
         if not np.all(value > 0):

@@ -14,6 +14,7 @@ __all__ = [
     "save_figure",
     "read_columns",
     "PlotInputError",
+    "PlotWhatError",
     "PLOT_WHAT",
 ]
 
@@ -181,6 +182,10 @@ _WARNING_STYLE = {  # kind: (colour, what the legend says)
 
 class PlotInputError(ValueError):
     """A file :func:`plot_estimate` cannot use; the message names the file and why."""
+
+
+class PlotWhatError(PlotInputError):
+    """An unknown or empty ``what`` of :func:`plot_estimate` (its message starts ``what:``)."""
 
 
 def read_columns(path, what: str = "estimate file") -> dict[str, np.ndarray]:
@@ -393,7 +398,8 @@ def plot_estimate(
 
     Raises:
       PlotInputError: a missing or unreadable file, a file without the columns needed, a
-        truth or log whose times do not match the estimate's, an unknown ``what``.
+        truth or log whose times do not match the estimate's, an unknown ``what`` (a
+        :class:`PlotWhatError`).
     """
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
@@ -705,8 +711,8 @@ def _what_entries(what, src: str) -> list[str] | None:
     items = [w for w in items if w]
     unknown = [w for w in items if w not in PLOT_WHAT]
     if unknown or not items:
-        raise PlotInputError(f"what: expected entries among {', '.join(PLOT_WHAT)}, got "
-                             f"{', '.join(map(repr, unknown or items)) or 'nothing'}")  # fmt: skip
+        raise PlotWhatError(f"what: expected entries among {', '.join(PLOT_WHAT)}, got "
+                            f"{', '.join(map(repr, unknown or items)) or 'nothing'}")  # fmt: skip
     return [w for w in PLOT_WHAT if w in items]
 
 

@@ -39,6 +39,7 @@ from jaxcdpr.simulate import check_taut, simulate
 from jaxcdpr.sweep import concat_robots, draw_models, stack_robots, summarize, sweep
 from jaxcdpr.tuning import (
     Motion,
+    ValidationSplitError,
     motion_data,
     natural_history,
     natural_params,
@@ -503,9 +504,9 @@ def log_tuning_study(
     rows = len(log.t)
     split = int(round((1.0 - validation) * rows))
     if split < 2 or rows - split < 2:
-        raise ValueError(f"validation {validation}: the log's {rows} rows leave {split} to "
-                         f"train on and {rows - split} to hold out; expected at least 2 "
-                         f"each")  # fmt: skip
+        raise ValidationSplitError(f"validation {validation}: the log's {rows} rows leave "
+                                   f"{split} to train on and {rows - split} to hold out; "
+                                   f"expected at least 2 each")  # fmt: skip
     if isinstance(truth, (str, bytes)) or hasattr(truth, "__fspath__"):
         truth = read_truth(truth, robot, np.asarray(log.t))
     loss = "nll" if truth is None else "rms"

@@ -64,6 +64,7 @@ __all__ = [
     "save_params",
     "load_params",
     "ParamsFileError",
+    "ValidationSplitError",
     "natural_params",
     "natural_history",
 ]
@@ -380,6 +381,11 @@ def natural_history(
 
 class ParamsFileError(ValueError):
     """A tuned-parameters file that cannot be used."""
+
+
+class ValidationSplitError(ValueError):
+    """A held-out fraction (``validation``) that leaves fewer than 2 rows of a log to fit on or
+    to hold out (``log_tuning_study``, ``identify``)."""
 
 
 def save_params(path, params_by_name: Mapping[str, ObserverParams], robot: Robot) -> None:

@@ -3,6 +3,7 @@ compilation cache, honest labels and input handling. Tiny logs; no study is run.
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import subprocess
@@ -22,10 +23,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(autouse=True)
-def _no_cache_and_loud(monkeypatch):
-    """In-process runs leave JAX's cache configuration alone, and restore ``--quiet``."""
+def _no_cache(monkeypatch):
+    """In-process runs leave JAX's cache configuration alone."""
     monkeypatch.setenv("JAXCDPR_NO_CACHE", "1")
-    monkeypatch.setattr(cli.common, "QUIET", False)
 
 
 def _static(robot, p):
@@ -126,7 +126,7 @@ def test_quiet_and_global_options_after_the_command():
 
 
 def test_bar_prints_plain_lines_when_stderr_is_not_a_terminal(capsys):
-    show = cli.common.bar("sweep")
+    show = cli.common.Console().bar("sweep")
     for done in range(101):
         show(done, 100)
     err = capsys.readouterr().err
@@ -135,11 +135,49 @@ def test_bar_prints_plain_lines_when_stderr_is_not_a_terminal(capsys):
     assert 10 <= len(lines) <= 11 and lines[-1] == "[jaxcdpr] sweep 100/100", lines
 
 
-def test_quiet_silences_progress(capsys, monkeypatch):
-    monkeypatch.setattr(cli.common, "QUIET", True)
-    cli.common.progress("hello")
-    cli.common.bar("tune")(1, 1, 0.5)
+def test_quiet_silences_progress(capsys):
+    console = cli.common.Console(quiet=True)
+    console.progress("hello")
+    console.bar("tune")(1, 1, 0.5)
     assert capsys.readouterr().err == ""
+
+
+def test_main_twice_in_one_process_honours_quiet_each_time(tmp_path, capsys):
+    """No global state: each call's ``--quiet`` is its own. identify prints its progress line,
+    then refuses a log too short to hold 30 % of out (exit 2 before anything compiles)."""
+    log = write_log(tmp_path / "log.csv", rows=3)
+    out = tmp_path / "robot.toml"
+    argv = ["identify", "--robot", "paper", "--log", str(log), "--save", str(out)]
+    for quiet in (True, False, True):
+        assert main(argv + ["-q"] * quiet) == 2
+        err = capsys.readouterr().err
+        assert ("[jaxcdpr] identifying friction of" in err) is not quiet, err
+        assert err.endswith("jaxcdpr: error: --validation: validation 0.3: the log's 3 rows "
+                            "leave 2 to train on and 1 to hold out; expected at least 2 "
+                            "each\n"), err  # fmt: skip
+    assert not out.exists()
+
+
+def test_exit_status_follows_the_error_type_not_its_text(tmp_path, capsys, monkeypatch):
+    from jaxcdpr.tuning import ValidationSplitError
+
+    identify = importlib.import_module("jaxcdpr.identify")  # the module (cd.identify: a function)
+
+    def raising(error):
+        def fake(*args, **kwargs):
+            raise error
+
+        return fake
+
+    argv = ["identify", "--robot", "paper", "--log", str(write_log(tmp_path / "log.csv")),
+            "--save", str(tmp_path / "robot.toml"), "-q"]  # fmt: skip
+    monkeypatch.setattr(identify, "identify", raising(ValidationSplitError("too few rows")))
+    assert main(argv) == 2
+    assert capsys.readouterr().err == "jaxcdpr: error: --validation: too few rows\n"
+    # a ValueError that merely mentions the validation is a bug to see, not a usage error
+    monkeypatch.setattr(identify, "identify", raising(ValueError("validation: other")))
+    with pytest.raises(ValueError, match="validation: other"):
+        main(argv)
 
 
 # --- the compilation cache ------------------------------------------------------------------

@@ -14,7 +14,6 @@ import jax
 import numpy as np
 import pytest
 
-import jaxcdpr.cli as cli
 from jaxcdpr.cli import main
 from jaxcdpr.logs import LOG_SENSORS, LogFileError, iter_log, read_log, sensor_columns, write_log
 from jaxcdpr.options import SENSORS
@@ -31,11 +30,6 @@ PAPER = (ROOT / "jaxcdpr/robots/paper_cspr.toml").read_text()
 NOISE = {"tension_sd": 0.2, "acceleration_sd": 0.05, "position_sd": [5e-4, 1e-3, 2e-3]}
 #: the short motion every test uses (from the paper robot's home)
 MOTION = ["--to", "0.9", "0.86", "0.96", "--duration", "0.4"]
-
-
-@pytest.fixture(autouse=True)
-def _loud(monkeypatch):
-    monkeypatch.setattr(cli.common, "QUIET", False)
 
 
 def robot_file(path: Path, sensors: str | None = None, base: str = PAPER) -> Path:

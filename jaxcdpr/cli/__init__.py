@@ -2,7 +2,8 @@
 
 One module per command (:mod:`~jaxcdpr.cli.reproduce`, ``sweep``, ``tune``, ``identify``,
 ``simulate``, ``estimate``, ``plot``), each with ``add_parser(subparsers)`` and
-``run(args)``; what they share is in :mod:`jaxcdpr.cli.common`. Importing the package imports
+``run(args, console)`` (a :class:`~jaxcdpr.cli.common.Console`: ``--quiet`` and the clock,
+no global state); what they share is in :mod:`jaxcdpr.cli.common`. Importing the package imports
 no JAX (``jaxcdpr --help`` stays fast): the commands import the library when they run.
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from pathlib import Path
 
 from jaxcdpr.cli import common, estimate, identify, plot, reproduce, simulate, sweep, tune
@@ -112,8 +114,9 @@ def _configure_jax(no_cache: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``jaxcdpr`` console script; returns the exit status."""
+    t0 = time.perf_counter()
     args = build_parser().parse_args(argv)
-    common.QUIET = bool(args.quiet)
+    console = common.Console(quiet=bool(args.quiet), t0=t0)
     _configure_jax(args.no_cache)
     from jaxcdpr.logs import LogFileError
     from jaxcdpr.motion import MotionInfeasibleError
@@ -122,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     from jaxcdpr.tuning import ParamsFileError
 
     try:
-        return args.run(args)
+        return args.run(args, console)
     except (
         UsageError,
         RobotFileError,

@@ -11,21 +11,12 @@ import sys
 import time
 from pathlib import Path
 
-#: When the command started (before JAX's import): "Done in" counts from here.
-T0 = time.perf_counter()
-#: ``--quiet``: no progress lines on stderr (warnings and errors still print).
-QUIET = False
 #: The robots shipped in ``jaxcdpr/robots`` (names that ``--robot`` and ``load_robot`` take).
 ROBOT_HELP = (
     "robot file (TOML), or a shipped robot by name: paper (= paper_cspr, the paper's 4-cable "
     "robot), planar_3cable, spatial_8cable; with a rigid platform: spatial_8cable_rigid, "
     "planar_4cable_bar"
 )
-
-
-def elapsed() -> float:
-    """Seconds since the command started, imports, compilation and figures included."""
-    return time.perf_counter() - T0
 
 
 class UsageError(ValueError):
@@ -84,38 +75,57 @@ def figure_path(text: str) -> str:
     return text
 
 
-def progress(message: str) -> None:
-    if not QUIET:
-        print(f"[jaxcdpr] {message}", file=sys.stderr, flush=True)
+@dataclasses.dataclass(frozen=True)
+class Console:
+    """A command's progress output: ``[jaxcdpr] ...`` lines and bars on stderr, and its clock.
 
-
-def bar(label: str):
-    """A progress bar on stderr: ``show(done, total, loss=None)``.
-
-    On a terminal it redraws one line (``\\r``); elsewhere (a file, a pipe, CI) it prints plain
-    lines, one per tenth of the work, so captured logs stay readable. Silent with ``--quiet``.
+    Attributes:
+      quiet: ``--quiet``: no progress lines or bars (warnings and errors still print).
+      t0: when the command started (``time.perf_counter()``, before JAX's import): "Done in"
+        counts from here.
     """
-    tty = sys.stderr.isatty()
-    shown = {"tenth": -1}
 
-    def show(done: int, total: int, loss: float | None = None) -> None:
-        if QUIET:
-            return
-        tail = "" if loss is None else f"  loss {loss:.4f}"
-        if not tty:
-            tenth = 10 * done // max(total, 1)
-            if tenth > shown["tenth"] or done == total:
-                shown["tenth"] = tenth
-                print(f"[jaxcdpr] {label} {done}/{total}{tail}", file=sys.stderr, flush=True)
-            return
-        width = 30
-        filled = int(width * done / max(total, 1))
-        end = "\n" if done == total else ""
-        bar = "#" * filled + "." * (width - filled)
-        print(f"\r[jaxcdpr] {label} [{bar}] {done}/{total}{tail}", end=end, file=sys.stderr,
-              flush=True)  # fmt: skip
+    quiet: bool = False
+    t0: float = dataclasses.field(default_factory=time.perf_counter)
 
-    return show
+    def elapsed(self) -> float:
+        """Seconds since the command started, imports, compilation and figures included."""
+        return time.perf_counter() - self.t0
+
+    def progress(self, message: str) -> None:
+        """A progress line on stderr (none with ``quiet``)."""
+        if not self.quiet:
+            print(f"[jaxcdpr] {message}", file=sys.stderr, flush=True)
+
+    def bar(self, label: str):
+        """A progress bar on stderr: ``show(done, total, loss=None)``.
+
+        On a terminal it redraws one line (``\\r``); elsewhere (a file, a pipe, CI) it prints
+        plain lines, one per tenth of the work, so captured logs stay readable. Silent with
+        ``quiet``.
+        """
+        tty = sys.stderr.isatty()
+        shown = {"tenth": -1}
+        quiet = self.quiet
+
+        def show(done: int, total: int, loss: float | None = None) -> None:
+            if quiet:
+                return
+            tail = "" if loss is None else f"  loss {loss:.4f}"
+            if not tty:
+                tenth = 10 * done // max(total, 1)
+                if tenth > shown["tenth"] or done == total:
+                    shown["tenth"] = tenth
+                    print(f"[jaxcdpr] {label} {done}/{total}{tail}", file=sys.stderr, flush=True)
+                return
+            width = 30
+            filled = int(width * done / max(total, 1))
+            end = "\n" if done == total else ""
+            bar = "#" * filled + "." * (width - filled)
+            print(f"\r[jaxcdpr] {label} [{bar}] {done}/{total}{tail}", end=end, file=sys.stderr,
+                  flush=True)  # fmt: skip
+
+        return show
 
 
 def write_json(path: str, payload: dict) -> None:
@@ -231,15 +241,14 @@ def fit_errors(log_path: str):
     """Usage errors (exit 2) of a fit to a log (``tune --log``, ``identify``): a start that
     forward kinematics cannot locate, a validation fraction that leaves a part empty."""
     from jaxcdpr.estimation import StartNotLocatedError
+    from jaxcdpr.tuning import ValidationSplitError
 
     try:
         yield
     except StartNotLocatedError as err:
         raise UsageError(f"{log_path}: {err}") from None
-    except ValueError as err:
-        if "validation" in str(err):
-            raise UsageError(f"--validation: {err}") from None
-        raise
+    except ValidationSplitError as err:
+        raise UsageError(f"--validation: {err}") from None
 
 
 # --- options that several commands take ----------------------------------------------------

@@ -172,7 +172,7 @@ def _described(robot, names) -> str:
                      f"{sensor_columns(robot, s)[-1]})" for s in names)  # fmt: skip
 
 
-def _fused_sensors(args, robot, noise, first) -> tuple[str, ...]:
+def _fused_sensors(args, console, robot, noise, first) -> tuple[str, ...]:
     """The sensors the observer fuses: the log's with a noise in the robot file, as the
     observer (rigid: none yet) and ``--motion`` take them; exit 2 for an inertial run
     without an accelerometer or with ``--estimate``."""
@@ -192,12 +192,12 @@ def _fused_sensors(args, robot, noise, first) -> tuple[str, ...]:
         if problem:
             raise common.UsageError(f"{args.log}: --motion inertial {problem}")
         if "tension" in sensors:
-            common.progress("--motion inertial: the load cells are not fused")
+            console.progress("--motion inertial: the load cells are not fused")
             sensors = tuple(s for s in sensors if s != "tension")
     return sensors
 
 
-def run(args) -> int:
+def run(args, console: common.Console) -> int:
     """Runs the observer over ``--log``, writes ``--out`` (and ``--json``, ``--plot``)."""
     from jaxcdpr.estimation import EstimationDivergedError, StartNotLocatedError
     from jaxcdpr.logs import iter_log
@@ -217,7 +217,7 @@ def run(args) -> int:
     first = next(chunks)  # validates the header and the first chunk before anything runs
     if not args.no_plausibility_check:
         check_log(robot, first, args.log)  # units off by orders of magnitude: exit 2
-    sensors = _fused_sensors(args, robot, noise, first)
+    sensors = _fused_sensors(args, console, robot, noise, first)
     opts = options_for(name, uk_method=args.uk_method, augment=args.estimate,
                        encoders=tuple(first.encoders), gate=args.gate or None,
                        sensors=sensors, motion=args.motion)  # fmt: skip
@@ -228,18 +228,17 @@ def run(args) -> int:
             raise ParamsFileError(f"{args.params}: has no parameters for {name}")
         params = tuned[name]  # the sensors' noise stays the robot file's
     also = f"; sensor columns: {_described(robot, sensors)}" if sensors else ""
-    common.progress(f"estimating with {name} on {robot.name} ({robot.n} cables, encoders "
+    console.progress(f"estimating with {name} on {robot.name} ({robot.n} cables, encoders "
                     f"{[i + 1 for i in first.encoders]}{also}, dt = {first.dt:g} s)")  # fmt: skip
     try:
-        report = _filter(args, robot, noise, first, chunks, opts, params)
+        report = _filter(args, console, robot, noise, first, chunks, opts, params)
     except StartNotLocatedError as err:
-        print(f"jaxcdpr: error: {args.log}: {err}", file=sys.stderr)
-        return 2
+        raise common.UsageError(f"{args.log}: {err}") from None
     except EstimationDivergedError as err:
         print(f"jaxcdpr: error: {err}", file=sys.stderr)
         return 1
     _print_warnings(args, report)
-    _print_summary(args, robot, sensors, report)
+    _print_summary(args, console, robot, sensors, report)
     if args.json:
         common.write_json(args.json, {
             "observer": name, "rows": report.rows, "duration": report.duration,
@@ -256,7 +255,7 @@ def run(args) -> int:
     return 0
 
 
-def _filter(args, robot, noise, first, chunks, opts, params):
+def _filter(args, console, robot, noise, first, chunks, opts, params):
     """Filters (or smooths) the log's chunks into ``--out``, under the stall watchdog."""
     import itertools
 
@@ -271,7 +270,7 @@ def _filter(args, robot, noise, first, chunks, opts, params):
 
         def progress(rows):
             watchdog.feed()
-            common.progress(f"{rows} rows")
+            console.progress(f"{rows} rows")
 
         shown = {}
 
@@ -279,12 +278,12 @@ def _filter(args, robot, noise, first, chunks, opts, params):
             watchdog.feed()
             if rows - shown.get(stage, -math.inf) >= 100_000 or stage not in shown:
                 shown[stage] = rows
-                common.progress(f"{stage}: {rows} rows")
+                console.progress(f"{stage}: {rows} rows")
 
         log_rows = itertools.chain([first], chunks)
         if args.smooth or args.lag is not None:
             what = "fixed-interval" if args.smooth else f"fixed-lag ({args.lag:g} s)"
-            common.progress(f"smoothing: {what}")
+            console.progress(f"smoothing: {what}")
             report = smooth_log(robot, log_rows, opts=opts, params=params, writer=writer,
                                 lag=None if args.smooth else args.lag,
                                 slack_threshold=args.slack_threshold,
@@ -322,14 +321,14 @@ def _print_warnings(args, report) -> None:
             print(f"jaxcdpr:   hint: {event['hint']}", file=sys.stderr)
 
 
-def _print_summary(args, robot, sensors, report) -> None:
+def _print_summary(args, console, robot, sensors, report) -> None:
     """What was fused and written, and the augmented states (or biases) at the log's end."""
     from jaxcdpr.options import augmentation_names, augmentation_units
 
     empty = [s for s in sensors if s not in report.sensors]
     if empty:
-        common.progress(f"not fused (every cell empty): {_described(robot, empty)}")
-    common.progress("fused: encoders " + ", ".join(str(i + 1) for i in report.encoders)
+        console.progress(f"not fused (every cell empty): {_described(robot, empty)}")
+    console.progress("fused: encoders " + ", ".join(str(i + 1) for i in report.encoders)
                     + "".join(f", {common.SENSOR_WHAT[s]}" for s in report.sensors))  # fmt: skip
     plus = "".join(f" + {common.SENSOR_WHAT[s]}" for s in report.sensors)
     print(f"wrote {report.rows} estimates to {args.out} ({report.duration:.3f} s of log; "

@@ -46,7 +46,7 @@ def _what(args) -> list[str]:
     return what
 
 
-def run(args) -> int:
+def run(args, console: common.Console) -> int:
     """``identify --robot R.toml --log L.csv [--truth T.csv] --save OUT.toml``: fits the
     robot's physical parameters to a log (:func:`jaxcdpr.identify.identify`)."""
     import numpy as np
@@ -65,13 +65,13 @@ def run(args) -> int:
     log = read_log(args.log, robot)
     truth = None if args.truth is None else read_truth(args.truth, robot, np.asarray(log.t))
     loss = "innovations' NLL" if truth is None else "RMS error against --truth"
-    common.progress(f"identifying {', '.join(what)} of {robot.name} from {len(log.t)} rows "
+    console.progress(f"identifying {', '.join(what)} of {robot.name} from {len(log.t)} rows "
                     f"({args.validation:g} held out; loss: {loss})")  # fmt: skip
     with common.fit_errors(args.log):
         res = identify(
             robot, log.thetas, log.taus, log.dt, what=what, truth=truth,
             validation=args.validation, steps=args.steps, encoders=log.encoders,
-            progress=common.bar("identify"),
+            progress=console.bar("identify"),
         )  # fmt: skip
     values = [p.after for p in res.parameters.values()]
     losses = [v for part in res.after.values() for v in part.values()]
@@ -83,7 +83,7 @@ def run(args) -> int:
           f"{res.rows['validation']} held out), loss: {loss}")  # fmt: skip
     skipped = _print_parameters(res)
     _print_losses(res, robot.d)
-    print(f"\nDone in {common.elapsed():.1f} s (the identification {res.seconds:.1f} s).")
+    print(f"\nDone in {console.elapsed():.1f} s (the identification {res.seconds:.1f} s).")
     _save(args, res, what, loss, skipped)
     if args.json:
         common.write_json(args.json, res.as_json())

@@ -36,17 +36,18 @@ def add_parser(sub) -> None:
     plo.set_defaults(run=run)
 
 
-def run(args) -> int:
+def run(args, console: common.Console) -> int:
     """Draws the figure(s) and writes them to ``--out``."""
-    from jaxcdpr.plotting import PlotInputError, plot_estimate, save_figure
+    from jaxcdpr.plotting import PlotInputError, PlotWhatError, plot_estimate, save_figure
 
     each = "{what}" in args.out
     try:
         figures = plot_estimate(args.estimate, truth=args.truth, log=args.log,
                                 report=args.json, what=args.what, separate=each)  # fmt: skip
+    except PlotWhatError as err:  # "what: ..." of the library is --what here
+        raise common.UsageError(f"--{err}") from None
     except PlotInputError as err:
-        text = str(err)
-        raise common.UsageError("--" + text if text.startswith("what:") else text) from None
+        raise common.UsageError(str(err)) from None
     for what, fig in figures.items() if each else [(None, figures)]:
         out = args.out.replace("{what}", what) if each else args.out
         print(f"wrote {save_figure(fig, out)}")

@@ -44,7 +44,7 @@ def observers_run(config, params_file: str | None) -> str:
     return "Observers run: " + ", ".join(parts)
 
 
-def run(args) -> int:
+def run(args, console: common.Console) -> int:
     """Runs the study, prints the tables, writes the figures and ``--json``."""
     from jaxcdpr.options import OBSERVER_NAMES
     from jaxcdpr.paper import format_tables, reproduce
@@ -55,7 +55,7 @@ def run(args) -> int:
     if untuned:
         print(f"jaxcdpr: warning: {args.params} has no parameters for {', '.join(untuned)}; "
               f"it runs untuned (the scenario's default parameters)", file=sys.stderr)  # fmt: skip
-    result = reproduce(config, progress=common.progress)
+    result = reproduce(config, progress=console.progress)
     tables = format_tables(result)
     if config.augment != "none":  # the tables' rows are then the augmented observers'
         aug = f"observers augmented with {config.augment} estimation; the paper's are not"
@@ -65,21 +65,21 @@ def run(args) -> int:
     print(tables)
     figures = []
     if not args.no_figures:
-        common.progress(f"writing the figures to {args.out}")
+        console.progress(f"writing the figures to {args.out}")
         figures = [str(p) for p in plot_study(result, args.out)]
         which = "Figures 3-9"
         if any(Path(p).name.startswith("fig10") for p in figures):
             which += f" and Figure 10 ({config.augment} estimate)"
         print(f"\n{which} written to {args.out}/")
-    print(f"Done in {common.elapsed():.1f} s, all included (the study itself "
+    print(f"Done in {console.elapsed():.1f} s, all included (the study itself "
           f"{result.seconds:.1f} s; minimum true cable tension {result.min_tension:.2f} "
           f"N).")  # fmt: skip
     if args.json:
-        _write_results(args, config, result, figures)
+        _write_results(args, console, config, result, figures)
     return 0
 
 
-def _write_results(args, config, result, figures) -> None:
+def _write_results(args, console, config, result, figures) -> None:
     """``--json``: the tables beside the paper's, the configuration, the figures."""
     from jaxcdpr.paper import PAPER_TABLE2, PAPER_TABLE3
 
@@ -98,6 +98,6 @@ def _write_results(args, config, result, figures) -> None:
             "config": cfg,
             "params": args.params,
             "augmented": result.augmented,
-            "wall_seconds": common.elapsed(),
+            "wall_seconds": console.elapsed(),
         },
     )

@@ -52,7 +52,7 @@ def add_parser(sub) -> None:
     sim.set_defaults(run=run)
 
 
-def run(args) -> int:
+def run(args, console: common.Console) -> int:
     """Simulates the robot file's motion and writes the log (and ``--truth``)."""
     import jax
     import numpy as np
@@ -64,7 +64,7 @@ def run(args) -> int:
     robot = load_robot(args.robot)
     noise = load_sensor_noise(args.robot)
     if robot.rigid:
-        return _run_platform(args, robot, noise)
+        return _run_platform(args, console, robot, noise)
     if args.rotate is not None:
         raise common.UsageError(f"--rotate: {args.robot} has a point-mass end-effector (no "
                                 f"[platform] table), which cannot rotate; drop "
@@ -76,11 +76,11 @@ def run(args) -> int:
                                 f"{len(end)}")  # fmt: skip
     encoders = common.encoders(args.encoders, robot)
     _check_position_rate(args, noise.position_sd is not None)
-    common.progress(f"planning {robot.name}: {start.tolist()} -> {end.tolist()} in "
+    console.progress(f"planning {robot.name}: {start.tolist()} -> {end.tolist()} in "
                     f"{args.duration} s")  # fmt: skip
     plan = plan_motion(robot, start, end, args.duration, args.dt, hold=args.hold,
                        **common.tension_flags(args, robot))  # fmt: skip
-    common.progress("simulating the real system (projection model, RK4)")
+    console.progress("simulating the real system (projection model, RK4)")
     truth = jax.jit(simulate, static_argnames=("dt",))(robot, plan, dt=args.dt)
     lowest = _lowest_tension(args, truth)
     sensors = measure_sensors(jax.random.key(args.seed), truth, noise, args.dt,
@@ -153,7 +153,7 @@ def _rotation(values, robot, source) -> tuple:
     return axis, math.radians(values[3])
 
 
-def _run_platform(args, robot, noise) -> int:
+def _run_platform(args, console, robot, noise) -> int:
     """``simulate`` for a robot with a rigid platform (SPEC section 6)."""
     import jax
     import numpy as np
@@ -177,11 +177,11 @@ def _run_platform(args, robot, noise) -> int:
     _check_position_rate(args, noise.position_sd is not None or noise.orientation_sd is not None
                          or noise.angle_sd is not None)  # fmt: skip
     turn = f", turning {math.degrees(angle):g} deg" if angle else ""
-    common.progress(f"planning {robot.name}: {home.tolist()} -> {end.tolist()}{turn} in "
+    console.progress(f"planning {robot.name}: {home.tolist()} -> {end.tolist()}{turn} in "
                     f"{args.duration} s")  # fmt: skip
     plan = plan_motion(robot, start, end, args.duration, args.dt, hold=args.hold, axis=axis,
                        angle=angle, **common.tension_flags(args, robot))  # fmt: skip
-    common.progress("simulating the real system (Newton-Euler on the pose, RK4)")
+    console.progress("simulating the real system (Newton-Euler on the pose, RK4)")
     truth = jax.jit(simulate, static_argnames=("dt",))(robot, plan, dt=args.dt)
     lowest = _lowest_tension(args, truth)
     # one compiled program (op by op, each random draw and rotation compiles on its own)

@@ -64,14 +64,14 @@ def _motion(args) -> tuple:
     return robot, dict(robot=robot, start=start, end=_point(args.to, robot, "--to"))
 
 
-def run(args) -> int:
+def run(args, console: common.Console) -> int:
     """Runs the sweep, prints the RMS statistics per observer, writes ``--json``."""
     from jaxcdpr.studies import sweep_study
 
     names = common.observer_names(args.filter)
     robot, motion = _motion(args)
     if args.perturb == "exit-points" and args.spread > 0.05:
-        common.progress(f"exit points moved by up to {args.spread:g} m per axis (--spread is in "
+        console.progress(f"exit points moved by up to {args.spread:g} m per axis (--spread is in "
                         f"m here)")  # fmt: skip
     out = sweep_study(
         common.study_config(args, robot),
@@ -83,14 +83,14 @@ def run(args) -> int:
         observers=names,
         chunk_size=min(args.chunk_size, args.draws + 1),  # + the nominal model: what runs
         estimate=args.estimate,
-        progress=common.progress,
-        chunk_progress=common.bar("sweep"),
+        progress=console.progress,
+        chunk_progress=console.bar("sweep"),
         dtype=args.dtype,
         **motion,
         **common.tension_flags(args, robot),
     )
     _print_tables(args, names, robot, out)
-    print(f"\nDone in {common.elapsed():.1f} s, all included (the sweep {out['seconds']:.1f} s).")
+    print(f"\nDone in {console.elapsed():.1f} s, all included (the sweep {out['seconds']:.1f} s).")
     if args.json:
         common.write_json(args.json, out)
     return 0

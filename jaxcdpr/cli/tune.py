@@ -31,10 +31,10 @@ def add_parser(sub) -> None:
     tun.set_defaults(run=run)
 
 
-def run(args) -> int:
+def run(args, console: common.Console) -> int:
     """``tune`` on the paper's scenario, or on a log with ``--robot``, ``--log``, ``--truth``."""
     if args.log or args.robot or args.truth:
-        return run_log(args)
+        return run_log(args, console)
     from jaxcdpr.paper import PAPER_TABLE2
     from jaxcdpr.plotting import plot_tuning
     from jaxcdpr.robot import paper_robot
@@ -51,8 +51,8 @@ def run(args) -> int:
         perturb=args.perturb,
         seed=args.seed,
         loss=args.loss,
-        progress=common.progress,
-        step_progress=lambda name: common.bar(f"tune {name}"),
+        progress=console.progress,
+        step_progress=lambda name: console.bar(f"tune {name}"),
     )
     for name in names:
         res = out[name]
@@ -66,7 +66,7 @@ def run(args) -> int:
         print(f"tuned: {params}; training loss {res['losses'][0]:.4f} -> "
               f"{res['losses'][-1]:.4f}")  # fmt: skip
         print_consistency(res["consistency"])
-    print(f"\nDone in {common.elapsed():.1f} s, all included (the tuning {out['seconds']:.1f} s).")
+    print(f"\nDone in {console.elapsed():.1f} s, all included (the tuning {out['seconds']:.1f} s).")
     if args.save:
         save_params(args.save, {name: out[name]["tuned"] for name in names}, paper_robot())
         print(f"Parameters saved to {args.save} (use with --params).")
@@ -114,7 +114,7 @@ def print_consistency(consistency: dict) -> None:
         print(f"held-out consistency {when}: " + "; ".join(parts))
 
 
-def run_log(args) -> int:
+def run_log(args, console: common.Console) -> int:
     """``tune --robot R.toml --log L.csv [--truth T.csv]``: tuning on a user's own log."""
     from jaxcdpr.robot import load_robot
     from jaxcdpr.studies import log_tuning_study
@@ -133,7 +133,7 @@ def run_log(args) -> int:
         out = log_tuning_study(
             robot, args.log, args.truth, validation=args.validation, observers=names,
             steps=args.steps, learning_rate=args.learning_rate, uk_method=args.uk_method,
-            progress=common.progress, step_progress=lambda name: common.bar(f"tune {name}"),
+            progress=console.progress, step_progress=lambda name: console.bar(f"tune {name}"),
         )  # fmt: skip
     rows = out["rows"]
     for name in names:
@@ -144,7 +144,7 @@ def run_log(args) -> int:
         _print_rms(out[name], heads, robot.d, loss=out["loss"])
         print_consistency(out[name]["consistency"])
     what = "RMS error against --truth" if out["loss"] == "rms" else "innovations NLL"
-    print(f"\nDone in {common.elapsed():.1f} s (the tuning {out['seconds']:.1f} s; loss: {what}).")
+    print(f"\nDone in {console.elapsed():.1f} s (the tuning {out['seconds']:.1f} s; loss: {what}).")
     if args.save:
         save_params(args.save, {name: out[name]["tuned"] for name in names}, robot)
         print(f"Parameters saved to {args.save} (use with estimate --robot {args.robot} "

@@ -152,9 +152,11 @@ def test_main_twice_in_one_process_honours_quiet_each_time(tmp_path, capsys):
         assert main(argv + ["-q"] * quiet) == 2
         err = capsys.readouterr().err
         assert ("[jaxcdpr] identifying friction of" in err) is not quiet, err
-        assert err.endswith("jaxcdpr: error: --validation: validation 0.3: the log's 3 rows "
-                            "leave 2 to train on and 1 to hold out; expected at least 2 "
-                            "each\n"), err  # fmt: skip
+        assert err.endswith(
+            "jaxcdpr: error: --validation: validation 0.3: the log's 3 rows "
+            "leave 2 to train on and 1 to hold out; expected at least 2 "
+            "each\n"
+        ), err
     assert not out.exists()
 
 
@@ -169,8 +171,16 @@ def test_exit_status_follows_the_error_type_not_its_text(tmp_path, capsys, monke
 
         return fake
 
-    argv = ["identify", "--robot", "paper", "--log", str(write_log(tmp_path / "log.csv")),
-            "--save", str(tmp_path / "robot.toml"), "-q"]  # fmt: skip
+    argv = [
+        "identify",
+        "--robot",
+        "paper",
+        "--log",
+        str(write_log(tmp_path / "log.csv")),
+        "--save",
+        str(tmp_path / "robot.toml"),
+        "-q",
+    ]
     monkeypatch.setattr(identify, "identify", raising(ValidationSplitError("too few rows")))
     assert main(argv) == 2
     assert capsys.readouterr().err == "jaxcdpr: error: --validation: too few rows\n"

@@ -72,9 +72,13 @@ class Parser(argparse.ArgumentParser):
             default=globals_default,
             help="no progress lines on stderr (warnings, errors still print)",
         )
-        self.add_argument("--no-cache", action="store_true", default=globals_default,
-                          help="do not use the persistent compilation cache (~/.cache/jaxcdpr/"
-                          "jax; also JAXCDPR_NO_CACHE=1; JAXCDPR_CACHE_DIR moves it)")  # fmt: skip
+        self.add_argument(
+            "--no-cache",
+            action="store_true",
+            default=globals_default,
+            help="do not use the persistent compilation cache (~/.cache/jaxcdpr/"
+            "jax; also JAXCDPR_NO_CACHE=1; JAXCDPR_CACHE_DIR moves it)",
+        )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -86,8 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
         globals_default=False,
     )
     parser.add_argument("--version", action="version", version=f"jaxcdpr {package_version()}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
-                                parser_class=Parser)  # fmt: skip
+    sub = parser.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", parser_class=Parser
+    )
     for command in COMMANDS:
         command.add_parser(sub)
     return parser

@@ -122,13 +122,20 @@ class Console:
             filled = int(width * done / max(total, 1))
             end = "\n" if done == total else ""
             bar = "#" * filled + "." * (width - filled)
-            print(f"\r[jaxcdpr] {label} [{bar}] {done}/{total}{tail}", end=end, file=sys.stderr,
-                  flush=True)  # fmt: skip
+            print(
+                f"\r[jaxcdpr] {label} [{bar}] {done}/{total}{tail}",
+                end=end,
+                file=sys.stderr,
+                flush=True,
+            )
 
         return show
 
 
 def write_json(path: str, payload: dict) -> None:
+    """``--json``: ``payload`` as indented JSON at ``path`` (its folder made); NaN or inf is
+    refused (``ValueError``: JSON has neither)."""
+
     def finite(obj):
         if isinstance(obj, float) and not math.isfinite(obj):
             raise ValueError(f"non-finite number in the JSON output: {obj}")
@@ -144,25 +151,32 @@ def write_json(path: str, payload: dict) -> None:
 
 
 def rms_line(label: str, values: list[float]) -> str:
+    """A row of a table of RMS values: the label, then each value in 11 columns."""
     return f"{label:<9}" + "".join(f"{v:>11.3e}" for v in values)
 
 
 #: The sensors besides the encoders, as a user calls them.
-SENSOR_WHAT = {"tension": "load cells", "acceleration": "accelerometer",
-               "position": "position tracker", "orientation": "orientation tracker",
-               "gyroscope": "gyroscope"}  # fmt: skip
+SENSOR_WHAT = {
+    "tension": "load cells",
+    "acceleration": "accelerometer",
+    "position": "position tracker",
+    "orientation": "orientation tracker",
+    "gyroscope": "gyroscope",
+}
 
 
 # --- values checked against the robot ------------------------------------------------------
 
 
 def observer_names(choice: str) -> tuple[str, ...]:
+    """``--filter``: ``("EKF-P",)``, ``("EKF-UK",)`` or both."""
     from jaxcdpr.options import OBSERVER_NAMES
 
     return OBSERVER_NAMES if choice == "both" else (choice.upper(),)
 
 
 def encoders(chosen, robot) -> tuple[int, ...]:
+    """``--encoders`` (1-based, any order) as sorted 0-based motors; default all (else exit 2)."""
     if not chosen:
         return tuple(range(robot.n))
     if len(set(chosen)) != len(chosen) or not all(1 <= i <= robot.n for i in chosen):
@@ -175,9 +189,11 @@ def encoders(chosen, robot) -> tuple[int, ...]:
 def point_mass_only(robot, source, command) -> None:
     """Refuse a rigid platform where only point-mass observers exist yet (exit status 2)."""
     if robot.rigid:
-        raise UsageError(f"{command}: {source} has a rigid platform ([platform] table); the "
-                         f"observers and studies take point-mass robots only so far (simulate "
-                         f"takes both)")  # fmt: skip
+        raise UsageError(
+            f"{command}: {source} has a rigid platform ([platform] table); the "
+            f"observers and studies take point-mass robots only so far (simulate "
+            f"takes both)"
+        )
 
 
 def tension_flags(args, robot) -> dict:
@@ -188,8 +204,9 @@ def tension_flags(args, robot) -> dict:
 
     override = ("--t-min", "--t-max")
     try:
-        tension_limits(paper_robot() if robot is None else robot, args.t_min, args.t_max,
-                       override=override)  # fmt: skip
+        tension_limits(
+            paper_robot() if robot is None else robot, args.t_min, args.t_max, override=override
+        )
     except ValueError as err:
         raise UsageError(str(err)) from None
     return dict(t_min=args.t_min, t_max=args.t_max, override=override)
@@ -308,10 +325,15 @@ def add_observers(p) -> None:
 def add_tension_limits(p) -> None:
     """``--t-min``, ``--t-max``: the planner's limits (SPEC section 3), over the robot file's."""
     for flag, key in (("--t-min", "tension_min"), ("--t-max", "tension_max")):
-        p.add_argument(flag, type=NON_NEGATIVE, default=None, metavar="N",
-                       help=f"{'lowest' if key == 'tension_min' else 'highest'} planned "
-                       f"tension, N (default: the robot file's {key}, else derived from "
-                       "the weight)")  # fmt: skip
+        p.add_argument(
+            flag,
+            type=NON_NEGATIVE,
+            default=None,
+            metavar="N",
+            help=f"{'lowest' if key == 'tension_min' else 'highest'} planned "
+            f"tension, N (default: the robot file's {key}, else derived from "
+            "the weight)",
+        )
 
 
 def add_augmentation(p) -> None:

@@ -14,21 +14,35 @@ def add_parser(sub) -> None:
     """The ``estimate`` subcommand and its options."""
     est = sub.add_parser("estimate", help="run an observer over a log (CSV in, CSV out)")
     common.add_robot(est, required=True)
-    common.add_log(est, "the measurement log: CSV with t (s), theta_i (rad) or count_i, "
-                   "tau_i (N m); optionally tension_i (N), acc_x.. (m/s^2), pos_x.. (m), "
-                   "fused with their noise from the robot file's [sensors]",
-                   required=True)  # fmt: skip
-    est.add_argument("--filter", choices=("ekf-p", "ekf-uk"), default="ekf-p",
-                     help="the observer: EKF-P (penalty) or EKF-UK (Udwadia-Kalaba)")  # fmt: skip
-    est.add_argument("--no-plausibility-check", action="store_true",
-                     help="run even if the torques or angles look like wrong units (mN m, "
-                     "degrees: refused by default)")  # fmt: skip
+    common.add_log(
+        est,
+        "the measurement log: CSV with t (s), theta_i (rad) or count_i, "
+        "tau_i (N m); optionally tension_i (N), acc_x.. (m/s^2), pos_x.. (m), "
+        "fused with their noise from the robot file's [sensors]",
+        required=True,
+    )
+    est.add_argument(
+        "--filter",
+        choices=("ekf-p", "ekf-uk"),
+        default="ekf-p",
+        help="the observer: EKF-P (penalty) or EKF-UK (Udwadia-Kalaba)",
+    )
+    est.add_argument(
+        "--no-plausibility-check",
+        action="store_true",
+        help="run even if the torques or angles look like wrong units (mN m, "
+        "degrees: refused by default)",
+    )
     common.add_params(est)
     est.add_argument("--out", required=True, metavar="EST.csv", help="where the estimates go")
     common.add_json(est, "write a summary with the warnings here")
-    est.add_argument("--plot", type=common.figure_path, metavar="FIG.png",
-                     help="also write a figure of the estimate (jaxcdpr plot with the log and "
-                     "the run's warnings): .png, .pdf or .svg")  # fmt: skip
+    est.add_argument(
+        "--plot",
+        type=common.figure_path,
+        metavar="FIG.png",
+        help="also write a figure of the estimate (jaxcdpr plot with the log and "
+        "the run's warnings): .png, .pdf or .svg",
+    )
     _add_filter_options(est)
     smoothing = est.add_mutually_exclusive_group()
     smoothing.add_argument(
@@ -76,10 +90,14 @@ def _add_filter_options(est) -> None:
         help="treat an encoder reading as missing when its innovation exceeds SIGMA standard "
         "deviations of its prediction (a glitch); 0: use every reading (default: %(default)s)",
     )
-    est.add_argument("--motion", choices=("dynamic", "inertial"), default="dynamic",
-                     help="what predicts the motion: the robot's model under the torques, or "
-                     "the accelerometer (acc_* columns; a bias state per axis; "
-                     "docs/inertial.md)")  # fmt: skip
+    est.add_argument(
+        "--motion",
+        choices=("dynamic", "inertial"),
+        default="dynamic",
+        help="what predicts the motion: the robot's model under the torques, or "
+        "the accelerometer (acc_* columns; a bias state per axis; "
+        "docs/inertial.md)",
+    )
     est.add_argument(
         "--stall-timeout",
         type=common.NON_NEGATIVE,
@@ -111,10 +129,14 @@ class _Watchdog:
             if not self._fed.wait(self.timeout):
                 for path in self.cleanup:
                     Path(path).unlink(missing_ok=True)
-                print(f"jaxcdpr: error: {self.what} made no progress for {self.timeout:g} s; "
-                      "stopped (nothing written). Rerun it; if it stalls again, report it with "
-                      "the robot file and the log (--stall-timeout sets this limit, 0 turns it "
-                      "off).", file=sys.stderr, flush=True)  # fmt: skip
+                print(
+                    f"jaxcdpr: error: {self.what} made no progress for {self.timeout:g} s; "
+                    "stopped (nothing written). Rerun it; if it stalls again, report it with "
+                    "the robot file and the log (--stall-timeout sets this limit, 0 turns it "
+                    "off).",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 os._exit(1)
             self._fed.clear()
 
@@ -136,14 +158,22 @@ def _rigid_estimate_only(args, robot) -> None:
     """``estimate`` on a rigid platform: refuse what its observer lacks yet (exit status 2)."""
     if not robot.rigid:
         return
-    lacking = [flag for flag, used in (("--smooth", args.smooth), ("--lag", args.lag is not None),
-                                       (f"--estimate {args.estimate}", args.estimate != "none"),
-                                       ("--motion inertial", args.motion == "inertial"))
-               if used]  # fmt: skip
+    lacking = [
+        flag
+        for flag, used in (
+            ("--smooth", args.smooth),
+            ("--lag", args.lag is not None),
+            (f"--estimate {args.estimate}", args.estimate != "none"),
+            ("--motion inertial", args.motion == "inertial"),
+        )
+        if used
+    ]
     if lacking:
-        raise common.UsageError(f"estimate: {args.robot} has a rigid platform ([platform] "
-                                f"table), whose observer (encoders only, filtering) does not "
-                                f"take {', '.join(lacking)} yet")  # fmt: skip
+        raise common.UsageError(
+            f"estimate: {args.robot} has a rigid platform ([platform] "
+            f"table), whose observer (encoders only, filtering) does not "
+            f"take {', '.join(lacking)} yet"
+        )
 
 
 def _ignored_sensors(path, robot, log) -> None:
@@ -158,18 +188,24 @@ def _ignored_sensors(path, robot, log) -> None:
         header = {h.strip() for h in next(csv.reader(handle), [])}
     names = [*log.sensors, *(s for s in PLATFORM_SENSORS if header & set(sensor_columns(robot, s)))]
     if names:
-        ignored = ", ".join(f"{common.SENSOR_WHAT[s]} ({sensor_columns(robot, s)[0]} ..)"
-                            for s in names)  # fmt: skip
-        print(f"jaxcdpr: warning: {path}: the observer of a rigid platform fuses the encoders "
-              f"only so far; ignoring the columns of the {ignored}", file=sys.stderr)  # fmt: skip
+        ignored = ", ".join(
+            f"{common.SENSOR_WHAT[s]} ({sensor_columns(robot, s)[0]} ..)" for s in names
+        )
+        print(
+            f"jaxcdpr: warning: {path}: the observer of a rigid platform fuses the encoders "
+            f"only so far; ignoring the columns of the {ignored}",
+            file=sys.stderr,
+        )
 
 
 def _described(robot, names) -> str:
     """The sensors ``names`` and their columns, as the progress lines name them."""
     from jaxcdpr.logs import sensor_columns
 
-    return ", ".join(f"{common.SENSOR_WHAT[s]} ({sensor_columns(robot, s)[0]} .. "
-                     f"{sensor_columns(robot, s)[-1]})" for s in names)  # fmt: skip
+    return ", ".join(
+        f"{common.SENSOR_WHAT[s]} ({sensor_columns(robot, s)[0]} .. {sensor_columns(robot, s)[-1]})"
+        for s in names
+    )
 
 
 def _fused_sensors(args, console, robot, noise, first) -> tuple[str, ...]:
@@ -185,8 +221,10 @@ def _fused_sensors(args, console, robot, noise, first) -> tuple[str, ...]:
     if args.motion == "inertial":  # the accelerometer drives the motion (jaxcdpr.inertial)
         problem = None
         if "acceleration" not in sensors:
-            problem = ("needs accelerometer columns (acc_x ..) in the log and "
-                       "sensors.acceleration_sd in the robot file")  # fmt: skip
+            problem = (
+                "needs accelerometer columns (acc_x ..) in the log and "
+                "sensors.acceleration_sd in the robot file"
+            )
         elif args.estimate != "none":
             problem = f"takes no --estimate (got {args.estimate})"
         if problem:
@@ -212,15 +250,22 @@ def run(args, console: common.Console) -> int:
     require_winch_inertias(robot, args.robot)
     name = args.filter.upper()
     # a sensor sample the robot file gives no noise for: exit 2, naming column and key
-    chunks = iter_log(args.log, robot, chunk_rows=args.chunk_rows, noise=noise,
-                      robot_source=args.robot)  # fmt: skip
+    chunks = iter_log(
+        args.log, robot, chunk_rows=args.chunk_rows, noise=noise, robot_source=args.robot
+    )
     first = next(chunks)  # validates the header and the first chunk before anything runs
     if not args.no_plausibility_check:
         check_log(robot, first, args.log)  # units off by orders of magnitude: exit 2
     sensors = _fused_sensors(args, console, robot, noise, first)
-    opts = options_for(name, uk_method=args.uk_method, augment=args.estimate,
-                       encoders=tuple(first.encoders), gate=args.gate or None,
-                       sensors=sensors, motion=args.motion)  # fmt: skip
+    opts = options_for(
+        name,
+        uk_method=args.uk_method,
+        augment=args.estimate,
+        encoders=tuple(first.encoders),
+        gate=args.gate or None,
+        sensors=sensors,
+        motion=args.motion,
+    )
     params = default_params(robot, opts, first.dt, sensor_noise=noise)
     if args.params:
         tuned = load_params(args.params, robot, {name: params})
@@ -228,8 +273,10 @@ def run(args, console: common.Console) -> int:
             raise ParamsFileError(f"{args.params}: has no parameters for {name}")
         params = tuned[name]  # the sensors' noise stays the robot file's
     also = f"; sensor columns: {_described(robot, sensors)}" if sensors else ""
-    console.progress(f"estimating with {name} on {robot.name} ({robot.n} cables, encoders "
-                    f"{[i + 1 for i in first.encoders]}{also}, dt = {first.dt:g} s)")  # fmt: skip
+    console.progress(
+        f"estimating with {name} on {robot.name} ({robot.n} cables, encoders "
+        f"{[i + 1 for i in first.encoders]}{also}, dt = {first.dt:g} s)"
+    )
     try:
         report = _filter(args, console, robot, noise, first, chunks, opts, params)
     except StartNotLocatedError as err:
@@ -240,19 +287,32 @@ def run(args, console: common.Console) -> int:
     _print_warnings(args, report)
     _print_summary(args, console, robot, sensors, report)
     if args.json:
-        common.write_json(args.json, {
-            "observer": name, "rows": report.rows, "duration": report.duration,
-            "dt": report.dt, "encoders": [i + 1 for i in report.encoders],
-            "min_tension": report.min_tension, "mean_nis": report.mean_nis,
-            "warnings": report.warnings, "out": args.out, "estimate": args.estimate,
-            "final": report.final_extra, "final_sd": report.final_extra_sd,
-            "smoothed": bool(args.smooth or args.lag is not None),
-            "lag": args.lag, "sensors": list(report.sensors),
-            "slack_threshold": args.slack_threshold,
-        })  # fmt: skip
+        common.write_json(args.json, _summary(args, name, report))
     if args.plot:
         _estimate_figure(args, name, report)
     return 0
+
+
+def _summary(args, name: str, report) -> dict:
+    """``--json``: the run's summary (SPEC section 4), its warnings included."""
+    return {
+        "observer": name,
+        "rows": report.rows,
+        "duration": report.duration,
+        "dt": report.dt,
+        "encoders": [i + 1 for i in report.encoders],
+        "min_tension": report.min_tension,
+        "mean_nis": report.mean_nis,
+        "warnings": report.warnings,
+        "out": args.out,
+        "estimate": args.estimate,
+        "final": report.final_extra,
+        "final_sd": report.final_extra_sd,
+        "smoothed": bool(args.smooth or args.lag is not None),
+        "lag": args.lag,
+        "sensors": list(report.sensors),
+        "slack_threshold": args.slack_threshold,
+    }
 
 
 def _filter(args, console, robot, noise, first, chunks, opts, params):
@@ -284,15 +344,28 @@ def _filter(args, console, robot, noise, first, chunks, opts, params):
         if args.smooth or args.lag is not None:
             what = "fixed-interval" if args.smooth else f"fixed-lag ({args.lag:g} s)"
             console.progress(f"smoothing: {what}")
-            report = smooth_log(robot, log_rows, opts=opts, params=params, writer=writer,
-                                lag=None if args.smooth else args.lag,
-                                slack_threshold=args.slack_threshold,
-                                progress=smooth_progress, sensor_noise=noise)  # fmt: skip
+            report = smooth_log(
+                robot,
+                log_rows,
+                opts=opts,
+                params=params,
+                writer=writer,
+                lag=None if args.smooth else args.lag,
+                slack_threshold=args.slack_threshold,
+                progress=smooth_progress,
+                sensor_noise=noise,
+            )
         else:
             report = estimate_log(
-                robot, log_rows, opts=opts, params=params, writer=writer,
-                slack_threshold=args.slack_threshold, progress=progress, sensor_noise=noise,
-            )  # fmt: skip
+                robot,
+                log_rows,
+                opts=opts,
+                params=params,
+                writer=writer,
+                slack_threshold=args.slack_threshold,
+                progress=progress,
+                sensor_noise=noise,
+            )
         writer.commit()
     return report
 
@@ -301,22 +374,28 @@ def _print_warnings(args, report) -> None:
     """The run's warnings on stderr, each with its time span (and hint)."""
     for event in report.warnings:
         if event["kind"] == "slack":
-            what = (f"cable {event['cable']} tension below {args.slack_threshold:g} N "
-                    f"(lowest {event['value']:.3g} N): slack risk")  # fmt: skip
+            what = (
+                f"cable {event['cable']} tension below {args.slack_threshold:g} N "
+                f"(lowest {event['value']:.3g} N): slack risk"
+            )
         elif event["kind"] == "rejected":
             what = (
                 f"encoder {event['encoder']} readings rejected by the innovation gate "
                 f"(up to {event['value']:.3g} rad off the estimate): a glitch or wrong counts"
             )
         elif event["kind"] == "stuck":
-            what = (f"encoder {event['encoder']} stuck (its reading did not change while its "
-                    f"winch moved)")  # fmt: skip
+            what = (
+                f"encoder {event['encoder']} stuck (its reading did not change while its "
+                f"winch moved)"
+            )
         else:
             what = f"innovations inconsistent (windowed NIS up to {event['value']:.3g})"
         if event.get("hint"):
             what += f" [{event['hint']}]"
-        print(f"jaxcdpr: warning: {what}, t = {event['t_start']:.3f} .. {event['t_end']:.3f} s",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"jaxcdpr: warning: {what}, t = {event['t_start']:.3f} .. {event['t_end']:.3f} s",
+            file=sys.stderr,
+        )
         if event.get("hint"):  # the likely cause and the remedy (estimation._REMEDY)
             print(f"jaxcdpr:   hint: {event['hint']}", file=sys.stderr)
 
@@ -328,13 +407,18 @@ def _print_summary(args, console, robot, sensors, report) -> None:
     empty = [s for s in sensors if s not in report.sensors]
     if empty:
         console.progress(f"not fused (every cell empty): {_described(robot, empty)}")
-    console.progress("fused: encoders " + ", ".join(str(i + 1) for i in report.encoders)
-                    + "".join(f", {common.SENSOR_WHAT[s]}" for s in report.sensors))  # fmt: skip
+    console.progress(
+        "fused: encoders "
+        + ", ".join(str(i + 1) for i in report.encoders)
+        + "".join(f", {common.SENSOR_WHAT[s]}" for s in report.sensors)
+    )
     plus = "".join(f" + {common.SENSOR_WHAT[s]}" for s in report.sensors)
-    print(f"wrote {report.rows} estimates to {args.out} ({report.duration:.3f} s of log; "
-          f"lowest estimated tension {report.min_tension:.2f} N; mean NIS {report.mean_nis:.2f} "
-          f"for {len(report.encoders)} encoders{plus}; {len(report.warnings)} "
-          f"warning(s))")  # fmt: skip
+    print(
+        f"wrote {report.rows} estimates to {args.out} ({report.duration:.3f} s of log; "
+        f"lowest estimated tension {report.min_tension:.2f} N; mean NIS {report.mean_nis:.2f} "
+        f"for {len(report.encoders)} encoders{plus}; {len(report.warnings)} "
+        f"warning(s))"
+    )
     if args.estimate != "none":
         names = augmentation_names(robot, args.estimate)
         units = augmentation_units(robot, args.estimate)
@@ -342,14 +426,18 @@ def _print_summary(args, console, robot, sensors, report) -> None:
             f"{n} {v:.4g} +- {sd:.2g} {u}"
             for n, u, v, sd in zip(
                 names, units, report.final_extra, report.final_extra_sd, strict=True
-            )  # fmt: skip
+            )
         )
         print(f"estimated {args.estimate} at the end of the log: {values}")
     if args.motion == "inertial":
         from jaxcdpr.inertial import bias_names
 
-        values = ", ".join(f"{n} {v:.4g} +- {sd:.2g} m/s^2" for n, v, sd in zip(
-            bias_names(robot), report.final_extra, report.final_extra_sd, strict=True))  # fmt: skip
+        values = ", ".join(
+            f"{n} {v:.4g} +- {sd:.2g} m/s^2"
+            for n, v, sd in zip(
+                bias_names(robot), report.final_extra, report.final_extra_sd, strict=True
+            )
+        )
         print(f"accelerometer bias at the end of the log: {values}")
 
 
@@ -357,9 +445,15 @@ def _estimate_figure(args, name: str, report) -> None:
     """``estimate --plot``: the figure of the estimate just written, with the run's warnings."""
     from jaxcdpr.plotting import plot_estimate, save_figure
 
-    summary = {"observer": name, "dt": report.dt, "warnings": report.warnings,
-               "encoders": [i + 1 for i in report.encoders], "sensors": list(report.sensors),
-               "smoothed": bool(args.smooth or args.lag is not None), "lag": args.lag,
-               "slack_threshold": args.slack_threshold}  # fmt: skip
+    summary = {
+        "observer": name,
+        "dt": report.dt,
+        "warnings": report.warnings,
+        "encoders": [i + 1 for i in report.encoders],
+        "sensors": list(report.sensors),
+        "smoothed": bool(args.smooth or args.lag is not None),
+        "lag": args.lag,
+        "slack_threshold": args.slack_threshold,
+    }
     fig = plot_estimate(args.out, log=args.log, report=summary)
     print(f"wrote the figure to {save_figure(fig, args.plot)}")

@@ -11,25 +11,36 @@ from jaxcdpr.cli import common
 
 def add_parser(sub) -> None:
     """The ``identify`` subcommand and its options."""
-    idn = sub.add_parser("identify", help="fit the robot's physical parameters to a log "
-                         "(friction, mass, inertia, radius, exit points)",
-                         description="Fits physical parameters of the robot file to a log by "
-                         "gradient through the whole filter (EKF-P, default parameters): the "
-                         "innovations' negative log-likelihood, or the RMS error against "
-                         "--truth. The log's tail is held out; each parameter is reported with "
-                         "an approximate standard deviation, and one the log does not inform "
-                         "is kept.")  # fmt: skip
+    idn = sub.add_parser(
+        "identify",
+        help="fit the robot's physical parameters to a log "
+        "(friction, mass, inertia, radius, exit points)",
+        description="Fits physical parameters of the robot file to a log by "
+        "gradient through the whole filter (EKF-P, default parameters): the "
+        "innovations' negative log-likelihood, or the RMS error against "
+        "--truth. The log's tail is held out; each parameter is reported with "
+        "an approximate standard deviation, and one the log does not inform "
+        "is kept.",
+    )
     common.add_robot(idn, required=True)
     common.add_log(idn, "the measurement log", required=True)
     common.add_truth(idn)
-    idn.add_argument("--what", default="friction", metavar="LIST",
-                     help="what to fit, comma-separated: friction, mass, inertia, radius, "
-                     "exit-points")  # fmt: skip
+    idn.add_argument(
+        "--what",
+        default="friction",
+        metavar="LIST",
+        help="what to fit, comma-separated: friction, mass, inertia, radius, exit-points",
+    )
     common.add_validation(idn, "fraction of the log held out at its end")
-    idn.add_argument("--steps", type=common.NON_NEGATIVE_INT, default=50,
-                     help="L-BFGS iterations at most per stage (stops when converged)")  # fmt: skip
-    idn.add_argument("--save", required=True, metavar="OUT.toml",
-                     help="where the identified robot file goes")  # fmt: skip
+    idn.add_argument(
+        "--steps",
+        type=common.NON_NEGATIVE_INT,
+        default=50,
+        help="L-BFGS iterations at most per stage (stops when converged)",
+    )
+    idn.add_argument(
+        "--save", required=True, metavar="OUT.toml", help="where the identified robot file goes"
+    )
     common.add_json(idn)
     idn.set_defaults(run=run)
 
@@ -41,8 +52,10 @@ def _what(args) -> list[str]:
     what = [w.strip() for w in args.what.split(",") if w.strip()]
     bad = [w for w in what if w not in IDENTIFIABLE]
     if bad or not what:
-        raise common.UsageError(f"--what: expected a comma-separated list of "
-                                f"{', '.join(IDENTIFIABLE)}, got {args.what!r}")  # fmt: skip
+        raise common.UsageError(
+            f"--what: expected a comma-separated list of "
+            f"{', '.join(IDENTIFIABLE)}, got {args.what!r}"
+        )
     return what
 
 
@@ -58,29 +71,44 @@ def run(args, console: common.Console) -> int:
 
     what = _what(args)
     if not 0.0 < args.validation < 1.0:
-        raise common.UsageError(f"--validation: expected a fraction in (0, 1), got "
-                                f"{args.validation}")  # fmt: skip
+        raise common.UsageError(
+            f"--validation: expected a fraction in (0, 1), got {args.validation}"
+        )
     robot = load_robot(args.robot)
     common.point_mass_only(robot, args.robot, "identify")
     log = read_log(args.log, robot)
     truth = None if args.truth is None else read_truth(args.truth, robot, np.asarray(log.t))
     loss = "innovations' NLL" if truth is None else "RMS error against --truth"
-    console.progress(f"identifying {', '.join(what)} of {robot.name} from {len(log.t)} rows "
-                    f"({args.validation:g} held out; loss: {loss})")  # fmt: skip
+    console.progress(
+        f"identifying {', '.join(what)} of {robot.name} from {len(log.t)} rows "
+        f"({args.validation:g} held out; loss: {loss})"
+    )
     with common.fit_errors(args.log):
         res = identify(
-            robot, log.thetas, log.taus, log.dt, what=what, truth=truth,
-            validation=args.validation, steps=args.steps, encoders=log.encoders,
+            robot,
+            log.thetas,
+            log.taus,
+            log.dt,
+            what=what,
+            truth=truth,
+            validation=args.validation,
+            steps=args.steps,
+            encoders=log.encoders,
             progress=console.bar("identify"),
-        )  # fmt: skip
+        )
     values = [p.after for p in res.parameters.values()]
     losses = [v for part in res.after.values() for v in part.values()]
     if not (np.all(np.isfinite(values)) and np.all(np.isfinite(losses))):
-        print("jaxcdpr: error: the identification diverged (a non-finite parameter or loss); "
-              "nothing written", file=sys.stderr)  # fmt: skip
+        print(
+            "jaxcdpr: error: the identification diverged (a non-finite parameter or loss); "
+            "nothing written",
+            file=sys.stderr,
+        )
         return 1
-    print(f"\n{robot.name}: identified from {args.log} ({res.rows['train']} rows; the last "
-          f"{res.rows['validation']} held out), loss: {loss}")  # fmt: skip
+    print(
+        f"\n{robot.name}: identified from {args.log} ({res.rows['train']} rows; the last "
+        f"{res.rows['validation']} held out), loss: {loss}"
+    )
     skipped = _print_parameters(res)
     _print_losses(res, robot.d)
     print(f"\nDone in {console.elapsed():.1f} s (the identification {res.seconds:.1f} s).")
@@ -97,8 +125,10 @@ def _print_parameters(res) -> list[str]:
     for name, p in res.parameters.items():
         if not p.informed:
             skipped.append(name)
-            print(f"{name:<22}{p.before:>13.6g}{p.after:>13.6g}{'':>11}{'':>11}  "
-                  f"not informed by this log (kept)")  # fmt: skip
+            print(
+                f"{name:<22}{p.before:>13.6g}{p.after:>13.6g}{'':>11}{'':>11}  "
+                f"not informed by this log (kept)"
+            )
             continue
         sd = f"{p.sd:.3g}" if math.isfinite(p.sd) else "n/a"
         z = f"{(p.after - p.before) / p.sd:+.1f}" if math.isfinite(p.sd) and p.sd > 0 else ""
@@ -115,8 +145,12 @@ def _print_losses(res, d: int) -> None:
     print(f"\n{'':<9}" + "".join(f"{h:>11}" for h in heads))
     for k in keys:
         unit = "" if k == "nll" else (" [m/s]" if k.startswith("v") else " [m]")
-        row = [res.before["validation"][k], res.after["validation"][k],
-               res.before["train"][k], res.after["train"][k]]  # fmt: skip
+        row = [
+            res.before["validation"][k],
+            res.after["validation"][k],
+            res.before["train"][k],
+            res.after["train"][k],
+        ]
         print(common.rms_line(f"{k}{unit}", row))
 
 

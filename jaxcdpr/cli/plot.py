@@ -8,7 +8,8 @@ from jaxcdpr.cli import common
 def add_parser(sub) -> None:
     """The ``plot`` subcommand and its options."""
     plo = sub.add_parser(
-        "plot", help="a figure of an estimate file (PNG, PDF or SVG)",
+        "plot",
+        help="a figure of an estimate file (PNG, PDF or SVG)",
         description="A figure of an estimate file (estimate --out, or a truth in its format): "
         "per axis the estimate and its +-2 sd band (filtered or smoothed, as --json says), "
         "the truth and the error against it (--truth), the cable tensions with the slack "
@@ -19,20 +20,31 @@ def add_parser(sub) -> None:
         "fig_{what}.png writes fig_pose.png, fig_nis.png, ... Bad input (a missing or "
         "unreadable file, a file without the columns needed, a truth or log on other times, "
         "an unknown --what) exits 2 naming it, with nothing written.",
-    )  # fmt: skip
+    )
     plo.add_argument("estimate", metavar="EST.csv", help="the estimate file")
     common.add_truth(plo, "the true states (estimate format: simulate --truth), same times")
-    common.add_log(plo, "the measurement log of the estimate: sensors' panels, and the "
-                   "encoders read per row for the NIS band")  # fmt: skip
-    common.add_json(plo, "estimate --json's summary: warnings shaded, filtered or smoothed",
-                    metavar="EST.json")  # fmt: skip
-    plo.add_argument("--out", required=True, type=common.figure_path, metavar="FIG.png",
-                     help="the figure: .png, .pdf or .svg (with {what} in it: one per "
-                     "entry)")  # fmt: skip
-    plo.add_argument("--what", metavar="LIST",
-                     help="comma-separated: pose, velocity, augmented (payload, force, ... of "
-                     "estimate --estimate), tensions, nis, sensors; default: all the files "
-                     "allow")  # fmt: skip
+    common.add_log(
+        plo,
+        "the measurement log of the estimate: sensors' panels, and the "
+        "encoders read per row for the NIS band",
+    )
+    common.add_json(
+        plo, "estimate --json's summary: warnings shaded, filtered or smoothed", metavar="EST.json"
+    )
+    plo.add_argument(
+        "--out",
+        required=True,
+        type=common.figure_path,
+        metavar="FIG.png",
+        help="the figure: .png, .pdf or .svg (with {what} in it: one per entry)",
+    )
+    plo.add_argument(
+        "--what",
+        metavar="LIST",
+        help="comma-separated: pose, velocity, augmented (payload, force, ... of "
+        "estimate --estimate), tensions, nis, sensors; default: all the files "
+        "allow",
+    )
     plo.set_defaults(run=run)
 
 
@@ -42,8 +54,14 @@ def run(args, console: common.Console) -> int:
 
     each = "{what}" in args.out
     try:
-        figures = plot_estimate(args.estimate, truth=args.truth, log=args.log,
-                                report=args.json, what=args.what, separate=each)  # fmt: skip
+        figures = plot_estimate(
+            args.estimate,
+            truth=args.truth,
+            log=args.log,
+            report=args.json,
+            what=args.what,
+            separate=each,
+        )
     except PlotWhatError as err:  # "what: ..." of the library is --what here
         raise common.UsageError(f"--{err}") from None
     except PlotInputError as err:

@@ -11,10 +11,13 @@ from jaxcdpr.cli import common
 
 def add_parser(sub) -> None:
     """The ``reproduce`` subcommand and its options."""
-    rep = sub.add_parser("reproduce", help="run the paper's study: Tables 2 and 3, Figures 3-9",
-                         description="The paper's study on its robot and motion: Table 2, "
-                         "Table 3 (one perturbed draw) beside the paper's numbers, Figures 3-9 "
-                         "(and Figure 10 with --estimate) as PNG.")  # fmt: skip
+    rep = sub.add_parser(
+        "reproduce",
+        help="run the paper's study: Tables 2 and 3, Figures 3-9",
+        description="The paper's study on its robot and motion: Table 2, "
+        "Table 3 (one perturbed draw) beside the paper's numbers, Figures 3-9 "
+        "(and Figure 10 with --estimate) as PNG.",
+    )
     common.add_study_options(rep, "pinv")
     common.add_figures(rep)
     rep.add_argument(
@@ -53,8 +56,11 @@ def run(args, console: common.Console) -> int:
     config = common.study_config(args, seed=args.seed, spread=args.spread, perturb=args.perturb)
     untuned = [name for name in OBSERVER_NAMES if args.params and name not in config.tuned]
     if untuned:
-        print(f"jaxcdpr: warning: {args.params} has no parameters for {', '.join(untuned)}; "
-              f"it runs untuned (the scenario's default parameters)", file=sys.stderr)  # fmt: skip
+        print(
+            f"jaxcdpr: warning: {args.params} has no parameters for {', '.join(untuned)}; "
+            f"it runs untuned (the scenario's default parameters)",
+            file=sys.stderr,
+        )
     result = reproduce(config, progress=console.progress)
     tables = format_tables(result)
     if config.augment != "none":  # the tables' rows are then the augmented observers'
@@ -71,9 +77,11 @@ def run(args, console: common.Console) -> int:
         if any(Path(p).name.startswith("fig10") for p in figures):
             which += f" and Figure 10 ({config.augment} estimate)"
         print(f"\n{which} written to {args.out}/")
-    print(f"Done in {console.elapsed():.1f} s, all included (the study itself "
-          f"{result.seconds:.1f} s; minimum true cable tension {result.min_tension:.2f} "
-          f"N).")  # fmt: skip
+    print(
+        f"Done in {console.elapsed():.1f} s, all included (the study itself "
+        f"{result.seconds:.1f} s; minimum true cable tension {result.min_tension:.2f} "
+        f"N)."
+    )
     if args.json:
         _write_results(args, console, config, result, figures)
     return 0

@@ -10,26 +10,38 @@ def add_parser(sub) -> None:
     swp = sub.add_parser("sweep", help="Monte-Carlo model-error study (vmapped, sharded)")
     common.add_study_options(swp, "cholesky", ("inertia", "mass", "radius", "exit-points"))
     common.add_observers(swp)
-    swp.add_argument("--draws", type=common.POSITIVE_INT, default=1000,
-                     help="number of random models")  # fmt: skip
-    swp.add_argument("--spread", type=common.NON_NEGATIVE, default=0.1,
-                     help="masses x 1+U[0,spread]")  # fmt: skip
+    swp.add_argument(
+        "--draws", type=common.POSITIVE_INT, default=1000, help="number of random models"
+    )
+    swp.add_argument(
+        "--spread", type=common.NON_NEGATIVE, default=0.1, help="masses x 1+U[0,spread]"
+    )
     swp.add_argument(
         "--law",
         choices=("uniform", "symmetric"),
         default="uniform",
         help="U[0, spread] (the paper) or U[-spread, spread]",
     )
-    swp.add_argument("--chunk-size", type=common.POSITIVE_INT, default=256,
-                     help="draws per compiled call")  # fmt: skip
-    swp.add_argument("--dtype", choices=("float64", "float32"), default="float64",
-                     help="the observers' precision (see docs/performance.md)")  # fmt: skip
+    swp.add_argument(
+        "--chunk-size", type=common.POSITIVE_INT, default=256, help="draws per compiled call"
+    )
+    swp.add_argument(
+        "--dtype",
+        choices=("float64", "float32"),
+        default="float64",
+        help="the observers' precision (see docs/performance.md)",
+    )
     common.add_robot(swp, f"{common.ROBOT_HELP} (default: the paper's)")
     swp.add_argument("--to", type=float, nargs="+", metavar="X", help="end of the motion, m")
-    swp.add_argument("--from", dest="from_", type=float, nargs="+", metavar="X",
-                     help="start of the motion, m (default: the robot's home)")  # fmt: skip
-    swp.add_argument("--duration", type=common.POSITIVE, default=None,
-                     help="motion time, s (2)")  # fmt: skip
+    swp.add_argument(
+        "--from",
+        dest="from_",
+        type=float,
+        nargs="+",
+        metavar="X",
+        help="start of the motion, m (default: the robot's home)",
+    )
+    swp.add_argument("--duration", type=common.POSITIVE, default=None, help="motion time, s (2)")
     swp.add_argument("--dt", type=common.POSITIVE, default=None, help="sample time, s (1e-3)")
     common.add_encoders(swp)
     common.add_tension_limits(swp)
@@ -42,8 +54,9 @@ def _point(values, robot, flag: str):
 
     point = np.asarray(values, dtype=float)
     if point.shape != (robot.d,):
-        raise common.UsageError(f"{flag}: expected {robot.d} coordinates for this robot, got "
-                                f"{len(values)}")  # fmt: skip
+        raise common.UsageError(
+            f"{flag}: expected {robot.d} coordinates for this robot, got {len(values)}"
+        )
     return point
 
 
@@ -53,8 +66,9 @@ def _motion(args) -> tuple:
 
     if not args.robot:
         if args.to is not None or args.from_ is not None:
-            raise common.UsageError("--to/--from: give --robot too (without it, the paper's "
-                                    "motion)")  # fmt: skip
+            raise common.UsageError(
+                "--to/--from: give --robot too (without it, the paper's motion)"
+            )
         return None, {}
     robot = load_robot(args.robot)
     common.point_mass_only(robot, args.robot, "sweep")
@@ -71,8 +85,9 @@ def run(args, console: common.Console) -> int:
     names = common.observer_names(args.filter)
     robot, motion = _motion(args)
     if args.perturb == "exit-points" and args.spread > 0.05:
-        console.progress(f"exit points moved by up to {args.spread:g} m per axis (--spread is in "
-                        f"m here)")  # fmt: skip
+        console.progress(
+            f"exit points moved by up to {args.spread:g} m per axis (--spread is in m here)"
+        )
     out = sweep_study(
         common.study_config(args, robot),
         draws=args.draws,

@@ -11,12 +11,15 @@ def add_parser(sub) -> None:
     common.add_study_options(tun, "cholesky")
     common.add_observers(tun)
     common.add_figures(tun)
-    tun.add_argument("--steps", type=common.NON_NEGATIVE_INT, default=60,
-                     help="Adam steps per observer")  # fmt: skip
-    tun.add_argument("--learning-rate", type=common.POSITIVE, default=0.05,
-                     help="on the log parameters")  # fmt: skip
-    tun.add_argument("--draws", type=common.POSITIVE_INT, default=8,
-                     help="perturbed models per loss")  # fmt: skip
+    tun.add_argument(
+        "--steps", type=common.NON_NEGATIVE_INT, default=60, help="Adam steps per observer"
+    )
+    tun.add_argument(
+        "--learning-rate", type=common.POSITIVE, default=0.05, help="on the log parameters"
+    )
+    tun.add_argument(
+        "--draws", type=common.POSITIVE_INT, default=8, help="perturbed models per loss"
+    )
     tun.add_argument(
         "--loss",
         choices=("rms", "nll"),
@@ -56,15 +59,17 @@ def run(args, console: common.Console) -> int:
     )
     for name in names:
         res = out[name]
-        print(f"\n{name}: held-out RMS (validation motion and draws) before and after tuning, "
-              f"mean over {args.draws} perturbed models; in-sample (the motion and draws tuned "
-              f"on) for reference")  # fmt: skip
+        print(
+            f"\n{name}: held-out RMS (validation motion and draws) before and after tuning, "
+            f"mean over {args.draws} perturbed models; in-sample (the motion and draws tuned "
+            f"on) for reference"
+        )
         heads = ("valid.", "-> after", "in-sample", "-> after", "paper T2")
         _print_rms(res, heads, 3, extra=PAPER_TABLE2[name])
-        params = ", ".join(f"{k} = {v:.4g}" for k, v in res["params"].items()
-                           if not isinstance(v, list))  # fmt: skip
-        print(f"tuned: {params}; training loss {res['losses'][0]:.4f} -> "
-              f"{res['losses'][-1]:.4f}")  # fmt: skip
+        params = ", ".join(
+            f"{k} = {v:.4g}" for k, v in res["params"].items() if not isinstance(v, list)
+        )
+        print(f"tuned: {params}; training loss {res['losses'][0]:.4f} -> {res['losses'][-1]:.4f}")
         print_consistency(res["consistency"])
     print(f"\nDone in {console.elapsed():.1f} s, all included (the tuning {out['seconds']:.1f} s).")
     if args.save:
@@ -77,7 +82,7 @@ def run(args, console: common.Console) -> int:
         payload = {
             name: {k: v for k, v in out[name].items() if k not in ("options", "tuned")}
             for name in names
-        }  # fmt: skip
+        }
         payload["seconds"] = out["seconds"]
         common.write_json(args.json, payload)
     return 0
@@ -89,8 +94,12 @@ def _print_rms(res, heads, d, extra=None, loss="rms") -> None:
 
     print(f"{'':<9}" + "".join(f"{h:>11}" for h in heads))
     for k in coordinate_names(d) if loss == "rms" else ("nll",):
-        row = [res["before"]["validation"][k], res["after"]["validation"][k],
-               res["before"]["train"][k], res["after"]["train"][k]]  # fmt: skip
+        row = [
+            res["before"]["validation"][k],
+            res["after"]["validation"][k],
+            res["before"]["train"][k],
+            res["after"]["train"][k],
+        ]
         if extra is not None:  # the paper's scenario: units in brackets, without a space
             unit = "m/s" if k.startswith("v") else "m"
             print(common.rms_line(f"{k} [{unit}]", [*row, extra[k]]))
@@ -108,9 +117,11 @@ def print_consistency(consistency: dict) -> None:
             if stat in cons:
                 c = cons[stat]
                 inside = c["band"][0] <= c["mean"] <= c["band"][1]
-                parts.append(f"mean {stat.upper()} {c['mean']:.3g} (expected {c['dof']}, "
-                             f"95 % band {c['band'][0]:.3g}..{c['band'][1]:.3g}: "
-                             f"{'consistent' if inside else 'outside'})")  # fmt: skip
+                parts.append(
+                    f"mean {stat.upper()} {c['mean']:.3g} (expected {c['dof']}, "
+                    f"95 % band {c['band'][0]:.3g}..{c['band'][1]:.3g}: "
+                    f"{'consistent' if inside else 'outside'})"
+                )
         print(f"held-out consistency {when}: " + "; ".join(parts))
 
 
@@ -121,25 +132,36 @@ def run_log(args, console: common.Console) -> int:
     from jaxcdpr.tuning import save_params
 
     if not (args.robot and args.log):
-        raise common.UsageError("--robot and --log: expected both to tune on a log (--truth "
-                                "optional)")  # fmt: skip
+        raise common.UsageError(
+            "--robot and --log: expected both to tune on a log (--truth optional)"
+        )
     if not 0.0 < args.validation < 1.0:
-        raise common.UsageError(f"--validation: expected a fraction in (0, 1), got "
-                                f"{args.validation}")  # fmt: skip
+        raise common.UsageError(
+            f"--validation: expected a fraction in (0, 1), got {args.validation}"
+        )
     robot = load_robot(args.robot)
     common.point_mass_only(robot, args.robot, "tune")
     names = common.observer_names(args.filter)
     with common.fit_errors(args.log):
         out = log_tuning_study(
-            robot, args.log, args.truth, validation=args.validation, observers=names,
-            steps=args.steps, learning_rate=args.learning_rate, uk_method=args.uk_method,
-            progress=console.progress, step_progress=lambda name: console.bar(f"tune {name}"),
-        )  # fmt: skip
+            robot,
+            args.log,
+            args.truth,
+            validation=args.validation,
+            observers=names,
+            steps=args.steps,
+            learning_rate=args.learning_rate,
+            uk_method=args.uk_method,
+            progress=console.progress,
+            step_progress=lambda name: console.bar(f"tune {name}"),
+        )
     rows = out["rows"]
     for name in names:
-        print(f"\n{name} on {robot.name}: held-out tail ({rows['validation']} rows, "
-              f"{args.validation:g} of the log) before and after tuning on the first "
-              f"{rows['train']} rows; in-sample for reference")  # fmt: skip
+        print(
+            f"\n{name} on {robot.name}: held-out tail ({rows['validation']} rows, "
+            f"{args.validation:g} of the log) before and after tuning on the first "
+            f"{rows['train']} rows; in-sample for reference"
+        )
         heads = ("held-out", "-> after", "in-sample", "-> after")
         _print_rms(out[name], heads, robot.d, loss=out["loss"])
         print_consistency(out[name]["consistency"])
@@ -147,11 +169,9 @@ def run_log(args, console: common.Console) -> int:
     print(f"\nDone in {console.elapsed():.1f} s (the tuning {out['seconds']:.1f} s; loss: {what}).")
     if args.save:
         save_params(args.save, {name: out[name]["tuned"] for name in names}, robot)
-        print(f"Parameters saved to {args.save} (use with estimate --robot {args.robot} "
-              f"--params).")  # fmt: skip
+        print(f"Parameters saved to {args.save} (use with estimate --robot {args.robot} --params).")
     if args.json:
-        payload = {"loss": out["loss"], "rows": rows, "dt": out["dt"],
-                   "encoders": out["encoders"]}  # fmt: skip
+        payload = {"loss": out["loss"], "rows": rows, "dt": out["dt"], "encoders": out["encoders"]}
         for name in names:
             payload[name] = {k: v for k, v in out[name].items() if k not in ("options", "tuned")}
         payload["seconds"] = out["seconds"]

@@ -144,7 +144,7 @@ def test_quiet_silences_progress(capsys):
 
 def test_main_twice_in_one_process_honours_quiet_each_time(tmp_path, capsys):
     """No global state: each call's ``--quiet`` is its own. identify prints its progress line,
-    then refuses a log too short to hold 30 % of out (exit 2 before anything compiles)."""
+    then refuses a 3-row log, too short to hold 30 % of it out (exit 2 before any compile)."""
     log = write_log(tmp_path / "log.csv", rows=3)
     out = tmp_path / "robot.toml"
     argv = ["identify", "--robot", "paper", "--log", str(log), "--save", str(out)]
@@ -171,16 +171,8 @@ def test_exit_status_follows_the_error_type_not_its_text(tmp_path, capsys, monke
 
         return fake
 
-    argv = [
-        "identify",
-        "--robot",
-        "paper",
-        "--log",
-        str(write_log(tmp_path / "log.csv")),
-        "--save",
-        str(tmp_path / "robot.toml"),
-        "-q",
-    ]
+    log, save = write_log(tmp_path / "log.csv"), tmp_path / "robot.toml"
+    argv = ["identify", "--robot", "paper", "--log", str(log), "--save", str(save), "-q"]
     monkeypatch.setattr(identify, "identify", raising(ValidationSplitError("too few rows")))
     assert main(argv) == 2
     assert capsys.readouterr().err == "jaxcdpr: error: --validation: too few rows\n"

@@ -437,9 +437,8 @@ def filter_step(
     A rigid platform: :func:`jaxcdpr.rigid_observer.rigid_filter_step`.
     """
     if robot.rigid:
-        if sensors is not None:
-            raise ValueError("sensors: not yet fused on a rigid platform")
-        return _rigid().rigid_filter_step(robot, opts, params, state, theta, tau, dt)
+        step = _rigid().rigid_filter_step
+        return step(robot, opts, params, state, theta, tau, dt, sensors=sensors)
     dtype = params.R.dtype
     theta = _readings(robot, opts, jnp.asarray(theta, dtype))
     y = stack_readings(robot, opts, sensors, dtype)
@@ -481,11 +480,9 @@ def filter_run(
       :func:`jaxcdpr.rigid_observer.rigid_filter_run`.
     """
     if robot.rigid:
-        if sensors is not None:
-            raise ValueError("sensors: not yet fused on a rigid platform")
         run = _rigid().rigid_filter_run
         return run(robot, opts, params, state, thetas, taus, checkpoint=checkpoint,
-                   covariances=covariances, dts=dts)  # fmt: skip
+                   covariances=covariances, dts=dts, sensors=sensors)  # fmt: skip
     thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
     dts = _intervals(dts, thetas, params)
 

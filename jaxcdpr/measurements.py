@@ -31,13 +31,20 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from jaxcdpr.formulations import cable_tensions
 from jaxcdpr.kinematics import split_coordinates
 from jaxcdpr.model import augmented_model, split_estimate
-from jaxcdpr.options import SENSORS, ObserverOptions, ObserverParams, sensor_sizes
-from jaxcdpr.robot import Robot, winch_friction_slope
+from jaxcdpr.options import (
+    SENSORS,
+    ObserverOptions,
+    ObserverParams,
+    refuse_platform_sensors,
+    sensor_sizes,
+)
+from jaxcdpr.robot import Robot, SensorNoise, winch_friction_slope
 
 __all__ = [
     "SENSORS",
@@ -49,6 +56,7 @@ __all__ = [
     "stack_readings",
     "sensor_measurement",
     "sensor_model",
+    "sensor_variances",
 ]
 
 
@@ -62,11 +70,19 @@ class SensorReadings(NamedTuple):
       tension: ``(n,)`` or ``(T, n)`` load-cell tensions, N.
       acceleration: ``(d,)`` or ``(T, d)`` world-aligned specific force ``pdd - g``, m/s^2.
       position: ``(d,)`` or ``(T, d)`` end-effector position, world frame, m.
+      orientation: a rigid platform's orientation tracker, ``(4,)`` or ``(T, 4)`` unit
+        quaternions ``[qw, qx, qy, qz]`` (either sign), planar ``(1,)`` angle, rad.
+      gyroscope: a rigid platform's gyroscope, ``(3,)`` body-frame angular velocity, rad/s
+        (planar ``(1,)``). On a rigid platform ``acceleration`` is in the body frame too,
+        ``R^T (pdd - g)``, and ``position`` is the centre of mass
+        (:mod:`jaxcdpr.platform_sensors`).
     """
 
     tension: Array | None = None
     acceleration: Array | None = None
     position: Array | None = None
+    orientation: Array | None = None
+    gyroscope: Array | None = None
 
 
 class SensorModel(NamedTuple):
@@ -115,8 +131,9 @@ def stack_readings(
         readings = SensorReadings()
     if not isinstance(readings, SensorReadings):
         raise ValueError(f"sensors: expected a SensorReadings, got {type(readings).__name__}")
+    refuse_platform_sensors(robot, opts)
     sizes = sensor_sizes(robot)
-    for name in SENSORS:
+    for name in SensorReadings._fields:
         if getattr(readings, name) is not None and name not in opts.sensors:
             raise ValueError(
                 f"sensors: readings of {name!r} given, but ObserverOptions.sensors is "
@@ -242,3 +259,39 @@ def sensor_model(
     value = jnp.concatenate([rows[s][0] for s in opts.sensors])
     jacobian = jnp.concatenate([rows[s][1] for s in opts.sensors], axis=0)
     return SensorModel(value, jacobian)
+
+
+#: The ``SensorNoise`` field (robot file key under ``[sensors]``) of each sensor's noise.
+_NOISE_KEYS = {"tension": "tension_sd", "acceleration": "acceleration_sd",
+               "position": "position_sd", "orientation": "orientation_sd",
+               "gyroscope": "gyro_sd"}  # fmt: skip
+_NOISE_UNITS = {"tension": "N", "acceleration": "m/s^2", "position": "m", "orientation": "rad",
+                "gyroscope": "rad/s"}  # fmt: skip
+
+
+def sensor_variances(
+    robot: Robot, opts: ObserverOptions, noise: SensorNoise | None, dtype
+) -> dict[str, Array]:
+    """``{"R_tension": diag(sd^2), ...}`` for the sensors of ``opts.sensors`` from a
+    :class:`~jaxcdpr.robot.SensorNoise` (a planar platform's orientation: ``angle_sd``)."""
+    out = {}
+    refuse_platform_sensors(robot, opts)
+    sizes = sensor_sizes(robot)
+    for name in opts.sensors:
+        key = "angle_sd" if name == "orientation" and robot.d == 2 else _NOISE_KEYS[name]
+        sd = None if noise is None else getattr(noise, key)
+        if sd is None:
+            raise ValueError(
+                f"sensors.{key}: ObserverOptions.sensors has {name!r} but no noise was given "
+                f"for it (default_params(..., sensor_noise=SensorNoise({key}=...)), "
+                f"{_NOISE_UNITS[name]})"
+            )
+        sd = np.broadcast_to(np.asarray(sd, float), (sizes[name],)) if np.ndim(sd) == 0 else sd
+        sd = np.asarray(sd, float)
+        if sd.shape != (sizes[name],) or not np.all(np.isfinite(sd)) or not np.all(sd > 0):
+            raise ValueError(
+                f"sensors.{key}: expected {sizes[name]} positive standard deviations "
+                f"({_NOISE_UNITS[name]}), got {sd.tolist()}"
+            )
+        out[f"R_{name}"] = jnp.diag(jnp.asarray(sd**2, dtype))
+    return out

@@ -51,7 +51,9 @@ __all__ = [
     "OBSERVER_NAMES",
     "options_for",
     "SENSORS",
+    "PLATFORM_SENSORS",
     "sensor_sizes",
+    "refuse_platform_sensors",
     "MOTIONS",
     "model_error_variance",
 ]
@@ -73,6 +75,9 @@ OBSERVER_NAMES = ("EKF-P", "EKF-UK")
 #: tensions, N), an accelerometer (the end-effector's specific force ``pdd - g``, m/s^2) and a
 #: position tracker (the end-effector's position, m). See :mod:`jaxcdpr.measurements`.
 SENSORS = ("tension", "acceleration", "position")
+#: A rigid platform's sensors (SPEC section 6): those, then an orientation tracker and a
+#: gyroscope (:mod:`jaxcdpr.platform_sensors`); the canonical order of ``opts.sensors``.
+PLATFORM_SENSORS = SENSORS + ("orientation", "gyroscope")
 #: What predicts the motion: the formulation under the torques, or the accelerometer
 #: (:mod:`jaxcdpr.inertial`).
 MOTIONS = ("dynamic", "inertial")
@@ -216,15 +221,20 @@ def _canonical_sensors(sensors) -> tuple[str, ...]:
         names = [str(s).strip() for s in names if str(s).strip()]
     except TypeError:
         names = None
-    if names is None or any(s not in SENSORS for s in names) or len(set(names)) != len(names):
-        raise ValueError(f"sensors: expected distinct names of {SENSORS}, got {sensors!r}")
-    return tuple(s for s in SENSORS if s in names)
+    known = PLATFORM_SENSORS
+    if names is None or any(s not in known for s in names) or len(set(names)) != len(names):
+        raise ValueError(f"sensors: expected distinct names of {known}, got {sensors!r}")
+    return tuple(s for s in known if s in names)
 
 
 def sensor_sizes(robot: Robot) -> dict[str, int]:
-    """Components of each sensor of :data:`SENSORS`: ``n`` load cells, ``d`` axes of the
-    accelerometer and of the tracker."""
-    return {"tension": robot.n, "acceleration": robot.d, "position": robot.d}
+    """Components of each sensor the robot may carry: ``n`` load cells, ``d`` axes of the
+    accelerometer and of the tracker; a rigid platform also the orientation tracker's and the
+    gyroscope's ``twist_size - d`` (3 spatial, 1 planar: the innovation's size)."""
+    sizes = {"tension": robot.n, "acceleration": robot.d, "position": robot.d}
+    if robot.rigid:
+        sizes.update(orientation=robot.twist_size - robot.d, gyroscope=robot.twist_size - robot.d)
+    return sizes
 
 
 def options_for(name: str, **kwargs) -> ObserverOptions:
@@ -251,6 +261,8 @@ class ObserverParams:
         (``ObserverOptions.sensors``).
       R_acceleration: ``(d, d)`` accelerometer noise, (m/s^2)^2; ``None`` without.
       R_position: ``(d, d)`` position-tracker noise, m^2; ``None`` without.
+      R_orientation, R_gyroscope: a rigid platform's orientation tracker (rad^2, world-frame
+        rotation vector) and gyroscope ((rad/s)^2, body frame), ``(3, 3)`` (planar ``(1, 1)``).
     """
 
     formulation: PenaltyParams | BaumgarteParams
@@ -261,6 +273,8 @@ class ObserverParams:
     R_tension: Array | None = None
     R_acceleration: Array | None = None
     R_position: Array | None = None
+    R_orientation: Array | None = None
+    R_gyroscope: Array | None = None
 
 
 def augmentation_parts(augment: str) -> tuple[str, ...]:
@@ -483,9 +497,8 @@ def default_params(
     if robot.rigid:  # a rigid platform: Q and P0 on the tangent space of its error-state filter
         from jaxcdpr.rigid_observer import rigid_default_params
 
-        # sensor_noise unused: no other sensors on a rigid platform yet (it refuses opts.sensors)
         return rigid_default_params(robot, opts, dt, formulation=formulation, q_diag=q_diag,
-                                    r_diag=r_diag, P0=P0)  # fmt: skip
+                                    r_diag=r_diag, P0=P0, sensor_noise=sensor_noise)  # fmt: skip
     dtype = robot.mass.dtype
     dt = jnp.asarray(dt, dtype)
     if formulation is None:
@@ -511,7 +524,9 @@ def default_params(
     if P0.shape != (size, size):
         raise ValueError(f"P0: expected ({base}, {base}) or ({size}, {size}), got {P0.shape}")
     Q = jnp.diag(jnp.concatenate([q, q_aug]))
-    noise = _sensor_variances(robot, opts, sensor_noise, dtype)
+    from jaxcdpr.measurements import sensor_variances  # it builds on this module
+
+    noise = sensor_variances(robot, opts, sensor_noise, dtype)
     if opts.augment == "none" and opts.motion == "dynamic":
         # a model-derived reading measures the model's prediction: its variance about it
         # includes the model's own error (docs/inertial.md, "A sensor never hurts")
@@ -544,34 +559,13 @@ def model_error_variance(robot: Robot, dt) -> dict[str, Array]:
     return {"acceleration": jnp.full((robot.d,), 1.0) * sigma_a**2, "tension": tension**2}
 
 
-#: The ``SensorNoise`` field (robot file key under ``[sensors]``) of each sensor's noise.
-_NOISE_KEYS = {"tension": "tension_sd", "acceleration": "acceleration_sd",
-               "position": "position_sd"}  # fmt: skip
-_NOISE_UNITS = {"tension": "N", "acceleration": "m/s^2", "position": "m"}
-
-
-def _sensor_variances(robot, opts, noise, dtype) -> dict[str, Array]:
-    """``{"R_tension": diag(sd^2), ...}`` for the sensors of ``opts.sensors``."""
-    out = {}
-    sizes = sensor_sizes(robot)
-    for name in opts.sensors:
-        key = _NOISE_KEYS[name]
-        sd = None if noise is None else getattr(noise, key)
-        if sd is None:
-            raise ValueError(
-                f"sensors.{key}: ObserverOptions.sensors has {name!r} but no noise was given "
-                f"for it (default_params(..., sensor_noise=SensorNoise({key}=...)), "
-                f"{_NOISE_UNITS[name]})"
-            )
-        sd = np.broadcast_to(np.asarray(sd, float), (sizes[name],)) if np.ndim(sd) == 0 else sd
-        sd = np.asarray(sd, float)
-        if sd.shape != (sizes[name],) or not np.all(np.isfinite(sd)) or not np.all(sd > 0):
-            raise ValueError(
-                f"sensors.{key}: expected {sizes[name]} positive standard deviations "
-                f"({_NOISE_UNITS[name]}), got {sd.tolist()}"
-            )
-        out[f"R_{name}"] = jnp.diag(jnp.asarray(sd**2, dtype))
-    return out
+def refuse_platform_sensors(robot: Robot, opts: ObserverOptions) -> None:
+    """Raise ValueError for a sensor of ``opts.sensors`` the robot cannot carry (an orientation
+    tracker or a gyroscope on a point mass)."""
+    bad = [s for s in opts.sensors if s not in sensor_sizes(robot)]
+    if bad:
+        raise ValueError(f"sensors: {bad} need a rigid platform (SPEC section 6); this robot's "
+                         f"end-effector is a point mass")  # fmt: skip
 
 
 def _check_params(robot: Robot, opts: ObserverOptions, params: ObserverParams) -> None:
@@ -584,6 +578,7 @@ def _check_params(robot: Robot, opts: ObserverOptions, params: ObserverParams) -
                 f"ObserverParams.{key}: expected shape {shape} for this robot and options, got "
                 f"{tuple(np.shape(value))}"
             )
+    refuse_platform_sensors(robot, opts)
     for name, size in sensor_sizes(robot).items():
         value = getattr(params, f"R_{name}")
         if name in opts.sensors and (value is None or tuple(np.shape(value))[-2:] != (size, size)):

@@ -48,8 +48,13 @@ sizes above: ``mean (nx,)`` with ``nx = num_velocities + num_coordinates``, ``co
 (nt, nt)`` and ``variance (nt,)`` with ``nt = 2 num_velocities`` (equal on a planar platform).
 :func:`jaxcdpr.filter_init`, :func:`jaxcdpr.filter_step`, :func:`jaxcdpr.filter_run` and
 :func:`jaxcdpr.default_params` hand a rigid robot here. Not yet on a rigid platform: the
-augmentations, the other sensors (``ObserverOptions.sensors``), the smoothers and
-:class:`jaxcdpr.Estimator`.
+augmentations, the smoothers and :class:`jaxcdpr.Estimator`.
+
+**The platform's sensors** (``ObserverOptions.sensors``: pose tracker ``"position"`` and
+``"orientation"``, ``"gyroscope"``, body-frame ``"acceleration"``, ``"tension"``; the models and
+Jacobians in :mod:`jaxcdpr.platform_sensors`) update after the encoders, linearised at the
+encoders' posterior (:func:`rigid_sensor_update`), read under the previous sample's torques
+(``FilterState.torque``).
 """
 
 from __future__ import annotations
@@ -60,10 +65,12 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from jaxcdpr import platform_sensors as ps
 from jaxcdpr import platforms as pf
 from jaxcdpr import rotations as rot
 from jaxcdpr._linalg import small_matmul as _matmul
-from jaxcdpr.ekf import symmetrize, update_selection
+from jaxcdpr._linalg import small_matvec as _matvec
+from jaxcdpr.ekf import symmetrize, update_linearized, update_selection
 from jaxcdpr.filtering import (
     Estimate,
     FilterRun,
@@ -74,15 +81,18 @@ from jaxcdpr.filtering import (
 )
 from jaxcdpr.formulations import BaumgarteParams, PenaltyParams, cable_tensions
 from jaxcdpr.formulations.rigid import rigid_integrate_coordinates
+from jaxcdpr.measurements import SensorReadings, sensor_variances
 from jaxcdpr.options import (
     ANGLE_RATIO,
     MOTOR_RATIO,
     ObserverOptions,
     ObserverParams,
+    model_error_variance,
+    sensor_sizes,
     unmodelled_acceleration,
     workspace_length,
 )
-from jaxcdpr.robot import Robot
+from jaxcdpr.robot import Robot, SensorNoise
 from jaxcdpr.sensors import encoder_quantum, quantization_variance
 
 __all__ = [
@@ -99,6 +109,7 @@ __all__ = [
     "rigid_transition",
     "RigidUpdate",
     "rigid_update",
+    "rigid_sensor_update",
     "rigid_filter_init",
     "rigid_filter_step",
     "rigid_filter_run",
@@ -241,16 +252,19 @@ def _check(robot: Robot, opts: ObserverOptions, params: ObserverParams | None = 
         raise ValueError("robot: the rigid observer needs a rigid platform (attachments, inertia)")
     if opts.augment != "none":
         raise ValueError(f"augment: not yet on a rigid platform (got {opts.augment!r}); use 'none'")
-    if opts.sensors:
-        raise ValueError(
-            f"sensors: the other sensors are not yet fused on a rigid platform (got "
-            f"{opts.sensors}); use ()"
-        )
+    if opts.motion != "dynamic":
+        raise ValueError(f"motion: not yet on a rigid platform (got {opts.motion!r}); use "
+                         f"'dynamic'")  # fmt: skip
     if params is None:
         return
     nt, ne = tangent_size(robot), len(opts.encoder_indices(robot))
+    sizes = sensor_sizes(robot)
+    noises = tuple((f"R_{s}", getattr(params, f"R_{s}"), (sizes[s],) * 2) for s in opts.sensors)
     for key, value, shape in (("Q", params.Q, (nt, nt)), ("R", params.R, (ne, ne)),
-                              ("P0", params.P0, (nt, nt))):  # fmt: skip
+                              ("P0", params.P0, (nt, nt)), *noises):  # fmt: skip
+        if value is None:
+            raise ValueError(f"ObserverParams.{key}: expected shape {shape} (ObserverOptions."
+                             f"sensors has {key[2:]!r}), got None")  # fmt: skip
         if tuple(jnp.shape(value))[-2:] != shape:
             raise ValueError(
                 f"ObserverParams.{key}: expected shape {shape} on the tangent space of this rigid "
@@ -267,17 +281,26 @@ def rigid_default_params(
     q_diag=None,
     r_diag=None,
     P0=None,
+    sensor_noise: SensorNoise | None = None,
 ) -> ObserverParams:
     """Parameters of a rigid-platform observer at sample time ``dt``, derived from the robot
     (:func:`jaxcdpr.default_params` on a rigid robot comes here).
 
     ``Q`` from :func:`rigid_process_noise`, ``R = Delta_i^2 / 12`` per encoder read, ``P0`` from
     :func:`rigid_initial_covariance`, the formulation's defaults (``alpha = 1e5, xi = 1, omega =
-    50``; ``chi = phi = 50``).
+    50``; ``chi = phi = 50``). The platform's sensors (``opts.sensors``,
+    :mod:`jaxcdpr.platform_sensors`) get the squares of ``sensor_noise``'s standard deviations
+    (``tension_sd``, ``acceleration_sd``, ``position_sd``, ``orientation_sd`` or planar
+    ``angle_sd``, ``gyro_sd``), the model-derived ones (load cells, accelerometer) plus
+    :func:`jaxcdpr.options.model_error_variance` (as on a point mass without an augmentation).
 
     Args:
       q_diag: ``(nt,)`` instead of the default ``Q`` diagonal; r_diag: ``(ne,)``; P0: ``(nt,
-        nt)``; formulation: the formulation's parameters.
+        nt)``; formulation: the formulation's parameters; sensor_noise: a
+        :class:`~jaxcdpr.robot.SensorNoise` (e.g. :func:`jaxcdpr.robot.load_sensor_noise`).
+
+    Raises:
+      ValueError: a sensor of ``opts.sensors`` without its noise, naming the key.
     """
     _check(robot, opts)
     dtype = robot.mass.dtype
@@ -298,7 +321,11 @@ def rigid_default_params(
     P0 = rigid_initial_covariance(robot) if P0 is None else jnp.asarray(P0, dtype)
     if P0.shape != (nt, nt):
         raise ValueError(f"P0: expected ({nt}, {nt}), got {P0.shape}")
-    return ObserverParams(formulation, jnp.diag(q), jnp.diag(r), P0, dt)
+    noise = sensor_variances(robot, opts, sensor_noise, dtype)
+    for name, var in model_error_variance(robot, dt).items():
+        if f"R_{name}" in noise:  # the model's own error in what it predicts these read
+            noise[f"R_{name}"] = noise[f"R_{name}"] + jnp.diag(var.astype(dtype))
+    return ObserverParams(formulation, jnp.diag(q), jnp.diag(r), P0, dt, **noise)
 
 
 def _predict(robot, opts, params, x, tau, dt=None):
@@ -370,6 +397,49 @@ def rigid_update(
     return retract(robot, x, up.mean), RigidUpdate(*up, jnp.isfinite(residual).astype(cov.dtype))
 
 
+def rigid_sensor_update(
+    robot: Robot,
+    opts: ObserverOptions,
+    params: ObserverParams,
+    x: Array,
+    cov: Array,
+    y: Array,
+    u: Array,
+):
+    """The platform sensors' update of ``(x (nx,), cov (nt, nt))`` (after the encoders'):
+    ``y`` the stacked readings of ``opts.sensors``
+    (:func:`jaxcdpr.platform_sensors.stack_platform_readings`, NaN: missing), read under the
+    torques ``u (n,)``.
+
+    The residuals and their tangent Jacobian at ``x``
+    (:func:`jaxcdpr.platform_sensors.platform_residuals`), each component gated by
+    ``opts.gate`` against ``(H P H^T)_ii + R_ii`` (as
+    :func:`jaxcdpr.filtering.gate_sensors`), then one linear update per sensor on the tangent
+    correction (together: the joint update of the stacked ``H``, to rounding) and ``x (+)
+    delta``.
+
+    Returns:
+      ``(mean, update)`` as :func:`rigid_update`, ``update.used (ns,)`` per residual component.
+    """
+    e, H = ps.platform_residuals(robot, opts, params, x, y, u)
+    noise = ps.platform_noise(params, opts)
+    if opts.gate is not None:
+        variance = jnp.sum(H * _matmul(H, cov), axis=-1)
+        variance = variance + jnp.concatenate([jnp.diagonal(R) for R in noise])
+        e = jnp.where(e**2 <= opts.gate**2 * variance, e, jnp.nan)
+    delta = jnp.zeros((cov.shape[-1],), x.dtype)
+    nis = ll = jnp.zeros((), x.dtype)
+    start = 0
+    for R in noise:
+        rows = slice(start, start + R.shape[-1])
+        start = rows.stop
+        up = update_linearized(delta, cov, e[rows], _matvec(H[rows], delta), H[rows], R)
+        delta, cov = up.mean, up.covariance
+        nis, ll = nis + up.nis, ll + up.log_likelihood
+    up = up._replace(nis=nis, log_likelihood=ll)
+    return retract(robot, x, delta), RigidUpdate(*up, jnp.isfinite(e).astype(cov.dtype))
+
+
 def rigid_filter_init(
     robot: Robot, opts: ObserverOptions, params: ObserverParams, x0: Array
 ) -> FilterState:
@@ -383,16 +453,24 @@ def rigid_filter_init(
             f"x0: expected {mean_size(robot)} entries [twist; thetad; pose; theta] (rigid_state), "
             f"got {x0.shape}"
         )
-    return FilterState(x0, params.P0)
+    torque = jnp.full((robot.n,), jnp.nan, x0.dtype) if opts.sensors else None
+    return FilterState(x0, params.P0, torque)
 
 
-def _step(robot, opts, params, state: FilterState, theta, tau, dt=None):
+def _step(robot, opts, params, state: FilterState, theta, tau, y=None, dt=None):
     mean, up = rigid_update(robot, opts, params, state.mean, state.covariance, theta)
+    used, torque = up.used, state.torque
+    if opts.sensors:
+        # the sensors read under the previous sample's torques (the first sample: its own)
+        u = tau if torque is None else jnp.where(jnp.isnan(torque), tau, torque)
+        mean, ups = rigid_sensor_update(robot, opts, params, mean, up.covariance, y, u)
+        used, torque = jnp.concatenate([used, ups.used]), tau
+        up = ups._replace(nis=up.nis + ups.nis, log_likelihood=up.log_likelihood
+                          + ups.log_likelihood)  # fmt: skip
     nxt, F, tensions = rigid_transition(robot, opts, params, mean, tau, dt)
     cov = symmetrize(_matmul(_matmul(F, up.covariance), F.T) + process_noise(params, dt))
-    used = up.used
     est = Estimate(mean, jnp.diagonal(up.covariance), up.nis, tensions, up.log_likelihood, used)
-    return FilterState(nxt, cov, state.torque), est, up.covariance
+    return FilterState(nxt, cov, torque), est, up.covariance
 
 
 def rigid_filter_step(
@@ -403,24 +481,39 @@ def rigid_filter_step(
     theta: Array,
     tau: Array,
     dt=None,
+    sensors: SensorReadings | None = None,
 ) -> tuple[FilterState, Estimate]:
-    """One sample on a rigid platform: update with ``theta``, estimate, predict under ``tau``.
+    """One sample on a rigid platform: update with ``theta`` (and ``sensors``), estimate,
+    predict under ``tau``.
 
     Args:
       theta: encoder angles, rad, one per encoder read or one per motor; NaN: missing.
       tau: ``(n,)`` motor torques, N m, acting until the next sample.
       dt: this sample's interval to the next, s (``None``: ``params.dt``), ``Q`` scaled with it
         (:func:`jaxcdpr.filtering.process_noise`).
+      sensors: the platform sensors' readings of this sample (a
+        :class:`~jaxcdpr.measurements.SensorReadings` of ``opts.sensors``; NaN: missing), read
+        under the previous sample's torques (:mod:`jaxcdpr.platform_sensors`).
 
     Returns:
       ``(state, estimate)`` as :func:`jaxcdpr.filter_step`; ``estimate.mean (nx,)`` the
       filtered ``[twist; thetad; pose; theta]`` (unit quaternion), ``estimate.variance (nt,)``
-      on the tangent space.
+      on the tangent space, ``estimate.used (ne + ns,)`` the encoders then the sensors'
+      residual components.
     """
     dtype = params.R.dtype
     theta = _readings(robot, opts, jnp.asarray(theta, dtype))
+    y = ps.stack_platform_readings(robot, opts, sensors, dtype)
+    state = _with_torque(robot, opts, state)
     dt = None if dt is None else jnp.asarray(dt, dtype)
-    return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype), dt)[:2]
+    return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype), y, dt)[:2]
+
+
+def _with_torque(robot: Robot, opts: ObserverOptions, state: FilterState) -> FilterState:
+    # a state built by hand (no torque) for an observer with sensors: none yet (NaN)
+    if opts.sensors and state.torque is None:
+        return state._replace(torque=jnp.full((robot.n,), jnp.nan, state.mean.dtype))
+    return state
 
 
 def rigid_filter_run(
@@ -434,6 +527,7 @@ def rigid_filter_run(
     checkpoint: bool = False,
     covariances: bool = False,
     dts: Array | None = None,
+    sensors: SensorReadings | None = None,
 ) -> tuple[FilterState, FilterRun]:
     """:func:`rigid_filter_step` over ``T`` samples, as a ``lax.scan``.
 
@@ -441,7 +535,8 @@ def rigid_filter_run(
       thetas: ``(T, ne)`` or ``(T, n)`` encoder angles, rad; taus: ``(T, n)`` N m.
       checkpoint: ``jax.checkpoint`` each step (static); covariances: also return the filtered
         covariances ``(T, nt, nt)`` (static); dts: ``(T,)`` each sample's interval to the
-        next, s (``None``: ``params.dt``).
+        next, s (``None``: ``params.dt``); sensors: the platform sensors' readings stacked
+        over the run (``(T, 4)`` quaternions, ``(T, 3)`` ...; NaN: missing).
 
     Returns:
       ``(state, run)``: the prior of the sample after the last, the stacked
@@ -452,11 +547,14 @@ def rigid_filter_run(
     thetas = _readings(robot, opts, jnp.asarray(thetas, dtype))
     taus = jnp.asarray(taus, dtype)
     dts = _intervals(dts, thetas, params)
+    ys = ps.stack_platform_readings(robot, opts, sensors, dtype, batch=thetas.shape[:1])
+    state = _with_torque(robot, opts, state)
 
     def body(carry, inputs):
-        new, est, cov = _step(robot, opts, params, carry, *inputs)
+        theta, tau, y, dt = inputs
+        new, est, cov = _step(robot, opts, params, carry, theta, tau, y, dt)
         return new, (est, cov) if covariances else (est,)
 
     body = jax.checkpoint(body) if checkpoint else body
-    state, out = jax.lax.scan(body, state, (thetas, taus, dts))
+    state, out = jax.lax.scan(body, state, (thetas, taus, ys, dts))
     return state, FilterRun(*out[0], covariances=out[1] if covariances else None)

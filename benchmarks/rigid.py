@@ -1,29 +1,36 @@
-"""Rigid platforms (issue 24): EKF-P and EKF-UK against filtered forward kinematics, and the
-cost of one step against the point-mass 8-cable robot's.
+"""Rigid platforms (issue 24): EKF-P and EKF-UK against filtered forward kinematics, with and
+without a pose tracker, and the cost of one step against the point-mass 8-cable robot's.
 
-Standalone, from the repository root: ``python benchmarks/rigid.py [--quick] [--out FILE]``
-writes ``benchmarks/out/rigid.json``.
+Standalone, from the repository root: ``python benchmarks/rigid.py [--quick] [--out FILE]
+[--results benchmarks/results.json]`` writes ``benchmarks/out/rigid.json`` (and, with
+``--results``, that file's ``"rigid"`` key, its other keys unchanged).
 
-The logs are simulated by ``tests/test_rigid_observer.py``'s helpers (the real system in minimal
-coordinates, :func:`jaxcdpr.platforms.rigid_minimal_accel`, RK4 with 4 substeps per sample,
-torques held over each sample: holding tensions at a ``1 - cos`` pose reference, 5 cm and 0.1
-rad at 1 Hz, plus a PD on the winch angles), encoders quantized (600 counts/rev), 2 s at
-1 kHz, on the 8-cable crossed frame with a box platform and the planar 4-cable bar. Every
-observer runs with ``default_params`` (no tuning), starting at the forward kinematics of the
-first reading at rest. Forward kinematics (the baseline): Gauss-Newton poses of the quantized
-angles, twists by backward differences low-passed at 15 Hz (first order).
+The logs come from the library alone: the shipped robots (``spatial_8cable_rigid``, crossed;
+``spatial_8cable_suspended_rigid``; ``planar_4cable_bar``), a rest-to-rest motion planned by
+:func:`jaxcdpr.motion.plan_motion` (spatial: the centre of mass from home to ``(1.08, 0.95,
+1.1)`` turning 15 degrees about ``(1, 1, 2)``; planar: to ``(1.1, 1.05)`` turning 15 degrees;
+1.5 s and 0.5 s of hold), the real system of :func:`jaxcdpr.simulate.simulate` (minimal
+coordinates, RK4 with 10 substeps, the PD on the quantized angles) at 1 kHz, 600 counts/rev,
+the sensors of :func:`jaxcdpr.simulate.measure_sensors` with the robot file's noise (seed 11,
+held out: the tests use others), the tracker at 100 Hz. Every observer runs with
+``default_params`` (no tuning), starting at the forward kinematics of the first reading.
+Baseline: :func:`jaxcdpr.baselines.pose_kinematics_baseline` (Gauss-Newton poses, backward
+differences low-passed at 15 Hz). RMS over the whole log.
 
 Targets: velocity and angular-velocity RMS at least 5x better than forward kinematics,
-orientation RMS no worse, tension relative RMS (``rms(T - T_true) / rms(T_true)``) under 2 %,
-one jitted ``filter_step`` of EKF-P on the 8-cable frame within 3x the point-mass
-``spatial_8cable`` one (interleaved, round robin, minimum over rounds of the median per call).
+orientation RMS no worse, tension relative RMS (``rms(T - T_true) / rms(T_true)``) under 2 %;
+with the pose tracker under 5 mm exit-point errors and ``--estimate cable-length``, position
+RMS under 0.3 mm (no cable-length augmentation on a rigid platform yet: the runs under those
+errors are reported without it); one jitted ``filter_step`` of EKF-P on the 8-cable frame within
+3x the point-mass ``spatial_8cable`` one (interleaved, round robin, minimum over rounds of the
+median per call).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -32,70 +39,125 @@ import jax.numpy as jnp
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-
-import test_rigid_observer as helpers  # noqa: E402
 
 import jaxcdpr as cd  # noqa: E402
 from jaxcdpr import platforms as pf  # noqa: E402
 from jaxcdpr import rigid_observer as ro  # noqa: E402
-from jaxcdpr.formulations import cable_tensions, rigid_projection_accel  # noqa: E402
+from jaxcdpr.baselines import pose_kinematics_baseline  # noqa: E402
+from jaxcdpr.measurements import SensorReadings  # noqa: E402
+from jaxcdpr.motion import plan_motion  # noqa: E402
 from jaxcdpr.options import options_for  # noqa: E402
-from jaxcdpr.robot import load_robot  # noqa: E402
-from jaxcdpr.sensors import encoder_quantize  # noqa: E402
+from jaxcdpr.robot import load_robot, load_sensor_noise  # noqa: E402
+from jaxcdpr.simulate import measure_sensors, simulate  # noqa: E402
+
+DT = 1e-3
+SEED = 11
+ROBOTS = ("spatial_8cable_rigid", "spatial_8cable_suspended_rigid", "planar_4cable_bar")
+EXIT_POINT_ERROR = 5e-3  # m, per axis, U[-e, e] on the observer's model
+TRACKER_HZ = 100.0
 
 
-def _true_tensions(robot, poses, twists, taus):
-    def one(pose, twist, tau):
-        q, qd = pf.rigid_lift(robot, pose, twist)
-        qdd = rigid_projection_accel(robot, None, q, qd, tau)
-        return cable_tensions(robot, q, qd, qdd, tau)
+def simulated_log(name, duration, hold):
+    """The robot, its sensor noise, the simulation and the sensors' readings."""
+    robot = load_robot(name)
+    noise = load_sensor_noise(name)
+    if robot.d == 3:
+        plan = plan_motion(robot, None, jnp.asarray([1.08, 0.95, 1.1]), duration, DT,
+                           axis=[1.0, 1.0, 2.0], angle=np.radians(15.0), hold=hold)  # fmt: skip
+    else:
+        plan = plan_motion(robot, None, jnp.asarray([1.1, 1.05]), duration, DT,
+                           angle=np.radians(15.0), hold=hold)  # fmt: skip
+    res = jax.jit(lambda r, p: simulate(r, p, DT))(robot, plan)
+    key = jax.random.PRNGKey(SEED)
+    sens = measure_sensors(key, res, noise, DT, position_rate=TRACKER_HZ)
+    return robot, noise, res, sens
 
-    return jax.jit(jax.vmap(one))(poses, twists, taus)
+
+def perturbed(robot, spread, seed):
+    """The robot with every exit point moved by ``U[-spread, spread]`` m per axis."""
+    rng = np.random.default_rng(seed)
+    move = rng.uniform(-spread, spread, size=np.shape(robot.exit_points))
+    return dataclasses.replace(robot, exit_points=robot.exit_points + jnp.asarray(move))
 
 
-def accuracy(name, steps):
-    robot = helpers._frame8() if name == "frame8" else helpers._bar4()
-    poses, twists, taus = helpers._jit_sim(robot, steps)
-    ik = jax.vmap(lambda p: pf.pose_inverse_kinematics(robot, p))
-    thetas = encoder_quantize(robot, ik(poses))
-    t_true = np.asarray(_true_tensions(robot, poses, twists, taus))
-    rows = {}
-    for observer in ("EKF-P", "EKF-UK"):
-        opts = options_for(observer)
-        params = cd.default_params(robot, opts, helpers.DT)
-        start = pf.pose_forward_kinematics(robot, thetas[0], pf.rest_pose(robot)).pose
-        state = cd.filter_init(robot, opts, params, ro.rigid_state(robot, start))
-        _, run = helpers._jit_run(robot, opts, params, state, thetas, taus)
-        truth = jax.vmap(lambda p, w: ro.rigid_state(robot, p, w))(poses, twists)
-        out = dict(robot=robot, run=run, poses=poses, twists=twists, thetas=thetas, truth=truth)
-        (v, w, p, o), (v_fk, w_fk, p_fk, o_fk) = helpers._errors(out)
-        t_err = np.sqrt(np.mean((np.asarray(run.tensions) - t_true) ** 2))
-        rows[observer] = {
-            "velocity_rms": v, "angular_velocity_rms": w, "position_rms": p,
-            "orientation_rms": o,
-            "fk": {"velocity_rms": v_fk, "angular_velocity_rms": w_fk, "position_rms": p_fk,
-                   "orientation_rms": o_fk},
-            "velocity_gain": v_fk / v, "angular_velocity_gain": w_fk / w,
-            "orientation_ratio": o / o_fk,
-            "tension_relative_rms": float(t_err / np.sqrt(np.mean(t_true**2))),
-            "nees_per_dim": helpers._nees(out),
-            "max_quaternion_norm_error": helpers._quat_norm_error(out) if robot.d == 3 else None,
-            "finite": bool(np.all(np.isfinite(np.asarray(run.means)))),
-        }  # fmt: skip
-        print(name, observer, json.dumps(rows[observer]), flush=True)
-    return rows
+_run = jax.jit(
+    lambda robot, opts, params, state, thetas, taus, sensors: cd.filter_run(
+        robot, opts, params, state, thetas, taus, sensors=sensors
+    ),
+    static_argnums=(1,),
+)
+
+
+def rms(a):
+    return float(np.sqrt(np.mean(np.square(np.asarray(a)))))
+
+
+def errors(robot, res, pose, twist):
+    """RMS errors against the simulated truth: velocity (m/s), angular velocity (rad/s),
+    position (m), orientation (rad)."""
+    k, t, d = robot.pose_size, robot.twist_size, robot.d
+    e = jax.vmap(lambda a, b: pf.pose_error(robot, a, b))(res.q[:, :k], pose)
+    ev = np.asarray(twist) - np.asarray(res.qd[:, :t])
+    return {"velocity_rms": rms(ev[:, :d]), "angular_velocity_rms": rms(ev[:, d:]),
+            "position_rms": rms(e[:, :d]), "orientation_rms": rms(e[:, d:])}  # fmt: skip
+
+
+def observe(model, noise, res, sens, observer, sensors):
+    """One observer on the log (``model``: the observer's robot): its errors, the tension
+    relative RMS, the largest quaternion norm error, the seconds it took (compile included)."""
+    opts = options_for(observer, sensors=sensors)
+    params = cd.default_params(model, opts, DT, sensor_noise=noise)
+    start = pf.pose_forward_kinematics(model, res.theta_measured[0], pf.rest_pose(model)).pose
+    state = cd.filter_init(model, opts, params, ro.rigid_state(model, start))
+    readings = SensorReadings(**{s: sens[s] for s in sensors}) if sensors else None
+    t0 = time.perf_counter()
+    run = _run(model, opts, params, state, res.theta_measured, res.tau, readings)[1]
+    jax.block_until_ready(run.means)
+    seconds = time.perf_counter() - t0
+    nv, k = model.num_velocities, model.pose_size
+    out = errors(model, res, run.means[:, nv : nv + k], run.means[:, : model.twist_size])
+    true = np.asarray(res.tensions)
+    out["tension_relative_rms"] = rms(np.asarray(run.tensions) - true) / rms(true)
+    if model.d == 3:
+        norm = np.linalg.norm(np.asarray(run.means[:, nv + 3 : nv + 7]), axis=-1)
+        out["max_quaternion_norm_error"] = float(np.max(np.abs(norm - 1.0)))
+    out["finite"] = bool(np.all(np.isfinite(np.asarray(run.means))))
+    out["seconds"] = seconds
+    return out
+
+
+def accuracy(name, duration, hold):
+    robot, noise, res, sens = simulated_log(name, duration, hold)
+    base = pose_kinematics_baseline(robot, res.theta_measured, DT, 15.0)
+    fk = errors(robot, res, base.pose, base.twist)
+    row = {"fk": fk, "samples": int(res.t.shape[0]), "min_true_tension": float(
+        np.min(np.asarray(res.tensions)))}  # fmt: skip
+    pose_tracker = ("position", "orientation")
+    for label, observer, sensors in (("EKF-P", "EKF-P", ()), ("EKF-UK", "EKF-UK", ()),
+                                     ("EKF-P+pose", "EKF-P", pose_tracker)):  # fmt: skip
+        out = observe(robot, noise, res, sens, observer, sensors)
+        out["velocity_gain"] = fk["velocity_rms"] / out["velocity_rms"]
+        out["angular_velocity_gain"] = fk["angular_velocity_rms"] / out["angular_velocity_rms"]
+        out["orientation_ratio"] = out["orientation_rms"] / fk["orientation_rms"]
+        row[label] = out
+        print(name, label, json.dumps(out), flush=True)
+    # 5 mm exit-point errors on the observer's model (the log unchanged)
+    model = perturbed(robot, EXIT_POINT_ERROR, SEED)
+    for label, sensors in (("exit_error_encoders", ()), ("exit_error_pose", pose_tracker)):
+        out = observe(model, noise, res, sens, "EKF-P", sensors)
+        row[label] = out
+        print(name, label, json.dumps(out), flush=True)
+    return row
 
 
 def step_cost(rounds, calls):
-    """Median time per jitted ``filter_step`` call, rigid frame8 EKF-P vs point-mass
-    ``spatial_8cable`` EKF-P, interleaved (minimum over rounds)."""
-    rigid = helpers._frame8()
-    point = load_robot(ROOT / "jaxcdpr" / "robots" / "spatial_8cable.toml")
+    """Median time per jitted ``filter_step`` call, rigid ``spatial_8cable_rigid`` EKF-P vs
+    point-mass ``spatial_8cable`` EKF-P, interleaved (minimum over rounds)."""
     opts = options_for("EKF-P")
     setups = {}
-    for key, robot in (("rigid", rigid), ("point", point)):
-        params = cd.default_params(robot, opts, 1e-3)
+    for key, name in (("rigid", "spatial_8cable_rigid"), ("point", "spatial_8cable")):
+        robot = load_robot(name)
+        params = cd.default_params(robot, opts, DT)
         if robot.rigid:
             x0 = ro.rigid_state(robot, pf.rest_pose(robot))
             theta = x0[-robot.n :]
@@ -120,22 +182,59 @@ def step_cost(rounds, calls):
             "ratio": best["rigid"] / best["point"]}  # fmt: skip
 
 
+def targets(result):
+    """Each issue target, per robot: the measured value and whether it is met."""
+    out = {}
+    for name in ROBOTS:
+        row = result[name]
+        best = row["EKF-P"]
+        out[name] = {
+            "velocity_gain>=5": [best["velocity_gain"], best["velocity_gain"] >= 5],
+            "angular_velocity_gain>=5": [best["angular_velocity_gain"],
+                                         best["angular_velocity_gain"] >= 5],
+            "orientation_ratio<=1": [best["orientation_ratio"], best["orientation_ratio"] <= 1],
+            "tension_relative_rms<0.02": [best["tension_relative_rms"],
+                                          best["tension_relative_rms"] < 0.02],
+            "pose_tracker_exit_error_position_rms<3e-4 (no cable-length augmentation)": [
+                row["exit_error_pose"]["position_rms"],
+                row["exit_error_pose"]["position_rms"] < 3e-4],
+        }  # fmt: skip
+    cost = result["step_cost"]["ratio"]
+    out["step_cost_ratio<=3"] = [cost, cost <= 3]
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="0.5 s logs, fewer timing rounds")
+    ap.add_argument("--quick", action="store_true", help="0.6 s logs, fewer timing rounds")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "out" / "rigid.json"))
+    ap.add_argument("--results", default=None,
+                    help="also write the 'rigid' key of this results.json")  # fmt: skip
+    ap.add_argument("--robots", default=",".join(ROBOTS), help="comma-separated robot names")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    steps = 500 if args.quick else 2000
-    result = {"steps": steps, "dt": helpers.DT}
-    for name in ("frame8", "bar4"):
-        result[name] = accuracy(name, steps)
+    duration, hold = (0.5, 0.1) if args.quick else (1.5, 0.5)
+    result = {"command": "python benchmarks/rigid.py" + (" --quick" if args.quick else ""),
+              "dt": DT, "seed": SEED, "tracker_hz": TRACKER_HZ,
+              "exit_point_error": EXIT_POINT_ERROR}  # fmt: skip
+    t0 = time.perf_counter()
+    for name in args.robots.split(","):
+        result[name] = accuracy(name, duration, hold)
     result["step_cost"] = step_cost(3 if args.quick else 7, 100 if args.quick else 300)
     print("step cost", json.dumps(result["step_cost"]), flush=True)
+    if all(name in result for name in ROBOTS):
+        result["targets"] = targets(result)
+    result["seconds"] = time.perf_counter() - t0
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     print("wrote", out)
+    if args.results:
+        path = Path(args.results)
+        whole = json.loads(path.read_text())
+        whole["rigid"] = result
+        path.write_text(json.dumps(whole, indent=2) + "\n")
+        print("wrote the 'rigid' key of", path)
 
 
 if __name__ == "__main__":

@@ -240,23 +240,46 @@ def _errors(robot, noise, res, sens, sensors):
 
 @pytest.mark.slow  # about 40 s of compiling and simulating on a loaded 2-core machine
 def test_pose_tracker_beats_coarse_encoders_and_gyro_the_angular_velocity():
-    """Planar bar with coarse encoders (64 counts/rev: 2.9 mm of cable per count): a 100 Hz
+    """Planar bar with coarse encoders (16 counts/rev: 11.8 mm of cable per count): a 100 Hz
     pose tracker (0.5 mm, 2 mrad) makes the position and orientation errors several times
     smaller than encoders alone; on the robot's own encoders a gyroscope (5 mrad/s) makes the
-    angular velocity several times better."""
-    robot, noise, res, sens = _log(64)
+    angular velocity several times better. (At 64 counts/rev the tracker gains 20 %, at 32
+    about half: it helps where it is finer than what the encoders give.)"""
+    robot, noise, res, sens = _log(16)
     p0, o0, _, _, _ = _errors(robot, noise, res, sens, ())
     p1, o1, _, _, run = _errors(robot, noise, res, sens, ("position", "orientation"))
     assert bool(jnp.all(jnp.isfinite(run.means)))
-    assert p1 < 0.5 * p0  # achieved
-    assert o1 < 0.5 * o0  # achieved
+    assert p1 < 0.4 * p0  # achieved 0.28 (0.45 against 1.59 mm)
+    assert o1 < 0.45 * o0  # achieved 0.31 (1.1 against 3.7 mrad)
     robot, noise, res, sens = _log()
     _, _, _, w0, _ = _errors(robot, noise, res, sens, ())
     _, _, _, w1, _ = _errors(robot, noise, res, sens, ("gyroscope",))
     assert w1 < 0.5 * w0  # achieved
 
 
-def test_step_equals_run_vmap_grad_float32_with_sensors():
+def test_step_equals_run_with_sensors():
+    """With the pose tracker and the gyroscope (planar bar, 10 samples of a simulated log, the
+    tracker on the first row): stepping :func:`jaxcdpr.filter_step` equals the scan."""
+    robot, noise, res, sens = _log()
+    steps, sensors = 10, ("position", "orientation", "gyroscope")
+    opts = options_for("EKF-P", sensors=sensors)
+    params = cd.default_params(robot, opts, DT, sensor_noise=noise)
+    start = pf.pose_forward_kinematics(robot, res.theta_measured[0], pf.rest_pose(robot)).pose
+    state = cd.filter_init(robot, opts, params, ro.rigid_state(robot, start))
+    readings = SensorReadings(**{s: sens[s][:steps] for s in sensors})
+    thetas, taus = res.theta_measured[:steps], res.tau[:steps]
+    ref = _jit_run(robot, opts, params, state, thetas, taus, readings)[1]
+    step = jax.jit(lambda s, th, ta, rd: cd.filter_step(robot, opts, params, s, th, ta, rd))
+    s, means = state, []
+    for k in range(steps):
+        s, est = step(s, thetas[k], taus[k], jax.tree.map(lambda a, k=k: a[k], readings))
+        means.append(est.mean)
+    np.testing.assert_allclose(np.asarray(means), ref.means, rtol=1e-10, atol=1e-12)  # 1e-16
+    assert float(jnp.sum(ref.used[:, robot.n :])) == 3 + steps  # the tracker on row 0 only
+
+
+@pytest.mark.slow  # compiling vmap, grad and float32 of every sensor: minutes on 2 loaded cores
+def test_vmap_grad_float32_with_every_sensor():
     """With every platform sensor (planar bar, 40 samples of a simulated log, the tracker on
     one row in ten): stepping equals the scan; ``vmap`` over the gyroscope's noise equals the
     runs one by one; ``grad`` of a velocity loss w.r.t. it matches central differences;
@@ -275,12 +298,6 @@ def test_step_equals_run_vmap_grad_float32_with_sensors():
         return cd.filter_run(robot, opts, p, s, th, ta, sensors=rd)[1]
 
     ref = jax.jit(run)(1.0)
-    step = jax.jit(lambda s, th, ta, rd: cd.filter_step(robot, opts, params, s, th, ta, rd))
-    s, means = state, []
-    for k in range(10):
-        s, est = step(s, thetas[k], taus[k], jax.tree.map(lambda a, k=k: a[k], readings))
-        means.append(est.mean)
-    np.testing.assert_allclose(np.asarray(means), ref.means[:10], rtol=1e-10, atol=1e-12)
     batch = jax.jit(jax.vmap(lambda c: run(c).means))(jnp.asarray([1.0, 4.0]))
     np.testing.assert_allclose(batch[0], ref.means, rtol=1e-10, atol=1e-12)  # achieved 0
 

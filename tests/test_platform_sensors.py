@@ -323,3 +323,52 @@ def test_vmap_grad_float32_with_every_sensor():
     assert r32.means.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(r32.means)))
     err32 = np.max(np.abs(np.asarray(r32.means[:, :t], float) - np.asarray(ref.means[:, :t])))
     assert err32 < 1e-2  # achieved
+
+
+def test_models_read_what_the_simulator_reads():
+    """At the simulated truth (planar bar, rows 150-160 of the move, under the previous row's
+    torques), the models read what the simulator's ideal sensors read: the tracker and the
+    gyroscope exactly, the body-frame accelerometer and the load cells to the formulation's
+    difference from the projection model (frames, signs and the torque timing all agree)."""
+    robot, noise, res, sens = _log()
+    opts = options_for("EKF-UK", sensors=PLATFORM_SENSORS)
+    params = cd.default_params(robot, opts, DT, sensor_noise=noise)
+    rows = np.arange(150, 160)
+    x = jnp.concatenate([res.qd[rows], res.q[rows]], axis=1)
+
+    @jax.jit
+    @jax.vmap
+    def read(x, u):
+        return ps.platform_measurement(robot, opts, params, x, u)
+
+    h = np.asarray(read(x, res.tau[rows - 1]))
+    n, d = robot.n, robot.d
+    np.testing.assert_allclose(h[:, n + d : n + 2 * d], res.position[rows], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(h[:, n + 2 * d], res.orientation[rows, 0], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(h[:, -1], res.angular_rate[rows, 0], rtol=0, atol=1e-14)
+    acc_err = np.max(np.abs(h[:, n : n + d] - np.asarray(res.specific_force[rows])))
+    assert acc_err < 1e-3 * 9.81  # achieved
+    t_err = np.max(np.abs(h[:, :n] - np.asarray(res.sensed_tensions[rows])))
+    assert t_err < 1e-3 * np.max(np.abs(np.asarray(res.sensed_tensions[rows])))  # achieved
+
+
+def test_gate_rejects_an_outlier_of_the_tracker():
+    """``gate=5``: a tracker reading 5 cm off is not used (``used`` 0 there) while the
+    gyroscope's is; without the gate it moves the position by centimetres (planar bar)."""
+    robot = load_robot(PLANAR)
+    sensors = ("position", "orientation", "gyroscope")
+    x = _state(robot, np.random.default_rng(2))
+    nv = robot.num_velocities
+    y = jnp.concatenate([x[nv : nv + 2] + jnp.asarray([0.05, 0.0]), x[nv + 2 : nv + 3],
+                         x[2:3] + 1e-3])  # fmt: skip
+    moved = {}
+    for gate in (None, 5.0):
+        opts = options_for("EKF-P", sensors=sensors, gate=gate)
+        params = cd.default_params(robot, opts, DT, sensor_noise=load_sensor_noise(PLANAR))
+        update = jax.jit(lambda x, P, y, o=opts, p=params: ro.rigid_sensor_update(
+            robot, o, p, x, P, y, jnp.zeros((robot.n,))))  # fmt: skip
+        mean, up = update(x, params.P0, y)
+        moved[gate] = float(jnp.abs(mean[nv] - x[nv]))
+        if gate is not None:
+            assert np.asarray(up.used).tolist() == [0.0, 1.0, 1.0, 1.0]
+    assert moved[5.0] < 1e-12 < 1e-2 < moved[None]  # achieved 0 and 0.05

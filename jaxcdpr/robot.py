@@ -598,6 +598,7 @@ _SHIPPED = {
     "planar_3cable": "planar_3cable.toml",
     "spatial_8cable": "spatial_8cable.toml",
     "spatial_8cable_rigid": "spatial_8cable_rigid.toml",
+    "spatial_8cable_suspended_rigid": "spatial_8cable_suspended_rigid.toml",
     "planar_4cable_bar": "planar_4cable_bar.toml",
 }
 

@@ -106,13 +106,14 @@ def test_tangent_jacobians_match_jacfwd(path):
         return _residual_here(robot, opts, params, ro.retract(robot, x, delta), y, u)
 
     ref = -jax.jacfwd(moved)(jnp.zeros((nt,)))
-    np.testing.assert_allclose(e, moved(jnp.zeros((nt,))), rtol=1e-12, atol=1e-12)  # 1e-16
+    # achieved 4e-14 (rounding of tensions of 100 N)
+    np.testing.assert_allclose(e, moved(jnp.zeros((nt,))), rtol=1e-12, atol=1e-12)
     scale = np.max(np.abs(np.asarray(ref)), axis=1, keepdims=True)
-    assert np.max(np.abs(np.asarray(H - ref)) / scale) < 1e-10  # achieved 3e-16 / 2e-16
+    assert np.max(np.abs(np.asarray(H - ref)) / scale) < 1e-10  # achieved 2.6e-16 / 3.2e-16
     if robot.d == 3:  # the orientation rows: J_r^-1(e), not the identity, for e of 0.06 rad
         rows, cols = slice(robot.n + 6, robot.n + 9), slice(ro.tangent_size(robot) // 2 + 3, None)
         block = np.asarray(H[rows, cols][:, :3])
-        assert np.max(np.abs(block - np.eye(3))) > 1e-2  # achieved 0.03
+        assert np.max(np.abs(block - np.eye(3))) > 1e-2  # achieved 0.025
 
 
 def test_sensor_update_equals_textbook_kalman_update():
@@ -149,7 +150,7 @@ def test_sensor_update_equals_textbook_kalman_update():
     eye_kh = np.eye(nt) - K @ H
     P_ref = eye_kh @ P @ eye_kh.T + K @ R @ K.T
     assert np.max(np.abs(np.asarray(up.covariance) - P_ref)) < 1e-10 * np.max(np.abs(P_ref))
-    # achieved 4e-16 relative
+    # achieved 3.5e-16 relative; the correction 2.8e-17 absolute
     np.testing.assert_allclose(up.mean, delta, rtol=1e-9, atol=1e-12 * np.max(np.abs(delta)))
     nv = robot.num_velocities
     expected = np.asarray(x).copy()
@@ -157,7 +158,7 @@ def test_sensor_update_equals_textbook_kalman_update():
     turn = np.asarray(rot.quat_from_rotvec(jnp.asarray(delta[nv + 3 : nv + 6])))
     expected[nv + 3 : nv + 7] = np.asarray(rot.quat_multiply(turn, x[nv + 3 : nv + 7]))
     expected[nv + 7 :] += delta[nv + 6 :]
-    np.testing.assert_allclose(mean, expected, rtol=1e-9, atol=1e-14)  # achieved 1e-16
+    np.testing.assert_allclose(mean, expected, rtol=1e-9, atol=1e-14)  # achieved 1.1e-16
     assert np.asarray(up.used).tolist() == seen.astype(float).tolist()
 
 
@@ -329,7 +330,8 @@ def test_models_read_what_the_simulator_reads():
     """At the simulated truth (planar bar, rows 150-160 of the move, under the previous row's
     torques), the models read what the simulator's ideal sensors read: the tracker and the
     gyroscope exactly, the body-frame accelerometer and the load cells to the formulation's
-    difference from the projection model (frames, signs and the torque timing all agree)."""
+    difference from the projection model, which vanishes where the constraints hold (frames,
+    signs and the torque timing all agree)."""
     robot, noise, res, sens = _log()
     opts = options_for("EKF-UK", sensors=PLATFORM_SENSORS)
     params = cd.default_params(robot, opts, DT, sensor_noise=noise)
@@ -343,13 +345,14 @@ def test_models_read_what_the_simulator_reads():
 
     h = np.asarray(read(x, res.tau[rows - 1]))
     n, d = robot.n, robot.d
+    # the tracker and the gyroscope: achieved 0 (the same numbers)
     np.testing.assert_allclose(h[:, n + d : n + 2 * d], res.position[rows], rtol=0, atol=1e-14)
     np.testing.assert_allclose(h[:, n + 2 * d], res.orientation[rows, 0], rtol=0, atol=1e-14)
     np.testing.assert_allclose(h[:, -1], res.angular_rate[rows, 0], rtol=0, atol=1e-14)
     acc_err = np.max(np.abs(h[:, n : n + d] - np.asarray(res.specific_force[rows])))
-    assert acc_err < 1e-3 * 9.81  # achieved
+    assert acc_err < 1e-10  # achieved 4.2e-14 m/s^2 (Baumgarte's terms vanish on the truth)
     t_err = np.max(np.abs(h[:, :n] - np.asarray(res.sensed_tensions[rows])))
-    assert t_err < 1e-3 * np.max(np.abs(np.asarray(res.sensed_tensions[rows])))  # achieved
+    assert t_err < 1e-10 * np.max(np.abs(np.asarray(res.sensed_tensions[rows])))  # 6e-16
 
 
 def test_gate_rejects_an_outlier_of_the_tracker():

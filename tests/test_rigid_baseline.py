@@ -50,10 +50,10 @@ def test_pose_baseline_on_a_constant_screw(name):
     thetas = jax.vmap(lambda p: pf.pose_inverse_kinematics(robot, p))(jnp.asarray(poses))
     out = pose_kinematics_baseline(robot, thetas, DT, CUTOFF)
     err = jax.vmap(lambda a, b: pf.pose_error(robot, a, b))(jnp.asarray(poses), out.pose)
-    assert float(jnp.max(jnp.abs(err))) < 1e-10  # achieved 2e-15
+    assert float(jnp.max(jnp.abs(err))) < 1e-10  # achieved 3.1e-15 / 8.6e-16
     beta = 1.0 - np.exp(-2.0 * np.pi * CUTOFF * DT)
     expected = (1.0 - (1.0 - beta) ** np.arange(STEPS))[:, None] * twist[None, :]
-    np.testing.assert_allclose(out.twist, expected, rtol=0, atol=1e-9)  # achieved 1e-12
-    assert float(jnp.max(out.residual)) < 1e-10
+    np.testing.assert_allclose(out.twist, expected, rtol=0, atol=1e-9)  # achieved 3e-13 / 8e-14
+    assert float(jnp.max(out.residual)) < 1e-10  # achieved 2.5e-16 m
     same = forward_kinematics_baseline(robot, thetas, DT, CUTOFF)
-    np.testing.assert_allclose(same.twist, out.twist, rtol=0, atol=1e-12)  # same program
+    np.testing.assert_allclose(same.twist, out.twist, rtol=0, atol=1e-12)  # same program: 0

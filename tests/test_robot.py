@@ -105,7 +105,8 @@ def test_paper_file_equals_paper_robot():
 @pytest.mark.parametrize(
     "file, n, d",
     [("planar_3cable.toml", 3, 2), ("spatial_8cable.toml", 8, 3),
-     ("spatial_8cable_rigid.toml", 8, 3), ("planar_4cable_bar.toml", 4, 2)],
+     ("spatial_8cable_rigid.toml", 8, 3), ("spatial_8cable_suspended_rigid.toml", 8, 3),
+     ("planar_4cable_bar.toml", 4, 2)],
 )  # fmt: skip
 def test_example_files_load(file, n, d):
     with importlib.resources.as_file(SHIPPED / file) as path:
@@ -113,7 +114,9 @@ def test_example_files_load(file, n, d):
     assert (robot.n, robot.d) == (n, d)
     assert robot.gravity.shape == (d,) and float(robot.gravity[-1]) == -9.81
     a, home = np.asarray(robot.exit_points), np.asarray(robot.home)
-    assert np.all(home > a.min(0)) and np.all(home < a.max(0))  # home inside the frame
+    # home inside the frame (a suspended robot's exit points are all above it)
+    assert np.all(home[:-1] > a.min(0)[:-1]) and np.all(home < a.max(0))
+    assert home[-1] > a.min(0)[-1] or np.ptp(a[:, -1]) == 0
     b = 0.0  # a platform's attachments; the shipped ones are at rest unturned at home
     if robot.rigid:
         b = np.asarray(robot.attachments)

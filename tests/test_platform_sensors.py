@@ -239,7 +239,7 @@ def _errors(robot, noise, res, sens, sensors):
     return rms(e[:, :d]), rms(e[:, d:]), rms(ev[:, :d]), rms(ev[:, d:]), run
 
 
-@pytest.mark.slow  # about 40 s of compiling and simulating on a loaded 2-core machine
+@pytest.mark.slow  # about 2 minutes of compiling and simulating on a loaded 2-core machine
 def test_pose_tracker_beats_coarse_encoders_and_gyro_the_angular_velocity():
     """Planar bar with coarse encoders (16 counts/rev: 11.8 mm of cable per count): a 100 Hz
     pose tracker (0.5 mm, 2 mrad) makes the position and orientation errors several times
@@ -255,7 +255,7 @@ def test_pose_tracker_beats_coarse_encoders_and_gyro_the_angular_velocity():
     robot, noise, res, sens = _log()
     _, _, _, w0, _ = _errors(robot, noise, res, sens, ())
     _, _, _, w1, _ = _errors(robot, noise, res, sens, ("gyroscope",))
-    assert w1 < 0.5 * w0  # achieved
+    assert w1 < 0.5 * w0  # achieved 0.12 (2.7 against 22.8 mrad/s)
 
 
 def test_step_equals_run_with_sensors():
@@ -300,7 +300,7 @@ def test_vmap_grad_float32_with_every_sensor():
 
     ref = jax.jit(run)(1.0)
     batch = jax.jit(jax.vmap(lambda c: run(c).means))(jnp.asarray([1.0, 4.0]))
-    np.testing.assert_allclose(batch[0], ref.means, rtol=1e-10, atol=1e-12)  # achieved 0
+    np.testing.assert_allclose(batch[0], ref.means, rtol=1e-10, atol=1e-12)  # achieved 6e-17
 
     t = robot.twist_size
 
@@ -310,7 +310,7 @@ def test_vmap_grad_float32_with_every_sensor():
     g = float(jax.jit(jax.grad(loss))(0.3))
     h = 1e-5
     fd = float((loss(0.3 + h) - loss(0.3 - h)) / (2 * h))
-    assert np.isfinite(g) and abs(g - fd) < 1e-5 * abs(fd) + 1e-9  # achieved 1e-9 relative
+    assert np.isfinite(g) and abs(g - fd) < 1e-5 * abs(fd) + 1e-9  # achieved 5e-8 relative
 
     def f32(tree):
         def one(a):
@@ -323,7 +323,7 @@ def test_vmap_grad_float32_with_every_sensor():
                         sensors=f32(readings))[1]  # fmt: skip
     assert r32.means.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(r32.means)))
     err32 = np.max(np.abs(np.asarray(r32.means[:, :t], float) - np.asarray(ref.means[:, :t])))
-    assert err32 < 1e-2  # achieved
+    assert err32 < 1e-2  # achieved 9.4e-7 (m/s, rad/s)
 
 
 def test_models_read_what_the_simulator_reads():

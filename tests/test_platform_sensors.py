@@ -105,9 +105,9 @@ def test_tangent_jacobians_match_jacfwd(path):
     def moved(delta):
         return _residual_here(robot, opts, params, ro.retract(robot, x, delta), y, u)
 
-    ref = -jax.jacfwd(moved)(jnp.zeros((nt,)))
+    ref = -jax.jit(jax.jacfwd(moved))(jnp.zeros((nt,)))
     # achieved 4e-14 (rounding of tensions of 100 N)
-    np.testing.assert_allclose(e, moved(jnp.zeros((nt,))), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(e, jax.jit(moved)(jnp.zeros((nt,))), rtol=1e-12, atol=1e-12)
     scale = np.max(np.abs(np.asarray(ref)), axis=1, keepdims=True)
     assert np.max(np.abs(np.asarray(H - ref)) / scale) < 1e-10  # achieved 2.6e-16 / 3.2e-16
     if robot.d == 3:  # the orientation rows: J_r^-1(e), not the identity, for e of 0.06 rad

@@ -34,8 +34,6 @@ from jax import Array
 from jaxcdpr.filtering import run_from_rest
 from jaxcdpr.formulations.base import BaumgarteParams, PenaltyParams
 from jaxcdpr.measurements import SensorReadings
-from jaxcdpr.metrics import rms
-from jaxcdpr.model import split_estimate
 from jaxcdpr.options import (
     OBSERVER_NAMES,
     PAPER_LENGTH_QUANTUM,
@@ -44,8 +42,10 @@ from jaxcdpr.options import (
     augmentation_size,
     length_quantum,
 )
+from jaxcdpr.rms_runs import rms_from_rest
 from jaxcdpr.robot import Robot
 from jaxcdpr.simulate import SimulationResult
+from jaxcdpr.sweep import cast_floating
 
 __all__ = [
     "TRAINABLE",
@@ -164,11 +164,11 @@ def rms_per_coordinate(
     Args:
       models: a batched robot (leading draw axis), e.g. :func:`jaxcdpr.sweep.draw_models`.
     """
-    d = data.p_true.shape[-1]
 
-    def one(model):
-        qd, q, _ = split_estimate(model, _run(opts, params, model, data).means)
-        return jnp.concatenate([rms(q[:, :d] - data.p_true), rms(qd[:, :d] - data.v_true)])
+    def one(model):  # summed in the scan (rms_runs): no stacked outputs, equal to rounding
+        return rms_from_rest(model, opts, params, data.p_start, data.thetas, data.taus,
+                             data.p_true, data.v_true, sensors=data.sensors,
+                             checkpoint=True)  # fmt: skip
 
     return jax.vmap(one)(models)
 
@@ -276,6 +276,7 @@ def tune(
     loss: str = "rms",
     optimizer: optax.GradientTransformation | None = None,
     progress: Callable[[int, int, float], None] | None = None,
+    dtype=None,
 ) -> TuneResult:
     """Tune an observer by gradient descent on a loss over a batch of observer models.
 
@@ -303,6 +304,13 @@ def tune(
       loss: ``"rms"`` (:func:`rms_loss`, needs ground truth) or ``"nll"`` (:func:`nll_loss`).
       optimizer: an optax transformation instead of Adam.
       progress: called as ``progress(step, steps, loss)``.
+      dtype: ``"float32"`` or ``"float64"`` (any floating dtype): the parameters, the models
+        and the motion are cast to it (:func:`jaxcdpr.sweep.cast_floating`) and the filter,
+        its gradient and the optimizer run in it (JAX's configuration unchanged); ``None``
+        (default): as given. The tuned parameters are returned in that dtype. On the paper
+        scenario (2 draws, 250 steps, 3 Adam steps) the float32 losses differ from float64's
+        by at most 9e-5 of themselves and the tuned parameters by at most 3e-3
+        (``tests/test_tuning.py``, ``docs/performance.md``).
     """
     if steps < 0:
         raise ValueError(f"steps: expected a non-negative integer, got {steps}")
@@ -310,6 +318,7 @@ def tune(
         raise ValueError(f"loss: expected 'rms' or 'nll', got {loss!r}")
     if trainable is None and loss == "rms":
         trainable = tuple(type(params.formulation)._fields) + ("Q",)
+    params, models, data = cast_floating((params, models, data), dtype)
     u = to_unconstrained(params)
     inner = optax.adam(learning_rate) if optimizer is None else optimizer
     opt = optax.multi_transform(

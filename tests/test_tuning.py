@@ -146,6 +146,27 @@ def test_tune_matches_the_old_code(setup):
     assert history["chi"][-1] == nat["chi"]
 
 
+def test_float32_tuning_runs_in_float32_and_agrees_with_float64(setup):
+    """``tune(..., dtype="float32")``: the tuned parameters are float32 (JAX's x64 still on),
+    and the losses and tuned values agree with float64's to float32 rounding carried through
+    the filter, its gradient and Adam's normalised steps."""
+    robot, data, models, dt = setup
+    opts = OPTS["EKF-P"]
+    start = scenario_params(robot, opts, dt)
+    r64 = tune(opts, start, models, data, steps=3, learning_rate=0.1)
+    r32 = tune(opts, start, models, data, steps=3, learning_rate=0.1, dtype="float32")
+    assert jax.config.jax_enable_x64
+    assert {x.dtype for x in jax.tree.leaves(r32.params)} == {np.dtype("float32")}
+    assert {x.dtype for x in jax.tree.leaves(r64.params)} == {np.dtype("float64")}
+    # achieved 9.1e-5 (EKF-UK 6.2e-5) of losses about 1.7-1.9: far below what they measure
+    np.testing.assert_allclose(r32.losses, r64.losses, rtol=3e-4)
+    n32, n64 = natural_params(opts, r32.params), natural_params(opts, r64.params)
+    for key in ("alpha", "xi", "omega"):  # achieved 1.2e-5, 3.2e-4, 1.7e-5
+        assert n32[key] == pytest.approx(n64[key], rel=1e-3)
+    # achieved 1.9e-3 (EKF-UK 2.7e-3): Adam's first steps normalise tiny gradients
+    np.testing.assert_allclose(n32["q_diag"], n64["q_diag"], rtol=1e-2)
+
+
 @pytest.mark.slow  # CI time: the frozen-leaf mechanism is test_trainable_mask_freezes_...
 def test_rms_tuning_keeps_r_at_the_quantization_variance(setup):
     """The RMS loss cannot see the common scale of Q and R: R stays fixed by default."""

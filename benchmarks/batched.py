@@ -1,7 +1,8 @@
 """Many trajectories: the batched throughput of the per-draw program, and the tuning gradient.
 
 The per-draw program is what a Monte-Carlo sweep runs (``jaxcdpr.sweep``): the observer on one
-perturbed model, reduced to the RMS errors of position and velocity; ``vmap`` over the draws,
+perturbed model, reduced to the RMS errors of position and velocity inside the filter's scan
+(:func:`jaxcdpr.rms_runs.rms_from_rest`, :func:`sweep_program`); ``vmap`` over the draws,
 ``shard_map`` over the host devices, in chunks of 256 draws; in float64 and, side by side in
 the same rounds, float32 (``jaxcdpr.sweep(..., dtype="float32")``: the models, parameters and
 readings cast, JAX's configuration unchanged).
@@ -42,9 +43,12 @@ from benchmarks.scenario import (
 )
 from jaxcdpr.formulations import PenaltyParams
 from jaxcdpr.metrics import rms
+from jaxcdpr.rms_runs import rms_from_rest
+from jaxcdpr.robot import PAPER_START
 from jaxcdpr.sweep import cast_floating
 
-__all__ = ["CHUNK", "DTYPES", "per_draw_program", "batched", "gradient_cost", "main"]
+__all__ = ["CHUNK", "DTYPES", "per_draw_program", "sweep_program", "batched", "gradient_cost",
+           "main"]  # fmt: skip
 
 CHUNK = 256
 SPREAD = 0.1
@@ -66,6 +70,28 @@ def per_draw_program(sc: Scenario, means_fn, params, dtype=None):
     def per_draw(model, ys, us):
         means = means_fn(model, params, ys, us)
         return jnp.concatenate([rms(means[:, k : k + d] - p_true), rms(means[:, :d] - v_true)])
+
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("draws",))
+    specs = (PartitionSpec("draws"), PartitionSpec(), PartitionSpec())
+    return jax.jit(
+        jax.shard_map(
+            jax.vmap(per_draw, in_axes=(0, None, None)),
+            mesh=mesh, in_specs=specs, out_specs=PartitionSpec("draws"), check_vma=False,
+        )
+    )  # fmt: skip
+
+
+def sweep_program(sc: Scenario, opts, params, dtype=None):
+    """The sweep's own per-draw program, as :func:`per_draw_program`'s signature: the RMS
+    errors summed in the filter's scan (:func:`jaxcdpr.rms_runs.rms_from_rest`, as
+    ``jaxcdpr.sweep``), ``vmap`` and ``shard_map``; ``params`` already in ``dtype``."""
+    d = sc.robot.d
+    p_true, v_true, p_start = cast_floating(
+        (sc.truth.q[:, :d], sc.truth.qd[:, :d], jnp.asarray(PAPER_START)), dtype
+    )
+
+    def per_draw(model, ys, us):
+        return rms_from_rest(model, opts, params, p_start, ys, us, p_true, v_true)
 
     mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("draws",))
     specs = (PartitionSpec("draws"), PartitionSpec(), PartitionSpec())
@@ -120,8 +146,8 @@ def batched(
     out["batched_dtype_rms_diff"] = {}
     for name in OBSERVERS:
         opts, params = observer(sc, name)
-        programs = {dt: per_draw_program(sc, fast_program(sc, opts), cast_floating(params, dt),
-                                         dt) for dt in dtypes}  # fmt: skip
+        programs = {dt: sweep_program(sc, opts, cast_floating(params, dt), dt)
+                    for dt in dtypes}  # fmt: skip
         for dt in dtypes:
             out[f"batched_filter_steps_per_s{_key(dt)}"][name] = {}
             out[f"batched_seconds{_key(dt)}"][name] = {}
@@ -193,55 +219,68 @@ def batched(
 
 def gradient_cost(sc: Scenario, repeats: int, draws: int = 8) -> dict:
     """Reverse mode through the whole filter (``checkpoint=True``, as ``jaxcdpr.tuning``)
-    against a forward run, for the fast path and the generic EKF; ``draws`` models vmapped."""
+    against a forward run, for the fast path (the tuning loss's own form: the RMS summed in the
+    scan, :func:`jaxcdpr.rms_runs.rms_from_rest`), the same in float32 (``fast_float32``:
+    ``jaxcdpr.tune(..., dtype="float32")``) and the generic EKF; ``draws`` models vmapped."""
     models = draw_models(sc.robot, jax.random.PRNGKey(2), draws, SPREAD)
-    v_true = sc.truth.qd[:, :3]
+    d = sc.robot.d
     opts, base = observer(sc, "EKF-P")
-    programs = {
-        "generic": generic_program(sc, opts, checkpoint=True),
-        "fast": fast_program(sc, opts, checkpoint=True),
-    }
+    generic = generic_program(sc, opts, checkpoint=True)
 
     def loss(log_params, tag):
+        dtype = "float32" if tag.endswith("float32") else "float64"
+        like, ms, ys, us, p_true, v_true, p_start = cast_floating(
+            (base, models, sc.ys, sc.us, sc.truth.q[:, :d], sc.truth.qd[:, :d],
+             jnp.asarray(PAPER_START)), dtype)  # fmt: skip
+        log_params = log_params.astype(dtype)
         params = dataclasses.replace(
-            base,
+            like,
             formulation=PenaltyParams(*jnp.exp(log_params[:3])),
             Q=jnp.diag(jnp.exp(log_params[3:])),
         )
 
         def one(model):
-            means = programs[tag](model, params, sc.ys, sc.us)
-            return jnp.mean(rms(means[:, :3] - v_true))
+            if tag == "generic":
+                return jnp.mean(rms(generic(model, params, ys, us)[:, :d] - v_true))
+            errors = rms_from_rest(model, opts, params, p_start, ys, us, p_true, v_true,
+                                   checkpoint=True)  # fmt: skip
+            return jnp.mean(errors[d:])
 
-        return jnp.mean(jax.vmap(one)(models))
+        return jnp.mean(jax.vmap(one)(ms))
 
     theta = jnp.log(jnp.concatenate([jnp.stack(base.formulation), jnp.diagonal(base.Q)]))
+    tags = ("generic", "fast", "fast_float32")
     fns = {}
-    for tag in programs:
+    for tag in tags:
         fwd = jax.jit(functools.partial(loss, tag=tag))
         grad = jax.jit(jax.value_and_grad(functools.partial(loss, tag=tag)))
         fns[f"forward {tag}"] = functools.partial(fwd, theta)
         fns[f"gradient {tag}"] = functools.partial(grad, theta)
-    g_fast = fns["gradient fast"]()[1]
-    g_gen = fns["gradient generic"]()[1]
+    grads = {tag: np.asarray(fns[f"gradient {tag}"]()[1], np.float64) for tag in tags}
     t = race(fns, max(2, repeats // 4))
     res = {f"{k}_s": v["min"] for k, v in t.items()}
     res["draws"], res["steps"] = draws, sc.steps
     best = {k: v["min"] for k, v in t.items()}
-    for tag in ("generic", "fast"):
+    for tag in tags:
         res[f"gradient_over_forward_{tag}"] = best[f"gradient {tag}"] / best[f"forward {tag}"]
     res["gradient_speedup_fast_over_generic"] = best["gradient generic"] / best["gradient fast"]
     res["gradient_filter_steps_per_s"] = {
-        tag: draws * sc.steps / best[f"gradient {tag}"] for tag in programs
+        tag: draws * sc.steps / best[f"gradient {tag}"] for tag in tags
     }
+    g_gen = grads["generic"]
     res["gradient_max_rel_diff"] = float(
-        np.max(np.abs(g_fast - g_gen) / np.maximum(np.abs(g_gen), 1e-300))
+        np.max(np.abs(grads["fast"] - g_gen) / np.maximum(np.abs(g_gen), 1e-300))
+    )
+    res["gradient_float32_max_rel_diff"] = float(
+        np.max(np.abs(grads["fast_float32"] - grads["fast"]) / np.abs(grads["fast"]))
     )
     log(
         f"[gradient] {draws} draws x {sc.steps} steps: gradient/forward "
         f"{res['gradient_over_forward_fast']:.1f} (fast), "
         f"{res['gradient_over_forward_generic']:.1f} (generic); the fast gradient is "
-        f"{res['gradient_speedup_fast_over_generic']:.1f}x faster"
+        f"{res['gradient_speedup_fast_over_generic']:.1f}x faster; float32 "
+        f"{best['gradient fast'] / best['gradient fast_float32']:.2f}x float64's speed, "
+        f"gradient within {res['gradient_float32_max_rel_diff']:.1e} relative"
     )
     return {"gradient": res}
 

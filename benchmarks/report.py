@@ -214,7 +214,7 @@ def markdown(r: dict) -> str:
         "| path | forward [s] | value and gradient [s] | gradient / forward |",
         "| --- | --- | --- | --- |",
     ]
-    for tag in ("generic", "fast"):
+    for tag in [t for t in ("generic", "fast", "fast_float32") if f"forward {t}_s" in g]:
         lines.append(
             f"| {tag} | {g[f'forward {tag}_s']:.3f} | {g[f'gradient {tag}_s']:.3f} | "
             f"{g[f'gradient_over_forward_{tag}']:.1f} |"

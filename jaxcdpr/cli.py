@@ -340,6 +340,8 @@ def _sweep(args) -> int:
 
 def _tune(args) -> int:
     if args.log or args.robot or args.truth:
+        if args.dtype != "float64":
+            raise UsageError("--dtype: float32 tunes the simulated study only, not --log")
         return _tune_log(args)
     from jaxcdpr.metrics import coordinate_names
     from jaxcdpr.paper import PAPER_TABLE2
@@ -360,6 +362,7 @@ def _tune(args) -> int:
         loss=args.loss,
         progress=_progress,
         step_progress=lambda name: _bar(f"tune {name}"),
+        dtype=args.dtype,
     )
     for name in names:
         res = out[name]
@@ -1168,6 +1171,8 @@ def _parser() -> argparse.ArgumentParser:
         help="RMS error (needs truth) or innovations' negative log-likelihood",
     )
     tun.add_argument("--save", metavar="P.json", help="write the tuned parameters here")
+    tun.add_argument("--dtype", choices=("float64", "float32"), default="float64",
+                     help="the tuning's precision (see docs/tuning.md)")  # fmt: skip
     tun.add_argument("--robot", metavar="ROBOT.toml", help=f"the log's robot: {ROBOT_HELP}")
     tun.add_argument("--log", metavar="LOG.csv", help="the log to tune on (with --robot)")
     tun.add_argument("--truth", metavar="TRUTH.csv",

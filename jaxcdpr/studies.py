@@ -36,7 +36,14 @@ from jaxcdpr.paper import (
 )
 from jaxcdpr.robot import PAPER_START, Robot, paper_robot
 from jaxcdpr.simulate import check_taut, simulate
-from jaxcdpr.sweep import concat_robots, draw_models, stack_robots, summarize, sweep
+from jaxcdpr.sweep import (
+    cast_floating,
+    concat_robots,
+    draw_models,
+    stack_robots,
+    summarize,
+    sweep,
+)
 from jaxcdpr.tuning import (
     Motion,
     motion_data,
@@ -282,8 +289,12 @@ def tuning_study(
     trainable: Sequence[str] | None = None,
     progress: Callable[[str], None] = lambda _: None,
     step_progress: Callable[[str], Callable[[int, int, float], None]] | None = None,
+    dtype=None,
 ) -> dict:
     """Tune EKF-P and EKF-UK on the paper's motion and check them on a held-out one.
+
+    ``dtype="float32"`` tunes in float32 (:func:`jaxcdpr.tuning.tune`'s ``dtype``); the tuned
+    parameters are cast back to the models' precision for the tables and ``"tuned"``.
 
     Training: the paper's motion, ``draws`` observer models with Table 3's law (seed ``seed``).
     Validation: a different motion (to :data:`VALIDATION_END`) and different draws
@@ -330,8 +341,9 @@ def tuning_study(
         result = tune(
             opts, p0, train_models, train, steps=steps, learning_rate=learning_rate,
             trainable=trainable, loss=loss,
-            progress=None if step_progress is None else step_progress(name),
+            progress=None if step_progress is None else step_progress(name), dtype=dtype,
         )  # fmt: skip
+        result = result._replace(params=cast_floating(result.params, p0.Q.dtype))
         after = {"train": table(opts, result.params, train_models, train),
                  "validation": table(opts, result.params, val_models, val)}  # fmt: skip
         out[name] = {
@@ -533,8 +545,9 @@ def log_tuning_study(
         result = tune(
             opts, p_init, model, train, steps=steps, learning_rate=learning_rate,
             trainable=trainable, loss=loss,
-            progress=None if step_progress is None else step_progress(name),
+            progress=None if step_progress is None else step_progress(name), dtype=dtype,
         )  # fmt: skip
+        result = result._replace(params=cast_floating(result.params, p0.Q.dtype))
         after = _log_metrics(robot, opts, result.params, data, split, loss)
         entry = {
             "before": before,

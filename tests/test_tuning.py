@@ -350,3 +350,24 @@ def test_tune_cli_json_save_and_params_round_trip(tmp_path):
     for name in ("EKF-P", "EKF-UK"):  # reproduce --params runs exactly the tuned observers
         for k, v in data[name]["paper_motion_after"].items():
             assert table2[name][k] == pytest.approx(v, rel=1e-9)
+
+
+def test_tune_cli_float32_refuses_a_log(tmp_path, capsys):
+    """``tune --dtype float32`` is for the simulated study: with ``--log`` it exits 2 and
+    writes nothing."""
+    save = tmp_path / "p.json"
+    args = ["tune", "--log", str(tmp_path / "L.csv"), "--robot", str(tmp_path / "r.toml"),
+            "--dtype", "float32", "--save", str(save), "--no-figures"]  # fmt: skip
+    assert main(args) == 2
+    assert "--dtype" in capsys.readouterr().err
+    assert not save.exists()
+
+
+@pytest.mark.slow  # CI time: float32 tuning itself is test_float32_tuning_runs_in_float32_...
+def test_tune_cli_float32_reports_float64_tables(tmp_path):
+    out = tmp_path / "t.json"
+    args = ["tune", "--steps", "1", "--draws", "1", "--no-figures", "--filter", "ekf-p"]
+    assert main([*args, "--dtype", "float32", "--json", str(out)]) == 0
+    entry = json.loads(out.read_text())["EKF-P"]
+    assert all(np.isfinite(v) for v in entry["after"]["validation"].values())
+    assert np.isfinite(entry["losses"]).all() and "q_diag" in entry["params"]

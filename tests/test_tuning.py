@@ -146,6 +146,27 @@ def test_tune_matches_the_old_code(setup):
     assert history["chi"][-1] == nat["chi"]
 
 
+def test_float32_tuning_runs_in_float32_and_agrees_with_float64(setup):
+    """``tune(..., dtype="float32")``: the tuned parameters are float32 (JAX's x64 still on),
+    and the losses and tuned values agree with float64's to float32 rounding carried through
+    the filter, its gradient and Adam's normalised steps."""
+    robot, data, models, dt = setup
+    opts = OPTS["EKF-P"]
+    start = scenario_params(robot, opts, dt)
+    r64 = tune(opts, start, models, data, steps=3, learning_rate=0.1)
+    r32 = tune(opts, start, models, data, steps=3, learning_rate=0.1, dtype="float32")
+    assert jax.config.jax_enable_x64
+    assert {x.dtype for x in jax.tree.leaves(r32.params)} == {np.dtype("float32")}
+    assert {x.dtype for x in jax.tree.leaves(r64.params)} == {np.dtype("float64")}
+    # achieved 9.1e-5 (EKF-UK 6.2e-5) of losses about 1.7-1.9: far below what they measure
+    np.testing.assert_allclose(r32.losses, r64.losses, rtol=3e-4)
+    n32, n64 = natural_params(opts, r32.params), natural_params(opts, r64.params)
+    for key in ("alpha", "xi", "omega"):  # achieved 1.2e-5, 3.2e-4, 1.7e-5
+        assert n32[key] == pytest.approx(n64[key], rel=1e-3)
+    # achieved 1.9e-3 (EKF-UK 2.7e-3): Adam's first steps normalise tiny gradients
+    np.testing.assert_allclose(n32["q_diag"], n64["q_diag"], rtol=1e-2)
+
+
 @pytest.mark.slow  # CI time: the frozen-leaf mechanism is test_trainable_mask_freezes_...
 def test_rms_tuning_keeps_r_at_the_quantization_variance(setup):
     """The RMS loss cannot see the common scale of Q and R: R stays fixed by default."""
@@ -329,3 +350,24 @@ def test_tune_cli_json_save_and_params_round_trip(tmp_path):
     for name in ("EKF-P", "EKF-UK"):  # reproduce --params runs exactly the tuned observers
         for k, v in data[name]["paper_motion_after"].items():
             assert table2[name][k] == pytest.approx(v, rel=1e-9)
+
+
+def test_tune_cli_float32_refuses_a_log(tmp_path, capsys):
+    """``tune --dtype float32`` is for the simulated study: with ``--log`` it exits 2 and
+    writes nothing."""
+    save = tmp_path / "p.json"
+    args = ["tune", "--log", str(tmp_path / "L.csv"), "--robot", str(tmp_path / "r.toml"),
+            "--dtype", "float32", "--save", str(save), "--no-figures"]  # fmt: skip
+    assert main(args) == 2
+    assert "--dtype" in capsys.readouterr().err
+    assert not save.exists()
+
+
+@pytest.mark.slow  # CI time: float32 tuning itself is test_float32_tuning_runs_in_float32_...
+def test_tune_cli_float32_reports_float64_tables(tmp_path):
+    out = tmp_path / "t.json"
+    args = ["tune", "--steps", "1", "--draws", "1", "--no-figures", "--filter", "ekf-p"]
+    assert main([*args, "--dtype", "float32", "--json", str(out)]) == 0
+    entry = json.loads(out.read_text())["EKF-P"]
+    assert all(np.isfinite(v) for v in entry["after"]["validation"].values())
+    assert np.isfinite(entry["losses"]).all() and "q_diag" in entry["params"]

@@ -27,6 +27,12 @@ def add_parser(sub) -> None:
         help="RMS error (needs truth) or innovations' negative log-likelihood",
     )
     tun.add_argument("--save", metavar="P.json", help="write the tuned parameters here")
+    tun.add_argument(
+        "--dtype",
+        choices=("float64", "float32"),
+        default="float64",
+        help="the tuning's precision (see docs/tuning.md)",
+    )
     common.add_robot(tun, f"the log's robot: {common.ROBOT_HELP}")
     common.add_log(tun, "the log to tune on (with --robot)")
     common.add_truth(tun)
@@ -37,6 +43,8 @@ def add_parser(sub) -> None:
 def run(args, console: common.Console) -> int:
     """``tune`` on the paper's scenario, or on a log with ``--robot``, ``--log``, ``--truth``."""
     if args.log or args.robot or args.truth:
+        if args.dtype != "float64":
+            raise common.UsageError("--dtype: float32 tunes the simulated study only, not --log")
         return run_log(args, console)
     from jaxcdpr.paper import PAPER_TABLE2
     from jaxcdpr.plotting import plot_tuning
@@ -56,6 +64,7 @@ def run(args, console: common.Console) -> int:
         loss=args.loss,
         progress=console.progress,
         step_progress=lambda name: console.bar(f"tune {name}"),
+        dtype=args.dtype,
     )
     for name in names:
         res = out[name]

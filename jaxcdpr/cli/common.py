@@ -15,7 +15,7 @@ from pathlib import Path
 ROBOT_HELP = (
     "robot file (TOML), or a shipped robot by name: paper (= paper_cspr, the paper's 4-cable "
     "robot), planar_3cable, spatial_8cable; with a rigid platform: spatial_8cable_rigid, "
-    "planar_4cable_bar"
+    "spatial_8cable_suspended_rigid, planar_4cable_bar"
 )
 
 

@@ -1,6 +1,6 @@
 """Many trajectories: the batched throughput of the per-draw program, and the tuning gradient.
 
-The per-draw program is what a Monte-Carlo sweep runs (``jaxcdpr.sweep``): the observer on one
+The per-draw program is what a Monte-Carlo sweep runs (``jaxcdpr.sweeps``): the observer on one
 perturbed model, reduced to the RMS errors of position and velocity; ``vmap`` over the draws,
 ``shard_map`` over the host devices, in chunks of 256 draws; in float64 and, side by side in
 the same rounds, float32 (``jaxcdpr.sweep(..., dtype="float32")``: the models, parameters and
@@ -42,7 +42,7 @@ from benchmarks.scenario import (
 )
 from jaxcdpr.formulations import PenaltyParams
 from jaxcdpr.metrics import rms
-from jaxcdpr.sweep import cast_floating
+from jaxcdpr.sweeps import cast_floating
 
 __all__ = ["CHUNK", "DTYPES", "per_draw_program", "batched", "gradient_cost", "main"]
 

@@ -35,12 +35,12 @@ import numpy as np
 
 from jaxcdpr.baselines import forward_kinematics_baseline
 from jaxcdpr.filtering import run_from_rest
-from jaxcdpr.identify import identify
+from jaxcdpr.identification import identify
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.options import default_params, options_for
 from jaxcdpr.paper import VALIDATION_END
 from jaxcdpr.robot import PAPER_END, PAPER_START, paper_robot
-from jaxcdpr.simulate import check_taut, simulate
+from jaxcdpr.simulation import check_taut, simulate
 
 COULOMB, VISCOUS = 0.12, 0.005  # N m, N m s/rad
 DT, DURATION = 1e-3, 2.0

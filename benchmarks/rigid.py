@@ -39,10 +39,10 @@ import test_rigid_observer as helpers  # noqa: E402
 import jaxcdpr as cd  # noqa: E402
 from jaxcdpr import platforms as pf  # noqa: E402
 from jaxcdpr import rigid_observer as ro  # noqa: E402
+from jaxcdpr.encoders import encoder_quantize  # noqa: E402
 from jaxcdpr.formulations import cable_tensions, rigid_projection_accel  # noqa: E402
 from jaxcdpr.options import options_for  # noqa: E402
 from jaxcdpr.robot import load_robot  # noqa: E402
-from jaxcdpr.sensors import encoder_quantize  # noqa: E402
 
 
 def _true_tensions(robot, poses, twists, taus):

@@ -36,7 +36,7 @@ from jaxcdpr.model import augmented_model, measurement_indices, rest_state, spli
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.options import ObserverOptions, ObserverParams, default_params, options_for
 from jaxcdpr.robot import PAPER_END, PAPER_START, Robot, paper_robot, scale_masses
-from jaxcdpr.simulate import SimulationResult, simulate
+from jaxcdpr.simulation import SimulationResult, simulate
 
 __all__ = [
     "Scenario",
@@ -65,7 +65,7 @@ class Scenario(NamedTuple):
 
     Attributes:
       robot: the true robot (also the observers' model).
-      truth: the simulated run (:class:`jaxcdpr.simulate.SimulationResult`), ``steps`` long.
+      truth: the simulated run (:class:`jaxcdpr.simulation.SimulationResult`), ``steps`` long.
       dt: sample time, s.
       x0: ``(2 (d + n),)`` the rest state at the start.
       ys: ``(T, n)`` quantized encoder angles; us: ``(T, n)`` torques.
@@ -195,7 +195,7 @@ def generic_program(
 
 def draw_models(robot: Robot, key: Array, draws: int, spread: float) -> Robot:
     """``draws`` observer models, ``m`` and each ``Jm`` times ``1 + U[0, spread]`` with the
-    weight kept nominal, as one batched robot (the draws of ``jaxcdpr.sweep.draw_models``)."""
+    weight kept nominal, as one batched robot (the draws of ``jaxcdpr.sweeps.draw_models``)."""
 
     def one(k):
         u = 1.0 + spread * jax.random.uniform(k, (robot.n + 1,), dtype=robot.mass.dtype)

@@ -4,7 +4,7 @@
     python benchmarks/sensitivity.py --robot ROBOT.toml --to X Y [Z] [--from X Y [Z]]
         [--duration 2] [--counts 600 2048 8192] [--dt 4e-3 2e-3 1e-3] [--target 1e-3]
 
-Two axes, both EKFs, Monte-Carlo over mass draws (vmapped and sharded, :mod:`jaxcdpr.sweep`):
+Two axes, both EKFs, Monte-Carlo over mass draws (vmapped and sharded, :mod:`jaxcdpr.sweeps`):
 1. the spread of the observers' mass error, ``m, Jm x 1 + U[0, spread]`` (inertia only, as the
    paper's Table 3), for spread in 0, 2.5, 5, 10, 20, 40 %;
 2. the encoder resolution (pulses per revolution, 4x mode) at the paper's 10 % spread; each
@@ -40,7 +40,7 @@ from jaxcdpr.filtering import run_from_rest  # noqa: E402
 from jaxcdpr.options import OBSERVER_NAMES  # noqa: E402
 from jaxcdpr.paper import StudyConfig, simulate_paper_motion  # noqa: E402
 from jaxcdpr.robot import PAPER_START, paper_robot  # noqa: E402
-from jaxcdpr.sweep import draw_models, sweep  # noqa: E402
+from jaxcdpr.sweeps import draw_models, sweep  # noqa: E402
 
 SPREADS = (0.0, 0.025, 0.05, 0.1, 0.2, 0.4)
 PPRS = (50, 100, 150, 300, 600, 1200)

@@ -16,7 +16,7 @@ sample; the tracker at 100 Hz (NaN on the other rows); seeded Gaussian noise (se
   smoothed (fixed-interval RTS).
 - ``targets`` (issue 15):
   ``tracker``: exit points of the observer's model moved by up to 5 mm per axis
-  (:func:`jaxcdpr.sweep.perturb_geometry`, ``l0`` re-zeroed at ``home``), seeds 0-3: position
+  (:func:`jaxcdpr.sweeps.perturb_geometry`, ``l0`` re-zeroed at ``home``), seeds 0-3: position
   RMS with a tracker under 0.2 mm? (plain, and with ``augment="cable-length"``: a state for
   each cable's length offset, what a calibration error mostly is)
   ``accelerometer``: the clean case: velocity RMS at most 0.5x encoders alone?
@@ -51,9 +51,9 @@ from jaxcdpr.motion import plan_motion
 from jaxcdpr.options import AUGMENTATIONS, ObserverOptions, default_params
 from jaxcdpr.paper import VALIDATION_END
 from jaxcdpr.robot import PAPER_START, SensorNoise, paper_robot
-from jaxcdpr.simulate import simulate
+from jaxcdpr.simulation import simulate
 from jaxcdpr.smoothing import smoother_run
-from jaxcdpr.sweep import perturb_geometry
+from jaxcdpr.sweeps import perturb_geometry
 
 DT, DURATION = 1e-3, 2.0
 NOISE = SensorNoise(tension_sd=(0.2,) * 4, acceleration_sd=(0.05,) * 3, position_sd=(5e-4,) * 3)

@@ -37,7 +37,7 @@ from jaxcdpr.options import default_params, options_for
 from jaxcdpr.paper import VALIDATION_END
 from jaxcdpr.robot import PAPER_END, PAPER_START, load_robot, paper_robot
 from jaxcdpr.robots import __path__ as _robots_path
-from jaxcdpr.simulate import simulate
+from jaxcdpr.simulation import simulate
 from jaxcdpr.smoothing import _tensions, rts_backward, smoother_run
 
 DT, DURATION = 1e-3, 2.0

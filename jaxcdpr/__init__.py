@@ -7,15 +7,13 @@ Nothing here changes JAX's configuration: choose float64 at your entry point wit
 ``jax.config.update("jax_enable_x64", True)``.
 
 The names below are the curated API; everything else lives in the submodules (``cd.kinematics``,
-``cd.formulations``, ``cd.ekf``, ``cd.sensors``, ``cd.sweep``, ``cd.tuning``, ...), each one
+``cd.formulations``, ``cd.ekf``, ``cd.encoders``, ``cd.sweeps``, ``cd.tuning``, ...), each one
 concept. Names are imported on first use, so ``import jaxcdpr`` is cheap.
 """
 
 from __future__ import annotations
 
 import importlib
-import sys
-import types
 
 #: ``name -> submodule`` of every top-level name.
 _EXPORTS = {
@@ -57,9 +55,9 @@ _EXPORTS = {
     "SmootherRun": "smoothing",
     # simulation, baseline, metrics
     "plan_motion": "motion",
-    "simulate": "simulate",
-    "SimulationResult": "simulate",
-    "check_taut": "simulate",
+    "simulate": "simulation",
+    "SimulationResult": "simulation",
+    "check_taut": "simulation",
     "forward_kinematics_baseline": "baselines",
     "rms": "metrics",
     "rms_errors": "metrics",
@@ -72,35 +70,17 @@ _EXPORTS = {
     "EstimateWriter": "logs",
     "estimate_log": "estimation",
     # studies
-    "sweep": "sweep",
-    "draw_models": "sweep",
+    "sweep": "sweeps",
+    "draw_models": "sweeps",
     "tune": "tuning",
     "save_params": "tuning",
     "load_params": "tuning",
-    "identify": "identify",
-    "IdentifyResult": "identify",
+    "identify": "identification",
+    "IdentifyResult": "identification",
     "reproduce": "paper",
 }
 
 __all__ = sorted(_EXPORTS)
-
-#: Names that are also submodules: importing ``jaxcdpr.simulate`` (``.sweep``, ``.identify``) makes
-#: the import system set the package attribute to the module. :class:`_Package` ignores that, so
-#: the name stays the function, bound lazily like the others (eager binding imported JAX on
-#: ``import jaxcdpr``, e.g. for ``jaxcdpr --help``).
-_SHADOWED = frozenset({"simulate", "sweep", "identify"})
-
-
-class _Package(types.ModuleType):
-    """The package's module type: keeps :data:`_SHADOWED` names bound to their functions."""
-
-    def __setattr__(self, name, value):
-        if name in _SHADOWED and isinstance(value, types.ModuleType):
-            return  # the import system binding the submodule of the same name
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package
 
 
 def __getattr__(name: str):

@@ -13,9 +13,9 @@ from typing import NamedTuple
 import jax
 from jax import Array
 
+from jaxcdpr.encoders import lowpass_difference
 from jaxcdpr.kinematics import forward_kinematics
 from jaxcdpr.robot import Robot
-from jaxcdpr.sensors import lowpass_difference
 
 __all__ = ["KinematicEstimate", "forward_kinematics_baseline"]
 

@@ -483,7 +483,7 @@ def _identify(args) -> int:
     robot's physical parameters to a log (:func:`jaxcdpr.identify.identify`)."""
     import numpy as np
 
-    from jaxcdpr.identify import IDENTIFIABLE, identify
+    from jaxcdpr.identification import IDENTIFIABLE, identify
     from jaxcdpr.logs import read_log
     from jaxcdpr.metrics import coordinate_names
     from jaxcdpr.robot import load_robot, load_sensor_noise, robot_to_toml
@@ -574,7 +574,7 @@ def _simulate(args) -> int:
     from jaxcdpr.logs import EstimateWriter, sensor_columns, write_log
     from jaxcdpr.motion import plan_motion
     from jaxcdpr.robot import load_robot, load_sensor_noise
-    from jaxcdpr.simulate import check_taut, measure_sensors, simulate
+    from jaxcdpr.simulation import check_taut, measure_sensors, simulate
 
     robot = load_robot(args.robot)
     noise = load_sensor_noise(args.robot)
@@ -694,7 +694,7 @@ def _simulate_platform(args, robot, noise) -> int:
     from jaxcdpr.logs import EstimateWriter, sensor_columns, write_log
     from jaxcdpr.motion import plan_motion
     from jaxcdpr.platforms import rest_pose
-    from jaxcdpr.simulate import check_taut, measure_sensors, simulate
+    from jaxcdpr.simulation import check_taut, measure_sensors, simulate
 
     start = np.asarray(rest_pose(robot))
     home = np.asarray(robot.home)
@@ -1377,7 +1377,7 @@ def main(argv: list[str] | None = None) -> int:
     from jaxcdpr.logs import LogFileError
     from jaxcdpr.motion import MotionInfeasibleError
     from jaxcdpr.robot import RobotFileError
-    from jaxcdpr.simulate import SlackCableError
+    from jaxcdpr.simulation import SlackCableError
     from jaxcdpr.tuning import ParamsFileError
 
     try:

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcdpr.encoders import encoder_quantum
 from jaxcdpr.filtering import READMIT_TIME, _forward_pass, filter_init, filter_run
 from jaxcdpr.kinematics import forward_kinematics_solve
 from jaxcdpr.logs import LOG_SENSORS, EstimateWriter, Log
@@ -38,7 +39,6 @@ from jaxcdpr.options import (
 )
 from jaxcdpr.platforms import pose_forward_kinematics, rest_pose
 from jaxcdpr.robot import Robot, SensorNoise
-from jaxcdpr.sensors import encoder_quantum
 
 __all__ = [
     "EstimationDivergedError",

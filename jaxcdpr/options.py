@@ -19,6 +19,7 @@ import numpy as np
 from jax import Array
 
 from jaxcdpr._linalg import spd_solve
+from jaxcdpr.encoders import encoder_quantum, quantization_variance
 from jaxcdpr.formulations import (
     PENALTY,
     UDWADIA_KALABA,
@@ -29,7 +30,6 @@ from jaxcdpr.formulations import (
 )
 from jaxcdpr.kinematics import unit_vectors
 from jaxcdpr.robot import Robot, SensorNoise
-from jaxcdpr.sensors import encoder_quantum, quantization_variance
 
 __all__ = [
     "FORMULATIONS",

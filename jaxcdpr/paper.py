@@ -34,8 +34,8 @@ from jaxcdpr.options import (
     state_size,
 )
 from jaxcdpr.robot import PAPER_END, PAPER_START, Robot, paper_robot
-from jaxcdpr.simulate import SimulationResult, check_taut, simulate
-from jaxcdpr.sweep import perturb_masses
+from jaxcdpr.simulation import SimulationResult, check_taut, simulate
+from jaxcdpr.sweeps import perturb_masses
 
 __all__ = [
     "PAPER_TABLE2",
@@ -178,7 +178,7 @@ class StudyConfig:
     def observers(
         self, robot: Robot, names=OBSERVER_NAMES, **overrides
     ) -> dict[str, tuple[ObserverOptions, ObserverParams]]:
-        """``{name: (options, params)}`` of the named observers (as :func:`jaxcdpr.sweep.sweep`
+        """``{name: (options, params)}`` of the named observers (as :func:`jaxcdpr.sweeps.sweep`
         takes them)."""
         out = {}
         for name in names:
@@ -205,7 +205,7 @@ class StudyResult(NamedTuple):
     Attributes:
       config: the :class:`StudyConfig` used.
       robot: the true robot.
-      truth: the simulated "real system" (:class:`jaxcdpr.simulate.SimulationResult`).
+      truth: the simulated "real system" (:class:`jaxcdpr.simulation.SimulationResult`).
       estimates: ``{"EKF-P", "EKF-UK", "FK"}`` -> :class:`Estimate` (Table 2's runs).
       perturbed_estimates: ``{"EKF-P", "EKF-UK"}`` -> :class:`Estimate` (Table 3's runs).
       table2, table3: RMS objects per estimator (SPEC section 4).
@@ -233,7 +233,7 @@ def simulate_paper_motion(
     robot: Robot, config: StudyConfig, start=PAPER_START, end=PAPER_END, **limits
 ) -> SimulationResult:
     """Plan the paper's motion (or ``start -> end`` on another robot), simulate the "real
-    system" (the caller refuses a slack cable with :func:`jaxcdpr.simulate.check_taut`).
+    system" (the caller refuses a slack cable with :func:`jaxcdpr.simulation.check_taut`).
     ``limits``: ``t_min``, ``t_max``, ``override`` of :func:`jaxcdpr.motion.plan_motion` (by
     default the robot's tension limits: ``[5, 200]`` N for the paper's)."""
     plan = plan_motion(robot, start, end, config.duration, config.dt, **limits)
@@ -319,7 +319,7 @@ def reproduce(
       progress: called with a short line at the start of each stage (the CLI prints them).
 
     Raises:
-      jaxcdpr.simulate.SlackCableError: if a true cable tension goes negative.
+      jaxcdpr.simulation.SlackCableError: if a true cable tension goes negative.
     """
     t0 = time.perf_counter()
     config = StudyConfig() if config is None else config

@@ -64,6 +64,7 @@ from jaxcdpr import platforms as pf
 from jaxcdpr import rotations as rot
 from jaxcdpr._linalg import small_matmul as _matmul
 from jaxcdpr.ekf import symmetrize, update_selection
+from jaxcdpr.encoders import encoder_quantum, quantization_variance
 from jaxcdpr.filtering import (
     Estimate,
     FilterRun,
@@ -83,7 +84,6 @@ from jaxcdpr.options import (
     workspace_length,
 )
 from jaxcdpr.robot import Robot
-from jaxcdpr.sensors import encoder_quantum, quantization_variance
 
 __all__ = [
     "mean_size",

@@ -1,7 +1,7 @@
 """Studies beyond the paper: model-error sweeps and tuning, on any robot (SPEC section 4).
 
 :func:`sweep_study` turns Table 3's single draw into a distribution over many perturbed
-observer models (:func:`jaxcdpr.sweep.sweep`), on the paper's scenario or on any robot and
+observer models (:func:`jaxcdpr.sweeps.sweep`), on the paper's scenario or on any robot and
 motion; :func:`resolution_study` sweeps the encoder resolution and the sample time of any robot
 ("which encoder and loop rate for 1 mm/s?"); :func:`tuning_study` tunes the observers by
 gradient on the paper's motion and checks them on a held-out one (:func:`jaxcdpr.tuning.tune`);
@@ -35,8 +35,8 @@ from jaxcdpr.paper import (
     simulate_paper_motion,
 )
 from jaxcdpr.robot import PAPER_START, Robot, paper_robot
-from jaxcdpr.simulate import check_taut, simulate
-from jaxcdpr.sweep import concat_robots, draw_models, stack_robots, summarize, sweep
+from jaxcdpr.simulation import check_taut, simulate
+from jaxcdpr.sweeps import concat_robots, draw_models, stack_robots, summarize, sweep
 from jaxcdpr.tuning import (
     Motion,
     motion_data,
@@ -78,7 +78,7 @@ def _robot_observers(robot: Robot, config: StudyConfig, names, dt, augment: str)
 def simulate_motion(robot: Robot, start, end, duration: float, dt: float, substeps: int = 10,
                     **limits):  # fmt: skip
     """Plan a rest-to-rest line on ``robot`` (:func:`jaxcdpr.motion.plan_motion`), simulate the
-    "real system" (:func:`jaxcdpr.simulate.simulate`) and refuse a slack cable. ``limits``:
+    "real system" (:func:`jaxcdpr.simulation.simulate`) and refuse a slack cable. ``limits``:
     ``t_min``, ``t_max`` (N), ``override`` of ``plan_motion`` (default: the robot's limits)."""
     plan = plan_motion(robot, start, end, duration, dt, **limits)
     sim = jax.jit(simulate, static_argnames=("dt", "substeps"))
@@ -126,11 +126,11 @@ def sweep_study(
     ``config.dt``, planned and simulated on that robot, observers with the parameters derived
     from it (:func:`jaxcdpr.options.default_params`, or ``config.tuned``), and the filtered
     forward kinematics on the same readings under ``"FK"``. ``perturb`` is any of
-    :data:`jaxcdpr.sweep.PERTURBATIONS` (``spread`` relative for the masses and radii, in m for
+    :data:`jaxcdpr.sweeps.PERTURBATIONS` (``spread`` relative for the masses and radii, in m for
     ``"exit-points"``). ``t_min``, ``t_max`` (N) override the robot's tension limits for the
     planner (:func:`jaxcdpr.motion.tension_limits`; ``override``: their names in messages).
 
-    ``dtype``: ``"float32"`` runs the observers in single precision (:func:`jaxcdpr.sweep.sweep`;
+    ``dtype``: ``"float32"`` runs the observers in single precision (:func:`jaxcdpr.sweeps.sweep`;
     the truth is simulated in float64 either way), recorded as ``"dtype"``.
 
     The nominal model runs in the same compiled program (as draw 0). With ``estimate``
@@ -225,7 +225,7 @@ def resolution_study(
     those encoders, the motion ``start -> end`` simulated at that ``dt`` (a new "real system":
     the quantization and the loop rate change), the observers with their defaults for it
     (:func:`jaxcdpr.options.default_params`) over ``draws`` perturbed models
-    (:func:`jaxcdpr.sweep.draw_models`), and the filtered forward kinematics.
+    (:func:`jaxcdpr.sweeps.draw_models`), and the filtered forward kinematics.
 
     Returns:
       dict: ``{"counts": [..], "dt": [..], name: {"median": grid, "p95": grid, "nominal": grid},

@@ -45,7 +45,7 @@ from jaxcdpr.options import (
     length_quantum,
 )
 from jaxcdpr.robot import Robot
-from jaxcdpr.simulate import SimulationResult
+from jaxcdpr.simulation import SimulationResult
 
 __all__ = [
     "TRAINABLE",
@@ -162,7 +162,7 @@ def rms_per_coordinate(
     """RMS errors ``(draws, 2 d)`` (``x, y, z, vx, vy, vz``) of the observer per model.
 
     Args:
-      models: a batched robot (leading draw axis), e.g. :func:`jaxcdpr.sweep.draw_models`.
+      models: a batched robot (leading draw axis), e.g. :func:`jaxcdpr.sweeps.draw_models`.
     """
     d = data.p_true.shape[-1]
 

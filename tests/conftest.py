@@ -23,7 +23,7 @@ def paper_run(paper_robot):
     """The paper's motion simulated once: ``(robot, plan, result, dt)`` (2 s at 1 kHz)."""
     from jaxcdpr.motion import plan_motion
     from jaxcdpr.robot import PAPER_END, PAPER_START
-    from jaxcdpr.simulate import simulate
+    from jaxcdpr.simulation import simulate
 
     dt = 1e-3
     plan = plan_motion(paper_robot, PAPER_START, PAPER_END, 2.0, dt)

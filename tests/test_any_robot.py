@@ -12,7 +12,7 @@ from jaxcdpr.logs import read_log
 from jaxcdpr.options import default_params, options_for
 from jaxcdpr.robot import PAPER_END, PAPER_START, load_robot, make_robot, paper_robot
 from jaxcdpr.studies import log_tuning_study, read_truth, sweep_study
-from jaxcdpr.sweep import PERTURBATIONS, draw_models, perturb_geometry
+from jaxcdpr.sweeps import PERTURBATIONS, draw_models, perturb_geometry
 
 ENDS = {"planar_3cable": ["1.1", "0.7"], "spatial_8cable": ["1.1", "1.1", "1.2"]}
 KEYS = {"planar_3cable": {"x", "y", "vx", "vy"},

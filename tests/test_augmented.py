@@ -14,8 +14,8 @@ from jaxcdpr.metrics import rms
 from jaxcdpr.model import rest_state, split_estimate
 from jaxcdpr.options import default_params, options_for, state_size
 from jaxcdpr.robot import PAPER_START
-from jaxcdpr.simulate import check_taut, simulate
-from jaxcdpr.sweep import draw_models, sweep
+from jaxcdpr.simulation import check_taut, simulate
+from jaxcdpr.sweeps import draw_models, sweep
 
 PAYLOAD = 0.3  # kg: +10 % of the paper robot's 3 kg
 

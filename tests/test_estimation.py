@@ -10,11 +10,11 @@ import pytest
 
 from jaxcdpr.baselines import forward_kinematics_baseline
 from jaxcdpr.cli import main
+from jaxcdpr.encoders import quantization_variance
 from jaxcdpr.estimation import StartNotLocatedError, estimate_log, start_tolerance
 from jaxcdpr.logs import EstimateWriter, Log, iter_log, read_log
 from jaxcdpr.options import ObserverOptions, default_params
 from jaxcdpr.robot import load_robot, paper_robot
-from jaxcdpr.sensors import quantization_variance
 
 ROBOTS = Path(__file__).resolve().parents[1] / "jaxcdpr" / "robots"
 

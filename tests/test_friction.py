@@ -38,7 +38,7 @@ from jaxcdpr.robot import (
     winch_friction,
     winch_friction_slope,
 )
-from jaxcdpr.simulate import check_taut, simulate
+from jaxcdpr.simulation import check_taut, simulate
 
 COULOMB, VISCOUS = 0.12, 0.005  # N m (15 % of the paper robot's ~0.8 N m holding torque), N m s/rad
 PAPER_TOML = """

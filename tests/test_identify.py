@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 import jaxcdpr as cd
+import jaxcdpr.identification as identify_module
 from jaxcdpr.cli import main
-from jaxcdpr.identify import IDENTIFIABLE, parameter_names
+from jaxcdpr.identification import IDENTIFIABLE, parameter_names
 from jaxcdpr.logs import write_log
 from jaxcdpr.options import ObserverOptions, default_params
 from jaxcdpr.robot import (
@@ -26,8 +27,6 @@ from jaxcdpr.robot import (
     robot_to_toml,
     save_robot,
 )
-
-identify_module = sys.modules["jaxcdpr.identify"]  # (cd.identify is the function)
 
 DT = 2e-3
 LEG = 0.5  # s per leg: 3 legs, 751 rows

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import jaxcdpr
+from jaxcdpr.encoders import encoder_quantize, encoder_quantum
 from jaxcdpr.kinematics import (
     constraint_jacobian,
     constraint_velocity_term,
@@ -23,7 +24,6 @@ from jaxcdpr.kinematics import (
     lift,
 )
 from jaxcdpr.robot import load_robot, paper_robot
-from jaxcdpr.sensors import encoder_quantize, encoder_quantum
 
 ROBOTS_DIR = pathlib.Path(jaxcdpr.__file__).parent / "robots"
 

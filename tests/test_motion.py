@@ -10,15 +10,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcdpr.motion import MotionInfeasibleError, plan_motion, quintic_line
-from jaxcdpr.robot import PAPER_END, PAPER_START
-from jaxcdpr.sensors import (
+from jaxcdpr.encoders import (
     encoder_quantize,
     encoder_quantum,
     lowpass_coefficient,
     lowpass_difference,
 )
-from jaxcdpr.simulate import Controller, SimulationResult, SlackCableError, check_taut, simulate
+from jaxcdpr.motion import MotionInfeasibleError, plan_motion, quintic_line
+from jaxcdpr.robot import PAPER_END, PAPER_START
+from jaxcdpr.simulation import Controller, SimulationResult, SlackCableError, check_taut, simulate
 
 simulate_jit = jax.jit(simulate, static_argnames=("dt", "substeps"))
 

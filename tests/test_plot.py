@@ -45,7 +45,7 @@ def run(paper_run, tmp_path_factory):
 
     from jaxcdpr.logs import write_log
     from jaxcdpr.robot import load_sensor_noise
-    from jaxcdpr.simulate import measure_sensors
+    from jaxcdpr.simulation import measure_sensors
 
     robot, _, result, dt = paper_run
     d = tmp_path_factory.mktemp("plot")

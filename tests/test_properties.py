@@ -38,7 +38,7 @@ from jaxcdpr.model import rest_state, split_estimate
 from jaxcdpr.motion import MotionInfeasibleError, plan_motion
 from jaxcdpr.options import ObserverOptions, default_params
 from jaxcdpr.robot import make_robot
-from jaxcdpr.simulate import simulate
+from jaxcdpr.simulation import simulate
 
 EXAMPLES = int(os.environ.get("JAXCDPR_PROPERTY_EXAMPLES", "2"))
 SETTINGS = settings(

@@ -16,6 +16,7 @@ import pytest
 
 import jaxcdpr as cd
 from jaxcdpr.cli import main
+from jaxcdpr.encoders import encoder_quantize
 from jaxcdpr.estimation import estimate_log, extra_columns
 from jaxcdpr.formulations.projection import projection_minimal_accel
 from jaxcdpr.kinematics import inverse_kinematics, unit_vectors
@@ -23,9 +24,8 @@ from jaxcdpr.logs import MAX_STEP_FACTOR, EstimateWriter, LogFileError, iter_log
 from jaxcdpr.motion import plan_motion, tension_limits
 from jaxcdpr.options import options_for
 from jaxcdpr.robot import load_robot, robot_to_toml
-from jaxcdpr.sensors import encoder_quantize
-from jaxcdpr.simulate import measure_sensors
-from jaxcdpr.sweep import perturb_geometry
+from jaxcdpr.simulation import measure_sensors
+from jaxcdpr.sweeps import perturb_geometry
 
 SHIPPED = Path(cd.__file__).parent / "robots"
 
@@ -242,7 +242,7 @@ def test_a_jittered_clock_is_followed_by_its_intervals(paper_run, tmp_path):
     t = np.arange(len(result.t)) * dt
     s0 = jnp.concatenate([result.qd[0, :3], result.q[0, :3]])
     states, thetas = simulate_on_clock(robot, result.tau, jnp.asarray(t), s0)
-    # the test's real system on the exact clock is jaxcdpr.simulate's (achieved 1e-15 m and
+    # the test's real system on the exact clock is jaxcdpr.simulation's (achieved 1e-15 m and
     # identical counts: the same physics, integrated independently)
     np.testing.assert_allclose(states[:, 3:], result.q[:, :3], rtol=0, atol=1e-12)
     np.testing.assert_array_equal(thetas, result.theta_measured)

@@ -1,6 +1,6 @@
 """``jaxcdpr estimate`` on a rigid platform (SPEC section 6, issue 24): encoders only.
 
-The reference is the simulator's truth (:func:`jaxcdpr.simulate.simulate`: Newton-Euler on the
+The reference is the simulator's truth (:func:`jaxcdpr.simulation.simulate`: Newton-Euler on the
 pose, RK4, what ``simulate --rotate --truth`` writes), independent of the observer; the log is
 its quantized encoders and the torques.
 """
@@ -18,7 +18,7 @@ from jaxcdpr.cli import main
 from jaxcdpr.logs import estimate_columns, read_pose_truth, write_log
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.robot import load_robot
-from jaxcdpr.simulate import simulate
+from jaxcdpr.simulation import simulate
 
 ROBOT = "spatial_8cable_rigid"
 DURATION, DT = 0.3, 2e-3

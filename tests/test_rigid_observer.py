@@ -22,9 +22,9 @@ import jaxcdpr as cd
 from jaxcdpr import platforms as pf
 from jaxcdpr import rigid_observer as ro
 from jaxcdpr import rotations as rot
+from jaxcdpr.encoders import encoder_quantize
 from jaxcdpr.options import options_for
 from jaxcdpr.robot import robot_from_dict
-from jaxcdpr.sensors import encoder_quantize
 
 DT = 1e-3
 

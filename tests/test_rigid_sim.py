@@ -403,7 +403,7 @@ def test_platform_sensor_keys_are_validated():
 def test_platform_integration_converges_at_fourth_order():
     """RK4 with the quaternion renormalised: halving the substep divides the error by ~16
     (open loop, 0.3 s of the planned motion; the reference is 40 substeps)."""
-    from jaxcdpr.simulate import Controller, simulate
+    from jaxcdpr.simulation import Controller, simulate
 
     robot = load_robot("spatial_8cable_rigid")
     plan = plan_motion(robot, None, SPATIAL["to"], 0.3, DT, axis=SPATIAL["rotate"][:3],

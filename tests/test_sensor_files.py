@@ -247,7 +247,7 @@ def test_simulated_sensor_signals_obey_the_physics_and_the_observers_model():
     from jaxcdpr.measurements import sensor_measurement
     from jaxcdpr.motion import plan_motion
     from jaxcdpr.options import default_params, options_for
-    from jaxcdpr.simulate import measure_sensors, simulate, tracker_rows
+    from jaxcdpr.simulation import measure_sensors, simulate, tracker_rows
 
     robot, dt = paper_robot(), 1e-3
     # the motion of the `sim` fixture, as `jaxcdpr simulate` plans and runs it

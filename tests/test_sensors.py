@@ -28,7 +28,7 @@ from jaxcdpr.measurements import (
     stack_readings,
 )
 from jaxcdpr.options import AUGMENTATIONS, model_error_variance
-from jaxcdpr.sweep import perturb_geometry
+from jaxcdpr.sweeps import perturb_geometry
 
 DT = 1e-3
 NOISE = cd.SensorNoise(tension_sd=(0.2,) * 4, acceleration_sd=(0.05,) * 3, position_sd=(5e-4,) * 3)

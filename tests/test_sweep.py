@@ -16,7 +16,7 @@ from jaxcdpr.metrics import rms
 from jaxcdpr.model import rest_state, split_estimate
 from jaxcdpr.options import ObserverParams, default_params, options_for
 from jaxcdpr.robot import PAPER_START
-from jaxcdpr.sweep import (
+from jaxcdpr.sweeps import (
     _program,
     cast_floating,
     draw_models,
@@ -213,7 +213,7 @@ SCRIPT = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     from jaxcdpr.paper import StudyConfig, simulate_paper_motion
     from jaxcdpr.robot import PAPER_START, paper_robot
-    from jaxcdpr.sweep import draw_models, sweep
+    from jaxcdpr.sweeps import draw_models, sweep
     robot = paper_robot()
     config = StudyConfig()
     truth = jax.tree.map(lambda x: x[:STEPS], simulate_paper_motion(robot, config))

@@ -12,8 +12,8 @@ from jaxcdpr.cli import main
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.options import default_params, options_for, state_size
 from jaxcdpr.robot import PAPER_START
-from jaxcdpr.simulate import simulate
-from jaxcdpr.sweep import draw_models
+from jaxcdpr.simulation import simulate
+from jaxcdpr.sweeps import draw_models
 from jaxcdpr.tuning import (
     TRAINABLE,
     ParamsFileError,

@@ -38,7 +38,7 @@ from jaxcdpr.metrics import coordinate_names, rms
 from jaxcdpr.model import split_estimate
 from jaxcdpr.options import ObserverOptions, ObserverParams
 from jaxcdpr.robot import Robot, scale_masses
-from jaxcdpr.simulate import SimulationResult
+from jaxcdpr.simulation import SimulationResult
 
 __all__ = [
     "PERTURBATIONS",

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jaxcdpr.encoders import encoder_quantize, lowpass_difference_step
 from jaxcdpr.formulations.base import cable_tensions
 from jaxcdpr.formulations.projection import projection_accel, projection_minimal_accel
 from jaxcdpr.integrators import rk4
@@ -38,7 +39,6 @@ from jaxcdpr.platforms import (
 )
 from jaxcdpr.robot import Robot, SensorNoise, winch_friction
 from jaxcdpr.rotations import quat_from_rotvec, quat_multiply
-from jaxcdpr.sensors import encoder_quantize, lowpass_difference_step
 
 __all__ = [
     "Controller",

@@ -213,7 +213,7 @@ def _put(robot: Robot, kind: str, z: Array) -> Robot:
     if kind == "radius":
         return dataclasses.replace(robot, winch_radius=z)
     # l0 follows the exit points (the encoders were zeroed at home), keeping each cable's
-    # offset from ||home - a_i||, as jaxcdpr.sweep.perturb_geometry does.
+    # offset from ||home - a_i||, as jaxcdpr.sweeps.perturb_geometry does.
     moved = z.reshape(n, d)
     old = jnp.linalg.norm(robot.home - robot.exit_points, axis=-1)
     new = jnp.linalg.norm(robot.home - moved, axis=-1)
@@ -452,7 +452,7 @@ def identify(
     log-likelihood) runs on unconstrained values: logs of ``m``, ``Jm_i``, ``r_i`` (``z = z0
     e^u``); for friction ``z = s eps softplus(u / eps)`` (:data:`FRICTION_CORNER`: linear
     above a small corner, zero reachable); exit points additive, ``z = z0 + s u`` (their
-    ``l0`` moving with them, as :func:`jaxcdpr.sweep.perturb_geometry`). It moves only the
+    ``l0`` moving with them, as :func:`jaxcdpr.sweeps.perturb_geometry`). It moves only the
     combinations the log informs (eigenvectors of the scaled curvature ``H_ij s_i s_j`` above
     :data:`MIN_CURVATURE`), each whitened by its curvature.
 

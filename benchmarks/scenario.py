@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcdpr.ekf import extended_kalman_filter
-from jaxcdpr.filtering import _step, filter_init, filter_run
+from jaxcdpr.filtering import filter_init, filter_run, step_with_covariance
 from jaxcdpr.formulations import Formulation, join_state
 from jaxcdpr.model import augmented_model, measurement_indices, rest_state, split_estimate
 from jaxcdpr.motion import plan_motion
@@ -140,14 +140,14 @@ def full_program(sc: Scenario, opts: ObserverOptions):
 
 def _no_tension_run(robot, params, ys, us, *, opts, x0):
     def body(state, inputs):
-        state, est, _ = _step(robot, opts, params, state, *inputs)
+        state, est, _ = step_with_covariance(robot, opts, params, state, *inputs)
         return state, (est.mean, est.variance, est.nis, est.log_likelihood)
 
     return jax.lax.scan(body, filter_init(robot, opts, params, x0), (ys, us))
 
 
 def no_tension_program(sc: Scenario, opts: ObserverOptions):
-    """:func:`full_program` without the tensions (the step's private ``_step``, its tensions
+    """:func:`full_program` without the tensions (the step's ``step_with_covariance``, its tensions
     output dropped, so XLA removes their computation)."""
     return functools.partial(_no_tension_run, opts=opts, x0=sc.x0)
 

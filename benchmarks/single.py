@@ -3,7 +3,7 @@
 Each observer's ladder starts from the generic EKF (``jax.jacfwd`` of the dense transition and
 of ``h``) and adds one optimisation per rung, ending at ``filter_run`` (the fast path). The
 rung that separated "analytic Jacobian" from "small products and 4 x 4 inverses fused"
-(:mod:`jaxcdpr._linalg`) is gone: it needed the module's thresholds patched at trace time, and
+(:mod:`jaxcdpr.linalg`) is gone: it needed the module's thresholds patched at trace time, and
 the fused kernels are now part of the one path (the analytic rung includes them).
 """
 

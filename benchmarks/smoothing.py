@@ -38,7 +38,7 @@ from jaxcdpr.paper import VALIDATION_END
 from jaxcdpr.robot import PAPER_END, PAPER_START, load_robot, paper_robot
 from jaxcdpr.robots import __path__ as _robots_path
 from jaxcdpr.simulation import simulate
-from jaxcdpr.smoothing import _tensions, rts_backward, smoother_run
+from jaxcdpr.smoothing import rts_backward, smoothed_tensions, smoother_run
 
 DT, DURATION = 1e-3, 2.0
 LAGS_MS = (10, 50, 200)
@@ -62,11 +62,11 @@ def _relinearised_pass(robot, opts, params, state, thetas, taus, nominal):
     filtered means): ``x_{k+1|k} = f(n_k) + F(n_k) (x_{k|k} - n_k)``. The measurement is a
     selection of the state (linear), so its update is the filter's."""
     from jaxcdpr.ekf import predict_covariance, update_selection
-    from jaxcdpr.filtering import Estimate, _readings
+    from jaxcdpr.filtering import Estimate, encoder_readings
     from jaxcdpr.model import measurement_indices
 
     idx = measurement_indices(robot, opts)
-    thetas = _readings(robot, opts, jnp.asarray(thetas, params.R.dtype))
+    thetas = encoder_readings(robot, opts, jnp.asarray(thetas, params.R.dtype))
 
     def body(carry, inputs):
         theta, tau, n = inputs
@@ -111,7 +111,7 @@ def iterated_smoother_run(
         new, variances, _ = rts_backward(*moments)
         changes.append(jnp.max(jnp.abs(new - means) / jnp.sqrt(variances)))
         means = new
-    tensions = _tensions(robot, opts, params, means, taus)
+    tensions = smoothed_tensions(robot, opts, params, means, taus)
     changes = jnp.stack(changes) if changes else jnp.zeros((0,), means.dtype)
     return IteratedSmootherRun(means, variances, tensions, filtered, changes)
 

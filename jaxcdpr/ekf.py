@@ -32,9 +32,9 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jax import Array
 
-from jaxcdpr._linalg import small_matmul as _matmul
-from jaxcdpr._linalg import small_matvec as _matvec
-from jaxcdpr._linalg import spd_inverse
+from jaxcdpr.linalg import small_matmul as _matmul
+from jaxcdpr.linalg import small_matvec as _matvec
+from jaxcdpr.linalg import spd_inverse
 
 __all__ = [
     "EulerJacobian",

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcdpr.encoders import encoder_quantum
-from jaxcdpr.filtering import READMIT_TIME, _forward_pass, filter_init, filter_run
+from jaxcdpr.filtering import READMIT_TIME, filter_init, filter_run, forward_pass
 from jaxcdpr.kinematics import forward_kinematics_solve
 from jaxcdpr.logs import LOG_SENSORS, EstimateWriter, Log
 from jaxcdpr.measurements import SensorReadings
@@ -211,7 +211,7 @@ def windowed_nis(nis, observed, dof, window: int, factor: float = NIS_FACTOR) ->
 class _Events:
     """Runs of a condition over time, tracked across chunks; runs closer than ``gap`` merge.
 
-    ``finish``: applied to each event when it closes (e.g. :func:`_inconsistency_hint`, from
+    ``finish``: applied to each event when it closes (e.g. :func:`inconsistency_hint`, from
     the sums of the ``evidence`` fed with its rows, kept under ``"_sums"`` until then)."""
 
     def __init__(self, kind: str, gap: float, finish=None, **fields):
@@ -279,7 +279,7 @@ HINT_SHARE = 2.0
 #: of its noise, averaged over the event): a mean above this is an offset, not noise.
 HINT_OFFSET = 0.5
 
-_REMEDY = {
+REMEDY = {
     "position": (
         "the position tracker disagrees with where the encoders and the robot file's "
         "geometry put the end-effector ({evidence}): likely a calibration error of "
@@ -344,7 +344,7 @@ def _evidence(robot, opts, params, log, nis, means, tensions=None, previous=None
     return ev
 
 
-def _inconsistency_hint(event: dict, robot: Robot) -> dict:
+def inconsistency_hint(event: dict, robot: Robot) -> dict:
     """The likely cause of an ``"inconsistent"`` event and the library's remedy, from the
     sums of :func:`_evidence` over its rows, as ``event["hint"]`` (and ``"suspect"``: the
     sensor blamed, ``"encoders"`` or ``"noise"``). In order:
@@ -380,14 +380,14 @@ def _inconsistency_hint(event: dict, robot: Robot) -> dict:
         s, share, base = best
         evidence = (f"its rows' NIS exceed the others' by {share:.3g} per "
                     f"{_SENSOR_DOF_NAME[s]}, the encoders' {base:.3g} per encoder")  # fmt: skip
-        return {**event, "suspect": s, "hint": _REMEDY[s].format(evidence=evidence)}
+        return {**event, "suspect": s, "hint": REMEDY[s].format(evidence=evidence)}
     if "lc_n" in sums:
         mean = np.asarray(sums["lc_e"]) / np.maximum(np.asarray(sums["lc_n"]), 1)
         i = int(np.argmax(np.abs(mean)))
         if abs(mean[i]) > HINT_OFFSET:
             evidence = f"cable {i + 1} reads {mean[i]:+.3g} sd off the model on average"
             return {**event, "suspect": "tension",
-                    "hint": _REMEDY["tension"].format(evidence=evidence)}  # fmt: skip
+                    "hint": REMEDY["tension"].format(evidence=evidence)}  # fmt: skip
     count = np.maximum(np.asarray(sums["enc_n"]), 1)
     offset = np.asarray(sums["enc_r"]) / count
     signed = np.asarray(sums["enc_rs"]) / count
@@ -401,10 +401,10 @@ def _inconsistency_hint(event: dict, robot: Robot) -> dict:
             evidence = f"a persistent offset ({offset[i]:+.3g} sd on encoder {i + 1})"
             which = "likely a torque offset"
         return {**event, "suspect": "encoders",
-                "hint": _REMEDY["encoders"].format(evidence=evidence, which=which)}  # fmt: skip
+                "hint": REMEDY["encoders"].format(evidence=evidence, which=which)}  # fmt: skip
     evidence = (f"no sensor's rows stand out, the encoders' mean residual at most "
                 f"{max(abs(offset[i]), abs(signed[j])):.2g} sd")  # fmt: skip
-    return {**event, "suspect": "noise", "hint": _REMEDY["noise"].format(evidence=evidence)}
+    return {**event, "suspect": "noise", "hint": REMEDY["noise"].format(evidence=evidence)}
 
 
 # One XLA program per chunk, the filter, and nothing beside it. Two LAPACK kernels side by side
@@ -417,7 +417,7 @@ def _inconsistency_hint(event: dict, robot: Robot) -> dict:
 # `jax::ParallelBatchMap` (one under `lapack_dgesdd_ffi`, one under `lapack_dgetrf_ffi`).
 # It stays true because (1) the tensions are now part of the filter step (`run.tensions`, read
 # off the winch rows, no solve), not a program of their own; (2) the step calls no LAPACK
-# kernel for up to 8 cables (`_linalg.spd_solve` / `spd_inverse`: unrolled Cholesky in the
+# kernel for up to 8 cables (`linalg.spd_solve` / `spd_inverse`: unrolled Cholesky in the
 # formulations, the EKF update and the forward kinematics); the one exception, EKF-UK with
 # uk_method="pinv", has one SVD per step, and the steps of a scan run one after another. Keep
 # it so: add no second computation to this program, and no LAPACK call to the step.
@@ -430,7 +430,9 @@ def _filter_chunk(robot, opts, params, state, thetas, taus, sensors, dts=None):
 
 
 @functools.partial(jax.jit, static_argnames=("iterations", "encoders"))
-def _locate(robot, theta, *, iterations, encoders):
+def locate_pose(robot, theta, *, iterations, encoders):
+    """Forward kinematics of encoder readings ``theta`` (of the motors ``encoders``):
+    ``(position or pose, residual)``; a rigid platform's pose solved from rest."""
     if robot.rigid:  # the pose from rest (static): NaN marks the motors without an encoder
         full = jnp.full((robot.n,), jnp.nan, theta.dtype).at[jnp.asarray(encoders)].set(theta)
         fk = pose_forward_kinematics(robot, full, rest_pose(robot), iterations=iterations)
@@ -479,7 +481,7 @@ def locate_start(robot: Robot, log: Log) -> jnp.ndarray:
             "locate the robot to start the observer"
         )
     k = int(complete[0])
-    start, residual = _locate(robot, jnp.asarray(log.thetas[k]), iterations=START_ITERATIONS,
+    start, residual = locate_pose(robot, jnp.asarray(log.thetas[k]), iterations=START_ITERATIONS,
                               encoders=tuple(log.encoders))  # fmt: skip
     residual, limit = float(residual), start_tolerance(robot, log.encoders)
     if not residual <= limit:
@@ -548,7 +550,7 @@ def estimate_log(
     """
     slack = _slack_events(robot, merge_gap)
     inconsistent = _Events("inconsistent", merge_gap,
-                           functools.partial(_inconsistency_hint, robot=robot))  # fmt: skip
+                           functools.partial(inconsistency_hint, robot=robot))  # fmt: skip
     last_tension = None  # the previous chunk's last estimated tensions (the hints' evidence)
     faults = []  # per encoder read: (_Events rejected, _Events stuck)
     stuck_tail = None
@@ -592,7 +594,7 @@ def estimate_log(
             slack[i].feed(log.t, tensions[:, i] < slack_threshold, tensions[:, i])
         used = np.asarray(run.used) > 0  # the encoders, then the other sensors' components
         read = np.any(np.isfinite(log.thetas), axis=1) | (extra_dof > 0)
-        blind, lost = _blind_run(read, used.any(axis=1), blind,
+        blind, lost = blind_run(read, used.any(axis=1), blind,
                                  max(1, int(math.ceil(lost_time / dt - 1e-9))))  # fmt: skip
         if lost is not None:
             raise EstimationDivergedError(
@@ -670,7 +672,7 @@ def remedy(opts: ObserverOptions) -> str:
             "jaxcdpr identify")  # fmt: skip
 
 
-def _blind_run(read, used, carried: int, limit: int):
+def blind_run(read, used, carried: int, limit: int):
     """Consecutive rows with readings of which none was used (rows without readings neither
     count nor reset), carried over from the previous chunk: ``(count at the end, first row
     where the count reaches limit or None)``."""
@@ -758,7 +760,7 @@ class _Monitor:
     def __init__(self, robot, opts, dt, slack_threshold, nis_window, nis_factor, merge_gap):
         self.slack = _slack_events(robot, merge_gap)
         self.robot, self.params, self.last_tension = robot, None, None
-        hint = functools.partial(_inconsistency_hint, robot=robot)
+        hint = functools.partial(inconsistency_hint, robot=robot)
         self.inconsistent = _Events("inconsistent", merge_gap, hint)
         self.opts, self.n_enc, self.factor = opts, len(opts.encoders), nis_factor
         self.threshold = slack_threshold
@@ -807,20 +809,20 @@ def _smooth_block(robot, opts, params, state, thetas, taus, sensors, terminal, d
     # between the passes), then the RTS backward pass from the smoothed moments of the next
     # block's first row. The LAPACK factorisations of the backward pass depend on the forward
     # pass and on each other: they never run side by side.
-    from jaxcdpr.smoothing import _dense_jacobians, _tensions, rts_backward
+    from jaxcdpr.smoothing import dense_jacobians, rts_backward, smoothed_tensions
 
-    _, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
+    _, run, lin = forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
                                 dts=dts)  # fmt: skip
-    F = _dense_jacobians(lin, params.dt, dts)
+    F = dense_jacobians(lin, params.dt, dts)
     means, variances, first = rts_backward(lin.filtered_mean, lin.filtered_cov,
                                            lin.predicted_mean, lin.predicted_cov, F,
                                            terminal)  # fmt: skip
-    return means, variances, _tensions(robot, opts, params, means, taus), run.nis, first
+    return means, variances, smoothed_tensions(robot, opts, params, means, taus), run.nis, first
 
 
 @functools.partial(jax.jit, static_argnames="opts")
 def _forward_moments(robot, opts, params, state, thetas, taus, sensors, dts):
-    state, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
+    state, run, lin = forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
                                     dts=dts)  # fmt: skip
     return state, run.nis, lin
 
@@ -829,14 +831,14 @@ def _forward_moments(robot, opts, params, state, thetas, taus, sensors, dts):
 def _lag_block(robot, opts, params, lin, taus, dts, lag, rows):
     # Fixed-lag outputs of the first ``rows`` rows of a buffer of moments (all of it if the
     # log ends there); dts: the buffer's rows' intervals.
-    from jaxcdpr.smoothing import _dense_jacobians, _tensions, fixed_lag_backward
+    from jaxcdpr.smoothing import dense_jacobians, fixed_lag_backward, smoothed_tensions
 
-    F = _dense_jacobians(lin, params.dt, dts)
+    F = dense_jacobians(lin, params.dt, dts)
     means, variances = fixed_lag_backward(
         lin.filtered_mean, lin.filtered_cov, lin.predicted_mean, lin.predicted_cov, F, lag
     )
     means, variances = means[:rows], variances[:rows]  # fmt: skip
-    return means, variances, _tensions(robot, opts, params, means, taus[:rows])
+    return means, variances, smoothed_tensions(robot, opts, params, means, taus[:rows])
 
 
 def _check_finite(opts, log: Log, means, variances, offset: int = 0) -> None:

@@ -33,10 +33,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jaxcdpr._linalg import UNROLL_COFACTOR
-from jaxcdpr._linalg import small_matmul as _matmul
-from jaxcdpr._linalg import small_matvec as _matvec
 from jaxcdpr.ekf import Update, predict_covariance, update_linearized, update_selection
+from jaxcdpr.linalg import UNROLL_COFACTOR
+from jaxcdpr.linalg import small_matmul as _matmul
+from jaxcdpr.linalg import small_matvec as _matvec
 from jaxcdpr.measurements import (
     SensorModel,
     SensorReadings,
@@ -49,7 +49,7 @@ from jaxcdpr.options import (
     SENSORS,
     ObserverOptions,
     ObserverParams,
-    _check_params,
+    check_params,
     sensor_sizes,
     state_size,
 )
@@ -147,7 +147,7 @@ def filter_init(
     """
     if robot.rigid:  # the error-state filter of a rigid platform (static)
         return _rigid().rigid_filter_init(robot, opts, params, x0)
-    _check_params(robot, opts, params)
+    check_params(robot, opts, params)
     nx = state_size(robot, opts)
     x0 = jnp.asarray(x0, params.P0.dtype)
     if x0.shape[-1] not in (2 * robot.num_coordinates, nx):
@@ -187,7 +187,9 @@ def _reading_torque(state: FilterState, tau: Array) -> Array:
     return jnp.where(jnp.isnan(state.torque), tau, state.torque)
 
 
-def _readings(robot: Robot, opts: ObserverOptions, theta: Array) -> Array:
+def encoder_readings(robot: Robot, opts: ObserverOptions, theta: Array) -> Array:
+    """The readings of the encoders of ``opts`` from ``theta``, ``(..., ne)``: one per encoder
+    read (returned as given) or one per motor (the read ones selected); else ValueError."""
     enc = opts.encoder_indices(robot)
     if theta.shape[-1] == len(enc):
         return theta
@@ -227,7 +229,7 @@ def gate_sensors(y: Array, model: SensorModel, cov: Array, R: Array, gate) -> Ar
     return jnp.where(z2 <= gate**2, y, jnp.nan)
 
 
-def _update_plan(robot: Robot, opts: ObserverOptions) -> tuple[bool, tuple[tuple[str, ...], ...]]:
+def update_plan(robot: Robot, opts: ObserverOptions) -> tuple[bool, tuple[tuple[str, ...], ...]]:
     """How the other sensors are fused (static): whether the tracker (a selection of the state,
     like the encoders) joins the encoders' update, and the groups of the others updated
     together, each of at most ``UNROLL_COFACTOR`` components, consecutive in canonical order.
@@ -251,8 +253,8 @@ def _update_plan(robot: Robot, opts: ObserverOptions) -> tuple[bool, tuple[tuple
     return joined, tuple(groups) + ((tuple(current),) if current else ())
 
 
-def _encoder_update(robot, opts, params, state, theta, y=None) -> tuple[Update, Array, Array]:
-    """The encoders' selection update (with the tracker when it joins, :func:`_update_plan`),
+def encoder_update(robot, opts, params, state, theta, y=None) -> tuple[Update, Array, Array]:
+    """The encoders' selection update (with the tracker when it joins, :func:`update_plan`),
     gated so that a reading is judged against the other sensors (the rule of
     ``docs/inertial.md``):
 
@@ -269,7 +271,7 @@ def _encoder_update(robot, opts, params, state, theta, y=None) -> tuple[Update, 
     """
     idx = measurement_indices(robot, opts)
     slices = sensor_slices(robot, opts)
-    joined = opts.sensors and _update_plan(robot, opts)[0]
+    joined = opts.sensors and update_plan(robot, opts)[0]
     R = params.R
     extra = ()
     if joined:
@@ -310,16 +312,16 @@ def _encoder_update(robot, opts, params, state, theta, y=None) -> tuple[Update, 
 
 def _fused_update(robot, opts, params, prior: FilterState, up: Update, y, model, rejected=None):
     """The other sensors' updates after the encoders' (``up``): one linearised update per
-    group (:func:`_update_plan`), each linearised at the prior: the predicted reading
+    group (:func:`update_plan`), each linearised at the prior: the predicted reading
     ``h(x_prior) + H (x - x_prior)``. For independent noises that is the joint update (to
     rounding); NIS and log-likelihoods add up to the joint ones (the innovations' chain
     rule). With a gate, the model-derived readings (load cells, accelerometer: ``h(x, u)``
     of the model) are gated against the state after the encoders' update, sensor by sensor:
     they never judge the encoders, and while an encoder is being rejected (``rejected``, the
-    times of :func:`_encoder_update`, above zero) they are not used: a contradiction between
+    times of :func:`encoder_update`, above zero) they are not used: a contradiction between
     the encoders and the model's prediction is the model's. Returns ``(update, y gated)``."""
     slices = sensor_slices(robot, opts)
-    _, groups = _update_plan(robot, opts)
+    _, groups = update_plan(robot, opts)
     if opts.gate is not None:
         # sensor by sensor: each one's test is then the same program whatever the others
         # (a column with every cell empty gives the same numbers as no column, to the bit)
@@ -383,10 +385,10 @@ def _step_parts(robot, opts, params, state, theta, tau, y=None, dt=None):
             one = SensorModel(model.value[sl], model.jacobian[sl])
             y = y.at[sl].set(gate_sensors(y[sl], one, state.covariance, params.R_position,
                                           opts.gate))  # fmt: skip
-        up, theta, rejected = _encoder_update(robot, opts, params, state, theta, y)
+        up, theta, rejected = encoder_update(robot, opts, params, state, theta, y)
         up, y = _fused_update(robot, opts, params, state, up, y, model, rejected)
     else:
-        up, theta, rejected = _encoder_update(robot, opts, params, state, theta)
+        up, theta, rejected = encoder_update(robot, opts, params, state, theta)
     step = transition(robot, opts, params, up.mean, tau, dt)
     cov = predict_covariance(step.jacobian, up.covariance, process_noise(params, dt))
     used = jnp.isfinite(theta).astype(cov.dtype)
@@ -399,7 +401,10 @@ def _step_parts(robot, opts, params, state, theta, tau, y=None, dt=None):
     return new, est, up.covariance, step.jacobian.accel_jacobian
 
 
-def _step(robot, opts, params, state, theta, tau, y=None, dt=None):
+def step_with_covariance(robot, opts, params, state, theta, tau, y=None, dt=None):
+    """One filter step (:func:`filter_step` on validated inputs), ``(state, estimate,
+    covariance)``: the covariance after the update, which a smoother or a benchmark needs.
+    ``dt``: this row's interval to the next (``None``: ``params.dt``)."""
     return _step_parts(robot, opts, params, state, theta, tau, y, dt)[:3]
 
 
@@ -441,11 +446,12 @@ def filter_step(
             raise ValueError("sensors: not yet fused on a rigid platform")
         return _rigid().rigid_filter_step(robot, opts, params, state, theta, tau, dt)
     dtype = params.R.dtype
-    theta = _readings(robot, opts, jnp.asarray(theta, dtype))
+    theta = encoder_readings(robot, opts, jnp.asarray(theta, dtype))
     y = stack_readings(robot, opts, sensors, dtype)
     state = _with_torque(robot, opts, state)
     dt = None if dt is None else jnp.asarray(dt, dtype)
-    return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype), y, dt)[:2]
+    tau = jnp.asarray(tau, dtype)
+    return step_with_covariance(robot, opts, params, state, theta, tau, y, dt)[:2]
 
 
 def filter_run(
@@ -487,11 +493,11 @@ def filter_run(
         return run(robot, opts, params, state, thetas, taus, checkpoint=checkpoint,
                    covariances=covariances, dts=dts)  # fmt: skip
     thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
-    dts = _intervals(dts, thetas, params)
+    dts = row_intervals(dts, thetas, params)
 
     def body(carry, xs):
         inputs, dt = xs
-        state, est, cov = _step(robot, opts, params, carry, *inputs, dt=dt)
+        state, est, cov = step_with_covariance(robot, opts, params, carry, *inputs, dt=dt)
         # One row per step (one write into the stacked outputs, not five), split after.
         row = _pack(est)
         return state, (row, cov) if covariances else (row,)
@@ -504,17 +510,18 @@ def filter_run(
 
 def _run_inputs(robot, opts, params, state, thetas, taus, sensors):
     # The scanned inputs of a run: (thetas, taus) and the stacked readings of opts.sensors.
-    _check_params(robot, opts, params)
+    check_params(robot, opts, params)
     dtype = params.R.dtype
-    thetas = _readings(robot, opts, jnp.asarray(thetas, dtype))
+    thetas = encoder_readings(robot, opts, jnp.asarray(thetas, dtype))
     taus = jnp.asarray(taus, dtype)
     y = stack_readings(robot, opts, sensors, dtype, batch=thetas.shape[:1])
     inputs = (thetas, taus) if y is None else (thetas, taus, y)
     return thetas, taus, inputs, _with_torque(robot, opts, state)
 
 
-def _intervals(dts, thetas, params):
-    # The per-row intervals of a run, (T,) in the filter's dtype; None stays None.
+def row_intervals(dts, thetas, params):
+    """The per-row intervals of a run, ``(T,)`` in the filter's dtype (``None`` stays ``None``);
+    ValueError unless one interval per sample of ``thetas``."""
     if dts is None:
         return None
     dts = jnp.asarray(dts, params.R.dtype)
@@ -557,8 +564,8 @@ def _unpack(rows: Array, nx: int, n: int) -> Estimate:
     return Estimate(mean, variance, nis, tensions, ll, used)
 
 
-class _Linearisation(NamedTuple):
-    """Per step ``k`` of a forward pass, what a smoother needs (private; see
+class Linearisation(NamedTuple):
+    """Per step ``k`` of a forward pass, what a smoother needs (see
     :mod:`jaxcdpr.smoothing`).
 
     Attributes:
@@ -577,18 +584,18 @@ class _Linearisation(NamedTuple):
     accel_jacobian: Array
 
 
-def _forward_pass(robot, opts, params, state, thetas, taus, *, sensors=None, checkpoint=False,
+def forward_pass(robot, opts, params, state, thetas, taus, *, sensors=None, checkpoint=False,
                   dts=None):  # fmt: skip
-    """:func:`filter_run` (the same ``_step``) that also returns the :class:`_Linearisation`
-    of every step: ``(state, run, linearisation)``. ``thetas``, ``sensors``, ``dts`` as
-    :func:`filter_run`."""
+    """:func:`filter_run` (the same :func:`step_with_covariance`) that also returns the
+    :class:`Linearisation` of every step: ``(state, run, linearisation)``. ``thetas``,
+    ``sensors``, ``dts`` as :func:`filter_run`."""
     thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
-    dts = _intervals(dts, thetas, params)
+    dts = row_intervals(dts, thetas, params)
 
     def body(carry, xs):
         inputs, dt = xs
         state, est, cov, accel_jac = _step_parts(robot, opts, params, carry, *inputs, dt=dt)
-        lin = _Linearisation(est.mean, cov, state.mean, state.covariance, accel_jac)
+        lin = Linearisation(est.mean, cov, state.mean, state.covariance, accel_jac)
         return state, (est, lin)
 
     body = jax.checkpoint(body) if checkpoint else body
@@ -622,7 +629,7 @@ class Estimator:
         self._ns = sum(sizes[name] for name in opts.sensors)
 
         def step(state, theta, tau, *y, dt=None):
-            state, est = _step(robot, opts, params, state, theta, tau, *y, dt=dt)[:2]
+            state, est = step_with_covariance(robot, opts, params, state, theta, tau, *y, dt=dt)[:2]
             return state, _pack(est)
 
         self._step = jax.jit(step)

@@ -220,7 +220,9 @@ def _put(robot: Robot, kind: str, z: Array) -> Robot:
     return dataclasses.replace(robot, exit_points=moved, l0=robot.l0 - old + new)
 
 
-def _values(robot: Robot, what: tuple[str, ...]) -> Array:
+def parameter_values(robot: Robot, what: tuple[str, ...]) -> Array:
+    """The fitted parameters ``what`` of ``robot`` concatenated, natural units (the vector ``z``
+    of :func:`total_loss`)."""
     return jnp.concatenate([_get(robot, kind) for kind in what])
 
 
@@ -280,7 +282,7 @@ def _transform(robot: Robot, what, z0: Array, scale: np.ndarray) -> _Transform:
     return _Transform(jnp.asarray(kind), z0, jnp.asarray(scale, z0.dtype))
 
 
-class _Spec(NamedTuple):
+class FitSpec(NamedTuple):
     """What changes the program (static, hashable): the parameters fitted, the loss, the
     observer, whether the start is re-located for each candidate robot."""
 
@@ -290,7 +292,7 @@ class _Spec(NamedTuple):
     relocate: bool
 
 
-class _Data(NamedTuple):
+class FitData(NamedTuple):
     """The training rows and what the loss needs (a pytree of arrays).
 
     Attributes: ``thetas (T, ne)``, ``taus (T, n)``, ``theta_first (ne,)`` the first complete
@@ -307,14 +309,14 @@ class _Data(NamedTuple):
     units: Array
 
 
-def _start(spec: _Spec, model: Robot, data: _Data) -> Array:
+def _start(spec: FitSpec, model: Robot, data: FitData) -> Array:
     if not spec.relocate:
         return data.p_located
     return forward_kinematics(model, data.theta_first, data.p_located, iterations=_FK_STEPS,
                               encoders=spec.opts.encoders)  # fmt: skip
 
 
-def _total(z: Array, spec: _Spec, robot: Robot, params, data: _Data) -> Array:
+def total_loss(z: Array, spec: FitSpec, robot: Robot, params, data: FitData) -> Array:
     """The total train loss at parameters ``z`` (natural units): the NLL of the innovations,
     or the sum of squares of the normalised position and velocity errors."""
     model = _with_values(robot, spec.what, z)
@@ -330,11 +332,11 @@ def _total(z: Array, spec: _Spec, robot: Robot, params, data: _Data) -> Array:
 
 
 @functools.partial(jax.jit, static_argnums=1)
-def _curvature(z: Array, spec: _Spec, robot: Robot, params, data: _Data):
-    """``(value, gradient, Hessian)`` of :func:`_total` at ``z`` (forward over reverse)."""
+def _curvature(z: Array, spec: FitSpec, robot: Robot, params, data: FitData):
+    """``(value, gradient, Hessian)`` of :func:`total_loss` at ``z`` (forward over reverse)."""
 
     def grad_and_aux(z):
-        value, grad = jax.value_and_grad(_total)(z, spec, robot, params, data)
+        value, grad = jax.value_and_grad(total_loss)(z, spec, robot, params, data)
         return grad, (value, grad)
 
     hessian, (value, grad) = jax.jacfwd(grad_and_aux, has_aux=True)(z)
@@ -344,7 +346,7 @@ def _curvature(z: Array, spec: _Spec, robot: Robot, params, data: _Data):
 def _objective(w, spec, robot, params, data, tr, u_start, whiten, info):
     """The loss the optimizer sees: the total in units of information (over ``info``), at
     ``u = u_start + whiten @ w``."""
-    return _total(tr.to_natural(u_start + whiten @ w), spec, robot, params, data) / info
+    return total_loss(tr.to_natural(u_start + whiten @ w), spec, robot, params, data) / info
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
@@ -534,7 +536,7 @@ def identify(
         if len(reference) != 2 or any(a.shape != (rows, robot.d) for a in reference):
             raise ValueError(f"truth: expected (p, v), each ({rows}, {robot.d})")
     opts = ObserverOptions(formulation="penalty", encoders=enc)
-    spec = _Spec(what, loss, opts, p_start is None)
+    spec = FitSpec(what, loss, opts, p_start is None)
     params = default_params(robot, opts, dt) if params is None else params
     if p_start is None:
         log = Log(np.arange(rows) * float(dt), thetas, taus, enc, float(dt), 2)
@@ -545,7 +547,7 @@ def identify(
     first = int(complete[0]) if complete.size else 0
     units = jnp.asarray(loss_scales(robot, params.dt), dtype)
     thetas_j, taus_j = jnp.asarray(thetas, dtype), jnp.asarray(taus, dtype)
-    data = _Data(thetas_j[:split], taus_j[:split], jnp.asarray(thetas[first], dtype), p_located,
+    data = FitData(thetas_j[:split], taus_j[:split], jnp.asarray(thetas[first], dtype), p_located,
                  reference[0][:split], reference[1][:split], units)  # fmt: skip
     before, run0 = _split_metrics(spec, robot, params, _start(spec, robot, data), thetas_j,
                                   taus_j, reference, split)  # fmt: skip
@@ -559,7 +561,7 @@ def identify(
     speed_scale = np.maximum(np.sqrt(np.mean(omega**2, axis=0)), np.asarray(robot.friction_speed))
     names = parameter_names(robot, what)
     scales = _scales(robot, what, torque_scale, speed_scale)
-    z_before = _values(robot, what)
+    z_before = parameter_values(robot, what)
     tr = _transform(robot, what, z_before, scales)
     count = split * 2 * robot.d  # normalised errors in the sum of squares
 

@@ -205,9 +205,9 @@ def inertial_step(robot: Robot, opts: ObserverOptions, params: ObserverParams, s
     from jaxcdpr.filtering import (
         Estimate,
         FilterState,
-        _encoder_update,
-        _update_plan,
+        encoder_update,
         process_noise,
+        update_plan,
     )
     from jaxcdpr.measurements import sensor_slices
 
@@ -227,8 +227,8 @@ def inertial_step(robot: Robot, opts: ObserverOptions, params: ObserverParams, s
     bias = tuple(range(2 * k, 2 * k + d))
     start = update_selection(state.mean, state.covariance, rest, bias, params.R_acceleration)
     prior = state._replace(mean=start.mean, covariance=start.covariance)
-    up, theta, rejected = _encoder_update(robot, opts, params, prior, theta, y)
-    if "position" in opts.sensors and not _update_plan(robot, opts)[0]:
+    up, theta, rejected = encoder_update(robot, opts, params, prior, theta, y)
+    if "position" in opts.sensors and not update_plan(robot, opts)[0]:
         # the tracker did not join the encoders' update (too many rows): one of its own
         track = update_selection(up.mean, up.covariance, y[slices["position"]],
                                  tuple(range(k, k + d)), params.R_position)  # fmt: skip

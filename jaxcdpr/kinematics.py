@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from jaxcdpr._linalg import spd_solve
+from jaxcdpr.linalg import spd_solve
 from jaxcdpr.robot import Robot
 
 __all__ = [
@@ -147,7 +147,7 @@ def forward_kinematics_solve(
     Minimises ``sum_i (||p - a_i|| - (l0_i + r_i theta_i))^2`` with a fixed number of damped
     Gauss-Newton steps, so it is jit- and vmap-safe and works for any ``n >= d`` (least squares
     when the angles are inconsistent, e.g. quantized). The ``d x d`` normal equations are solved
-    by :func:`jaxcdpr._linalg.spd_solve` (unrolled Cholesky, no LAPACK kernel). Suspended
+    by :func:`jaxcdpr.linalg.spd_solve` (unrolled Cholesky, no LAPACK kernel). Suspended
     robots have a mirror solution above the exit points: start below them (the default start
     is ``robot.home``). The returned residual tells whether the angles were located: compare
     it with the encoder resolution ``r_i Delta_i``.

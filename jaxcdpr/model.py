@@ -23,7 +23,7 @@ from jax import Array
 from jaxcdpr.ekf import EulerJacobian
 from jaxcdpr.formulations import cable_tensions, join_state
 from jaxcdpr.kinematics import inverse_kinematics
-from jaxcdpr.options import ObserverOptions, ObserverParams, _part_size, augmentation_parts
+from jaxcdpr.options import ObserverOptions, ObserverParams, augmentation_parts, part_size
 from jaxcdpr.robot import Robot
 
 __all__ = [
@@ -62,7 +62,7 @@ def augmented_model(robot: Robot, augment: str, a: Array, tau: Array) -> tuple[R
     """
     start = 0
     for part in augmentation_parts(augment):
-        size = _part_size(robot, part)
+        size = part_size(robot, part)
         e = a[..., start : start + size]
         start += size
         if part == "payload":

@@ -18,7 +18,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jaxcdpr._linalg import spd_solve
 from jaxcdpr.encoders import encoder_quantum, quantization_variance
 from jaxcdpr.formulations import (
     PENALTY,
@@ -29,6 +28,7 @@ from jaxcdpr.formulations import (
     PenaltyParams,
 )
 from jaxcdpr.kinematics import unit_vectors
+from jaxcdpr.linalg import spd_solve
 from jaxcdpr.robot import Robot, SensorNoise
 
 __all__ = [
@@ -282,7 +282,8 @@ def augmentation_parts(augment: str) -> tuple[str, ...]:
     return tuple(p for p in known if p in parts)
 
 
-def _part_size(robot: Robot, part: str) -> int:
+def part_size(robot: Robot, part: str) -> int:
+    """The number of state components of augmentation ``part`` on ``robot``."""
     sizes = {"payload": 1, "force": robot.d, "torque-bias": robot.n, "friction": 2 * robot.n,
              "cable-length": robot.n}  # fmt: skip
     return sizes[part]
@@ -292,7 +293,7 @@ def augmentation_size(robot: Robot, augment: str) -> int:
     """Extra state entries: 1 for ``"payload"`` (kg), ``d`` for ``"force"`` (N), ``n`` for
     ``"torque-bias"`` (N m), ``2 n`` for ``"friction"``, ``n`` for ``"cable-length"`` (m),
     summed over the parts."""
-    return sum(_part_size(robot, p) for p in augmentation_parts(augment))
+    return sum(part_size(robot, p) for p in augmentation_parts(augment))
 
 
 def augmentation_names(robot: Robot, augment: str) -> tuple[str, ...]:
@@ -574,7 +575,7 @@ def _sensor_variances(robot, opts, noise, dtype) -> dict[str, Array]:
     return out
 
 
-def _check_params(robot: Robot, opts: ObserverOptions, params: ObserverParams) -> None:
+def check_params(robot: Robot, opts: ObserverOptions, params: ObserverParams) -> None:
     """Static shape checks of ``params`` against the robot and options (raise ValueError)."""
     nx, ne = state_size(robot, opts), len(opts.encoder_indices(robot))
     for key, value, shape in (("Q", params.Q, (nx, nx)), ("R", params.R, (ne, ne)),

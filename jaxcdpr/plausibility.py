@@ -77,9 +77,9 @@ def fk_position(robot: Robot, theta, encoders, iterations: int = 30):
     if robot.rigid:  # the cables end at the attachments (static)
         import jax.numpy as jnp
 
-        from jaxcdpr.estimation import _locate
+        from jaxcdpr.estimation import locate_pose
 
-        pose, res = _locate(robot, jnp.asarray(theta, robot.home.dtype), iterations=iterations,
+        pose, res = locate_pose(robot, jnp.asarray(theta, robot.home.dtype), iterations=iterations,
                             encoders=tuple(int(i) for i in encoders))  # fmt: skip
         return np.asarray(pose), float(res)
     idx = np.asarray(encoders, dtype=int)

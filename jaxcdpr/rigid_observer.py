@@ -62,19 +62,19 @@ from jax import Array
 
 from jaxcdpr import platforms as pf
 from jaxcdpr import rotations as rot
-from jaxcdpr._linalg import small_matmul as _matmul
 from jaxcdpr.ekf import symmetrize, update_selection
 from jaxcdpr.encoders import encoder_quantum, quantization_variance
 from jaxcdpr.filtering import (
     Estimate,
     FilterRun,
     FilterState,
-    _intervals,
-    _readings,
+    encoder_readings,
     process_noise,
+    row_intervals,
 )
 from jaxcdpr.formulations import BaumgarteParams, PenaltyParams, cable_tensions
 from jaxcdpr.formulations.rigid import rigid_integrate_coordinates
+from jaxcdpr.linalg import small_matmul as _matmul
 from jaxcdpr.options import (
     ANGLE_RATIO,
     MOTOR_RATIO,
@@ -418,7 +418,7 @@ def rigid_filter_step(
       on the tangent space.
     """
     dtype = params.R.dtype
-    theta = _readings(robot, opts, jnp.asarray(theta, dtype))
+    theta = encoder_readings(robot, opts, jnp.asarray(theta, dtype))
     dt = None if dt is None else jnp.asarray(dt, dtype)
     return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype), dt)[:2]
 
@@ -449,9 +449,9 @@ def rigid_filter_run(
     """
     _check(robot, opts, params)
     dtype = params.R.dtype
-    thetas = _readings(robot, opts, jnp.asarray(thetas, dtype))
+    thetas = encoder_readings(robot, opts, jnp.asarray(thetas, dtype))
     taus = jnp.asarray(taus, dtype)
-    dts = _intervals(dts, thetas, params)
+    dts = row_intervals(dts, thetas, params)
 
     def body(carry, inputs):
         new, est, cov = _step(robot, opts, params, carry, *inputs)

@@ -592,7 +592,7 @@ _SENSOR_KEYS = {
 #: Which platforms a rigid platform's sensor key belongs to: spatial (3) or planar (2) ones.
 _PLATFORM_SENSOR_KEYS = {"orientation_sd": (3,), "angle_sd": (2,), "gyro_sd": (2, 3)}
 #: Robots shipped in ``jaxcdpr/robots/``, loadable by name with :func:`load_robot`.
-_SHIPPED = {
+SHIPPED_ROBOTS = {
     "paper": "paper_cspr.toml",
     "paper_cspr": "paper_cspr.toml",
     "planar_3cable": "planar_3cable.toml",
@@ -934,16 +934,16 @@ def sensor_noise_from_dict(data: dict, source: str = "<dict>") -> SensorNoise:
 
 def _read_robot_file(path) -> tuple[dict, str]:
     """The parsed TOML of a robot file or shipped robot, and the name used in messages."""
-    if isinstance(path, str) and path in _SHIPPED:
-        resource = importlib.resources.files("jaxcdpr.robots") / _SHIPPED[path]
-        source, read = _SHIPPED[path], resource.read_bytes
+    if isinstance(path, str) and path in SHIPPED_ROBOTS:
+        resource = importlib.resources.files("jaxcdpr.robots") / SHIPPED_ROBOTS[path]
+        source, read = SHIPPED_ROBOTS[path], resource.read_bytes
     else:
         source = os.fspath(path)
         read = pathlib.Path(path).read_bytes
         if not os.path.isfile(path):
             raise RobotFileError(
                 f"{source}: no such robot file (expected a TOML file, or "
-                f"one of the shipped names {', '.join(_SHIPPED)})",
+                f"one of the shipped names {', '.join(SHIPPED_ROBOTS)})",
                 source,
             )
     try:

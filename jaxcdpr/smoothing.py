@@ -42,9 +42,9 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jax import Array
 
-from jaxcdpr._linalg import small_matmul, small_matvec
 from jaxcdpr.ekf import EulerJacobian, symmetrize
-from jaxcdpr.filtering import FilterRun, FilterState, _forward_pass, _Linearisation
+from jaxcdpr.filtering import FilterRun, FilterState, Linearisation, forward_pass
+from jaxcdpr.linalg import small_matmul, small_matvec
 from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.model import transition
 from jaxcdpr.options import ObserverOptions, ObserverParams
@@ -224,10 +224,11 @@ def fixed_lag_backward(
     return means, jnp.diagonal(covs, axis1=-2, axis2=-1)
 
 
-def _dense_jacobians(lin: _Linearisation, dt, dts=None) -> EulerJacobian | Array:
-    # the structured form (stacked): F P is then P + dt [[A P], [P_v], [0]], never dense; with
-    # per-row intervals dts (T,) each F_k has its own step; an inertial observer's
-    # (jaxcdpr.inertial) are dense (T, nx, nx) already
+def dense_jacobians(lin: Linearisation, dt, dts=None) -> EulerJacobian | Array:
+    """The transition Jacobians of a forward pass's :class:`~jaxcdpr.filtering.Linearisation`, as
+    a smoother multiplies them: stacked :class:`~jaxcdpr.ekf.EulerJacobian` (structured, never
+    dense; with per-row intervals ``dts (T,)`` each its own step), or the dense ``(T, nx, nx)``
+    of an inertial observer (:mod:`jaxcdpr.inertial`)."""
     a = lin.accel_jacobian
     if a.shape[-2] == a.shape[-1]:
         return a
@@ -236,7 +237,9 @@ def _dense_jacobians(lin: _Linearisation, dt, dts=None) -> EulerJacobian | Array
     return EulerJacobian(a, dt)
 
 
-def _tensions(robot, opts, params, means, taus):
+def smoothed_tensions(robot, opts, params, means, taus):
+    """The cable tensions ``(T, m)`` at the smoothed ``means`` under ``taus``; an inertial
+    observer's from the differences of the smoothed velocities."""
     if opts.motion == "inertial":  # the acceleration: differences of the smoothed velocities
         from jaxcdpr.inertial import inertial_tensions
 
@@ -286,9 +289,9 @@ def smoother_run(
       :class:`SmootherRun`.
     """
     taus = jnp.asarray(taus, params.R.dtype)
-    _, run, lin = _forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
+    _, run, lin = forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
                                 dts=dts)  # fmt: skip
-    F = _dense_jacobians(lin, params.dt, dts)
+    F = dense_jacobians(lin, params.dt, dts)
     moments = (lin.filtered_mean, lin.filtered_cov, lin.predicted_mean, lin.predicted_cov, F)
     full = None
     if lag is None:
@@ -301,5 +304,5 @@ def smoother_run(
         if covariances or terminal is not None:
             raise ValueError("smoother_run: covariances and terminal are for lag=None only")
         means, variances = fixed_lag_backward(*moments, lag)
-    tensions = _tensions(robot, opts, params, means, taus)
+    tensions = smoothed_tensions(robot, opts, params, means, taus)
     return SmootherRun(means, variances, tensions, run, full)

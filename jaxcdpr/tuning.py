@@ -250,7 +250,7 @@ class TuneResult(NamedTuple):
     history: ObserverParams
 
 
-def _labels(opts: ObserverOptions, u: Unconstrained, trainable: Sequence[str] | None):
+def trainable_labels(opts: ObserverOptions, u: Unconstrained, trainable: Sequence[str] | None):
     """``"tune"`` or ``"freeze"`` per leaf of ``u`` (an optax ``multi_transform`` labelling)."""
     fields = type(u.formulation)._fields
     present = [key for key in SENSOR_TRAINABLE if getattr(u, "log_" + key.lower()) is not None]
@@ -313,7 +313,7 @@ def tune(
     u = to_unconstrained(params)
     inner = optax.adam(learning_rate) if optimizer is None else optimizer
     opt = optax.multi_transform(
-        {"tune": inner, "freeze": optax.set_to_zero()}, _labels(opts, u, trainable)
+        {"tune": inner, "freeze": optax.set_to_zero()}, trainable_labels(opts, u, trainable)
     )
     objective = rms_loss if loss == "rms" else nll_loss
 

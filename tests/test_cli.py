@@ -16,7 +16,7 @@ import pytest
 import jaxcdpr.cli as cli
 from jaxcdpr.cli import main
 from jaxcdpr.logs import LogFileError, iter_log, read_log
-from jaxcdpr.robot import _SHIPPED, load_robot
+from jaxcdpr.robot import SHIPPED_ROBOTS, load_robot
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -105,7 +105,7 @@ def test_every_option_has_help_and_shows_its_default():
 
 def test_robot_help_names_every_shipped_robot():
     _, subs = _subparsers()
-    for name in _SHIPPED:
+    for name in SHIPPED_ROBOTS:
         assert name in cli.ROBOT_HELP
     for sub in subs.values():
         for action in sub._actions:

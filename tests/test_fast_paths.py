@@ -1,7 +1,7 @@
 """The fast path equals independent references (no timings here: see benchmarks/run.py).
 
 ``filter_run`` has one path: the analytic linearisation of the formulation, the structured
-``F = I + dt [[A], [I, 0]]``, the selection update and :mod:`jaxcdpr._linalg`'s small kernels.
+``F = I + dt [[A], [I, 0]]``, the selection update and :mod:`jaxcdpr.linalg`'s small kernels.
 Each piece is checked against code that shares none of it:
 
 (a) whole runs against the generic :func:`jaxcdpr.ekf.extended_kalman_filter` with
@@ -25,8 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcdpr._linalg import UNROLL_SOLVE, small_matmul, small_matvec, spd_inverse, spd_solve
-from jaxcdpr.ekf import EulerJacobian, _predict_covariance, extended_kalman_filter
+from jaxcdpr.ekf import EulerJacobian, extended_kalman_filter, predict_covariance
 from jaxcdpr.filtering import filter_init, filter_run
 from jaxcdpr.formulations import (
     PENALTY,
@@ -38,6 +37,7 @@ from jaxcdpr.formulations import (
     join_state,
 )
 from jaxcdpr.kinematics import lift
+from jaxcdpr.linalg import UNROLL_SOLVE, small_matmul, small_matvec, spd_inverse, spd_solve
 from jaxcdpr.model import augmented_model, rest_state, split_estimate, transition
 from jaxcdpr.options import ObserverOptions, augmentation_size, default_params, options_for
 from jaxcdpr.robot import PAPER_START, load_robot
@@ -452,7 +452,7 @@ def test_euler_jacobian_covariance_predict_equals_dense():
     ref = dense @ cov @ dense.T + Q
     np.testing.assert_allclose(dense[:k, :k], np.eye(k) + 1e-3 * a[:, :k])
     np.testing.assert_allclose(dense[k:], np.hstack([1e-3 * np.eye(k), np.eye(k)]))
-    out = _predict_covariance(F, cov, Q)
+    out = predict_covariance(F, cov, Q)
     np.testing.assert_allclose(out, ref, rtol=0, atol=1e-12 * np.max(np.abs(ref)))
     np.testing.assert_array_equal(out, out.T)
 

@@ -136,12 +136,12 @@ def test_loss_gradient_matches_central_differences(logs, loss):
     what = ("friction", "mass", "radius")
     opts = ObserverOptions(encoders=(0, 1, 2, 3))
     params = default_params(robot, opts, DT)
-    spec = identify_module._Spec(what, loss, opts, True)
+    spec = identify_module.FitSpec(what, loss, opts, True)
     units = jnp.asarray(cd.tuning.loss_scales(robot, DT))
-    data = identify_module._Data(run.theta_measured, run.tau, run.theta_measured[0],
+    data = identify_module.FitData(run.theta_measured, run.tau, run.theta_measured[0],
                                  run.q[0, :3], run.q[:, :3], run.qd[:, :3], units)  # fmt: skip
-    z = identify_module._values(true, what)
-    total = jax.jit(lambda z: identify_module._total(z, spec, robot, params, data))
+    z = identify_module.parameter_values(true, what)
+    total = jax.jit(lambda z: identify_module.total_loss(z, spec, robot, params, data))
     grad = np.asarray(jax.grad(total)(z))
     steps = np.concatenate([np.full(4, 1e-5), np.full(4, 1e-6), [1e-5], np.full(4, 1e-8)])
     fd = [(total(z.at[i].add(h)) - total(z.at[i].add(-h))) / (2 * h) for i, h in enumerate(steps)]

@@ -444,7 +444,7 @@ def test_options_and_params_validate_the_sensors(paper_robot):
 
 
 def test_tuning_sees_the_sensor_noise_leaves(paper_robot):
-    from jaxcdpr.tuning import _labels, from_unconstrained, to_unconstrained
+    from jaxcdpr.tuning import from_unconstrained, to_unconstrained, trainable_labels
 
     opts = cd.ObserverOptions(sensors=("tension", "position"))
     params = cd.default_params(paper_robot, opts, DT, sensor_noise=NOISE)
@@ -455,8 +455,8 @@ def test_tuning_sees_the_sensor_noise_leaves(paper_robot):
     back = from_unconstrained(u._replace(log_r_tension=u.log_r_tension + 1.0), params)
     np.testing.assert_allclose(back.R_tension, np.e * params.R_tension, rtol=1e-12)
     np.testing.assert_allclose(back.R_position, params.R_position, rtol=1e-12)
-    labels = _labels(opts, u, ("Q", "R_tension"))
+    labels = trainable_labels(opts, u, ("Q", "R_tension"))
     assert (labels.log_q, labels.log_r, labels.log_r_tension) == ("tune", "freeze", "tune")
     assert labels.log_r_position == "freeze" and labels.log_r_acceleration is None
     with pytest.raises(ValueError, match="R_acceleration"):
-        _labels(opts, u, ("R_acceleration",))
+        trainable_labels(opts, u, ("R_acceleration",))

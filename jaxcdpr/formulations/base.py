@@ -24,10 +24,10 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from jaxcdpr._linalg import small_matmul as _outer_sum
-from jaxcdpr._linalg import spd_inverse
 from jaxcdpr.formulations import rigid
 from jaxcdpr.kinematics import cable_lengths, split_coordinates
+from jaxcdpr.linalg import small_matmul as _outer_sum
+from jaxcdpr.linalg import spd_inverse
 from jaxcdpr.robot import Robot, free_acceleration, winch_friction, winch_friction_slope
 
 __all__ = [
@@ -165,7 +165,7 @@ def multiplier_accel_and_jacobian(
     ``J = [2 V, -2 diag(r w)]`` (``V`` the cable vectors ``p - a_i``, ``w`` the winch lengths)
     is never formed: every product with it is a ``d``-term sum and a diagonal scaling, and
     ``A^-1`` comes once from a Cholesky factor of the ``n x n`` matrix ``A``
-    (:func:`jaxcdpr._linalg.spd_inverse`).
+    (:func:`jaxcdpr.linalg.spd_inverse`).
 
     Args:
       q, qd: ``(d + n,)`` coordinates ``[p; theta]`` (m, rad) and their rates.

@@ -22,13 +22,13 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import Array
 
-from jaxcdpr._linalg import spd_solve
 from jaxcdpr.formulations import rigid
 from jaxcdpr.formulations.base import (
     BaumgarteParams,
     multiplier_accel_and_jacobian,
 )
 from jaxcdpr.kinematics import constraint_jacobian, constraint_velocity_term, constraints
+from jaxcdpr.linalg import spd_solve
 from jaxcdpr.robot import Robot, generalized_force, mass_diagonal
 
 __all__ = [

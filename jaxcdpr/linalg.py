@@ -1,4 +1,4 @@
-"""Small dense linear algebra for the filter's hot path (private; imports nothing of ours).
+"""Small dense linear algebra for the filter's hot path (imports nothing of ours).
 
 A filter step on a 14-state model is a few dozen products of matrices with a few dozen entries
 and two 4 x 4 inverses. On XLA:CPU every ``dot`` and every LAPACK call is its own kernel, with a

@@ -42,7 +42,7 @@ from jaxcdpr import rigid_observer as ro  # noqa: E402
 from jaxcdpr.encoders import encoder_quantize  # noqa: E402
 from jaxcdpr.formulations import cable_tensions, rigid_projection_accel  # noqa: E402
 from jaxcdpr.options import options_for  # noqa: E402
-from jaxcdpr.robot import load_robot  # noqa: E402
+from jaxcdpr.robot_files import load_robot  # noqa: E402
 
 
 def _true_tensions(robot, poses, twists, taus):

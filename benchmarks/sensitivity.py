@@ -59,7 +59,7 @@ def bands(rms: np.ndarray) -> dict:
 
 def resolution_main(args, out: Path) -> None:
     """``--robot``: the encoder-resolution x sample-time grid of any robot (see the docstring)."""
-    from jaxcdpr.robot import load_robot
+    from jaxcdpr.robot_files import load_robot
     from jaxcdpr.studies import resolution_study
 
     robot = load_robot(args.robot)

@@ -5,7 +5,7 @@ writes ``benchmarks/out/sensors.json``.
 
 Every log is simulated here (the projection model as the "real system", SPEC section 2) and
 held out: nothing is tuned on it, every observer is EKF-P with ``default_params`` (the sensors'
-noise from the :class:`~jaxcdpr.robot.SensorNoise` below). The readings follow SPEC section 3:
+noise from the :class:`~jaxcdpr.robot_files.SensorNoise` below). The readings follow SPEC section 3:
 load cells and accelerometer at ``t_k`` under ``tau_{k-1}`` (``tau_0`` on the first row), every
 sample; the tracker at 100 Hz (NaN on the other rows); seeded Gaussian noise (seed 1).
 
@@ -50,7 +50,8 @@ from jaxcdpr.model import rest_state, split_estimate
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.options import AUGMENTATIONS, ObserverOptions, default_params
 from jaxcdpr.paper import VALIDATION_END
-from jaxcdpr.robot import PAPER_START, SensorNoise, paper_robot
+from jaxcdpr.robot import PAPER_START, paper_robot
+from jaxcdpr.robot_files import SensorNoise
 from jaxcdpr.simulation import simulate
 from jaxcdpr.smoothing import smoother_run
 from jaxcdpr.sweeps import perturb_geometry

@@ -35,7 +35,8 @@ from jaxcdpr.model import rest_state, transition
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.options import default_params, options_for
 from jaxcdpr.paper import VALIDATION_END
-from jaxcdpr.robot import PAPER_END, PAPER_START, load_robot, paper_robot
+from jaxcdpr.robot import PAPER_END, PAPER_START, paper_robot
+from jaxcdpr.robot_files import load_robot
 from jaxcdpr.robots import __path__ as _robots_path
 from jaxcdpr.simulation import simulate
 from jaxcdpr.smoothing import rts_backward, smoothed_tensions, smoother_run

@@ -20,11 +20,11 @@ _EXPORTS = {
     # the robot
     "Robot": "robot",
     "make_robot": "robot",
-    "load_robot": "robot",
+    "load_robot": "robot_files",
     "paper_robot": "robot",
-    "RobotFileError": "robot",
-    "SensorNoise": "robot",
-    "save_robot": "robot",
+    "RobotFileError": "robot_files",
+    "SensorNoise": "robot_files",
+    "save_robot": "robot_files",
     "PAPER_START": "robot",
     "PAPER_END": "robot",
     # its model

@@ -274,7 +274,7 @@ def _point(values, robot, flag: str):
 
 def _sweep(args) -> int:
     from jaxcdpr.metrics import coordinate_names
-    from jaxcdpr.robot import load_robot
+    from jaxcdpr.robot_files import load_robot
     from jaxcdpr.studies import sweep_study
 
     names = _observer_names(args.filter)
@@ -430,7 +430,7 @@ def _fit_errors(log_path: str):
 def _tune_log(args) -> int:
     """``tune --robot R.toml --log L.csv [--truth T.csv]``: tuning on a user's own log."""
     from jaxcdpr.metrics import coordinate_names
-    from jaxcdpr.robot import load_robot
+    from jaxcdpr.robot_files import load_robot
     from jaxcdpr.studies import log_tuning_study
     from jaxcdpr.tuning import save_params
 
@@ -486,7 +486,7 @@ def _identify(args) -> int:
     from jaxcdpr.identification import IDENTIFIABLE, identify
     from jaxcdpr.logs import read_log
     from jaxcdpr.metrics import coordinate_names
-    from jaxcdpr.robot import load_robot, load_sensor_noise, robot_to_toml
+    from jaxcdpr.robot_files import load_robot, load_sensor_noise, robot_to_toml
     from jaxcdpr.studies import read_truth
 
     what = [w.strip() for w in args.what.split(",") if w.strip()]
@@ -573,7 +573,7 @@ def _simulate(args) -> int:
 
     from jaxcdpr.logs import EstimateWriter, sensor_columns, write_log
     from jaxcdpr.motion import plan_motion
-    from jaxcdpr.robot import load_robot, load_sensor_noise
+    from jaxcdpr.robot_files import load_robot, load_sensor_noise
     from jaxcdpr.simulation import check_taut, measure_sensors, simulate
 
     robot = load_robot(args.robot)
@@ -810,8 +810,8 @@ def _estimate(args) -> int:
         estimate_log,
         extra_columns,
         log_sensors,
-        smooth_log,
     )
+    from jaxcdpr.log_smoothing import smooth_log
     from jaxcdpr.logs import EstimateWriter, iter_log, sensor_columns
     from jaxcdpr.options import (
         augmentation_names,
@@ -820,7 +820,7 @@ def _estimate(args) -> int:
         options_for,
     )
     from jaxcdpr.plausibility import check_log, require_winch_inertias
-    from jaxcdpr.robot import load_robot, load_sensor_noise
+    from jaxcdpr.robot_files import load_robot, load_sensor_noise
     from jaxcdpr.tuning import ParamsFileError, load_params
 
     robot = load_robot(args.robot)
@@ -1376,7 +1376,7 @@ def main(argv: list[str] | None = None) -> int:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     from jaxcdpr.logs import LogFileError
     from jaxcdpr.motion import MotionInfeasibleError
-    from jaxcdpr.robot import RobotFileError
+    from jaxcdpr.robot_files import RobotFileError
     from jaxcdpr.simulation import SlackCableError
     from jaxcdpr.tuning import ParamsFileError
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import itertools
 import math
 from collections.abc import Callable, Iterable
 from typing import NamedTuple
@@ -25,11 +24,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcdpr.encoders import encoder_quantum
-from jaxcdpr.filtering import READMIT_TIME, filter_init, filter_run, forward_pass
+from jaxcdpr.filtering import READMIT_TIME, filter_init, filter_run
+from jaxcdpr.hints import inconsistency_hint, remedy, residual_evidence
 from jaxcdpr.kinematics import forward_kinematics_solve
 from jaxcdpr.logs import LOG_SENSORS, EstimateWriter, Log
 from jaxcdpr.measurements import SensorReadings
-from jaxcdpr.model import rest_state, split_estimate
+from jaxcdpr.model import rest_state
 from jaxcdpr.options import (
     SENSORS,
     ObserverOptions,
@@ -38,7 +38,8 @@ from jaxcdpr.options import (
     default_params,
 )
 from jaxcdpr.platforms import pose_forward_kinematics, rest_pose
-from jaxcdpr.robot import Robot, SensorNoise
+from jaxcdpr.robot import Robot
+from jaxcdpr.robot_files import SensorNoise
 
 __all__ = [
     "EstimationDivergedError",
@@ -51,13 +52,11 @@ __all__ = [
     "start_state",
     "estimate_rows",
     "estimate_log",
-    "smooth_log",
     "windowed_nis",
     "WindowedNIS",
     "NIS_WINDOW",
     "NIS_FACTOR",
     "SLACK_THRESHOLD",
-    "remedy",
 ]
 
 #: Steps of the forward kinematics that locate the start (from ``robot.home``).
@@ -114,19 +113,21 @@ def log_sensors(log: Log, noise: SensorNoise | None) -> tuple[str, ...]:
     """The sensors a log carries columns of and ``noise`` (the robot file's ``[sensors]``)
     gives the noise of: what ``ObserverOptions.sensors`` fuses (canonical order)."""
     noise = SensorNoise() if noise is None else noise
-    return tuple(s for s in SENSORS
-                 if s in log.sensors and getattr(noise, LOG_SENSORS[s]) is not None)  # fmt: skip
+    return tuple(
+        s for s in SENSORS if s in log.sensors and getattr(noise, LOG_SENSORS[s]) is not None
+    )
 
 
-def _readings(opts: ObserverOptions, log: Log) -> SensorReadings | None:
+def log_readings(opts: ObserverOptions, log: Log) -> SensorReadings | None:
     # The chunk's readings of opts.sensors (a sensor the log lacks: missing throughout).
     if not opts.sensors:
         return None
-    return SensorReadings(**{s: jnp.asarray(log.sensors[s]) for s in opts.sensors
-                             if s in log.sensors})  # fmt: skip
+    return SensorReadings(
+        **{s: jnp.asarray(log.sensors[s]) for s in opts.sensors if s in log.sensors}
+    )
 
 
-def _sensor_counts(opts: ObserverOptions, log: Log) -> tuple[np.ndarray, set]:
+def sensor_counts(opts: ObserverOptions, log: Log) -> tuple[np.ndarray, set]:
     """Per row, the finite components of ``opts.sensors`` (the NIS's extra degrees of
     freedom); and the sensors with at least one sample in the chunk."""
     count, sampled = np.zeros(len(log.t)), set()
@@ -208,7 +209,7 @@ def windowed_nis(nis, observed, dof, window: int, factor: float = NIS_FACTOR) ->
     return WindowedNIS(mean, dofs / np.maximum(n_obs, 1), n_obs, full & (total > factor * dofs))
 
 
-class _Events:
+class EventTracker:
     """Runs of a condition over time, tracked across chunks; runs closer than ``gap`` merge.
 
     ``finish``: applied to each event when it closes (e.g. :func:`inconsistency_hint`, from
@@ -218,15 +219,26 @@ class _Events:
         self.kind, self.gap, self.fields, self.finish = kind, gap, fields, finish
         self.events, self.open = [], None
 
-    def feed(self, t: np.ndarray, flag: np.ndarray, value: np.ndarray, worst=np.min,
-             evidence: dict | None = None) -> None:  # fmt: skip
+    def feed(
+        self,
+        t: np.ndarray,
+        flag: np.ndarray,
+        value: np.ndarray,
+        worst=np.min,
+        evidence: dict | None = None,
+    ) -> None:
         for k in np.flatnonzero(flag):
             tk, vk = float(t[k]), float(value[k])
             if self.open is not None and tk - self.open["t_end"] > self.gap:
                 self._close_open()
             if self.open is None:
-                self.open = {"kind": self.kind, **self.fields, "t_start": tk, "t_end": tk,
-                             "value": vk}  # fmt: skip
+                self.open = {
+                    "kind": self.kind,
+                    **self.fields,
+                    "t_start": tk,
+                    "t_end": tk,
+                    "value": vk,
+                }
             else:
                 self.open["t_end"] = tk
                 self.open["value"] = float(worst([self.open["value"], vk]))
@@ -265,146 +277,10 @@ _STUCK = (
 )
 
 
-def _slack_events(robot: Robot, gap: float) -> list:
-    return [_Events("slack", gap, cable=i + 1, hint=_SLACK.format(i + 1)) for i in range(robot.n)]
-
-
-# --- Hints: what an inconsistency likely means, and the remedy the library has -------------
-#: A sensor sampled on only some rows (a tracker at 100 Hz in a 1 kHz log) carries an
-#: inconsistency when the mean NIS of its rows exceeds that of the other rows by more than
-#: this many per degree of freedom it adds (a consistent sensor adds 1 per degree of freedom,
-#: whatever the encoders' own NIS: the difference of the two means removes theirs).
-HINT_SHARE = 2.0
-#: A persistent pattern in a sensor's residuals (reading minus estimate, in standard deviations
-#: of its noise, averaged over the event): a mean above this is an offset, not noise.
-HINT_OFFSET = 0.5
-
-REMEDY = {
-    "position": (
-        "the position tracker disagrees with where the encoders and the robot file's "
-        "geometry put the end-effector ({evidence}): likely a calibration error of "
-        "the exit points or cable lengths; estimate it with --estimate cable-length, "
-        "or fit the geometry with `jaxcdpr identify --what exit-points`"
-    ),
-    "tension": (
-        "the load cells disagree with the tensions the model predicts under the "
-        "logged torques ({evidence}): likely a torque error (an offset, or winch "
-        "friction the robot file lacks); try --estimate torque-bias or --estimate "
-        "friction, or `jaxcdpr identify --what friction`"
-    ),
-    "acceleration": (
-        "the accelerometer disagrees with the model's acceleration ({evidence}): "
-        "likely a mass or external-force error (or the sensor's axes or units); "
-        "try --estimate payload or --estimate force, or `jaxcdpr identify --what "
-        "mass`"
-    ),
-    "encoders": (
-        "the encoders' residuals show {evidence}: the logged torques do not move "
-        "the model as the winches moved, likely a torque error ({which}); try "
-        "--estimate torque-bias or --estimate friction, or `jaxcdpr identify --what "
-        "friction`"
-    ),
-    "noise": (
-        "no pattern points to one cause ({evidence}): the innovations are larger than "
-        "the noise the observer assumes; tune Q and R on this log (`jaxcdpr tune "
-        "--robot ROBOT.toml --log LOG.csv --save P.json`, then --params P.json)"
-    ),
-}
-_SENSOR_DOF_NAME = {"position": "axis", "tension": "cable", "acceleration": "axis"}
-
-
-def _evidence(robot, opts, params, log, nis, means, tensions=None, previous=None) -> dict:
-    """Per row of a chunk, the numbers a hint is made of (summed over an event's rows):
-    ``nis`` and a count; per sensor of ``opts.sensors`` its rows (``n_<s>``) and their NIS;
-    the encoders' residuals ``theta - theta_est`` in standard deviations of ``R`` (their sum,
-    and their sum times the sign of the winch speed: friction follows it); with load cells and
-    ``tensions`` (the estimate's, row by row; ``previous``: the row before the chunk), their
-    residuals against the previous row's estimated tension (they read under its torques)."""
-    rows = len(log.t)
-    k = robot.num_coordinates
-    enc = list(opts.encoders)
-    ev = {"nis": nis, "one": np.ones(rows)}
-    for s in opts.sensors:
-        has = (np.any(np.isfinite(log.sensors[s]), axis=1) if s in log.sensors
-               else np.zeros(rows, bool))  # fmt: skip
-        ev[f"n_{s}"], ev[f"nis_{s}"] = has.astype(float), nis * has
-    sd = np.sqrt(np.diagonal(np.asarray(params.R)))
-    nv, ps = robot.num_velocities, robot.pose_size
-    r = (log.thetas - means[:, nv + ps : nv + k][:, enc]) / sd  # theta of [qd; q]
-    ok = np.isfinite(r)
-    r = np.where(ok, r, 0.0)
-    ev["enc_n"], ev["enc_r"] = ok.astype(float), r
-    ev["enc_rs"] = r * np.sign(means[:, robot.twist_size : nv][:, enc])  # thetad
-    if "tension" in opts.sensors and "tension" in log.sensors and tensions is not None:
-        before = tensions[:1] if previous is None else previous[None]
-        model = np.concatenate([before, tensions[:-1]])
-        e = (log.sensors["tension"] - model) / np.sqrt(np.diagonal(np.asarray(params.R_tension)))
-        ok = np.isfinite(e)
-        ev["lc_n"], ev["lc_e"] = ok.astype(float), np.where(ok, e, 0.0)
-    return ev
-
-
-def inconsistency_hint(event: dict, robot: Robot) -> dict:
-    """The likely cause of an ``"inconsistent"`` event and the library's remedy, from the
-    sums of :func:`_evidence` over its rows, as ``event["hint"]`` (and ``"suspect"``: the
-    sensor blamed, ``"encoders"`` or ``"noise"``). In order:
-
-    1. a sensor sampled on some of the rows whose rows' NIS exceed the others' by more than
-       :data:`HINT_SHARE` per degree of freedom (a tracker against a mis-calibrated
-       geometry);
-    2. load cells whose residual has a mean above :data:`HINT_OFFSET` standard deviations on
-       some cable (a torque error: an offset or friction);
-    3. encoders whose residual has such a mean, or such a mean once multiplied by the sign of
-       the winch speed (friction follows the speed's sign, an offset does not);
-    4. none of those: the noise levels (tuning).
-    """
-    sums = event.get("_sums")
-    if not sums:
-        return event
-    n_enc = max(1, len(np.atleast_1d(sums["enc_n"])))
-    best = None
-    for key in sums:
-        if not key.startswith("n_"):
-            continue
-        s = key[2:]
-        with_rows, rows = float(sums[key]), float(sums["one"])
-        if with_rows < 1 or rows - with_rows < 1:
-            continue
-        dof = robot.n if s == "tension" else robot.d
-        mean_with = float(sums[f"nis_{s}"]) / with_rows
-        mean_without = (float(sums["nis"]) - float(sums[f"nis_{s}"])) / (rows - with_rows)
-        share, base = (mean_with - mean_without) / dof, mean_without / n_enc
-        if share > HINT_SHARE and (best is None or share > best[1]):
-            best = (s, share, base)
-    if best is not None:
-        s, share, base = best
-        evidence = (f"its rows' NIS exceed the others' by {share:.3g} per "
-                    f"{_SENSOR_DOF_NAME[s]}, the encoders' {base:.3g} per encoder")  # fmt: skip
-        return {**event, "suspect": s, "hint": REMEDY[s].format(evidence=evidence)}
-    if "lc_n" in sums:
-        mean = np.asarray(sums["lc_e"]) / np.maximum(np.asarray(sums["lc_n"]), 1)
-        i = int(np.argmax(np.abs(mean)))
-        if abs(mean[i]) > HINT_OFFSET:
-            evidence = f"cable {i + 1} reads {mean[i]:+.3g} sd off the model on average"
-            return {**event, "suspect": "tension",
-                    "hint": REMEDY["tension"].format(evidence=evidence)}  # fmt: skip
-    count = np.maximum(np.asarray(sums["enc_n"]), 1)
-    offset = np.asarray(sums["enc_r"]) / count
-    signed = np.asarray(sums["enc_rs"]) / count
-    i, j = int(np.argmax(np.abs(offset))), int(np.argmax(np.abs(signed)))
-    if max(abs(offset[i]), abs(signed[j])) > HINT_OFFSET:
-        if abs(signed[j]) > abs(offset[i]):
-            evidence = (f"a pattern following the winch speed's sign ({signed[j]:+.3g} sd on "
-                        f"encoder {j + 1})")  # fmt: skip
-            which = "likely friction the robot file lacks"
-        else:
-            evidence = f"a persistent offset ({offset[i]:+.3g} sd on encoder {i + 1})"
-            which = "likely a torque offset"
-        return {**event, "suspect": "encoders",
-                "hint": REMEDY["encoders"].format(evidence=evidence, which=which)}  # fmt: skip
-    evidence = (f"no sensor's rows stand out, the encoders' mean residual at most "
-                f"{max(abs(offset[i]), abs(signed[j])):.2g} sd")  # fmt: skip
-    return {**event, "suspect": "noise", "hint": REMEDY["noise"].format(evidence=evidence)}
+def slack_events(robot: Robot, gap: float) -> list:
+    return [
+        EventTracker("slack", gap, cable=i + 1, hint=_SLACK.format(i + 1)) for i in range(robot.n)
+    ]
 
 
 # One XLA program per chunk, the filter, and nothing beside it. Two LAPACK kernels side by side
@@ -424,7 +300,7 @@ def inconsistency_hint(event: dict, robot: Robot) -> dict:
 # `filter_run` is compiled once per distinct chunk length (no padding): `iter_log` gives at most
 # two lengths, the full chunks and the last one.
 @functools.partial(jax.jit, static_argnames="opts")
-def _filter_chunk(robot, opts, params, state, thetas, taus, sensors, dts=None):
+def filter_chunk(robot, opts, params, state, thetas, taus, sensors, dts=None):
     # dts: each row's interval to the next (a real controller's jittered log), Log.intervals
     return filter_run(robot, opts, params, state, thetas, taus, sensors=sensors, dts=dts)
 
@@ -481,8 +357,9 @@ def locate_start(robot: Robot, log: Log) -> jnp.ndarray:
             "locate the robot to start the observer"
         )
     k = int(complete[0])
-    start, residual = locate_pose(robot, jnp.asarray(log.thetas[k]), iterations=START_ITERATIONS,
-                              encoders=tuple(log.encoders))  # fmt: skip
+    start, residual = locate_pose(
+        robot, jnp.asarray(log.thetas[k]), iterations=START_ITERATIONS, encoders=tuple(log.encoders)
+    )
     residual, limit = float(residual), start_tolerance(robot, log.encoders)
     if not residual <= limit:
         what = "platform pose" if robot.rigid else "end-effector position"
@@ -548,11 +425,12 @@ def estimate_log(
       StartNotLocatedError: the first complete reading fits no position (naming its line).
       EstimationDivergedError: at the first non-finite estimate, naming its time.
     """
-    slack = _slack_events(robot, merge_gap)
-    inconsistent = _Events("inconsistent", merge_gap,
-                           functools.partial(inconsistency_hint, robot=robot))  # fmt: skip
+    slack = slack_events(robot, merge_gap)
+    inconsistent = EventTracker(
+        "inconsistent", merge_gap, functools.partial(inconsistency_hint, robot=robot)
+    )
     last_tension = None  # the previous chunk's last estimated tensions (the hints' evidence)
-    faults = []  # per encoder read: (_Events rejected, _Events stuck)
+    faults = []  # per encoder read: (EventTracker rejected, EventTracker stuck)
     stuck_tail = None
     blind = 0  # consecutive rows whose readings were all rejected
     rows, nis_sum, nis_count, min_tension = 0, 0.0, 0, math.inf
@@ -572,20 +450,33 @@ def estimate_log(
             t_first = float(log.t[0])
             window = max(1, int(round(nis_window / dt)))
             nis_tail, obs_tail, dof_tail = np.zeros(0), np.zeros(0), np.zeros(0)
-            faults = [(_Events("rejected", merge_gap, encoder=i + 1, hint=_REJECTED.format(i + 1)),
-                       _Events("stuck", merge_gap, encoder=i + 1, hint=_STUCK.format(i + 1)))
-                      for i in enc]  # fmt: skip
+            faults = [
+                (
+                    EventTracker(
+                        "rejected", merge_gap, encoder=i + 1, hint=_REJECTED.format(i + 1)
+                    ),
+                    EventTracker("stuck", merge_gap, encoder=i + 1, hint=_STUCK.format(i + 1)),
+                )
+                for i in enc
+            ]
             stuck_rows = max(2, int(round(stuck_time / dt)))
             quantum = np.asarray(encoder_quantum(robot))[list(enc)]
             stuck_tail = (np.zeros((0, len(enc))), np.zeros((0, len(enc))))
-        state, run = _filter_chunk(robot, opts, params, state, jnp.asarray(log.thetas),
-                                   jnp.asarray(log.taus), _readings(opts, log),
-                                   jnp.asarray(log.intervals()))  # fmt: skip
-        extra_dof, sampled = _sensor_counts(opts, log)
+        state, run = filter_chunk(
+            robot,
+            opts,
+            params,
+            state,
+            jnp.asarray(log.thetas),
+            jnp.asarray(log.taus),
+            log_readings(opts, log),
+            jnp.asarray(log.intervals()),
+        )
+        extra_dof, sampled = sensor_counts(opts, log)
         fused |= sampled
         means, variances = np.asarray(run.means), np.asarray(run.variances)
         tensions, nis = np.asarray(run.tensions), np.asarray(run.nis)
-        _check_finite(opts, log, means, variances)
+        check_finite(opts, log, means, variances)
         columns = estimate_rows(robot, means, variances)
         angles, extra, sd_extra = columns[2][:, list(enc)], columns[-2], columns[-1]
         if writer is not None:
@@ -594,8 +485,9 @@ def estimate_log(
             slack[i].feed(log.t, tensions[:, i] < slack_threshold, tensions[:, i])
         used = np.asarray(run.used) > 0  # the encoders, then the other sensors' components
         read = np.any(np.isfinite(log.thetas), axis=1) | (extra_dof > 0)
-        blind, lost = blind_run(read, used.any(axis=1), blind,
-                                 max(1, int(math.ceil(lost_time / dt - 1e-9))))  # fmt: skip
+        blind, lost = blind_run(
+            read, used.any(axis=1), blind, max(1, int(math.ceil(lost_time / dt - 1e-9)))
+        )
         if lost is not None:
             raise EstimationDivergedError(
                 f"the {opts.name} observer lost track at t = {log.t[lost]:.6g} s (line "
@@ -606,13 +498,18 @@ def estimate_log(
         stuck, stuck_tail = _stuck(log.thetas, angles, stuck_tail, stuck_rows, 3.0 * quantum)
         for j, (rejected, frozen) in enumerate(faults):
             reading = log.thetas[:, j]
-            rejected.feed(log.t, np.isfinite(reading) & ~used[:, j], reading - angles[:, j],
-                          worst=lambda v: max(v, key=abs))  # fmt: skip
+            rejected.feed(
+                log.t,
+                np.isfinite(reading) & ~used[:, j],
+                reading - angles[:, j],
+                worst=lambda v: max(v, key=abs),
+            )
             frozen.feed(log.t, stuck[:, j], reading)
         # encoders rejected for lost_time in spite of the re-admissions: with fewer than d
         # left the encoders no longer locate the robot, and the estimate would drift
-        lost_enc = [enc[j] + 1 for j, (rejected, _) in enumerate(faults)
-                    if _longest(rejected) >= lost_time]  # fmt: skip
+        lost_enc = [
+            enc[j] + 1 for j, (rejected, _) in enumerate(faults) if _longest(rejected) >= lost_time
+        ]
         if lost_enc and len(enc) - len(lost_enc) < robot.twist_size:
             raise EstimationDivergedError(
                 f"the {opts.name} observer lost encoders {lost_enc}: the innovation gate "
@@ -626,7 +523,7 @@ def estimate_log(
         dof_all = np.concatenate([dof_tail, len(enc) + extra_dof])
         win = windowed_nis(nis_all, obs_all, dof_all, window, nis_factor)
         mean_nis, flag = win.mean[len(nis_tail) :], win.flag[len(nis_tail) :]
-        evidence = _evidence(robot, opts, params, log, nis, means, tensions, last_tension)
+        evidence = residual_evidence(robot, opts, params, log, nis, means, tensions, last_tension)
         inconsistent.feed(log.t, flag, mean_nis, worst=np.max, evidence=evidence)
         last_tension = tensions[-1]
         keep = len(nis_all) - (window - 1)
@@ -646,30 +543,28 @@ def estimate_log(
         if e["kind"] == "rejected" and e["t_end"] - e["t_start"] >= READMIT_TIME - 1.5 * dt:
             e["hint"] = f"re-admitted after {READMIT_TIME:g} s of rejections: {remedy(opts)}"
     events.sort(key=lambda e: e["t_start"])
-    return EstimationReport(rows, t_last - t_first, dt, enc, events, min_tension,
-                            nis_sum / max(nis_count, 1), opts, params, extra[-1].tolist(),
-                            sd_extra[-1].tolist(),
-                            tuple(s for s in opts.sensors if s in fused))  # fmt: skip
+    return EstimationReport(
+        rows,
+        t_last - t_first,
+        dt,
+        enc,
+        events,
+        min_tension,
+        nis_sum / max(nis_count, 1),
+        opts,
+        params,
+        extra[-1].tolist(),
+        sd_extra[-1].tolist(),
+        tuple(s for s in opts.sensors if s in fused),
+    )
 
 
-def _longest(tracker: _Events) -> float:
+def _longest(tracker: EventTracker) -> float:
     """The longest event of a tracker so far, open or closed, s."""
     spans = [e["t_end"] - e["t_start"] for e in tracker.events]
     if tracker.open is not None:
         spans.append(tracker.open["t_end"] - tracker.open["t_start"])
     return max(spans, default=0.0)
-
-
-def remedy(opts: ObserverOptions) -> str:
-    """What a persistent contradiction between the sensors likely means and what to do (the
-    ``"hint"`` of :func:`estimate_log`'s warnings)."""
-    if opts.motion == "inertial":
-        return ("likely a calibration error (exit points, radii, the accelerometer's axes or "
-                "scale) or an accelerometer bias drifting faster than the default: check the "
-                "robot file and its [sensors], or run jaxcdpr identify")  # fmt: skip
-    return ("likely an unmodelled force or friction, or a calibration error: try --estimate "
-            "torque-bias, friction or force, --motion inertial (with an accelerometer), or "
-            "jaxcdpr identify")  # fmt: skip
 
 
 def blind_run(read, used, carried: int, limit: int):
@@ -707,141 +602,7 @@ def _stuck(readings, angles, tail, rows: int, moved):
     return flags, (values[len(values) - keep :], est[len(est) - keep :])
 
 
-# --- Smoothing a log (fixed-interval and fixed-lag), in bounded memory -----------------------
-#: Rows per compiled smoothing block (the moments kept per row: ~4 kB at nx = 14).
-SMOOTH_BLOCK_ROWS = 4096
-
-
-def _blocks(chunks: Iterable[Log], rows: int):
-    """The log's rows re-cut into blocks of exactly ``rows`` (the last may be shorter), so the
-    compiled programs see at most two lengths. Yields ``(t, thetas, taus, first_line, log)``."""
-    parts, have = [], 0
-    template = None
-    for log in chunks:
-        if not len(log.t):
-            continue
-        template = template or log
-        start = 0
-        while start < len(log.t):
-            take = min(rows - have, len(log.t) - start)
-            parts.append((log, start, start + take))
-            have += take
-            start += take
-            if have == rows:
-                yield _join(parts)
-                parts, have = [], 0
-    if parts:
-        yield _join(parts)
-
-
-def _join(parts) -> Log:
-    first, a, _ = parts[0]
-    last, _, end = parts[-1]
-    return Log(
-        np.concatenate([log.t[i:j] for log, i, j in parts]),
-        np.concatenate([log.thetas[i:j] for log, i, j in parts]),
-        np.concatenate([log.taus[i:j] for log, i, j in parts]),
-        first.encoders, first.dt, first.first_line + a,
-        {s: np.concatenate([log.sensors[s][i:j] for log, i, j in parts]) for s in first.sensors},
-        float(last.t[end]) if end < len(last.t) else last.t_next,
-    )  # fmt: skip
-
-
-def _tail(log: Log, rows: int) -> Log:
-    # The log without its first ``rows`` rows.
-    return Log(log.t[rows:], log.thetas[rows:], log.taus[rows:], log.encoders, log.dt,
-               log.first_line + rows, {s: v[rows:] for s, v in log.sensors.items()},
-               log.t_next)  # fmt: skip
-
-
-class _Monitor:
-    """The warnings and summaries of :func:`estimate_log`, fed in time order (smoothing)."""
-
-    def __init__(self, robot, opts, dt, slack_threshold, nis_window, nis_factor, merge_gap):
-        self.slack = _slack_events(robot, merge_gap)
-        self.robot, self.params, self.last_tension = robot, None, None
-        hint = functools.partial(inconsistency_hint, robot=robot)
-        self.inconsistent = _Events("inconsistent", merge_gap, hint)
-        self.opts, self.n_enc, self.factor = opts, len(opts.encoders), nis_factor
-        self.threshold = slack_threshold
-        self.window = max(1, int(round(nis_window / dt)))
-        self.nis_tail, self.obs_tail, self.dof_tail = np.zeros(0), np.zeros(0), np.zeros(0)
-        self.nis_sum, self.nis_count, self.min_tension = 0.0, 0, math.inf
-        self.fused = set()
-
-    def innovations(self, log: Log, nis, means=None, tensions=None) -> None:
-        # means, tensions: the filtered estimates of these rows, the hints' evidence
-        observed = np.all(np.isfinite(log.thetas), axis=1).astype(float)
-        extra_dof, sampled = _sensor_counts(self.opts, log)
-        self.fused |= sampled
-        nis_all = np.concatenate([self.nis_tail, nis])
-        obs_all = np.concatenate([self.obs_tail, observed])
-        dof_all = np.concatenate([self.dof_tail, self.n_enc + extra_dof])
-        win = windowed_nis(nis_all, obs_all, dof_all, self.window, self.factor)
-        start = len(self.nis_tail)
-        evidence = None
-        if means is not None and self.params is not None:
-            evidence = _evidence(self.robot, self.opts, self.params, log, nis, means, tensions,
-                                 self.last_tension)  # fmt: skip
-            self.last_tension = None if tensions is None else tensions[-1]
-        self.inconsistent.feed(log.t, win.flag[start:], win.mean[start:], worst=np.max,
-                               evidence=evidence)  # fmt: skip
-        keep = len(nis_all) - (self.window - 1)
-        self.nis_tail, self.obs_tail = nis_all[keep:], obs_all[keep:]
-        self.dof_tail = dof_all[keep:]
-        self.nis_sum += float(np.sum(nis * observed))
-        self.nis_count += int(np.sum(observed))
-
-    def tensions(self, t, tensions) -> None:
-        for i, tracker in enumerate(self.slack):
-            tracker.feed(t, tensions[:, i] < self.threshold, tensions[:, i])
-        self.min_tension = min(self.min_tension, float(tensions.min()))
-
-    def events(self) -> list:
-        events = [e for tracker in self.slack for e in tracker.close()]
-        events += self.inconsistent.close()
-        return sorted(events, key=lambda e: e["t_start"])
-
-
-@functools.partial(jax.jit, static_argnames="opts")
-def _smooth_block(robot, opts, params, state, thetas, taus, sensors, terminal, dts):
-    # Forward pass of one block from its stored prior (recomputed, so nothing per step is kept
-    # between the passes), then the RTS backward pass from the smoothed moments of the next
-    # block's first row. The LAPACK factorisations of the backward pass depend on the forward
-    # pass and on each other: they never run side by side.
-    from jaxcdpr.smoothing import dense_jacobians, rts_backward, smoothed_tensions
-
-    _, run, lin = forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
-                                dts=dts)  # fmt: skip
-    F = dense_jacobians(lin, params.dt, dts)
-    means, variances, first = rts_backward(lin.filtered_mean, lin.filtered_cov,
-                                           lin.predicted_mean, lin.predicted_cov, F,
-                                           terminal)  # fmt: skip
-    return means, variances, smoothed_tensions(robot, opts, params, means, taus), run.nis, first
-
-
-@functools.partial(jax.jit, static_argnames="opts")
-def _forward_moments(robot, opts, params, state, thetas, taus, sensors, dts):
-    state, run, lin = forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
-                                    dts=dts)  # fmt: skip
-    return state, run.nis, lin
-
-
-@functools.partial(jax.jit, static_argnames=("opts", "lag", "rows"))
-def _lag_block(robot, opts, params, lin, taus, dts, lag, rows):
-    # Fixed-lag outputs of the first ``rows`` rows of a buffer of moments (all of it if the
-    # log ends there); dts: the buffer's rows' intervals.
-    from jaxcdpr.smoothing import dense_jacobians, fixed_lag_backward, smoothed_tensions
-
-    F = dense_jacobians(lin, params.dt, dts)
-    means, variances = fixed_lag_backward(
-        lin.filtered_mean, lin.filtered_cov, lin.predicted_mean, lin.predicted_cov, F, lag
-    )
-    means, variances = means[:rows], variances[:rows]  # fmt: skip
-    return means, variances, smoothed_tensions(robot, opts, params, means, taus[:rows])
-
-
-def _check_finite(opts, log: Log, means, variances, offset: int = 0) -> None:
+def check_finite(opts, log: Log, means, variances, offset: int = 0) -> None:
     bad = ~(np.all(np.isfinite(means), axis=1) & np.all(np.isfinite(variances), axis=1))
     if bad.any():
         k = int(np.argmax(bad))
@@ -851,201 +612,3 @@ def _check_finite(opts, log: Log, means, variances, offset: int = 0) -> None:
             f"(tau_i > 0 pays cable out), the robot file (radii, inertias, exit points), and try "
             f"a larger Q (--params) or a shorter sample time."
         )
-
-
-def smooth_log(
-    robot: Robot,
-    chunks: Iterable[Log],
-    *,
-    opts: ObserverOptions,
-    params: ObserverParams | None = None,
-    writer: EstimateWriter | None = None,
-    lag: float | None = None,
-    slack_threshold: float = SLACK_THRESHOLD,
-    nis_window: float = NIS_WINDOW,
-    nis_factor: float = NIS_FACTOR,
-    merge_gap: float = 0.1,
-    block_rows: int = SMOOTH_BLOCK_ROWS,
-    progress: Callable[[str, int], None] | None = None,
-    workdir=None,
-    sensor_noise: SensorNoise | None = None,
-) -> EstimationReport:
-    """Smooth a log: :func:`estimate_log` with the smoothed estimates written instead.
-
-    Same start, parameters, columns and warnings as :func:`estimate_log` (``nis`` stays the
-    forward pass's; slack warnings and ``min_tension`` are on the smoothed tensions), except
-    the faulty-encoder warnings (``rejected``, ``stuck``) and the lost-track guard, which only
-    :func:`estimate_log` reports: filter a log first to check its encoders. Memory
-    stays bounded for any log length:
-
-    - fixed-interval (``lag=None``), three passes over blocks of ``block_rows`` rows: (1) the
-      filter, keeping only each block's prior and the log's rows (a temporary file, ~8 bytes per
-      number of a row); (2) backwards, block by block, the filter recomputed from its prior and
-      the RTS backward pass from the next block's first smoothed row, the results to a second
-      temporary file; (3) these written out in order. About 2x the filter's cost plus the
-      backward pass; disk ``T (n_e + 2 n + n_s + 2 nx + 1)`` numbers (``n_s``: the other
-      sensors' components).
-    - fixed-lag (``lag`` in s, ``L = round(lag / dt)`` samples): one forward pass, each block's
-      outputs computed once the moments of ``L`` more rows are in (a buffer of ``block_rows +
-      L`` rows); cost per row independent of ``L``.
-
-    Args: as :func:`estimate_log`, and
-      lag: ``None`` (fixed-interval) or the lag in s (``>= 0``; ``0`` is the filter).
-      progress: called with ``(pass name, rows done)``.
-      workdir: where the temporary files go (default: the system's temporary directory).
-
-    Raises: as :func:`estimate_log`.
-    """
-    import tempfile
-
-    if robot.rigid:
-        raise ValueError("smooth_log: not yet on a rigid platform (filter it: estimate_log)")
-    if lag is not None and not (math.isfinite(lag) and lag >= 0):
-        raise ValueError(f"lag: expected a time >= 0 in s, got {lag}")
-    blocks = _blocks(chunks, block_rows)
-    first = next(blocks, None)
-    if first is None:
-        raise ValueError("smooth_log: the log has no samples")
-    dt, enc = first.dt, tuple(first.encoders)
-    opts = dataclasses.replace(opts, encoders=enc)
-    if params is None:
-        params = default_params(robot, opts, dt, sensor_noise=sensor_noise)
-    state = filter_init(robot, opts, params, rest_state(robot, locate_start(robot, first)))
-    monitor = _Monitor(robot, opts, dt, slack_threshold, nis_window, nis_factor, merge_gap)
-    monitor.params = params
-    blocks = itertools.chain([first], blocks)
-    report = functools.partial(_smooth_report, robot, opts, params, enc, monitor, first)
-    d = robot.d
-
-    def write(t, means, variances, tensions, nis):
-        monitor.tensions(t, tensions)
-        if writer is not None:
-            qd, q, extra = split_estimate(robot, means)
-            vqd, vq, vextra = split_estimate(robot, variances)
-            writer.write(t, q[:, :d], qd[:, :d], q[:, d:], qd[:, d:], tensions,
-                         np.sqrt(vq[:, :d]), np.sqrt(vqd[:, :d]), nis, extra,
-                         np.sqrt(vextra))  # fmt: skip
-        return means[-1], variances[-1]
-
-    if lag is not None:
-        steps = int(round(lag / dt))
-        last = None
-        rows, buffer = 0, None  # buffer: (log rows, nis, moments) not yet written
-        for log in blocks:
-            state, nis, lin = _forward_moments(robot, opts, params, state,
-                                               jnp.asarray(log.thetas), jnp.asarray(log.taus),
-                                               _readings(opts, log),
-                                               jnp.asarray(log.intervals()))  # fmt: skip
-            nis, lin = np.asarray(nis), jax.tree.map(np.asarray, lin)
-            _check_finite(opts, log, lin.filtered_mean, np.diagonal(lin.filtered_cov, 0, 1, 2))
-            monitor.innovations(log, nis, lin.filtered_mean)
-            item = (log, nis, lin)
-            buffer = item if buffer is None else _concat(buffer, item)
-            while len(buffer[0].t) >= block_rows + steps:
-                last = _emit_lag(robot, opts, params, buffer, steps, block_rows, write)
-                buffer = _drop(buffer, block_rows)
-                rows += block_rows
-                if progress is not None:
-                    progress("fixed-lag", rows)
-        if buffer is not None and len(buffer[0].t):
-            last = _emit_lag(robot, opts, params, buffer, steps, len(buffer[0].t), write)
-            rows += len(buffer[0].t)
-        return report(rows, float(log.t[-1]), last)
-
-    with tempfile.TemporaryDirectory(dir=workdir, prefix="jaxcdpr-smooth-") as tmp:
-        # pass 1: the filter; keep the rows (with the readings of opts.sensors) and each
-        # block's prior
-        stored = [s for s in opts.sensors if s in first.sensors]
-        widths = [first.sensors[s].shape[1] for s in stored]
-        priors, sizes, rows = [], [], 0
-        with open(f"{tmp}/rows.bin", "wb") as rows_file:
-            for log in blocks:
-                priors.append(state)
-                # the filter alone, the program of estimate_log (compiled once for both)
-                state, run = _filter_chunk(robot, opts, params, state, jnp.asarray(log.thetas),
-                                           jnp.asarray(log.taus), _readings(opts, log),
-                                           jnp.asarray(log.intervals()))  # fmt: skip
-                means, variances, nis = (np.asarray(a) for a in (run.means, run.variances,
-                                                                 run.nis))  # fmt: skip
-                _check_finite(opts, log, means, variances)
-                monitor.innovations(log, nis, means, np.asarray(run.tensions))
-                readings = [log.sensors[s] for s in stored]
-                np.column_stack([log.t, log.thetas, log.taus, *readings]).astype(
-                    np.float64).tofile(rows_file)  # fmt: skip
-                sizes.append(len(log.t))
-                rows += len(log.t)
-                if progress is not None:
-                    progress("forward", rows)
-        n_enc, nx = len(enc), int(params.Q.shape[-1])
-        width_in = 1 + n_enc + robot.n + sum(widths)
-        data = np.memmap(f"{tmp}/rows.bin", np.float64, "r", shape=(rows, width_in))
-        width = 2 * nx + robot.n + 1
-        out = np.memmap(f"{tmp}/smoothed.bin", np.float64, "w+", shape=(rows, width))
-        # pass 2: backwards, block by block
-        # from the last row's own prediction (so its smoothed moments are its filtered ones)
-        terminal, end, done = (state.mean, state.covariance), rows, 0
-        for b in range(len(sizes) - 1, -1, -1):
-            start = end - sizes[b]
-            block = data[start:end]
-            thetas = block[:, 1 : 1 + n_enc]
-            taus = block[:, 1 + n_enc : 1 + n_enc + robot.n]
-            at, readings = 1 + n_enc + robot.n, {}
-            for s, w in zip(stored, widths, strict=True):
-                readings[s], at = block[:, at : at + w], at + w
-            t_next = float(data[end, 0]) if end < rows else math.nan
-            view = Log(block[:, 0], thetas, taus, enc, dt, first.first_line + start, readings,
-                       t_next)  # fmt: skip
-            means, variances, tensions, nis, terminal = _smooth_block(
-                robot, opts, params, priors[b], jnp.asarray(thetas), jnp.asarray(taus),
-                _readings(opts, view), terminal, jnp.asarray(view.intervals()),
-            )  # fmt: skip
-            means, variances = np.asarray(means), np.asarray(variances)
-            _check_finite(opts, view, means, variances)
-            out[start:end] = np.column_stack([means, variances, np.asarray(tensions),
-                                              np.asarray(nis)])  # fmt: skip
-            end = start
-            done += sizes[b]
-            if progress is not None:
-                progress("backward", done)
-        # pass 3: in order
-        last = None
-        for start in range(0, rows, block_rows):
-            part = np.asarray(out[start : start + block_rows])
-            t = np.asarray(data[start : start + block_rows, 0])
-            last = write(t, part[:, :nx], part[:, nx : 2 * nx], part[:, 2 * nx : -1],
-                         part[:, -1])  # fmt: skip
-            if progress is not None:
-                progress("writing", min(start + block_rows, rows))
-        t_last = float(data[-1, 0])
-        del data, out
-    return report(rows, t_last, last)
-
-
-def _concat(a, b):
-    (la, na, ma), (lb, nb, mb) = a, b
-    log = _join([(la, 0, len(la.t)), (lb, 0, len(lb.t))])
-    return log, np.concatenate([na, nb]), jax.tree.map(lambda x, y: np.concatenate([x, y]), ma, mb)
-
-
-def _drop(buffer, rows: int):
-    log, nis, lin = buffer
-    return _tail(log, rows), nis[rows:], jax.tree.map(lambda a: a[rows:], lin)
-
-
-def _emit_lag(robot, opts, params, buffer, steps, rows, write):
-    log, nis, lin = buffer
-    means, variances, tensions = _lag_block(robot, opts, params, lin, jnp.asarray(log.taus),
-                                            jnp.asarray(log.intervals()), steps, rows)  # fmt: skip
-    means, variances = np.asarray(means), np.asarray(variances)
-    _check_finite(opts, log, means, variances)
-    return write(log.t[:rows], means, variances, np.asarray(tensions), nis[:rows])
-
-
-def _smooth_report(robot, opts, params, enc, monitor, first, rows, t_last, last):
-    means, variances = last
-    _, _, extra = split_estimate(robot, means)
-    _, _, vextra = split_estimate(robot, variances)
-    return EstimationReport(rows, t_last - float(first.t[0]), first.dt, enc, monitor.events(),
-                            monitor.min_tension, monitor.nis_sum / max(monitor.nis_count, 1),
-                            opts, params, extra.tolist(), np.sqrt(vextra).tolist(),
-                            tuple(s for s in opts.sensors if s in monitor.fused))  # fmt: skip

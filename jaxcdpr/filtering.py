@@ -290,8 +290,9 @@ def encoder_update(robot, opts, params, state, theta, y=None) -> tuple[Update, A
     first = gate_readings(theta, state.mean, state.covariance, idx, params.R, opts.gate)
     up = update(state.mean, state.covariance, first)
     rejected = jnp.isfinite(theta) & ~jnp.isfinite(first)
-    second = gate_readings(jnp.where(rejected, theta, jnp.nan), up.mean, up.covariance, idx,
-                           params.R, opts.gate)  # fmt: skip
+    second = gate_readings(
+        jnp.where(rejected, theta, jnp.nan), up.mean, up.covariance, idx, params.R, opts.gate
+    )
     others = jnp.sum(jnp.isfinite(first)) - jnp.isfinite(first) > 0  # another encoder used
     readmit = rejected & ~jnp.isfinite(second) & others
     readmit = readmit & (state.rejected + params.dt >= READMIT_TIME)
@@ -304,8 +305,9 @@ def encoder_update(robot, opts, params, state, theta, y=None) -> tuple[Update, A
     up2 = update_selection(up.mean, cov, full, idx + extra, R)
     used = jnp.where(jnp.isfinite(first), first, late)
     still = jnp.isfinite(theta) & ~jnp.isfinite(used)
-    times = jnp.where(still, state.rejected + params.dt,
-                      jnp.where(jnp.isfinite(theta), 0.0, state.rejected))  # fmt: skip
+    times = jnp.where(
+        still, state.rejected + params.dt, jnp.where(jnp.isfinite(theta), 0.0, state.rejected)
+    )
     up2 = up2._replace(nis=up.nis + up2.nis, log_likelihood=up.log_likelihood + up2.log_likelihood)
     return up2, used, times
 
@@ -383,8 +385,9 @@ def _step_parts(robot, opts, params, state, theta, tau, y=None, dt=None):
             # the tracker (model-free) is gated at the prior before it joins the encoders
             sl = sensor_slices(robot, opts)["position"]
             one = SensorModel(model.value[sl], model.jacobian[sl])
-            y = y.at[sl].set(gate_sensors(y[sl], one, state.covariance, params.R_position,
-                                          opts.gate))  # fmt: skip
+            y = y.at[sl].set(
+                gate_sensors(y[sl], one, state.covariance, params.R_position, opts.gate)
+            )
         up, theta, rejected = encoder_update(robot, opts, params, state, theta, y)
         up, y = _fused_update(robot, opts, params, state, up, y, model, rejected)
     else:
@@ -394,8 +397,9 @@ def _step_parts(robot, opts, params, state, theta, tau, y=None, dt=None):
     used = jnp.isfinite(theta).astype(cov.dtype)
     if opts.sensors:
         used = jnp.concatenate([used, jnp.isfinite(y).astype(cov.dtype)])
-    est = Estimate(up.mean, jnp.diagonal(up.covariance), up.nis, step.tensions,
-                   up.log_likelihood, used)  # fmt: skip
+    est = Estimate(
+        up.mean, jnp.diagonal(up.covariance), up.nis, step.tensions, up.log_likelihood, used
+    )
     torque = None if state.torque is None and not opts.sensors else tau
     new = FilterState(step.mean, cov, torque, None, rejected)
     return new, est, up.covariance, step.jacobian.accel_jacobian
@@ -490,8 +494,17 @@ def filter_run(
         if sensors is not None:
             raise ValueError("sensors: not yet fused on a rigid platform")
         run = _rigid().rigid_filter_run
-        return run(robot, opts, params, state, thetas, taus, checkpoint=checkpoint,
-                   covariances=covariances, dts=dts)  # fmt: skip
+        return run(
+            robot,
+            opts,
+            params,
+            state,
+            thetas,
+            taus,
+            checkpoint=checkpoint,
+            covariances=covariances,
+            dts=dts,
+        )
     thetas, taus, inputs, state = _run_inputs(robot, opts, params, state, thetas, taus, sensors)
     dts = row_intervals(dts, thetas, params)
 
@@ -526,8 +539,9 @@ def row_intervals(dts, thetas, params):
         return None
     dts = jnp.asarray(dts, params.R.dtype)
     if dts.shape != thetas.shape[:1]:
-        raise ValueError(f"dts: expected one interval per sample, shape {thetas.shape[:1]}, "
-                         f"got {dts.shape}")  # fmt: skip
+        raise ValueError(
+            f"dts: expected one interval per sample, shape {thetas.shape[:1]}, got {dts.shape}"
+        )
     return dts
 
 
@@ -548,8 +562,9 @@ def run_from_rest(
     at zero, covariance ``params.P0``). Arguments as :func:`filter_run`.
     """
     state = filter_init(model, opts, params, rest_state(model, p_start))
-    return filter_run(model, opts, params, state, thetas, taus, sensors=sensors,
-                      checkpoint=checkpoint)[1]  # fmt: skip
+    return filter_run(
+        model, opts, params, state, thetas, taus, sensors=sensors, checkpoint=checkpoint
+    )[1]
 
 
 def _pack(est: Estimate) -> Array:
@@ -584,8 +599,9 @@ class Linearisation(NamedTuple):
     accel_jacobian: Array
 
 
-def forward_pass(robot, opts, params, state, thetas, taus, *, sensors=None, checkpoint=False,
-                  dts=None):  # fmt: skip
+def forward_pass(
+    robot, opts, params, state, thetas, taus, *, sensors=None, checkpoint=False, dts=None
+):
     """:func:`filter_run` (the same :func:`step_with_covariance`) that also returns the
     :class:`Linearisation` of every step: ``(state, run, linearisation)``. ``thetas``,
     ``sensors``, ``dts`` as :func:`filter_run`."""
@@ -624,8 +640,7 @@ class Estimator:
         self._dtype = np.dtype(params.R.dtype)
         self._nx = self.state.mean.shape[-1]
         sizes = sensor_sizes(robot)
-        self._slices = {name: (sl, sizes[name]) for name, sl in
-                        sensor_slices(robot, opts).items()}  # fmt: skip
+        self._slices = {name: (sl, sizes[name]) for name, sl in sensor_slices(robot, opts).items()}
         self._ns = sum(sizes[name] for name in opts.sensors)
 
         def step(state, theta, tau, *y, dt=None):
@@ -651,8 +666,9 @@ class Estimator:
             if value is not None:
                 value = np.asarray(value, self._dtype)
                 if value.shape != (size,):
-                    raise ValueError(f"sensors.{name}: expected readings of shape {(size,)}, "
-                                     f"got {value.shape}")  # fmt: skip
+                    raise ValueError(
+                        f"sensors.{name}: expected readings of shape {(size,)}, got {value.shape}"
+                    )
                 y[sl] = value
         return (y,)
 

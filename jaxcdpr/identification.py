@@ -115,7 +115,7 @@ class IdentifyResult(NamedTuple):
     """What :func:`identify` found.
 
     Attributes:
-      robot: the identified :class:`~jaxcdpr.robot.Robot` (:func:`jaxcdpr.robot.save_robot`
+      robot: the identified :class:`~jaxcdpr.robot.Robot` (:func:`jaxcdpr.robot_files.save_robot`
         writes it as a robot file).
       parameters: ``{name: ParameterEstimate}`` in the order of :func:`parameter_names`.
       loss: ``"nll"`` (the innovations') or ``"rms"`` (the error against the reference).
@@ -151,9 +151,15 @@ class IdentifyResult(NamedTuple):
             if not p.informed:
                 entry["note"] = "not informed by this log"
             params[name] = entry
-        return {"parameters": params, "before": self.before, "after": self.after,
-                "seconds": self.seconds, "loss": self.loss, "rows": self.rows,
-                "losses": np.asarray(self.losses).tolist()}  # fmt: skip
+        return {
+            "parameters": params,
+            "before": self.before,
+            "after": self.after,
+            "seconds": self.seconds,
+            "loss": self.loss,
+            "rows": self.rows,
+            "losses": np.asarray(self.losses).tolist(),
+        }
 
 
 def parameter_names(robot: Robot, what: Sequence[str] = ("friction",)) -> tuple[str, ...]:
@@ -312,16 +318,18 @@ class FitData(NamedTuple):
 def _start(spec: FitSpec, model: Robot, data: FitData) -> Array:
     if not spec.relocate:
         return data.p_located
-    return forward_kinematics(model, data.theta_first, data.p_located, iterations=_FK_STEPS,
-                              encoders=spec.opts.encoders)  # fmt: skip
+    return forward_kinematics(
+        model, data.theta_first, data.p_located, iterations=_FK_STEPS, encoders=spec.opts.encoders
+    )
 
 
 def total_loss(z: Array, spec: FitSpec, robot: Robot, params, data: FitData) -> Array:
     """The total train loss at parameters ``z`` (natural units): the NLL of the innovations,
     or the sum of squares of the normalised position and velocity errors."""
     model = _with_values(robot, spec.what, z)
-    run = run_from_rest(model, spec.opts, params, _start(spec, model, data), data.thetas,
-                        data.taus, checkpoint=True)  # fmt: skip
+    run = run_from_rest(
+        model, spec.opts, params, _start(spec, model, data), data.thetas, data.taus, checkpoint=True
+    )
     if spec.loss == "nll":
         return -jnp.sum(run.log_likelihood)
     d = robot.d
@@ -379,8 +387,9 @@ def _split_metrics(spec, model, params, p_start, thetas, taus, reference, split)
     for part, rows in (("train", slice(0, split)), ("validation", slice(split, None))):
         if spec.loss == "rms":
             qd, q, _ = split_estimate(model, run.means)
-            values = jnp.concatenate([rms(q[rows, :d] - reference[0][rows]),
-                                      rms(qd[rows, :d] - reference[1][rows])])  # fmt: skip
+            values = jnp.concatenate(
+                [rms(q[rows, :d] - reference[0][rows]), rms(qd[rows, :d] - reference[1][rows])]
+            )
             out[part] = dict(zip(coordinate_names(d), map(float, values), strict=True))
         else:
             out[part] = {"nll": float(-np.mean(np.asarray(run.log_likelihood)[rows]))}
@@ -516,18 +525,24 @@ def identify(
     taus = np.asarray(taus, dtype=float)
     rows = thetas.shape[0]
     if thetas.shape != (rows, len(enc)) or taus.shape != (rows, robot.n):
-        raise ValueError(f"thetas, taus: expected ({rows}, {len(enc)}) and ({rows}, {robot.n}), "
-                         f"got {thetas.shape} and {taus.shape}")  # fmt: skip
+        raise ValueError(
+            f"thetas, taus: expected ({rows}, {len(enc)}) and ({rows}, {robot.n}), "
+            f"got {thetas.shape} and {taus.shape}"
+        )
     split = int(round((1.0 - validation) * rows))
     if split < 2 or rows - split < 2:
-        raise ValueError(f"validation {validation}: the log's {rows} rows leave {split} to "
-                         f"train on and {rows - split} to hold out; expected at least 2 "
-                         f"each")  # fmt: skip
+        raise ValueError(
+            f"validation {validation}: the log's {rows} rows leave {split} to "
+            f"train on and {rows - split} to hold out; expected at least 2 "
+            f"each"
+        )
     for kind in set(what) & {"mass", "inertia", "radius"}:
         value = np.asarray(_get(robot, kind))
         if not np.all(value > 0):
-            raise ValueError(f"{kind}: expected positive values to identify (fitted through "
-                             f"their logarithms), got {value.tolist()}")  # fmt: skip
+            raise ValueError(
+                f"{kind}: expected positive values to identify (fitted through "
+                f"their logarithms), got {value.tolist()}"
+            )
     loss = "nll" if truth is None else "rms"
     zeros = jnp.zeros((rows, robot.d), dtype)
     reference = (zeros, zeros)
@@ -547,10 +562,18 @@ def identify(
     first = int(complete[0]) if complete.size else 0
     units = jnp.asarray(loss_scales(robot, params.dt), dtype)
     thetas_j, taus_j = jnp.asarray(thetas, dtype), jnp.asarray(taus, dtype)
-    data = FitData(thetas_j[:split], taus_j[:split], jnp.asarray(thetas[first], dtype), p_located,
-                 reference[0][:split], reference[1][:split], units)  # fmt: skip
-    before, run0 = _split_metrics(spec, robot, params, _start(spec, robot, data), thetas_j,
-                                  taus_j, reference, split)  # fmt: skip
+    data = FitData(
+        thetas_j[:split],
+        taus_j[:split],
+        jnp.asarray(thetas[first], dtype),
+        p_located,
+        reference[0][:split],
+        reference[1][:split],
+        units,
+    )
+    before, run0 = _split_metrics(
+        spec, robot, params, _start(spec, robot, data), thetas_j, taus_j, reference, split
+    )
 
     # Scales: the RMS torque of each winch over the train rows (its weight share if none), the
     # RMS winch speed the initial observer estimates (at least the Coulomb law's speed).
@@ -610,14 +633,22 @@ def identify(
         h = curvature(jnp.asarray(z_after, dtype), params)[2]
         sd[free] = _sd_from_information(h[np.ix_(free, free)])
     identified = _with_values(robot, what, jnp.asarray(z_after, dtype))
-    after, _ = _split_metrics(spec, identified, params, _start(spec, identified, data),
-                              thetas_j, taus_j, reference, split)  # fmt: skip
+    after, _ = _split_metrics(
+        spec, identified, params, _start(spec, identified, data), thetas_j, taus_j, reference, split
+    )
     table = {
         name: ParameterEstimate(
             float(z_before[i]), float(z_after[i]), float(sd[i]), bool(informed[i]), float(scales[i])
-        )  # fmt: skip
+        )
         for i, name in enumerate(names)
     }
-    return IdentifyResult(identified, table, loss, before, after, np.asarray(losses),
-                          {"train": split, "validation": rows - split},
-                          time.perf_counter() - t_start)  # fmt: skip
+    return IdentifyResult(
+        identified,
+        table,
+        loss,
+        before,
+        after,
+        np.asarray(losses),
+        {"train": split, "validation": rows - split},
+        time.perf_counter() - t_start,
+    )

@@ -189,8 +189,9 @@ def inertial_tensions(robot: Robot, x: Array, pdd: Array, tau: Array) -> Array:
     return cable_tensions(robot, q, qd, jnp.concatenate([pdd, thetadd]), tau)
 
 
-def inertial_step(robot: Robot, opts: ObserverOptions, params: ObserverParams, state, theta,
-                  tau, y, dt=None):  # fmt: skip
+def inertial_step(
+    robot: Robot, opts: ObserverOptions, params: ObserverParams, state, theta, tau, y, dt=None
+):
     """The filter step of ``motion="inertial"`` (called by :func:`jaxcdpr.filtering.filter_step`
     and the runs; same inputs and outputs as the dynamic step).
 
@@ -218,8 +219,14 @@ def inertial_step(robot: Robot, opts: ObserverOptions, params: ObserverParams, s
         from jaxcdpr.filtering import gate_readings
 
         sl = slices["position"]
-        pos = gate_readings(y[sl], state.mean, state.covariance, tuple(range(k, k + d)),
-                            params.R_position, opts.gate)  # fmt: skip
+        pos = gate_readings(
+            y[sl],
+            state.mean,
+            state.covariance,
+            tuple(range(k, k + d)),
+            params.R_position,
+            opts.gate,
+        )
         y = y.at[sl].set(pos)
     # the rest update of the bias on the first accelerometer sample: pdd = 0, a = b - g
     first = jnp.isnan(state.accel[0]) & jnp.isfinite(a)
@@ -230,13 +237,15 @@ def inertial_step(robot: Robot, opts: ObserverOptions, params: ObserverParams, s
     up, theta, rejected = encoder_update(robot, opts, params, prior, theta, y)
     if "position" in opts.sensors and not update_plan(robot, opts)[0]:
         # the tracker did not join the encoders' update (too many rows): one of its own
-        track = update_selection(up.mean, up.covariance, y[slices["position"]],
-                                 tuple(range(k, k + d)), params.R_position)  # fmt: skip
+        track = update_selection(
+            up.mean, up.covariance, y[slices["position"]], tuple(range(k, k + d)), params.R_position
+        )
         up = track._replace(
             nis=up.nis + track.nis, log_likelihood=up.log_likelihood + track.log_likelihood
         )
-    up = up._replace(nis=up.nis + start.nis,
-                     log_likelihood=up.log_likelihood + start.log_likelihood)  # fmt: skip
+    up = up._replace(
+        nis=up.nis + start.nis, log_likelihood=up.log_likelihood + start.log_likelihood
+    )
     u, accel = accel_input(state.accel, a)
     mean, F = inertial_transition(robot, up.mean, u, params.dt if dt is None else dt)
     cov = predict_covariance(F, up.covariance, process_noise(params, dt))
@@ -244,7 +253,6 @@ def inertial_step(robot: Robot, opts: ObserverOptions, params: ObserverParams, s
     pdd = jnp.where(jnp.isfinite(u), u - b + robot.gravity, 0.0)
     tensions = inertial_tensions(robot, up.mean, pdd, tau)
     used = jnp.concatenate([jnp.isfinite(theta), jnp.isfinite(y)]).astype(cov.dtype)
-    est = Estimate(up.mean, jnp.diagonal(up.covariance), up.nis, tensions, up.log_likelihood,
-                   used)  # fmt: skip
+    est = Estimate(up.mean, jnp.diagonal(up.covariance), up.nis, tensions, up.log_likelihood, used)
     new = FilterState(mean, cov, tau if state.torque is not None else None, accel, rejected)
     return new, est, up.covariance, F

@@ -37,7 +37,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from jaxcdpr.robot import Robot, SensorNoise
+from jaxcdpr.robot import Robot
+from jaxcdpr.robot_files import SensorNoise
 
 __all__ = [
     "LogFileError",
@@ -61,14 +62,14 @@ _SENSOR = re.compile(r"^(theta|count|tau)_(\d+)$")
 
 #: The sensors besides the encoders a log may carry, in the order of
 #: :data:`jaxcdpr.measurements.SENSORS`, each with its noise's field of
-#: :class:`~jaxcdpr.robot.SensorNoise` (the key in the robot file's ``[sensors]``).
+#: :class:`~jaxcdpr.robot_files.SensorNoise` (the key in the robot file's ``[sensors]``).
 LOG_SENSORS = {
     "tension": "tension_sd",
     "acceleration": "acceleration_sd",
     "position": "position_sd",
 }
 #: The sensors only a rigid platform has (SPEC section 6), with their noise's field of
-#: :class:`~jaxcdpr.robot.SensorNoise` (spatial; a planar platform's tracker: ``angle_sd``).
+#: :class:`~jaxcdpr.robot_files.SensorNoise` (spatial; a planar platform's tracker: ``angle_sd``).
 PLATFORM_SENSORS = {"orientation": "orientation_sd", "gyroscope": "gyro_sd"}
 _WHAT = {"tension": "load cells", "acceleration": "accelerometer", "position": "position tracker"}
 _UNIT = {"tension": " N", "acceleration": " m/s^2", "position": " m"}
@@ -149,8 +150,9 @@ def sensor_columns(robot: Robot, sensor: str) -> list[str]:
     return [f"{prefix}_{a}" for a in ("x", "y", "z")[: robot.d]]
 
 
-def log_columns(robot: Robot, encoders: Sequence[int] | None = None, counts=False,
-                sensors: Sequence[str] = ()) -> list[str]:  # fmt: skip
+def log_columns(
+    robot: Robot, encoders: Sequence[int] | None = None, counts=False, sensors: Sequence[str] = ()
+) -> list[str]:
     """Header of a log for ``robot``: ``t``, the readings of ``encoders``, ``tau_1 .. tau_n``,
     then the columns of ``sensors`` (:func:`sensor_columns`)."""
     enc = range(robot.n) if encoders is None else encoders
@@ -165,19 +167,25 @@ def _sensor_header(src: str, seen: dict[str, int], robot: Robot) -> dict[str, li
     for name in seen:
         match = pattern.match(name)
         if match and not any(name in sensor_columns(robot, s) for s in LOG_SENSORS):
-            expected = (f"cables 1..{robot.n}" if match.group(1) else
-                        f"axes {', '.join(('x', 'y', 'z')[: robot.d])}")  # fmt: skip
-            raise LogFileError(f"{src}: line 1: column {name!r} does not match the robot, "
-                               f"which has {expected}")  # fmt: skip
+            expected = (
+                f"cables 1..{robot.n}"
+                if match.group(1)
+                else f"axes {', '.join(('x', 'y', 'z')[: robot.d])}"
+            )
+            raise LogFileError(
+                f"{src}: line 1: column {name!r} does not match the robot, which has {expected}"
+            )
     found = {}
     for sensor in LOG_SENSORS:
         names = sensor_columns(robot, sensor)
         have = [name for name in names if name in seen]
         if have and len(have) < len(names):
             lacking = [name for name in names if name not in seen]
-            raise LogFileError(f"{src}: line 1: column(s) {', '.join(have)} without "
-                               f"{', '.join(lacking)}: the columns of the {_WHAT[sensor]} are "
-                               f"{', '.join(names)}, all of them or none")  # fmt: skip
+            raise LogFileError(
+                f"{src}: line 1: column(s) {', '.join(have)} without "
+                f"{', '.join(lacking)}: the columns of the {_WHAT[sensor]} are "
+                f"{', '.join(names)}, all of them or none"
+            )
         if have:
             found[sensor] = [seen[name] for name in names]
     return found
@@ -186,8 +194,10 @@ def _sensor_header(src: str, seen: dict[str, int], robot: Robot) -> dict[str, li
 def _parse_header(src: str, header: list[str], robot: Robot):
     if "t" not in [h.strip() for h in header]:
         shown = ", ".join(repr(h) for h in header[:4]) + (", ..." if len(header) > 4 else "")
-        raise LogFileError(f"{src}: line 1: expected a header row with a time column 't' (s, "
-                           f"anywhere; usually the first column is 't'), got {shown}")  # fmt: skip
+        raise LogFileError(
+            f"{src}: line 1: expected a header row with a time column 't' (s, "
+            f"anywhere; usually the first column is 't'), got {shown}"
+        )
     seen: dict[str, int] = {}
     readings: dict[int, tuple[str, int]] = {}
     torques: dict[int, int] = {}
@@ -201,51 +211,82 @@ def _parse_header(src: str, header: list[str], robot: Robot):
             continue  # extra columns are ignored
         kind, index = match.group(1), int(match.group(2))
         if not 1 <= index <= robot.n:
-            raise LogFileError(f"{src}: line 1: column {name!r} does not match the robot, "
-                               f"which has cables 1..{robot.n}")  # fmt: skip
+            raise LogFileError(
+                f"{src}: line 1: column {name!r} does not match the robot, "
+                f"which has cables 1..{robot.n}"
+            )
         if kind == "tau":
             torques[index - 1] = col
         else:
             readings[index - 1] = (kind, col)
     missing = [f"tau_{i + 1}" for i in range(robot.n) if i not in torques]
     if missing:
-        raise LogFileError(f"{src}: line 1: missing torque column(s) {', '.join(missing)} "
-                           f"(the robot has {robot.n} cables)")  # fmt: skip
+        raise LogFileError(
+            f"{src}: line 1: missing torque column(s) {', '.join(missing)} "
+            f"(the robot has {robot.n} cables)"
+        )
     kinds = {kind for kind, _ in readings.values()}
     if len(kinds) > 1:
         raise LogFileError(f"{src}: line 1: mixes theta_i and count_i columns; use one kind")
     if len(readings) < robot.d:
-        raise LogFileError(f"{src}: line 1: expected at least {robot.d} encoder columns "
-                           f"(theta_i or count_i), got {len(readings)}")  # fmt: skip
+        raise LogFileError(
+            f"{src}: line 1: expected at least {robot.d} encoder columns "
+            f"(theta_i or count_i), got {len(readings)}"
+        )
     encoders = tuple(sorted(readings))
-    return seen["t"], [readings[i][1] for i in encoders], [torques[i] for i in range(robot.n)], \
-        encoders, kinds.pop() == "count", _sensor_header(src, seen, robot)  # fmt: skip
+    return (
+        seen["t"],
+        [readings[i][1] for i in encoders],
+        [torques[i] for i in range(robot.n)],
+        encoders,
+        kinds.pop() == "count",
+        _sensor_header(src, seen, robot),
+    )
 
 
-def _number(src: str, line: int, column: str, text: str, *, required: bool,
-            limit: float = math.inf, unit: str = "") -> float:  # fmt: skip
+def _number(
+    src: str,
+    line: int,
+    column: str,
+    text: str,
+    *,
+    required: bool,
+    limit: float = math.inf,
+    unit: str = "",
+) -> float:
     text = text.strip()
     if text == "":
         if required:
-            raise LogFileError(f"{src}: line {line}: column {column}: expected a number, got "
-                               f"an empty cell")  # fmt: skip
+            raise LogFileError(
+                f"{src}: line {line}: column {column}: expected a number, got an empty cell"
+            )
         return math.nan
     try:
         value = float(text)
     except ValueError:
-        raise LogFileError(f"{src}: line {line}: column {column}: expected a number, got "
-                           f"{text!r}") from None  # fmt: skip
+        raise LogFileError(
+            f"{src}: line {line}: column {column}: expected a number, got {text!r}"
+        ) from None
     if required and not math.isfinite(value):
-        raise LogFileError(f"{src}: line {line}: column {column}: expected a finite number, "
-                           f"got {text!r}")  # fmt: skip
+        raise LogFileError(
+            f"{src}: line {line}: column {column}: expected a finite number, got {text!r}"
+        )
     if abs(value) > limit:  # NaN passes: "no measurement" where allowed
-        raise LogFileError(f"{src}: line {line}: column {column}: expected a magnitude up to "
-                           f"{limit:g}{unit}, got {text!r} (a corrupted cell?)")  # fmt: skip
+        raise LogFileError(
+            f"{src}: line {line}: column {column}: expected a magnitude up to "
+            f"{limit:g}{unit}, got {text!r} (a corrupted cell?)"
+        )
     return value
 
 
-def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNoise | None = None,
-             robot_source: str = "the robot file") -> Iterator[Log]:  # fmt: skip
+def iter_log(
+    path,
+    robot: Robot,
+    chunk_rows: int = 100_000,
+    *,
+    noise: SensorNoise | None = None,
+    robot_source: str = "the robot file",
+) -> Iterator[Log]:
     """Read and validate a log in chunks of ``chunk_rows`` rows.
 
     Args:
@@ -280,17 +321,24 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
         header = next(reader, None)
         if header is None:
             raise LogFileError(f"{src}: the file is empty (expected a header row and samples)")
-        t_col, enc_cols, tau_cols, encoders, counts, sensor_cols = _parse_header(src, header,
-                                                                                 robot)  # fmt: skip
+        t_col, enc_cols, tau_cols, encoders, counts, sensor_cols = _parse_header(src, header, robot)
         names = [h.strip() for h in header]
         scale = quantum[list(encoders)]
         t_prev, dt, line, rows, total = None, None, 1, [], 0
         row_lines = []  # the file line of each row in rows
         n_enc, n = len(encoders), robot.n
         # per sensor column: (column, sensor, a sample is an error: the robot file's key)
-        sensor_cells = [(col, sensor, f"sensors.{LOG_SENSORS[sensor]}" if noise is not None
-                         and getattr(noise, LOG_SENSORS[sensor]) is None else None)
-                        for sensor, cols in sensor_cols.items() for col in cols]  # fmt: skip
+        sensor_cells = [
+            (
+                col,
+                sensor,
+                f"sensors.{LOG_SENSORS[sensor]}"
+                if noise is not None and getattr(noise, LOG_SENSORS[sensor]) is None
+                else None,
+            )
+            for sensor, cols in sensor_cols.items()
+            for col in cols
+        ]
 
         def chunk(first_line, t_next=math.nan):
             nonlocal dt
@@ -318,8 +366,16 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
             for sensor, cols in sensor_cols.items():
                 sensors[sensor] = data[:, at : at + len(cols)]
                 at += len(cols)
-            return Log(data[:, 0], thetas, data[:, 1 + n_enc : 1 + n_enc + n], encoders, dt,
-                       first_line, types.MappingProxyType(sensors), float(t_next))  # fmt: skip
+            return Log(
+                data[:, 0],
+                thetas,
+                data[:, 1 + n_enc : 1 + n_enc + n],
+                encoders,
+                dt,
+                first_line,
+                types.MappingProxyType(sensors),
+                float(t_next),
+            )
 
         first = 2
         for fields in reader:
@@ -327,28 +383,51 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
             if not fields or all(f.strip() == "" for f in fields):
                 continue
             if len(fields) != len(header):
-                raise LogFileError(f"{src}: line {line}: expected {len(header)} fields (as the "
-                                   f"header), got {len(fields)}")  # fmt: skip
+                raise LogFileError(
+                    f"{src}: line {line}: expected {len(header)} fields (as the "
+                    f"header), got {len(fields)}"
+                )
             t = _number(src, line, "t", fields[t_col], required=True)
             if t_prev is not None and not t > t_prev:
                 what = "repeats" if t == t_prev else "goes backwards"
-                raise LogFileError(f"{src}: line {line}: column t: expected increasing times, "
-                                   f"got {t} after {t_prev} (time {what})")  # fmt: skip
+                raise LogFileError(
+                    f"{src}: line {line}: column t: expected increasing times, "
+                    f"got {t} after {t_prev} (time {what})"
+                )
             t_prev = t
             row = [t]
             for col, q in zip(enc_cols, scale, strict=True):
-                value = _number(src, line, names[col], fields[col], required=False,
-                                limit=MAX_MAGNITUDE / (q if counts else 1.0),
-                                unit=" counts" if counts else " rad")  # fmt: skip
+                value = _number(
+                    src,
+                    line,
+                    names[col],
+                    fields[col],
+                    required=False,
+                    limit=MAX_MAGNITUDE / (q if counts else 1.0),
+                    unit=" counts" if counts else " rad",
+                )
                 if counts and math.isfinite(value) and not float(value).is_integer():
-                    raise LogFileError(f"{src}: line {line}: column {names[col]}: expected an "
-                                       f"integer count, got {fields[col].strip()!r}")  # fmt: skip
+                    raise LogFileError(
+                        f"{src}: line {line}: column {names[col]}: expected an "
+                        f"integer count, got {fields[col].strip()!r}"
+                    )
                 row.append(value if math.isfinite(value) else math.nan)
-            row += [_number(src, line, names[c], fields[c], required=True,
-                            limit=MAX_MAGNITUDE, unit=" N m") for c in tau_cols]  # fmt: skip
+            row += [
+                _number(
+                    src, line, names[c], fields[c], required=True, limit=MAX_MAGNITUDE, unit=" N m"
+                )
+                for c in tau_cols
+            ]
             for col, sensor, no_noise in sensor_cells:
-                value = _number(src, line, names[col], fields[col], required=False,
-                                limit=MAX_MAGNITUDE, unit=_UNIT[sensor])  # fmt: skip
+                value = _number(
+                    src,
+                    line,
+                    names[col],
+                    fields[col],
+                    required=False,
+                    limit=MAX_MAGNITUDE,
+                    unit=_UNIT[sensor],
+                )
                 if no_noise is not None and math.isfinite(value):
                     raise LogFileError(
                         f"{src}: line {line}: column {names[col]}: a sample of the "
@@ -368,8 +447,10 @@ def iter_log(path, robot: Robot, chunk_rows: int = 100_000, *, noise: SensorNois
         if rows:
             yield chunk(first)
     except UnicodeDecodeError as err:
-        raise LogFileError(f"{src}: line {line + 1}: expected UTF-8 text (CSV), got byte "
-                           f"{err.object[err.start:err.start + 1]!r}") from None  # fmt: skip
+        raise LogFileError(
+            f"{src}: line {line + 1}: expected UTF-8 text (CSV), got byte "
+            f"{err.object[err.start : err.start + 1]!r}"
+        ) from None
     finally:
         handle.close()
 
@@ -384,8 +465,17 @@ def _fmt(value: float) -> str:
     return "" if not math.isfinite(value) else repr(float(value))
 
 
-def write_log(path, robot: Robot, t, thetas, taus, *, encoders=None, counts=False,
-              sensors: Mapping[str, np.ndarray] | None = None) -> None:  # fmt: skip
+def write_log(
+    path,
+    robot: Robot,
+    t,
+    thetas,
+    taus,
+    *,
+    encoders=None,
+    counts=False,
+    sensors: Mapping[str, np.ndarray] | None = None,
+) -> None:
     """Write a measurement log (the format :func:`iter_log` reads).
 
     Args:
@@ -407,9 +497,11 @@ def write_log(path, robot: Robot, t, thetas, taus, *, encoders=None, counts=Fals
     for sensor in (s for s in _ALL_SENSORS if s in sensors):
         values = np.asarray(sensors[sensor], dtype=float)
         if values.shape != (len(t), len(sensor_columns(robot, sensor))):
-            raise ValueError(f"sensors[{sensor!r}]: expected shape "
-                             f"({len(t)}, {len(sensor_columns(robot, sensor))}), got "
-                             f"{values.shape}")  # fmt: skip
+            raise ValueError(
+                f"sensors[{sensor!r}]: expected shape "
+                f"({len(t)}, {len(sensor_columns(robot, sensor))}), got "
+                f"{values.shape}"
+            )
         other.append(values)
     other = np.concatenate(other, axis=1) if other else np.zeros((len(t), 0))
     with open(path, "w", newline="") as handle:
@@ -417,8 +509,10 @@ def write_log(path, robot: Robot, t, thetas, taus, *, encoders=None, counts=Fals
         writer.writerow(log_columns(robot, enc, counts, tuple(sensors)))
         for k in range(len(t)):
             cells = [_fmt(t[k])]
-            cells += [("" if not math.isfinite(v) else str(int(v))) if counts else _fmt(v)
-                      for v in thetas[k]]  # fmt: skip
+            cells += [
+                ("" if not math.isfinite(v) else str(int(v))) if counts else _fmt(v)
+                for v in thetas[k]
+            ]
             cells += [_fmt(v) for v in np.asarray(taus[k], dtype=float)]
             cells += [_fmt(v) for v in other[k]]
             writer.writerow(cells)
@@ -480,8 +574,9 @@ class EstimateWriter:
 
     def write(self, *columns) -> None:
         """Append rows; each argument is ``(T,)`` or ``(T, k)``, in the header's order."""
-        block = np.column_stack([np.asarray(c, dtype=float).reshape(len(columns[0]), -1)
-                                 for c in columns])  # fmt: skip
+        block = np.column_stack(
+            [np.asarray(c, dtype=float).reshape(len(columns[0]), -1) for c in columns]
+        )
         if block.shape[1] != len(self.columns):
             raise ValueError(f"expected {len(self.columns)} columns, got {block.shape[1]}")
         self._writer.writerows([[_fmt(v) for v in row] for row in block])
@@ -536,8 +631,9 @@ def read_truth_columns(path, names: Sequence[str], missing_note: str = "") -> np
         header = [h.strip() for h in next(reader, [])]
         missing = [c for c in names if c not in header]
         if missing:
-            raise LogFileError(f"{src}: line 1: missing column(s) {', '.join(missing)}"
-                               f"{missing_note}")  # fmt: skip
+            raise LogFileError(
+                f"{src}: line 1: missing column(s) {', '.join(missing)}{missing_note}"
+            )
         cols = [header.index(c) for c in names]
         rows = []
         for line, fields in enumerate(reader, start=2):
@@ -546,8 +642,9 @@ def read_truth_columns(path, names: Sequence[str], missing_note: str = "") -> np
             try:
                 rows.append([float(fields[c]) for c in cols])
             except (ValueError, IndexError):
-                raise LogFileError(f"{src}: line {line}: expected numbers in columns "
-                                   f"{', '.join(names)}") from None  # fmt: skip
+                raise LogFileError(
+                    f"{src}: line {line}: expected numbers in columns {', '.join(names)}"
+                ) from None
     return np.asarray(rows, dtype=float).reshape(-1, len(names))
 
 

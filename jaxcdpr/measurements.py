@@ -133,8 +133,9 @@ def stack_readings(
             continue
         value = jnp.asarray(value, dtype)
         if value.shape != shape:
-            raise ValueError(f"sensors.{name}: expected readings of shape {shape}, got "
-                             f"{value.shape}")  # fmt: skip
+            raise ValueError(
+                f"sensors.{name}: expected readings of shape {shape}, got {value.shape}"
+            )
         parts.append(value)
     return jnp.concatenate(parts, axis=-1)
 
@@ -187,10 +188,15 @@ def _tension_jacobian(model: Robot, q: Array, qd: Array, jac: Array, tensions: A
     eye = jnp.eye(n, dtype=jac.dtype)
     slope = winch_friction_slope(model, thetad)
     # the direct terms by column block [pd, thetad, p, theta], added in one go (no scatters)
-    direct = jnp.concatenate([
-        jnp.zeros((n, d), jac.dtype), eye * (scale * slope), (tensions / length2)[:, None] * v,
-        eye * (-tensions * r / w),
-    ], axis=1)  # fmt: skip
+    direct = jnp.concatenate(
+        [
+            jnp.zeros((n, d), jac.dtype),
+            eye * (scale * slope),
+            (tensions / length2)[:, None] * v,
+            eye * (-tensions * r / w),
+        ],
+        axis=1,
+    )
     return (scale * model.motor_inertia)[:, None] * jac[d:k] + direct
 
 

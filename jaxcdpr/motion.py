@@ -107,9 +107,12 @@ def _weight(robot: Robot) -> float:
 
 
 def tension_limits(
-    robot: Robot, t_min: float | None = None, t_max: float | None = None, *,
+    robot: Robot,
+    t_min: float | None = None,
+    t_max: float | None = None,
+    *,
     override: tuple[str, str] = ("t_min", "t_max"),
-) -> TensionLimits:  # fmt: skip
+) -> TensionLimits:
     """The planner's lowest and highest cable tension for ``robot``, N, with their origins.
 
     In order of precedence: ``t_min`` / ``t_max`` (a caller's override, e.g. ``--t-min``);
@@ -274,9 +277,15 @@ def inverse_dynamics(robot: Robot, traj: Trajectory, t_min=None, t_max=None) -> 
 
 
 def quintic_pose(
-    start_pose, end_position, duration: float, dt: float, *, axis=None, angle=0.0,
+    start_pose,
+    end_position,
+    duration: float,
+    dt: float,
+    *,
+    axis=None,
+    angle=0.0,
     hold: float = 0.0,
-) -> PoseTrajectory:  # fmt: skip
+) -> PoseTrajectory:
     """Rest-to-rest pose motion: the quintic line for the centre of mass and a rotation about a
     fixed world axis through it by ``angle``, both with the law ``s(t)`` of :func:`quintic_line`.
 
@@ -299,28 +308,42 @@ def quintic_pose(
         )
     start_pose = jnp.asarray(start_pose, dtype=jnp.result_type(float))
     axis = jnp.asarray([1.0, 0.0, 0.0] if axis is None else axis, dtype=start_pose.dtype)
-    return _quintic_pose(start_pose, jnp.asarray(end_position, dtype=start_pose.dtype),
-                         float(duration), float(dt), float(hold), axis, angle)  # fmt: skip
+    return _quintic_pose(
+        start_pose,
+        jnp.asarray(end_position, dtype=start_pose.dtype),
+        float(duration),
+        float(dt),
+        float(hold),
+        axis,
+        angle,
+    )
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4))
 def _quintic_pose(start_pose, end_position, duration, dt, hold, axis, angle) -> PoseTrajectory:
     d = 3 if start_pose.shape[-1] == 7 else 2
     line = quintic_line(start_pose[:d], end_position, duration, dt, hold)
-    law = quintic_line(jnp.zeros(1, start_pose.dtype), jnp.ones(1, start_pose.dtype),
-                       duration, dt, hold)  # fmt: skip
+    law = quintic_line(
+        jnp.zeros(1, start_pose.dtype), jnp.ones(1, start_pose.dtype), duration, dt, hold
+    )
     angle = jnp.asarray(angle, dtype=start_pose.dtype)
     if d == 2:
         phi = start_pose[2] + law.p * angle
-        return PoseTrajectory(line.t, jnp.concatenate([line.p, phi], axis=1),
-                              jnp.concatenate([line.pd, law.pd * angle], axis=1),
-                              jnp.concatenate([line.pdd, law.pdd * angle], axis=1))  # fmt: skip
+        return PoseTrajectory(
+            line.t,
+            jnp.concatenate([line.p, phi], axis=1),
+            jnp.concatenate([line.pd, law.pd * angle], axis=1),
+            jnp.concatenate([line.pdd, law.pdd * angle], axis=1),
+        )
     spin = angle * axis / jnp.linalg.norm(axis)  # rotation vector of the whole turn, rad
     turns = jax.vmap(quat_from_rotvec)(law.p * spin)
     quat = jax.vmap(quat_multiply, in_axes=(0, None))(turns, start_pose[3:])
-    return PoseTrajectory(line.t, jnp.concatenate([line.p, quat], axis=1),
-                          jnp.concatenate([line.pd, law.pd * spin], axis=1),
-                          jnp.concatenate([line.pdd, law.pdd * spin], axis=1))  # fmt: skip
+    return PoseTrajectory(
+        line.t,
+        jnp.concatenate([line.p, quat], axis=1),
+        jnp.concatenate([line.pd, law.pd * spin], axis=1),
+        jnp.concatenate([line.pdd, law.pdd * spin], axis=1),
+    )
 
 
 def distribute_tensions(a: Array, wrench: Array, t_min, t_max, iterations: int = 200) -> Array:
@@ -363,9 +386,14 @@ def distribute_tensions(a: Array, wrench: Array, t_min, t_max, iterations: int =
     fixed = jnp.where(held, x, t_mid)
     polished = fixed + jnp.linalg.pinv(a_free) @ (wrench - a @ fixed)
     span = t_max - t_min
-    ok = (jnp.all(polished >= t_min - 1e-12 * span) & jnp.all(polished <= t_max + 1e-12 * span)
-          & (jnp.max(jnp.abs(a @ polished - wrench)) <= jnp.max(jnp.abs(a @ y - wrench)) + 1e-9
-             * (1.0 + jnp.max(jnp.abs(wrench)))))  # fmt: skip
+    ok = (
+        jnp.all(polished >= t_min - 1e-12 * span)
+        & jnp.all(polished <= t_max + 1e-12 * span)
+        & (
+            jnp.max(jnp.abs(a @ polished - wrench))
+            <= jnp.max(jnp.abs(a @ y - wrench)) + 1e-9 * (1.0 + jnp.max(jnp.abs(wrench)))
+        )
+    )
     return jnp.where(ok, polished, y)
 
 
@@ -402,12 +430,16 @@ def pose_inverse_dynamics(robot: Robot, traj: PoseTrajectory, t_min=5.0, t_max=2
 
     def one(pose, twist, twistdot):
         a = wrench_matrix(robot, pose)
-        tensions = distribute_tensions(a, platform_wrench(robot, pose, twist, twistdot), t_min,
-                                       t_max)  # fmt: skip
+        tensions = distribute_tensions(
+            a, platform_wrench(robot, pose, twist, twistdot), t_min, t_max
+        )
         thetad = rigid_winch_speeds(robot, pose, twist)
         thetadd = rigid_winch_accel(robot, pose, twist, twistdot)
-        tau = (robot.motor_inertia * thetadd - robot.winch_radius * tensions
-               + winch_friction(robot, thetad))  # fmt: skip
+        tau = (
+            robot.motor_inertia * thetadd
+            - robot.winch_radius * tensions
+            + winch_friction(robot, thetad)
+        )
         return pose_inverse_kinematics(robot, pose), thetad, tensions, tau
 
     theta, thetad, tensions, tau = jax.vmap(one)(traj.pose, traj.twist, traj.twistdot)
@@ -471,8 +503,7 @@ def plan_pose_motion(
     limits = tension_limits(robot, t_min, t_max, override=override)
     t_min, t_max = limits.low, limits.high
     start_pose = rest_pose(robot) if start_pose is None else jnp.asarray(start_pose)
-    traj = quintic_pose(start_pose, end_position, duration, dt, axis=axis, angle=angle,
-                        hold=hold)  # fmt: skip
+    traj = quintic_pose(start_pose, end_position, duration, dt, axis=axis, angle=angle, hold=hold)
     plan = _pose_inverse_dynamics(robot, traj, t_min, t_max)
     start_m = np.round(np.asarray(start_pose, dtype=float)[: robot.d], 4).tolist()
     end_m = np.round(np.asarray(end_position, dtype=float), 4).tolist()
@@ -515,11 +546,24 @@ def plan_motion(
         ``[T_min, T_max]`` (N), the cable, where the limits came from and how to change them.
     """
     if robot.rigid:
-        return plan_pose_motion(robot, start, end, duration, dt, axis=axis, angle=angle,
-                                hold=hold, t_min=t_min, t_max=t_max, override=override)  # fmt: skip
+        return plan_pose_motion(
+            robot,
+            start,
+            end,
+            duration,
+            dt,
+            axis=axis,
+            angle=angle,
+            hold=hold,
+            t_min=t_min,
+            t_max=t_max,
+            override=override,
+        )
     if axis is not None or angle:
-        raise ValueError("plan_motion: a rotation needs a robot with a rigid platform; this "
-                         "one has a point-mass end-effector")  # fmt: skip
+        raise ValueError(
+            "plan_motion: a rotation needs a robot with a rigid platform; this "
+            "one has a point-mass end-effector"
+        )
     limits = tension_limits(robot, t_min, t_max, override=override)
     plan = inverse_dynamics(
         robot, quintic_line(start, end, duration, dt, hold), limits.low, limits.high

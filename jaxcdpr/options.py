@@ -29,7 +29,8 @@ from jaxcdpr.formulations import (
 )
 from jaxcdpr.kinematics import unit_vectors
 from jaxcdpr.linalg import spd_solve
-from jaxcdpr.robot import Robot, SensorNoise
+from jaxcdpr.robot import Robot
+from jaxcdpr.robot_files import SensorNoise
 
 __all__ = [
     "FORMULATIONS",
@@ -134,7 +135,7 @@ class ObserverOptions:
         (or one comma-separated string), kept in that canonical order; ``()``: encoders only.
         Each needs its noise in ``ObserverParams`` (``R_tension``, ``R_acceleration``,
         ``R_position``; :func:`default_params` takes them from a
-        :class:`~jaxcdpr.robot.SensorNoise`).
+        :class:`~jaxcdpr.robot_files.SensorNoise`).
       motion: ``"dynamic"`` (the formulation under the torques predicts the motion) or
         ``"inertial"`` (the accelerometer drives the prediction of position and velocity, with
         a bias state per axis at the end of the state; needs ``"acceleration"`` in
@@ -163,8 +164,10 @@ class ObserverOptions:
         if self.uk_method not in ("cholesky", "pinv"):
             raise ValueError(f"uk_method: expected 'cholesky' or 'pinv', got {self.uk_method!r}")
         if self.gate is not None and not (float(self.gate) > 0 and math.isfinite(self.gate)):
-            raise ValueError(f"gate: expected a positive number of standard deviations or None, "
-                             f"got {self.gate!r}")  # fmt: skip
+            raise ValueError(
+                f"gate: expected a positive number of standard deviations or None, "
+                f"got {self.gate!r}"
+            )
         object.__setattr__(self, "augment", ",".join(augmentation_parts(self.augment)) or "none")
         if self.encoders is not None:
             enc = tuple(int(i) for i in self.encoders)
@@ -175,9 +178,10 @@ class ObserverOptions:
         if self.motion not in MOTIONS:
             raise ValueError(f"motion: expected one of {MOTIONS}, got {self.motion!r}")
         if self.motion == "inertial" and (
-            "acceleration" not in self.sensors or "tension" in self.sensors
+            "acceleration" not in self.sensors
+            or "tension" in self.sensors
             or self.augment != "none"
-        ):  # fmt: skip
+        ):
             raise ValueError(
                 f"motion='inertial': needs the accelerometer in sensors and takes neither load "
                 f"cells nor an augmentation (got sensors={self.sensors}, augment="
@@ -284,8 +288,13 @@ def augmentation_parts(augment: str) -> tuple[str, ...]:
 
 def part_size(robot: Robot, part: str) -> int:
     """The number of state components of augmentation ``part`` on ``robot``."""
-    sizes = {"payload": 1, "force": robot.d, "torque-bias": robot.n, "friction": 2 * robot.n,
-             "cable-length": robot.n}  # fmt: skip
+    sizes = {
+        "payload": 1,
+        "force": robot.d,
+        "torque-bias": robot.n,
+        "friction": 2 * robot.n,
+        "cable-length": robot.n,
+    }
     return sizes[part]
 
 
@@ -315,9 +324,13 @@ def augmentation_names(robot: Robot, augment: str) -> tuple[str, ...]:
 
 def augmentation_units(robot: Robot, augment: str) -> tuple[str, ...]:
     """Units of the augmented entries, as :func:`augmentation_names`."""
-    units = {"payload": ["kg"], "force": ["N"] * robot.d, "torque-bias": ["N m"] * robot.n,
-             "friction": ["N m"] * robot.n + ["N m s/rad"] * robot.n,
-             "cable-length": ["m"] * robot.n}  # fmt: skip
+    units = {
+        "payload": ["kg"],
+        "force": ["N"] * robot.d,
+        "torque-bias": ["N m"] * robot.n,
+        "friction": ["N m"] * robot.n + ["N m s/rad"] * robot.n,
+        "cable-length": ["m"] * robot.n,
+    }
     return tuple(u for p in augmentation_parts(augment) for u in units[p])
 
 
@@ -378,12 +391,14 @@ def default_process_noise(robot: Robot, dt) -> Array:
     sigma_a = unmodelled_acceleration(robot, dt)
     d = robot.d
     ones = jnp.ones((d,), r.dtype)
-    return jnp.concatenate([
-        ones * (sigma_a * dt) ** 2,
-        (MOTOR_RATIO * sigma_a * dt / r) ** 2,
-        ones * 2.0 * (sigma_a * dt**2) ** 2,
-        2.0 * (ANGLE_RATIO * sigma_a * dt**2 / r) ** 2,
-    ])  # fmt: skip
+    return jnp.concatenate(
+        [
+            ones * (sigma_a * dt) ** 2,
+            (MOTOR_RATIO * sigma_a * dt / r) ** 2,
+            ones * 2.0 * (sigma_a * dt**2) ** 2,
+            2.0 * (ANGLE_RATIO * sigma_a * dt**2 / r) ** 2,
+        ]
+    )
 
 
 def initial_covariance(robot: Robot) -> Array:
@@ -400,10 +415,14 @@ def initial_covariance(robot: Robot) -> Array:
     g = jnp.linalg.norm(robot.gravity)
     s_v = s_p * jnp.sqrt(jnp.maximum(g, 1e-12) / workspace_length(robot))
     d = robot.d
-    diag = jnp.concatenate([
-        jnp.full((d,), s_v**2, r.dtype), (s_v / r) ** 2, jnp.full((d,), s_p**2, r.dtype),
-        quantum**2,
-    ])  # fmt: skip
+    diag = jnp.concatenate(
+        [
+            jnp.full((d,), s_v**2, r.dtype),
+            (s_v / r) ** 2,
+            jnp.full((d,), s_p**2, r.dtype),
+            quantum**2,
+        ]
+    )
     return jnp.diag(diag)
 
 
@@ -423,9 +442,11 @@ def _augmentation_variances(robot: Robot, augment: str, dt) -> tuple[Array, Arra
     """Per-step random-walk variances and prior variances of the augmented entries."""
     dtype = robot.mass.dtype
     torque = TORQUE_PRIOR_RATIO * holding_torques(robot)  # prior sd, N m
-    speed = VISCOUS_SPEED_RATIO * jnp.sqrt(
-        jnp.linalg.norm(robot.gravity) * workspace_length(robot)
-    ) / robot.winch_radius  # fmt: skip
+    speed = (
+        VISCOUS_SPEED_RATIO
+        * jnp.sqrt(jnp.linalg.norm(robot.gravity) * workspace_length(robot))
+        / robot.winch_radius
+    )
     length = jnp.full((robot.n,), LENGTH_PRIOR_RATIO * workspace_length(robot), dtype)
     parts = {
         "payload": (jnp.full((1,), Q_PAYLOAD, dtype), jnp.full((1,), P0_PAYLOAD, dtype)),
@@ -471,7 +492,8 @@ def default_params(
       formulation, q_diag, r_diag, P0: given values instead of the defaults (``q_diag`` on
         ``[qd; q]`` only, ``P0`` on ``[qd; q]`` or the whole state).
       sensor_noise: the standard deviations of the other sensors (a
-        :class:`~jaxcdpr.robot.SensorNoise`, e.g. :func:`jaxcdpr.robot.load_sensor_noise`):
+        :class:`~jaxcdpr.robot_files.SensorNoise`, e.g.
+        :func:`jaxcdpr.robot_files.load_sensor_noise`):
         ``R_tension``, ``R_acceleration``, ``R_position`` are their squares on the diagonal,
         for the sensors in ``opts.sensors`` (the others stay ``None``); without an
         augmentation, plus :func:`model_error_variance` on the model-derived ones (load
@@ -485,8 +507,9 @@ def default_params(
         from jaxcdpr.rigid_observer import rigid_default_params
 
         # sensor_noise unused: no other sensors on a rigid platform yet (it refuses opts.sensors)
-        return rigid_default_params(robot, opts, dt, formulation=formulation, q_diag=q_diag,
-                                    r_diag=r_diag, P0=P0)  # fmt: skip
+        return rigid_default_params(
+            robot, opts, dt, formulation=formulation, q_diag=q_diag, r_diag=r_diag, P0=P0
+        )
     dtype = robot.mass.dtype
     dt = jnp.asarray(dt, dtype)
     if formulation is None:
@@ -546,8 +569,11 @@ def model_error_variance(robot: Robot, dt) -> dict[str, Array]:
 
 
 #: The ``SensorNoise`` field (robot file key under ``[sensors]``) of each sensor's noise.
-_NOISE_KEYS = {"tension": "tension_sd", "acceleration": "acceleration_sd",
-               "position": "position_sd"}  # fmt: skip
+_NOISE_KEYS = {
+    "tension": "tension_sd",
+    "acceleration": "acceleration_sd",
+    "position": "position_sd",
+}
 _NOISE_UNITS = {"tension": "N", "acceleration": "m/s^2", "position": "m"}
 
 
@@ -578,8 +604,11 @@ def _sensor_variances(robot, opts, noise, dtype) -> dict[str, Array]:
 def check_params(robot: Robot, opts: ObserverOptions, params: ObserverParams) -> None:
     """Static shape checks of ``params`` against the robot and options (raise ValueError)."""
     nx, ne = state_size(robot, opts), len(opts.encoder_indices(robot))
-    for key, value, shape in (("Q", params.Q, (nx, nx)), ("R", params.R, (ne, ne)),
-                              ("P0", params.P0, (nx, nx))):  # fmt: skip
+    for key, value, shape in (
+        ("Q", params.Q, (nx, nx)),
+        ("R", params.R, (ne, ne)),
+        ("P0", params.P0, (nx, nx)),
+    ):
         if tuple(np.shape(value))[-2:] != shape:
             raise ValueError(
                 f"ObserverParams.{key}: expected shape {shape} for this robot and options, got "

@@ -116,9 +116,14 @@ def scenario_params(
     if tuned.Q.shape[-1] == state_size(robot, opts):
         return tuned
     return default_params(
-        robot, opts, dt, formulation=tuned.formulation, q_diag=jnp.diagonal(tuned.Q)[:base],
-        r_diag=jnp.diagonal(tuned.R), P0=tuned.P0[:base, :base],
-    )  # fmt: skip
+        robot,
+        opts,
+        dt,
+        formulation=tuned.formulation,
+        q_diag=jnp.diagonal(tuned.Q)[:base],
+        r_diag=jnp.diagonal(tuned.R),
+        P0=tuned.P0[:base, :base],
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,8 +171,12 @@ class StudyConfig:
     def options(self, name: str, **overrides) -> ObserverOptions:
         """The :class:`~jaxcdpr.options.ObserverOptions` of observer ``name`` (``"EKF-P"``,
         ``"EKF-UK"``), with fields in ``overrides`` replaced (e.g. ``augment``)."""
-        fields = dict(uk_method=self.uk_method, linearization=self.linearization,
-                      encoders=self.encoders, augment=self.augment)  # fmt: skip
+        fields = dict(
+            uk_method=self.uk_method,
+            linearization=self.linearization,
+            encoders=self.encoders,
+            augment=self.augment,
+        )
         return options_for(name, **{**fields, **overrides})
 
     def params(self, robot: Robot, opts: ObserverOptions) -> ObserverParams:
@@ -245,8 +254,9 @@ def _ekf_estimate(run: FilterRun, model: Robot) -> Estimate:
     d = model.d
     qd, q, extra = split_estimate(model, run.means)
     vqd, vq, vextra = split_estimate(model, run.variances)
-    return Estimate(q[:, :d], qd[:, :d], jnp.sqrt(vq[:, :d]), jnp.sqrt(vqd[:, :d]), extra,
-                    jnp.sqrt(vextra))  # fmt: skip
+    return Estimate(
+        q[:, :d], qd[:, :d], jnp.sqrt(vq[:, :d]), jnp.sqrt(vqd[:, :d]), extra, jnp.sqrt(vextra)
+    )
 
 
 _run_from_rest = jax.jit(run_from_rest, static_argnums=1)
@@ -340,8 +350,7 @@ def reproduce(
     progress(f"running EKF-P and EKF-UK with perturbed masses, +U[0, {config.spread:g}] (Table 3)")
     key = jax.random.PRNGKey(config.seed)
     model = perturb_masses(robot, key, config.spread, perturb=config.perturb)
-    perturbed = run_estimators(model, truth, config, fk=False, observers=observers,
-                               p_start=p_start)  # fmt: skip
+    perturbed = run_estimators(model, truth, config, fk=False, observers=observers, p_start=p_start)
     table3 = _rms_table(perturbed, truth, d)
     perturbation = {
         "perturb": config.perturb,
@@ -355,12 +364,15 @@ def reproduce(
     if kind != "none":
         units = augmentation_units(robot, kind)
         augmented = {
-            name: {"estimate": kind, "names": list(augmentation_names(robot, kind)),
-                   "unit": units[0] if len(set(units)) == 1 else list(units),
-                   "final": np.asarray(estimates[name].extra[-1]).tolist(),
-                   "final_sd": np.asarray(estimates[name].sd_extra[-1]).tolist()}
+            name: {
+                "estimate": kind,
+                "names": list(augmentation_names(robot, kind)),
+                "unit": units[0] if len(set(units)) == 1 else list(units),
+                "final": np.asarray(estimates[name].extra[-1]).tolist(),
+                "final_sd": np.asarray(estimates[name].sd_extra[-1]).tolist(),
+            }
             for name in OBSERVER_NAMES
-        }  # fmt: skip
+        }
     return StudyResult(
         config,
         robot,
@@ -401,7 +413,7 @@ def format_tables(result: StudyResult) -> str:
         [
             table(
                 f"Table 2. RMS errors against the real system{given}", result.table2, PAPER_TABLE2
-            ),  # fmt: skip
+            ),
             table(
                 f"Table 3. RMS errors with model mismatch (one draw, seed {pert['seed']}: "
                 f"m x {pert['mass_scale']:.4f}, Jm x [{scales}], {which}){given}",

@@ -22,7 +22,8 @@ from __future__ import annotations
 import numpy as np
 
 from jaxcdpr.logs import Log, LogFileError
-from jaxcdpr.robot import Robot, RobotFileError
+from jaxcdpr.robot import Robot
+from jaxcdpr.robot_files import RobotFileError
 
 __all__ = [
     "PlausibilityError",
@@ -79,8 +80,12 @@ def fk_position(robot: Robot, theta, encoders, iterations: int = 30):
 
         from jaxcdpr.estimation import locate_pose
 
-        pose, res = locate_pose(robot, jnp.asarray(theta, robot.home.dtype), iterations=iterations,
-                            encoders=tuple(int(i) for i in encoders))  # fmt: skip
+        pose, res = locate_pose(
+            robot,
+            jnp.asarray(theta, robot.home.dtype),
+            iterations=iterations,
+            encoders=tuple(int(i) for i in encoders),
+        )
         return np.asarray(pose), float(res)
     idx = np.asarray(encoders, dtype=int)
     a = np.asarray(robot.exit_points, dtype=float)[idx]

@@ -222,16 +222,19 @@ def read_columns(path, what: str = "estimate file") -> dict[str, np.ndarray]:
                 if not fields or all(f.strip() == "" for f in fields):
                     continue
                 if len(fields) != len(names):
-                    raise PlotInputError(f"{src}: line {line}: expected {len(names)} fields "
-                                         f"(as the header), got {len(fields)}")  # fmt: skip
+                    raise PlotInputError(
+                        f"{src}: line {line}: expected {len(names)} fields "
+                        f"(as the header), got {len(fields)}"
+                    )
                 row = []
                 for name, text in zip(names, fields, strict=True):
                     text = text.strip()
                     try:
                         row.append(float(text) if text else math.nan)
                     except ValueError:
-                        raise PlotInputError(f"{src}: line {line}: column {name}: expected a "
-                                             f"number, got {text!r}") from None  # fmt: skip
+                        raise PlotInputError(
+                            f"{src}: line {line}: column {name}: expected a number, got {text!r}"
+                        ) from None
                 rows.append(row)
     except UnicodeDecodeError:
         raise PlotInputError(f"{src}: line {line}: expected UTF-8 text (CSV)") from None
@@ -259,10 +262,13 @@ def _report(report) -> tuple[str, dict]:
     if report is None:
         return "", {}
     if hasattr(report, "_asdict"):  # jaxcdpr.estimation.EstimationReport
-        return "the report", {"warnings": list(report.warnings), "dt": report.dt,
-                              "encoders": [i + 1 for i in report.encoders],
-                              "sensors": list(report.sensors),
-                              "observer": report.opts.name}  # fmt: skip
+        return "the report", {
+            "warnings": list(report.warnings),
+            "dt": report.dt,
+            "encoders": [i + 1 for i in report.encoders],
+            "sensors": list(report.sensors),
+            "observer": report.opts.name,
+        }
     if isinstance(report, dict):
         src, data = "the report", report
     else:
@@ -275,13 +281,18 @@ def _report(report) -> tuple[str, dict]:
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
             raise PlotInputError(f"{src}: not a JSON file of estimate --json ({err})") from None
     if not isinstance(data, dict) or not isinstance(data.get("warnings", []), list):
-        raise PlotInputError(f"{src}: expected the JSON object of estimate --json, with a list "
-                             f"'warnings'")  # fmt: skip
+        raise PlotInputError(
+            f"{src}: expected the JSON object of estimate --json, with a list 'warnings'"
+        )
     for i, event in enumerate(data.get("warnings", [])):
-        if not (isinstance(event, dict) and all(isinstance(event.get(k), int | float)
-                                                for k in ("t_start", "t_end"))):  # fmt: skip
-            raise PlotInputError(f"{src}: warnings[{i}]: expected an object with numbers "
-                                 f"'t_start' and 't_end' (s), got {event!r}")  # fmt: skip
+        if not (
+            isinstance(event, dict)
+            and all(isinstance(event.get(k), int | float) for k in ("t_start", "t_end"))
+        ):
+            raise PlotInputError(
+                f"{src}: warnings[{i}]: expected an object with numbers "
+                f"'t_start' and 't_end' (s), got {event!r}"
+            )
     return src, data
 
 
@@ -324,11 +335,14 @@ def _rotation_error(q_true: np.ndarray, q_est: np.ndarray) -> np.ndarray:
 def _body_rates(q: np.ndarray, w_world: np.ndarray) -> np.ndarray:
     """``R^T w``: world-frame angular velocities ``(T, 3)`` in the platform frame."""
     qw, x, y, z = q.T
-    R = np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - qw * z), 2 * (x * z + qw * y)], -1),
-        np.stack([2 * (x * y + qw * z), 1 - 2 * (x * x + z * z), 2 * (y * z - qw * x)], -1),
-        np.stack([2 * (x * z - qw * y), 2 * (y * z + qw * x), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=1)  # fmt: skip
+    R = np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - qw * z), 2 * (x * z + qw * y)], -1),
+            np.stack([2 * (x * y + qw * z), 1 - 2 * (x * x + z * z), 2 * (y * z - qw * x)], -1),
+            np.stack([2 * (x * z - qw * y), 2 * (y * z + qw * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=1,
+    )
     return np.einsum("tji,tj->ti", R, w_world)
 
 
@@ -405,9 +419,11 @@ def plot_estimate(
     rep_src, rep = _report(report)
     for name, cols, label in ((src, est, "estimate"), (truth_src, tru, "truth")):
         if cols and not all(k in cols for k in ("t", "x", "y")):
-            raise PlotInputError(f"{name}: expected the columns of an estimate file (t, x, y"
-                                 f"[, z] ..., SPEC section 3) in the {label}, got "
-                                 f"{', '.join(list(cols)[:6])}")  # fmt: skip
+            raise PlotInputError(
+                f"{name}: expected the columns of an estimate file (t, x, y"
+                f"[, z] ..., SPEC section 3) in the {label}, got "
+                f"{', '.join(list(cols)[:6])}"
+            )
     t = est["t"]
     if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
         raise PlotInputError(f"{src}: column t: expected increasing finite times")
@@ -431,21 +447,45 @@ def plot_estimate(
     planar_rigid = "phi" in est
     axes = [a for a in _XYZ if a in est]
     if rigid and truth is not None and not all(k in tru for k in ("qw", "qx", "qy", "qz")):
-        raise PlotInputError(f"{truth_src}: expected the orientation columns qw, qx, qy, qz "
-                             f"of the estimate in the truth")  # fmt: skip
+        raise PlotInputError(
+            f"{truth_src}: expected the orientation columns qw, qx, qy, qz "
+            f"of the estimate in the truth"
+        )
     tensions = _indexed(est, "tension_")
-    known = {"t", "nis", *axes, *(f"v{a}" for a in axes), *tensions, *_indexed(est, "theta_"),
-             *_indexed(est, "omega_"), "qw", "qx", "qy", "qz", "phi", "wx", "wy", "wz"}  # fmt: skip
+    known = {
+        "t",
+        "nis",
+        *axes,
+        *(f"v{a}" for a in axes),
+        *tensions,
+        *_indexed(est, "theta_"),
+        *_indexed(est, "omega_"),
+        "qw",
+        "qx",
+        "qy",
+        "qz",
+        "phi",
+        "wx",
+        "wy",
+        "wz",
+    }
     known |= {f"sd_{k}" for k in list(known)} | {"sd_rx", "sd_ry", "sd_rz"}
     extras = [c for c in est if c not in known and not c.startswith("sd_")]
     dt = float(rep.get("dt") or np.median(np.diff(t)))
     smoothed = rep.get("smoothed")
     lag = rep.get("lag")
-    kind = ("estimate" if smoothed is None else
-            "filtered" if not smoothed else
-            "smoothed" if lag is None else f"fixed-lag smoothed ({lag:g} s)")  # fmt: skip
-    threshold = float(rep.get("slack_threshold", SLACK_THRESHOLD)
-                      if slack_threshold is None else slack_threshold)  # fmt: skip
+    kind = (
+        "estimate"
+        if smoothed is None
+        else "filtered"
+        if not smoothed
+        else "smoothed"
+        if lag is None
+        else f"fixed-lag smoothed ({lag:g} s)"
+    )
+    threshold = float(
+        rep.get("slack_threshold", SLACK_THRESHOLD) if slack_threshold is None else slack_threshold
+    )
     sensor_panels = _sensor_panels(est, lg, rigid, planar_rigid, axes, tensions, gravity, dt)
 
     available = {
@@ -484,16 +524,30 @@ def plot_estimate(
 
     def series(ax, value, sd, truth_value=None, scale=1.0):
         if sd is not None:
-            ax.fill_between(tt, thin(value - 2 * sd) * scale, thin(value + 2 * sd) * scale,
-                            color="C0", alpha=0.25, lw=0, label=sd_label)  # fmt: skip
+            ax.fill_between(
+                tt,
+                thin(value - 2 * sd) * scale,
+                thin(value + 2 * sd) * scale,
+                color="C0",
+                alpha=0.25,
+                lw=0,
+                label=sd_label,
+            )
         ax.plot(tt, thin(value) * scale, color="C0", lw=1.2, label=est_label)
         if truth_value is not None:
             ax.plot(tt, thin(truth_value) * scale, color="k", lw=0.9, ls="--", label="truth")
 
     def error_series(ax, err, sd, scale=1.0):
         if sd is not None:
-            ax.fill_between(tt, thin(-2 * sd) * scale, thin(2 * sd) * scale, color="0.6",
-                            alpha=0.35, lw=0, label=sd_label)  # fmt: skip
+            ax.fill_between(
+                tt,
+                thin(-2 * sd) * scale,
+                thin(2 * sd) * scale,
+                color="0.6",
+                alpha=0.35,
+                lw=0,
+                label=sd_label,
+            )
         ax.axhline(0.0, color="0.3", lw=0.6)
         ax.plot(tt, thin(err) * scale, color="C3", lw=1.0, label="estimate - truth")
 
@@ -503,8 +557,7 @@ def plot_estimate(
 
     panels: list[_Panel] = []
 
-    def add_series(section, name, label, unit, value, sd, true, err, err_unit, scale_err,
-                   title=""):  # fmt: skip
+    def add_series(section, name, label, unit, value, sd, true, err, err_unit, scale_err, title=""):
         def draw(ax):
             series(ax, value, sd, true)
             ax.set_ylabel(f"{label} [{unit}]")
@@ -519,9 +572,19 @@ def plot_estimate(
     if "pose" in entries:
         for a in axes:
             true = tru.get(a)
-            add_series("pose", a, a, "m", est[a], sd_of(est, a), true,
-                       None if true is None else est[a] - true, "mm", 1e3,
-                       f"position {band}" if a == axes[0] else "")  # fmt: skip
+            add_series(
+                "pose",
+                a,
+                a,
+                "m",
+                est[a],
+                sd_of(est, a),
+                true,
+                None if true is None else est[a] - true,
+                "mm",
+                1e3,
+                f"position {band}" if a == axes[0] else "",
+            )
         if rigid:
             q = _quat_normalised(est)
             rpy = np.rad2deg(_roll_pitch_yaw(q))
@@ -532,20 +595,37 @@ def plot_estimate(
                 err = np.rad2deg(_rotation_error(qt, q))
             for i, (name, about) in enumerate((("roll", "x"), ("pitch", "y"), ("yaw", "z"))):
                 sd = sd_of(est, f"r{about}")
-                add_series("pose", name, f"{name} (about {about})", "deg", rpy[:, i],
-                           None if sd is None else np.rad2deg(sd),
-                           None if err is None else rpy_t[:, i], None if err is None else
-                           err[:, i], "deg", 1.0,
-                           "orientation: roll-pitch-yaw (z-y-x); band and error: rotation "
-                           "vector, world axes" if i == 0 else "")  # fmt: skip
+                add_series(
+                    "pose",
+                    name,
+                    f"{name} (about {about})",
+                    "deg",
+                    rpy[:, i],
+                    None if sd is None else np.rad2deg(sd),
+                    None if err is None else rpy_t[:, i],
+                    None if err is None else err[:, i],
+                    "deg",
+                    1.0,
+                    "orientation: roll-pitch-yaw (z-y-x); band and error: rotation "
+                    "vector, world axes"
+                    if i == 0
+                    else "",
+                )
         elif planar_rigid:
             sd = sd_of(est, "phi")
             true = tru.get("phi")
-            add_series("pose", "phi", "phi", "deg", np.rad2deg(est["phi"]),
-                       None if sd is None else np.rad2deg(sd),
-                       None if true is None else np.rad2deg(true),
-                       None if true is None else _wrap_deg(np.rad2deg(est["phi"] - true)),
-                       "deg", 1.0)  # fmt: skip
+            add_series(
+                "pose",
+                "phi",
+                "phi",
+                "deg",
+                np.rad2deg(est["phi"]),
+                None if sd is None else np.rad2deg(sd),
+                None if true is None else np.rad2deg(true),
+                None if true is None else _wrap_deg(np.rad2deg(est["phi"] - true)),
+                "deg",
+                1.0,
+            )
     # --- velocity -------------------------------------------------------------------------
     if "velocity" in entries:
         first = True
@@ -554,17 +634,36 @@ def plot_estimate(
             if name not in est:
                 continue
             true = tru.get(name)
-            add_series("velocity", name, name, "m/s", est[name], sd_of(est, name), true,
-                       None if true is None else est[name] - true, "mm/s", 1e3,
-                       f"velocity {band}" if first else "")  # fmt: skip
+            add_series(
+                "velocity",
+                name,
+                name,
+                "m/s",
+                est[name],
+                sd_of(est, name),
+                true,
+                None if true is None else est[name] - true,
+                "mm/s",
+                1e3,
+                f"velocity {band}" if first else "",
+            )
             first = False
         for name in ("wx", "wy", "wz"):
             if name in est:
                 true = tru.get(name)
-                add_series("velocity", name, f"{name} (world)", "rad/s", est[name],
-                           sd_of(est, name), true, None if true is None else est[name] - true,
-                           "rad/s", 1.0,
-                           "angular velocity" if name == "wx" or planar_rigid else "")  # fmt: skip
+                add_series(
+                    "velocity",
+                    name,
+                    f"{name} (world)",
+                    "rad/s",
+                    est[name],
+                    sd_of(est, name),
+                    true,
+                    None if true is None else est[name] - true,
+                    "rad/s",
+                    1.0,
+                    "angular velocity" if name == "wx" or planar_rigid else "",
+                )
     # --- augmented ------------------------------------------------------------------------
     if "augmented" in entries:
         for family, names in _families(extras).items():
@@ -575,28 +674,41 @@ def plot_estimate(
                     sd = sd_of(est, name)
                     colour = f"C{j % 10}"
                     if sd is not None:
-                        ax.fill_between(tt, thin(est[name] - 2 * sd), thin(est[name] + 2 * sd),
-                                        color=colour, alpha=0.18, lw=0)  # fmt: skip
+                        ax.fill_between(
+                            tt,
+                            thin(est[name] - 2 * sd),
+                            thin(est[name] + 2 * sd),
+                            color=colour,
+                            alpha=0.18,
+                            lw=0,
+                        )
                     ax.plot(tt, thin(est[name]), color=colour, lw=1.1, label=name)
                     if name in tru:
                         ax.plot(tt, thin(tru[name]), color=colour, lw=0.9, ls="--")
                 short = what_it_is if len(what_it_is) <= 22 else family
                 ax.set_ylabel(f"{short} [{unit}]")
 
-            panels.append(_Panel("augmented", draw, None,
-                                 f"{what_it_is} ({est_label}; shaded: {sd_label})"))  # fmt: skip
+            panels.append(
+                _Panel("augmented", draw, None, f"{what_it_is} ({est_label}; shaded: {sd_label})")
+            )
     # --- tensions -------------------------------------------------------------------------
     if "tensions" in entries:
         true_t = [c for c in tensions if c in tru]
 
         def draw_tensions(ax):
             for j, name in enumerate(tensions):
-                ax.plot(tt, thin(est[name]), color=f"C{j % 10}", lw=1.1,
-                        label=f"cable {name.split('_')[1]}")  # fmt: skip
+                ax.plot(
+                    tt,
+                    thin(est[name]),
+                    color=f"C{j % 10}",
+                    lw=1.1,
+                    label=f"cable {name.split('_')[1]}",
+                )
                 if name in tru:
                     ax.plot(tt, thin(tru[name]), color=f"C{j % 10}", lw=0.8, ls="--")
-            ax.axhline(threshold, color="tab:red", lw=1.0, ls=":",
-                       label=f"slack threshold {threshold:g} N")  # fmt: skip
+            ax.axhline(
+                threshold, color="tab:red", lw=1.0, ls=":", label=f"slack threshold {threshold:g} N"
+            )
             if true_t:
                 ax.plot([], [], color="0.3", ls="--", lw=0.8, label="truth (dashed)")
             ax.set_ylabel("tension [N]")
@@ -613,8 +725,14 @@ def plot_estimate(
                     ax.plot(tt, thin(est[name] - tru[name]), color=f"C{j % 10}", lw=0.9)
             ax.set_ylabel("tension error [N]")
 
-        panels.append(_Panel("tensions", draw_tensions, error_tensions if true_t else None,
-                             f"cable tensions ({est_label})"))  # fmt: skip
+        panels.append(
+            _Panel(
+                "tensions",
+                draw_tensions,
+                error_tensions if true_t else None,
+                f"cable tensions ({est_label})",
+            )
+        )
     # --- NIS ------------------------------------------------------------------------------
     if "nis" in entries:
         nis = est["nis"]
@@ -632,8 +750,9 @@ def plot_estimate(
             n_enc = len(rep.get("encoders") or _indexed(est, "theta_")) or 1
             observed = np.isfinite(nis).astype(float)
             dof = np.full(len(t), float(n_enc))
-            dof_note = f"{n_enc} encoders" + ("; other sensors not counted without --log"
-                                              if fused else "")  # fmt: skip
+            dof_note = f"{n_enc} encoders" + (
+                "; other sensors not counted without --log" if fused else ""
+            )
         window = max(1, int(round(NIS_WINDOW / dt)))
         win = windowed_nis(np.nan_to_num(nis), observed, dof, window, NIS_FACTOR)
         total_dof = win.dof * win.rows
@@ -646,29 +765,43 @@ def plot_estimate(
         lo, hi = np.where(full, lo, np.nan), np.where(full, hi, np.nan)
 
         def draw_nis(ax):
-            ax.plot(tt, thin(np.where(observed > 0, nis, np.nan)), color="0.75", lw=0.5,
-                    label="NIS per row")  # fmt: skip
-            ax.fill_between(tt, thin(lo), thin(hi), color="C2", alpha=0.3, lw=0,
-                            label="95 % chi-square band")  # fmt: skip
-            ax.plot(tt, thin(win.dof), color="C2", lw=0.8, ls="-",
-                    label=f"dof ({dof_note})")  # fmt: skip
-            ax.plot(tt, thin(np.where(full, NIS_FACTOR * win.dof, np.nan)), color="tab:red",
-                    lw=1.0, ls=":", label=f"warning: {NIS_FACTOR:g} x dof")  # fmt: skip
-            ax.plot(tt, thin(win.mean), color="C0", lw=1.3,
-                    label=f"windowed NIS ({NIS_WINDOW:g} s)")  # fmt: skip
+            ax.plot(
+                tt,
+                thin(np.where(observed > 0, nis, np.nan)),
+                color="0.75",
+                lw=0.5,
+                label="NIS per row",
+            )
+            ax.fill_between(
+                tt, thin(lo), thin(hi), color="C2", alpha=0.3, lw=0, label="95 % chi-square band"
+            )
+            ax.plot(tt, thin(win.dof), color="C2", lw=0.8, ls="-", label=f"dof ({dof_note})")
+            ax.plot(
+                tt,
+                thin(np.where(full, NIS_FACTOR * win.dof, np.nan)),
+                color="tab:red",
+                lw=1.0,
+                ls=":",
+                label=f"warning: {NIS_FACTOR:g} x dof",
+            )
+            ax.plot(
+                tt, thin(win.mean), color="C0", lw=1.3, label=f"windowed NIS ({NIS_WINDOW:g} s)"
+            )
             ax.set_yscale("log")
             ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
             ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
             ax.yaxis.set_minor_formatter(NullFormatter())
             positive = np.concatenate([v[np.isfinite(v) & (v > 0)] for v in (win.mean, lo)])
             if positive.size:
-                top = np.nanmax(np.concatenate([positive, hi[np.isfinite(hi)],
-                                                NIS_FACTOR * win.dof[full]]))  # fmt: skip
+                top = np.nanmax(
+                    np.concatenate([positive, hi[np.isfinite(hi)], NIS_FACTOR * win.dof[full]])
+                )
                 ax.set_ylim(positive.min() / 3, top * 3)
             ax.set_ylabel("NIS [1]")
 
-        panels.append(_Panel("nis", draw_nis, None,
-                             "normalised innovation squared (filter's innovations)"))  # fmt: skip
+        panels.append(
+            _Panel("nis", draw_nis, None, "normalised innovation squared (filter's innovations)")
+        )
     # --- sensors --------------------------------------------------------------------------
     if "sensors" in entries:
         for title_, ylabel, lines in sensor_panels:
@@ -679,8 +812,9 @@ def plot_estimate(
                     finite = np.isfinite(values)
                     tv, vv = t[finite], values[finite]
                     k = max(1, int(np.ceil(len(tv) / max(2, max_points))))
-                    ax.plot(tv[::k], vv[::k], style, color=f"C{j % 10}", ms=1.5, lw=0.8,
-                            label=label)  # fmt: skip
+                    ax.plot(
+                        tv[::k], vv[::k], style, color=f"C{j % 10}", ms=1.5, lw=0.8, label=label
+                    )
                 ax.set_ylabel(ylabel)
 
             panels.append(_Panel("sensors", draw, None, title_))
@@ -689,12 +823,16 @@ def plot_estimate(
     observer = rep.get("observer")
     if title is None:
         shown = Path(src).name if src and not src.startswith("the ") else "estimate"
-        title = (f"{observer + ' ' if observer else ''}{est_label}: {shown} ({len(t)} rows, "
-                 f"t = {t[0]:g} .. {t[-1]:g} s; {len(events)} warning(s)"
-                 f"{'' if rep else ', no --json given'})")  # fmt: skip
+        title = (
+            f"{observer + ' ' if observer else ''}{est_label}: {shown} ({len(t)} rows, "
+            f"t = {t[0]:g} .. {t[-1]:g} s; {len(events)} warning(s)"
+            f"{'' if rep else ', no --json given'})"
+        )
     if separate:
-        return {w: _compose([p for p in panels if p.section == w], tt, events, dt,
-                            f"{title}: {w}") for w in entries}  # fmt: skip
+        return {
+            w: _compose([p for p in panels if p.section == w], tt, events, dt, f"{title}: {w}")
+            for w in entries
+        }
     return _compose(panels, tt, events, dt, title)
 
 
@@ -705,8 +843,10 @@ def _what_entries(what, src: str) -> list[str] | None:
     items = [w for w in items if w]
     unknown = [w for w in items if w not in PLOT_WHAT]
     if unknown or not items:
-        raise PlotInputError(f"what: expected entries among {', '.join(PLOT_WHAT)}, got "
-                             f"{', '.join(map(repr, unknown or items)) or 'nothing'}")  # fmt: skip
+        raise PlotInputError(
+            f"what: expected entries among {', '.join(PLOT_WHAT)}, got "
+            f"{', '.join(map(repr, unknown or items)) or 'nothing'}"
+        )
     return [w for w in PLOT_WHAT if w in items]
 
 
@@ -760,14 +900,26 @@ def _sensor_panels(est, lg, rigid, planar_rigid, axes, tensions, gravity, dt):
     if "tension" in present:
         # a load cell at t_k reads the tension under tau_{k-1} (SPEC section 3): the estimate
         # file's row k-1 (its tensions are under the torques of their row)
-        lines = [(f"{c} - estimate", lg[c] - _previous(est[c]), ".") for c in present["tension"]
-                 if c in est]  # fmt: skip
+        lines = [
+            (f"{c} - estimate", lg[c] - _previous(est[c]), ".")
+            for c in present["tension"]
+            if c in est
+        ]
         if lines:
-            panels.append(("load cells: reading - estimated tension (under the previous row's "
-                           "torques, as the cells read)", "residual [N]", lines))  # fmt: skip
+            panels.append(
+                (
+                    "load cells: reading - estimated tension (under the previous row's "
+                    "torques, as the cells read)",
+                    "residual [N]",
+                    lines,
+                )
+            )
     if "position" in present:
-        lines = [(f"pos_{a} - {a}", (lg[f"pos_{a}"] - est[a]) * 1e3, ".")
-                 for a in axes if f"pos_{a}" in lg]  # fmt: skip
+        lines = [
+            (f"pos_{a} - {a}", (lg[f"pos_{a}"] - est[a]) * 1e3, ".")
+            for a in axes
+            if f"pos_{a}" in lg
+        ]
         panels.append(("position tracker: reading - estimated position", "residual [mm]", lines))
     if "acceleration" in present:
         cols = present["acceleration"]
@@ -775,38 +927,69 @@ def _sensor_panels(est, lg, rigid, planar_rigid, axes, tensions, gravity, dt):
         if gravity is not None and not body and all(f"v{c[-1]}" in est for c in cols):
             g = np.asarray(gravity, dtype=float).reshape(-1)
             # the acceleration over the previous interval (under tau_{k-1}, as it reads)
-            lines = [(f"{c} - (dv{c[-1]}/dt - g_{c[-1]})",
-                      lg[c] - (_backward_rate(est[f"v{c[-1]}"], est["t"]) - g[i]), ".")
-                     for i, c in enumerate(cols)]  # fmt: skip
-            panels.append(("accelerometer: reading - specific force of the estimate "
-                           "(backward differences)", "residual [m/s^2]", lines))  # fmt: skip
+            lines = [
+                (
+                    f"{c} - (dv{c[-1]}/dt - g_{c[-1]})",
+                    lg[c] - (_backward_rate(est[f"v{c[-1]}"], est["t"]) - g[i]),
+                    ".",
+                )
+                for i, c in enumerate(cols)
+            ]
+            panels.append(
+                (
+                    "accelerometer: reading - specific force of the estimate "
+                    "(backward differences)",
+                    "residual [m/s^2]",
+                    lines,
+                )
+            )
         else:
             why = "platform frame" if body else "pass gravity= to predict it"
-            panels.append((f"accelerometer: reading (no prediction: {why})",
-                           "specific force [m/s^2]", [(c, lg[c], ".") for c in cols]))  # fmt: skip
+            panels.append(
+                (
+                    f"accelerometer: reading (no prediction: {why})",
+                    "specific force [m/s^2]",
+                    [(c, lg[c], ".") for c in cols],
+                )
+            )
     if "orientation" in present and len(present["orientation"]) == 4:
         q_meas = np.stack([lg[f"quat_{a}"] for a in "wxyz"], axis=1)
         q_meas = q_meas / np.linalg.norm(q_meas, axis=1, keepdims=True)
         err = np.rad2deg(_rotation_error(q_meas, _quat_normalised(est)))
-        panels.append(("orientation tracker: rotation from the estimate to the reading (world)",
-                       "residual [deg]", [(f"r{a}", err[:, i], ".")
-                                          for i, a in enumerate(_XYZ)]))  # fmt: skip
+        panels.append(
+            (
+                "orientation tracker: rotation from the estimate to the reading (world)",
+                "residual [deg]",
+                [(f"r{a}", err[:, i], ".") for i, a in enumerate(_XYZ)],
+            )
+        )
     if "angle" in present:
-        panels.append(("angle sensor: reading - estimated phi", "residual [deg]",
-                       [("phi - estimate", _wrap_deg(np.rad2deg(lg["phi"] - est["phi"])),
-                         ".")]))  # fmt: skip
+        panels.append(
+            (
+                "angle sensor: reading - estimated phi",
+                "residual [deg]",
+                [("phi - estimate", _wrap_deg(np.rad2deg(lg["phi"] - est["phi"])), ".")],
+            )
+        )
     if "gyroscope" in present:
         cols = present["gyroscope"]
         if rigid and all(f"w{a}" in est for a in _XYZ):
             pred = _body_rates(_quat_normalised(est), np.stack([est[f"w{a}"] for a in _XYZ], 1))
-            lines = [(f"{c} - estimate", lg[c] - pred[:, "xyz".index(c[-1])], ".")
-                     for c in cols]  # fmt: skip
+            lines = [(f"{c} - estimate", lg[c] - pred[:, "xyz".index(c[-1])], ".") for c in cols]
         else:
-            lines = [(f"{c} - w{c[-1]}", lg[c] - est[f"w{c[-1]}"], ".") for c in cols
-                     if f"w{c[-1]}" in est]  # fmt: skip
+            lines = [
+                (f"{c} - w{c[-1]}", lg[c] - est[f"w{c[-1]}"], ".")
+                for c in cols
+                if f"w{c[-1]}" in est
+            ]
         if lines:
-            panels.append(("gyroscope: reading - estimated angular velocity (platform frame)",
-                           "residual [rad/s]", lines))  # fmt: skip
+            panels.append(
+                (
+                    "gyroscope: reading - estimated angular velocity (platform frame)",
+                    "residual [rad/s]",
+                    lines,
+                )
+            )
     return panels
 
 
@@ -846,16 +1029,21 @@ def _compose(panels: list[_Panel], t: np.ndarray, events: list, dt: float, title
             handles, _ = ax.get_legend_handles_labels()
             if handles:
                 where = "upper right" if panel.section == "tensions" else "best"
-                ax.legend(fontsize=7, loc=where, ncol=min(5 if two else 3, len(handles)),
-                          framealpha=0.8)  # fmt: skip
+                ax.legend(
+                    fontsize=7, loc=where, ncol=min(5 if two else 3, len(handles)), framealpha=0.8
+                )
         all_axes.append((r, ax))
         if two and panel.error is not None:
             err_ax = fig.add_subplot(grid[r, 1], sharex=first)
             panel.error(err_ax)
             if new_section or panel.section == "tensions":
-                err_ax.set_title("error against the truth" if panel.section != "tensions"
-                                 else "tension error (estimate - truth), per cable",
-                                 fontsize=8.5, loc="left")  # fmt: skip
+                err_ax.set_title(
+                    "error against the truth"
+                    if panel.section != "tensions"
+                    else "tension error (estimate - truth), per cable",
+                    fontsize=8.5,
+                    loc="left",
+                )
                 handles, _ = err_ax.get_legend_handles_labels()
                 if handles:
                     err_ax.legend(fontsize=7, loc="best", ncol=2, framealpha=0.8)
@@ -874,10 +1062,14 @@ def _compose(panels: list[_Panel], t: np.ndarray, events: list, dt: float, title
             ax.tick_params(labelbottom=False)
     legend = _shade_warnings([ax for _, ax in all_axes], events, dt)
     if legend:
-        fig.legend(handles=[Patch(color=c, alpha=0.3, label=label) for c, label in legend],
-                   loc="outside lower center", ncol=min(4, len(legend)), fontsize=8,
-                   title="warnings of the run (shaded on the time axis)",
-                   title_fontsize=8)  # fmt: skip
+        fig.legend(
+            handles=[Patch(color=c, alpha=0.3, label=label) for c, label in legend],
+            loc="outside lower center",
+            ncol=min(4, len(legend)),
+            fontsize=8,
+            title="warnings of the run (shaded on the time axis)",
+            title_fontsize=8,
+        )
     fig.suptitle(title, fontsize=10)
     if first is not None and len(t):
         first.set_xlim(float(t[0]), float(t[-1]))
@@ -901,8 +1093,11 @@ def _shade_warnings(axes, events: list, dt: float) -> list[tuple[str, str]]:
                 ax.axvspan(t0, t1, color=colour, alpha=0.15, lw=0)
         which = sorted({e[k] for e in group for k in ("cable", "encoder") if k in e})
         noun = "cable" if any("cable" in e for e in group) else "encoder"
-        detail = f" ({noun}{'s' if len(which) > 1 else ''} {', '.join(map(str, which))})" \
-            if which else ""  # fmt: skip
+        detail = (
+            f" ({noun}{'s' if len(which) > 1 else ''} {', '.join(map(str, which))})"
+            if which
+            else ""
+        )
         legend.append((colour, f"{what}{detail}: {len(group)} event{'s' * (len(group) > 1)}"))
     return legend
 
@@ -918,8 +1113,9 @@ def save_figure(fig, path, dpi: float = 110) -> Path:
     suffix = out.suffix.lower()
     if suffix not in FIGURE_SUFFIXES:
         got = suffix or "no suffix"
-        raise PlotInputError(f"{out}: expected a figure file ending in "
-                             f"{', '.join(FIGURE_SUFFIXES)}, got {got!r}")  # fmt: skip
+        raise PlotInputError(
+            f"{out}: expected a figure file ending in {', '.join(FIGURE_SUFFIXES)}, got {got!r}"
+        )
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".partial")
     try:

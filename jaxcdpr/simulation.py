@@ -37,7 +37,8 @@ from jaxcdpr.platforms import (
     rigid_winch_accel,
     rigid_winch_speeds,
 )
-from jaxcdpr.robot import Robot, SensorNoise, winch_friction
+from jaxcdpr.robot import Robot, winch_friction
+from jaxcdpr.robot_files import SensorNoise
 from jaxcdpr.rotations import quat_from_rotvec, quat_multiply
 
 __all__ = [
@@ -191,8 +192,9 @@ def simulate(
     return SimulationResult(traj.t, q, qd, tau, theta_meas, tensions, sensed, force, q[:, :d])
 
 
-def platform_tensions(robot: Robot, pose: Array, twist: Array, twistdot: Array,
-                      tau: Array) -> Array:  # fmt: skip
+def platform_tensions(
+    robot: Robot, pose: Array, twist: Array, twistdot: Array, tau: Array
+) -> Array:
     """True cable tensions of a rigid platform from its motion and the torques, ``(n,)``, N.
 
     From each winch's equation ``Jm thetadd = tau + r T - tau_f(thetad)`` (SPEC sections 1, 6),
@@ -227,8 +229,9 @@ def _simulate_platform(robot, plan, dt, substeps, controller, pose0, twist0) -> 
 
     def field(s, tau):
         twist, pose = s[:k], s[k:]
-        return jnp.concatenate([rigid_minimal_accel(robot, pose, twist, tau),
-                                pose_rate(robot, pose, twist)])  # fmt: skip
+        return jnp.concatenate(
+            [rigid_minimal_accel(robot, pose, twist, tau), pose_rate(robot, pose, twist)]
+        )
 
     one = rk4(field, dt / substeps)
 
@@ -273,8 +276,19 @@ def _simulate_platform(robot, plan, dt, substeps, controller, pose0, twist0) -> 
     _, (q, qd, tau, theta_meas, tensions, sensed, force, gyro) = jax.lax.scan(
         body, init, (plan.tau, plan.theta, plan.thetad)
     )
-    return SimulationResult(traj.t, q, qd, tau, theta_meas, tensions, sensed, force, q[:, :d],
-                            q[:, d : robot.pose_size], gyro)  # fmt: skip
+    return SimulationResult(
+        traj.t,
+        q,
+        qd,
+        tau,
+        theta_meas,
+        tensions,
+        sensed,
+        force,
+        q[:, :d],
+        q[:, d : robot.pose_size],
+        gyro,
+    )
 
 
 def check_taut(result: SimulationResult, min_tension: float = 0.0) -> float:
@@ -305,8 +319,10 @@ def tracker_rows(rows: int, dt: float, rate_hz: float) -> np.ndarray:
       ``(T,)`` booleans.
     """
     if not (math.isfinite(rate_hz) and 0 < rate_hz <= (1 + 1e-9) / dt):
-        raise ValueError(f"rate_hz: expected a rate in (0, {1 / dt:g}] Hz (one sample per row "
-                         f"at most), got {rate_hz}")  # fmt: skip
+        raise ValueError(
+            f"rate_hz: expected a rate in (0, {1 / dt:g}] Hz (one sample per row "
+            f"at most), got {rate_hz}"
+        )
     ticks = np.floor(np.arange(rows) * (dt * rate_hz) + 1e-9)
     return np.concatenate([[True], ticks[1:] > ticks[:-1]])
 
@@ -329,8 +345,8 @@ def measure_sensors(
     Args:
       key: a ``jax.random`` key.
       result: the run, from :func:`simulate`.
-      noise: the sensors' noise (:func:`jaxcdpr.robot.load_sensor_noise`); a sensor whose noise
-        is ``None`` is not read.
+      noise: the sensors' noise (:func:`jaxcdpr.robot_files.load_sensor_noise`); a sensor whose
+        noise is ``None`` is not read.
       dt: the run's sample time, s.
       position_rate: the tracker's sampling rate, Hz (at most ``1 / dt``).
 
@@ -361,8 +377,7 @@ def measure_sensors(
         out["position"] = jnp.where(sampled(), out["position"], jnp.nan)
     if result.orientation is not None:
         # keys of their own: a point mass's noise stays what it was
-        out.update(_platform_sensors(jax.random.fold_in(key, len(signals)), result, noise,
-                                     sampled))  # fmt: skip
+        out.update(_platform_sensors(jax.random.fold_in(key, len(signals)), result, noise, sampled))
     return out
 
 

@@ -289,8 +289,7 @@ def smoother_run(
       :class:`SmootherRun`.
     """
     taus = jnp.asarray(taus, params.R.dtype)
-    _, run, lin = forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
-                                dts=dts)  # fmt: skip
+    _, run, lin = forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors, dts=dts)
     F = dense_jacobians(lin, params.dt, dts)
     moments = (lin.filtered_mean, lin.filtered_cov, lin.predicted_mean, lin.predicted_cov, F)
     full = None

@@ -69,14 +69,18 @@ def _robot_observers(robot: Robot, config: StudyConfig, names, dt, augment: str)
     for name in names:
         opts = config.options(name, augment=augment)
         tuned = config.tuned.get(name)
-        params = (default_params(robot, opts, dt) if tuned is None
-                  else scenario_params(robot, opts, dt, tuned))  # fmt: skip
+        params = (
+            default_params(robot, opts, dt)
+            if tuned is None
+            else scenario_params(robot, opts, dt, tuned)
+        )
         out[name] = (opts, params)
     return out
 
 
-def simulate_motion(robot: Robot, start, end, duration: float, dt: float, substeps: int = 10,
-                    **limits):  # fmt: skip
+def simulate_motion(
+    robot: Robot, start, end, duration: float, dt: float, substeps: int = 10, **limits
+):
     """Plan a rest-to-rest line on ``robot`` (:func:`jaxcdpr.motion.plan_motion`), simulate the
     "real system" (:func:`jaxcdpr.simulation.simulate`) and refuse a slack cable. ``limits``:
     ``t_min``, ``t_max`` (N), ``override`` of ``plan_motion`` (default: the robot's limits)."""
@@ -158,13 +162,16 @@ def sweep_study(
         p_end = jnp.asarray(end, robot.mass.dtype)
         for what, point in (("start", p_start), ("end", p_end)):
             if point.shape != (robot.d,):
-                raise ValueError(f"{what}: expected {robot.d} coordinates for this robot, got "
-                                 f"{point.shape[0] if point.ndim else 1}")  # fmt: skip
+                raise ValueError(
+                    f"{what}: expected {robot.d} coordinates for this robot, got "
+                    f"{point.shape[0] if point.ndim else 1}"
+                )
         duration = config.duration if duration is None else duration
         a, b = (np.round(np.asarray(x), 4).tolist() for x in (p_start, p_end))
         progress(f"planning {robot.name}: {a} -> {b} in {duration:g} s, simulating")
-        truth = simulate_motion(robot, p_start, p_end, duration, config.dt, config.substeps,
-                                **limits)  # fmt: skip
+        truth = simulate_motion(
+            robot, p_start, p_end, duration, config.dt, config.substeps, **limits
+        )
         taus = measured_torques(truth, config)
     models = _nominal_and_draws(robot, jax.random.PRNGKey(seed), draws, spread, law, perturb)
     devices = jax.devices()
@@ -175,17 +182,37 @@ def sweep_study(
     keys = coordinate_names(robot.d)
 
     def run(augment: str) -> dict:
-        obs = (config.observers(robot, observers, augment=augment) if paper
-               else _robot_observers(robot, config, observers, config.dt, augment))  # fmt: skip
-        rms_draws = sweep(models, truth, p_start, obs, taus=taus, chunk_size=chunk_size,
-                          progress=chunk_progress, dtype=dtype)  # fmt: skip
-        table = {"nominal": {n: dict(zip(keys, map(float, rms_draws[n][0]), strict=True))
-                             for n in observers}}  # fmt: skip
+        obs = (
+            config.observers(robot, observers, augment=augment)
+            if paper
+            else _robot_observers(robot, config, observers, config.dt, augment)
+        )
+        rms_draws = sweep(
+            models,
+            truth,
+            p_start,
+            obs,
+            taus=taus,
+            chunk_size=chunk_size,
+            progress=chunk_progress,
+            dtype=dtype,
+        )
+        table = {
+            "nominal": {
+                n: dict(zip(keys, map(float, rms_draws[n][0]), strict=True)) for n in observers
+            }
+        }
         table.update({name: summarize(rms_draws[name][1:], robot.d) for name in observers})
         return table
 
-    out = {"draws": draws, "perturb": perturb, "spread": spread, "law": law, "seed": seed,
-           "dtype": str(np.dtype(dtype))}  # fmt: skip
+    out = {
+        "draws": draws,
+        "perturb": perturb,
+        "spread": spread,
+        "law": law,
+        "seed": seed,
+        "dtype": str(np.dtype(dtype)),
+    }
     out.update(run(config.augment if estimate is None else "none"))
     if estimate not in (None, "none"):
         progress(f"the same draws with the augmented observers (estimate {estimate})")
@@ -195,9 +222,12 @@ def sweep_study(
         out["paper_table3"] = PAPER_TABLE3
     else:
         out["robot"] = robot.name
-        out["motion"] = {"start": np.asarray(p_start).tolist(),
-                         "end": np.asarray(truth.q[-1, : robot.d]).tolist(),
-                         "duration": float(duration), "dt": config.dt}  # fmt: skip
+        out["motion"] = {
+            "start": np.asarray(p_start).tolist(),
+            "end": np.asarray(truth.q[-1, : robot.d]).tolist(),
+            "duration": float(duration),
+            "dt": config.dt,
+        }
         out["FK"] = _fk_rms(robot, truth, config.dt, config.encoders, config.fk_cutoff_hz)
     out["seconds"] = time.perf_counter() - start_time
     return out
@@ -236,8 +266,14 @@ def resolution_study(
     config = StudyConfig() if config is None else config
     p_start = np.asarray(robot.home if start is None else start, dtype=float)
     d = robot.d
-    out = {"counts": [int(c) for c in counts], "dt": [float(t) for t in dts],
-           "draws": draws, "spread": spread, "perturb": perturb, "robot": robot.name}  # fmt: skip
+    out = {
+        "counts": [int(c) for c in counts],
+        "dt": [float(t) for t in dts],
+        "draws": draws,
+        "spread": spread,
+        "perturb": perturb,
+        "robot": robot.name,
+    }
     for name in observers:
         out[name] = {"nominal": [], "median": [], "p95": []}
     out["FK"] = []
@@ -249,8 +285,9 @@ def resolution_study(
         for dt in dts:
             progress(f"{c} counts/rev, dt = {dt:g} s")
             truth = simulate_motion(variant, p_start, end, duration, dt, config.substeps)
-            models = _nominal_and_draws(variant, jax.random.PRNGKey(seed), draws, spread,
-                                        "uniform", perturb)  # fmt: skip
+            models = _nominal_and_draws(
+                variant, jax.random.PRNGKey(seed), draws, spread, "uniform", perturb
+            )
             cfg = dataclasses.replace(config, dt=dt)
             obs = _robot_observers(variant, cfg, observers, dt, "none")
             result = sweep(models, truth, jnp.asarray(p_start), obs)
@@ -314,8 +351,9 @@ def tuning_study(
     val = motion_data(val_truth, robot.d, PAPER_START)
     key = jax.random.PRNGKey(seed)
     train_models = draw_models(robot, key, draws, config.spread, perturb=perturb)
-    val_models = draw_models(robot, jax.random.fold_in(key, 1), draws, config.spread,
-                             perturb=perturb)  # fmt: skip
+    val_models = draw_models(
+        robot, jax.random.fold_in(key, 1), draws, config.spread, perturb=perturb
+    )
     nominal = stack_robots([robot])
 
     def table(opts, params, models, data):
@@ -324,16 +362,26 @@ def tuning_study(
 
     out = {}
     for name, (opts, p0) in config.observers(robot, observers).items():
-        before = {"train": table(opts, p0, train_models, train),
-                  "validation": table(opts, p0, val_models, val)}  # fmt: skip
+        before = {
+            "train": table(opts, p0, train_models, train),
+            "validation": table(opts, p0, val_models, val),
+        }
         progress(f"tuning {name}: {steps} Adam steps on {draws} perturbed models ({perturb})")
         result = tune(
-            opts, p0, train_models, train, steps=steps, learning_rate=learning_rate,
-            trainable=trainable, loss=loss,
+            opts,
+            p0,
+            train_models,
+            train,
+            steps=steps,
+            learning_rate=learning_rate,
+            trainable=trainable,
+            loss=loss,
             progress=None if step_progress is None else step_progress(name),
-        )  # fmt: skip
-        after = {"train": table(opts, result.params, train_models, train),
-                 "validation": table(opts, result.params, val_models, val)}  # fmt: skip
+        )
+        after = {
+            "train": table(opts, result.params, train_models, train),
+            "validation": table(opts, result.params, val_models, val),
+        }
         out[name] = {
             "before": before,
             "after": after,
@@ -371,14 +419,17 @@ def read_truth(path, robot: Robot, t: np.ndarray) -> tuple[np.ndarray, np.ndarra
     names = ["t", *coordinate_names(robot.d)]
     data = read_truth_columns(path, names, f" (the estimate format of a {robot.d}D robot)")
     if data.shape[0] != len(t):
-        raise LogFileError(f"{src}: expected {len(t)} rows (one per row of the log), got "
-                           f"{data.shape[0]}")  # fmt: skip
+        raise LogFileError(
+            f"{src}: expected {len(t)} rows (one per row of the log), got {data.shape[0]}"
+        )
     step = float(t[1] - t[0]) if len(t) > 1 else 1.0
     bad = np.flatnonzero(~(np.abs(data[:, 0] - t) <= 1e-6 * step))
     if bad.size:
         k = int(bad[0])
-        raise LogFileError(f"{src}: line {k + 2}: column t: expected {t[k]:.9g} (the log's "
-                           f"time), got {data[k, 0]:.9g}")  # fmt: skip
+        raise LogFileError(
+            f"{src}: line {k + 2}: column t: expected {t[k]:.9g} (the log's "
+            f"time), got {data[k, 0]:.9g}"
+        )
     if not np.all(np.isfinite(data)):
         k = int(np.argwhere(~np.isfinite(data))[0, 0])
         raise LogFileError(f"{src}: line {k + 2}: expected finite numbers")
@@ -425,12 +476,16 @@ def consistency(
         d = model.d
         qd, q, _ = split_estimate(model, run.means)
         vqd, vq, _ = split_estimate(model, run.variances)
-        err = np.concatenate([np.asarray(q[:, :d] - data.p_true),
-                              np.asarray(qd[:, :d] - data.v_true)], axis=1)[rows]  # fmt: skip
+        err = np.concatenate(
+            [np.asarray(q[:, :d] - data.p_true), np.asarray(qd[:, :d] - data.v_true)], axis=1
+        )[rows]
         var = np.concatenate([np.asarray(vq[:, :d]), np.asarray(vqd[:, :d])], axis=1)[rows]
         nees = np.sum(err**2 / var, axis=1)
-        out["nees"] = {"mean": float(np.mean(nees)), "dof": 2 * d,
-                       "band": _chi2_band(2 * d, nees.size)}  # fmt: skip
+        out["nees"] = {
+            "mean": float(np.mean(nees)),
+            "dof": 2 * d,
+            "band": _chi2_band(2 * d, nees.size),
+        }
     return out
 
 
@@ -443,8 +498,9 @@ def _log_metrics(model, opts, params, data: Motion, split: int, loss: str) -> di
     for part, rows in (("train", slice(0, split)), ("validation", slice(split, None))):
         if loss == "rms":
             qd, q, _ = split_estimate(model, run.means)
-            values = jnp.concatenate([rms(q[rows, :d] - data.p_true[rows]),
-                                      rms(qd[rows, :d] - data.v_true[rows])])  # fmt: skip
+            values = jnp.concatenate(
+                [rms(q[rows, :d] - data.p_true[rows]), rms(qd[rows, :d] - data.v_true[rows])]
+            )
             out[part] = dict(zip(coordinate_names(d), map(float, values), strict=True))
         else:
             ll = np.asarray(run.log_likelihood)[rows]
@@ -503,9 +559,11 @@ def log_tuning_study(
     rows = len(log.t)
     split = int(round((1.0 - validation) * rows))
     if split < 2 or rows - split < 2:
-        raise ValueError(f"validation {validation}: the log's {rows} rows leave {split} to "
-                         f"train on and {rows - split} to hold out; expected at least 2 "
-                         f"each")  # fmt: skip
+        raise ValueError(
+            f"validation {validation}: the log's {rows} rows leave {split} to "
+            f"train on and {rows - split} to hold out; expected at least 2 "
+            f"each"
+        )
     if isinstance(truth, (str, bytes)) or hasattr(truth, "__fspath__"):
         truth = read_truth(truth, robot, np.asarray(log.t))
     loss = "nll" if truth is None else "rms"
@@ -514,27 +572,39 @@ def log_tuning_study(
     d = robot.d
     ref = truth if truth is not None else reference
     zeros = jnp.zeros((rows, d), dtype)
-    p_ref, v_ref = (zeros, zeros) if ref is None else (jnp.asarray(ref[0], dtype),
-                                                       jnp.asarray(ref[1], dtype))  # fmt: skip
+    p_ref, v_ref = (
+        (zeros, zeros) if ref is None else (jnp.asarray(ref[0], dtype), jnp.asarray(ref[1], dtype))
+    )
     data = Motion(jnp.asarray(log.thetas, dtype), jnp.asarray(log.taus, dtype), p_ref, v_ref, p0)
     train = jax.tree.map(lambda x: x[:split], data._replace(p_start=None))._replace(p_start=p0)
     model = stack_robots([robot])
     held_out = slice(split, None)
-    out = {"loss": loss, "rows": {"train": split, "validation": rows - split},
-           "encoders": [i + 1 for i in log.encoders], "dt": float(log.dt)}  # fmt: skip
+    out = {
+        "loss": loss,
+        "rows": {"train": split, "validation": rows - split},
+        "encoders": [i + 1 for i in log.encoders],
+        "dt": float(log.dt),
+    }
     for name in observers:
         opts = options_for(name, uk_method=uk_method, encoders=tuple(log.encoders))
         p_init = default_params(robot, opts, log.dt)
         before = _log_metrics(robot, opts, p_init, data, split, loss)
         cons_before = consistency(robot, opts, p_init, data, held_out, truth=ref is not None)
         what = "RMS error against the truth" if loss == "rms" else "innovations' NLL"
-        progress(f"tuning {name}: {steps} Adam steps on {split} rows ({what}), "
-                 f"{rows - split} held out")  # fmt: skip
+        progress(
+            f"tuning {name}: {steps} Adam steps on {split} rows ({what}), {rows - split} held out"
+        )
         result = tune(
-            opts, p_init, model, train, steps=steps, learning_rate=learning_rate,
-            trainable=trainable, loss=loss,
+            opts,
+            p_init,
+            model,
+            train,
+            steps=steps,
+            learning_rate=learning_rate,
+            trainable=trainable,
+            loss=loss,
             progress=None if step_progress is None else step_progress(name),
-        )  # fmt: skip
+        )
         after = _log_metrics(robot, opts, result.params, data, split, loss)
         entry = {
             "before": before,
@@ -543,7 +613,7 @@ def log_tuning_study(
                 "before": cons_before,
                 "after": consistency(
                     robot, opts, result.params, data, held_out, truth=ref is not None
-                ),  # fmt: skip
+                ),
             },
             "params": natural_params(opts, result.params, robot=robot),
             "losses": np.asarray(result.losses).tolist(),

@@ -121,8 +121,9 @@ def motion_data(truth: SimulationResult, d: int, p_start=None, sensors=None) -> 
     """A :class:`Motion` from a simulated run (starting at rest at its first position), with
     the other sensors' readings ``sensors`` if given."""
     p_start = truth.q[0, :d] if p_start is None else jnp.asarray(p_start)
-    return Motion(truth.theta_measured, truth.tau, truth.q[:, :d], truth.qd[:, :d], p_start,
-                  sensors)  # fmt: skip
+    return Motion(
+        truth.theta_measured, truth.tau, truth.q[:, :d], truth.qd[:, :d], p_start, sensors
+    )
 
 
 def to_unconstrained(params: ObserverParams) -> Unconstrained:
@@ -145,15 +146,27 @@ def from_unconstrained(u: Unconstrained, like: ObserverParams) -> ObserverParams
     diag = lambda v: jnp.vectorize(jnp.diag, signature="(k)->(k,k)")(jnp.exp(v))  # noqa: E731
     formulation = jax.tree.map(jnp.exp, u.formulation)
     # (the other leaves, P0 and dt, as in ``like``; a sensor's noise where u has none)
-    sensors = {key: diag(getattr(u, "log_" + key.lower())) for key in SENSOR_TRAINABLE
-               if getattr(u, "log_" + key.lower()) is not None}  # fmt: skip
-    return dataclasses.replace(like, formulation=formulation, Q=diag(u.log_q), R=diag(u.log_r),
-                               **sensors)  # fmt: skip
+    sensors = {
+        key: diag(getattr(u, "log_" + key.lower()))
+        for key in SENSOR_TRAINABLE
+        if getattr(u, "log_" + key.lower()) is not None
+    }
+    return dataclasses.replace(
+        like, formulation=formulation, Q=diag(u.log_q), R=diag(u.log_r), **sensors
+    )
 
 
 def _run(opts: ObserverOptions, params: ObserverParams, model: Robot, data: Motion):
-    return run_from_rest(model, opts, params, data.p_start, data.thetas, data.taus,
-                         sensors=data.sensors, checkpoint=True)  # fmt: skip
+    return run_from_rest(
+        model,
+        opts,
+        params,
+        data.p_start,
+        data.thetas,
+        data.taus,
+        sensors=data.sensors,
+        checkpoint=True,
+    )
 
 
 def rms_per_coordinate(
@@ -449,8 +462,10 @@ def _entry(src: str, name: str, entry, robot: Robot, encoders: int | None):
     q = [float(v) for v in _positive(src, name, "q_diag", entry["q_diag"])]
     r = [float(v) for v in _positive(src, name, "r_diag", entry["r_diag"])]
     base = 2 * robot.num_coordinates
-    for key, values, size, what in (("q_diag", q, base, "for this robot"),
-                                    ("r_diag", r, encoders, "(one per encoder)")):  # fmt: skip
+    for key, values, size, what in (
+        ("q_diag", q, base, "for this robot"),
+        ("r_diag", r, encoders, "(one per encoder)"),
+    ):
         if size is not None and len(values) != size:
             raise ParamsFileError(
                 f"{src}: {name}.{key}: expected {size} values {what}, got {len(values)}"
@@ -493,6 +508,7 @@ def load_params(
         dtype = like.Q.dtype
         form = type(like.formulation)(*(jnp.asarray(v, dtype) for v in scalars))
         Q = like.Q.at[:base, :base].set(jnp.diag(jnp.asarray(q, dtype)))
-        out[name] = dataclasses.replace(like, formulation=form, Q=Q,
-                                        R=jnp.diag(jnp.asarray(r, dtype)))  # fmt: skip
+        out[name] = dataclasses.replace(
+            like, formulation=form, Q=Q, R=jnp.diag(jnp.asarray(r, dtype))
+        )
     return out

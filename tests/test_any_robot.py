@@ -10,7 +10,8 @@ import pytest
 from jaxcdpr.cli import main
 from jaxcdpr.logs import read_log
 from jaxcdpr.options import default_params, options_for
-from jaxcdpr.robot import PAPER_END, PAPER_START, load_robot, make_robot, paper_robot
+from jaxcdpr.robot import PAPER_END, PAPER_START, make_robot, paper_robot
+from jaxcdpr.robot_files import load_robot
 from jaxcdpr.studies import log_tuning_study, read_truth, sweep_study
 from jaxcdpr.sweeps import PERTURBATIONS, draw_models, perturb_geometry
 

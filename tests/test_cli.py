@@ -16,7 +16,7 @@ import pytest
 import jaxcdpr.cli as cli
 from jaxcdpr.cli import main
 from jaxcdpr.logs import LogFileError, iter_log, read_log
-from jaxcdpr.robot import SHIPPED_ROBOTS, load_robot
+from jaxcdpr.robot_files import SHIPPED_ROBOTS, load_robot
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -14,7 +14,8 @@ from jaxcdpr.encoders import quantization_variance
 from jaxcdpr.estimation import StartNotLocatedError, estimate_log, start_tolerance
 from jaxcdpr.logs import EstimateWriter, Log, iter_log, read_log
 from jaxcdpr.options import ObserverOptions, default_params
-from jaxcdpr.robot import load_robot, paper_robot
+from jaxcdpr.robot import paper_robot
+from jaxcdpr.robot_files import load_robot
 
 ROBOTS = Path(__file__).resolve().parents[1] / "jaxcdpr" / "robots"
 

@@ -40,7 +40,8 @@ from jaxcdpr.kinematics import lift
 from jaxcdpr.linalg import UNROLL_SOLVE, small_matmul, small_matvec, spd_inverse, spd_solve
 from jaxcdpr.model import augmented_model, rest_state, split_estimate, transition
 from jaxcdpr.options import ObserverOptions, augmentation_size, default_params, options_for
-from jaxcdpr.robot import PAPER_START, load_robot
+from jaxcdpr.robot import PAPER_START
+from jaxcdpr.robot_files import load_robot
 
 STEPS = 300
 #: The observers of (a): (name, ObserverOptions fields).

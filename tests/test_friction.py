@@ -31,13 +31,8 @@ from jaxcdpr.options import (
     holding_torques,
     options_for,
 )
-from jaxcdpr.robot import (
-    PAPER_START,
-    RobotFileError,
-    load_robot,
-    winch_friction,
-    winch_friction_slope,
-)
+from jaxcdpr.robot import PAPER_START, winch_friction, winch_friction_slope
+from jaxcdpr.robot_files import RobotFileError, load_robot
 from jaxcdpr.simulation import check_taut, simulate
 
 COULOMB, VISCOUS = 0.12, 0.005  # N m (15 % of the paper robot's ~0.8 N m holding torque), N m s/rad

@@ -18,12 +18,11 @@ from jaxcdpr.cli import main
 from jaxcdpr.identification import IDENTIFIABLE, parameter_names
 from jaxcdpr.logs import write_log
 from jaxcdpr.options import ObserverOptions, default_params
-from jaxcdpr.robot import (
+from jaxcdpr.robot import make_robot, paper_robot
+from jaxcdpr.robot_files import (
     SensorNoise,
     load_robot,
     load_sensor_noise,
-    make_robot,
-    paper_robot,
     robot_to_toml,
     save_robot,
 )

@@ -23,7 +23,8 @@ from jaxcdpr.kinematics import (
     inverse_kinematics,
     lift,
 )
-from jaxcdpr.robot import load_robot, paper_robot
+from jaxcdpr.robot import paper_robot
+from jaxcdpr.robot_files import load_robot
 
 ROBOTS_DIR = pathlib.Path(jaxcdpr.__file__).parent / "robots"
 

@@ -16,7 +16,7 @@ from jaxcdpr.cli import main
 from jaxcdpr.estimation import NIS_WINDOW, extra_columns
 from jaxcdpr.logs import EstimateWriter
 from jaxcdpr.plotting import PlotInputError, plot_estimate, save_figure
-from jaxcdpr.robot import load_robot
+from jaxcdpr.robot_files import load_robot
 
 SIGNATURES = {".png": b"\x89PNG\r\n\x1a\n", ".pdf": b"%PDF-", ".svg": b"<svg"}
 
@@ -44,7 +44,7 @@ def run(paper_run, tmp_path_factory):
     import jax
 
     from jaxcdpr.logs import write_log
-    from jaxcdpr.robot import load_sensor_noise
+    from jaxcdpr.robot_files import load_sensor_noise
     from jaxcdpr.simulation import measure_sensors
 
     robot, _, result, dt = paper_run

@@ -23,7 +23,7 @@ from jaxcdpr.kinematics import inverse_kinematics, unit_vectors
 from jaxcdpr.logs import MAX_STEP_FACTOR, EstimateWriter, LogFileError, iter_log, write_log
 from jaxcdpr.motion import plan_motion, tension_limits
 from jaxcdpr.options import options_for
-from jaxcdpr.robot import load_robot, robot_to_toml
+from jaxcdpr.robot_files import load_robot, robot_to_toml
 from jaxcdpr.simulation import measure_sensors
 from jaxcdpr.sweeps import perturb_geometry
 

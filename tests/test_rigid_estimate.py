@@ -17,7 +17,7 @@ from jaxcdpr import platforms as pf
 from jaxcdpr.cli import main
 from jaxcdpr.logs import estimate_columns, read_pose_truth, write_log
 from jaxcdpr.motion import plan_motion
-from jaxcdpr.robot import load_robot
+from jaxcdpr.robot_files import load_robot
 from jaxcdpr.simulation import simulate
 
 ROBOT = "spatial_8cable_rigid"

@@ -16,7 +16,7 @@ import pytest
 
 import jaxcdpr as cd
 from jaxcdpr import platforms as pf
-from jaxcdpr.robot import RobotFileError, robot_from_dict
+from jaxcdpr.robot_files import RobotFileError, robot_from_dict
 
 
 def _spatial_frame_dict():

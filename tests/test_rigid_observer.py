@@ -24,7 +24,7 @@ from jaxcdpr import rigid_observer as ro
 from jaxcdpr import rotations as rot
 from jaxcdpr.encoders import encoder_quantize
 from jaxcdpr.options import options_for
-from jaxcdpr.robot import robot_from_dict
+from jaxcdpr.robot_files import robot_from_dict
 
 DT = 1e-3
 

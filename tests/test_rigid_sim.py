@@ -24,7 +24,7 @@ from jaxcdpr.motion import (
     quintic_pose,
 )
 from jaxcdpr.platforms import rigid_minimal_accel
-from jaxcdpr.robot import RobotFileError, load_robot, load_sensor_noise, robot_from_dict
+from jaxcdpr.robot_files import RobotFileError, load_robot, load_sensor_noise, robot_from_dict
 
 # The "done when": a translation and a 15-degree rotation, short and coarse for CI.
 SPATIAL = {"to": (1.08, 0.95, 1.1), "rotate": (1.0, 1.0, 2.0, 15.0)}
@@ -389,7 +389,7 @@ def test_platform_sensor_keys_are_validated():
         (point, {"gyro_sd": 1e-3}, "sensors.gyro_sd"),
         (point, {"angle_sd": 1e-3}, "sensors.angle_sd"),
     ]
-    from jaxcdpr.robot import sensor_noise_from_dict
+    from jaxcdpr.robot_files import sensor_noise_from_dict
 
     for data, sensors, key in bad:
         data = {**data, "sensors": sensors}

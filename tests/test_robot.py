@@ -9,15 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcdpr.robot import (
-    Robot,
-    RobotFileError,
-    generalized_force,
-    load_robot,
-    paper_robot,
-    robot_from_dict,
-    scale_masses,
-)
+from jaxcdpr.robot import Robot, generalized_force, paper_robot, scale_masses
+from jaxcdpr.robot_files import RobotFileError, load_robot, robot_from_dict
 
 SHIPPED = importlib.resources.files("jaxcdpr.robots")
 FIELDS = (

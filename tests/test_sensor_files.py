@@ -18,13 +18,8 @@ import jaxcdpr.cli as cli
 from jaxcdpr.cli import main
 from jaxcdpr.logs import LOG_SENSORS, LogFileError, iter_log, read_log, sensor_columns, write_log
 from jaxcdpr.options import SENSORS
-from jaxcdpr.robot import (
-    RobotFileError,
-    SensorNoise,
-    load_robot,
-    load_sensor_noise,
-    paper_robot,
-)
+from jaxcdpr.robot import paper_robot
+from jaxcdpr.robot_files import RobotFileError, SensorNoise, load_robot, load_sensor_noise
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = (ROOT / "jaxcdpr/robots/paper_cspr.toml").read_text()
@@ -366,8 +361,9 @@ def test_estimate_chunked_and_smoothed_with_every_sensor(sim, tmp_path):
     """The log's sensors pass chunk by chunk: filtering 400 rows in two chunks and smoothing
     them in two blocks equal the filter and the smoother over the whole run at once
     (:func:`jaxcdpr.smoothing.smoother_run`), to rounding."""
-    from jaxcdpr.estimation import estimate_log, locate_start, log_sensors, smooth_log
+    from jaxcdpr.estimation import estimate_log, locate_start, log_sensors
     from jaxcdpr.filtering import filter_init
+    from jaxcdpr.log_smoothing import smooth_log
     from jaxcdpr.logs import EstimateWriter
     from jaxcdpr.measurements import SensorReadings
     from jaxcdpr.model import rest_state

@@ -1,4 +1,4 @@
-"""The smoothers (jaxcdpr.smoothing) and smoothing a log (jaxcdpr.estimation.smooth_log)."""
+"""The smoothers (jaxcdpr.smoothing) and smoothing a log (jaxcdpr.log_smoothing.smooth_log)."""
 
 import dataclasses
 
@@ -7,8 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcdpr.estimation import locate_start, smooth_log
+from jaxcdpr.estimation import locate_start
 from jaxcdpr.filtering import filter_init, filter_run
+from jaxcdpr.log_smoothing import smooth_log
 from jaxcdpr.logs import Log
 from jaxcdpr.model import rest_state
 from jaxcdpr.options import default_params, options_for

@@ -114,7 +114,7 @@ def udwadia_kalaba_phohomsiri_accel(
         [
             null_proj @ generalized_force(robot, tau, qd[robot.d :]),
             baumgarte_rhs(robot, params, q, qd),
-        ]  # fmt: skip
+        ]
     )
     return jnp.linalg.pinv(stacked) @ rhs
 

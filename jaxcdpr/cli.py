@@ -983,7 +983,8 @@ def _figure_path(text: str) -> str:
 
 def _estimate_figure(args, name: str, report) -> None:
     """``estimate --plot``: the figure of the estimate just written, with the run's warnings."""
-    from jaxcdpr.plotting import plot_estimate, save_figure
+    from jaxcdpr.estimate_figure import plot_estimate
+    from jaxcdpr.plot_inputs import save_figure
 
     summary = {"observer": name, "dt": report.dt, "warnings": report.warnings,
                "encoders": [i + 1 for i in report.encoders], "sensors": list(report.sensors),
@@ -994,7 +995,8 @@ def _estimate_figure(args, name: str, report) -> None:
 
 
 def _plot(args) -> int:
-    from jaxcdpr.plotting import PlotInputError, plot_estimate, save_figure
+    from jaxcdpr.estimate_figure import plot_estimate
+    from jaxcdpr.plot_inputs import PlotInputError, save_figure
 
     each = "{what}" in args.out
     try:

@@ -1,4 +1,4 @@
-"""`jaxcdpr plot` and cd.plotting.plot_estimate (issue 26): a figure of any estimate file.
+"""`jaxcdpr plot` and cd.estimate_figure.plot_estimate (issue 26): a figure of any estimate file.
 
 One short real run (simulate + estimate --json --plot, a robot with load cells and a tracker);
 the other kinds of estimate file (planar, augmented, smoothed, rigid) are small synthetic files
@@ -13,9 +13,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from jaxcdpr.cli import main
+from jaxcdpr.estimate_figure import plot_estimate
 from jaxcdpr.estimation import NIS_WINDOW, extra_columns
 from jaxcdpr.logs import EstimateWriter
-from jaxcdpr.plotting import PlotInputError, plot_estimate, save_figure
+from jaxcdpr.plot_inputs import PlotInputError, save_figure
 from jaxcdpr.robot_files import load_robot
 
 SIGNATURES = {".png": b"\x89PNG\r\n\x1a\n", ".pdf": b"%PDF-", ".svg": b"<svg"}

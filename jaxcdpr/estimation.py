@@ -119,7 +119,8 @@ def log_sensors(log: Log, noise: SensorNoise | None) -> tuple[str, ...]:
 
 
 def log_readings(opts: ObserverOptions, log: Log) -> SensorReadings | None:
-    # The chunk's readings of opts.sensors (a sensor the log lacks: missing throughout).
+    """The chunk's readings of ``opts.sensors`` (a sensor the log lacks: missing throughout);
+    ``None`` without other sensors."""
     if not opts.sensors:
         return None
     return SensorReadings(
@@ -278,6 +279,8 @@ _STUCK = (
 
 
 def slack_events(robot: Robot, gap: float) -> list:
+    """One :class:`EventTracker` of the ``"slack"`` warning per cable (runs closer than ``gap``
+    s merge)."""
     return [
         EventTracker("slack", gap, cable=i + 1, hint=_SLACK.format(i + 1)) for i in range(robot.n)
     ]
@@ -301,7 +304,8 @@ def slack_events(robot: Robot, gap: float) -> list:
 # two lengths, the full chunks and the last one.
 @functools.partial(jax.jit, static_argnames="opts")
 def filter_chunk(robot, opts, params, state, thetas, taus, sensors, dts=None):
-    # dts: each row's interval to the next (a real controller's jittered log), Log.intervals
+    """:func:`~jaxcdpr.filtering.filter_run` of one chunk of a log, compiled on its own (see above);
+    ``dts``: each row's interval to the next (a real controller's jittered log)."""
     return filter_run(robot, opts, params, state, thetas, taus, sensors=sensors, dts=dts)
 
 
@@ -603,6 +607,8 @@ def _stuck(readings, angles, tail, rows: int, moved):
 
 
 def check_finite(opts, log: Log, means, variances, offset: int = 0) -> None:
+    """Raise :class:`EstimationDivergedError` naming the log's time and line where the estimate
+    (``means``, ``variances`` of the rows from ``offset``) first became non-finite."""
     bad = ~(np.all(np.isfinite(means), axis=1) & np.all(np.isfinite(variances), axis=1))
     if bad.any():
         k = int(np.argmax(bad))

@@ -174,6 +174,7 @@ def indexed_columns(cols, prefix: str) -> list[str]:
 
 
 def quat_normalised(cols) -> np.ndarray:
+    """The estimate file's quaternion columns ``qw, qx, qy, qz`` as unit quaternions ``(T, 4)``."""
     q = np.stack([cols[k] for k in ("qw", "qx", "qy", "qz")], axis=1)
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
@@ -215,6 +216,7 @@ def body_rates(q: np.ndarray, w_world: np.ndarray) -> np.ndarray:
 
 
 def wrap_deg(a: np.ndarray) -> np.ndarray:
+    """Angles in degrees wrapped into ``[-180, 180)``."""
     return (a + 180.0) % 360.0 - 180.0
 
 

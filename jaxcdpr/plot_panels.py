@@ -28,6 +28,9 @@ class Panel:
 
 
 def what_entries(what, src: str) -> list[str] | None:
+    """The entries of ``what`` (``--what``: a comma-joined string or a sequence) in the figure's
+    order (:data:`~jaxcdpr.plot_inputs.PLOT_WHAT`), ``None`` for the default; PlotInputError
+    if unknown."""
     if what is None:
         return None
     items = [w.strip() for w in (what.split(",") if isinstance(what, str) else what)]

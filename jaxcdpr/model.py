@@ -13,17 +13,17 @@ and by forward mode in the few ``a`` columns. The encoders are a selection of th
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax import Array
 
+from jaxcdpr.augmentations import augmented_model
 from jaxcdpr.ekf import EulerJacobian
 from jaxcdpr.formulations import cable_tensions, join_state
 from jaxcdpr.kinematics import inverse_kinematics
-from jaxcdpr.options import ObserverOptions, ObserverParams, augmentation_parts, part_size
+from jaxcdpr.options import ObserverOptions, ObserverParams
 from jaxcdpr.robot import Robot
 
 __all__ = [
@@ -48,39 +48,6 @@ class Transition(NamedTuple):
     mean: Array
     jacobian: EulerJacobian
     tensions: Array
-
-
-def augmented_model(robot: Robot, augment: str, a: Array, tau: Array) -> tuple[Robot, Array]:
-    """The model robot and torques with the augmented entries ``a`` applied, part by part in
-    the state's order (the formulations are reused unchanged).
-
-    ``"payload"``: the end-effector mass becomes ``m + a_0`` (inertia and weight);
-    ``"force"``: ``a`` (N) is added to ``robot.external_force``; ``"torque-bias"``: ``a`` (N m)
-    is added to the torques; ``"friction"``: ``a = [dc; db]`` is added to the winches'
-    ``friction_coulomb`` (N m) and ``friction_viscous`` (N m s/rad); ``"cable-length"``: ``a``
-    (m) is added to ``robot.l0``; ``"none"``: unchanged.
-    """
-    start = 0
-    for part in augmentation_parts(augment):
-        size = part_size(robot, part)
-        e = a[..., start : start + size]
-        start += size
-        if part == "payload":
-            robot = dataclasses.replace(robot, mass=robot.mass + e[..., 0])
-        elif part == "force":
-            robot = dataclasses.replace(robot, external_force=robot.external_force + e)
-        elif part == "torque-bias":
-            tau = tau + e
-        elif part == "cable-length":
-            robot = dataclasses.replace(robot, l0=robot.l0 + e)
-        else:  # friction
-            n = robot.n
-            robot = dataclasses.replace(
-                robot,
-                friction_coulomb=robot.friction_coulomb + e[..., :n],
-                friction_viscous=robot.friction_viscous + e[..., n:],
-            )
-    return robot, tau
 
 
 def split_estimate(robot: Robot, x: Array) -> tuple[Array, Array, Array]:

@@ -18,6 +18,17 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jaxcdpr.augmentations import (
+    AUGMENTATIONS,
+    TORQUE_PRIOR_RATIO,
+    augmentation_names,
+    augmentation_parts,
+    augmentation_size,
+    augmentation_units,
+    augmentation_variances,
+    holding_torques,
+    workspace_length,
+)
 from jaxcdpr.encoders import encoder_quantum, quantization_variance
 from jaxcdpr.formulations import (
     PENALTY,
@@ -27,8 +38,6 @@ from jaxcdpr.formulations import (
     Formulation,
     PenaltyParams,
 )
-from jaxcdpr.kinematics import unit_vectors
-from jaxcdpr.linalg import spd_solve
 from jaxcdpr.robot import Robot
 from jaxcdpr.robot_files import SensorNoise
 
@@ -59,14 +68,6 @@ __all__ = [
 
 #: The formulations an observer may be built on, by name.
 FORMULATIONS = ("penalty", "udwadia_kalaba")
-#: What an observer may estimate besides ``[qd; q]``: a payload mass offset (kg, one entry), a
-#: constant external force on the end-effector (N, ``d`` entries), a torque offset on each
-#: winch (N m, ``n`` entries: friction, motor-constant error) or corrections to each winch's
-#: Coulomb and viscous friction coefficients (``2 n`` entries, N m and N m s/rad) or offsets
-#: of each cable's length at zero reading ``l0`` (``n`` entries, m: a calibration error of
-#: the exit points or ``home``, a cable that slipped on its drum). Parts combine with commas
-#: (``"payload,friction"``), in this order in the state.
-AUGMENTATIONS = ("none", "payload", "force", "torque-bias", "friction", "cable-length")
 #: The observers by the names the paper and the command line use.
 OBSERVER_NAMES = ("EKF-P", "EKF-UK")
 #: The sensors an observer may fuse besides the encoders (SPEC section 3), in the canonical
@@ -90,26 +91,6 @@ TRACKING_INDEX = math.sqrt(5e-7) * 1e-3 / PAPER_LENGTH_QUANTUM
 SIGMA_G = math.sqrt(5e-7) / (1e-3 * 9.81)
 MOTOR_RATIO = 0.005
 ANGLE_RATIO = 0.05
-# Random-walk variance per step and prior variance of the augmented entries.
-Q_PAYLOAD, P0_PAYLOAD = 1e-8, 0.25  # kg^2
-Q_FORCE, P0_FORCE = 1e-6, 4.0  # N^2
-# Torque offsets and friction coefficients, in units of the robot's holding torques
-# (holding_torques): prior sd of either; the time over which a torque offset may change by its
-# prior sd, and over which the friction coefficients may (they are constants to the model).
-# Measured on a held-out 2 s friction log of the paper robot (velocity RMS, mm/s, for a bias
-# time of 0.1 / 1 / 3 / 10 s): 5.8 / 3.7 / 3.2 / 3.2 with friction, 6.2 / 3.8 / 3.1 / 2.7
-# without (plain EKF-P 1.9); friction drift 10 / 100 s: 1.89 / 1.77 with friction.
-TORQUE_PRIOR_RATIO = 0.25
-TORQUE_BIAS_TIME = 3.0  # s
-FRICTION_DRIFT_TIME = 100.0  # s
-# The winch speed that relates the viscous to the Coulomb prior: a cable moving at
-# VISCOUS_SPEED_RATIO sqrt(|g| L) (0.38 m/s on the paper robot, its fast moves).
-VISCOUS_SPEED_RATIO = 0.1
-# Cable-length offsets: prior sd as a fraction of the robot's size (workspace_length: 15 mm on
-# the paper robot, three times the 5 mm exit-point errors of the calibration benchmark), a
-# constant to the model (random walk over CALIBRATION_DRIFT_TIME).
-LENGTH_PRIOR_RATIO = 0.01
-CALIBRATION_DRIFT_TIME = 100.0  # s
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,7 +107,9 @@ class ObserverOptions:
         is taut, analytic Jacobian) or ``"pinv"`` (the paper's SVD pseudoinverse).
       encoders: ``None`` (every motor) or a tuple of the 0-based motors that carry an encoder.
       augment: ``"none"`` or one or more of ``"payload"``, ``"force"``, ``"torque-bias"``,
-        ``"friction"`` joined by commas (:data:`AUGMENTATIONS`); kept in that canonical order.
+        ``"friction"``, ``"cable-length"`` joined by commas (:data:`AUGMENTATIONS`), or a
+        sequence of those names or :class:`~jaxcdpr.augmentations.Augmentation` values; kept
+        as the comma-joined string in canonical order (:mod:`jaxcdpr.augmentations`).
       gate: innovation gate in standard deviations per encoder (``None``: every reading is
         used): a reading whose innovation exceeds ``gate sqrt(P_ii + R_ii)`` is treated as
         missing (:func:`jaxcdpr.filtering.gate_readings`; ``jaxcdpr estimate`` uses 5).
@@ -267,73 +250,6 @@ class ObserverParams:
     R_position: Array | None = None
 
 
-def augmentation_parts(augment: str) -> tuple[str, ...]:
-    """The parts of an ``augment`` string in canonical order: ``"friction,payload"`` ->
-    ``("payload", "friction")``; ``"none"`` -> ``()``. Raises ValueError for an unknown or
-    repeated part."""
-    if not isinstance(augment, str):
-        raise ValueError(f"augment: expected a string such as 'payload,friction', got {augment!r}")
-    parts = [p.strip() for p in augment.split(",")]
-    if parts == ["none"]:
-        return ()
-    known = AUGMENTATIONS[1:]
-    bad = [p for p in parts if p not in known]
-    if bad or len(set(parts)) != len(parts):
-        raise ValueError(
-            f"augment: expected 'none' or distinct parts of {known} joined by commas, got "
-            f"{augment!r}"
-        )
-    return tuple(p for p in known if p in parts)
-
-
-def part_size(robot: Robot, part: str) -> int:
-    """The number of state components of augmentation ``part`` on ``robot``."""
-    sizes = {
-        "payload": 1,
-        "force": robot.d,
-        "torque-bias": robot.n,
-        "friction": 2 * robot.n,
-        "cable-length": robot.n,
-    }
-    return sizes[part]
-
-
-def augmentation_size(robot: Robot, augment: str) -> int:
-    """Extra state entries: 1 for ``"payload"`` (kg), ``d`` for ``"force"`` (N), ``n`` for
-    ``"torque-bias"`` (N m), ``2 n`` for ``"friction"``, ``n`` for ``"cable-length"`` (m),
-    summed over the parts."""
-    return sum(part_size(robot, p) for p in augmentation_parts(augment))
-
-
-def augmentation_names(robot: Robot, augment: str) -> tuple[str, ...]:
-    """Names of the augmented entries, in state order (the estimate file's columns):
-    ``payload``; ``force_x ..``; ``torque_bias_1 ..``; ``dfriction_coulomb_1 ..,
-    dfriction_viscous_1 ..`` (corrections to the robot's coefficients, as ``payload`` is one
-    to its mass); ``dl0_1 ..`` (corrections to the cable lengths at zero reading)."""
-    cables = range(1, robot.n + 1)
-    names = {
-        "payload": ["payload"],
-        "force": [f"force_{a}" for a in "xyz"[: robot.d]],
-        "torque-bias": [f"torque_bias_{i}" for i in cables],
-        "friction": [f"dfriction_coulomb_{i}" for i in cables]
-        + [f"dfriction_viscous_{i}" for i in cables],
-        "cable-length": [f"dl0_{i}" for i in cables],
-    }
-    return tuple(n for p in augmentation_parts(augment) for n in names[p])
-
-
-def augmentation_units(robot: Robot, augment: str) -> tuple[str, ...]:
-    """Units of the augmented entries, as :func:`augmentation_names`."""
-    units = {
-        "payload": ["kg"],
-        "force": ["N"] * robot.d,
-        "torque-bias": ["N m"] * robot.n,
-        "friction": ["N m"] * robot.n + ["N m s/rad"] * robot.n,
-        "cable-length": ["m"] * robot.n,
-    }
-    return tuple(u for p in augmentation_parts(augment) for u in units[p])
-
-
 def state_size(robot: Robot, opts: ObserverOptions) -> int:
     """Size of the observer's state ``[qd; q; a]``: ``2 (d + n)`` plus the augmentation (plus
     ``d`` accelerometer biases with ``motion="inertial"``)."""
@@ -345,12 +261,6 @@ def length_quantum(robot: Robot) -> Array:
     """RMS over the cables of a cable length's quantization, ``sigma_l = r_i Delta_i / sqrt(12)``,
     m (1.51e-4 m on the paper robot)."""
     return jnp.sqrt(jnp.mean((robot.winch_radius * encoder_quantum(robot)) ** 2 / 12.0))
-
-
-def workspace_length(robot: Robot) -> Array:
-    """RMS cable length at ``robot.home``, m: the robot's size (1.5 m on the paper robot)."""
-    lengths = jnp.linalg.norm(robot.home - robot.exit_points, axis=-1)
-    return jnp.sqrt(jnp.mean(lengths**2))
 
 
 def unmodelled_acceleration(robot: Robot, dt) -> Array:
@@ -426,44 +336,6 @@ def initial_covariance(robot: Robot) -> Array:
     return jnp.diag(diag)
 
 
-def holding_torques(robot: Robot) -> Array:
-    """Torques ``r_i T_i`` that hold the robot at rest at ``robot.home``, ``(n,)``, N m: the
-    least-squares (minimum-norm) cable tensions ``T = U (U^T U)^-1 w`` that balance the
-    weight and external force ``w = m g + F`` (``sum_i T_i u_i = w``, ``U`` the ``(n, d)``
-    unit vectors from exit point to mass; 0.6 N m on the paper robot, whose planner's tension
-    distribution holds about 0.8 N m). The scale of the torque augmentations' priors."""
-    u = unit_vectors(robot, robot.home)  # (n, d), exit point -> mass
-    weight = robot.mass * robot.gravity + robot.external_force
-    tensions = u @ spd_solve(u.T @ u, weight)
-    return robot.winch_radius * jnp.abs(tensions)
-
-
-def _augmentation_variances(robot: Robot, augment: str, dt) -> tuple[Array, Array]:
-    """Per-step random-walk variances and prior variances of the augmented entries."""
-    dtype = robot.mass.dtype
-    torque = TORQUE_PRIOR_RATIO * holding_torques(robot)  # prior sd, N m
-    speed = (
-        VISCOUS_SPEED_RATIO
-        * jnp.sqrt(jnp.linalg.norm(robot.gravity) * workspace_length(robot))
-        / robot.winch_radius
-    )
-    length = jnp.full((robot.n,), LENGTH_PRIOR_RATIO * workspace_length(robot), dtype)
-    parts = {
-        "payload": (jnp.full((1,), Q_PAYLOAD, dtype), jnp.full((1,), P0_PAYLOAD, dtype)),
-        "force": (jnp.full((robot.d,), Q_FORCE, dtype), jnp.full((robot.d,), P0_FORCE, dtype)),
-        "torque-bias": (torque**2 * dt / TORQUE_BIAS_TIME, torque**2),
-        "friction": (
-            jnp.concatenate([torque, torque / speed]) ** 2 * dt / FRICTION_DRIFT_TIME,
-            jnp.concatenate([torque, torque / speed]) ** 2,
-        ),
-        "cable-length": (length**2 * dt / CALIBRATION_DRIFT_TIME, length**2),
-    }
-    chosen = [parts[p] for p in augmentation_parts(augment)]
-    q = jnp.concatenate([jnp.zeros((0,), dtype)] + [c[0] for c in chosen])
-    p0 = jnp.concatenate([jnp.zeros((0,), dtype)] + [c[1] for c in chosen])
-    return q.astype(dtype), p0.astype(dtype)
-
-
 def default_params(
     robot: Robot,
     opts: ObserverOptions,
@@ -525,7 +397,7 @@ def default_params(
         raise ValueError(f"q_diag: expected {base} values for this robot, got {q.shape[0]}")
     if r.shape != (len(enc),):
         raise ValueError(f"r_diag: expected {len(enc)} values (one per encoder), got {r.shape}")
-    q_aug, p_aug = _augmentation_variances(robot, opts.augment, dt)
+    q_aug, p_aug = augmentation_variances(robot, opts.augment, dt)
     P0 = initial_covariance(robot) if P0 is None else jnp.asarray(P0, dtype)
     if P0.shape[0] == base and q_aug.shape[0]:
         P0 = jax.scipy.linalg.block_diag(P0, jnp.diag(p_aug))

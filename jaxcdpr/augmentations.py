@@ -1,0 +1,286 @@
+"""What an observer may estimate besides ``[qd; q]``: the augmentations, each a value.
+
+An :class:`Augmentation` holds everything about one part of the augmented state ``a``: its
+name (as ``ObserverOptions(augment=...)`` spells it), its size on a robot, its estimate-file
+columns and units, its default random-walk and prior variances, and how it enters the model
+(:func:`augmented_model`: the formulations and the measurement models are reused unchanged, on
+the model robot with ``a`` applied). :data:`REGISTRY` lists them in the canonical order of the
+state; adding one is adding one value there. The defaults' scales (:func:`holding_torques`,
+:func:`workspace_length`) are here too, as the augmentations' priors are built on them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jax import Array
+
+from jaxcdpr.kinematics import unit_vectors
+from jaxcdpr.linalg import spd_solve
+from jaxcdpr.robot import Robot
+
+__all__ = [
+    "Augmentation",
+    "REGISTRY",
+    "AUGMENTATIONS",
+    "augmentation_parts",
+    "part_size",
+    "augmentation_size",
+    "augmentation_names",
+    "augmentation_units",
+    "augmentation_variances",
+    "augmented_model",
+    "holding_torques",
+    "workspace_length",
+]
+
+# Random-walk variance per step and prior variance of the augmented entries.
+Q_PAYLOAD, P0_PAYLOAD = 1e-8, 0.25  # kg^2
+Q_FORCE, P0_FORCE = 1e-6, 4.0  # N^2
+# Torque offsets and friction coefficients, in units of the robot's holding torques
+# (holding_torques): prior sd of either; the time over which a torque offset may change by its
+# prior sd, and over which the friction coefficients may (they are constants to the model).
+# Measured on a held-out 2 s friction log of the paper robot (velocity RMS, mm/s, for a bias
+# time of 0.1 / 1 / 3 / 10 s): 5.8 / 3.7 / 3.2 / 3.2 with friction, 6.2 / 3.8 / 3.1 / 2.7
+# without (plain EKF-P 1.9); friction drift 10 / 100 s: 1.89 / 1.77 with friction.
+TORQUE_PRIOR_RATIO = 0.25
+TORQUE_BIAS_TIME = 3.0  # s
+FRICTION_DRIFT_TIME = 100.0  # s
+# The winch speed that relates the viscous to the Coulomb prior: a cable moving at
+# VISCOUS_SPEED_RATIO sqrt(|g| L) (0.38 m/s on the paper robot, its fast moves).
+VISCOUS_SPEED_RATIO = 0.1
+# Cable-length offsets: prior sd as a fraction of the robot's size (workspace_length: 15 mm on
+# the paper robot, three times the 5 mm exit-point errors of the calibration benchmark), a
+# constant to the model (random walk over CALIBRATION_DRIFT_TIME).
+LENGTH_PRIOR_RATIO = 0.01
+CALIBRATION_DRIFT_TIME = 100.0  # s
+
+
+def workspace_length(robot: Robot) -> Array:
+    """RMS cable length at ``robot.home``, m: the robot's size (1.5 m on the paper robot)."""
+    lengths = jnp.linalg.norm(robot.home - robot.exit_points, axis=-1)
+    return jnp.sqrt(jnp.mean(lengths**2))
+
+
+def holding_torques(robot: Robot) -> Array:
+    """Torques ``r_i T_i`` that hold the robot at rest at ``robot.home``, ``(n,)``, N m: the
+    least-squares (minimum-norm) cable tensions ``T = U (U^T U)^-1 w`` that balance the
+    weight and external force ``w = m g + F`` (``sum_i T_i u_i = w``, ``U`` the ``(n, d)``
+    unit vectors from exit point to mass; 0.6 N m on the paper robot, whose planner's tension
+    distribution holds about 0.8 N m). The scale of the torque augmentations' priors."""
+    u = unit_vectors(robot, robot.home)  # (n, d), exit point -> mass
+    weight = robot.mass * robot.gravity + robot.external_force
+    tensions = u @ spd_solve(u.T @ u, weight)
+    return robot.winch_radius * jnp.abs(tensions)
+
+
+class Augmentation(NamedTuple):
+    """One part of the augmented state (a value, as a :class:`~jaxcdpr.formulations.Formulation`).
+
+    Attributes:
+      name: how ``ObserverOptions(augment=...)`` and ``--estimate`` spell it.
+      size: ``size(robot)``, its number of state entries.
+      names: ``names(robot)``, its estimate-file columns, in state order.
+      units: ``units(robot)``, their units.
+      variances: ``variances(robot, dt)``: the per-step random-walk variances and the prior
+        variances of its entries, ``((size,), (size,))`` in the robot's dtype.
+      apply: ``apply(robot, tau, e) -> (robot, tau)``: the model robot and torques with its
+        entries ``e`` applied.
+    """
+
+    name: str
+    size: Callable[[Robot], int]
+    names: Callable[[Robot], list]
+    units: Callable[[Robot], list]
+    variances: Callable[[Robot, object], tuple]
+    apply: Callable[[Robot, Array, Array], tuple]
+
+
+def _cables(robot: Robot) -> range:
+    return range(1, robot.n + 1)
+
+
+def _torque_prior(robot: Robot) -> Array:
+    return TORQUE_PRIOR_RATIO * holding_torques(robot)  # prior sd, N m
+
+
+def _friction_variances(robot: Robot, dt):
+    torque = _torque_prior(robot)
+    speed = (
+        VISCOUS_SPEED_RATIO
+        * jnp.sqrt(jnp.linalg.norm(robot.gravity) * workspace_length(robot))
+        / robot.winch_radius
+    )
+    prior = jnp.concatenate([torque, torque / speed]) ** 2
+    return prior * dt / FRICTION_DRIFT_TIME, prior
+
+
+def _length_variances(robot: Robot, dt):
+    length = jnp.full((robot.n,), LENGTH_PRIOR_RATIO * workspace_length(robot), robot.mass.dtype)
+    return length**2 * dt / CALIBRATION_DRIFT_TIME, length**2
+
+
+def _with_friction(robot: Robot, tau: Array, e: Array):
+    n = robot.n
+    robot = dataclasses.replace(
+        robot,
+        friction_coulomb=robot.friction_coulomb + e[..., :n],
+        friction_viscous=robot.friction_viscous + e[..., n:],
+    )
+    return robot, tau
+
+
+#: A payload mass offset (kg, one entry): the end-effector mass becomes ``m + a_0`` (inertia
+#: and weight).
+PAYLOAD = Augmentation(
+    "payload",
+    size=lambda robot: 1,
+    names=lambda robot: ["payload"],
+    units=lambda robot: ["kg"],
+    variances=lambda robot, dt: (
+        jnp.full((1,), Q_PAYLOAD, robot.mass.dtype),
+        jnp.full((1,), P0_PAYLOAD, robot.mass.dtype),
+    ),
+    apply=lambda robot, tau, e: (dataclasses.replace(robot, mass=robot.mass + e[..., 0]), tau),
+)
+#: A constant external force on the end-effector (N, ``d`` entries), added to
+#: ``robot.external_force``.
+FORCE = Augmentation(
+    "force",
+    size=lambda robot: robot.d,
+    names=lambda robot: [f"force_{a}" for a in "xyz"[: robot.d]],
+    units=lambda robot: ["N"] * robot.d,
+    variances=lambda robot, dt: (
+        jnp.full((robot.d,), Q_FORCE, robot.mass.dtype),
+        jnp.full((robot.d,), P0_FORCE, robot.mass.dtype),
+    ),
+    apply=lambda robot, tau, e: (
+        dataclasses.replace(robot, external_force=robot.external_force + e),
+        tau,
+    ),
+)
+#: A torque offset on each winch (N m, ``n`` entries: friction, motor-constant error), added
+#: to the torques; a random walk over :data:`TORQUE_BIAS_TIME`.
+TORQUE_BIAS = Augmentation(
+    "torque-bias",
+    size=lambda robot: robot.n,
+    names=lambda robot: [f"torque_bias_{i}" for i in _cables(robot)],
+    units=lambda robot: ["N m"] * robot.n,
+    variances=lambda robot, dt: (
+        _torque_prior(robot) ** 2 * dt / TORQUE_BIAS_TIME,
+        _torque_prior(robot) ** 2,
+    ),
+    apply=lambda robot, tau, e: (robot, tau + e),
+)
+#: Corrections ``[dc; db]`` to each winch's Coulomb and viscous friction coefficients (``2 n``
+#: entries, N m and N m s/rad), added to ``friction_coulomb`` and ``friction_viscous``.
+FRICTION = Augmentation(
+    "friction",
+    size=lambda robot: 2 * robot.n,
+    names=lambda robot: (
+        [f"dfriction_coulomb_{i}" for i in _cables(robot)]
+        + [f"dfriction_viscous_{i}" for i in _cables(robot)]
+    ),
+    units=lambda robot: ["N m"] * robot.n + ["N m s/rad"] * robot.n,
+    variances=_friction_variances,
+    apply=_with_friction,
+)
+#: Offsets of each cable's length at zero reading ``l0`` (``n`` entries, m: a calibration
+#: error of the exit points or ``home``, a cable that slipped on its drum), added to
+#: ``robot.l0``.
+CABLE_LENGTH = Augmentation(
+    "cable-length",
+    size=lambda robot: robot.n,
+    names=lambda robot: [f"dl0_{i}" for i in _cables(robot)],
+    units=lambda robot: ["m"] * robot.n,
+    variances=_length_variances,
+    apply=lambda robot, tau, e: (dataclasses.replace(robot, l0=robot.l0 + e), tau),
+)
+
+#: Every augmentation by name, in the canonical order of the state (the one place to add one).
+REGISTRY = {a.name: a for a in (PAYLOAD, FORCE, TORQUE_BIAS, FRICTION, CABLE_LENGTH)}
+#: What ``ObserverOptions(augment=...)`` accepts: ``"none"`` or parts of these joined by commas
+#: (``"payload,friction"``), kept in this order in the state.
+AUGMENTATIONS = ("none", *REGISTRY)
+
+
+def augmentation_parts(augment) -> tuple[str, ...]:
+    """The parts of an ``augment`` in canonical order: ``"friction,payload"`` (or a sequence of
+    names or :class:`Augmentation` values) -> ``("payload", "friction")``; ``"none"`` -> ``()``.
+    Raises ValueError for an unknown or repeated part."""
+    if isinstance(augment, (tuple, list)):
+        names = [a.name if isinstance(a, Augmentation) else a for a in augment]
+        if not all(isinstance(n, str) for n in names):
+            raise ValueError(f"augment: expected names such as 'payload', got {augment!r}")
+        augment = ",".join(names) or "none"
+    if not isinstance(augment, str):
+        raise ValueError(f"augment: expected a string such as 'payload,friction', got {augment!r}")
+    parts = [p.strip() for p in augment.split(",")]
+    if parts == ["none"]:
+        return ()
+    known = AUGMENTATIONS[1:]
+    bad = [p for p in parts if p not in known]
+    if bad or len(set(parts)) != len(parts):
+        raise ValueError(
+            f"augment: expected 'none' or distinct parts of {known} joined by commas, got "
+            f"{augment!r}"
+        )
+    return tuple(p for p in known if p in parts)
+
+
+def part_size(robot: Robot, part: str) -> int:
+    """The number of state components of augmentation ``part`` on ``robot``."""
+    return REGISTRY[part].size(robot)
+
+
+def augmentation_size(robot: Robot, augment: str) -> int:
+    """Extra state entries: 1 for ``"payload"`` (kg), ``d`` for ``"force"`` (N), ``n`` for
+    ``"torque-bias"`` (N m), ``2 n`` for ``"friction"``, ``n`` for ``"cable-length"`` (m),
+    summed over the parts; 0 for ``"none"``."""
+    return sum(part_size(robot, p) for p in augmentation_parts(augment))
+
+
+def augmentation_names(robot: Robot, augment: str) -> tuple[str, ...]:
+    """Names of the augmented entries, in state order (the estimate file's columns):
+    ``payload``; ``force_x ..``; ``torque_bias_1 ..``; ``dfriction_coulomb_1 ..,
+    dfriction_viscous_1 ..`` (corrections to the robot's coefficients, as ``payload`` is one
+    to its mass); ``dl0_1 ..`` (corrections to ``l0``, m)."""
+    return tuple(n for p in augmentation_parts(augment) for n in REGISTRY[p].names(robot))
+
+
+def augmentation_units(robot: Robot, augment: str) -> tuple[str, ...]:
+    """Units of the augmented entries, as :func:`augmentation_names`."""
+    return tuple(u for p in augmentation_parts(augment) for u in REGISTRY[p].units(robot))
+
+
+def augmentation_variances(robot: Robot, augment: str, dt) -> tuple[Array, Array]:
+    """Per-step random-walk variances and prior variances of the augmented entries (``(0,)``
+    for ``"none"``), in the robot's dtype."""
+    dtype = robot.mass.dtype
+    chosen = [REGISTRY[p].variances(robot, dt) for p in augmentation_parts(augment)]
+    q = jnp.concatenate([jnp.zeros((0,), dtype)] + [c[0] for c in chosen])
+    p0 = jnp.concatenate([jnp.zeros((0,), dtype)] + [c[1] for c in chosen])
+    return q.astype(dtype), p0.astype(dtype)
+
+
+def augmented_model(robot: Robot, augment: str, a: Array, tau: Array) -> tuple[Robot, Array]:
+    """The model robot and torques with the augmented entries ``a`` applied, part by part in
+    the state's order (:attr:`Augmentation.apply`; the formulations are reused unchanged).
+
+    ``"payload"``: the end-effector mass becomes ``m + a_0`` (inertia and weight);
+    ``"force"``: ``a`` (N) is added to ``robot.external_force``; ``"torque-bias"``: ``a`` (N m)
+    is added to the torques; ``"friction"``: ``a = [dc; db]`` is added to the winches'
+    ``friction_coulomb`` (N m) and ``friction_viscous`` (N m s/rad); ``"cable-length"``: ``a``
+    (m) is added to ``robot.l0``; ``"none"``: unchanged.
+    """
+    start = 0
+    for part in augmentation_parts(augment):
+        value = REGISTRY[part]
+        size = value.size(robot)
+        e = a[..., start : start + size]
+        start += size
+        robot, tau = value.apply(robot, tau, e)
+    return robot, tau

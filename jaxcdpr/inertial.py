@@ -196,27 +196,22 @@ def inertial_step(
     and the runs; same inputs and outputs as the dynamic step).
 
     Update with the encoders (and the tracker), gated as the dynamic observer's
-    (:func:`jaxcdpr.filtering._encoder_update`: the prior here comes from the accelerometer,
+    (:func:`jaxcdpr.updates.encoder_update`: the prior here comes from the accelerometer,
     not from the model); on the first accelerometer sample the rest update of the bias; then
     predict with :func:`inertial_transition` over ``dt`` (this row's interval to the next, s;
     ``None``: ``params.dt``), ``Q`` scaled with it as the dynamic step's
     (:func:`jaxcdpr.filtering.process_noise`). ``Estimate.tensions``: :func:`inertial_tensions`
     with the acceleration of the coming interval, ``u - b + g``, under ``tau_k``.
     """
-    from jaxcdpr.filtering import (
-        Estimate,
-        FilterState,
-        encoder_update,
-        process_noise,
-        update_plan,
-    )
+    from jaxcdpr.filtering import Estimate, FilterState, process_noise
     from jaxcdpr.measurements import sensor_slices
+    from jaxcdpr.updates import encoder_update, update_plan
 
     d, k = robot.d, robot.num_coordinates
     slices = sensor_slices(robot, opts)
     a = y[slices["acceleration"]]
     if opts.gate is not None and "position" in opts.sensors:
-        from jaxcdpr.filtering import gate_readings
+        from jaxcdpr.updates import gate_readings
 
         sl = slices["position"]
         pos = gate_readings(

@@ -112,7 +112,7 @@ class ObserverOptions:
         as the comma-joined string in canonical order (:mod:`jaxcdpr.augmentations`).
       gate: innovation gate in standard deviations per encoder (``None``: every reading is
         used): a reading whose innovation exceeds ``gate sqrt(P_ii + R_ii)`` is treated as
-        missing (:func:`jaxcdpr.filtering.gate_readings`; ``jaxcdpr estimate`` uses 5).
+        missing (:func:`jaxcdpr.updates.gate_readings`; ``jaxcdpr estimate`` uses 5).
         It applies per component to the other sensors too.
       sensors: the sensors fused besides the encoders, a tuple of names of :data:`SENSORS`
         (or one comma-separated string), kept in that canonical order; ``()``: encoders only.

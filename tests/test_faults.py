@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from jaxcdpr.cli import main
-from jaxcdpr.filtering import gate_readings
 from jaxcdpr.options import ObserverOptions
+from jaxcdpr.updates import gate_readings
 
 
 def _rms(est_path, truth_path, axes=("vx", "vy", "vz")):

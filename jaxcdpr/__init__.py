@@ -66,8 +66,8 @@ _EXPORTS = {
     # logs and real use
     "read_log": "logs",
     "iter_log": "logs",
-    "write_log": "logs",
-    "EstimateWriter": "logs",
+    "write_log": "log_writers",
+    "EstimateWriter": "log_writers",
     "estimate_log": "estimation",
     # studies
     "sweep": "sweeps",

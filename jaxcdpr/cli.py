@@ -571,7 +571,8 @@ def _simulate(args) -> int:
     import jax
     import numpy as np
 
-    from jaxcdpr.logs import EstimateWriter, sensor_columns, write_log
+    from jaxcdpr.log_writers import EstimateWriter, write_log
+    from jaxcdpr.logs import sensor_columns
     from jaxcdpr.motion import plan_motion
     from jaxcdpr.robot_files import load_robot, load_sensor_noise
     from jaxcdpr.simulation import check_taut, measure_sensors, simulate
@@ -691,7 +692,8 @@ def _simulate_platform(args, robot, noise) -> int:
     import jax
     import numpy as np
 
-    from jaxcdpr.logs import EstimateWriter, sensor_columns, write_log
+    from jaxcdpr.log_writers import EstimateWriter, write_log
+    from jaxcdpr.logs import sensor_columns
     from jaxcdpr.motion import plan_motion
     from jaxcdpr.platforms import rest_pose
     from jaxcdpr.simulation import check_taut, measure_sensors, simulate
@@ -812,7 +814,8 @@ def _estimate(args) -> int:
         log_sensors,
     )
     from jaxcdpr.log_smoothing import smooth_log
-    from jaxcdpr.logs import EstimateWriter, iter_log, sensor_columns
+    from jaxcdpr.log_writers import EstimateWriter
+    from jaxcdpr.logs import iter_log, sensor_columns
     from jaxcdpr.options import (
         augmentation_names,
         augmentation_units,

@@ -27,7 +27,8 @@ from jaxcdpr.encoders import encoder_quantum
 from jaxcdpr.filtering import READMIT_TIME, filter_init, filter_run
 from jaxcdpr.hints import inconsistency_hint, remedy, residual_evidence
 from jaxcdpr.kinematics import forward_kinematics_solve
-from jaxcdpr.logs import LOG_SENSORS, EstimateWriter, Log
+from jaxcdpr.log_writers import EstimateWriter
+from jaxcdpr.logs import LOG_SENSORS, Log
 from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.model import rest_state
 from jaxcdpr.options import (
@@ -414,7 +415,7 @@ def estimate_log(
         :func:`~jaxcdpr.options.default_params` for this robot and the log's sample time,
         with ``sensor_noise``.
       sensor_noise: the other sensors' noise, for the default ``params``.
-      writer: where the estimates go (an open :class:`~jaxcdpr.logs.EstimateWriter` whose
+      writer: where the estimates go (an open :class:`~jaxcdpr.log_writers.EstimateWriter` whose
         extra columns are :func:`extra_columns`); ``None`` to only summarise.
       slack_threshold: warn while an estimated tension is below this, N.
       nis_window: warn while the NIS averaged over this long (s) exceeds ``nis_factor`` times

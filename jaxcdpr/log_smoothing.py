@@ -32,7 +32,8 @@ from jaxcdpr.estimation import (
 )
 from jaxcdpr.filtering import filter_init, forward_pass
 from jaxcdpr.hints import inconsistency_hint, residual_evidence
-from jaxcdpr.logs import EstimateWriter, Log
+from jaxcdpr.log_writers import EstimateWriter
+from jaxcdpr.logs import Log
 from jaxcdpr.model import rest_state, split_estimate
 from jaxcdpr.options import (
     ObserverOptions,

@@ -12,7 +12,8 @@ from jaxcdpr.baselines import forward_kinematics_baseline
 from jaxcdpr.cli import main
 from jaxcdpr.encoders import quantization_variance
 from jaxcdpr.estimation import StartNotLocatedError, estimate_log, start_tolerance
-from jaxcdpr.logs import EstimateWriter, Log, iter_log, read_log
+from jaxcdpr.log_writers import EstimateWriter
+from jaxcdpr.logs import Log, iter_log, read_log
 from jaxcdpr.options import ObserverOptions, default_params
 from jaxcdpr.robot import paper_robot
 from jaxcdpr.robot_files import load_robot

@@ -16,7 +16,7 @@ import jaxcdpr as cd
 import jaxcdpr.identification as identify_module
 from jaxcdpr.cli import main
 from jaxcdpr.identification import IDENTIFIABLE, parameter_names
-from jaxcdpr.logs import write_log
+from jaxcdpr.log_writers import write_log
 from jaxcdpr.options import ObserverOptions, default_params
 from jaxcdpr.robot import make_robot, paper_robot
 from jaxcdpr.robot_files import (

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from jaxcdpr.cli import main
 from jaxcdpr.estimate_figure import plot_estimate
 from jaxcdpr.estimation import NIS_WINDOW, extra_columns
-from jaxcdpr.logs import EstimateWriter
+from jaxcdpr.log_writers import EstimateWriter
 from jaxcdpr.plot_inputs import PlotInputError, save_figure
 from jaxcdpr.robot_files import load_robot
 
@@ -44,7 +44,7 @@ def run(paper_run, tmp_path_factory):
     cells and a tracker (the robot file's noise), its truth, and estimate --json --plot."""
     import jax
 
-    from jaxcdpr.logs import write_log
+    from jaxcdpr.log_writers import write_log
     from jaxcdpr.robot_files import load_sensor_noise
     from jaxcdpr.simulation import measure_sensors
 

@@ -20,7 +20,8 @@ from jaxcdpr.encoders import encoder_quantize
 from jaxcdpr.estimation import estimate_log, extra_columns
 from jaxcdpr.formulations.projection import projection_minimal_accel
 from jaxcdpr.kinematics import inverse_kinematics, unit_vectors
-from jaxcdpr.logs import MAX_STEP_FACTOR, EstimateWriter, LogFileError, iter_log, write_log
+from jaxcdpr.log_writers import EstimateWriter, write_log
+from jaxcdpr.logs import MAX_STEP_FACTOR, LogFileError, iter_log
 from jaxcdpr.motion import plan_motion, tension_limits
 from jaxcdpr.options import options_for
 from jaxcdpr.robot_files import load_robot, robot_to_toml

@@ -15,7 +15,8 @@ import pytest
 
 from jaxcdpr import platforms as pf
 from jaxcdpr.cli import main
-from jaxcdpr.logs import estimate_columns, read_pose_truth, write_log
+from jaxcdpr.log_writers import write_log
+from jaxcdpr.logs import estimate_columns, read_pose_truth
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.robot_files import load_robot
 from jaxcdpr.simulation import simulate

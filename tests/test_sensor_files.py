@@ -16,7 +16,8 @@ import pytest
 
 import jaxcdpr.cli as cli
 from jaxcdpr.cli import main
-from jaxcdpr.logs import LOG_SENSORS, LogFileError, iter_log, read_log, sensor_columns, write_log
+from jaxcdpr.log_writers import write_log
+from jaxcdpr.logs import LOG_SENSORS, LogFileError, iter_log, read_log, sensor_columns
 from jaxcdpr.options import SENSORS
 from jaxcdpr.robot import paper_robot
 from jaxcdpr.robot_files import RobotFileError, SensorNoise, load_robot, load_sensor_noise
@@ -364,7 +365,7 @@ def test_estimate_chunked_and_smoothed_with_every_sensor(sim, tmp_path):
     from jaxcdpr.estimation import estimate_log, locate_start, log_sensors
     from jaxcdpr.filtering import filter_init
     from jaxcdpr.log_smoothing import smooth_log
-    from jaxcdpr.logs import EstimateWriter
+    from jaxcdpr.log_writers import EstimateWriter
     from jaxcdpr.measurements import SensorReadings
     from jaxcdpr.model import rest_state
     from jaxcdpr.options import default_params, options_for

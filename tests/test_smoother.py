@@ -225,7 +225,8 @@ def test_cli_estimate_lag_writes_smoothed_json(paper_run, tmp_path):
     import json
 
     from jaxcdpr.cli import main
-    from jaxcdpr.logs import read_log, write_log
+    from jaxcdpr.log_writers import write_log
+    from jaxcdpr.logs import read_log
 
     robot, _, result, dt = paper_run
     T = 200

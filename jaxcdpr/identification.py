@@ -35,8 +35,20 @@ from jaxcdpr.kinematics import forward_kinematics
 from jaxcdpr.logs import Log
 from jaxcdpr.metrics import coordinate_names, rms
 from jaxcdpr.model import split_estimate
-from jaxcdpr.options import ObserverOptions, ObserverParams, default_params, workspace_length
+from jaxcdpr.options import ObserverOptions, ObserverParams, default_params
 from jaxcdpr.robot import Robot
+from jaxcdpr.robot_parameters import (
+    EXIT_POINT_SCALE,
+    FRICTION_CORNER,
+    IDENTIFIABLE,
+    check_what,
+    kind_values,
+    make_transform,
+    natural_scales,
+    parameter_names,
+    parameter_values,
+    with_values,
+)
 from jaxcdpr.tuning import loss_scales
 
 __all__ = [
@@ -51,25 +63,10 @@ __all__ = [
     "identify",
 ]
 
-#: What :func:`identify` can fit (``what=``): both friction coefficients of every winch, the
-#: end-effector mass (inertia and weight), the motor inertias, the winch radii, the exit
-#: points (every coordinate).
-IDENTIFIABLE = ("friction", "mass", "inertia", "radius", "exit-points")
-
 #: A parameter is informed by a log when moving it by its scale ``s`` raises the train loss
 #: (the total NLL, or the least-squares equivalent) by more than 2, i.e. its curvature
 #: ``H_ii s^2 > 4``: alone, the log would pin it to a standard deviation below ``s / 2``.
 MIN_CURVATURE = 4.0
-
-#: The scale of an exit point's coordinates, as a fraction of the robot's size
-#: (:func:`jaxcdpr.options.workspace_length`; 0.15 m on the paper robot).
-EXIT_POINT_SCALE = 0.1
-
-#: Width of the rounded corner at zero of a friction coefficient's parametrisation, as a
-#: fraction of its scale: ``z = s eps softplus(u / eps)`` is ``s u`` above a few ``eps`` (the
-#: loss stays nearly quadratic in ``u`` where friction acts linearly), and reaches zero as
-#: ``u -> -inf``. A zero friction starts the fit at ``eps log 2`` times its scale.
-FRICTION_CORNER = 0.01
 
 #: The stages of the fit, as factors on the observer's process noise ``Q``: first the
 #: default ``Q`` (an unmodelled acceleration of 7 % of ``g``: an observer that tolerates the
@@ -162,132 +159,6 @@ class IdentifyResult(NamedTuple):
         }
 
 
-def parameter_names(robot: Robot, what: Sequence[str] = ("friction",)) -> tuple[str, ...]:
-    """The names :func:`identify` gives the parameters of ``what``, in its order.
-
-    ``friction_coulomb_i`` (N m) then ``friction_viscous_i`` (N m s/rad), ``mass`` (kg),
-    ``motor_inertia_i`` (kg m^2), ``winch_radius_i`` (m), ``exit_point_i_x`` (m; ``_y``,
-    ``_z``), cables numbered from 1 as in the robot file; ``what`` in the order of
-    :data:`IDENTIFIABLE` whatever the order given.
-    """
-    return tuple(name for kind in _check_what(what) for name in _names(robot, kind))
-
-
-def _check_what(what) -> tuple[str, ...]:
-    chosen = (what,) if isinstance(what, str) else tuple(what)
-    bad = [w for w in chosen if w not in IDENTIFIABLE]
-    if bad or not chosen:
-        got = ", ".join(map(repr, bad)) if bad else "nothing"
-        raise ValueError(f"what: expected entries of {', '.join(IDENTIFIABLE)}, got {got}")
-    return tuple(k for k in IDENTIFIABLE if k in chosen)  # canonical order, no repeats
-
-
-def _names(robot: Robot, kind: str) -> list[str]:
-    cables = range(1, robot.n + 1)
-    if kind == "friction":
-        return [f"friction_coulomb_{i}" for i in cables] + [f"friction_viscous_{i}" for i in cables]
-    if kind == "mass":
-        return ["mass"]
-    if kind == "inertia":
-        return [f"motor_inertia_{i}" for i in cables]
-    if kind == "radius":
-        return [f"winch_radius_{i}" for i in cables]
-    axes = ("x", "y", "z")[: robot.d]
-    return [f"exit_point_{i}_{a}" for i in cables for a in axes]
-
-
-def _get(robot: Robot, kind: str) -> Array:
-    if kind == "friction":
-        return jnp.concatenate([robot.friction_coulomb, robot.friction_viscous])
-    if kind == "mass":
-        return robot.mass[None]
-    if kind == "inertia":
-        return robot.motor_inertia
-    if kind == "radius":
-        return robot.winch_radius
-    return robot.exit_points.reshape(-1)
-
-
-def _put(robot: Robot, kind: str, z: Array) -> Robot:
-    n, d = robot.n, robot.d
-    if kind == "friction":
-        return dataclasses.replace(robot, friction_coulomb=z[:n], friction_viscous=z[n:])
-    if kind == "mass":
-        return dataclasses.replace(robot, mass=z[0])
-    if kind == "inertia":
-        return dataclasses.replace(robot, motor_inertia=z)
-    if kind == "radius":
-        return dataclasses.replace(robot, winch_radius=z)
-    # l0 follows the exit points (the encoders were zeroed at home), keeping each cable's
-    # offset from ||home - a_i||, as jaxcdpr.sweeps.perturb_geometry does.
-    moved = z.reshape(n, d)
-    old = jnp.linalg.norm(robot.home - robot.exit_points, axis=-1)
-    new = jnp.linalg.norm(robot.home - moved, axis=-1)
-    return dataclasses.replace(robot, exit_points=moved, l0=robot.l0 - old + new)
-
-
-def parameter_values(robot: Robot, what: tuple[str, ...]) -> Array:
-    """The fitted parameters ``what`` of ``robot`` concatenated, natural units (the vector ``z``
-    of :func:`total_loss`)."""
-    return jnp.concatenate([_get(robot, kind) for kind in what])
-
-
-def _with_values(robot: Robot, what: tuple[str, ...], z: Array) -> Robot:
-    """``robot`` with the parameters of ``what`` set to ``z`` (natural units; traceable)."""
-    start = 0
-    for kind in what:
-        k = _get(robot, kind).shape[0]
-        robot = _put(robot, kind, z[start : start + k])
-        start += k
-    return robot
-
-
-def _scales(robot: Robot, what, torque_scale: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
-    """The scale ``s`` of every parameter (see :func:`identify`), NumPy ``(P,)``."""
-    out = []
-    for kind in what:
-        if kind == "friction":
-            out += [torque_scale, torque_scale / speed_scale]
-        elif kind == "exit-points":
-            size = EXIT_POINT_SCALE * float(workspace_length(robot))
-            out.append(np.full(robot.n * robot.d, size))
-        else:
-            out.append(np.asarray(_get(robot, kind), dtype=float))
-    return np.concatenate(out)
-
-
-def _softplus_inverse(y):
-    return y + jnp.log(-jnp.expm1(-y))
-
-
-class _Transform(NamedTuple):
-    """The one map between the optimizer's unconstrained ``u`` and the natural ``z``: per
-    entry ``kind`` 0 (``z = z0 e^u``), 1 (``z = s eps softplus(u / eps)``) or 2 (``z = z0 +
-    s u``); a pytree of arrays."""
-
-    kind: Array
-    z0: Array
-    scale: Array
-
-    def to_natural(self, u: Array) -> Array:
-        eps = FRICTION_CORNER
-        log = self.z0 * jnp.exp(u)
-        soft = self.scale * eps * jax.nn.softplus(u / eps)
-        shift = self.z0 + self.scale * u
-        return jnp.where(self.kind == 0, log, jnp.where(self.kind == 1, soft, shift))
-
-    def start(self) -> Array:
-        eps = FRICTION_CORNER
-        frac = jnp.maximum(self.z0 / (eps * self.scale), math.log(2.0))
-        return jnp.where(self.kind == 1, eps * _softplus_inverse(frac), 0.0)
-
-
-def _transform(robot: Robot, what, z0: Array, scale: np.ndarray) -> _Transform:
-    codes = {"friction": 1, "exit-points": 2}
-    kind = np.concatenate([np.full(_get(robot, k).shape[0], codes.get(k, 0)) for k in what])
-    return _Transform(jnp.asarray(kind), z0, jnp.asarray(scale, z0.dtype))
-
-
 class FitSpec(NamedTuple):
     """What changes the program (static, hashable): the parameters fitted, the loss, the
     observer, whether the start is re-located for each candidate robot."""
@@ -326,7 +197,7 @@ def _start(spec: FitSpec, model: Robot, data: FitData) -> Array:
 def total_loss(z: Array, spec: FitSpec, robot: Robot, params, data: FitData) -> Array:
     """The total train loss at parameters ``z`` (natural units): the NLL of the innovations,
     or the sum of squares of the normalised position and velocity errors."""
-    model = _with_values(robot, spec.what, z)
+    model = with_values(robot, spec.what, z)
     run = run_from_rest(
         model, spec.opts, params, _start(spec, model, data), data.thetas, data.taus, checkpoint=True
     )
@@ -514,7 +385,7 @@ def identify(
       jaxcdpr.estimation.StartNotLocatedError: when the start cannot be located.
     """
     t_start = time.perf_counter()
-    what = _check_what(what)
+    what = check_what(what)
     if not 0.0 < validation < 1.0:
         raise ValueError(f"validation: expected a fraction in (0, 1), got {validation}")
     if steps < 0:
@@ -537,7 +408,7 @@ def identify(
             f"each"
         )
     for kind in set(what) & {"mass", "inertia", "radius"}:
-        value = np.asarray(_get(robot, kind))
+        value = np.asarray(kind_values(robot, kind))
         if not np.all(value > 0):
             raise ValueError(
                 f"{kind}: expected positive values to identify (fitted through "
@@ -583,9 +454,9 @@ def identify(
     omega = np.asarray(split_estimate(robot, run0.means)[0])[:split, robot.d :]
     speed_scale = np.maximum(np.sqrt(np.mean(omega**2, axis=0)), np.asarray(robot.friction_speed))
     names = parameter_names(robot, what)
-    scales = _scales(robot, what, torque_scale, speed_scale)
+    scales = natural_scales(robot, what, torque_scale, speed_scale)
     z_before = parameter_values(robot, what)
-    tr = _transform(robot, what, z_before, scales)
+    tr = make_transform(robot, what, z_before, scales)
     count = split * 2 * robot.d  # normalised errors in the sum of squares
 
     def curvature(z, stage_params):
@@ -632,7 +503,7 @@ def identify(
         # sharpened stage (Q / 100) measured 8x overconfident (errors up to 9 of its sd).
         h = curvature(jnp.asarray(z_after, dtype), params)[2]
         sd[free] = _sd_from_information(h[np.ix_(free, free)])
-    identified = _with_values(robot, what, jnp.asarray(z_after, dtype))
+    identified = with_values(robot, what, jnp.asarray(z_after, dtype))
     after, _ = _split_metrics(
         spec, identified, params, _start(spec, identified, data), thetas_j, taus_j, reference, split
     )

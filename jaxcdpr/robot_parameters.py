@@ -32,8 +32,8 @@ __all__ = [
 ]
 
 #: What :func:`~jaxcdpr.identification.identify` can fit (``what=``): both friction
-#: coefficients of every winch, the end-effector mass (inertia and weight), the motor inertias, the winch radii, the exit
-#: points (every coordinate).
+#: coefficients of every winch, the end-effector mass (inertia and weight), the motor
+#: inertias, the winch radii, the exit points (every coordinate).
 IDENTIFIABLE = ("friction", "mass", "inertia", "radius", "exit-points")
 
 #: The scale of an exit point's coordinates, as a fraction of the robot's size

@@ -429,9 +429,9 @@ def _fit_errors(log_path: str):
 
 def _tune_log(args) -> int:
     """``tune --robot R.toml --log L.csv [--truth T.csv]``: tuning on a user's own log."""
+    from jaxcdpr.log_studies import log_tuning_study
     from jaxcdpr.metrics import coordinate_names
     from jaxcdpr.robot_files import load_robot
-    from jaxcdpr.studies import log_tuning_study
     from jaxcdpr.tuning import save_params
 
     if not (args.robot and args.log):
@@ -484,10 +484,10 @@ def _identify(args) -> int:
     import numpy as np
 
     from jaxcdpr.identification import IDENTIFIABLE, identify
+    from jaxcdpr.log_studies import read_truth
     from jaxcdpr.logs import read_log
     from jaxcdpr.metrics import coordinate_names
     from jaxcdpr.robot_files import load_robot, load_sensor_noise, robot_to_toml
-    from jaxcdpr.studies import read_truth
 
     what = [w.strip() for w in args.what.split(",") if w.strip()]
     bad = [w for w in what if w not in IDENTIFIABLE]

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 
 from jaxcdpr.cli import main
+from jaxcdpr.log_studies import log_tuning_study, read_truth
 from jaxcdpr.logs import read_log
 from jaxcdpr.options import default_params, options_for
 from jaxcdpr.robot import PAPER_END, PAPER_START, make_robot, paper_robot
 from jaxcdpr.robot_files import load_robot
-from jaxcdpr.studies import log_tuning_study, read_truth, sweep_study
+from jaxcdpr.studies import sweep_study
 from jaxcdpr.sweeps import PERTURBATIONS, draw_models, perturb_geometry
 
 ENDS = {"planar_3cable": ["1.1", "0.7"], "spatial_8cable": ["1.1", "1.1", "1.2"]}

@@ -73,7 +73,7 @@ def plot_estimate(
       gravity: ``(d,)`` m/s^2, to predict a point-mass accelerometer (``dv/dt - g``, by
         finite differences); ``None``: its readings are shown alone.
       slack_threshold: N; default the report's, else
-        :data:`jaxcdpr.estimation.SLACK_THRESHOLD`.
+        :data:`jaxcdpr.log_warnings.SLACK_THRESHOLD`.
       max_points: lines are thinned to at most this many points.
       title: the figure's title (default: what it shows, from the file and the report).
 
@@ -88,7 +88,7 @@ def plot_estimate(
     """
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
-    from jaxcdpr.estimation import NIS_FACTOR, NIS_WINDOW, SLACK_THRESHOLD, windowed_nis
+    from jaxcdpr.log_warnings import NIS_FACTOR, NIS_WINDOW, SLACK_THRESHOLD, windowed_nis
 
     src, est = source_columns(estimate, "estimate file")
     truth_src, tru = source_columns(truth, "truth file")

@@ -17,21 +17,23 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcdpr.estimation import (
-    NIS_FACTOR,
-    NIS_WINDOW,
-    SLACK_THRESHOLD,
     EstimationReport,
-    EventTracker,
     check_finite,
     filter_chunk,
     locate_start,
     log_readings,
     sensor_counts,
-    slack_events,
-    windowed_nis,
 )
 from jaxcdpr.filtering import filter_init, forward_pass
 from jaxcdpr.hints import inconsistency_hint, residual_evidence
+from jaxcdpr.log_warnings import (
+    NIS_FACTOR,
+    NIS_WINDOW,
+    SLACK_THRESHOLD,
+    EventTracker,
+    slack_events,
+    windowed_nis,
+)
 from jaxcdpr.log_writers import EstimateWriter
 from jaxcdpr.logs import Log
 from jaxcdpr.model import rest_state, split_estimate

@@ -100,7 +100,7 @@ def test_a_log_of_binary_garbage_exits_2_naming_the_file(tmp_path, capsys):
 def test_blind_run_counts_like_a_row_by_row_loop():
     # The lost-track guard counts, across chunks, readings rows of which none was used; its
     # vectorised count against the plain loop it replaces, on random masks.
-    from jaxcdpr.estimation import blind_run
+    from jaxcdpr.log_warnings import blind_run
 
     def loop(read, used, carried, limit):
         count, hit = carried, None

@@ -14,7 +14,8 @@ from scipy.spatial.transform import Rotation
 
 from jaxcdpr.cli import main
 from jaxcdpr.estimate_figure import plot_estimate
-from jaxcdpr.estimation import NIS_WINDOW, extra_columns
+from jaxcdpr.estimation import extra_columns
+from jaxcdpr.log_warnings import NIS_WINDOW
 from jaxcdpr.log_writers import EstimateWriter
 from jaxcdpr.plot_inputs import PlotInputError, save_figure
 from jaxcdpr.robot_files import load_robot
@@ -316,7 +317,7 @@ def test_save_figure_refuses_other_formats(tmp_path, paper_robot):
 
 
 def test_windowed_nis_against_a_loop():
-    from jaxcdpr.estimation import windowed_nis
+    from jaxcdpr.log_warnings import windowed_nis
 
     rng = np.random.default_rng(0)
     nis, dof = rng.chisquare(4, 60), rng.integers(3, 6, 60).astype(float)

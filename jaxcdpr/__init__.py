@@ -24,7 +24,7 @@ _EXPORTS = {
     "paper_robot": "robot",
     "RobotFileError": "robot_files",
     "SensorNoise": "robot_files",
-    "save_robot": "robot_files",
+    "save_robot": "robot_writer",
     "PAPER_START": "robot",
     "PAPER_END": "robot",
     # its model

@@ -487,7 +487,8 @@ def _identify(args) -> int:
     from jaxcdpr.log_studies import read_truth
     from jaxcdpr.logs import read_log
     from jaxcdpr.metrics import coordinate_names
-    from jaxcdpr.robot_files import load_robot, load_sensor_noise, robot_to_toml
+    from jaxcdpr.robot_files import load_robot, load_sensor_noise
+    from jaxcdpr.robot_writer import robot_to_toml
 
     what = [w.strip() for w in args.what.split(",") if w.strip()]
     bad = [w for w in what if w not in IDENTIFIABLE]

@@ -112,7 +112,7 @@ class IdentifyResult(NamedTuple):
     """What :func:`identify` found.
 
     Attributes:
-      robot: the identified :class:`~jaxcdpr.robot.Robot` (:func:`jaxcdpr.robot_files.save_robot`
+      robot: the identified :class:`~jaxcdpr.robot.Robot` (:func:`jaxcdpr.robot_writer.save_robot`
         writes it as a robot file).
       parameters: ``{name: ParameterEstimate}`` in the order of :func:`parameter_names`.
       loss: ``"nll"`` (the innovations') or ``"rms"`` (the error against the reference).

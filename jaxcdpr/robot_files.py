@@ -1,13 +1,12 @@
 """Robot description files (SPEC sections 3 and 6): the TOML format of a
 :class:`~jaxcdpr.robot.Robot` and of its sensors' noise, read with every key checked
-(:class:`RobotFileError` names the file and the key) and written back (:func:`robot_to_toml`,
-:func:`save_robot`)."""
+(:class:`RobotFileError` names the file and the key); written back by
+:mod:`jaxcdpr.robot_writer`."""
 
 from __future__ import annotations
 
 import dataclasses
 import importlib.resources
-import json
 import math
 import numbers
 import os
@@ -30,8 +29,6 @@ __all__ = [
     "sensor_noise_from_dict",
     "load_robot",
     "load_sensor_noise",
-    "robot_to_toml",
-    "save_robot",
 ]
 
 
@@ -62,7 +59,7 @@ _CABLE_KEYS = (
 _PLATFORM_KEYS = {3: ("inertia", "home_orientation"), 2: ("inertia", "home_angle")}
 #: Keys of the ``[sensors]`` table: the noise of each sensor besides the encoders, with its unit
 #: and what its list runs over (SPEC section 3).
-_SENSOR_KEYS = {
+SENSOR_KEYS = {
     "tension_sd": ("N", "cable"),
     "acceleration_sd": ("m/s^2", "axis"),
     "position_sd": ("m", "axis"),
@@ -377,12 +374,12 @@ def _sensor_table(table, n: int, d: int, source: str, rigid: bool = False) -> Se
         fail("sensors", f"expected a table ([sensors]) of noise levels, got {table!r}")
     values = {}
     for key, value in table.items():
-        if key not in _SENSOR_KEYS:
+        if key not in SENSOR_KEYS:
             fail(
                 f"sensors.{key}",
-                "unknown key; the keys allowed in [sensors] are " + ", ".join(_SENSOR_KEYS),
+                "unknown key; the keys allowed in [sensors] are " + ", ".join(SENSOR_KEYS),
             )
-        unit, per = _SENSOR_KEYS[key]
+        unit, per = SENSOR_KEYS[key]
         if key in _PLATFORM_SENSOR_KEYS and not (rigid and d in _PLATFORM_SENSOR_KEYS[key]):
             kind = (
                 "spatial "
@@ -489,115 +486,3 @@ def load_sensor_noise(path: str | os.PathLike) -> SensorNoise:
     """
     data, source = _read_robot_file(path)
     return sensor_noise_from_dict(data, source)
-
-
-def _toml_float(value: float, key: str) -> str:
-    v = float(value)
-    if not math.isfinite(v):
-        raise ValueError(f"{key}: expected a finite number to write, got {v}")
-    return repr(v)  # the shortest text that reads back to the same double
-
-
-def _toml_list(values, key: str) -> str:
-    return "[" + ", ".join(_toml_float(v, key) for v in np.asarray(values).ravel()) + "]"
-
-
-def robot_to_toml(
-    robot: Robot, *, comment: str | None = None, sensors: SensorNoise | None = None
-) -> str:
-    """A robot description file (TOML, SPEC section 3) that :func:`load_robot` reads back as
-    ``robot``, every number to the last bit.
-
-    Every cable gets its ``l0`` (so the lengths at zero reading survive a change of exit
-    points or radii) and its ``friction_coulomb``, ``friction_viscous`` and
-    ``friction_speed``; a rigid platform its ``[platform]`` table (the inertia as a 3x3 list,
-    ``home_orientation`` or planar ``home_angle``) and every cable's ``attachment``; the
-    planner's ``tension_min`` / ``tension_max`` where the robot has them. Encoder counts per
-    revolution ``N`` are written as ``encoder_ppr = N / 4`` in 4x mode where ``N`` is a
-    multiple of 4, else as ``encoder_ppr = N`` and ``encoder_mult = 1``.
-
-    Args:
-      robot: one robot (not a batch), with no ``external_force`` (a robot file cannot hold
-        one: it comes from an observer or :func:`scale_masses`).
-      comment: lines written as ``#`` comments at the top.
-      sensors: the ``[sensors]`` table to write (e.g. :func:`load_sensor_noise` of the file
-        ``robot`` came from; a robot does not hold it); none if ``None`` or empty.
-
-    Raises:
-      ValueError: for a batched robot, an external force, non-integer counts per revolution
-        or a non-finite number.
-    """
-    if np.ndim(robot.mass) != 0:
-        raise ValueError(f"robot: expected one robot, got a batch of shape {np.shape(robot.mass)}")
-    if np.any(np.asarray(robot.external_force) != 0):
-        raise ValueError(
-            "external_force: a robot file has no external force (expected zero, got "
-            f"{np.asarray(robot.external_force).tolist()})"
-        )
-    lines = [f"# {line}".rstrip() for line in (comment or "").splitlines()]
-    lines += [
-        f"name = {json.dumps(robot.name)}",
-        f"gravity = {_toml_list(robot.gravity, 'gravity')}  # m/s^2",
-        f"mass = {_toml_float(robot.mass, 'mass')}  # kg",
-        f"home = {_toml_list(robot.home, 'home')}  # m",
-    ]
-    for key in ("tension_min", "tension_max"):
-        value = getattr(robot, key)
-        if value is not None:
-            lines.append(f"{key} = {_toml_float(value, key)}  # N, the planner's limit")
-    counts = np.asarray(robot.counts_per_rev, dtype=float)
-    for i in range(robot.n):
-        key = f"cables[{i + 1}]"
-        n_counts = counts[i]
-        if not (n_counts > 0 and float(n_counts).is_integer()):
-            raise ValueError(f"{key}: expected whole encoder counts per revolution, got {n_counts}")
-        ppr, mult = (int(n_counts) // 4, 4) if int(n_counts) % 4 == 0 else (int(n_counts), 1)
-        cable = [
-            ("exit_point", _toml_list(robot.exit_points[i], key), "m"),
-            ("winch_radius", _toml_float(robot.winch_radius[i], key), "m"),
-            ("motor_inertia", _toml_float(robot.motor_inertia[i], key), "kg m^2"),
-            ("encoder_ppr", str(ppr), ""),
-            ("encoder_mult", str(mult), ""),
-            ("l0", _toml_float(robot.l0[i], key), "m, length at zero reading"),
-            ("friction_coulomb", _toml_float(robot.friction_coulomb[i], key), "N m"),
-            ("friction_viscous", _toml_float(robot.friction_viscous[i], key), "N m s/rad"),
-            ("friction_speed", _toml_float(robot.friction_speed[i], key), "rad/s"),
-        ]
-        if robot.rigid:
-            cable.append(("attachment", _toml_list(robot.attachments[i], key), "m, platform frame"))
-        lines += ["", "[[cables]]"]
-        lines += [f"{k} = {v}" + (f"  # {unit}" if unit else "") for k, v, unit in cable]
-    if robot.rigid:
-        inertia = np.asarray(robot.inertia)
-        lines += ["", "[platform]"]
-        if robot.d == 3:
-            rows = ", ".join(_toml_list(row, "platform.inertia") for row in inertia)
-            lines.append(f"inertia = [{rows}]  # kg m^2, about the centre of mass")
-            orientation = _toml_list(robot.home_orientation, "platform.home_orientation")
-            lines.append(f"home_orientation = {orientation}  # [qw, qx, qy, qz]")
-        else:
-            lines.append(f"inertia = {_toml_float(inertia, 'platform.inertia')}  # kg m^2")
-            angle = _toml_float(robot.home_orientation, "platform.home_angle")
-            lines.append(f"home_angle = {angle}  # rad")
-    noise = {} if sensors is None else {k: getattr(sensors, k) for k in _SENSOR_KEYS}
-    noise = {k: v for k, v in noise.items() if v is not None}
-    if noise:
-        lines += ["", "[sensors]"]
-        lines += [
-            f"{k} = {_toml_list(v, 'sensors.' + k)}  # {_SENSOR_KEYS[k][0]}"
-            for k, v in noise.items()
-        ]
-    return "\n".join(lines) + "\n"
-
-
-def save_robot(
-    robot: Robot,
-    path: str | os.PathLike,
-    *,
-    comment: str | None = None,
-    sensors: SensorNoise | None = None,
-) -> None:
-    """Write ``robot`` as a robot description file (:func:`robot_to_toml`; the whole text is
-    made before anything is written)."""
-    text = robot_to_toml(robot, comment=comment, sensors=sensors)
-    pathlib.Path(path).write_text(text, encoding="utf-8")

@@ -19,13 +19,8 @@ from jaxcdpr.identification import IDENTIFIABLE, parameter_names
 from jaxcdpr.log_writers import write_log
 from jaxcdpr.options import ObserverOptions, default_params
 from jaxcdpr.robot import make_robot, paper_robot
-from jaxcdpr.robot_files import (
-    SensorNoise,
-    load_robot,
-    load_sensor_noise,
-    robot_to_toml,
-    save_robot,
-)
+from jaxcdpr.robot_files import SensorNoise, load_robot, load_sensor_noise
+from jaxcdpr.robot_writer import robot_to_toml, save_robot
 
 DT = 2e-3
 LEG = 0.5  # s per leg: 3 legs, 751 rows

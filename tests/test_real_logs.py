@@ -24,7 +24,8 @@ from jaxcdpr.log_writers import EstimateWriter, write_log
 from jaxcdpr.logs import MAX_STEP_FACTOR, LogFileError, iter_log
 from jaxcdpr.motion import plan_motion, tension_limits
 from jaxcdpr.options import options_for
-from jaxcdpr.robot_files import load_robot, robot_to_toml
+from jaxcdpr.robot_files import load_robot
+from jaxcdpr.robot_writer import robot_to_toml
 from jaxcdpr.simulation import measure_sensors
 from jaxcdpr.sweeps import perturb_geometry
 

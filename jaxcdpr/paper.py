@@ -41,7 +41,7 @@ __all__ = [
     "PAPER_TABLE2",
     "PAPER_TABLE3",
     "StudyConfig",
-    "Estimate",
+    "StudyEstimate",
     "StudyResult",
     "simulate_paper_motion",
     "measured_torques",
@@ -196,7 +196,7 @@ class StudyConfig:
         return out
 
 
-class Estimate(NamedTuple):
+class StudyEstimate(NamedTuple):
     """Estimates of one estimator over time: position and velocity ``(T, d)`` (m, m/s), their
     standard deviations, and the augmented entries ``(T, k)`` (payload kg or force N)."""
 
@@ -215,8 +215,8 @@ class StudyResult(NamedTuple):
       config: the :class:`StudyConfig` used.
       robot: the true robot.
       truth: the simulated "real system" (:class:`jaxcdpr.simulation.SimulationResult`).
-      estimates: ``{"EKF-P", "EKF-UK", "FK"}`` -> :class:`Estimate` (Table 2's runs).
-      perturbed_estimates: ``{"EKF-P", "EKF-UK"}`` -> :class:`Estimate` (Table 3's runs).
+      estimates: ``{"EKF-P", "EKF-UK", "FK"}`` -> :class:`StudyEstimate` (Table 2's runs).
+      perturbed_estimates: ``{"EKF-P", "EKF-UK"}`` -> :class:`StudyEstimate` (Table 3's runs).
       table2, table3: RMS objects per estimator (SPEC section 4).
       perturbation: ``{"mass_scale": .., "inertia_scale": [..], "perturb": ..}`` of Table 3.
       min_tension: lowest true cable tension along the motion, N.
@@ -250,11 +250,11 @@ def simulate_paper_motion(
     return sim(robot, plan, dt=config.dt, substeps=config.substeps)
 
 
-def _ekf_estimate(run: FilterRun, model: Robot) -> Estimate:
+def _ekf_estimate(run: FilterRun, model: Robot) -> StudyEstimate:
     d = model.d
     qd, q, extra = split_estimate(model, run.means)
     vqd, vq, vextra = split_estimate(model, run.variances)
-    return Estimate(
+    return StudyEstimate(
         q[:, :d], qd[:, :d], jnp.sqrt(vq[:, :d]), jnp.sqrt(vqd[:, :d]), extra, jnp.sqrt(vextra)
     )
 
@@ -279,7 +279,7 @@ def run_estimators(
     fk: bool = True,
     observers: Mapping[str, tuple[ObserverOptions, ObserverParams]] | None = None,
     p_start=PAPER_START,
-) -> dict[str, Estimate]:
+) -> dict[str, StudyEstimate]:
     """Run EKF-P, EKF-UK (and the FK baseline) with the observer's ``model`` on ``truth``.
 
     Args:
@@ -302,11 +302,11 @@ def run_estimators(
         base = forward_kinematics_baseline(
             model, thetas, config.dt, config.fk_cutoff_hz, encoders=enc
         )
-        out["FK"] = Estimate(base.p, base.pd)
+        out["FK"] = StudyEstimate(base.p, base.pd)
     return out
 
 
-def _rms_table(estimates: dict[str, Estimate], truth: SimulationResult, d: int) -> dict:
+def _rms_table(estimates: dict[str, StudyEstimate], truth: SimulationResult, d: int) -> dict:
     p, pd = truth.q[:, :d], truth.qd[:, :d]
     return {name: rms_errors(e.p, e.pd, p, pd) for name, e in estimates.items()}
 

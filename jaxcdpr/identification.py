@@ -298,6 +298,53 @@ def _sd_from_information(information: np.ndarray) -> np.ndarray:
     return np.where(flat, np.nan, np.sqrt(var))
 
 
+def _checked_inputs(robot: Robot, thetas, taus, what, validation, steps, encoders):
+    """:func:`identify`'s arguments checked: ``(what, encoders, thetas, taus, split)`` with
+    ``thetas``, ``taus`` as float NumPy arrays and ``split`` the number of train rows; raises
+    ValueError as :func:`identify` documents."""
+    what = check_what(what)
+    if not 0.0 < validation < 1.0:
+        raise ValueError(f"validation: expected a fraction in (0, 1), got {validation}")
+    if steps < 0:
+        raise ValueError(f"steps: expected a non-negative integer, got {steps}")
+    enc = tuple(range(robot.n)) if encoders is None else tuple(int(i) for i in encoders)
+    thetas = np.asarray(thetas, dtype=float)
+    taus = np.asarray(taus, dtype=float)
+    rows = thetas.shape[0]
+    if thetas.shape != (rows, len(enc)) or taus.shape != (rows, robot.n):
+        raise ValueError(
+            f"thetas, taus: expected ({rows}, {len(enc)}) and ({rows}, {robot.n}), "
+            f"got {thetas.shape} and {taus.shape}"
+        )
+    split = int(round((1.0 - validation) * rows))
+    if split < 2 or rows - split < 2:
+        raise ValueError(
+            f"validation {validation}: the log's {rows} rows leave {split} to "
+            f"train on and {rows - split} to hold out; expected at least 2 "
+            f"each"
+        )
+    for kind in set(what) & {"mass", "inertia", "radius"}:
+        value = np.asarray(kind_values(robot, kind))
+        if not np.all(value > 0):
+            raise ValueError(
+                f"{kind}: expected positive values to identify (fitted through "
+                f"their logarithms), got {value.tolist()}"
+            )
+    return what, enc, thetas, taus, split
+
+
+def _torque_and_speed_scales(robot: Robot, taus: np.ndarray, run0, split: int):
+    """The scales of the friction parameters: the RMS torque of each winch over the train rows
+    (its weight share if none) and the RMS winch speed the initial observer (``run0``)
+    estimates (at least the Coulomb law's speed)."""
+    torque_scale = np.sqrt(np.mean(taus[:split] ** 2, axis=0))
+    weight = float(robot.mass) * float(jnp.linalg.norm(robot.gravity)) / robot.n
+    torque_scale = np.where(torque_scale > 0, torque_scale, weight * np.asarray(robot.winch_radius))
+    omega = np.asarray(split_estimate(robot, run0.means)[0])[:split, robot.d :]
+    speed_scale = np.maximum(np.sqrt(np.mean(omega**2, axis=0)), np.asarray(robot.friction_speed))
+    return torque_scale, speed_scale
+
+
 def identify(
     robot: Robot,
     thetas,
@@ -385,35 +432,11 @@ def identify(
       jaxcdpr.estimation.StartNotLocatedError: when the start cannot be located.
     """
     t_start = time.perf_counter()
-    what = check_what(what)
-    if not 0.0 < validation < 1.0:
-        raise ValueError(f"validation: expected a fraction in (0, 1), got {validation}")
-    if steps < 0:
-        raise ValueError(f"steps: expected a non-negative integer, got {steps}")
+    what, enc, thetas, taus, split = _checked_inputs(
+        robot, thetas, taus, what, validation, steps, encoders
+    )
     dtype = robot.mass.dtype
-    enc = tuple(range(robot.n)) if encoders is None else tuple(int(i) for i in encoders)
-    thetas = np.asarray(thetas, dtype=float)
-    taus = np.asarray(taus, dtype=float)
     rows = thetas.shape[0]
-    if thetas.shape != (rows, len(enc)) or taus.shape != (rows, robot.n):
-        raise ValueError(
-            f"thetas, taus: expected ({rows}, {len(enc)}) and ({rows}, {robot.n}), "
-            f"got {thetas.shape} and {taus.shape}"
-        )
-    split = int(round((1.0 - validation) * rows))
-    if split < 2 or rows - split < 2:
-        raise ValueError(
-            f"validation {validation}: the log's {rows} rows leave {split} to "
-            f"train on and {rows - split} to hold out; expected at least 2 "
-            f"each"
-        )
-    for kind in set(what) & {"mass", "inertia", "radius"}:
-        value = np.asarray(kind_values(robot, kind))
-        if not np.all(value > 0):
-            raise ValueError(
-                f"{kind}: expected positive values to identify (fitted through "
-                f"their logarithms), got {value.tolist()}"
-            )
     loss = "nll" if truth is None else "rms"
     zeros = jnp.zeros((rows, robot.d), dtype)
     reference = (zeros, zeros)
@@ -446,15 +469,8 @@ def identify(
         spec, robot, params, _start(spec, robot, data), thetas_j, taus_j, reference, split
     )
 
-    # Scales: the RMS torque of each winch over the train rows (its weight share if none), the
-    # RMS winch speed the initial observer estimates (at least the Coulomb law's speed).
-    torque_scale = np.sqrt(np.mean(taus[:split] ** 2, axis=0))
-    weight = float(robot.mass) * float(jnp.linalg.norm(robot.gravity)) / robot.n
-    torque_scale = np.where(torque_scale > 0, torque_scale, weight * np.asarray(robot.winch_radius))
-    omega = np.asarray(split_estimate(robot, run0.means)[0])[:split, robot.d :]
-    speed_scale = np.maximum(np.sqrt(np.mean(omega**2, axis=0)), np.asarray(robot.friction_speed))
     names = parameter_names(robot, what)
-    scales = natural_scales(robot, what, torque_scale, speed_scale)
+    scales = natural_scales(robot, what, *_torque_and_speed_scales(robot, taus, run0, split))
     z_before = parameter_values(robot, what)
     tr = make_transform(robot, what, z_before, scales)
     count = split * 2 * robot.d  # normalised errors in the sum of squares

@@ -1,6 +1,6 @@
 """Many trajectories: the batched throughput of the per-draw program, and the tuning gradient.
 
-The per-draw program is what a Monte-Carlo sweep runs (``jaxcdpr.sweep``): the observer on one
+The per-draw program is what a Monte-Carlo sweep runs (``jaxcdpr.sweeps``): the observer on one
 perturbed model, reduced to the RMS errors of position and velocity inside the filter's scan
 (:func:`jaxcdpr.rms_runs.rms_from_rest`, :func:`sweep_program`); ``vmap`` over the draws,
 ``shard_map`` over the host devices, in chunks of 256 draws; in float64 and, side by side in
@@ -45,7 +45,7 @@ from jaxcdpr.formulations import PenaltyParams
 from jaxcdpr.metrics import rms
 from jaxcdpr.rms_runs import rms_from_rest
 from jaxcdpr.robot import PAPER_START
-from jaxcdpr.sweep import cast_floating
+from jaxcdpr.sweeps import cast_floating
 
 __all__ = ["CHUNK", "DTYPES", "per_draw_program", "sweep_program", "batched", "gradient_cost",
            "main"]  # fmt: skip

@@ -9,9 +9,9 @@ The logs come from the library alone: the shipped robots (``spatial_8cable_rigid
 ``spatial_8cable_suspended_rigid``; ``planar_4cable_bar``), a rest-to-rest motion planned by
 :func:`jaxcdpr.motion.plan_motion` (spatial: the centre of mass from home to ``(1.08, 0.95,
 1.1)`` turning 15 degrees about ``(1, 1, 2)``; planar: to ``(1.1, 1.05)`` turning 15 degrees;
-1.5 s and 0.5 s of hold), the real system of :func:`jaxcdpr.simulate.simulate` (minimal
+1.5 s and 0.5 s of hold), the real system of :func:`jaxcdpr.simulation.simulate` (minimal
 coordinates, RK4 with 10 substeps, the PD on the quantized angles) at 1 kHz, 600 counts/rev,
-the sensors of :func:`jaxcdpr.simulate.measure_sensors` with the robot file's noise (seed 11,
+the sensors of :func:`jaxcdpr.simulation.measure_sensors` with the robot file's noise (seed 11,
 held out: the tests use others), the tracker at 100 Hz. Every observer runs with
 ``default_params`` (no tuning), starting at the forward kinematics of the first reading.
 Baseline: :func:`jaxcdpr.baselines.pose_kinematics_baseline` (Gauss-Newton poses, backward
@@ -47,8 +47,8 @@ from jaxcdpr.baselines import pose_kinematics_baseline  # noqa: E402
 from jaxcdpr.measurements import SensorReadings  # noqa: E402
 from jaxcdpr.motion import plan_motion  # noqa: E402
 from jaxcdpr.options import options_for  # noqa: E402
-from jaxcdpr.robot import load_robot, load_sensor_noise  # noqa: E402
-from jaxcdpr.simulate import measure_sensors, simulate  # noqa: E402
+from jaxcdpr.robot_files import load_robot, load_sensor_noise  # noqa: E402
+from jaxcdpr.simulation import measure_sensors, simulate  # noqa: E402
 
 DT = 1e-3
 SEED = 11

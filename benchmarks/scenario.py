@@ -30,13 +30,13 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcdpr.ekf import extended_kalman_filter
-from jaxcdpr.filtering import _step, filter_init, filter_run
+from jaxcdpr.filtering import filter_init, filter_run, step_with_covariance
 from jaxcdpr.formulations import Formulation, join_state
 from jaxcdpr.model import augmented_model, measurement_indices, rest_state, split_estimate
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.options import ObserverOptions, ObserverParams, default_params, options_for
 from jaxcdpr.robot import PAPER_END, PAPER_START, Robot, paper_robot, scale_masses
-from jaxcdpr.simulate import SimulationResult, simulate
+from jaxcdpr.simulation import SimulationResult, simulate
 
 __all__ = [
     "Scenario",
@@ -65,7 +65,7 @@ class Scenario(NamedTuple):
 
     Attributes:
       robot: the true robot (also the observers' model).
-      truth: the simulated run (:class:`jaxcdpr.simulate.SimulationResult`), ``steps`` long.
+      truth: the simulated run (:class:`jaxcdpr.simulation.SimulationResult`), ``steps`` long.
       dt: sample time, s.
       x0: ``(2 (d + n),)`` the rest state at the start.
       ys: ``(T, n)`` quantized encoder angles; us: ``(T, n)`` torques.
@@ -140,14 +140,14 @@ def full_program(sc: Scenario, opts: ObserverOptions):
 
 def _no_tension_run(robot, params, ys, us, *, opts, x0):
     def body(state, inputs):
-        state, est, _ = _step(robot, opts, params, state, *inputs)
+        state, est, _ = step_with_covariance(robot, opts, params, state, *inputs)
         return state, (est.mean, est.variance, est.nis, est.log_likelihood)
 
     return jax.lax.scan(body, filter_init(robot, opts, params, x0), (ys, us))
 
 
 def no_tension_program(sc: Scenario, opts: ObserverOptions):
-    """:func:`full_program` without the tensions (the step's private ``_step``, its tensions
+    """:func:`full_program` without the tensions (the step's ``step_with_covariance``, its tensions
     output dropped, so XLA removes their computation)."""
     return functools.partial(_no_tension_run, opts=opts, x0=sc.x0)
 
@@ -195,7 +195,7 @@ def generic_program(
 
 def draw_models(robot: Robot, key: Array, draws: int, spread: float) -> Robot:
     """``draws`` observer models, ``m`` and each ``Jm`` times ``1 + U[0, spread]`` with the
-    weight kept nominal, as one batched robot (the draws of ``jaxcdpr.sweep.draw_models``)."""
+    weight kept nominal, as one batched robot (the draws of ``jaxcdpr.sweeps.draw_models``)."""
 
     def one(k):
         u = 1.0 + spread * jax.random.uniform(k, (robot.n + 1,), dtype=robot.mass.dtype)

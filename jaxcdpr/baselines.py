@@ -17,10 +17,10 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcdpr import rotations as rot
+from jaxcdpr.encoders import lowpass_coefficient, lowpass_difference
 from jaxcdpr.kinematics import forward_kinematics
 from jaxcdpr.platforms import pose_forward_kinematics, rest_pose
 from jaxcdpr.robot import Robot
-from jaxcdpr.sensors import lowpass_coefficient, lowpass_difference
 
 __all__ = [
     "KinematicEstimate",
@@ -144,7 +144,7 @@ def pose_kinematics_baseline(
     ``pose_init`` on the first sample, then ``iterations`` warm-started at the previous pose);
     the twist from backward differences, ``(p_k - p_{k-1}) / dt`` and the world-frame
     ``log(q_k q_{k-1}^-1) / dt`` (planar: the wrapped angle step), through the first-order
-    low-pass of ``cutoff_hz`` (:func:`jaxcdpr.sensors.lowpass_difference`: zero on the first
+    low-pass of ``cutoff_hz`` (:func:`jaxcdpr.encoders.lowpass_difference`: zero on the first
     sample, a robot at rest); motor speeds the same way from the angles.
 
     Args:

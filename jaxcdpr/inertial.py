@@ -189,37 +189,39 @@ def inertial_tensions(robot: Robot, x: Array, pdd: Array, tau: Array) -> Array:
     return cable_tensions(robot, q, qd, jnp.concatenate([pdd, thetadd]), tau)
 
 
-def inertial_step(robot: Robot, opts: ObserverOptions, params: ObserverParams, state, theta,
-                  tau, y, dt=None):  # fmt: skip
+def inertial_step(
+    robot: Robot, opts: ObserverOptions, params: ObserverParams, state, theta, tau, y, dt=None
+):
     """The filter step of ``motion="inertial"`` (called by :func:`jaxcdpr.filtering.filter_step`
     and the runs; same inputs and outputs as the dynamic step).
 
     Update with the encoders (and the tracker), gated as the dynamic observer's
-    (:func:`jaxcdpr.filtering._encoder_update`: the prior here comes from the accelerometer,
+    (:func:`jaxcdpr.updates.encoder_update`: the prior here comes from the accelerometer,
     not from the model); on the first accelerometer sample the rest update of the bias; then
     predict with :func:`inertial_transition` over ``dt`` (this row's interval to the next, s;
     ``None``: ``params.dt``), ``Q`` scaled with it as the dynamic step's
     (:func:`jaxcdpr.filtering.process_noise`). ``Estimate.tensions``: :func:`inertial_tensions`
     with the acceleration of the coming interval, ``u - b + g``, under ``tau_k``.
     """
-    from jaxcdpr.filtering import (
-        Estimate,
-        FilterState,
-        _encoder_update,
-        _update_plan,
-        process_noise,
-    )
+    from jaxcdpr.filtering import Estimate, FilterState, process_noise
     from jaxcdpr.measurements import sensor_slices
+    from jaxcdpr.updates import encoder_update, update_plan
 
     d, k = robot.d, robot.num_coordinates
     slices = sensor_slices(robot, opts)
     a = y[slices["acceleration"]]
     if opts.gate is not None and "position" in opts.sensors:
-        from jaxcdpr.filtering import gate_readings
+        from jaxcdpr.updates import gate_readings
 
         sl = slices["position"]
-        pos = gate_readings(y[sl], state.mean, state.covariance, tuple(range(k, k + d)),
-                            params.R_position, opts.gate)  # fmt: skip
+        pos = gate_readings(
+            y[sl],
+            state.mean,
+            state.covariance,
+            tuple(range(k, k + d)),
+            params.R_position,
+            opts.gate,
+        )
         y = y.at[sl].set(pos)
     # the rest update of the bias on the first accelerometer sample: pdd = 0, a = b - g
     first = jnp.isnan(state.accel[0]) & jnp.isfinite(a)
@@ -227,16 +229,18 @@ def inertial_step(robot: Robot, opts: ObserverOptions, params: ObserverParams, s
     bias = tuple(range(2 * k, 2 * k + d))
     start = update_selection(state.mean, state.covariance, rest, bias, params.R_acceleration)
     prior = state._replace(mean=start.mean, covariance=start.covariance)
-    up, theta, rejected = _encoder_update(robot, opts, params, prior, theta, y)
-    if "position" in opts.sensors and not _update_plan(robot, opts)[0]:
+    up, theta, rejected = encoder_update(robot, opts, params, prior, theta, y)
+    if "position" in opts.sensors and not update_plan(robot, opts)[0]:
         # the tracker did not join the encoders' update (too many rows): one of its own
-        track = update_selection(up.mean, up.covariance, y[slices["position"]],
-                                 tuple(range(k, k + d)), params.R_position)  # fmt: skip
+        track = update_selection(
+            up.mean, up.covariance, y[slices["position"]], tuple(range(k, k + d)), params.R_position
+        )
         up = track._replace(
             nis=up.nis + track.nis, log_likelihood=up.log_likelihood + track.log_likelihood
         )
-    up = up._replace(nis=up.nis + start.nis,
-                     log_likelihood=up.log_likelihood + start.log_likelihood)  # fmt: skip
+    up = up._replace(
+        nis=up.nis + start.nis, log_likelihood=up.log_likelihood + start.log_likelihood
+    )
     u, accel = accel_input(state.accel, a)
     mean, F = inertial_transition(robot, up.mean, u, params.dt if dt is None else dt)
     cov = predict_covariance(F, up.covariance, process_noise(params, dt))
@@ -244,7 +248,6 @@ def inertial_step(robot: Robot, opts: ObserverOptions, params: ObserverParams, s
     pdd = jnp.where(jnp.isfinite(u), u - b + robot.gravity, 0.0)
     tensions = inertial_tensions(robot, up.mean, pdd, tau)
     used = jnp.concatenate([jnp.isfinite(theta), jnp.isfinite(y)]).astype(cov.dtype)
-    est = Estimate(up.mean, jnp.diagonal(up.covariance), up.nis, tensions, up.log_likelihood,
-                   used)  # fmt: skip
+    est = Estimate(up.mean, jnp.diagonal(up.covariance), up.nis, tensions, up.log_likelihood, used)
     new = FilterState(mean, cov, tau if state.torque is not None else None, accel, rejected)
     return new, est, up.covariance, F

@@ -18,7 +18,18 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jaxcdpr._linalg import spd_solve
+from jaxcdpr.augmentations import (
+    AUGMENTATIONS,
+    TORQUE_PRIOR_RATIO,
+    augmentation_names,
+    augmentation_parts,
+    augmentation_size,
+    augmentation_units,
+    augmentation_variances,
+    holding_torques,
+    workspace_length,
+)
+from jaxcdpr.encoders import encoder_quantum, quantization_variance
 from jaxcdpr.formulations import (
     PENALTY,
     UDWADIA_KALABA,
@@ -27,9 +38,8 @@ from jaxcdpr.formulations import (
     Formulation,
     PenaltyParams,
 )
-from jaxcdpr.kinematics import unit_vectors
-from jaxcdpr.robot import Robot, SensorNoise
-from jaxcdpr.sensors import encoder_quantum, quantization_variance
+from jaxcdpr.robot import Robot
+from jaxcdpr.robot_files import SensorNoise
 
 __all__ = [
     "FORMULATIONS",
@@ -60,14 +70,6 @@ __all__ = [
 
 #: The formulations an observer may be built on, by name.
 FORMULATIONS = ("penalty", "udwadia_kalaba")
-#: What an observer may estimate besides ``[qd; q]``: a payload mass offset (kg, one entry), a
-#: constant external force on the end-effector (N, ``d`` entries), a torque offset on each
-#: winch (N m, ``n`` entries: friction, motor-constant error) or corrections to each winch's
-#: Coulomb and viscous friction coefficients (``2 n`` entries, N m and N m s/rad) or offsets
-#: of each cable's length at zero reading ``l0`` (``n`` entries, m: a calibration error of
-#: the exit points or ``home``, a cable that slipped on its drum). Parts combine with commas
-#: (``"payload,friction"``), in this order in the state.
-AUGMENTATIONS = ("none", "payload", "force", "torque-bias", "friction", "cable-length")
 #: The observers by the names the paper and the command line use.
 OBSERVER_NAMES = ("EKF-P", "EKF-UK")
 #: The sensors an observer may fuse besides the encoders (SPEC section 3), in the canonical
@@ -94,26 +96,6 @@ TRACKING_INDEX = math.sqrt(5e-7) * 1e-3 / PAPER_LENGTH_QUANTUM
 SIGMA_G = math.sqrt(5e-7) / (1e-3 * 9.81)
 MOTOR_RATIO = 0.005
 ANGLE_RATIO = 0.05
-# Random-walk variance per step and prior variance of the augmented entries.
-Q_PAYLOAD, P0_PAYLOAD = 1e-8, 0.25  # kg^2
-Q_FORCE, P0_FORCE = 1e-6, 4.0  # N^2
-# Torque offsets and friction coefficients, in units of the robot's holding torques
-# (holding_torques): prior sd of either; the time over which a torque offset may change by its
-# prior sd, and over which the friction coefficients may (they are constants to the model).
-# Measured on a held-out 2 s friction log of the paper robot (velocity RMS, mm/s, for a bias
-# time of 0.1 / 1 / 3 / 10 s): 5.8 / 3.7 / 3.2 / 3.2 with friction, 6.2 / 3.8 / 3.1 / 2.7
-# without (plain EKF-P 1.9); friction drift 10 / 100 s: 1.89 / 1.77 with friction.
-TORQUE_PRIOR_RATIO = 0.25
-TORQUE_BIAS_TIME = 3.0  # s
-FRICTION_DRIFT_TIME = 100.0  # s
-# The winch speed that relates the viscous to the Coulomb prior: a cable moving at
-# VISCOUS_SPEED_RATIO sqrt(|g| L) (0.38 m/s on the paper robot, its fast moves).
-VISCOUS_SPEED_RATIO = 0.1
-# Cable-length offsets: prior sd as a fraction of the robot's size (workspace_length: 15 mm on
-# the paper robot, three times the 5 mm exit-point errors of the calibration benchmark), a
-# constant to the model (random walk over CALIBRATION_DRIFT_TIME).
-LENGTH_PRIOR_RATIO = 0.01
-CALIBRATION_DRIFT_TIME = 100.0  # s
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,16 +112,18 @@ class ObserverOptions:
         is taut, analytic Jacobian) or ``"pinv"`` (the paper's SVD pseudoinverse).
       encoders: ``None`` (every motor) or a tuple of the 0-based motors that carry an encoder.
       augment: ``"none"`` or one or more of ``"payload"``, ``"force"``, ``"torque-bias"``,
-        ``"friction"`` joined by commas (:data:`AUGMENTATIONS`); kept in that canonical order.
+        ``"friction"``, ``"cable-length"`` joined by commas (:data:`AUGMENTATIONS`), or a
+        sequence of those names or :class:`~jaxcdpr.augmentations.Augmentation` values; kept
+        as the comma-joined string in canonical order (:mod:`jaxcdpr.augmentations`).
       gate: innovation gate in standard deviations per encoder (``None``: every reading is
         used): a reading whose innovation exceeds ``gate sqrt(P_ii + R_ii)`` is treated as
-        missing (:func:`jaxcdpr.filtering.gate_readings`; ``jaxcdpr estimate`` uses 5).
+        missing (:func:`jaxcdpr.updates.gate_readings`; ``jaxcdpr estimate`` uses 5).
         It applies per component to the other sensors too.
       sensors: the sensors fused besides the encoders, a tuple of names of :data:`SENSORS`
         (or one comma-separated string), kept in that canonical order; ``()``: encoders only.
         Each needs its noise in ``ObserverParams`` (``R_tension``, ``R_acceleration``,
         ``R_position``; :func:`default_params` takes them from a
-        :class:`~jaxcdpr.robot.SensorNoise`).
+        :class:`~jaxcdpr.robot_files.SensorNoise`).
       motion: ``"dynamic"`` (the formulation under the torques predicts the motion) or
         ``"inertial"`` (the accelerometer drives the prediction of position and velocity, with
         a bias state per axis at the end of the state; needs ``"acceleration"`` in
@@ -168,8 +152,10 @@ class ObserverOptions:
         if self.uk_method not in ("cholesky", "pinv"):
             raise ValueError(f"uk_method: expected 'cholesky' or 'pinv', got {self.uk_method!r}")
         if self.gate is not None and not (float(self.gate) > 0 and math.isfinite(self.gate)):
-            raise ValueError(f"gate: expected a positive number of standard deviations or None, "
-                             f"got {self.gate!r}")  # fmt: skip
+            raise ValueError(
+                f"gate: expected a positive number of standard deviations or None, "
+                f"got {self.gate!r}"
+            )
         object.__setattr__(self, "augment", ",".join(augmentation_parts(self.augment)) or "none")
         if self.encoders is not None:
             enc = tuple(int(i) for i in self.encoders)
@@ -180,9 +166,10 @@ class ObserverOptions:
         if self.motion not in MOTIONS:
             raise ValueError(f"motion: expected one of {MOTIONS}, got {self.motion!r}")
         if self.motion == "inertial" and (
-            "acceleration" not in self.sensors or "tension" in self.sensors
+            "acceleration" not in self.sensors
+            or "tension" in self.sensors
             or self.augment != "none"
-        ):  # fmt: skip
+        ):
             raise ValueError(
                 f"motion='inertial': needs the accelerometer in sensors and takes neither load "
                 f"cells nor an augmentation (got sensors={self.sensors}, augment="
@@ -277,63 +264,6 @@ class ObserverParams:
     R_gyroscope: Array | None = None
 
 
-def augmentation_parts(augment: str) -> tuple[str, ...]:
-    """The parts of an ``augment`` string in canonical order: ``"friction,payload"`` ->
-    ``("payload", "friction")``; ``"none"`` -> ``()``. Raises ValueError for an unknown or
-    repeated part."""
-    if not isinstance(augment, str):
-        raise ValueError(f"augment: expected a string such as 'payload,friction', got {augment!r}")
-    parts = [p.strip() for p in augment.split(",")]
-    if parts == ["none"]:
-        return ()
-    known = AUGMENTATIONS[1:]
-    bad = [p for p in parts if p not in known]
-    if bad or len(set(parts)) != len(parts):
-        raise ValueError(
-            f"augment: expected 'none' or distinct parts of {known} joined by commas, got "
-            f"{augment!r}"
-        )
-    return tuple(p for p in known if p in parts)
-
-
-def _part_size(robot: Robot, part: str) -> int:
-    sizes = {"payload": 1, "force": robot.d, "torque-bias": robot.n, "friction": 2 * robot.n,
-             "cable-length": robot.n}  # fmt: skip
-    return sizes[part]
-
-
-def augmentation_size(robot: Robot, augment: str) -> int:
-    """Extra state entries: 1 for ``"payload"`` (kg), ``d`` for ``"force"`` (N), ``n`` for
-    ``"torque-bias"`` (N m), ``2 n`` for ``"friction"``, ``n`` for ``"cable-length"`` (m),
-    summed over the parts."""
-    return sum(_part_size(robot, p) for p in augmentation_parts(augment))
-
-
-def augmentation_names(robot: Robot, augment: str) -> tuple[str, ...]:
-    """Names of the augmented entries, in state order (the estimate file's columns):
-    ``payload``; ``force_x ..``; ``torque_bias_1 ..``; ``dfriction_coulomb_1 ..,
-    dfriction_viscous_1 ..`` (corrections to the robot's coefficients, as ``payload`` is one
-    to its mass); ``dl0_1 ..`` (corrections to the cable lengths at zero reading)."""
-    cables = range(1, robot.n + 1)
-    names = {
-        "payload": ["payload"],
-        "force": [f"force_{a}" for a in "xyz"[: robot.d]],
-        "torque-bias": [f"torque_bias_{i}" for i in cables],
-        "friction": [f"dfriction_coulomb_{i}" for i in cables]
-        + [f"dfriction_viscous_{i}" for i in cables],
-        "cable-length": [f"dl0_{i}" for i in cables],
-    }
-    return tuple(n for p in augmentation_parts(augment) for n in names[p])
-
-
-def augmentation_units(robot: Robot, augment: str) -> tuple[str, ...]:
-    """Units of the augmented entries, as :func:`augmentation_names`."""
-    units = {"payload": ["kg"], "force": ["N"] * robot.d, "torque-bias": ["N m"] * robot.n,
-             "friction": ["N m"] * robot.n + ["N m s/rad"] * robot.n,
-             "cable-length": ["m"] * robot.n}  # fmt: skip
-    return tuple(u for p in augmentation_parts(augment) for u in units[p])
-
-
 def state_size(robot: Robot, opts: ObserverOptions) -> int:
     """Size of the observer's state ``[qd; q; a]``: ``2 (d + n)`` plus the augmentation (plus
     ``d`` accelerometer biases with ``motion="inertial"``)."""
@@ -345,12 +275,6 @@ def length_quantum(robot: Robot) -> Array:
     """RMS over the cables of a cable length's quantization, ``sigma_l = r_i Delta_i / sqrt(12)``,
     m (1.51e-4 m on the paper robot)."""
     return jnp.sqrt(jnp.mean((robot.winch_radius * encoder_quantum(robot)) ** 2 / 12.0))
-
-
-def workspace_length(robot: Robot) -> Array:
-    """RMS cable length at ``robot.home``, m: the robot's size (1.5 m on the paper robot)."""
-    lengths = jnp.linalg.norm(robot.home - robot.exit_points, axis=-1)
-    return jnp.sqrt(jnp.mean(lengths**2))
 
 
 def unmodelled_acceleration(robot: Robot, dt) -> Array:
@@ -391,12 +315,14 @@ def default_process_noise(robot: Robot, dt) -> Array:
     sigma_a = unmodelled_acceleration(robot, dt)
     d = robot.d
     ones = jnp.ones((d,), r.dtype)
-    return jnp.concatenate([
-        ones * (sigma_a * dt) ** 2,
-        (MOTOR_RATIO * sigma_a * dt / r) ** 2,
-        ones * 2.0 * (sigma_a * dt**2) ** 2,
-        2.0 * (ANGLE_RATIO * sigma_a * dt**2 / r) ** 2,
-    ])  # fmt: skip
+    return jnp.concatenate(
+        [
+            ones * (sigma_a * dt) ** 2,
+            (MOTOR_RATIO * sigma_a * dt / r) ** 2,
+            ones * 2.0 * (sigma_a * dt**2) ** 2,
+            2.0 * (ANGLE_RATIO * sigma_a * dt**2 / r) ** 2,
+        ]
+    )
 
 
 def initial_covariance(robot: Robot) -> Array:
@@ -413,47 +339,15 @@ def initial_covariance(robot: Robot) -> Array:
     g = jnp.linalg.norm(robot.gravity)
     s_v = s_p * jnp.sqrt(jnp.maximum(g, 1e-12) / workspace_length(robot))
     d = robot.d
-    diag = jnp.concatenate([
-        jnp.full((d,), s_v**2, r.dtype), (s_v / r) ** 2, jnp.full((d,), s_p**2, r.dtype),
-        quantum**2,
-    ])  # fmt: skip
+    diag = jnp.concatenate(
+        [
+            jnp.full((d,), s_v**2, r.dtype),
+            (s_v / r) ** 2,
+            jnp.full((d,), s_p**2, r.dtype),
+            quantum**2,
+        ]
+    )
     return jnp.diag(diag)
-
-
-def holding_torques(robot: Robot) -> Array:
-    """Torques ``r_i T_i`` that hold the robot at rest at ``robot.home``, ``(n,)``, N m: the
-    least-squares (minimum-norm) cable tensions ``T = U (U^T U)^-1 w`` that balance the
-    weight and external force ``w = m g + F`` (``sum_i T_i u_i = w``, ``U`` the ``(n, d)``
-    unit vectors from exit point to mass; 0.6 N m on the paper robot, whose planner's tension
-    distribution holds about 0.8 N m). The scale of the torque augmentations' priors."""
-    u = unit_vectors(robot, robot.home)  # (n, d), exit point -> mass
-    weight = robot.mass * robot.gravity + robot.external_force
-    tensions = u @ spd_solve(u.T @ u, weight)
-    return robot.winch_radius * jnp.abs(tensions)
-
-
-def _augmentation_variances(robot: Robot, augment: str, dt) -> tuple[Array, Array]:
-    """Per-step random-walk variances and prior variances of the augmented entries."""
-    dtype = robot.mass.dtype
-    torque = TORQUE_PRIOR_RATIO * holding_torques(robot)  # prior sd, N m
-    speed = VISCOUS_SPEED_RATIO * jnp.sqrt(
-        jnp.linalg.norm(robot.gravity) * workspace_length(robot)
-    ) / robot.winch_radius  # fmt: skip
-    length = jnp.full((robot.n,), LENGTH_PRIOR_RATIO * workspace_length(robot), dtype)
-    parts = {
-        "payload": (jnp.full((1,), Q_PAYLOAD, dtype), jnp.full((1,), P0_PAYLOAD, dtype)),
-        "force": (jnp.full((robot.d,), Q_FORCE, dtype), jnp.full((robot.d,), P0_FORCE, dtype)),
-        "torque-bias": (torque**2 * dt / TORQUE_BIAS_TIME, torque**2),
-        "friction": (
-            jnp.concatenate([torque, torque / speed]) ** 2 * dt / FRICTION_DRIFT_TIME,
-            jnp.concatenate([torque, torque / speed]) ** 2,
-        ),
-        "cable-length": (length**2 * dt / CALIBRATION_DRIFT_TIME, length**2),
-    }
-    chosen = [parts[p] for p in augmentation_parts(augment)]
-    q = jnp.concatenate([jnp.zeros((0,), dtype)] + [c[0] for c in chosen])
-    p0 = jnp.concatenate([jnp.zeros((0,), dtype)] + [c[1] for c in chosen])
-    return q.astype(dtype), p0.astype(dtype)
 
 
 def default_params(
@@ -484,7 +378,8 @@ def default_params(
       formulation, q_diag, r_diag, P0: given values instead of the defaults (``q_diag`` on
         ``[qd; q]`` only, ``P0`` on ``[qd; q]`` or the whole state).
       sensor_noise: the standard deviations of the other sensors (a
-        :class:`~jaxcdpr.robot.SensorNoise`, e.g. :func:`jaxcdpr.robot.load_sensor_noise`):
+        :class:`~jaxcdpr.robot_files.SensorNoise`, e.g.
+        :func:`jaxcdpr.robot_files.load_sensor_noise`):
         ``R_tension``, ``R_acceleration``, ``R_position`` are their squares on the diagonal,
         for the sensors in ``opts.sensors`` (the others stay ``None``); without an
         augmentation, plus :func:`model_error_variance` on the model-derived ones (load
@@ -497,8 +392,16 @@ def default_params(
     if robot.rigid:  # a rigid platform: Q and P0 on the tangent space of its error-state filter
         from jaxcdpr.rigid_observer import rigid_default_params
 
-        return rigid_default_params(robot, opts, dt, formulation=formulation, q_diag=q_diag,
-                                    r_diag=r_diag, P0=P0, sensor_noise=sensor_noise)  # fmt: skip
+        return rigid_default_params(
+            robot,
+            opts,
+            dt,
+            formulation=formulation,
+            q_diag=q_diag,
+            r_diag=r_diag,
+            P0=P0,
+            sensor_noise=sensor_noise,
+        )
     dtype = robot.mass.dtype
     dt = jnp.asarray(dt, dtype)
     if formulation is None:
@@ -514,7 +417,7 @@ def default_params(
         raise ValueError(f"q_diag: expected {base} values for this robot, got {q.shape[0]}")
     if r.shape != (len(enc),):
         raise ValueError(f"r_diag: expected {len(enc)} values (one per encoder), got {r.shape}")
-    q_aug, p_aug = _augmentation_variances(robot, opts.augment, dt)
+    q_aug, p_aug = augmentation_variances(robot, opts.augment, dt)
     P0 = initial_covariance(robot) if P0 is None else jnp.asarray(P0, dtype)
     if P0.shape[0] == base and q_aug.shape[0]:
         P0 = jax.scipy.linalg.block_diag(P0, jnp.diag(p_aug))
@@ -568,11 +471,14 @@ def refuse_platform_sensors(robot: Robot, opts: ObserverOptions) -> None:
                          f"end-effector is a point mass")  # fmt: skip
 
 
-def _check_params(robot: Robot, opts: ObserverOptions, params: ObserverParams) -> None:
+def check_params(robot: Robot, opts: ObserverOptions, params: ObserverParams) -> None:
     """Static shape checks of ``params`` against the robot and options (raise ValueError)."""
     nx, ne = state_size(robot, opts), len(opts.encoder_indices(robot))
-    for key, value, shape in (("Q", params.Q, (nx, nx)), ("R", params.R, (ne, ne)),
-                              ("P0", params.P0, (nx, nx))):  # fmt: skip
+    for key, value, shape in (
+        ("Q", params.Q, (nx, nx)),
+        ("R", params.R, (ne, ne)),
+        ("P0", params.P0, (nx, nx)),
+    ):
         if tuple(np.shape(value))[-2:] != shape:
             raise ValueError(
                 f"ObserverParams.{key}: expected shape {shape} for this robot and options, got "

@@ -34,14 +34,14 @@ from jaxcdpr.options import (
     state_size,
 )
 from jaxcdpr.robot import PAPER_END, PAPER_START, Robot, paper_robot
-from jaxcdpr.simulate import SimulationResult, check_taut, simulate
-from jaxcdpr.sweep import perturb_masses
+from jaxcdpr.simulation import SimulationResult, check_taut, simulate
+from jaxcdpr.sweeps import perturb_masses
 
 __all__ = [
     "PAPER_TABLE2",
     "PAPER_TABLE3",
     "StudyConfig",
-    "Estimate",
+    "StudyEstimate",
     "StudyResult",
     "simulate_paper_motion",
     "measured_torques",
@@ -116,9 +116,14 @@ def scenario_params(
     if tuned.Q.shape[-1] == state_size(robot, opts):
         return tuned
     return default_params(
-        robot, opts, dt, formulation=tuned.formulation, q_diag=jnp.diagonal(tuned.Q)[:base],
-        r_diag=jnp.diagonal(tuned.R), P0=tuned.P0[:base, :base],
-    )  # fmt: skip
+        robot,
+        opts,
+        dt,
+        formulation=tuned.formulation,
+        q_diag=jnp.diagonal(tuned.Q)[:base],
+        r_diag=jnp.diagonal(tuned.R),
+        P0=tuned.P0[:base, :base],
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,8 +171,12 @@ class StudyConfig:
     def options(self, name: str, **overrides) -> ObserverOptions:
         """The :class:`~jaxcdpr.options.ObserverOptions` of observer ``name`` (``"EKF-P"``,
         ``"EKF-UK"``), with fields in ``overrides`` replaced (e.g. ``augment``)."""
-        fields = dict(uk_method=self.uk_method, linearization=self.linearization,
-                      encoders=self.encoders, augment=self.augment)  # fmt: skip
+        fields = dict(
+            uk_method=self.uk_method,
+            linearization=self.linearization,
+            encoders=self.encoders,
+            augment=self.augment,
+        )
         return options_for(name, **{**fields, **overrides})
 
     def params(self, robot: Robot, opts: ObserverOptions) -> ObserverParams:
@@ -178,7 +187,7 @@ class StudyConfig:
     def observers(
         self, robot: Robot, names=OBSERVER_NAMES, **overrides
     ) -> dict[str, tuple[ObserverOptions, ObserverParams]]:
-        """``{name: (options, params)}`` of the named observers (as :func:`jaxcdpr.sweep.sweep`
+        """``{name: (options, params)}`` of the named observers (as :func:`jaxcdpr.sweeps.sweep`
         takes them)."""
         out = {}
         for name in names:
@@ -187,7 +196,7 @@ class StudyConfig:
         return out
 
 
-class Estimate(NamedTuple):
+class StudyEstimate(NamedTuple):
     """Estimates of one estimator over time: position and velocity ``(T, d)`` (m, m/s), their
     standard deviations, and the augmented entries ``(T, k)`` (payload kg or force N)."""
 
@@ -205,9 +214,9 @@ class StudyResult(NamedTuple):
     Attributes:
       config: the :class:`StudyConfig` used.
       robot: the true robot.
-      truth: the simulated "real system" (:class:`jaxcdpr.simulate.SimulationResult`).
-      estimates: ``{"EKF-P", "EKF-UK", "FK"}`` -> :class:`Estimate` (Table 2's runs).
-      perturbed_estimates: ``{"EKF-P", "EKF-UK"}`` -> :class:`Estimate` (Table 3's runs).
+      truth: the simulated "real system" (:class:`jaxcdpr.simulation.SimulationResult`).
+      estimates: ``{"EKF-P", "EKF-UK", "FK"}`` -> :class:`StudyEstimate` (Table 2's runs).
+      perturbed_estimates: ``{"EKF-P", "EKF-UK"}`` -> :class:`StudyEstimate` (Table 3's runs).
       table2, table3: RMS objects per estimator (SPEC section 4).
       perturbation: ``{"mass_scale": .., "inertia_scale": [..], "perturb": ..}`` of Table 3.
       min_tension: lowest true cable tension along the motion, N.
@@ -233,7 +242,7 @@ def simulate_paper_motion(
     robot: Robot, config: StudyConfig, start=PAPER_START, end=PAPER_END, **limits
 ) -> SimulationResult:
     """Plan the paper's motion (or ``start -> end`` on another robot), simulate the "real
-    system" (the caller refuses a slack cable with :func:`jaxcdpr.simulate.check_taut`).
+    system" (the caller refuses a slack cable with :func:`jaxcdpr.simulation.check_taut`).
     ``limits``: ``t_min``, ``t_max``, ``override`` of :func:`jaxcdpr.motion.plan_motion` (by
     default the robot's tension limits: ``[5, 200]`` N for the paper's)."""
     plan = plan_motion(robot, start, end, config.duration, config.dt, **limits)
@@ -241,12 +250,13 @@ def simulate_paper_motion(
     return sim(robot, plan, dt=config.dt, substeps=config.substeps)
 
 
-def _ekf_estimate(run: FilterRun, model: Robot) -> Estimate:
+def _ekf_estimate(run: FilterRun, model: Robot) -> StudyEstimate:
     d = model.d
     qd, q, extra = split_estimate(model, run.means)
     vqd, vq, vextra = split_estimate(model, run.variances)
-    return Estimate(q[:, :d], qd[:, :d], jnp.sqrt(vq[:, :d]), jnp.sqrt(vqd[:, :d]), extra,
-                    jnp.sqrt(vextra))  # fmt: skip
+    return StudyEstimate(
+        q[:, :d], qd[:, :d], jnp.sqrt(vq[:, :d]), jnp.sqrt(vqd[:, :d]), extra, jnp.sqrt(vextra)
+    )
 
 
 _run_from_rest = jax.jit(run_from_rest, static_argnums=1)
@@ -269,7 +279,7 @@ def run_estimators(
     fk: bool = True,
     observers: Mapping[str, tuple[ObserverOptions, ObserverParams]] | None = None,
     p_start=PAPER_START,
-) -> dict[str, Estimate]:
+) -> dict[str, StudyEstimate]:
     """Run EKF-P, EKF-UK (and the FK baseline) with the observer's ``model`` on ``truth``.
 
     Args:
@@ -292,11 +302,11 @@ def run_estimators(
         base = forward_kinematics_baseline(
             model, thetas, config.dt, config.fk_cutoff_hz, encoders=enc
         )
-        out["FK"] = Estimate(base.p, base.pd)
+        out["FK"] = StudyEstimate(base.p, base.pd)
     return out
 
 
-def _rms_table(estimates: dict[str, Estimate], truth: SimulationResult, d: int) -> dict:
+def _rms_table(estimates: dict[str, StudyEstimate], truth: SimulationResult, d: int) -> dict:
     p, pd = truth.q[:, :d], truth.qd[:, :d]
     return {name: rms_errors(e.p, e.pd, p, pd) for name, e in estimates.items()}
 
@@ -319,7 +329,7 @@ def reproduce(
       progress: called with a short line at the start of each stage (the CLI prints them).
 
     Raises:
-      jaxcdpr.simulate.SlackCableError: if a true cable tension goes negative.
+      jaxcdpr.simulation.SlackCableError: if a true cable tension goes negative.
     """
     t0 = time.perf_counter()
     config = StudyConfig() if config is None else config
@@ -340,8 +350,7 @@ def reproduce(
     progress(f"running EKF-P and EKF-UK with perturbed masses, +U[0, {config.spread:g}] (Table 3)")
     key = jax.random.PRNGKey(config.seed)
     model = perturb_masses(robot, key, config.spread, perturb=config.perturb)
-    perturbed = run_estimators(model, truth, config, fk=False, observers=observers,
-                               p_start=p_start)  # fmt: skip
+    perturbed = run_estimators(model, truth, config, fk=False, observers=observers, p_start=p_start)
     table3 = _rms_table(perturbed, truth, d)
     perturbation = {
         "perturb": config.perturb,
@@ -355,12 +364,15 @@ def reproduce(
     if kind != "none":
         units = augmentation_units(robot, kind)
         augmented = {
-            name: {"estimate": kind, "names": list(augmentation_names(robot, kind)),
-                   "unit": units[0] if len(set(units)) == 1 else list(units),
-                   "final": np.asarray(estimates[name].extra[-1]).tolist(),
-                   "final_sd": np.asarray(estimates[name].sd_extra[-1]).tolist()}
+            name: {
+                "estimate": kind,
+                "names": list(augmentation_names(robot, kind)),
+                "unit": units[0] if len(set(units)) == 1 else list(units),
+                "final": np.asarray(estimates[name].extra[-1]).tolist(),
+                "final_sd": np.asarray(estimates[name].sd_extra[-1]).tolist(),
+            }
             for name in OBSERVER_NAMES
-        }  # fmt: skip
+        }
     return StudyResult(
         config,
         robot,
@@ -401,7 +413,7 @@ def format_tables(result: StudyResult) -> str:
         [
             table(
                 f"Table 2. RMS errors against the real system{given}", result.table2, PAPER_TABLE2
-            ),  # fmt: skip
+            ),
             table(
                 f"Table 3. RMS errors with model mismatch (one draw, seed {pert['seed']}: "
                 f"m x {pert['mass_scale']:.4f}, Jm x [{scales}], {which}){given}",

@@ -23,7 +23,7 @@ rotation vector, :func:`jaxcdpr.rigid_observer.retract`), so one update is the t
   ``dw``, ``R^T [w]x`` on ``dphi]``. Planar: ``wz``, a selection.
 - ``"acceleration"`` (``d``, m/s^2): the body-frame specific force at the centre of mass
   ``R^T (pdd - g)`` with ``pdd`` the formulation's acceleration at ``x`` under ``u``, as the
-  simulator's accelerometer (:func:`jaxcdpr.simulate.simulate`).
+  simulator's accelerometer (:func:`jaxcdpr.simulation.simulate`).
 - ``"tension"`` (``n``, N): the formulation's cable tensions at ``x`` under ``u``
   (:func:`jaxcdpr.formulations.cable_tensions`).
 

@@ -68,19 +68,20 @@ from jax import Array
 from jaxcdpr import platform_sensors as ps
 from jaxcdpr import platforms as pf
 from jaxcdpr import rotations as rot
-from jaxcdpr._linalg import small_matmul as _matmul
-from jaxcdpr._linalg import small_matvec as _matvec
 from jaxcdpr.ekf import symmetrize, update_linearized, update_selection
+from jaxcdpr.encoders import encoder_quantum, quantization_variance
 from jaxcdpr.filtering import (
     Estimate,
     FilterRun,
     FilterState,
-    _intervals,
-    _readings,
+    encoder_readings,
     process_noise,
+    row_intervals,
 )
 from jaxcdpr.formulations import BaumgarteParams, PenaltyParams, cable_tensions
 from jaxcdpr.formulations.rigid import rigid_integrate_coordinates
+from jaxcdpr.linalg import small_matmul as _matmul
+from jaxcdpr.linalg import small_matvec as _matvec
 from jaxcdpr.measurements import SensorReadings, sensor_variances
 from jaxcdpr.options import (
     ANGLE_RATIO,
@@ -92,8 +93,8 @@ from jaxcdpr.options import (
     unmodelled_acceleration,
     workspace_length,
 )
-from jaxcdpr.robot import Robot, SensorNoise
-from jaxcdpr.sensors import encoder_quantum, quantization_variance
+from jaxcdpr.robot import Robot
+from jaxcdpr.robot_files import SensorNoise
 
 __all__ = [
     "mean_size",
@@ -502,7 +503,7 @@ def rigid_filter_step(
       residual components.
     """
     dtype = params.R.dtype
-    theta = _readings(robot, opts, jnp.asarray(theta, dtype))
+    theta = encoder_readings(robot, opts, jnp.asarray(theta, dtype))
     y = ps.stack_platform_readings(robot, opts, sensors, dtype)
     state = _with_torque(robot, opts, state)
     dt = None if dt is None else jnp.asarray(dt, dtype)
@@ -544,9 +545,9 @@ def rigid_filter_run(
     """
     _check(robot, opts, params)
     dtype = params.R.dtype
-    thetas = _readings(robot, opts, jnp.asarray(thetas, dtype))
+    thetas = encoder_readings(robot, opts, jnp.asarray(thetas, dtype))
     taus = jnp.asarray(taus, dtype)
-    dts = _intervals(dts, thetas, params)
+    dts = row_intervals(dts, thetas, params)
     ys = ps.stack_platform_readings(robot, opts, sensors, dtype, batch=thetas.shape[:1])
     state = _with_torque(robot, opts, state)
 

@@ -1,6 +1,6 @@
 """RMS errors of an observer run, accumulated inside the filter's scan (sweeps and tuning).
 
-A sweep (:mod:`jaxcdpr.sweep`) and the RMS tuning loss (:mod:`jaxcdpr.tuning`) keep nothing of a
+A sweep (:mod:`jaxcdpr.sweeps`) and the RMS tuning loss (:mod:`jaxcdpr.tuning`) keep nothing of a
 run but its RMS errors of position and velocity against the truth. Computing them from
 :func:`jaxcdpr.filtering.run_from_rest` stacks a row of every output per step (means,
 variances, NIS, log-likelihood, tensions, readings used: one packed array, so XLA cannot drop

@@ -44,8 +44,8 @@ from jaxcdpr.options import (
 )
 from jaxcdpr.rms_runs import rms_from_rest
 from jaxcdpr.robot import Robot
-from jaxcdpr.simulate import SimulationResult
-from jaxcdpr.sweep import cast_floating
+from jaxcdpr.simulation import SimulationResult
+from jaxcdpr.sweeps import cast_floating
 
 __all__ = [
     "TRAINABLE",
@@ -122,8 +122,9 @@ def motion_data(truth: SimulationResult, d: int, p_start=None, sensors=None) -> 
     """A :class:`Motion` from a simulated run (starting at rest at its first position), with
     the other sensors' readings ``sensors`` if given."""
     p_start = truth.q[0, :d] if p_start is None else jnp.asarray(p_start)
-    return Motion(truth.theta_measured, truth.tau, truth.q[:, :d], truth.qd[:, :d], p_start,
-                  sensors)  # fmt: skip
+    return Motion(
+        truth.theta_measured, truth.tau, truth.q[:, :d], truth.qd[:, :d], p_start, sensors
+    )
 
 
 def to_unconstrained(params: ObserverParams) -> Unconstrained:
@@ -146,15 +147,27 @@ def from_unconstrained(u: Unconstrained, like: ObserverParams) -> ObserverParams
     diag = lambda v: jnp.vectorize(jnp.diag, signature="(k)->(k,k)")(jnp.exp(v))  # noqa: E731
     formulation = jax.tree.map(jnp.exp, u.formulation)
     # (the other leaves, P0 and dt, as in ``like``; a sensor's noise where u has none)
-    sensors = {key: diag(getattr(u, "log_" + key.lower())) for key in SENSOR_TRAINABLE
-               if getattr(u, "log_" + key.lower()) is not None}  # fmt: skip
-    return dataclasses.replace(like, formulation=formulation, Q=diag(u.log_q), R=diag(u.log_r),
-                               **sensors)  # fmt: skip
+    sensors = {
+        key: diag(getattr(u, "log_" + key.lower()))
+        for key in SENSOR_TRAINABLE
+        if getattr(u, "log_" + key.lower()) is not None
+    }
+    return dataclasses.replace(
+        like, formulation=formulation, Q=diag(u.log_q), R=diag(u.log_r), **sensors
+    )
 
 
 def _run(opts: ObserverOptions, params: ObserverParams, model: Robot, data: Motion):
-    return run_from_rest(model, opts, params, data.p_start, data.thetas, data.taus,
-                         sensors=data.sensors, checkpoint=True)  # fmt: skip
+    return run_from_rest(
+        model,
+        opts,
+        params,
+        data.p_start,
+        data.thetas,
+        data.taus,
+        sensors=data.sensors,
+        checkpoint=True,
+    )
 
 
 def rms_per_coordinate(
@@ -163,7 +176,7 @@ def rms_per_coordinate(
     """RMS errors ``(draws, 2 d)`` (``x, y, z, vx, vy, vz``) of the observer per model.
 
     Args:
-      models: a batched robot (leading draw axis), e.g. :func:`jaxcdpr.sweep.draw_models`.
+      models: a batched robot (leading draw axis), e.g. :func:`jaxcdpr.sweeps.draw_models`.
     """
 
     def one(model):  # summed in the scan (rms_runs): no stacked outputs, equal to rounding
@@ -251,7 +264,7 @@ class TuneResult(NamedTuple):
     history: ObserverParams
 
 
-def _labels(opts: ObserverOptions, u: Unconstrained, trainable: Sequence[str] | None):
+def trainable_labels(opts: ObserverOptions, u: Unconstrained, trainable: Sequence[str] | None):
     """``"tune"`` or ``"freeze"`` per leaf of ``u`` (an optax ``multi_transform`` labelling)."""
     fields = type(u.formulation)._fields
     present = [key for key in SENSOR_TRAINABLE if getattr(u, "log_" + key.lower()) is not None]
@@ -306,7 +319,7 @@ def tune(
       optimizer: an optax transformation instead of Adam.
       progress: called as ``progress(step, steps, loss)``.
       dtype: ``"float32"`` or ``"float64"`` (any floating dtype): the parameters, the models
-        and the motion are cast to it (:func:`jaxcdpr.sweep.cast_floating`) and the filter,
+        and the motion are cast to it (:func:`jaxcdpr.sweeps.cast_floating`) and the filter,
         its gradient and the optimizer run in it (JAX's configuration unchanged); ``None``
         (default): as given. The tuned parameters are returned in that dtype. On the paper
         scenario (2 draws, 250 steps, 3 Adam steps) the float32 losses differ from float64's
@@ -323,7 +336,7 @@ def tune(
     u = to_unconstrained(params)
     inner = optax.adam(learning_rate) if optimizer is None else optimizer
     opt = optax.multi_transform(
-        {"tune": inner, "freeze": optax.set_to_zero()}, _labels(opts, u, trainable)
+        {"tune": inner, "freeze": optax.set_to_zero()}, trainable_labels(opts, u, trainable)
     )
     objective = rms_loss if loss == "rms" else nll_loss
 
@@ -464,8 +477,10 @@ def _entry(src: str, name: str, entry, robot: Robot, encoders: int | None):
     q = [float(v) for v in _positive(src, name, "q_diag", entry["q_diag"])]
     r = [float(v) for v in _positive(src, name, "r_diag", entry["r_diag"])]
     base = 2 * robot.num_coordinates
-    for key, values, size, what in (("q_diag", q, base, "for this robot"),
-                                    ("r_diag", r, encoders, "(one per encoder)")):  # fmt: skip
+    for key, values, size, what in (
+        ("q_diag", q, base, "for this robot"),
+        ("r_diag", r, encoders, "(one per encoder)"),
+    ):
         if size is not None and len(values) != size:
             raise ParamsFileError(
                 f"{src}: {name}.{key}: expected {size} values {what}, got {len(values)}"
@@ -508,6 +523,7 @@ def load_params(
         dtype = like.Q.dtype
         form = type(like.formulation)(*(jnp.asarray(v, dtype) for v in scalars))
         Q = like.Q.at[:base, :base].set(jnp.diag(jnp.asarray(q, dtype)))
-        out[name] = dataclasses.replace(like, formulation=form, Q=Q,
-                                        R=jnp.diag(jnp.asarray(r, dtype)))  # fmt: skip
+        out[name] = dataclasses.replace(
+            like, formulation=form, Q=Q, R=jnp.diag(jnp.asarray(r, dtype))
+        )
     return out

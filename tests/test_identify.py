@@ -13,21 +13,14 @@ import numpy as np
 import pytest
 
 import jaxcdpr as cd
+import jaxcdpr.identification as identify_module
 from jaxcdpr.cli import main
-from jaxcdpr.identify import IDENTIFIABLE, parameter_names
-from jaxcdpr.logs import write_log
+from jaxcdpr.identification import IDENTIFIABLE, parameter_names
+from jaxcdpr.log_writers import write_log
 from jaxcdpr.options import ObserverOptions, default_params
-from jaxcdpr.robot import (
-    SensorNoise,
-    load_robot,
-    load_sensor_noise,
-    make_robot,
-    paper_robot,
-    robot_to_toml,
-    save_robot,
-)
-
-identify_module = sys.modules["jaxcdpr.identify"]  # (cd.identify is the function)
+from jaxcdpr.robot import make_robot, paper_robot
+from jaxcdpr.robot_files import SensorNoise, load_robot, load_sensor_noise
+from jaxcdpr.robot_writer import robot_to_toml, save_robot
 
 DT = 2e-3
 LEG = 0.5  # s per leg: 3 legs, 751 rows
@@ -137,12 +130,12 @@ def test_loss_gradient_matches_central_differences(logs, loss):
     what = ("friction", "mass", "radius")
     opts = ObserverOptions(encoders=(0, 1, 2, 3))
     params = default_params(robot, opts, DT)
-    spec = identify_module._Spec(what, loss, opts, True)
+    spec = identify_module.FitSpec(what, loss, opts, True)
     units = jnp.asarray(cd.tuning.loss_scales(robot, DT))
-    data = identify_module._Data(run.theta_measured, run.tau, run.theta_measured[0],
+    data = identify_module.FitData(run.theta_measured, run.tau, run.theta_measured[0],
                                  run.q[0, :3], run.q[:, :3], run.qd[:, :3], units)  # fmt: skip
-    z = identify_module._values(true, what)
-    total = jax.jit(lambda z: identify_module._total(z, spec, robot, params, data))
+    z = identify_module.parameter_values(true, what)
+    total = jax.jit(lambda z: identify_module.total_loss(z, spec, robot, params, data))
     grad = np.asarray(jax.grad(total)(z))
     steps = np.concatenate([np.full(4, 1e-5), np.full(4, 1e-6), [1e-5], np.full(4, 1e-8)])
     fd = [(total(z.at[i].add(h)) - total(z.at[i].add(-h))) / (2 * h) for i, h in enumerate(steps)]

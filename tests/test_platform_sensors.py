@@ -4,7 +4,7 @@ filter of :mod:`jaxcdpr.rigid_observer`.
 References independent of the code under test: the analytic tangent Jacobians against
 ``jax.jacfwd`` of residuals written here (``y - h(x (+) delta)``, the orientation's
 ``log(y (x) q(x (+) delta)^-1)``), one update against a textbook Kalman update in NumPy, and
-runs on logs of the library's simulator (:func:`jaxcdpr.simulate.simulate`, the real system in
+runs on logs of the library's simulator (:func:`jaxcdpr.simulation.simulate`, the real system in
 minimal coordinates) against the simulated truth.
 """
 
@@ -26,8 +26,8 @@ from jaxcdpr import rotations as rot
 from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.options import PLATFORM_SENSORS, options_for
-from jaxcdpr.robot import SensorNoise, load_robot, load_sensor_noise
-from jaxcdpr.simulate import measure_sensors, simulate
+from jaxcdpr.robot_files import SensorNoise, load_robot, load_sensor_noise
+from jaxcdpr.simulation import measure_sensors, simulate
 
 ROBOTS = Path(cd.__file__).parent / "robots"
 SPATIAL = ROBOTS / "spatial_8cable_rigid.toml"

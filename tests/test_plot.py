@@ -1,4 +1,4 @@
-"""`jaxcdpr plot` and cd.plotting.plot_estimate (issue 26): a figure of any estimate file.
+"""`jaxcdpr plot` and cd.estimate_figure.plot_estimate (issue 26): a figure of any estimate file.
 
 One short real run (simulate + estimate --json --plot, a robot with load cells and a tracker);
 the other kinds of estimate file (planar, augmented, smoothed, rigid) are small synthetic files
@@ -13,10 +13,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from jaxcdpr.cli import main
-from jaxcdpr.estimation import NIS_WINDOW, extra_columns
-from jaxcdpr.logs import EstimateWriter
-from jaxcdpr.plotting import PlotInputError, plot_estimate, save_figure
-from jaxcdpr.robot import load_robot
+from jaxcdpr.estimate_figure import plot_estimate
+from jaxcdpr.estimation import extra_columns
+from jaxcdpr.log_warnings import NIS_WINDOW
+from jaxcdpr.log_writers import EstimateWriter
+from jaxcdpr.plot_inputs import PlotInputError, save_figure
+from jaxcdpr.robot_files import load_robot
 
 SIGNATURES = {".png": b"\x89PNG\r\n\x1a\n", ".pdf": b"%PDF-", ".svg": b"<svg"}
 
@@ -43,9 +45,9 @@ def run(paper_run, tmp_path_factory):
     cells and a tracker (the robot file's noise), its truth, and estimate --json --plot."""
     import jax
 
-    from jaxcdpr.logs import write_log
-    from jaxcdpr.robot import load_sensor_noise
-    from jaxcdpr.simulate import measure_sensors
+    from jaxcdpr.log_writers import write_log
+    from jaxcdpr.robot_files import load_sensor_noise
+    from jaxcdpr.simulation import measure_sensors
 
     robot, _, result, dt = paper_run
     d = tmp_path_factory.mktemp("plot")
@@ -315,7 +317,7 @@ def test_save_figure_refuses_other_formats(tmp_path, paper_robot):
 
 
 def test_windowed_nis_against_a_loop():
-    from jaxcdpr.estimation import windowed_nis
+    from jaxcdpr.log_warnings import windowed_nis
 
     rng = np.random.default_rng(0)
     nis, dof = rng.chisquare(4, 60), rng.integers(3, 6, 60).astype(float)

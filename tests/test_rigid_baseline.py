@@ -13,7 +13,7 @@ import pytest
 import jaxcdpr as cd
 from jaxcdpr import platforms as pf
 from jaxcdpr.baselines import forward_kinematics_baseline, pose_kinematics_baseline
-from jaxcdpr.robot import load_robot
+from jaxcdpr.robot_files import load_robot
 
 ROBOTS = Path(cd.__file__).parent / "robots"
 DT, CUTOFF, STEPS = 1e-3, 15.0, 150

@@ -24,7 +24,7 @@ from jaxcdpr.motion import (
     quintic_pose,
 )
 from jaxcdpr.platforms import rigid_minimal_accel
-from jaxcdpr.robot import RobotFileError, load_robot, load_sensor_noise, robot_from_dict
+from jaxcdpr.robot_files import RobotFileError, load_robot, load_sensor_noise, robot_from_dict
 
 # The issue's "done when": a translation and a 15-degree rotation, short and coarse for CI.
 SPATIAL = {"to": (1.08, 0.95, 1.1), "rotate": (1.0, 1.0, 2.0, 15.0)}
@@ -389,7 +389,7 @@ def test_platform_sensor_keys_are_validated():
         (point, {"gyro_sd": 1e-3}, "sensors.gyro_sd"),
         (point, {"angle_sd": 1e-3}, "sensors.angle_sd"),
     ]
-    from jaxcdpr.robot import sensor_noise_from_dict
+    from jaxcdpr.robot_files import sensor_noise_from_dict
 
     for data, sensors, key in bad:
         data = {**data, "sensors": sensors}
@@ -403,7 +403,7 @@ def test_platform_sensor_keys_are_validated():
 def test_platform_integration_converges_at_fourth_order():
     """RK4 with the quaternion renormalised: halving the substep divides the error by ~16
     (open loop, 0.3 s of the planned motion; the reference is 40 substeps)."""
-    from jaxcdpr.simulate import Controller, simulate
+    from jaxcdpr.simulation import Controller, simulate
 
     robot = load_robot("spatial_8cable_rigid")
     plan = plan_motion(robot, None, SPATIAL["to"], 0.3, DT, axis=SPATIAL["rotate"][:3],

@@ -7,7 +7,7 @@ import pytest
 import jaxcdpr as cd
 from jaxcdpr.filtering import run_from_rest
 from jaxcdpr.rms_runs import rms_from_rest
-from jaxcdpr.sweep import draw_models
+from jaxcdpr.sweeps import draw_models
 
 DT = 1e-3
 NOISE = cd.SensorNoise(tension_sd=(0.2,) * 4, acceleration_sd=(0.05,) * 3, position_sd=(5e-4,) * 3)

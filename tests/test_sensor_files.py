@@ -15,15 +15,11 @@ import numpy as np
 import pytest
 
 from jaxcdpr.cli import main
-from jaxcdpr.logs import LOG_SENSORS, LogFileError, iter_log, read_log, sensor_columns, write_log
+from jaxcdpr.log_writers import write_log
+from jaxcdpr.logs import LOG_SENSORS, LogFileError, iter_log, read_log, sensor_columns
 from jaxcdpr.options import SENSORS
-from jaxcdpr.robot import (
-    RobotFileError,
-    SensorNoise,
-    load_robot,
-    load_sensor_noise,
-    paper_robot,
-)
+from jaxcdpr.robot import paper_robot
+from jaxcdpr.robot_files import RobotFileError, SensorNoise, load_robot, load_sensor_noise
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = (ROOT / "jaxcdpr/robots/paper_cspr.toml").read_text()
@@ -241,7 +237,7 @@ def test_simulated_sensor_signals_obey_the_physics_and_the_observers_model():
     from jaxcdpr.measurements import sensor_measurement
     from jaxcdpr.motion import plan_motion
     from jaxcdpr.options import default_params, options_for
-    from jaxcdpr.simulate import measure_sensors, simulate, tracker_rows
+    from jaxcdpr.simulation import measure_sensors, simulate, tracker_rows
 
     robot, dt = paper_robot(), 1e-3
     # the motion of the `sim` fixture, as `jaxcdpr simulate` plans and runs it
@@ -360,9 +356,10 @@ def test_estimate_chunked_and_smoothed_with_every_sensor(sim, tmp_path):
     """The log's sensors pass chunk by chunk: filtering 400 rows in two chunks and smoothing
     them in two blocks equal the filter and the smoother over the whole run at once
     (:func:`jaxcdpr.smoothing.smoother_run`), to rounding."""
-    from jaxcdpr.estimation import estimate_log, locate_start, log_sensors, smooth_log
+    from jaxcdpr.estimation import estimate_log, locate_start, log_sensors
     from jaxcdpr.filtering import filter_init
-    from jaxcdpr.logs import EstimateWriter
+    from jaxcdpr.log_smoothing import smooth_log
+    from jaxcdpr.log_writers import EstimateWriter
     from jaxcdpr.measurements import SensorReadings
     from jaxcdpr.model import rest_state
     from jaxcdpr.options import default_params, options_for

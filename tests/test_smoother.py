@@ -1,4 +1,4 @@
-"""The smoothers (jaxcdpr.smoothing) and smoothing a log (jaxcdpr.estimation.smooth_log)."""
+"""The smoothers (jaxcdpr.smoothing) and smoothing a log (jaxcdpr.log_smoothing.smooth_log)."""
 
 import dataclasses
 
@@ -7,8 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcdpr.estimation import locate_start, smooth_log
+from jaxcdpr.estimation import locate_start
 from jaxcdpr.filtering import filter_init, filter_run
+from jaxcdpr.log_smoothing import smooth_log
 from jaxcdpr.logs import Log
 from jaxcdpr.model import rest_state
 from jaxcdpr.options import default_params, options_for
@@ -224,7 +225,8 @@ def test_cli_estimate_lag_writes_smoothed_json(paper_run, tmp_path):
     import json
 
     from jaxcdpr.cli import main
-    from jaxcdpr.logs import read_log, write_log
+    from jaxcdpr.log_writers import write_log
+    from jaxcdpr.logs import read_log
 
     robot, _, result, dt = paper_run
     T = 200

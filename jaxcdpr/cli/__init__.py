@@ -125,8 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     _configure_jax(args.no_cache)
     from jaxcdpr.logs import LogFileError
     from jaxcdpr.motion import MotionInfeasibleError
-    from jaxcdpr.robot import RobotFileError
-    from jaxcdpr.simulate import SlackCableError
+    from jaxcdpr.robot_files import RobotFileError
+    from jaxcdpr.simulation import SlackCableError
     from jaxcdpr.tuning import ParamsFileError
 
     try:

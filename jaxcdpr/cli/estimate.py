@@ -241,7 +241,7 @@ def run(args, console: common.Console) -> int:
     from jaxcdpr.logs import iter_log
     from jaxcdpr.options import default_params, options_for
     from jaxcdpr.plausibility import check_log, require_winch_inertias
-    from jaxcdpr.robot import load_robot, load_sensor_noise
+    from jaxcdpr.robot_files import load_robot, load_sensor_noise
     from jaxcdpr.tuning import ParamsFileError, load_params
 
     robot = load_robot(args.robot)
@@ -319,8 +319,9 @@ def _filter(args, console, robot, noise, first, chunks, opts, params):
     """Filters (or smooths) the log's chunks into ``--out``, under the stall watchdog."""
     import itertools
 
-    from jaxcdpr.estimation import estimate_log, extra_columns, smooth_log
-    from jaxcdpr.logs import EstimateWriter
+    from jaxcdpr.estimation import estimate_log, extra_columns
+    from jaxcdpr.log_smoothing import smooth_log
+    from jaxcdpr.log_writers import EstimateWriter
 
     columns = extra_columns(robot, args.estimate, args.motion)
     with (
@@ -443,7 +444,8 @@ def _print_summary(args, console, robot, sensors, report) -> None:
 
 def _estimate_figure(args, name: str, report) -> None:
     """``estimate --plot``: the figure of the estimate just written, with the run's warnings."""
-    from jaxcdpr.plotting import plot_estimate, save_figure
+    from jaxcdpr.estimate_figure import plot_estimate
+    from jaxcdpr.plot_inputs import save_figure
 
     summary = {
         "observer": name,

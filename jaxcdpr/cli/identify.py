@@ -46,8 +46,8 @@ def add_parser(sub) -> None:
 
 
 def _what(args) -> list[str]:
-    """``--what`` as a list of :data:`jaxcdpr.identify.IDENTIFIABLE` entries (else exit 2)."""
-    from jaxcdpr.identify import IDENTIFIABLE
+    """``--what`` as a list of :data:`jaxcdpr.identification.IDENTIFIABLE` entries (else exit 2)."""
+    from jaxcdpr.identification import IDENTIFIABLE
 
     what = [w.strip() for w in args.what.split(",") if w.strip()]
     bad = [w for w in what if w not in IDENTIFIABLE]
@@ -61,13 +61,13 @@ def _what(args) -> list[str]:
 
 def run(args, console: common.Console) -> int:
     """``identify --robot R.toml --log L.csv [--truth T.csv] --save OUT.toml``: fits the
-    robot's physical parameters to a log (:func:`jaxcdpr.identify.identify`)."""
+    robot's physical parameters to a log (:func:`jaxcdpr.identification.identify`)."""
     import numpy as np
 
-    from jaxcdpr.identify import identify
+    from jaxcdpr.identification import identify
+    from jaxcdpr.log_studies import read_truth
     from jaxcdpr.logs import read_log
-    from jaxcdpr.robot import load_robot
-    from jaxcdpr.studies import read_truth
+    from jaxcdpr.robot_files import load_robot
 
     what = _what(args)
     if not 0.0 < args.validation < 1.0:
@@ -156,7 +156,8 @@ def _print_losses(res, d: int) -> None:
 
 def _save(args, res, what, loss, skipped) -> None:
     """``--save``: the identified robot file, with how it was made in its comment."""
-    from jaxcdpr.robot import load_sensor_noise, robot_to_toml
+    from jaxcdpr.robot_files import load_sensor_noise
+    from jaxcdpr.robot_writer import robot_to_toml
 
     kept = f"; not informed by this log, kept: {', '.join(skipped)}" if skipped else ""
     comment = (

@@ -50,7 +50,8 @@ def add_parser(sub) -> None:
 
 def run(args, console: common.Console) -> int:
     """Draws the figure(s) and writes them to ``--out``."""
-    from jaxcdpr.plotting import PlotInputError, PlotWhatError, plot_estimate, save_figure
+    from jaxcdpr.estimate_figure import plot_estimate
+    from jaxcdpr.plot_inputs import PlotInputError, PlotWhatError, save_figure
 
     each = "{what}" in args.out
     try:

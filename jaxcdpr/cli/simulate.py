@@ -76,8 +76,8 @@ def run(args, console: common.Console) -> int:
     import numpy as np
 
     from jaxcdpr.motion import plan_motion
-    from jaxcdpr.robot import load_robot, load_sensor_noise
-    from jaxcdpr.simulate import measure_sensors, simulate
+    from jaxcdpr.robot_files import load_robot, load_sensor_noise
+    from jaxcdpr.simulation import measure_sensors, simulate
 
     robot = load_robot(args.robot)
     noise = load_sensor_noise(args.robot)
@@ -134,7 +134,7 @@ def _lowest_tension(args, truth) -> float:
     """The lowest true tension, N; a slack cable is refused unless ``--allow-slack``."""
     import numpy as np
 
-    from jaxcdpr.simulate import check_taut
+    from jaxcdpr.simulation import check_taut
 
     lowest = float(np.min(np.asarray(truth.tensions)))
     if not args.allow_slack:
@@ -146,7 +146,8 @@ def _write(args, robot, truth, encoders, sensors, lowest) -> None:
     """The log (``--log``), its sensors' lines, and the true states (``--truth``)."""
     import numpy as np
 
-    from jaxcdpr.logs import EstimateWriter, sensor_columns, write_log
+    from jaxcdpr.log_writers import EstimateWriter, write_log
+    from jaxcdpr.logs import sensor_columns
 
     write_log(
         args.log,
@@ -207,7 +208,7 @@ def _run_platform(args, console, robot, noise) -> int:
 
     from jaxcdpr.motion import plan_motion
     from jaxcdpr.platforms import rest_pose
-    from jaxcdpr.simulate import measure_sensors, simulate
+    from jaxcdpr.simulation import measure_sensors, simulate
 
     start = np.asarray(rest_pose(robot))
     home = np.asarray(robot.home)

@@ -62,7 +62,7 @@ def _point(values, robot, flag: str):
 
 def _motion(args) -> tuple:
     """``(robot or None, the sweep_study keywords of --robot, --to, --from)``."""
-    from jaxcdpr.robot import load_robot
+    from jaxcdpr.robot_files import load_robot
 
     if not args.robot:
         if args.to is not None or args.from_ is not None:

@@ -136,8 +136,8 @@ def print_consistency(consistency: dict) -> None:
 
 def run_log(args, console: common.Console) -> int:
     """``tune --robot R.toml --log L.csv [--truth T.csv]``: tuning on a user's own log."""
-    from jaxcdpr.robot import load_robot
-    from jaxcdpr.studies import log_tuning_study
+    from jaxcdpr.log_studies import log_tuning_study
+    from jaxcdpr.robot_files import load_robot
     from jaxcdpr.tuning import save_params
 
     if not (args.robot and args.log):

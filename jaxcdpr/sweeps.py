@@ -37,7 +37,7 @@ from jaxcdpr.metrics import coordinate_names
 from jaxcdpr.options import ObserverOptions, ObserverParams
 from jaxcdpr.rms_runs import rms_from_rest
 from jaxcdpr.robot import Robot, scale_masses
-from jaxcdpr.simulate import SimulationResult
+from jaxcdpr.simulation import SimulationResult
 
 __all__ = [
     "PERTURBATIONS",

@@ -35,8 +35,20 @@ from jaxcdpr.kinematics import forward_kinematics
 from jaxcdpr.logs import Log
 from jaxcdpr.metrics import coordinate_names, rms
 from jaxcdpr.model import split_estimate
-from jaxcdpr.options import ObserverOptions, ObserverParams, default_params, workspace_length
+from jaxcdpr.options import ObserverOptions, ObserverParams, default_params
 from jaxcdpr.robot import Robot
+from jaxcdpr.robot_parameters import (
+    EXIT_POINT_SCALE,
+    FRICTION_CORNER,
+    IDENTIFIABLE,
+    check_what,
+    kind_values,
+    make_transform,
+    natural_scales,
+    parameter_names,
+    parameter_values,
+    with_values,
+)
 from jaxcdpr.tuning import ValidationSplitError, loss_scales
 
 __all__ = [
@@ -51,25 +63,10 @@ __all__ = [
     "identify",
 ]
 
-#: What :func:`identify` can fit (``what=``): both friction coefficients of every winch, the
-#: end-effector mass (inertia and weight), the motor inertias, the winch radii, the exit
-#: points (every coordinate).
-IDENTIFIABLE = ("friction", "mass", "inertia", "radius", "exit-points")
-
 #: A parameter is informed by a log when moving it by its scale ``s`` raises the train loss
 #: (the total NLL, or the least-squares equivalent) by more than 2, i.e. its curvature
 #: ``H_ii s^2 > 4``: alone, the log would pin it to a standard deviation below ``s / 2``.
 MIN_CURVATURE = 4.0
-
-#: The scale of an exit point's coordinates, as a fraction of the robot's size
-#: (:func:`jaxcdpr.options.workspace_length`; 0.15 m on the paper robot).
-EXIT_POINT_SCALE = 0.1
-
-#: Width of the rounded corner at zero of a friction coefficient's parametrisation, as a
-#: fraction of its scale: ``z = s eps softplus(u / eps)`` is ``s u`` above a few ``eps`` (the
-#: loss stays nearly quadratic in ``u`` where friction acts linearly), and reaches zero as
-#: ``u -> -inf``. A zero friction starts the fit at ``eps log 2`` times its scale.
-FRICTION_CORNER = 0.01
 
 #: The stages of the fit, as factors on the observer's process noise ``Q``: first the
 #: default ``Q`` (an unmodelled acceleration of 7 % of ``g``: an observer that tolerates the
@@ -115,7 +112,7 @@ class IdentifyResult(NamedTuple):
     """What :func:`identify` found.
 
     Attributes:
-      robot: the identified :class:`~jaxcdpr.robot.Robot` (:func:`jaxcdpr.robot.save_robot`
+      robot: the identified :class:`~jaxcdpr.robot.Robot` (:func:`jaxcdpr.robot_writer.save_robot`
         writes it as a robot file).
       parameters: ``{name: ParameterEstimate}`` in the order of :func:`parameter_names`.
       loss: ``"nll"`` (the innovations') or ``"rms"`` (the error against the reference).
@@ -151,136 +148,18 @@ class IdentifyResult(NamedTuple):
             if not p.informed:
                 entry["note"] = "not informed by this log"
             params[name] = entry
-        return {"parameters": params, "before": self.before, "after": self.after,
-                "seconds": self.seconds, "loss": self.loss, "rows": self.rows,
-                "losses": np.asarray(self.losses).tolist()}  # fmt: skip
+        return {
+            "parameters": params,
+            "before": self.before,
+            "after": self.after,
+            "seconds": self.seconds,
+            "loss": self.loss,
+            "rows": self.rows,
+            "losses": np.asarray(self.losses).tolist(),
+        }
 
 
-def parameter_names(robot: Robot, what: Sequence[str] = ("friction",)) -> tuple[str, ...]:
-    """The names :func:`identify` gives the parameters of ``what``, in its order.
-
-    ``friction_coulomb_i`` (N m) then ``friction_viscous_i`` (N m s/rad), ``mass`` (kg),
-    ``motor_inertia_i`` (kg m^2), ``winch_radius_i`` (m), ``exit_point_i_x`` (m; ``_y``,
-    ``_z``), cables numbered from 1 as in the robot file; ``what`` in the order of
-    :data:`IDENTIFIABLE` whatever the order given.
-    """
-    return tuple(name for kind in _check_what(what) for name in _names(robot, kind))
-
-
-def _check_what(what) -> tuple[str, ...]:
-    chosen = (what,) if isinstance(what, str) else tuple(what)
-    bad = [w for w in chosen if w not in IDENTIFIABLE]
-    if bad or not chosen:
-        got = ", ".join(map(repr, bad)) if bad else "nothing"
-        raise ValueError(f"what: expected entries of {', '.join(IDENTIFIABLE)}, got {got}")
-    return tuple(k for k in IDENTIFIABLE if k in chosen)  # canonical order, no repeats
-
-
-def _names(robot: Robot, kind: str) -> list[str]:
-    cables = range(1, robot.n + 1)
-    if kind == "friction":
-        return [f"friction_coulomb_{i}" for i in cables] + [f"friction_viscous_{i}" for i in cables]
-    if kind == "mass":
-        return ["mass"]
-    if kind == "inertia":
-        return [f"motor_inertia_{i}" for i in cables]
-    if kind == "radius":
-        return [f"winch_radius_{i}" for i in cables]
-    axes = ("x", "y", "z")[: robot.d]
-    return [f"exit_point_{i}_{a}" for i in cables for a in axes]
-
-
-def _get(robot: Robot, kind: str) -> Array:
-    if kind == "friction":
-        return jnp.concatenate([robot.friction_coulomb, robot.friction_viscous])
-    if kind == "mass":
-        return robot.mass[None]
-    if kind == "inertia":
-        return robot.motor_inertia
-    if kind == "radius":
-        return robot.winch_radius
-    return robot.exit_points.reshape(-1)
-
-
-def _put(robot: Robot, kind: str, z: Array) -> Robot:
-    n, d = robot.n, robot.d
-    if kind == "friction":
-        return dataclasses.replace(robot, friction_coulomb=z[:n], friction_viscous=z[n:])
-    if kind == "mass":
-        return dataclasses.replace(robot, mass=z[0])
-    if kind == "inertia":
-        return dataclasses.replace(robot, motor_inertia=z)
-    if kind == "radius":
-        return dataclasses.replace(robot, winch_radius=z)
-    # l0 follows the exit points (the encoders were zeroed at home), keeping each cable's
-    # offset from ||home - a_i||, as jaxcdpr.sweep.perturb_geometry does.
-    moved = z.reshape(n, d)
-    old = jnp.linalg.norm(robot.home - robot.exit_points, axis=-1)
-    new = jnp.linalg.norm(robot.home - moved, axis=-1)
-    return dataclasses.replace(robot, exit_points=moved, l0=robot.l0 - old + new)
-
-
-def _values(robot: Robot, what: tuple[str, ...]) -> Array:
-    return jnp.concatenate([_get(robot, kind) for kind in what])
-
-
-def _with_values(robot: Robot, what: tuple[str, ...], z: Array) -> Robot:
-    """``robot`` with the parameters of ``what`` set to ``z`` (natural units; traceable)."""
-    start = 0
-    for kind in what:
-        k = _get(robot, kind).shape[0]
-        robot = _put(robot, kind, z[start : start + k])
-        start += k
-    return robot
-
-
-def _scales(robot: Robot, what, torque_scale: np.ndarray, speed_scale: np.ndarray) -> np.ndarray:
-    """The scale ``s`` of every parameter (see :func:`identify`), NumPy ``(P,)``."""
-    out = []
-    for kind in what:
-        if kind == "friction":
-            out += [torque_scale, torque_scale / speed_scale]
-        elif kind == "exit-points":
-            size = EXIT_POINT_SCALE * float(workspace_length(robot))
-            out.append(np.full(robot.n * robot.d, size))
-        else:
-            out.append(np.asarray(_get(robot, kind), dtype=float))
-    return np.concatenate(out)
-
-
-def _softplus_inverse(y):
-    return y + jnp.log(-jnp.expm1(-y))
-
-
-class _Transform(NamedTuple):
-    """The one map between the optimizer's unconstrained ``u`` and the natural ``z``: per
-    entry ``kind`` 0 (``z = z0 e^u``), 1 (``z = s eps softplus(u / eps)``) or 2 (``z = z0 +
-    s u``); a pytree of arrays."""
-
-    kind: Array
-    z0: Array
-    scale: Array
-
-    def to_natural(self, u: Array) -> Array:
-        eps = FRICTION_CORNER
-        log = self.z0 * jnp.exp(u)
-        soft = self.scale * eps * jax.nn.softplus(u / eps)
-        shift = self.z0 + self.scale * u
-        return jnp.where(self.kind == 0, log, jnp.where(self.kind == 1, soft, shift))
-
-    def start(self) -> Array:
-        eps = FRICTION_CORNER
-        frac = jnp.maximum(self.z0 / (eps * self.scale), math.log(2.0))
-        return jnp.where(self.kind == 1, eps * _softplus_inverse(frac), 0.0)
-
-
-def _transform(robot: Robot, what, z0: Array, scale: np.ndarray) -> _Transform:
-    codes = {"friction": 1, "exit-points": 2}
-    kind = np.concatenate([np.full(_get(robot, k).shape[0], codes.get(k, 0)) for k in what])
-    return _Transform(jnp.asarray(kind), z0, jnp.asarray(scale, z0.dtype))
-
-
-class _Spec(NamedTuple):
+class FitSpec(NamedTuple):
     """What changes the program (static, hashable): the parameters fitted, the loss, the
     observer, whether the start is re-located for each candidate robot."""
 
@@ -290,7 +169,7 @@ class _Spec(NamedTuple):
     relocate: bool
 
 
-class _Data(NamedTuple):
+class FitData(NamedTuple):
     """The training rows and what the loss needs (a pytree of arrays).
 
     Attributes: ``thetas (T, ne)``, ``taus (T, n)``, ``theta_first (ne,)`` the first complete
@@ -307,19 +186,21 @@ class _Data(NamedTuple):
     units: Array
 
 
-def _start(spec: _Spec, model: Robot, data: _Data) -> Array:
+def _start(spec: FitSpec, model: Robot, data: FitData) -> Array:
     if not spec.relocate:
         return data.p_located
-    return forward_kinematics(model, data.theta_first, data.p_located, iterations=_FK_STEPS,
-                              encoders=spec.opts.encoders)  # fmt: skip
+    return forward_kinematics(
+        model, data.theta_first, data.p_located, iterations=_FK_STEPS, encoders=spec.opts.encoders
+    )
 
 
-def _total(z: Array, spec: _Spec, robot: Robot, params, data: _Data) -> Array:
+def total_loss(z: Array, spec: FitSpec, robot: Robot, params, data: FitData) -> Array:
     """The total train loss at parameters ``z`` (natural units): the NLL of the innovations,
     or the sum of squares of the normalised position and velocity errors."""
-    model = _with_values(robot, spec.what, z)
-    run = run_from_rest(model, spec.opts, params, _start(spec, model, data), data.thetas,
-                        data.taus, checkpoint=True)  # fmt: skip
+    model = with_values(robot, spec.what, z)
+    run = run_from_rest(
+        model, spec.opts, params, _start(spec, model, data), data.thetas, data.taus, checkpoint=True
+    )
     if spec.loss == "nll":
         return -jnp.sum(run.log_likelihood)
     d = robot.d
@@ -330,11 +211,11 @@ def _total(z: Array, spec: _Spec, robot: Robot, params, data: _Data) -> Array:
 
 
 @functools.partial(jax.jit, static_argnums=1)
-def _curvature(z: Array, spec: _Spec, robot: Robot, params, data: _Data):
-    """``(value, gradient, Hessian)`` of :func:`_total` at ``z`` (forward over reverse)."""
+def _curvature(z: Array, spec: FitSpec, robot: Robot, params, data: FitData):
+    """``(value, gradient, Hessian)`` of :func:`total_loss` at ``z`` (forward over reverse)."""
 
     def grad_and_aux(z):
-        value, grad = jax.value_and_grad(_total)(z, spec, robot, params, data)
+        value, grad = jax.value_and_grad(total_loss)(z, spec, robot, params, data)
         return grad, (value, grad)
 
     hessian, (value, grad) = jax.jacfwd(grad_and_aux, has_aux=True)(z)
@@ -344,7 +225,7 @@ def _curvature(z: Array, spec: _Spec, robot: Robot, params, data: _Data):
 def _objective(w, spec, robot, params, data, tr, u_start, whiten, info):
     """The loss the optimizer sees: the total in units of information (over ``info``), at
     ``u = u_start + whiten @ w``."""
-    return _total(tr.to_natural(u_start + whiten @ w), spec, robot, params, data) / info
+    return total_loss(tr.to_natural(u_start + whiten @ w), spec, robot, params, data) / info
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
@@ -377,8 +258,9 @@ def _split_metrics(spec, model, params, p_start, thetas, taus, reference, split)
     for part, rows in (("train", slice(0, split)), ("validation", slice(split, None))):
         if spec.loss == "rms":
             qd, q, _ = split_estimate(model, run.means)
-            values = jnp.concatenate([rms(q[rows, :d] - reference[0][rows]),
-                                      rms(qd[rows, :d] - reference[1][rows])])  # fmt: skip
+            values = jnp.concatenate(
+                [rms(q[rows, :d] - reference[0][rows]), rms(qd[rows, :d] - reference[1][rows])]
+            )
             out[part] = dict(zip(coordinate_names(d), map(float, values), strict=True))
         else:
             out[part] = {"nll": float(-np.mean(np.asarray(run.log_likelihood)[rows]))}
@@ -414,6 +296,53 @@ def _sd_from_information(information: np.ndarray) -> np.ndarray:
     var = np.sum(v[:, ok] ** 2 / w[ok], axis=1)
     flat = np.any(np.abs(v[:, ~ok]) > 1e-6, axis=1)
     return np.where(flat, np.nan, np.sqrt(var))
+
+
+def _checked_inputs(robot: Robot, thetas, taus, what, validation, steps, encoders):
+    """:func:`identify`'s arguments checked: ``(what, encoders, thetas, taus, split)`` with
+    ``thetas``, ``taus`` as float NumPy arrays and ``split`` the number of train rows; raises
+    ValueError as :func:`identify` documents."""
+    what = check_what(what)
+    if not 0.0 < validation < 1.0:
+        raise ValueError(f"validation: expected a fraction in (0, 1), got {validation}")
+    if steps < 0:
+        raise ValueError(f"steps: expected a non-negative integer, got {steps}")
+    enc = tuple(range(robot.n)) if encoders is None else tuple(int(i) for i in encoders)
+    thetas = np.asarray(thetas, dtype=float)
+    taus = np.asarray(taus, dtype=float)
+    rows = thetas.shape[0]
+    if thetas.shape != (rows, len(enc)) or taus.shape != (rows, robot.n):
+        raise ValueError(
+            f"thetas, taus: expected ({rows}, {len(enc)}) and ({rows}, {robot.n}), "
+            f"got {thetas.shape} and {taus.shape}"
+        )
+    split = int(round((1.0 - validation) * rows))
+    if split < 2 or rows - split < 2:
+        raise ValidationSplitError(
+            f"validation {validation}: the log's {rows} rows leave {split} to "
+            f"train on and {rows - split} to hold out; expected at least 2 "
+            f"each"
+        )
+    for kind in set(what) & {"mass", "inertia", "radius"}:
+        value = np.asarray(kind_values(robot, kind))
+        if not np.all(value > 0):
+            raise ValueError(
+                f"{kind}: expected positive values to identify (fitted through "
+                f"their logarithms), got {value.tolist()}"
+            )
+    return what, enc, thetas, taus, split
+
+
+def _torque_and_speed_scales(robot: Robot, taus: np.ndarray, run0, split: int):
+    """The scales of the friction parameters: the RMS torque of each winch over the train rows
+    (its weight share if none) and the RMS winch speed the initial observer (``run0``)
+    estimates (at least the Coulomb law's speed)."""
+    torque_scale = np.sqrt(np.mean(taus[:split] ** 2, axis=0))
+    weight = float(robot.mass) * float(jnp.linalg.norm(robot.gravity)) / robot.n
+    torque_scale = np.where(torque_scale > 0, torque_scale, weight * np.asarray(robot.winch_radius))
+    omega = np.asarray(split_estimate(robot, run0.means)[0])[:split, robot.d :]
+    speed_scale = np.maximum(np.sqrt(np.mean(omega**2, axis=0)), np.asarray(robot.friction_speed))
+    return torque_scale, speed_scale
 
 
 def identify(
@@ -452,7 +381,7 @@ def identify(
     log-likelihood) runs on unconstrained values: logs of ``m``, ``Jm_i``, ``r_i`` (``z = z0
     e^u``); for friction ``z = s eps softplus(u / eps)`` (:data:`FRICTION_CORNER`: linear
     above a small corner, zero reachable); exit points additive, ``z = z0 + s u`` (their
-    ``l0`` moving with them, as :func:`jaxcdpr.sweep.perturb_geometry`). It moves only the
+    ``l0`` moving with them, as :func:`jaxcdpr.sweeps.perturb_geometry`). It moves only the
     combinations the log informs (eigenvectors of the scaled curvature ``H_ij s_i s_j`` above
     :data:`MIN_CURVATURE`), each whitened by its curvature.
 
@@ -504,29 +433,11 @@ def identify(
       jaxcdpr.estimation.StartNotLocatedError: when the start cannot be located.
     """
     t_start = time.perf_counter()
-    what = _check_what(what)
-    if not 0.0 < validation < 1.0:
-        raise ValueError(f"validation: expected a fraction in (0, 1), got {validation}")
-    if steps < 0:
-        raise ValueError(f"steps: expected a non-negative integer, got {steps}")
+    what, enc, thetas, taus, split = _checked_inputs(
+        robot, thetas, taus, what, validation, steps, encoders
+    )
     dtype = robot.mass.dtype
-    enc = tuple(range(robot.n)) if encoders is None else tuple(int(i) for i in encoders)
-    thetas = np.asarray(thetas, dtype=float)
-    taus = np.asarray(taus, dtype=float)
     rows = thetas.shape[0]
-    if thetas.shape != (rows, len(enc)) or taus.shape != (rows, robot.n):
-        raise ValueError(f"thetas, taus: expected ({rows}, {len(enc)}) and ({rows}, {robot.n}), "
-                         f"got {thetas.shape} and {taus.shape}")  # fmt: skip
-    split = int(round((1.0 - validation) * rows))
-    if split < 2 or rows - split < 2:
-        raise ValidationSplitError(f"validation {validation}: the log's {rows} rows leave "
-                                   f"{split} to train on and {rows - split} to hold out; "
-                                   f"expected at least 2 each")  # fmt: skip
-    for kind in set(what) & {"mass", "inertia", "radius"}:
-        value = np.asarray(_get(robot, kind))
-        if not np.all(value > 0):
-            raise ValueError(f"{kind}: expected positive values to identify (fitted through "
-                             f"their logarithms), got {value.tolist()}")  # fmt: skip
     loss = "nll" if truth is None else "rms"
     zeros = jnp.zeros((rows, robot.d), dtype)
     reference = (zeros, zeros)
@@ -535,7 +446,7 @@ def identify(
         if len(reference) != 2 or any(a.shape != (rows, robot.d) for a in reference):
             raise ValueError(f"truth: expected (p, v), each ({rows}, {robot.d})")
     opts = ObserverOptions(formulation="penalty", encoders=enc)
-    spec = _Spec(what, loss, opts, p_start is None)
+    spec = FitSpec(what, loss, opts, p_start is None)
     params = default_params(robot, opts, dt) if params is None else params
     if p_start is None:
         log = Log(np.arange(rows) * float(dt), thetas, taus, enc, float(dt), 2)
@@ -546,22 +457,23 @@ def identify(
     first = int(complete[0]) if complete.size else 0
     units = jnp.asarray(loss_scales(robot, params.dt), dtype)
     thetas_j, taus_j = jnp.asarray(thetas, dtype), jnp.asarray(taus, dtype)
-    data = _Data(thetas_j[:split], taus_j[:split], jnp.asarray(thetas[first], dtype), p_located,
-                 reference[0][:split], reference[1][:split], units)  # fmt: skip
-    before, run0 = _split_metrics(spec, robot, params, _start(spec, robot, data), thetas_j,
-                                  taus_j, reference, split)  # fmt: skip
+    data = FitData(
+        thetas_j[:split],
+        taus_j[:split],
+        jnp.asarray(thetas[first], dtype),
+        p_located,
+        reference[0][:split],
+        reference[1][:split],
+        units,
+    )
+    before, run0 = _split_metrics(
+        spec, robot, params, _start(spec, robot, data), thetas_j, taus_j, reference, split
+    )
 
-    # Scales: the RMS torque of each winch over the train rows (its weight share if none), the
-    # RMS winch speed the initial observer estimates (at least the Coulomb law's speed).
-    torque_scale = np.sqrt(np.mean(taus[:split] ** 2, axis=0))
-    weight = float(robot.mass) * float(jnp.linalg.norm(robot.gravity)) / robot.n
-    torque_scale = np.where(torque_scale > 0, torque_scale, weight * np.asarray(robot.winch_radius))
-    omega = np.asarray(split_estimate(robot, run0.means)[0])[:split, robot.d :]
-    speed_scale = np.maximum(np.sqrt(np.mean(omega**2, axis=0)), np.asarray(robot.friction_speed))
     names = parameter_names(robot, what)
-    scales = _scales(robot, what, torque_scale, speed_scale)
-    z_before = _values(robot, what)
-    tr = _transform(robot, what, z_before, scales)
+    scales = natural_scales(robot, what, *_torque_and_speed_scales(robot, taus, run0, split))
+    z_before = parameter_values(robot, what)
+    tr = make_transform(robot, what, z_before, scales)
     count = split * 2 * robot.d  # normalised errors in the sum of squares
 
     def curvature(z, stage_params):
@@ -608,15 +520,23 @@ def identify(
         # sharpened stage (Q / 100) measured 8x overconfident (errors up to 9 of its sd).
         h = curvature(jnp.asarray(z_after, dtype), params)[2]
         sd[free] = _sd_from_information(h[np.ix_(free, free)])
-    identified = _with_values(robot, what, jnp.asarray(z_after, dtype))
-    after, _ = _split_metrics(spec, identified, params, _start(spec, identified, data),
-                              thetas_j, taus_j, reference, split)  # fmt: skip
+    identified = with_values(robot, what, jnp.asarray(z_after, dtype))
+    after, _ = _split_metrics(
+        spec, identified, params, _start(spec, identified, data), thetas_j, taus_j, reference, split
+    )
     table = {
         name: ParameterEstimate(
             float(z_before[i]), float(z_after[i]), float(sd[i]), bool(informed[i]), float(scales[i])
-        )  # fmt: skip
+        )
         for i, name in enumerate(names)
     }
-    return IdentifyResult(identified, table, loss, before, after, np.asarray(losses),
-                          {"train": split, "validation": rows - split},
-                          time.perf_counter() - t_start)  # fmt: skip
+    return IdentifyResult(
+        identified,
+        table,
+        loss,
+        before,
+        after,
+        np.asarray(losses),
+        {"train": split, "validation": rows - split},
+        time.perf_counter() - t_start,
+    )

@@ -45,7 +45,7 @@ from jaxcdpr.logs import LOG_SENSORS, Log
 from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.model import rest_state
 from jaxcdpr.options import (
-    SENSORS,
+    PLATFORM_SENSORS,
     ObserverOptions,
     ObserverParams,
     augmentation_names,
@@ -116,8 +116,15 @@ def log_sensors(log: Log, noise: SensorNoise | None) -> tuple[str, ...]:
     """The sensors a log carries columns of and ``noise`` (the robot file's ``[sensors]``)
     gives the noise of: what ``ObserverOptions.sensors`` fuses (canonical order)."""
     noise = SensorNoise() if noise is None else noise
+    keys = {
+        **{s: (k,) for s, k in LOG_SENSORS.items()},
+        "orientation": ("orientation_sd", "angle_sd"),
+        "gyroscope": ("gyro_sd",),
+    }
     return tuple(
-        s for s in SENSORS if s in log.sensors and getattr(noise, LOG_SENSORS[s]) is not None
+        s
+        for s in PLATFORM_SENSORS
+        if s in log.sensors and any(getattr(noise, k) is not None for k in keys[s])
     )
 
 
@@ -137,6 +144,8 @@ def sensor_counts(opts: ObserverOptions, log: Log) -> tuple[np.ndarray, set]:
     count, sampled = np.zeros(len(log.t)), set()
     for s in opts.sensors:
         finite = np.isfinite(log.sensors[s]) if s in log.sensors else np.zeros((len(log.t), 0))
+        if s == "orientation" and finite.shape[1] == 4:  # a quaternion: 3 degrees of freedom
+            finite = np.repeat(np.all(finite, axis=1, keepdims=True), 3, axis=1)
         count += finite.sum(axis=1)
         if finite.any():
             sampled.add(s)

@@ -49,6 +49,9 @@ __all__ = [
     "log_columns",
     "LOG_SENSORS",
     "PLATFORM_SENSORS",
+    "QUATERNION_NORM_TOLERANCE",
+    "robot_sensors",
+    "noise_key",
     "sensor_columns",
     "PoseTruth",
     "read_pose_truth",
@@ -68,8 +71,23 @@ LOG_SENSORS = {
 #: The sensors only a rigid platform has (SPEC section 6), with their noise's field of
 #: :class:`~jaxcdpr.robot_files.SensorNoise` (spatial; a planar platform's tracker: ``angle_sd``).
 PLATFORM_SENSORS = {"orientation": "orientation_sd", "gyroscope": "gyro_sd"}
-_WHAT = {"tension": "load cells", "acceleration": "accelerometer", "position": "position tracker"}
-_UNIT = {"tension": " N", "acceleration": " m/s^2", "position": " m"}
+_WHAT = {
+    "tension": "load cells",
+    "acceleration": "accelerometer",
+    "position": "position tracker",
+    "orientation": "orientation tracker",
+    "gyroscope": "gyroscope",
+}
+_UNIT = {
+    "tension": " N",
+    "acceleration": " m/s^2",
+    "position": " m",
+    "orientation": "",
+    "gyroscope": " rad/s",
+}
+#: Largest deviation from 1 of the norm of an orientation tracker's quaternion (a row further
+#: off is refused: columns in the wrong order or not a rotation).
+QUATERNION_NORM_TOLERANCE = 1e-2
 _NO_SENSORS = types.MappingProxyType({})
 #: Every optional sensor of a log: the observer's (:data:`LOG_SENSORS`) and the platforms'.
 ALL_SENSORS = (*LOG_SENSORS, *PLATFORM_SENSORS)
@@ -128,6 +146,20 @@ class Log(NamedTuple):
         return np.where(np.abs(h - self.dt) <= STEP_ROUNDING * self.dt, self.dt, h)
 
 
+def robot_sensors(robot: Robot) -> tuple[str, ...]:
+    """The sensors besides the encoders a log of ``robot`` may carry: :data:`LOG_SENSORS`, and
+    on a rigid platform also :data:`PLATFORM_SENSORS`."""
+    return (*LOG_SENSORS, *PLATFORM_SENSORS) if robot.rigid else tuple(LOG_SENSORS)
+
+
+def noise_key(robot: Robot, sensor: str) -> str:
+    """The :class:`~jaxcdpr.robot_files.SensorNoise` field (the robot file's key under
+    ``[sensors]``) of a sensor's noise: ``angle_sd`` for a planar platform's orientation."""
+    if sensor == "orientation" and robot.d == 2:
+        return "angle_sd"
+    return {**LOG_SENSORS, **PLATFORM_SENSORS}[sensor]
+
+
 def sensor_columns(robot: Robot, sensor: str) -> list[str]:
     """Log columns of a sensor: ``tension_1 .. tension_n`` (``"tension"``), ``acc_x, acc_y[,
     acc_z]`` (``"acceleration"``) or ``pos_x, pos_y[, pos_z]`` (``"position"``); on a rigid
@@ -174,7 +206,7 @@ def _sensor_header(src: str, seen: dict[str, int], robot: Robot) -> dict[str, li
                 f"{src}: line 1: column {name!r} does not match the robot, which has {expected}"
             )
     found = {}
-    for sensor in LOG_SENSORS:
+    for sensor in robot_sensors(robot):
         names = sensor_columns(robot, sensor)
         have = [name for name in names if name in seen]
         if have and len(have) < len(names):
@@ -330,13 +362,22 @@ def iter_log(
             (
                 col,
                 sensor,
-                f"sensors.{LOG_SENSORS[sensor]}"
-                if noise is not None and getattr(noise, LOG_SENSORS[sensor]) is None
+                f"sensors.{noise_key(robot, sensor)}"
+                if noise is not None and getattr(noise, noise_key(robot, sensor)) is None
                 else None,
             )
             for sensor, cols in sensor_cols.items()
             for col in cols
         ]
+
+        quat_at = quat_names = None  # a spatial platform's tracker quaternion in each row
+        if "orientation" in sensor_cols and robot.d == 3:
+            quat_at = 1 + n_enc + n
+            for sensor, cols in sensor_cols.items():
+                if sensor == "orientation":
+                    break
+                quat_at += len(cols)
+            quat_names = [names[c] for c in sensor_cols["orientation"]]
 
         def chunk(first_line, t_next=math.nan):
             nonlocal dt
@@ -433,6 +474,8 @@ def iter_log(
                         f"{no_noise}); add it to its [sensors] table, or drop the column"
                     )
                 row.append(value if math.isfinite(value) else math.nan)
+            if quat_at is not None:
+                _check_quaternion(src, line, row[quat_at : quat_at + 4], quat_names)
             rows.append(row)
             row_lines.append(line)
             total += 1
@@ -451,6 +494,25 @@ def iter_log(
         ) from None
     finally:
         handle.close()
+
+
+def _check_quaternion(src: str, line: int, q: list[float], columns: list[str]) -> None:
+    """A tracker's quaternion cells: all empty (no sample) or a unit quaternion."""
+    finite = [math.isfinite(v) for v in q]
+    if any(finite) and not all(finite):
+        empty = [c for c, f in zip(columns, finite, strict=True) if not f]
+        raise LogFileError(
+            f"{src}: line {line}: column(s) {', '.join(empty)} empty beside the other cells "
+            f"of the orientation tracker's quaternion ({', '.join(columns)}): all four cells "
+            f"or none"
+        )
+    if all(finite):
+        norm = math.sqrt(sum(v * v for v in q))
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            raise LogFileError(
+                f"{src}: line {line}: columns {', '.join(columns)}: expected a unit "
+                f"quaternion (scalar first), got norm {norm:.6g}"
+            )
 
 
 def read_log(path, robot: Robot) -> Log:

@@ -1,4 +1,5 @@
-"""``jaxcdpr estimate`` on a rigid platform (SPEC section 6, issue 24): encoders only.
+"""``jaxcdpr estimate`` on a rigid platform (SPEC section 6, issue 24): encoders, and the
+platform's sensors (tracker, gyroscope, accelerometer, load cells) where the log has them.
 
 The reference is the simulator's truth (:func:`jaxcdpr.simulation.simulate`: Newton-Euler on the
 pose, RK4, what ``simulate --rotate --truth`` writes), independent of the observer; the log is
@@ -17,7 +18,7 @@ from jaxcdpr import platforms as pf
 from jaxcdpr.cli import main
 from jaxcdpr.log_writers import write_log
 from jaxcdpr.logs import estimate_columns, read_pose_truth
-from jaxcdpr.motion import plan_motion
+from jaxcdpr.motion import distribute_tensions, plan_motion, platform_wrench
 from jaxcdpr.robot_files import load_robot
 from jaxcdpr.simulation import simulate
 
@@ -96,20 +97,74 @@ def test_estimate_refuses_smoothing_on_a_rigid_platform(tmp_path, capsys):
 
 def test_estimate_refuses_a_rigid_start_it_cannot_locate(tmp_path, capsys):
     """Angles that fit no pose (cable 1 paid out by 0.2 m, the others at home): exit 2 naming
-    the log's first data line, from the pose forward kinematics' residual (after a warning that
-    the orientation tracker's and gyroscope's columns are not read)."""
+    the log's first data line, from the pose forward kinematics' residual (the platform's
+    sensors in the log change nothing about that)."""
     robot = load_robot(ROBOT)
     log, out = tmp_path / "L.csv", tmp_path / "E.csv"
     theta = np.zeros(robot.n)
     theta[0] = 0.2 / float(robot.winch_radius[0])
-    quat = np.tile([1.0, 0.0, 0.0, 0.0], (10, 1))  # the platform's sensors: not read yet
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (10, 1))
     _log_at_rest(log, robot, theta, {"orientation": quat, "gyroscope": np.zeros((10, 3))})
     argv = ["estimate", "--robot", ROBOT, "--log", str(log), "--out", str(out),
             "--no-plausibility-check"]  # fmt: skip
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "line 2" in err and "fit no platform pose" in err, err
-    assert "ignoring the columns of the orientation tracker (quat_w ..), gyroscope" in err, err
+    assert "ignoring" not in err, err  # the platform's sensors are read (issue 24)
+    assert not out.exists()
+
+
+def test_estimate_fuses_the_platforms_tracker_and_gyroscope(tmp_path, capsys):
+    """A log of the platform held at home (the holding torques of Newton-Euler at rest) with
+    the orientation tracker, its quaternion's sign flipping every other row, and the
+    gyroscope (the shipped robot file gives their noise): the observer fuses both (the JSON's
+    ``sensors``), raises no warning and stays at home (a sign flip taken for a turn would
+    move it by radians)."""
+    robot = load_robot(ROBOT)
+    log, out, report = tmp_path / "L.csv", tmp_path / "E.csv", tmp_path / "E.json"
+    home = np.asarray(pf.rest_pose(robot))
+    theta = np.asarray(pf.pose_inverse_kinematics(robot, home))
+    # the torques that hold it there (Newton-Euler at rest, tensions mid-range)
+    zero = np.zeros(robot.twist_size)
+    wrench = platform_wrench(robot, home, zero, zero)
+    tensions = distribute_tensions(pf.wrench_matrix(robot, home), wrench, 5.0, 200.0)
+    tau = np.tile(-np.asarray(robot.winch_radius * tensions), (10, 1))  # a torque pays out
+    quat = np.tile(home[3:7], (10, 1))
+    quat[::2] *= -1.0  # either sign of the quaternion is the same orientation
+    t = np.arange(10) * DT
+    write_log(log, robot, t, np.tile(theta, (10, 1)), tau,
+              sensors={"orientation": quat, "gyroscope": np.zeros((10, 3))})  # fmt: skip
+    argv = ["estimate", "--robot", ROBOT, "--log", str(log), "--out", str(out), "--json",
+            str(report), "--no-plausibility-check"]  # fmt: skip
+    assert main(argv) == 0, capsys.readouterr().err
+    summary = json.loads(report.read_text())
+    assert summary["sensors"] == ["orientation", "gyroscope"]
+    assert summary["warnings"] == []
+    est = read_pose_truth(out, robot)
+    error = np.array([np.asarray(pf.pose_error(robot, home, p)) for p in est.pose])
+    assert np.abs(error[:, :3]).max() < 1e-6  # achieved 6.7e-9 m (the model's drift, 18 ms)
+    assert np.linalg.norm(error[:, 3:], axis=1).max() < 1e-9  # achieved 2.5e-17 rad
+
+
+@pytest.mark.parametrize(
+    "change, needle",
+    [
+        (lambda q: q.__setitem__((3, 2), np.nan), "line 5: column(s) quat_y empty"),
+        (lambda q: q.__setitem__((4, slice(None)), [0.0, 0.0, 0.0, 0.5]), "line 6: columns"),
+    ],
+    ids=["partly-empty", "not-unit"],
+)
+def test_estimate_refuses_a_broken_tracker_quaternion(tmp_path, capsys, change, needle):
+    """A quaternion row with some cells empty, or far from unit norm (columns in the wrong
+    order, or not a rotation): exit 2 naming the line and the columns, nothing written."""
+    robot = load_robot(ROBOT)
+    log, out = tmp_path / "L.csv", tmp_path / "E.csv"
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (10, 1))
+    change(quat)
+    _log_at_rest(log, robot, np.zeros(robot.n), {"orientation": quat})
+    assert main(["estimate", "--robot", ROBOT, "--log", str(log), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "quat_w, quat_x, quat_y, quat_z" in err, err
     assert not out.exists()
 
 

@@ -171,30 +171,8 @@ def _rigid_estimate_only(args, robot) -> None:
     if lacking:
         raise common.UsageError(
             f"estimate: {args.robot} has a rigid platform ([platform] "
-            f"table), whose observer (encoders only, filtering) does not "
+            f"table), whose observer (filtering) does not "
             f"take {', '.join(lacking)} yet"
-        )
-
-
-def _ignored_sensors(path, robot, log) -> None:
-    """``estimate`` on a rigid platform: warn of the log's sensor columns besides the encoders
-    (:attr:`Log.sensors <jaxcdpr.logs.Log>` and the platform's ``quat_*``, ``gyro_*``), which
-    its observer does not read yet."""
-    import csv
-
-    from jaxcdpr.logs import PLATFORM_SENSORS, sensor_columns
-
-    with open(path, newline="", encoding="utf-8-sig") as handle:
-        header = {h.strip() for h in next(csv.reader(handle), [])}
-    names = [*log.sensors, *(s for s in PLATFORM_SENSORS if header & set(sensor_columns(robot, s)))]
-    if names:
-        ignored = ", ".join(
-            f"{common.SENSOR_WHAT[s]} ({sensor_columns(robot, s)[0]} ..)" for s in names
-        )
-        print(
-            f"jaxcdpr: warning: {path}: the observer of a rigid platform fuses the encoders "
-            f"only so far; ignoring the columns of the {ignored}",
-            file=sys.stderr,
         )
 
 
@@ -210,14 +188,11 @@ def _described(robot, names) -> str:
 
 def _fused_sensors(args, console, robot, noise, first) -> tuple[str, ...]:
     """The sensors the observer fuses: the log's with a noise in the robot file, as the
-    observer (rigid: none yet) and ``--motion`` take them; exit 2 for an inertial run
+    observer and ``--motion`` take them; exit 2 for an inertial run
     without an accelerometer or with ``--estimate``."""
     from jaxcdpr.estimation import log_sensors
 
     sensors = log_sensors(first, noise)
-    if robot.rigid:  # the rigid observer reads the encoders only so far
-        _ignored_sensors(args.log, robot, first)
-        sensors = ()
     if args.motion == "inertial":  # the accelerometer drives the motion (jaxcdpr.inertial)
         problem = None
         if "acceleration" not in sensors:

@@ -104,6 +104,7 @@ __all__ = [
     "platform_span",
     "angular_acceleration_noise",
     "rigid_process_noise",
+    "forward_kinematics_covariance",
     "rigid_initial_covariance",
     "rigid_default_params",
     "rigid_transition",
@@ -198,7 +199,10 @@ def angular_acceleration_noise(robot: Robot, dt) -> Array:
     carried to the rotation). The alternative ``sigma_a b / rho^2`` (an unmodelled force
     ``m sigma_a`` at the lever arm ``b`` on the inertia ``m rho^2``) is ``(b / rho)^2``
     larger, 4.5 on the box platform of the tests: measured there (1 s, EKF-P, after 0.2 s), its
-    angular-velocity RMS was 2.9 times this one's (19 against 6.5 mrad/s).
+    angular-velocity RMS was 2.9 times this one's (19 against 6.5 mrad/s). A third of this
+    one did better on the shipped robots' perfect-model logs (angular-velocity gain over forward
+    kinematics 2.7 -> 3.3x on ``planar_4cable_bar``), as any smaller ``Q`` does there: it is
+    not taken (``docs/rigid-observers.md``, "Measured").
     """
     return unmodelled_acceleration(robot, dt) / platform_span(robot)
 
@@ -225,25 +229,52 @@ def rigid_process_noise(robot: Robot, dt) -> Array:
     ])  # fmt: skip
 
 
+def forward_kinematics_covariance(robot: Robot) -> Array:
+    """Covariance of the pose that least-squares forward kinematics gives from the quantized
+    readings, ``(A W A^T)^-1`` at :func:`jaxcdpr.platforms.rest_pose` (``A`` the wrench matrix,
+    whose transpose is minus the Jacobian of the lengths on the pose tangent; ``W = diag(12 /
+    (r_i Delta_i)^2)``), ``(twist_size, twist_size)`` on ``[dp; dphi]`` (m^2, m rad, rad^2).
+
+    This is what the start at the forward kinematics of the first reading knows: ``n`` cables,
+    each quantized to ``r_i Delta_i``, locate a pose better than one cable does (and correlate
+    its position and orientation errors through the geometry)."""
+    a = pf.wrench_matrix(robot, pf.rest_pose(robot))
+    weight = 12.0 / (robot.winch_radius * encoder_quantum(robot)) ** 2
+    info = _matmul(a * weight, a.T)
+    return symmetrize(jnp.linalg.inv(info))
+
+
 def rigid_initial_covariance(robot: Robot) -> Array:
     """``P0`` on the tangent space for a platform at rest located by quantized forward
-    kinematics, ``(nt, nt)``, as :func:`jaxcdpr.options.initial_covariance`: position ``s_p =
-    2 max_i r_i Delta_i``, orientation ``s_p / b`` rad (a length error over the lever arm
-    :func:`platform_span`), velocity ``s_v = s_p sqrt(|g| / L)``, angular velocity ``s_v / b``,
-    motor speeds ``s_v / r_i``, angles ``Delta_i``."""
+    kinematics, ``(nt, nt)``: the pose block is :func:`forward_kinematics_covariance` (what
+    the start knows); velocity ``s_v = s_p sqrt(|g| / L)`` with ``s_p = 2 max_i r_i Delta_i``,
+    as :func:`jaxcdpr.options.initial_covariance` (a pendulum of the robot's size swinging by
+    ``s_p``), angular velocity ``s_v / b`` (:func:`platform_span`), motor speeds ``s_v / r_i``,
+    angles ``Delta_i``.
+
+    The pose block was ``s_p^2`` on the position and ``(s_p / b)^2`` on the orientation (the
+    point mass's rule, one cable's worst case): 4 to 15 times the forward kinematics' sd on the
+    shipped robots. A platform tracker (0.5 mm, 2 mrad) read at the first sample then pulled
+    the start by most of its own noise and the encoders took some 200 ms to undo it: position
+    RMS with the tracker worse than without (``benchmarks/rigid.py``, seed 11, crossed
+    ``spatial_8cable_rigid``: 0.063 mm without, 0.070 with). With this block: 0.062 mm with
+    it; on a motion not used to choose (seed 5), tracker runs 0.076 / 0.071 / 0.057 -> 0.071 /
+    0.064 / 0.048 mm (crossed / suspended / ``planar_4cable_bar``), encoders-only runs within
+    1 % (``docs/rigid-observers.md``)."""
     quantum = encoder_quantum(robot)
     r = robot.winch_radius
     s_p = 2.0 * jnp.max(r * quantum)
     g = jnp.linalg.norm(robot.gravity)
     s_v = s_p * jnp.sqrt(jnp.maximum(g, 1e-12) / workspace_length(robot))
     span = platform_span(robot)
-    d, nr = robot.d, robot.twist_size - robot.d
+    d, nr, nv, t = robot.d, robot.twist_size - robot.d, robot.num_velocities, robot.twist_size
     lin, ang = jnp.ones((d,), r.dtype), jnp.ones((nr,), r.dtype)
     diag = jnp.concatenate([
         lin * s_v**2, ang * (s_v / span) ** 2, (s_v / r) ** 2,
-        lin * s_p**2, ang * (s_p / span) ** 2, quantum**2,
+        jnp.zeros((t,), r.dtype), quantum**2,
     ])  # fmt: skip
-    return jnp.diag(diag)
+    P0 = jnp.diag(diag)
+    return P0.at[nv : nv + t, nv : nv + t].set(forward_kinematics_covariance(robot))
 
 
 def _check(robot: Robot, opts: ObserverOptions, params: ObserverParams | None = None) -> None:

@@ -446,3 +446,26 @@ def test_spatial_float32_unit_quaternion():
     e32 = np.sqrt(np.mean((np.asarray(run.means[:, :t], float) - out["twists"]) ** 2))
     e64 = np.sqrt(np.mean((np.asarray(out["run"].means[:, :t]) - out["twists"]) ** 2))
     assert e32 < 1.2 * e64  # achieved
+
+
+@pytest.mark.parametrize("make", [_frame8, _bar4])
+def test_initial_pose_covariance_is_least_squares_forward_kinematics(make):
+    """P0's pose block is the covariance of least-squares forward kinematics from quantized
+    lengths, ``(J^T W J)^-1``, with ``J`` the lengths' Jacobian on the pose tangent taken here
+    by ``jax.jacfwd`` of the inverse kinematics through the retraction (NumPy inverse)."""
+    robot = make()
+    x0 = ro.rigid_state(robot, pf.rest_pose(robot))
+    nv, t = robot.num_velocities, robot.twist_size
+
+    def lengths(dpose):
+        delta = jnp.zeros((ro.tangent_size(robot),)).at[nv : nv + t].set(dpose)
+        pose = ro.retract(robot, x0, delta)[nv : nv + robot.pose_size]
+        return robot.l0 + robot.winch_radius * pf.pose_inverse_kinematics(robot, pose)
+
+    J = np.asarray(jax.jacfwd(lengths)(jnp.zeros((t,))))
+    sigma_l = np.asarray(robot.winch_radius) * 2 * np.pi / np.asarray(robot.counts_per_rev)
+    ref = np.linalg.inv(J.T @ np.diag(12.0 / sigma_l**2) @ J)
+    P0 = np.asarray(ro.rigid_initial_covariance(robot))
+    block = P0[nv : nv + t, nv : nv + t]
+    np.testing.assert_allclose(block, ref, rtol=1e-9, atol=1e-20)  # achieved ~1e-15
+    assert np.all(P0[:nv, nv : nv + t] == 0) and np.all(P0[nv + t :, nv : nv + t] == 0)

@@ -357,7 +357,8 @@ def test_models_read_what_the_simulator_reads():
 
 def test_gate_rejects_an_outlier_of_the_tracker():
     """``gate=5``: a tracker reading 5 cm off is not used (``used`` 0 there) while the
-    gyroscope's is; without the gate it moves the position by centimetres (planar bar)."""
+    gyroscope's is; without the gate it moves the position by a millimetre (planar bar, from
+    ``P0``: its position sd, that of forward kinematics, 0.07 mm against the tracker's 0.5)."""
     robot = load_robot(PLANAR)
     sensors = ("position", "orientation", "gyroscope")
     x = _state(robot, np.random.default_rng(2))
@@ -374,4 +375,4 @@ def test_gate_rejects_an_outlier_of_the_tracker():
         moved[gate] = float(jnp.abs(mean[nv] - x[nv]))
         if gate is not None:
             assert np.asarray(up.used).tolist() == [0.0, 1.0, 1.0, 1.0]
-    assert moved[5.0] < 1e-12 < 1e-2 < moved[None]  # achieved 0 and 0.05
+    assert moved[5.0] < 1e-12 < 5e-4 < moved[None]  # achieved 0 and 1.03e-3 m

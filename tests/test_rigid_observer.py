@@ -467,5 +467,5 @@ def test_initial_pose_covariance_is_least_squares_forward_kinematics(make):
     ref = np.linalg.inv(J.T @ np.diag(12.0 / sigma_l**2) @ J)
     P0 = np.asarray(ro.rigid_initial_covariance(robot))
     block = P0[nv : nv + t, nv : nv + t]
-    np.testing.assert_allclose(block, ref, rtol=1e-9, atol=1e-20)  # achieved ~1e-15
+    np.testing.assert_allclose(block, ref, rtol=1e-9, atol=1e-20)  # achieved 8e-16 relative
     assert np.all(P0[:nv, nv : nv + t] == 0) and np.all(P0[nv + t :, nv : nv + t] == 0)

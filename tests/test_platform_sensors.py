@@ -250,12 +250,12 @@ def test_pose_tracker_beats_coarse_encoders_and_gyro_the_angular_velocity():
     p0, o0, _, _, _ = _errors(robot, noise, res, sens, ())
     p1, o1, _, _, run = _errors(robot, noise, res, sens, ("position", "orientation"))
     assert bool(jnp.all(jnp.isfinite(run.means)))
-    assert p1 < 0.4 * p0  # achieved 0.28 (0.45 against 1.59 mm)
-    assert o1 < 0.45 * o0  # achieved 0.31 (1.1 against 3.7 mrad)
+    assert p1 < 0.4 * p0  # achieved 0.28 (0.45 against 1.57 mm)
+    assert o1 < 0.45 * o0  # achieved 0.31 (1.1 against 3.6 mrad)
     robot, noise, res, sens = _log()
     _, _, _, w0, _ = _errors(robot, noise, res, sens, ())
     _, _, _, w1, _ = _errors(robot, noise, res, sens, ("gyroscope",))
-    assert w1 < 0.5 * w0  # achieved 0.12 (2.7 against 22.8 mrad/s)
+    assert w1 < 0.5 * w0  # achieved 0.12 (2.7 against 23.1 mrad/s)
 
 
 def test_step_equals_run_with_sensors():

@@ -229,10 +229,10 @@ def test_spatial_unit_quaternion_bounded_and_better_than_fk():
     out = _run("frame8", "EKF-P", 400)
     assert _quat_norm_error(out) < 1e-12  # achieved 2.2e-16
     (v, w, p, o), (v_fk, w_fk, p_fk, o_fk) = _errors(out)
-    assert v < 0.2 * v_fk  # achieved 0.10
-    assert w < 0.2 * w_fk  # achieved 0.10
-    assert o < 1.0 * o_fk  # achieved 0.49
-    assert 0.1 < _nees(out) < 3.0  # achieved 0.47
+    assert v < 0.2 * v_fk  # achieved 0.096 (0.10 with the point mass's P0 on the pose)
+    assert w < 0.2 * w_fk  # achieved 0.085 (0.10)
+    assert o < 1.0 * o_fk  # achieved 0.31 (0.49)
+    assert 0.1 < _nees(out) < 3.0  # achieved 0.46
 
 
 @pytest.mark.slow  # CI time (13 s): the update, step = run and vmap checks stay by default
@@ -241,10 +241,10 @@ def test_planar_bar_better_than_fk():
     NEES of order one."""
     out = _run("bar4", "EKF-UK", 400)
     (v, w, p, o), (v_fk, w_fk, p_fk, o_fk) = _errors(out)
-    assert v < 0.2 * v_fk  # achieved 0.07
-    assert w < 0.4 * w_fk  # achieved 0.28 (the first 0.2 s included)
-    assert o < 1.0 * o_fk  # achieved 0.81
-    assert 0.1 < _nees(out) < 3.0  # achieved 0.32
+    assert v < 0.2 * v_fk  # achieved 0.074
+    assert w < 0.4 * w_fk  # achieved 0.16 (the first 0.2 s included; 0.28 with the old P0)
+    assert o < 1.0 * o_fk  # achieved 0.33 (0.81 with the point mass's P0 on the pose)
+    assert 0.1 < _nees(out) < 3.0  # achieved 0.33
 
 
 def _quat(v):
@@ -424,10 +424,10 @@ def test_spatial_two_seconds_bounded_ekf_uk():
     assert bool(jnp.all(jnp.isfinite(out["run"].means)))
     assert _quat_norm_error(out) < 1e-12  # achieved 2.2e-16
     (v, w, p, o), (v_fk, w_fk, p_fk, o_fk) = _errors(out)
-    assert v < 0.2 * v_fk  # achieved 0.096 (benchmarks/rigid.py)
-    assert w < 0.2 * w_fk  # achieved 0.092
-    assert o < o_fk  # achieved 0.38
-    assert 0.1 < _nees(out) < 3.0
+    assert v < 0.2 * v_fk  # achieved 0.095
+    assert w < 0.2 * w_fk  # achieved 0.089
+    assert o < o_fk  # achieved 0.34
+    assert 0.1 < _nees(out) < 3.0  # achieved 0.59
 
 
 @pytest.mark.slow

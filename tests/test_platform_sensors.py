@@ -250,12 +250,12 @@ def test_pose_tracker_beats_coarse_encoders_and_gyro_the_angular_velocity():
     p0, o0, _, _, _ = _errors(robot, noise, res, sens, ())
     p1, o1, _, _, run = _errors(robot, noise, res, sens, ("position", "orientation"))
     assert bool(jnp.all(jnp.isfinite(run.means)))
-    assert p1 < 0.4 * p0  # achieved 0.28 (0.45 against 1.59 mm)
-    assert o1 < 0.45 * o0  # achieved 0.31 (1.1 against 3.7 mrad)
+    assert p1 < 0.4 * p0  # achieved 0.28 (0.45 against 1.57 mm)
+    assert o1 < 0.45 * o0  # achieved 0.31 (1.1 against 3.6 mrad)
     robot, noise, res, sens = _log()
     _, _, _, w0, _ = _errors(robot, noise, res, sens, ())
     _, _, _, w1, _ = _errors(robot, noise, res, sens, ("gyroscope",))
-    assert w1 < 0.5 * w0  # achieved 0.12 (2.7 against 22.8 mrad/s)
+    assert w1 < 0.5 * w0  # achieved 0.12 (2.7 against 23.1 mrad/s)
 
 
 def test_step_equals_run_with_sensors():
@@ -357,7 +357,8 @@ def test_models_read_what_the_simulator_reads():
 
 def test_gate_rejects_an_outlier_of_the_tracker():
     """``gate=5``: a tracker reading 5 cm off is not used (``used`` 0 there) while the
-    gyroscope's is; without the gate it moves the position by centimetres (planar bar)."""
+    gyroscope's is; without the gate it moves the position by a millimetre (planar bar, from
+    ``P0``: its position sd, that of forward kinematics, 0.07 mm against the tracker's 0.5)."""
     robot = load_robot(PLANAR)
     sensors = ("position", "orientation", "gyroscope")
     x = _state(robot, np.random.default_rng(2))
@@ -374,4 +375,4 @@ def test_gate_rejects_an_outlier_of_the_tracker():
         moved[gate] = float(jnp.abs(mean[nv] - x[nv]))
         if gate is not None:
             assert np.asarray(up.used).tolist() == [0.0, 1.0, 1.0, 1.0]
-    assert moved[5.0] < 1e-12 < 1e-2 < moved[None]  # achieved 0 and 0.05
+    assert moved[5.0] < 1e-12 < 5e-4 < moved[None]  # achieved 0 and 1.03e-3 m

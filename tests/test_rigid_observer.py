@@ -229,10 +229,10 @@ def test_spatial_unit_quaternion_bounded_and_better_than_fk():
     out = _run("frame8", "EKF-P", 400)
     assert _quat_norm_error(out) < 1e-12  # achieved 2.2e-16
     (v, w, p, o), (v_fk, w_fk, p_fk, o_fk) = _errors(out)
-    assert v < 0.2 * v_fk  # achieved 0.10
-    assert w < 0.2 * w_fk  # achieved 0.10
-    assert o < 1.0 * o_fk  # achieved 0.49
-    assert 0.1 < _nees(out) < 3.0  # achieved 0.47
+    assert v < 0.2 * v_fk  # achieved 0.096 (0.10 with the point mass's P0 on the pose)
+    assert w < 0.2 * w_fk  # achieved 0.085 (0.10)
+    assert o < 1.0 * o_fk  # achieved 0.31 (0.49)
+    assert 0.1 < _nees(out) < 3.0  # achieved 0.46
 
 
 @pytest.mark.slow  # CI time (13 s): the update, step = run and vmap checks stay by default
@@ -241,10 +241,10 @@ def test_planar_bar_better_than_fk():
     NEES of order one."""
     out = _run("bar4", "EKF-UK", 400)
     (v, w, p, o), (v_fk, w_fk, p_fk, o_fk) = _errors(out)
-    assert v < 0.2 * v_fk  # achieved 0.07
-    assert w < 0.4 * w_fk  # achieved 0.28 (the first 0.2 s included)
-    assert o < 1.0 * o_fk  # achieved 0.81
-    assert 0.1 < _nees(out) < 3.0  # achieved 0.32
+    assert v < 0.2 * v_fk  # achieved 0.074
+    assert w < 0.4 * w_fk  # achieved 0.16 (the first 0.2 s included; 0.28 with the old P0)
+    assert o < 1.0 * o_fk  # achieved 0.33 (0.81 with the point mass's P0 on the pose)
+    assert 0.1 < _nees(out) < 3.0  # achieved 0.33
 
 
 def _quat(v):
@@ -424,10 +424,10 @@ def test_spatial_two_seconds_bounded_ekf_uk():
     assert bool(jnp.all(jnp.isfinite(out["run"].means)))
     assert _quat_norm_error(out) < 1e-12  # achieved 2.2e-16
     (v, w, p, o), (v_fk, w_fk, p_fk, o_fk) = _errors(out)
-    assert v < 0.2 * v_fk  # achieved 0.096 (benchmarks/rigid.py)
-    assert w < 0.2 * w_fk  # achieved 0.092
-    assert o < o_fk  # achieved 0.38
-    assert 0.1 < _nees(out) < 3.0
+    assert v < 0.2 * v_fk  # achieved 0.095
+    assert w < 0.2 * w_fk  # achieved 0.089
+    assert o < o_fk  # achieved 0.34
+    assert 0.1 < _nees(out) < 3.0  # achieved 0.59
 
 
 @pytest.mark.slow
@@ -446,3 +446,26 @@ def test_spatial_float32_unit_quaternion():
     e32 = np.sqrt(np.mean((np.asarray(run.means[:, :t], float) - out["twists"]) ** 2))
     e64 = np.sqrt(np.mean((np.asarray(out["run"].means[:, :t]) - out["twists"]) ** 2))
     assert e32 < 1.2 * e64  # achieved
+
+
+@pytest.mark.parametrize("make", [_frame8, _bar4])
+def test_initial_pose_covariance_is_least_squares_forward_kinematics(make):
+    """P0's pose block is the covariance of least-squares forward kinematics from quantized
+    lengths, ``(J^T W J)^-1``, with ``J`` the lengths' Jacobian on the pose tangent taken here
+    by ``jax.jacfwd`` of the inverse kinematics through the retraction (NumPy inverse)."""
+    robot = make()
+    x0 = ro.rigid_state(robot, pf.rest_pose(robot))
+    nv, t = robot.num_velocities, robot.twist_size
+
+    def lengths(dpose):
+        delta = jnp.zeros((ro.tangent_size(robot),)).at[nv : nv + t].set(dpose)
+        pose = ro.retract(robot, x0, delta)[nv : nv + robot.pose_size]
+        return robot.l0 + robot.winch_radius * pf.pose_inverse_kinematics(robot, pose)
+
+    J = np.asarray(jax.jacfwd(lengths)(jnp.zeros((t,))))
+    sigma_l = np.asarray(robot.winch_radius) * 2 * np.pi / np.asarray(robot.counts_per_rev)
+    ref = np.linalg.inv(J.T @ np.diag(12.0 / sigma_l**2) @ J)
+    P0 = np.asarray(ro.rigid_initial_covariance(robot))
+    block = P0[nv : nv + t, nv : nv + t]
+    np.testing.assert_allclose(block, ref, rtol=1e-9, atol=1e-20)  # achieved 8e-16 relative
+    assert np.all(P0[:nv, nv : nv + t] == 0) and np.all(P0[nv + t :, nv : nv + t] == 0)

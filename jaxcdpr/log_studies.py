@@ -233,7 +233,7 @@ def log_tuning_study(
             progress=None if step_progress is None else step_progress(name),
             dtype=dtype,
         )
-        result = result._replace(params=cast_floating(result.params, p0.Q.dtype))
+        result = result._replace(params=cast_floating(result.params, p_init.Q.dtype))
         after = _log_metrics(robot, opts, result.params, data, split, loss)
         entry = {
             "before": before,

@@ -180,7 +180,7 @@ def test_sequential_updates_equal_one_joint_generic_update(paper_robot, short_ru
 
     rows = [0, 1, 2, 150, 151, 160]  # the tracker reads on rows 0, 150 and 160
     for k in range(rows[-1] + 1):
-        sensors = SensorReadings(*(np.asarray(v[k]) for v in readings))
+        sensors = jax.tree.map(lambda v, k=k: np.asarray(v[k]), readings)
         if k == 151:  # two load cells missing
             sensors = sensors._replace(tension=np.where([1, 0, 1, 0], np.nan, sensors.tension))
         prior = state
@@ -195,7 +195,7 @@ def test_sequential_updates_equal_one_joint_generic_update(paper_robot, short_ru
         else:
             np.testing.assert_array_equal(prior.torque, u)
 
-        y = jnp.concatenate([truth.theta_measured[k], *sensors])
+        y = jnp.concatenate([truth.theta_measured[k], *(s for s in sensors if s is not None)])
         ref = reference(prior.mean, prior.covariance, y, u)
         # Two different algorithms (sequential updates vs one joint one), so only as close as
         # the kernels' rounding: P+ = P - K S K^T cancels several digits on the well-measured
@@ -297,7 +297,7 @@ def test_estimator_and_smoother_take_the_sensors(paper_robot, short_run):
     live = cd.Estimator(robot, opts, params, x0)
     rows = [
         live.update(
-            truth.theta_measured[k], truth.tau[k], SensorReadings(*(v[k] for v in readings))
+            truth.theta_measured[k], truth.tau[k], jax.tree.map(lambda v, k=k: v[k], readings)
         ).mean
         for k in range(T)
     ]

@@ -64,7 +64,7 @@ def estimate_parts(text: str) -> str:
     return ",".join(p for p in ESTIMATE_PARTS if p in parts) or "none"
 
 
-FIGURE_SUFFIXES = (".png", ".pdf", ".svg")  # as jaxcdpr.plotting.FIGURE_SUFFIXES (no import)
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")  # as jaxcdpr.plot_inputs.FIGURE_SUFFIXES (no import)
 
 
 def figure_path(text: str) -> str:

@@ -372,7 +372,7 @@ def _print_warnings(args, report) -> None:
             f"jaxcdpr: warning: {what}, t = {event['t_start']:.3f} .. {event['t_end']:.3f} s",
             file=sys.stderr,
         )
-        if event.get("hint"):  # the likely cause and the remedy (estimation._REMEDY)
+        if event.get("hint"):  # the likely cause and the remedy (hints.REMEDY)
             print(f"jaxcdpr:   hint: {event['hint']}", file=sys.stderr)
 
 

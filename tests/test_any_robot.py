@@ -152,6 +152,7 @@ def test_tune_on_a_log_without_truth_lowers_the_held_out_nll(spatial_log, tmp_pa
     assert "q_diag: expected 10 values for this robot, got 22" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # CI time (~25 s; tune --log: tests/test_real_logs.py); run with --slow
 def test_tune_on_a_log_with_truth_lowers_the_held_out_rms(spatial_log, tmp_path):
     log_path, truth_path = spatial_log
     js = tmp_path / "J.json"
@@ -190,6 +191,7 @@ def _scaled_paper(k: float):
                       name="paper-x10")  # fmt: skip
 
 
+@pytest.mark.slow  # CI time (~15 s); run with --slow
 def test_a_robot_ten_times_larger_gets_its_own_defaults_and_the_same_margin():
     paper, big = paper_robot(), _scaled_paper(10.0)
     opts = options_for("EKF-P")

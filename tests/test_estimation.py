@@ -43,8 +43,12 @@ def paper_files(tmp_path_factory):
 
 @pytest.mark.parametrize(
     "robot_file",
-    ["paper", pytest.param("planar_3cable.toml", marks=pytest.mark.slow), "spatial_8cable.toml"],
-)  # planar with --slow (CI time; planar robots: tests/test_any_robot.py)
+    [
+        "paper",
+        pytest.param("planar_3cable.toml", marks=pytest.mark.slow),
+        pytest.param("spatial_8cable.toml", marks=pytest.mark.slow),
+    ],
+)  # planar and spatial with --slow (CI time; other robots: tests/test_any_robot.py)
 def test_round_trip_beats_forward_kinematics(tmp_path, robot_file, paper_files):
     if robot_file == "paper":
         _, log, truth, est = paper_files

@@ -66,7 +66,9 @@ def _sym_direction(rng, n):
     return jnp.asarray(d + d.T)  # spd_inverse is a function of symmetric matrices
 
 
-@pytest.mark.parametrize("n", [1, 2, 3, 4, 7, UNROLL_SOLVE, UNROLL_SOLVE + 1])
+@pytest.mark.parametrize(
+    "n", [1, 2, 3, 4, pytest.param(7, marks=pytest.mark.slow), UNROLL_SOLVE, UNROLL_SOLVE + 1]
+)  # 7 with --slow (CI time: each size compiles its own programs)
 def test_spd_inverse_and_solve_equal_plain_jnp(n):
     """One matrix and a vmapped batch (unrolled up to UNROLL_SOLVE rows, LAPACK beyond)."""
     rng = np.random.default_rng(n)

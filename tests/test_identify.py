@@ -63,11 +63,23 @@ def logs():
     )
 
 
+class _Identified(dict):
+    """``identify`` of each log, on first use (the default tests need the friction log's)."""
+
+    def __init__(self, robot, runs):
+        super().__init__()
+        self.robot, self.runs = robot, runs
+
+    def __missing__(self, name):
+        run = self.runs[name]
+        self[name] = cd.identify(self.robot, run.theta_measured, run.tau, DT, what=WHAT)
+        return self[name]
+
+
 @pytest.fixture(scope="module")
 def identified(logs):
     robot, _, runs = logs
-    return {name: cd.identify(robot, run.theta_measured, run.tau, DT, what=WHAT)
-            for name, run in runs.items()}  # fmt: skip
+    return _Identified(robot, runs)
 
 
 def test_recovers_friction_and_a_mass_error(logs, identified):
@@ -94,6 +106,7 @@ def test_recovers_friction_and_a_mass_error(logs, identified):
     assert res.robot.friction_coulomb.shape == (4,) and res.loss == "nll"
 
 
+@pytest.mark.slow  # CI time (~15 s: a second identification); run with --slow
 def test_a_log_without_friction_identifies_friction_near_zero(logs, identified):
     robot, _, _ = logs
     p = identified["clean"].parameters
@@ -106,6 +119,7 @@ def test_a_log_without_friction_identifies_friction_near_zero(logs, identified):
     assert abs(p["mass"].after - float(robot.mass)) < 0.005
 
 
+@pytest.mark.slow  # CI time (~15 s: a third identification); run with --slow
 def test_refuses_to_move_what_the_log_does_not_inform(logs, identified):
     robot, _, _ = logs
     res = identified["rest"]

@@ -164,6 +164,7 @@ def test_sweep_study_nominal_is_table2(reproduced):
         assert out["EKF-P"]["median"][k] <= out["EKF-P"]["max"][k]
 
 
+@pytest.mark.slow  # CI time (~35 s; tuning: tests/test_tuning.py); run with --slow
 def test_tuning_study_reports_the_spec_keys():
     """A two-step tuning on a short motion: the SPEC's keys and the tuned ObserverParams."""
     from jaxcdpr.options import ObserverParams

@@ -116,6 +116,7 @@ def test_formulations_agree_with_the_projection_model_and_fk_inverts_ik(sample):
     np.testing.assert_allclose(fk.position, p, rtol=0, atol=1e-7 * size)
 
 
+@pytest.mark.slow  # CI time (~20 s: a filter compiled per drawn robot); run with --slow
 @SETTINGS
 @given(robots(), st.sampled_from(["penalty", "udwadia_kalaba"]))
 def test_default_observer_on_a_random_robot(sample, formulation):

@@ -315,6 +315,7 @@ def test_estimator_and_smoother_take_the_sensors(paper_robot, short_run):
 # -- promises -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # CI time (~17 s); gradients vs central differences: tests/test_filtering.py
 def test_grad_wrt_tension_noise_is_finite_and_matches_central_differences(paper_robot, short_run):
     robot = paper_robot
     truth, readings = short_run

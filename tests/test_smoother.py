@@ -175,7 +175,7 @@ def test_paper_run_smoothed_error_inside_its_band(paper_run):
     assert np.all(ratio < 0.75)
 
 
-@pytest.mark.parametrize("lag", [None, 0.012])
+@pytest.mark.parametrize("lag", [None, pytest.param(0.012, marks=pytest.mark.slow)])
 def test_smooth_log_in_blocks_equals_one_shot(paper_run, lag):
     robot, _, result, dt = paper_run
     T = 300

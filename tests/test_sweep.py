@@ -226,6 +226,7 @@ SCRIPT = textwrap.dedent(
 ).replace("STEPS", str(STEPS))
 
 
+@pytest.mark.slow  # CI time (~25 s: a subprocess with two host devices); run with --slow
 def test_two_host_devices_equal_one_device():
     def run(count):
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={count}")

@@ -146,6 +146,7 @@ def test_tune_matches_the_old_code(setup):
     assert history["chi"][-1] == nat["chi"]
 
 
+@pytest.mark.slow  # CI time (~25 s; float32 sweeps by default: tests/test_sweep.py)
 def test_float32_tuning_runs_in_float32_and_agrees_with_float64(setup):
     """``tune(..., dtype="float32")``: the tuned parameters are float32 (JAX's x64 still on),
     and the losses and tuned values agree with float64's to float32 rounding carried through

@@ -114,6 +114,7 @@ def test_estimate_cli_writes_payload_columns(tmp_path):
     assert data["sd_payload"][-1] < 0.1 * data["sd_payload"][0]  # the payload is learnt
 
 
+@pytest.mark.slow  # CI time (~11 s)
 def test_tuning_reaches_the_random_walk_intensity(paper_run):
     from jaxcdpr.tuning import motion_data, natural_params, to_unconstrained, tune
 

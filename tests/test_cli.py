@@ -197,6 +197,7 @@ def test_cache_folder_and_its_switches(monkeypatch, tmp_path):
     assert cli.cache_dir() is None
 
 
+@pytest.mark.slow  # CI time (~10 s)
 def test_estimate_fills_the_cache_quietly(tmp_path):
     log = write_log(tmp_path / "log.csv")
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAXCDPR_", "JAX_COMP"))}

@@ -164,6 +164,7 @@ def test_chunked_processing_equals_one_shot(paper_files, tmp_path):
                                    atol=1e-12)  # fmt: skip
 
 
+@pytest.mark.slow  # CI time (~10 s; chunks: test_chunked_processing_equals_one_shot)
 def test_uneven_chunks_equal_one_shot(paper_files, tmp_path):
     # No padding: chunks of any lengths, in any order, are one run of the filter. The log
     # (2001 rows) split 700, 300, 1001 (three compiled lengths) against one chunk.

@@ -67,7 +67,15 @@ def _sym_direction(rng, n):
 
 
 @pytest.mark.parametrize(
-    "n", [1, 2, 3, 4, pytest.param(7, marks=pytest.mark.slow), UNROLL_SOLVE, UNROLL_SOLVE + 1]
+    "n",
+    [
+        1,
+        2,
+        3,
+        4,
+        *(pytest.param(k, marks=pytest.mark.slow) for k in (7, UNROLL_SOLVE)),
+        UNROLL_SOLVE + 1,
+    ],
 )  # 7 with --slow (CI time: each size compiles its own programs)
 def test_spd_inverse_and_solve_equal_plain_jnp(n):
     """One matrix and a vmapped batch (unrolled up to UNROLL_SOLVE rows, LAPACK beyond)."""
@@ -171,7 +179,9 @@ def _jacfwd(accel, robot, params, q, qd, tau):
     return jax.jacfwd(lambda x: accel(robot, params, x[k:], x[:k], tau))(jnp.concatenate([qd, q]))
 
 
-@pytest.mark.parametrize("robot_name", ["paper", "planar_3cable", "spatial_8cable"])
+@pytest.mark.parametrize(
+    "robot_name", ["paper", "planar_3cable", pytest.param("spatial_8cable", marks=pytest.mark.slow)]
+)  # spatial with --slow (CI time)
 @pytest.mark.parametrize(
     "form, params, reference",
     [
@@ -228,11 +238,13 @@ def _augment_values(robot, augment, seed):
     return jnp.asarray(0.3 * rng.standard_normal(augmentation_size(robot, augment)))
 
 
+#: Exactly linearised with --slow only (CI time: a program each; the others stay by default).
+SLOW_AUGMENTS = ("force", "torque-bias", "friction")
 # Every observer with every augmentation, exactly linearised; the approximate linearisation
 # (the same Jacobian with its q columns dropped) with none and with one augmentation.
 JACOBIAN_CASES = (
     [
-        (o, a, "exact")
+        pytest.param(o, a, "exact", marks=[pytest.mark.slow] * (a in SLOW_AUGMENTS))
         for o in OBSERVERS
         for a in ("none", "payload", "force", "torque-bias", "friction", "cable-length")
     ]

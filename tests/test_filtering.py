@@ -28,7 +28,10 @@ def data(paper_run):
     return robot, result.theta_measured[:SHORT], result.tau[:SHORT], result, dt
 
 
-@pytest.fixture(scope="module", params=["penalty", "udwadia_kalaba"])
+@pytest.fixture(
+    scope="module",
+    params=["penalty", pytest.param("udwadia_kalaba", marks=pytest.mark.slow)],  # CI time
+)
 def setup(request, data):
     robot, thetas, taus, _, dt = data
     opts = cd.ObserverOptions(formulation=request.param)

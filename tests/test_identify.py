@@ -137,7 +137,7 @@ def test_refuses_to_move_what_the_log_does_not_inform(logs, identified):
     assert payload["parameters"]["mass"]["informed"] is True
 
 
-@pytest.mark.parametrize("loss", ["nll", "rms"])
+@pytest.mark.parametrize("loss", [pytest.param("nll", marks=pytest.mark.slow), "rms"])  # CI time
 def test_loss_gradient_matches_central_differences(logs, loss):
     robot, true, runs = logs
     run = jax.tree.map(lambda x: x[:120], runs["friction"])

@@ -35,7 +35,7 @@ def test_notebook_is_stored_clean(path):
 #: Run by default; the others (the paper's study and tuning, which tests/test_paper.py and
 #: tests/test_tuning.py exercise through the same calls, and "your robot", ~50 s, whose
 #: calls tests/test_any_robot.py makes) with ``--slow``, for CI time.
-DEFAULT_RUNS = ("02_sensitivity_sweep",)
+DEFAULT_RUNS = ()  # every notebook with --slow (CI time); docs/*.md code blocks run by default
 
 
 @pytest.mark.parametrize(

@@ -258,6 +258,7 @@ def test_pose_tracker_beats_coarse_encoders_and_gyro_the_angular_velocity():
     assert w1 < 0.5 * w0  # achieved 0.12 (2.7 against 23.1 mrad/s)
 
 
+@pytest.mark.slow  # CI time (~12 s; step = run: tests/test_rigid_observer.py)
 def test_step_equals_run_with_sensors():
     """With the pose tracker and the gyroscope (planar bar, 10 samples of a simulated log, the
     tracker on the first row): stepping :func:`jaxcdpr.filter_step` equals the scan."""

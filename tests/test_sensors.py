@@ -266,6 +266,7 @@ def test_tracker_with_cable_length_states_removes_a_calibration_error(paper_robo
 # -- multi-rate and missing ---------------------------------------------------------------
 
 
+@pytest.mark.slow  # CI time (~13 s)
 def test_an_empty_sensor_column_equals_not_having_it(paper_robot, short_run):
     robot = paper_robot
     truth, readings = short_run

@@ -205,6 +205,7 @@ def assert_frozen(result, params, keys):
             np.testing.assert_array_equal(value, first)
 
 
+@pytest.mark.slow  # CI time (~12 s)
 def test_trainable_mask_freezes_the_other_parameters(setup):
     robot, data, models, dt = setup
     opts = OPTS["EKF-P"]

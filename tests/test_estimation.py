@@ -108,6 +108,7 @@ def test_a_slackening_motion_raises_the_warning(tmp_path, capsys):
     assert all(e["value"] < 1.0 for e in events)
 
 
+@pytest.mark.slow  # CI time (~11 s)
 def test_refuses_a_slack_simulation_unless_allowed(tmp_path, capsys):
     status = main(
         [

@@ -107,7 +107,9 @@ def test_spd_inverse_not_positive_definite_is_nan():
         assert np.all(np.isnan(logdet)) and np.any(np.isnan(inv))
 
 
-@pytest.mark.parametrize("n", [4, UNROLL_SOLVE + 1])
+@pytest.mark.parametrize(
+    "n", [pytest.param(4, marks=pytest.mark.slow), UNROLL_SOLVE + 1]
+)  # CI time
 def test_spd_inverse_and_solve_jvp_equal_jacfwd_of_plain(n):
     rng = np.random.default_rng(10 + n)
     a = _spd(rng, (), n) + n * jnp.eye(n)

@@ -279,6 +279,7 @@ def test_gradient_wrt_friction_matches_central_differences(friction_logs):
     np.testing.assert_allclose(grad, central, rtol=1e-5)  # achieved ~1e-8
 
 
+@pytest.mark.slow  # CI time (~10 s)
 def test_cli_simulates_friction_and_estimates_torque_bias(tmp_path):
     robot_file, log, est, js = (tmp_path / n for n in ("r.toml", "log.csv", "est.csv", "e.json"))
     robot_file.write_text(PAPER_TOML)

@@ -352,6 +352,7 @@ def test_an_all_empty_sensor_column_equals_no_column(estimated):
     assert "not fused (every cell empty): accelerometer (acc_x .. acc_z)" in err, err
 
 
+@pytest.mark.slow  # CI time (~17 s; chunked sensors: tests/test_sensors.py)
 def test_estimate_chunked_and_smoothed_with_every_sensor(sim, tmp_path):
     """The log's sensors pass chunk by chunk: filtering 400 rows in two chunks and smoothing
     them in two blocks equal the filter and the smoother over the whole run at once

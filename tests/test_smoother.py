@@ -211,6 +211,7 @@ def test_smooth_log_in_blocks_equals_one_shot(paper_run, lag):
     np.testing.assert_allclose(got[:, -1], ref.filtered.nis, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow  # CI time (~8 s)
 def test_smoother_vmaps_over_params(paper_run):
     robot, opts, params, state, thetas, taus = _paper_setup(paper_run, T=25)
     batch = jax.tree.map(lambda a: jnp.stack([a, a]), params)

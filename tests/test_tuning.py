@@ -181,6 +181,7 @@ def test_rms_tuning_keeps_r_at_the_quantization_variance(setup):
     assert not np.allclose(np.diagonal(nll.params.R), np.diagonal(start.R))
 
 
+@pytest.mark.slow  # CI time (~15 s; a tuning run: test_no_nan_gradient_along_a_tuning_run)
 def test_short_tuning_run_lowers_the_validation_loss(setup, paper_robot):
     robot, train, models, dt = setup
     opts = OPTS["EKF-P"]

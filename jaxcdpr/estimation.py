@@ -138,6 +138,17 @@ def log_readings(opts: ObserverOptions, log: Log) -> SensorReadings | None:
     )
 
 
+def chunk_inputs(opts: ObserverOptions, log: Log) -> tuple:
+    """A chunk's filter inputs after the state: ``(thetas, taus, sensor readings, intervals)``
+    as :func:`filter_chunk` (and the smoothers' forward pass) take them."""
+    return (
+        jnp.asarray(log.thetas),
+        jnp.asarray(log.taus),
+        log_readings(opts, log),
+        jnp.asarray(log.intervals()),
+    )
+
+
 def sensor_counts(opts: ObserverOptions, log: Log) -> tuple[np.ndarray, set]:
     """Per row, the finite components of ``opts.sensors`` (the NIS's extra degrees of
     freedom); and the sensors with at least one sample in the chunk."""
@@ -365,10 +376,7 @@ def estimate_log(
             opts,
             params,
             state,
-            jnp.asarray(log.thetas),
-            jnp.asarray(log.taus),
-            log_readings(opts, log),
-            jnp.asarray(log.intervals()),
+            *chunk_inputs(opts, log),
         )
         extra_dof, sampled = sensor_counts(opts, log)
         fused |= sampled

@@ -19,6 +19,7 @@ import numpy as np
 from jaxcdpr.estimation import (
     EstimationReport,
     check_finite,
+    chunk_inputs,
     filter_chunk,
     locate_start,
     log_readings,
@@ -285,10 +286,7 @@ def smooth_log(
                 opts,
                 params,
                 state,
-                jnp.asarray(log.thetas),
-                jnp.asarray(log.taus),
-                log_readings(opts, log),
-                jnp.asarray(log.intervals()),
+                *chunk_inputs(opts, log),
             )
             nis, lin = np.asarray(nis), jax.tree.map(np.asarray, lin)
             check_finite(opts, log, lin.filtered_mean, np.diagonal(lin.filtered_cov, 0, 1, 2))
@@ -321,10 +319,7 @@ def smooth_log(
                     opts,
                     params,
                     state,
-                    jnp.asarray(log.thetas),
-                    jnp.asarray(log.taus),
-                    log_readings(opts, log),
-                    jnp.asarray(log.intervals()),
+                    *chunk_inputs(opts, log),
                 )
                 means, variances, nis = (np.asarray(a) for a in (run.means, run.variances, run.nis))
                 check_finite(opts, log, means, variances)

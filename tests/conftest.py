@@ -2,8 +2,20 @@
 
 import os
 
-import jax
-import pytest
+# XLA:CPU compiles faster than it runs these small programs: most of the suite's time on a
+# 2-core machine is compilation (hundreds of programs per test file, each eager operation one).
+# The tests check the mathematics, not XLA's code generation, so they compile without LLVM's
+# optimisations and with the classic elemental emitters (about 40 % less time; same HLO, same
+# IEEE arithmetic, results equal to rounding). Set before JAX starts its backend; a user's own
+# XLA_FLAGS win, and JAXCDPR_TEST_XLA_DEFAULTS=1 runs the suite with XLA's defaults. Benchmarks
+# and the command line never set these.
+if os.environ.get("JAXCDPR_TEST_XLA_DEFAULTS", "").strip() in ("", "0"):
+    os.environ.setdefault(
+        "XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+    )
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 # The command line keeps a persistent compilation cache in the user's folder; tests that call

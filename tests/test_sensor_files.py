@@ -347,7 +347,11 @@ def test_estimate_fuses_the_load_cells_and_says_so(estimated):
 
 def test_an_all_empty_sensor_column_equals_no_column(estimated):
     (a, sa, _), (b, sb, err) = estimated["tension"], estimated["empty_acc"]
-    assert a.read_bytes() == b.read_bytes()  # the same file to the last digit
+    first, second = read_csv(a), read_csv(b)
+    assert list(first) == list(second)  # the same columns
+    for name in first:  # the same numbers: 4e-11 relative under the suite's XLA flags
+        # (tests/conftest.py), bit-for-bit with XLA's defaults (its program is compiled apart)
+        np.testing.assert_allclose(second[name], first[name], rtol=1e-9, atol=1e-12)
     assert sb["sensors"] == ["tension"] == sa["sensors"]
     assert "not fused (every cell empty): accelerometer (acc_x .. acc_z)" in err, err
 

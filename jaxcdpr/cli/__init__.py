@@ -101,10 +101,11 @@ def build_parser() -> argparse.ArgumentParser:
 def _configure_jax(no_cache: bool) -> None:
     """float64, one XLA host device per core, and the persistent compilation cache."""
     # One XLA host device per core, so sharded sweeps use every core (must precede JAX's
-    # backend initialisation; a user's own XLA_FLAGS win).
-    os.environ.setdefault(
-        "XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
-    )
+    # backend initialisation; added to a user's own XLA_FLAGS unless they set a count).
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        count = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+        os.environ["XLA_FLAGS"] = f"{flags} {count}".strip()
     import jax
 
     jax.config.update("jax_enable_x64", True)

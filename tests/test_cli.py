@@ -197,6 +197,14 @@ def test_cache_folder_and_its_switches(monkeypatch, tmp_path):
     assert cli.cache_dir() is None
 
 
+def test_host_devices_join_a_users_own_xla_flags():
+    flags = "--xla_cpu_max_isa=SSE4_2"
+    assert cli.host_device_flags(flags, 2) == f"{flags} --xla_force_host_platform_device_count=2"
+    assert cli.host_device_flags("", None) == "--xla_force_host_platform_device_count=1"
+    mine = "--xla_force_host_platform_device_count=8"
+    assert cli.host_device_flags(mine, 2) == mine  # the user's count wins
+
+
 @pytest.mark.slow  # CI time (~10 s)
 def test_estimate_fills_the_cache_quietly(tmp_path):
     log = write_log(tmp_path / "log.csv")

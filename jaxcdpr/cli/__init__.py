@@ -98,14 +98,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def host_device_flags(flags: str, cores: int | None) -> str:
+    """``XLA_FLAGS`` with one XLA host device per core added, unless ``flags`` (a user's own)
+    already set a device count: ``"--a=1"`` -> ``"--a=1 --xla_force_host_platform_device_count=2"``
+    on 2 cores."""
+    if "xla_force_host_platform_device_count" in flags:
+        return flags
+    return f"{flags} --xla_force_host_platform_device_count={cores or 1}".strip()
+
+
 def _configure_jax(no_cache: bool) -> None:
     """float64, one XLA host device per core, and the persistent compilation cache."""
     # One XLA host device per core, so sharded sweeps use every core (must precede JAX's
-    # backend initialisation; added to a user's own XLA_FLAGS unless they set a count).
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        count = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
-        os.environ["XLA_FLAGS"] = f"{flags} {count}".strip()
+    # backend initialisation).
+    os.environ["XLA_FLAGS"] = host_device_flags(os.environ.get("XLA_FLAGS", ""), os.cpu_count())
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -20,8 +20,8 @@ differences low-passed at 15 Hz). RMS over the whole log.
 Targets: velocity and angular-velocity RMS at least 5x better than forward kinematics,
 orientation RMS no worse, tension relative RMS (``rms(T - T_true) / rms(T_true)``) under 2 %;
 with the pose tracker under 5 mm exit-point errors and ``--estimate cable-length``, position
-RMS under 0.3 mm (no cable-length augmentation on a rigid platform yet: the runs under those
-errors are reported without it); one jitted ``filter_step`` of EKF-P on the 8-cable frame within
+RMS under 0.3 mm (the runs under those errors also without the augmentation and without the
+tracker, for comparison); one jitted ``filter_step`` of EKF-P on the 8-cable frame within
 3x the point-mass ``spatial_8cable`` one (interleaved, round robin, minimum over rounds of the
 median per call).
 """
@@ -102,10 +102,10 @@ def errors(robot, res, pose, twist):
             "position_rms": rms(e[:, :d]), "orientation_rms": rms(e[:, d:])}  # fmt: skip
 
 
-def observe(model, noise, res, sens, observer, sensors):
+def observe(model, noise, res, sens, observer, sensors, augment="none"):
     """One observer on the log (``model``: the observer's robot): its errors, the tension
     relative RMS, the largest quaternion norm error, the seconds it took (compile included)."""
-    opts = options_for(observer, sensors=sensors)
+    opts = options_for(observer, sensors=sensors, augment=augment)
     params = cd.default_params(model, opts, DT, sensor_noise=noise)
     start = pf.pose_forward_kinematics(model, res.theta_measured[0], pf.rest_pose(model)).pose
     state = cd.filter_init(model, opts, params, ro.rigid_state(model, start))
@@ -143,8 +143,13 @@ def accuracy(name, duration, hold):
         print(name, label, json.dumps(out), flush=True)
     # 5 mm exit-point errors on the observer's model (the log unchanged)
     model = perturbed(robot, EXIT_POINT_ERROR, SEED)
-    for label, sensors in (("exit_error_encoders", ()), ("exit_error_pose", pose_tracker)):
-        out = observe(model, noise, res, sens, "EKF-P", sensors)
+    for label, sensors, augment in (
+        ("exit_error_encoders", (), "none"),
+        ("exit_error_pose", pose_tracker, "none"),
+        ("exit_error_pose_cable_length", pose_tracker, "cable-length"),
+        ("exit_error_encoders_cable_length", (), "cable-length"),
+    ):
+        out = observe(model, noise, res, sens, "EKF-P", sensors, augment)
         row[label] = out
         print(name, label, json.dumps(out), flush=True)
     return row
@@ -195,9 +200,9 @@ def targets(result):
             "orientation_ratio<=1": [best["orientation_ratio"], best["orientation_ratio"] <= 1],
             "tension_relative_rms<0.02": [best["tension_relative_rms"],
                                           best["tension_relative_rms"] < 0.02],
-            "pose_tracker_exit_error_position_rms<3e-4 (no cable-length augmentation)": [
-                row["exit_error_pose"]["position_rms"],
-                row["exit_error_pose"]["position_rms"] < 3e-4],
+            "pose_tracker_exit_error_cable_length_position_rms<3e-4": [
+                row["exit_error_pose_cable_length"]["position_rms"],
+                row["exit_error_pose_cable_length"]["position_rms"] < 3e-4],
         }  # fmt: skip
     cost = result["step_cost"]["ratio"]
     out["step_cost_ratio<=3"] = [cost, cost <= 3]

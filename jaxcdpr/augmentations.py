@@ -134,7 +134,8 @@ def _with_friction(robot: Robot, tau: Array, e: Array):
 
 
 #: A payload mass offset (kg, one entry): the end-effector mass becomes ``m + a_0`` (inertia
-#: and weight).
+#: and weight; on a rigid platform a point payload at its centre of mass: the rotational
+#: inertia is unchanged).
 PAYLOAD = Augmentation(
     "payload",
     size=lambda robot: 1,
@@ -146,21 +147,51 @@ PAYLOAD = Augmentation(
     ),
     apply=lambda robot, tau, e: (dataclasses.replace(robot, mass=robot.mass + e[..., 0]), tau),
 )
+
+
+def _moment_axes(robot: Robot) -> str:
+    # the moment's components on a rigid platform: 3 spatial, the plane's normal planar
+    if not robot.rigid:
+        return ""
+    return "xyz" if robot.d == 3 else "z"
+
+
+def _lever_arm(robot: Robot) -> Array:
+    # RMS distance of the attachments from the centre of mass, m (the platform's size)
+    return jnp.sqrt(jnp.mean(jnp.sum(robot.attachments**2, axis=-1)))
+
+
+def _force_variances(robot: Robot, dt):
+    dtype = robot.mass.dtype
+    q, p0 = jnp.full((robot.d,), Q_FORCE, dtype), jnp.full((robot.d,), P0_FORCE, dtype)
+    if robot.rigid:  # a moment: the force's variances at the platform's lever arm
+        arm2 = jnp.ones((len(_moment_axes(robot)),), dtype) * _lever_arm(robot) ** 2
+        q, p0 = jnp.concatenate([q, Q_FORCE * arm2]), jnp.concatenate([p0, P0_FORCE * arm2])
+    return q, p0
+
+
+def _with_force(robot: Robot, tau: Array, e: Array):
+    d = robot.d
+    robot = dataclasses.replace(robot, external_force=robot.external_force + e[..., :d])
+    if robot.rigid:
+        moment = e[..., d:] if robot.external_moment is None else robot.external_moment + e[..., d:]
+        robot = dataclasses.replace(robot, external_moment=moment)
+    return robot, tau
+
+
 #: A constant external force on the end-effector (N, ``d`` entries), added to
-#: ``robot.external_force``.
+#: ``robot.external_force``; on a rigid platform also a moment about its centre of mass (N m,
+#: world frame, 3 entries spatial, 1 planar: ``robot.external_moment``), with the force's
+#: variances times the platform's squared lever arm (RMS attachment distance).
 FORCE = Augmentation(
     "force",
-    size=lambda robot: robot.d,
-    names=lambda robot: [f"force_{a}" for a in "xyz"[: robot.d]],
-    units=lambda robot: ["N"] * robot.d,
-    variances=lambda robot, dt: (
-        jnp.full((robot.d,), Q_FORCE, robot.mass.dtype),
-        jnp.full((robot.d,), P0_FORCE, robot.mass.dtype),
+    size=lambda robot: robot.twist_size,
+    names=lambda robot: (
+        [f"force_{a}" for a in "xyz"[: robot.d]] + [f"moment_{a}" for a in _moment_axes(robot)]
     ),
-    apply=lambda robot, tau, e: (
-        dataclasses.replace(robot, external_force=robot.external_force + e),
-        tau,
-    ),
+    units=lambda robot: ["N"] * robot.d + ["N m"] * len(_moment_axes(robot)),
+    variances=_force_variances,
+    apply=_with_force,
 )
 #: A torque offset on each winch (N m, ``n`` entries: friction, motor-constant error), added
 #: to the torques; a random walk over :data:`TORQUE_BIAS_TIME`.
@@ -237,7 +268,8 @@ def part_size(robot: Robot, part: str) -> int:
 
 
 def augmentation_size(robot: Robot, augment: str) -> int:
-    """Extra state entries: 1 for ``"payload"`` (kg), ``d`` for ``"force"`` (N), ``n`` for
+    """Extra state entries: 1 for ``"payload"`` (kg), ``d`` for ``"force"`` (N; a rigid
+    platform's ``twist_size``: force and moment), ``n`` for
     ``"torque-bias"`` (N m), ``2 n`` for ``"friction"``, ``n`` for ``"cable-length"`` (m),
     summed over the parts; 0 for ``"none"``."""
     return sum(part_size(robot, p) for p in augmentation_parts(augment))
@@ -271,7 +303,8 @@ def augmented_model(robot: Robot, augment: str, a: Array, tau: Array) -> tuple[R
     the state's order (:attr:`Augmentation.apply`; the formulations are reused unchanged).
 
     ``"payload"``: the end-effector mass becomes ``m + a_0`` (inertia and weight);
-    ``"force"``: ``a`` (N) is added to ``robot.external_force``; ``"torque-bias"``: ``a`` (N m)
+    ``"force"``: ``a`` (N) is added to ``robot.external_force`` (a rigid platform: then to
+    ``robot.external_moment``, N m); ``"torque-bias"``: ``a`` (N m)
     is added to the torques; ``"friction"``: ``a = [dc; db]`` is added to the winches'
     ``friction_coulomb`` (N m) and ``friction_viscous`` (N m s/rad); ``"cable-length"``: ``a``
     (m) is added to ``robot.l0``; ``"none"``: unchanged.

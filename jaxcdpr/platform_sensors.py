@@ -42,6 +42,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcdpr import rotations as rot
+from jaxcdpr.augmentations import augmented_model
 from jaxcdpr.formulations import cable_tensions
 from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.options import ObserverOptions, ObserverParams, sensor_sizes
@@ -52,6 +53,7 @@ __all__ = [
     "stack_platform_readings",
     "platform_noise",
     "inverse_right_jacobian",
+    "tangent_of",
     "retraction_jacobian",
     "orientation_residual",
     "platform_measurement",
@@ -127,8 +129,9 @@ def inverse_right_jacobian(v: Array) -> Array:
 def retraction_jacobian(robot: Robot, x: Array) -> Array:
     """``d (x (+) delta) / d delta`` at ``delta = 0``, ``(nx, nt)``: the identity but on the
     quaternion, whose column for ``dphi_i`` is ``0.5 [0, e_i] (x) q``
-    (:func:`jaxcdpr.rotations.quat_rate`). Planar: the identity."""
-    nt = 2 * robot.num_velocities
+    (:func:`jaxcdpr.rotations.quat_rate`). Planar: the identity. The augmented entries after
+    ``theta``, if any, are Euclidean."""
+    nt = tangent_of(robot, x)
     if robot.d == 2:
         return jnp.eye(nt, dtype=x.dtype)
     nv = robot.num_velocities
@@ -156,10 +159,18 @@ def orientation_residual(robot: Robot, reading: Array, pose: Array) -> Array:
     return jnp.where(seen, e, jnp.nan)
 
 
+def tangent_of(robot: Robot, x: Array) -> int:
+    """The tangent size of a mean ``x`` (static): one less than its size on a spatial platform
+    (the quaternion's 4 against ``dphi``'s 3), its size on a planar one."""
+    return x.shape[-1] - (1 if robot.d == 3 else 0)
+
+
 def _dynamic(robot, opts, params, x, u, names) -> Array:
-    """The model-derived readings (load cells, body-frame specific force) at ``x`` under ``u``."""
-    nv = robot.num_velocities
-    qd, q = x[:nv], x[nv:]
+    """The model-derived readings (load cells, body-frame specific force) at ``x`` under ``u``
+    (on the model robot with ``x``'s augmented entries applied)."""
+    nv, nq = robot.num_velocities, robot.num_coordinates
+    qd, q = x[:nv], x[nv : nv + nq]
+    robot, u = augmented_model(robot, opts.augment, x[nv + nq :], u)
     qdd = opts.model.accel(robot, params.formulation, q, qd, u)
     parts = []
     if "tension" in names:
@@ -206,7 +217,7 @@ def platform_residuals(
       vector (3; planar 1); ``e`` NaN where a reading is missing.
     """
     nv, d, t = robot.num_velocities, robot.d, robot.twist_size
-    nt, nr = 2 * nv, t - d
+    nt, nr = tangent_of(robot, x), t - d
     pose = x[nv : nv + robot.pose_size]
     sizes = reading_sizes(robot)
     start, rows = 0, {}

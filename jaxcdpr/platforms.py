@@ -52,6 +52,7 @@ __all__ = [
     "platform_mass_matrix",
     "platform_mass_inverse",
     "platform_bias",
+    "applied_wrench",
     "rigid_minimal_accel",
     "rigid_winch_speeds",
     "rigid_winch_accel",
@@ -305,10 +306,16 @@ def platform_bias(robot: Robot, pose: Array, twist: Array) -> Array:
     return jnp.concatenate([jnp.zeros_like(w), gyro])
 
 
-def _applied_wrench(robot: Robot, twist: Array) -> Array:
-    """``[m g + f_ext; 0]``, ``(twist_size,)``."""
+def applied_wrench(robot: Robot) -> Array:
+    """The wrench on a platform besides the cables', ``[m g + f_ext; m_ext]``
+    (``(twist_size,)``, N and N m, world frame, about the centre of mass): weight, external force
+    and ``robot.external_moment`` (zero where ``None``)."""
     force = robot.mass * robot.gravity + robot.external_force
-    return jnp.concatenate([force, jnp.zeros(robot.twist_size - robot.d, force.dtype)])
+    nr = robot.twist_size - robot.d
+    moment = jnp.zeros((nr,), force.dtype)
+    if robot.external_moment is not None:
+        moment = moment + robot.external_moment
+    return jnp.concatenate([force, moment])
 
 
 def rigid_winch_speeds(robot: Robot, pose: Array, twist: Array) -> Array:
@@ -344,7 +351,7 @@ def rigid_minimal_accel(robot: Robot, pose: Array, twist: Array, tau: Array) -> 
     reflected = (a * (jm / r**2)) @ a.T
     lhs = platform_mass_matrix(robot, pose) + reflected
     winch = (winch_friction(robot, thetad) - tau) / r + jm * bias_l / r**2
-    rhs = _applied_wrench(robot, twist) - platform_bias(robot, pose, twist) + a @ winch
+    rhs = applied_wrench(robot) - platform_bias(robot, pose, twist) + a @ winch
     return jnp.linalg.solve(lhs, rhs)
 
 

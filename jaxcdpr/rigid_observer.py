@@ -47,8 +47,14 @@ angular rates (:func:`rigid_process_noise`) lets the updates do so.
 sizes above: ``mean (nx,)`` with ``nx = num_velocities + num_coordinates``, ``covariance
 (nt, nt)`` and ``variance (nt,)`` with ``nt = 2 num_velocities`` (equal on a planar platform).
 :func:`jaxcdpr.filter_init`, :func:`jaxcdpr.filter_step`, :func:`jaxcdpr.filter_run` and
-:func:`jaxcdpr.default_params` hand a rigid robot here. Not yet on a rigid platform: the
-augmentations, the smoothers and :class:`jaxcdpr.Estimator`.
+:func:`jaxcdpr.default_params` hand a rigid robot here. Not yet on a rigid platform:
+:class:`jaxcdpr.Estimator`.
+
+**Augmentations** (``ObserverOptions.augment``, :mod:`jaxcdpr.augmentations`: payload, force
+and moment, torque-bias, friction, cable-length) append their entries ``a`` to both the mean
+and the tangent (Euclidean: ``(+)`` adds them), after ``theta``; the prediction runs the
+formulation on the model robot with ``a`` applied and keeps ``a`` (a random walk through
+``Q``), and ``F``'s columns for ``a`` come with the same ``jax.jacfwd``.
 
 **The platform's sensors** (``ObserverOptions.sensors``: pose tracker ``"position"`` and
 ``"orientation"``, ``"gyroscope"``, body-frame ``"acceleration"``, ``"tension"``; the models and
@@ -68,6 +74,13 @@ from jax import Array
 from jaxcdpr import platform_sensors as ps
 from jaxcdpr import platforms as pf
 from jaxcdpr import rotations as rot
+from jaxcdpr.augmentations import (
+    augmentation_parts,
+    augmentation_size,
+    augmentation_variances,
+    augmented_model,
+    part_size,
+)
 from jaxcdpr.ekf import symmetrize, update_linearized, update_selection
 from jaxcdpr.encoders import encoder_quantum, quantization_variance
 from jaxcdpr.filtering import (
@@ -106,8 +119,11 @@ __all__ = [
     "angular_acceleration_noise",
     "rigid_process_noise",
     "forward_kinematics_covariance",
+    "cable_length_start_covariance",
     "rigid_initial_covariance",
     "rigid_default_params",
+    "split_rigid_state",
+    "augmented_platform",
     "rigid_transition",
     "RigidUpdate",
     "rigid_update",
@@ -118,14 +134,18 @@ __all__ = [
 ]
 
 
-def mean_size(robot: Robot) -> int:
-    """Size of the mean ``[twist; thetad; pose; theta]``: ``num_velocities + num_coordinates``."""
-    return robot.num_velocities + robot.num_coordinates
+def mean_size(robot: Robot, opts: ObserverOptions | None = None) -> int:
+    """Size of the mean ``[twist; thetad; pose; theta; a]``: ``num_velocities +
+    num_coordinates``, plus ``opts``'s augmentation (``None``: none)."""
+    extra = 0 if opts is None else augmentation_size(robot, opts.augment)
+    return robot.num_velocities + robot.num_coordinates + extra
 
 
-def tangent_size(robot: Robot) -> int:
-    """Size of the covariance's space ``[twist; thetad; dp; dphi; theta]``: ``2 num_velocities``."""
-    return 2 * robot.num_velocities
+def tangent_size(robot: Robot, opts: ObserverOptions | None = None) -> int:
+    """Size of the covariance's space ``[twist; thetad; dp; dphi; theta; a]``: ``2
+    num_velocities``, plus ``opts``'s augmentation (``None``: none)."""
+    extra = 0 if opts is None else augmentation_size(robot, opts.augment)
+    return 2 * robot.num_velocities + extra
 
 
 def _theta_tangent(robot: Robot, enc) -> tuple[int, ...]:
@@ -245,7 +265,30 @@ def forward_kinematics_covariance(robot: Robot) -> Array:
     return symmetrize(jnp.linalg.inv(info))
 
 
-def rigid_initial_covariance(robot: Robot) -> Array:
+def cable_length_start_covariance(robot: Robot, prior: Array) -> tuple[Array, Array]:
+    """What a start at forward kinematics knows under uncertain cable lengths: the pose
+    block and its cross-covariance with the cable-length offsets ``a`` (``"cable-length"``
+    augmentation, prior variances ``prior (n,)``, m^2), ``((twist_size, twist_size),
+    (twist_size, n))``.
+
+    The forward kinematics of the readings on the model's ``l0`` leaves the pose error ``e =
+    G (a + eps)`` with ``G = (A W A^T)^-1 A W`` (``A`` the wrench matrix at
+    :func:`jaxcdpr.platforms.rest_pose`, ``W`` the quantization weights of
+    :func:`forward_kinematics_covariance`, ``eps`` the quantization), first order: cables
+    longer by ``a`` than the model says move the located pose along ``-A^T e = -a``. So the
+    pose block is ``(A W A^T)^-1 + G diag(prior) G^T`` and the cross-covariance with the
+    offsets' error ``-a`` is ``-G diag(prior)``: the first pose-tracker reading then corrects
+    the pose and the offsets together instead of trusting a start the cables placed wrong."""
+    a = pf.wrench_matrix(robot, pf.rest_pose(robot))
+    weight = 12.0 / (robot.winch_radius * encoder_quantum(robot)) ** 2
+    info = _matmul(a * weight, a.T)
+    gain = jnp.linalg.solve(info, a * weight)  # (t, n)
+    cross = -gain * prior
+    pose = jnp.linalg.inv(info) + _matmul(gain * prior, gain.T)
+    return symmetrize(pose), cross
+
+
+def rigid_initial_covariance(robot: Robot, opts: ObserverOptions | None = None) -> Array:
     """``P0`` on the tangent space for a platform at rest located by quantized forward
     kinematics, ``(nt, nt)``: the pose block is :func:`forward_kinematics_covariance` (what
     the start knows); velocity ``s_v = s_p sqrt(|g| / L)`` with ``s_p = 2 max_i r_i Delta_i``,
@@ -275,21 +318,35 @@ def rigid_initial_covariance(robot: Robot) -> Array:
         jnp.zeros((t,), r.dtype), quantum**2,
     ])  # fmt: skip
     P0 = jnp.diag(diag)
-    return P0.at[nv : nv + t, nv : nv + t].set(forward_kinematics_covariance(robot))
+    P0 = P0.at[nv : nv + t, nv : nv + t].set(forward_kinematics_covariance(robot))
+    if opts is None or opts.augment == "none":
+        return P0
+    P0 = jax.scipy.linalg.block_diag(
+        P0, jnp.diag(augmentation_variances(robot, opts.augment, 1.0)[1])
+    )
+    parts = augmentation_parts(opts.augment)
+    if "cable-length" not in parts:
+        return P0
+    # the cable-length offsets' entries, and the pose block they correlate with
+    k = tangent_size(robot) + sum(part_size(robot, p) for p in parts[: parts.index("cable-length")])
+    prior = jnp.diagonal(P0)[k : k + robot.n]
+    pose, cross = cable_length_start_covariance(robot, prior)
+    P0 = P0.at[nv : nv + t, nv : nv + t].set(pose)
+    return (
+        P0.at[nv : nv + t, k : k + robot.n].set(cross).at[k : k + robot.n, nv : nv + t].set(cross.T)
+    )
 
 
 def _check(robot: Robot, opts: ObserverOptions, params: ObserverParams | None = None) -> None:
     """Static checks: a rigid robot, options this observer has, shapes of ``params``."""
     if not robot.rigid:
         raise ValueError("robot: the rigid observer needs a rigid platform (attachments, inertia)")
-    if opts.augment != "none":
-        raise ValueError(f"augment: not yet on a rigid platform (got {opts.augment!r}); use 'none'")
     if opts.motion != "dynamic":
         raise ValueError(f"motion: not yet on a rigid platform (got {opts.motion!r}); use "
                          f"'dynamic'")  # fmt: skip
     if params is None:
         return
-    nt, ne = tangent_size(robot), len(opts.encoder_indices(robot))
+    nt, ne = tangent_size(robot, opts), len(opts.encoder_indices(robot))
     sizes = sensor_sizes(robot)
     noises = tuple((f"R_{s}", getattr(params, f"R_{s}"), (sizes[s],) * 2) for s in opts.sensors)
     for key, value, shape in (("Q", params.Q, (nt, nt)), ("R", params.R, (ne, ne)),
@@ -341,33 +398,54 @@ def rigid_default_params(
         default_penalty = isinstance(opts.formulation, str) and opts.formulation == "penalty"
         formulation = PenaltyParams() if default_penalty else BaumgarteParams()
     formulation = jax.tree.map(lambda v: jnp.asarray(v, dtype), formulation)
-    nt = tangent_size(robot)
+    base, nt = tangent_size(robot), tangent_size(robot, opts)
     q = rigid_process_noise(robot, dt) if q_diag is None else jnp.asarray(q_diag, dtype)
     enc = opts.encoder_indices(robot)
     r = quantization_variance(robot)[jnp.asarray(enc)] if r_diag is None else r_diag
     r = jnp.asarray(r, dtype)
-    if q.shape != (nt,):
-        raise ValueError(f"q_diag: expected {nt} values (the tangent space), got {q.shape}")
+    if q.shape != (base,):
+        raise ValueError(f"q_diag: expected {base} values (the tangent space), got {q.shape}")
     if r.shape != (len(enc),):
         raise ValueError(f"r_diag: expected {len(enc)} values (one per encoder), got {r.shape}")
-    P0 = rigid_initial_covariance(robot) if P0 is None else jnp.asarray(P0, dtype)
+    q_aug, p_aug = augmentation_variances(robot, opts.augment, dt)
+    P0 = rigid_initial_covariance(robot, opts) if P0 is None else jnp.asarray(P0, dtype)
+    if P0.shape == (base, base) and nt > base:
+        P0 = jax.scipy.linalg.block_diag(P0, jnp.diag(p_aug))
     if P0.shape != (nt, nt):
-        raise ValueError(f"P0: expected ({nt}, {nt}), got {P0.shape}")
+        raise ValueError(f"P0: expected ({base}, {base}) or ({nt}, {nt}), got {P0.shape}")
     noise = sensor_variances(robot, opts, sensor_noise, dtype)
-    for name, var in model_error_variance(robot, dt).items():
-        if f"R_{name}" in noise:  # the model's own error in what it predicts these read
-            noise[f"R_{name}"] = noise[f"R_{name}"] + jnp.diag(var.astype(dtype))
-    return ObserverParams(formulation, jnp.diag(q), jnp.diag(r), P0, dt, **noise)
+    if opts.augment == "none":  # as on a point mass: an augmented observer models the error
+        for name, var in model_error_variance(robot, dt).items():
+            if f"R_{name}" in noise:  # the model's own error in what it predicts these read
+                noise[f"R_{name}"] = noise[f"R_{name}"] + jnp.diag(var.astype(dtype))
+    Q = jnp.diag(jnp.concatenate([q, q_aug]))
+    return ObserverParams(formulation, Q, jnp.diag(r), P0, dt, **noise)
+
+
+def split_rigid_state(robot: Robot, x: Array) -> tuple[Array, Array, Array]:
+    """``x = [qd; q; a]`` -> ``(qd (num_velocities,), q (num_coordinates,), a)``: the
+    velocities ``[twist; thetad]``, the coordinates ``[pose; theta]`` and the augmented
+    entries (empty without an augmentation)."""
+    nv, nq = robot.num_velocities, robot.num_coordinates
+    return x[..., :nv], x[..., nv : nv + nq], x[..., nv + nq :]
+
+
+def augmented_platform(robot: Robot, opts: ObserverOptions, x: Array, tau: Array):
+    """The model robot and torques at the state ``x`` (its augmented entries applied:
+    :func:`jaxcdpr.augmentations.augmented_model`)."""
+    return augmented_model(robot, opts.augment, split_rigid_state(robot, x)[2], tau)
 
 
 def _predict(robot, opts, params, x, tau, dt=None):
-    """``f(x, tau)`` over ``dt`` (s; ``None``: ``params.dt``) and the tensions at ``x``."""
-    nv = robot.num_velocities
+    """``f(x, tau)`` over ``dt`` (s; ``None``: ``params.dt``) and the tensions at ``x``; the
+    augmented entries are constants of the prediction (a random walk through ``Q``)."""
     dt = params.dt if dt is None else dt
-    qd, q = x[:nv], x[nv:]
-    qdd = opts.model.accel(robot, params.formulation, q, qd, tau)
-    mean = jnp.concatenate([qd + dt * qdd, rigid_integrate_coordinates(robot, q, qd, dt)])
-    return mean, cable_tensions(robot, q, qd, qdd, tau)
+    qd, q, a = split_rigid_state(robot, x)
+    model, torque = augmented_platform(robot, opts, x, tau)
+    qdd = opts.model.accel(model, params.formulation, q, qd, torque)
+    coordinates = rigid_integrate_coordinates(model, q, qd, dt)
+    mean = jnp.concatenate([qd + dt * qdd, coordinates, a])
+    return mean, cable_tensions(model, q, qd, qdd, torque)
 
 
 def rigid_transition(
@@ -380,7 +458,7 @@ def rigid_transition(
       delta) (-) f(x)) / d delta`` at ``delta = 0`` ``(nt, nt)`` (one ``jax.jacfwd``), and the
       model's cable tensions at ``x`` under ``tau`` ``(n,)``, N.
     """
-    nt, nv = tangent_size(robot), robot.num_velocities
+    nt, nv = tangent_size(robot, opts), robot.num_velocities
     mean, tensions = _predict(robot, opts, params, x, tau, dt)
     fixed = jax.lax.stop_gradient(mean)
 
@@ -391,7 +469,7 @@ def rigid_transition(
 
     F = jax.jacfwd(moved)(jnp.zeros((nt,), x.dtype))
     if opts.linearization == "approximate":  # eq. 21: the accelerations' q columns dropped
-        F = F.at[:nv, nv:].set(0.0)
+        F = F.at[:nv, nv : tangent_size(robot)].set(0.0)
     return mean, F, tensions
 
 
@@ -476,15 +554,17 @@ def rigid_filter_init(
     robot: Robot, opts: ObserverOptions, params: ObserverParams, x0: Array
 ) -> FilterState:
     """The filter's state before the first sample: mean ``x0`` (``(nx,)``, e.g.
-    :func:`rigid_state` at the forward kinematics of the first reading), covariance
-    ``params.P0``."""
+    :func:`rigid_state` at the forward kinematics of the first reading; the augmented entries
+    then start at zero; or the whole state with them), covariance ``params.P0``."""
     _check(robot, opts, params)
     x0 = jnp.asarray(x0, params.P0.dtype)
-    if x0.shape[-1] != mean_size(robot):
+    base, nx = mean_size(robot), mean_size(robot, opts)
+    if x0.shape[-1] not in (base, nx):
         raise ValueError(
-            f"x0: expected {mean_size(robot)} entries [twist; thetad; pose; theta] (rigid_state), "
-            f"got {x0.shape}"
+            f"x0: expected {base} entries [twist; thetad; pose; theta] (rigid_state) or {nx} "
+            f"with the augmented ones, got {x0.shape}"
         )
+    x0 = jnp.concatenate([x0, jnp.zeros((nx - x0.shape[-1],), x0.dtype)])
     torque = jnp.full((robot.n,), jnp.nan, x0.dtype) if opts.sensors else None
     return FilterState(x0, params.P0, torque)
 

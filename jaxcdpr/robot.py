@@ -77,6 +77,10 @@ class Robot:
         unless ``l0`` was given): a unit quaternion ``(4,)`` ``[qw, qx, qy, qz]`` spatial, an
         angle ``()`` (rad) planar; ``None`` for a point mass.
       name: a label (static metadata).
+      external_moment: a constant moment on a rigid platform about its centre of mass besides
+        the cables', world frame, N m: ``(3,)`` spatial, ``(1,)`` planar; ``None`` (none) for a
+        point mass and a robot from a file (an observer's estimated moment, the ``"force"``
+        augmentation on a platform).
       tension_min, tension_max: the lowest and highest cable tension the motion planner keeps
         (N, static metadata: a planner's setting, not swept); ``None``: derived from the
         weight (:func:`jaxcdpr.motion.tension_limits`).
@@ -100,6 +104,7 @@ class Robot:
     name: str = "robot"
     tension_min: float | None = None
     tension_max: float | None = None
+    external_moment: Array | None = None
 
     @property
     def n(self) -> int:
@@ -162,6 +167,7 @@ jax.tree_util.register_dataclass(
         "attachments",
         "inertia",
         "home_orientation",
+        "external_moment",
     ],
     meta_fields=["name", "tension_min", "tension_max"],
 )

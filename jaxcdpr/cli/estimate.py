@@ -163,7 +163,6 @@ def _rigid_estimate_only(args, robot) -> None:
         for flag, used in (
             ("--smooth", args.smooth),
             ("--lag", args.lag is not None),
-            (f"--estimate {args.estimate}", args.estimate != "none"),
             ("--motion inertial", args.motion == "inertial"),
         )
         if used

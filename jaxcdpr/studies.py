@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcdpr.baselines import forward_kinematics_baseline
+from jaxcdpr.baselines import forward_kinematics_baseline, pose_kinematics_baseline
 from jaxcdpr.log_studies import consistency
 from jaxcdpr.metrics import coordinate_names, rms
 from jaxcdpr.motion import plan_motion
@@ -32,6 +32,8 @@ from jaxcdpr.paper import (
     scenario_params,
     simulate_paper_motion,
 )
+from jaxcdpr.platforms import pose_error, rest_pose
+from jaxcdpr.rms_runs import rms_names
 from jaxcdpr.robot import PAPER_START, Robot, paper_robot
 from jaxcdpr.simulation import check_taut, simulate
 from jaxcdpr.sweeps import (
@@ -84,7 +86,9 @@ def simulate_motion(
 ):
     """Plan a rest-to-rest line on ``robot`` (:func:`jaxcdpr.motion.plan_motion`), simulate the
     "real system" (:func:`jaxcdpr.simulation.simulate`) and refuse a slack cable. ``limits``:
-    ``t_min``, ``t_max`` (N), ``override`` of ``plan_motion`` (default: the robot's limits)."""
+    ``t_min``, ``t_max`` (N), ``override`` of ``plan_motion`` (default: the robot's limits);
+    a rigid platform's ``axis``, ``angle`` (rad) and ``start`` its start pose, as
+    ``plan_motion``'s."""
     plan = plan_motion(robot, start, end, duration, dt, **limits)
     sim = jax.jit(simulate, static_argnames=("dt", "substeps"))
     truth = sim(robot, plan, dt=dt, substeps=substeps)
@@ -99,6 +103,21 @@ def _fk_rms(robot: Robot, truth, dt: float, encoders, cutoff_hz: float) -> dict:
     d = robot.d
     values = jnp.concatenate([rms(base.p - truth.q[:, :d]), rms(base.pd - truth.qd[:, :d])])
     return dict(zip(coordinate_names(d), map(float, values), strict=True))
+
+
+def _pose_fk_rms(robot: Robot, truth, dt: float, encoders, cutoff_hz: float) -> dict:
+    """The rigid platform's filtered forward kinematics
+    (:func:`jaxcdpr.baselines.pose_kinematics_baseline`): RMS object with the orientation and
+    angular velocity (:func:`jaxcdpr.rms_runs.rms_names`)."""
+    enc = tuple(range(robot.n)) if encoders is None else tuple(encoders)
+    thetas = truth.theta_measured[:, jnp.asarray(enc)]
+    base = pose_kinematics_baseline(robot, thetas, dt, cutoff_hz, encoders=enc)
+    k, t, d = robot.pose_size, robot.twist_size, robot.d
+    e_pose = jax.vmap(lambda a, b: pose_error(robot, a, b))(truth.q[:, :k], base.pose)
+    e_twist = truth.qd[:, :t] - base.twist
+    parts = (e_pose[:, :d], e_twist[:, :d], e_pose[:, d:], e_twist[:, d:])
+    values = jnp.concatenate([rms(e) for e in parts])
+    return dict(zip(rms_names(robot), map(float, values), strict=True))
 
 
 def sweep_study(
@@ -122,6 +141,8 @@ def sweep_study(
     t_min: float | None = None,
     t_max: float | None = None,
     override: tuple[str, str] = ("t_min", "t_max"),
+    axis=None,
+    angle: float = 0.0,
 ) -> dict:
     """Table 3 as a distribution: RMS statistics over ``draws`` perturbed observer models.
 
@@ -137,6 +158,15 @@ def sweep_study(
 
     ``dtype``: ``"float32"`` runs the observers in single precision (:func:`jaxcdpr.sweeps.sweep`;
     the truth is simulated in float64 either way), recorded as ``"dtype"``.
+
+    A robot with a rigid platform (SPEC section 6): ``start`` and ``end`` are its centre of
+    mass's (the start at the home orientation), ``axis``, ``angle`` (rad; planar ``angle``) a
+    rotation during the motion (:func:`jaxcdpr.motion.plan_pose_motion`); the observers are
+    the error-state filters of :mod:`jaxcdpr.rigid_observer`, starting at rest at the true
+    start pose; every RMS object gains ``rx, ry, rz`` (rad) and ``wx, wy, wz`` (rad/s), planar
+    ``phi, wz`` (:func:`jaxcdpr.rms_runs.rms_names`), ``"FK"`` is
+    :func:`jaxcdpr.baselines.pose_kinematics_baseline`'s, and ``"motion"`` gains
+    ``"rotation": {"axis", "angle"}``.
 
     The nominal model runs in the same compiled program (as draw 0). With ``estimate``
     (``"payload"`` or ``"force"``) the plain observers run, and the same draws also run through
@@ -170,6 +200,9 @@ def sweep_study(
         duration = config.duration if duration is None else duration
         a, b = (np.round(np.asarray(x), 4).tolist() for x in (p_start, p_end))
         progress(f"planning {robot.name}: {a} -> {b} in {duration:g} s, simulating")
+        if robot.rigid:  # the start pose (home orientation) and the rotation
+            limits.update(axis=axis, angle=angle)
+            p_start = rest_pose(robot).at[: robot.d].set(p_start)
         truth = simulate_motion(
             robot, p_start, p_end, duration, config.dt, config.substeps, **limits
         )
@@ -180,7 +213,7 @@ def sweep_study(
         f"{draws} draws x {len(observers)} observer(s) over {len(devices)} "
         f"{devices[0].platform} device(s), chunks of {chunk_size}"
     )
-    keys = coordinate_names(robot.d)
+    keys = rms_names(robot)
 
     def run(augment: str) -> dict:
         obs = (
@@ -203,7 +236,9 @@ def sweep_study(
                 n: dict(zip(keys, map(float, rms_draws[n][0]), strict=True)) for n in observers
             }
         }
-        table.update({name: summarize(rms_draws[name][1:], robot.d) for name in observers})
+        table.update(
+            {name: summarize(rms_draws[name][1:], robot.d, names=keys) for name in observers}
+        )
         return table
 
     out = {
@@ -224,12 +259,16 @@ def sweep_study(
     else:
         out["robot"] = robot.name
         out["motion"] = {
-            "start": np.asarray(p_start).tolist(),
+            "start": np.asarray(p_start[: robot.d]).tolist(),
             "end": np.asarray(truth.q[-1, : robot.d]).tolist(),
             "duration": float(duration),
             "dt": config.dt,
         }
-        out["FK"] = _fk_rms(robot, truth, config.dt, config.encoders, config.fk_cutoff_hz)
+        fk = _pose_fk_rms if robot.rigid else _fk_rms
+        out["FK"] = fk(robot, truth, config.dt, config.encoders, config.fk_cutoff_hz)
+        if robot.rigid:
+            turn = None if axis is None else np.asarray(axis, dtype=float).tolist()
+            out["motion"]["rotation"] = {"axis": turn, "angle": float(angle)}
     out["seconds"] = time.perf_counter() - start_time
     return out
 

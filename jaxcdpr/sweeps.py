@@ -19,6 +19,13 @@ configuration: the models, parameters and readings are cast (:func:`cast_floatin
 program is traced for float32 arrays (with ``jax_enable_x64`` on, float32 inputs stay float32).
 The RMS errors it measures differ from float64's by at most about 1e-3 of themselves on the paper
 scenario (``benchmarks/batched.py``, ``docs/performance.md``).
+
+A batch of rigid platforms (SPEC section 6, ``robot.rigid``) runs the error-state filter of
+:mod:`jaxcdpr.rigid_observer` (:func:`jaxcdpr.rms_runs.rigid_rms_from_start`): its RMS errors
+gain the orientation (rad, the rotation vector of ``R_true R_est^T``) and the angular velocity
+(rad/s), keys :func:`jaxcdpr.rms_runs.rms_names`. On a rigid platform ``"inertia"`` and
+``"mass"`` scale the inertia tensor with the mass, and ``"attachments"`` moves the platform's
+attachment points.
 """
 
 from __future__ import annotations
@@ -35,7 +42,8 @@ from jax.sharding import PartitionSpec
 
 from jaxcdpr.metrics import coordinate_names
 from jaxcdpr.options import ObserverOptions, ObserverParams
-from jaxcdpr.rms_runs import rms_from_rest
+from jaxcdpr.platforms import cable_geometry, rest_pose
+from jaxcdpr.rms_runs import rigid_rms_from_start, rms_from_rest
 from jaxcdpr.robot import Robot, scale_masses
 from jaxcdpr.simulation import SimulationResult
 
@@ -53,8 +61,9 @@ __all__ = [
 ]
 
 
-#: The observer model errors a sweep draws (SPEC section 4, ``--perturb``).
-PERTURBATIONS = ("inertia", "mass", "radius", "exit-points")
+#: The observer model errors a sweep draws (SPEC sections 4 and 6, ``--perturb``;
+#: ``"attachments"`` on rigid platforms only).
+PERTURBATIONS = ("inertia", "mass", "radius", "exit-points", "attachments")
 
 
 def perturb_masses(
@@ -69,6 +78,10 @@ def perturb_masses(
         ``"symmetric"`` by ``1 + U[-spread, +spread]``.
       perturb: ``"inertia"`` keeps the weight ``m g`` nominal (the paper's "entries of M");
         ``"mass"`` scales the weight as well (an unknown payload).
+
+    A rigid platform's inertia tensor is scaled by the mass's factor (a positive scalar: it
+    stays symmetric positive definite), in both cases: its entries are entries of ``M`` too,
+    and a payload spread like the platform adds inertia in proportion.
     """
     if law not in ("uniform", "symmetric"):
         raise ValueError(f"law: expected 'uniform' or 'symmetric', got {law!r}")
@@ -78,7 +91,10 @@ def perturb_masses(
     if law == "symmetric":
         u = 2.0 * u - 1.0
     scales = 1.0 + spread * u
-    return scale_masses(robot, scales[0], scales[1:], keep_weight=perturb == "inertia")
+    model = scale_masses(robot, scales[0], scales[1:], keep_weight=perturb == "inertia")
+    if robot.rigid:
+        model = dataclasses.replace(model, inertia=robot.inertia * scales[0])
+    return model
 
 
 def perturb_geometry(robot: Robot, key: Array, spread, *, perturb: str = "radius") -> Robot:
@@ -87,13 +103,18 @@ def perturb_geometry(robot: Robot, key: Array, spread, *, perturb: str = "radius
     Args:
       key: a PRNG key.
       spread: ``"radius"``: relative (every winch radius scaled by ``1 + U[-spread, spread]``,
-        independently); ``"exit-points"``: absolute, m (every exit point moved by
+        independently); ``"exit-points"``, ``"attachments"``: absolute, m (every exit point,
+        or every attachment point of a rigid platform in the platform frame, moved by
         ``U[-spread, spread]`` per axis, independently).
-      perturb: ``"radius"`` or ``"exit-points"``.
+      perturb: ``"radius"``, ``"exit-points"`` or ``"attachments"`` (rigid platforms only).
 
-    The lengths at zero reading ``l0`` are recomputed from the moved exit points and the
-    robot's ``home`` (as a robot file defines them: the encoders were zeroed at ``home``), so
-    the erroneous model is self-consistent there, as a user's miscalibrated file would be.
+    The lengths at zero reading ``l0`` are recomputed from the moved points and the robot's
+    ``home`` (with a rigid platform's home orientation: the rest pose; as a robot file defines
+    them: the encoders were zeroed there), so the erroneous model is self-consistent there, as
+    a user's miscalibrated file would be.
+
+    Raises:
+      ValueError: ``"attachments"`` on a point mass.
     """
     if perturb == "radius":
         u = jax.random.uniform(key, (robot.n,), dtype=robot.mass.dtype, minval=-1.0, maxval=1.0)
@@ -102,10 +123,27 @@ def perturb_geometry(robot: Robot, key: Array, spread, *, perturb: str = "radius
         u = jax.random.uniform(key, robot.exit_points.shape, dtype=robot.mass.dtype,
                                minval=-1.0, maxval=1.0)  # fmt: skip
         moved = robot.exit_points + spread * u
+        if robot.rigid:
+            return _rezeroed(robot, dataclasses.replace(robot, exit_points=moved))
         old = jnp.linalg.norm(robot.home - robot.exit_points, axis=-1)
         new = jnp.linalg.norm(robot.home - moved, axis=-1)
         return dataclasses.replace(robot, exit_points=moved, l0=robot.l0 - old + new)
-    raise ValueError(f"perturb: expected 'radius' or 'exit-points', got {perturb!r}")
+    if perturb == "attachments":
+        if not robot.rigid:
+            raise ValueError("perturb: 'attachments' needs a rigid platform (attachment points); "
+                             "this robot has a point-mass end-effector")  # fmt: skip
+        u = jax.random.uniform(key, robot.attachments.shape, dtype=robot.mass.dtype,
+                               minval=-1.0, maxval=1.0)  # fmt: skip
+        moved = dataclasses.replace(robot, attachments=robot.attachments + spread * u)
+        return _rezeroed(robot, moved)
+    raise ValueError(f"perturb: expected 'radius', 'exit-points' or 'attachments', got {perturb!r}")
+
+
+def _rezeroed(robot: Robot, moved: Robot) -> Robot:
+    """``moved`` with ``l0`` changed by its change of the cable lengths at the rest pose."""
+    old = cable_geometry(robot, rest_pose(robot))[0]
+    new = cable_geometry(moved, rest_pose(moved))[0]
+    return dataclasses.replace(moved, l0=robot.l0 - old + new)
 
 
 def perturb_model(
@@ -113,7 +151,7 @@ def perturb_model(
 ) -> Robot:
     """One draw of any of :data:`PERTURBATIONS`: :func:`perturb_masses` (``"inertia"``,
     ``"mass"``, with ``law``) or :func:`perturb_geometry` (``"radius"``, ``"exit-points"``,
-    always symmetric)."""
+    ``"attachments"``, always symmetric)."""
     if perturb not in PERTURBATIONS:
         raise ValueError(f"perturb: expected one of {PERTURBATIONS}, got {perturb!r}")
     if perturb in ("inertia", "mass"):
@@ -202,7 +240,11 @@ def _gather(x: Array) -> np.ndarray:
 
 
 def _draw_rms(model, opts, params, thetas, taus, p_true, v_true, p_start):
-    """RMS errors ``[x, y, z, vx, vy, vz]`` of one observer model against the truth."""
+    """RMS errors ``[x, y, z, vx, vy, vz]`` of one observer model against the truth (a rigid
+    platform: ``p_true``, ``v_true``, ``p_start`` are poses and twists, and the RMS gains the
+    orientation and angular velocity, :func:`jaxcdpr.rms_runs.rms_names`)."""
+    if model.rigid:  # static: the error-state filter of a rigid platform
+        return rigid_rms_from_start(model, opts, params, p_start, thetas, taus, p_true, v_true)
     # Summed in the scan (no stacked outputs): 1.3x faster batched, equal to rounding.
     return rms_from_rest(model, opts, params, p_start, thetas, taus, p_true, v_true)
 
@@ -248,7 +290,8 @@ def sweep(
       truth: the simulated "real system": its encoder readings are the measurements (each
         observer reads its own encoders), its applied torques the inputs, its states the
         reference of the RMS errors.
-      p_start: ``(d,)`` where the robot starts at rest.
+      p_start: ``(d,)`` where the robot starts at rest; a rigid platform: its start pose
+        ``(pose_size,)`` (e.g. ``truth.q[0, :pose_size]``).
       observers: ``{label: (ObserverOptions, ObserverParams)}``, e.g.
         ``{"EKF-P": (opts, default_params(robot, opts, dt))}``; the sample time is
         ``params.dt``. One program is compiled per options (and device set) and reused for
@@ -266,7 +309,8 @@ def sweep(
 
     Returns:
       ``{label: (draws, 2 d) array}`` of RMS errors per coordinate (``x, y, z, vx, vy, vz``),
-      in ``dtype``.
+      in ``dtype``; rigid platforms ``(draws, 2 twist_size)``, the orientation (rad) and the
+      angular velocity (rad/s) after them (:func:`jaxcdpr.rms_runs.rms_names`).
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size: expected a positive integer, got {chunk_size}")
@@ -287,7 +331,11 @@ def sweep(
     chunk = -(-min(chunk_size, total) // ndev) * ndev
     n_chunks = -(-total // chunk)
     d = truth.q.shape[-1] - thetas.shape[-1]
-    data = (thetas, taus, truth.q[:, :d], truth.qd[:, :d], jnp.asarray(p_start))
+    dv = truth.qd.shape[-1] - thetas.shape[-1]  # twist_size on a rigid platform, else d
+    if models.rigid and jnp.shape(p_start) != (d,):
+        raise ValueError(f"p_start: expected the start pose ({d},) of this rigid platform, got "
+                         f"shape {jnp.shape(p_start)}")  # fmt: skip
+    data = (thetas, taus, truth.q[:, :d], truth.qd[:, :dv], jnp.asarray(p_start))
     data = cast_floating(tuple(jnp.asarray(x) for x in data), dtype)
     models = cast_floating(models, dtype)
 
@@ -309,16 +357,23 @@ def sweep(
     return results
 
 
-def summarize(rms_draws: np.ndarray, d: int | None = None) -> dict[str, dict[str, float]]:
+def summarize(
+    rms_draws: np.ndarray, d: int | None = None, *, names: Sequence[str] | None = None
+) -> dict[str, dict[str, float]]:
     """Mean, median, 95th percentile and worst RMS per coordinate over the draws.
 
-    ``d`` (2 planar, 3 spatial) defaults to half the number of columns of ``rms_draws``.
+    ``d`` (2 planar, 3 spatial) defaults to half the number of columns of ``rms_draws``;
+    ``names``: the RMS object's keys instead (a rigid platform's,
+    :func:`jaxcdpr.rms_runs.rms_names`).
 
     Returns:
       ``{"mean": RMS, "median": RMS, "p95": RMS, "max": RMS}`` with SPEC's RMS objects.
     """
     rms_draws = np.asarray(rms_draws)
-    keys = coordinate_names(rms_draws.shape[-1] // 2 if d is None else d)
+    if names is not None:
+        keys = tuple(names)
+    else:
+        keys = coordinate_names(rms_draws.shape[-1] // 2 if d is None else d)
     stats = {
         "mean": np.mean(rms_draws, axis=0),
         "median": np.median(rms_draws, axis=0),

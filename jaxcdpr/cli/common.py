@@ -283,13 +283,19 @@ def add_study_options(p, uk_default: str, perturbations=("inertia", "mass")) -> 
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the mass draws")
     geometry = "radius" in perturbations
+    attachments = (
+        ", attachments (a rigid platform's, moved by U[-s, s] m per axis; on a rigid "
+        "platform inertia and mass scale its inertia tensor too)"
+        if "attachments" in perturbations
+        else ""
+    )
     p.add_argument(
         "--perturb",
         choices=perturbations,
         default="inertia",
         help=(
             "model error: inertia (Table 3), mass (weight too), radius (winch radii x "
-            "1+U[-s, s]), exit-points (moved by U[-s, s] m per axis)"
+            "1+U[-s, s]), exit-points (moved by U[-s, s] m per axis)" + attachments
             if geometry
             else "perturb the inertia only (the paper's Table 3) or the weight too"
         ),

@@ -179,7 +179,7 @@ def _write(args, robot, truth, encoders, sensors, lowest) -> None:
         print(f"wrote the true states to {args.truth}")
 
 
-def _rotation(values, robot, source) -> tuple:
+def parse_rotation(values, robot, source) -> tuple:
     """``--rotate``: ``(axis, angle in rad)``; spatial ``AX AY AZ DEG``, planar ``DEG``."""
     if values is None:
         return None, 0.0
@@ -218,7 +218,7 @@ def _run_platform(args, console, robot, noise) -> int:
             f"--to: expected {robot.d} coordinates (the centre of mass) for "
             f"this robot, got {len(end)}"
         )
-    axis, angle = _rotation(args.rotate, robot, args.robot)
+    axis, angle = parse_rotation(args.rotate, robot, args.robot)
     encoders = common.encoders(args.encoders, robot)
     if len(encoders) < robot.twist_size:
         raise common.UsageError(

@@ -8,7 +8,9 @@ from jaxcdpr.cli import common
 def add_parser(sub) -> None:
     """The ``sweep`` subcommand and its options."""
     swp = sub.add_parser("sweep", help="Monte-Carlo model-error study (vmapped, sharded)")
-    common.add_study_options(swp, "cholesky", ("inertia", "mass", "radius", "exit-points"))
+    common.add_study_options(
+        swp, "cholesky", ("inertia", "mass", "radius", "exit-points", "attachments")
+    )
     common.add_observers(swp)
     swp.add_argument(
         "--draws", type=common.POSITIVE_INT, default=1000, help="number of random models"
@@ -41,6 +43,14 @@ def add_parser(sub) -> None:
         metavar="X",
         help="start of the motion, m (default: the robot's home)",
     )
+    swp.add_argument(
+        "--rotate",
+        type=float,
+        nargs="+",
+        metavar="V",
+        help="a rigid platform's rotation during the motion: AX AY AZ DEG about a world axis "
+        "through the centre of mass (planar: DEG)",
+    )
     swp.add_argument("--duration", type=common.POSITIVE, default=None, help="motion time, s (2)")
     swp.add_argument("--dt", type=common.POSITIVE, default=None, help="sample time, s (1e-3)")
     common.add_encoders(swp)
@@ -61,21 +71,58 @@ def _point(values, robot, flag: str):
 
 
 def _motion(args) -> tuple:
-    """``(robot or None, the sweep_study keywords of --robot, --to, --from)``."""
+    """``(robot or None, the sweep_study keywords of --robot, --to, --from, --rotate)``."""
+    from jaxcdpr.cli.simulate import parse_rotation
     from jaxcdpr.robot_files import load_robot
 
     if not args.robot:
-        if args.to is not None or args.from_ is not None:
+        if args.to is not None or args.from_ is not None or args.rotate is not None:
             raise common.UsageError(
-                "--to/--from: give --robot too (without it, the paper's motion)"
+                "--to/--from/--rotate: give --robot too (without it, the paper's motion)"
+            )
+        if args.perturb == "attachments":
+            raise common.UsageError(
+                "--perturb attachments: the paper's robot has a point-mass end-effector (no "
+                "attachment points); give --robot with a rigid platform ([platform] table)"
             )
         return None, {}
     robot = load_robot(args.robot)
-    common.point_mass_only(robot, args.robot, "sweep")
+    _check_platform_flags(args, robot)
     if args.to is None:
         raise common.UsageError("--to: expected the motion's end point with --robot")
     start = robot.home if args.from_ is None else _point(args.from_, robot, "--from")
-    return robot, dict(robot=robot, start=start, end=_point(args.to, robot, "--to"))
+    motion = dict(robot=robot, start=start, end=_point(args.to, robot, "--to"))
+    if robot.rigid:
+        axis, angle = parse_rotation(args.rotate, robot, args.robot)
+        motion.update(axis=axis, angle=angle)
+    return robot, motion
+
+
+def _check_platform_flags(args, robot) -> None:
+    """The flags that need (or cannot take) a rigid platform: exit 2, naming the flag."""
+    if not robot.rigid:
+        if args.perturb == "attachments":
+            raise common.UsageError(
+                f"--perturb attachments: {args.robot} has a point-mass end-effector (no "
+                f"[platform] table, no attachment points); use exit-points, radius, inertia "
+                f"or mass"
+            )
+        if args.rotate is not None:
+            raise common.UsageError(
+                f"--rotate: {args.robot} has a point-mass end-effector (no [platform] table), "
+                f"which cannot rotate; drop --rotate"
+            )
+        return
+    if args.estimate != "none":
+        raise common.UsageError(
+            f"--estimate {args.estimate}: the observers of a rigid platform ({args.robot}) have "
+            f"no augmented states yet; drop --estimate"
+        )
+    if args.encoders and len(args.encoders) < robot.twist_size:
+        raise common.UsageError(
+            f"--encoders: a {robot.d}D platform needs at least {robot.twist_size} motors with "
+            f"an encoder, got {len(args.encoders)}"
+        )
 
 
 def run(args, console: common.Console) -> int:
@@ -84,9 +131,10 @@ def run(args, console: common.Console) -> int:
 
     names = common.observer_names(args.filter)
     robot, motion = _motion(args)
-    if args.perturb == "exit-points" and args.spread > 0.05:
+    if args.perturb in ("exit-points", "attachments") and args.spread > 0.05:
+        what = args.perturb.replace("-", " ").replace("attachments", "attachment points")
         console.progress(
-            f"exit points moved by up to {args.spread:g} m per axis (--spread is in m here)"
+            f"{what} moved by up to {args.spread:g} m per axis (--spread is in m here)"
         )
     out = sweep_study(
         common.study_config(args, robot),
@@ -113,7 +161,8 @@ def run(args, console: common.Console) -> int:
 
 def _print_tables(args, names, robot, out) -> None:
     """Per observer (and augmented observer): the RMS over the draws, nominal to max."""
-    from jaxcdpr.metrics import coordinate_names
+    from jaxcdpr.rms_runs import rms_names
+    from jaxcdpr.robot import paper_robot
 
     low = f"-{args.spread:g}" if args.law == "symmetric" else "0"
     laws = {
@@ -121,11 +170,14 @@ def _print_tables(args, names, robot, out) -> None:
         "mass": f"m and Jm x 1+U[{low}, {args.spread:g}] (weight too)",
         "radius": f"winch radii x 1+U[-{args.spread:g}, {args.spread:g}]",
         "exit-points": f"exit points + U[-{args.spread:g}, {args.spread:g}] m per axis",
+        "attachments": f"attachments + U[-{args.spread:g}, {args.spread:g}] m per axis",
     }
+    if robot is not None and robot.rigid and args.perturb in ("inertia", "mass"):
+        laws[args.perturb] = laws[args.perturb].replace("m and Jm", "m, I and Jm")
     tables = [("", out)]
     if "augmented" in out:
         tables.append((f" + {args.estimate} estimation", out["augmented"]))
-    d = 3 if robot is None else robot.d
+    keys = rms_names(paper_robot() if robot is None else robot)
     paper = out.get("paper_table3")
     for name in names:
         for label, table in tables:
@@ -133,10 +185,15 @@ def _print_tables(args, names, robot, out) -> None:
             print(f"\n{name}{label}{where}: RMS over {args.draws} draws, {laws[args.perturb]}")
             last = "paper T3" if paper else "FK"
             heads = ("nominal", "mean", "median", "p95", "max", last)
-            print(f"{'':<9}" + "".join(f"{h:>11}" for h in heads))
-            for k in coordinate_names(d):
-                unit = "m/s" if k.startswith("v") else "m"
+            wide = 11 if any(len(k) > 1 and k[0] == "w" for k in keys) else 9  # rad/s
+            print(f"{'':<{wide}}" + "".join(f"{h:>11}" for h in heads))
+            for k in keys:
+                unit = _UNITS.get(k[0], "m")
                 stats = [table[name][s][k] for s in ("mean", "median", "p95", "max")]
                 ref = paper[name][k] if paper else out["FK"][k]
                 row = [table["nominal"][name][k], *stats, ref]
-                print(common.rms_line(f"{k} [{unit}]", row))
+                print(f"{k + ' [' + unit + ']':<{wide}}" + common.rms_line("", row)[9:])
+
+
+#: The unit of an RMS key by its first letter (x, y, z: m).
+_UNITS = {"v": "m/s", "r": "rad", "p": "rad", "w": "rad/s"}

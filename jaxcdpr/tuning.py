@@ -31,7 +31,7 @@ import numpy as np
 import optax
 from jax import Array
 
-from jaxcdpr.filtering import run_from_rest
+from jaxcdpr.filtering import filter_init, filter_run, run_from_rest
 from jaxcdpr.formulations.base import BaumgarteParams, PenaltyParams
 from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.options import (
@@ -42,7 +42,8 @@ from jaxcdpr.options import (
     augmentation_size,
     length_quantum,
 )
-from jaxcdpr.rms_runs import rms_from_rest
+from jaxcdpr.rigid_observer import platform_span, rigid_state
+from jaxcdpr.rms_runs import rigid_rms_from_start, rms_from_rest
 from jaxcdpr.robot import Robot
 from jaxcdpr.simulation import SimulationResult
 from jaxcdpr.sweeps import cast_floating
@@ -54,6 +55,7 @@ __all__ = [
     "Motion",
     "TuneResult",
     "motion_data",
+    "rigid_motion_data",
     "to_unconstrained",
     "from_unconstrained",
     "rms_per_coordinate",
@@ -127,6 +129,16 @@ def motion_data(truth: SimulationResult, d: int, p_start=None, sensors=None) -> 
     )
 
 
+def rigid_motion_data(robot: Robot, truth: SimulationResult, sensors=None) -> Motion:
+    """A :class:`Motion` of a rigid platform's simulated run: ``p_true`` the poses ``(T,
+    pose_size)``, ``v_true`` the twists ``(T, twist_size)``, ``p_start`` the first pose (the
+    observers start there at rest, :func:`jaxcdpr.rms_runs.rigid_rms_from_start`)."""
+    k, t = robot.pose_size, robot.twist_size
+    return Motion(
+        truth.theta_measured, truth.tau, truth.q[:, :k], truth.qd[:, :t], truth.q[0, :k], sensors
+    )
+
+
 def to_unconstrained(params: ObserverParams) -> Unconstrained:
     """The logs of the tunable parameters: the formulation's, and the diagonals of ``Q``, ``R``.
 
@@ -158,6 +170,10 @@ def from_unconstrained(u: Unconstrained, like: ObserverParams) -> ObserverParams
 
 
 def _run(opts: ObserverOptions, params: ObserverParams, model: Robot, data: Motion):
+    if model.rigid:  # static: from rest at the start pose (a Motion of rigid_motion_data)
+        state = filter_init(model, opts, params, rigid_state(model, data.p_start))
+        return filter_run(model, opts, params, state, data.thetas, data.taus,
+                          sensors=data.sensors, checkpoint=True)[1]  # fmt: skip
     return run_from_rest(
         model,
         opts,
@@ -173,13 +189,19 @@ def _run(opts: ObserverOptions, params: ObserverParams, model: Robot, data: Moti
 def rms_per_coordinate(
     opts: ObserverOptions, params: ObserverParams, models: Robot, data: Motion
 ) -> Array:
-    """RMS errors ``(draws, 2 d)`` (``x, y, z, vx, vy, vz``) of the observer per model.
+    """RMS errors ``(draws, 2 d)`` (``x, y, z, vx, vy, vz``) of the observer per model; rigid
+    platforms ``(draws, 2 twist_size)`` with the orientation and angular velocity
+    (:func:`jaxcdpr.rms_runs.rms_names`; ``data`` from :func:`rigid_motion_data`).
 
     Args:
       models: a batched robot (leading draw axis), e.g. :func:`jaxcdpr.sweeps.draw_models`.
     """
 
     def one(model):  # summed in the scan (rms_runs): no stacked outputs, equal to rounding
+        if model.rigid:
+            return rigid_rms_from_start(model, opts, params, data.p_start, data.thetas,
+                                        data.taus, data.p_true, data.v_true,
+                                        sensors=data.sensors, checkpoint=True)  # fmt: skip
         return rms_from_rest(model, opts, params, data.p_start, data.thetas, data.taus,
                              data.p_true, data.v_true, sensors=data.sensors,
                              checkpoint=True)  # fmt: skip
@@ -228,10 +250,23 @@ def rms_loss(
     default :func:`loss_scales` of the models at ``params.dt``, ``1e-4`` m and ``1e-3`` m/s on
     the paper robot at 1 ms), then averaged over ``coordinates`` (indices into ``x, y, z, vx,
     vy, vz``; default all) and over the models.
+
+    Rigid platforms: the orientation's unit is the position's over the cables' lever arm
+    (:func:`jaxcdpr.rigid_observer.platform_span`, mean over the models), the angular
+    velocity's the velocity's over it (the same error at the attachments); ``coordinates``
+    index :func:`jaxcdpr.rms_runs.rms_names`.
     """
     d = data.p_true.shape[-1]
     scales = loss_scales(models, params.dt) if scales is None else scales
-    unit = jnp.concatenate([jnp.full((d,), scales[0]), jnp.full((d,), scales[1])])
+    if models.rigid:
+        d, nr = models.d, models.twist_size - models.d
+        batched = models.attachments.ndim == 3
+        span = jnp.mean(jax.vmap(platform_span)(models) if batched else platform_span(models))
+        unit = jnp.concatenate([jnp.full((d,), scales[0]), jnp.full((d,), scales[1]),
+                                jnp.full((nr,), scales[0] / span),
+                                jnp.full((nr,), scales[1] / span)])  # fmt: skip
+    else:
+        unit = jnp.concatenate([jnp.full((d,), scales[0]), jnp.full((d,), scales[1])])
     errors = rms_per_coordinate(opts, params, models, data) / unit
     if coordinates is not None:
         errors = errors[:, jnp.asarray(coordinates)]

@@ -204,3 +204,28 @@ def test_cli_rigid_sweep_refuses_bad_flags(tmp_path, capsys, extra, needle):
     assert main(["sweep", "--draws", "2", "--json", str(out), *extra]) == 2
     assert needle in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.slow  # CI time (~40 s: a rigid filter's gradient compiles); run with --slow
+def test_rigid_rms_loss_against_numpy_and_tuning_lowers_it(bar):
+    from jaxcdpr.sweeps import stack_robots
+    from jaxcdpr.tuning import loss_scales, rigid_motion_data, rms_loss, tune
+
+    robot, truth = bar
+    truth = jax.tree.map(lambda x: x[:150], truth)
+    data = rigid_motion_data(robot, truth)
+    models = stack_robots([robot])
+    opts = options_for("EKF-P")
+    params = cd.default_params(robot, opts, DT)
+    loss = float(rms_loss(params, opts, models, data))
+    state = cd.filter_init(robot, opts, params, ro.rigid_state(robot, truth.q[0, :3]))
+    _, run = cd.filter_run(robot, opts, params, state, truth.theta_measured, truth.tau)
+    errors = _numpy_rms(robot, truth.q[:, :3], truth.qd[:, :3], run.means)
+    pos, vel = (float(u) for u in loss_scales(models, DT))
+    span = np.sqrt(np.mean(np.sum(np.asarray(robot.attachments) ** 2, axis=1)))  # 0.2 m
+    units = np.array([pos, pos, vel, vel, pos / span, vel / span])
+    # two programs (a checkpointed vmapped scan, a plain one; the sweep's same sum: 9e-13)
+    np.testing.assert_allclose(loss, np.mean(errors / units), rtol=1e-10)
+    result = tune(opts, params, models, data, steps=3, learning_rate=0.05)
+    assert np.all(np.isfinite(result.losses)) and result.losses[0] == pytest.approx(loss)
+    assert result.losses[-1] < result.losses[0]

@@ -419,10 +419,12 @@ def _pack(est: Estimate) -> Array:
     return jnp.concatenate([*parts, est.tensions, est.used], axis=-1)
 
 
-def _unpack(rows: Array, nx: int, n: int) -> Estimate:
-    mean, variance = rows[..., :nx], rows[..., nx : 2 * nx]
-    nis, ll = rows[..., 2 * nx], rows[..., 2 * nx + 1]
-    tensions, used = rows[..., 2 * nx + 2 : 2 * nx + 2 + n], rows[..., 2 * nx + 2 + n :]
+def _unpack(rows: Array, nx: int, n: int, nt: int | None = None) -> Estimate:
+    # nt: the variances' size (nx on a point mass, the tangent's on a platform)
+    k = nx + (nx if nt is None else nt)
+    mean, variance = rows[..., :nx], rows[..., nx:k]
+    nis, ll = rows[..., k], rows[..., k + 1]
+    tensions, used = rows[..., k + 2 : k + 2 + n], rows[..., k + 2 + n :]
     return Estimate(mean, variance, nis, tensions, ll, used)
 
 
@@ -486,12 +488,20 @@ class Estimator:
         self._enc = np.asarray(opts.encoder_indices(robot))
         self._dtype = np.dtype(params.R.dtype)
         self._nx = self.state.mean.shape[-1]
-        sizes = sensor_sizes(robot)
-        self._slices = {name: (sl, sizes[name]) for name, sl in sensor_slices(robot, opts).items()}
-        self._ns = sum(sizes[name] for name in opts.sensors)
+        self._nt = self.state.covariance.shape[-1]  # the variances' size (a platform's tangent)
+        stepper, sizes = step_with_covariance, sensor_sizes(robot)
+        if robot.rigid:  # the error-state filter; a quaternion reading has 4 entries
+            from jaxcdpr.platform_sensors import reading_sizes
+
+            stepper, sizes = _rigid().rigid_step_with_covariance, reading_sizes(robot)
+        self._slices, start = {}, 0
+        for name in opts.sensors:
+            self._slices[name] = (slice(start, start + sizes[name]), sizes[name])
+            start += sizes[name]
+        self._ns = start
 
         def step(state, theta, tau, *y, dt=None):
-            state, est = step_with_covariance(robot, opts, params, state, theta, tau, *y, dt=dt)[:2]
+            state, est = stepper(robot, opts, params, state, theta, tau, *y, dt=dt)[:2]
             return state, _pack(est)
 
         self._step = jax.jit(step)
@@ -530,4 +540,4 @@ class Estimator:
         y = self._sensor_row(sensors)
         dt = None if dt is None else np.asarray(dt, self._dtype)
         self.state, row = self._step(self.state, theta, np.asarray(tau, self._dtype), *y, dt=dt)
-        return _unpack(np.asarray(row), self._nx, self.robot.n)
+        return _unpack(np.asarray(row), self._nx, self.robot.n, self._nt)

@@ -47,8 +47,8 @@ angular rates (:func:`rigid_process_noise`) lets the updates do so.
 sizes above: ``mean (nx,)`` with ``nx = num_velocities + num_coordinates``, ``covariance
 (nt, nt)`` and ``variance (nt,)`` with ``nt = 2 num_velocities`` (equal on a planar platform).
 :func:`jaxcdpr.filter_init`, :func:`jaxcdpr.filter_step`, :func:`jaxcdpr.filter_run` and
-:func:`jaxcdpr.default_params` hand a rigid robot here. Not yet on a rigid platform:
-:class:`jaxcdpr.Estimator`.
+:func:`jaxcdpr.default_params` hand a rigid robot here, and :class:`jaxcdpr.Estimator` steps
+it (:func:`rigid_step_with_covariance`).
 
 **Augmentations** (``ObserverOptions.augment``, :mod:`jaxcdpr.augmentations`: payload, force
 and moment, torque-bias, friction, cable-length) append their entries ``a`` to both the mean
@@ -129,6 +129,7 @@ __all__ = [
     "rigid_update",
     "rigid_sensor_update",
     "rigid_filter_init",
+    "rigid_step_with_covariance",
     "rigid_filter_step",
     "rigid_filter_run",
 ]
@@ -583,6 +584,16 @@ def _step(robot, opts, params, state: FilterState, theta, tau, y=None, dt=None):
     cov = symmetrize(_matmul(_matmul(F, up.covariance), F.T) + process_noise(params, dt))
     est = Estimate(mean, jnp.diagonal(up.covariance), up.nis, tensions, up.log_likelihood, used)
     return FilterState(nxt, cov, torque), est, up.covariance
+
+
+def rigid_step_with_covariance(robot, opts, params, state, theta, tau, y=None, dt=None):
+    """One step on validated inputs, ``(state, estimate, covariance)`` (as
+    :func:`jaxcdpr.filtering.step_with_covariance` on a point mass): ``theta (ne,)`` the
+    encoders read, ``y`` the stacked platform readings
+    (:func:`jaxcdpr.platform_sensors.stack_platform_readings`; ``None`` without sensors),
+    ``dt`` this row's interval (``None``: ``params.dt``); the covariance after the update
+    ``(nt, nt)``."""
+    return _step(robot, opts, params, _with_torque(robot, opts, state), theta, tau, y, dt)
 
 
 def rigid_filter_step(

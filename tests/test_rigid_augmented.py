@@ -215,3 +215,30 @@ def test_estimate_cli_writes_the_augmented_columns_on_a_rigid_platform(tmp_path,
     summary = json.loads(report.read_text())
     assert len(summary["final"]) == len(names) == len(summary["final_sd"])
     assert np.all(np.isfinite(summary["final"])) and np.all(np.asarray(summary["final_sd"]) > 0)
+
+
+def test_estimator_on_a_rigid_platform_equals_filter_run(longer_cables):
+    """:class:`jaxcdpr.Estimator` on the planar bar with the tracker (NaN between its 100 Hz
+    samples) and ``cable-length``: sample by sample, the same estimates as the scan of
+    :func:`jaxcdpr.filter_run` (two programs: to rounding), tangent-sized variances."""
+    robot, noise, _, res, sens = longer_cables
+    tracker = ("position", "orientation")
+    opts = options_for("EKF-P", sensors=tracker, augment="cable-length")
+    params = cd.default_params(robot, opts, DT, sensor_noise=noise)
+    start = pf.pose_forward_kinematics(robot, res.theta_measured[0], pf.rest_pose(robot)).pose
+    x0 = ro.rigid_state(robot, start)
+    rows = 60
+    readings = SensorReadings(**{s: sens[s][:rows] for s in tracker})
+    state = cd.filter_init(robot, opts, params, x0)
+    run = jax.jit(cd.filter_run, static_argnums=1)(
+        robot, opts, params, state, res.theta_measured[:rows], res.tau[:rows], sensors=readings
+    )[1]
+    live = cd.Estimator(robot, opts, params, x0)
+    for k in range(rows):
+        row = SensorReadings(**{s: np.asarray(sens[s][k]) for s in tracker})
+        est = live.update(np.asarray(res.theta_measured[k]), np.asarray(res.tau[k]), row)
+        assert est.variance.shape == (ro.tangent_size(robot, opts),)
+        np.testing.assert_allclose(est.mean, run.means[k], rtol=1e-10, atol=1e-13)  # 1e-15
+        np.testing.assert_allclose(est.variance, run.variances[k], rtol=1e-9)  # achieved 1e-14
+        np.testing.assert_allclose(est.tensions, run.tensions[k], rtol=1e-10)
+    assert live._step._cache_size() == 1  # one compiled step for tracker rows and the others

@@ -12,11 +12,15 @@ from collections.abc import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import Array
 
-from jaxcdpr.filtering import run_from_rest
+from jaxcdpr.filtering import filter_init, filter_run, run_from_rest
 from jaxcdpr.metrics import coordinate_names, rms
 from jaxcdpr.model import split_estimate
 from jaxcdpr.options import OBSERVER_NAMES, default_params, options_for
+from jaxcdpr.platforms import pose_error
+from jaxcdpr.rigid_observer import rigid_state
+from jaxcdpr.rms_runs import rms_names
 from jaxcdpr.robot import Robot
 from jaxcdpr.sweeps import cast_floating, stack_robots
 from jaxcdpr.tuning import (
@@ -32,16 +36,38 @@ def read_truth(path, robot: Robot, t: np.ndarray) -> tuple[np.ndarray, np.ndarra
     ``jaxcdpr simulate --truth`` or motion capture resampled to the log's times).
 
     Reads the columns ``t, x, y[, z], vx, vy[, vz]`` (others ignored); its rows must be the
-    log's (same count, same times to 1e-6 of a step).
+    log's (same count, same times to 1e-6 of a step). A rigid platform: the poses ``(T,
+    pose_size)`` and twists ``(T, twist_size)`` of its estimate format (SPEC section 6, read by
+    :func:`jaxcdpr.logs.read_pose_truth`: ``t``, the pose, the twist, the winch angles, speeds
+    and tensions).
 
     Raises:
       jaxcdpr.logs.LogFileError: naming the file, and the column or line.
     """
-    from jaxcdpr.logs import LogFileError, read_truth_columns
+    from jaxcdpr.logs import read_pose_truth, read_truth_columns
 
-    src = str(path)
+    if robot.rigid:
+        truth = read_pose_truth(path, robot)
+        data = np.concatenate([truth.t[:, None], truth.pose, truth.twist], axis=1)
+        check_truth_rows(path, data, t)
+        return truth.pose, truth.twist
     names = ["t", *coordinate_names(robot.d)]
     data = read_truth_columns(path, names, f" (the estimate format of a {robot.d}D robot)")
+    check_truth_rows(path, data, t)
+    d = robot.d
+    return data[:, 1 : 1 + d], data[:, 1 + d :]
+
+
+def check_truth_rows(path, data: np.ndarray, t: np.ndarray) -> None:
+    """A truth file's rows ``data`` (time first) against the log's times ``t``: the same count,
+    the same times to 1e-6 of a step, finite numbers.
+
+    Raises:
+      jaxcdpr.logs.LogFileError: naming the file and the line.
+    """
+    from jaxcdpr.logs import LogFileError
+
+    src = str(path)
     if data.shape[0] != len(t):
         raise LogFileError(
             f"{src}: expected {len(t)} rows (one per row of the log), got {data.shape[0]}"
@@ -57,16 +83,36 @@ def read_truth(path, robot: Robot, t: np.ndarray) -> tuple[np.ndarray, np.ndarra
     if not np.all(np.isfinite(data)):
         k = int(np.argwhere(~np.isfinite(data))[0, 0])
         raise LogFileError(f"{src}: line {k + 2}: expected finite numbers")
-    d = robot.d
-    return data[:, 1 : 1 + d], data[:, 1 + d :]
 
 
-__all__ = ["read_truth", "consistency", "log_tuning_study"]
+__all__ = [
+    "read_truth",
+    "check_truth_rows",
+    "consistency",
+    "log_tuning_study",
+    "rigid_tracking_errors",
+]
 
 
 @functools.partial(jax.jit, static_argnames="opts")
 def _full_run(model, opts, params, data: Motion):
+    if model.rigid:  # static: from rest at the start pose
+        state = filter_init(model, opts, params, rigid_state(model, data.p_start))
+        return filter_run(model, opts, params, state, data.thetas, data.taus)[1]
     return run_from_rest(model, opts, params, data.p_start, data.thetas, data.taus)
+
+
+def rigid_tracking_errors(model: Robot, means, pose_true, twist_true) -> tuple[Array, Array]:
+    """A rigid platform's errors against its truth per step: the pose error ``(T,
+    twist_size)`` (:func:`jaxcdpr.platforms.pose_error`, ``[p; rotation vector]``, world frame,
+    the tangent of the observer's covariance) and the twist error ``(T, twist_size)``, both
+    truth minus estimate, from the observer's means ``(T, nx)``."""
+    nv, k, t = model.num_velocities, model.pose_size, model.twist_size
+    means = jnp.asarray(means)
+    e_pose = jax.vmap(lambda a, b: pose_error(model, a, b))(
+        jnp.asarray(pose_true), means[:, nv : nv + k]
+    )
+    return e_pose, jnp.asarray(twist_true) - means[:, :t]
 
 
 def _chi2_band(dof: float, samples: int, level: float = 0.95) -> list[float]:
@@ -99,7 +145,16 @@ def consistency(
     nis = np.asarray(run.nis)[rows][measured]
     ne = thetas.shape[1]
     out = {"nis": {"mean": float(np.mean(nis)), "dof": ne, "band": _chi2_band(ne, nis.size)}}
-    if truth:
+    if truth and model.rigid:  # tangent errors [dp; dphi], twist; variances on the tangent
+        nv, t = model.num_velocities, model.twist_size
+        e_pose, e_twist = rigid_tracking_errors(model, run.means, data.p_true, data.v_true)
+        err = np.concatenate([np.asarray(e_pose), np.asarray(e_twist)], axis=1)[rows]
+        variances = np.asarray(run.variances)
+        var = np.concatenate([variances[:, nv : nv + t], variances[:, :t]], axis=1)[rows]
+        nees = np.sum(err**2 / var, axis=1)
+        out["nees"] = {"mean": float(np.mean(nees)), "dof": 2 * t,
+                       "band": _chi2_band(2 * t, nees.size)}  # fmt: skip
+    elif truth:
         d = model.d
         qd, q, _ = split_estimate(model, run.means)
         vqd, vq, _ = split_estimate(model, run.variances)
@@ -122,8 +177,14 @@ def _log_metrics(model, opts, params, data: Motion, split: int, loss: str) -> di
     run = _full_run(model, opts, params, data)
     d = model.d
     out = {}
+    if loss == "rms" and model.rigid:  # the keys of rms_names: [p; v; orientation; w]
+        e_pose, e_twist = rigid_tracking_errors(model, run.means, data.p_true, data.v_true)
+        err = jnp.concatenate([e_pose[:, :d], e_twist[:, :d], e_pose[:, d:], e_twist[:, d:]], 1)
     for part, rows in (("train", slice(0, split)), ("validation", slice(split, None))):
-        if loss == "rms":
+        if loss == "rms" and model.rigid:
+            values = rms(err[rows])
+            out[part] = dict(zip(rms_names(model), map(float, values), strict=True))
+        elif loss == "rms":
             qd, q, _ = split_estimate(model, run.means)
             values = jnp.concatenate(
                 [rms(q[rows, :d] - data.p_true[rows]), rms(qd[rows, :d] - data.v_true[rows])]
@@ -199,9 +260,17 @@ def log_tuning_study(
     d = robot.d
     ref = truth if truth is not None else reference
     zeros = jnp.zeros((rows, d), dtype)
-    p_ref, v_ref = (
-        (zeros, zeros) if ref is None else (jnp.asarray(ref[0], dtype), jnp.asarray(ref[1], dtype))
-    )
+    if robot.rigid:  # (no reference: any pose and twist; unused by the NLL)
+        z_pose = jnp.zeros((rows, robot.pose_size), dtype)
+        p_ref, v_ref = (z_pose, jnp.zeros((rows, robot.twist_size), dtype))
+        if ref is not None:
+            p_ref, v_ref = jnp.asarray(ref[0], dtype), jnp.asarray(ref[1], dtype)
+    else:
+        p_ref, v_ref = (
+            (zeros, zeros)
+            if ref is None
+            else (jnp.asarray(ref[0], dtype), jnp.asarray(ref[1], dtype))
+        )
     data = Motion(jnp.asarray(log.thetas, dtype), jnp.asarray(log.taus, dtype), p_ref, v_ref, p0)
     train = jax.tree.map(lambda x: x[:split], data._replace(p_start=None))._replace(p_start=p0)
     model = stack_robots([robot])

@@ -66,6 +66,7 @@ __all__ = [
     "save_params",
     "load_params",
     "ParamsFileError",
+    "q_base_size",
     "ValidationSplitError",
     "natural_params",
     "natural_history",
@@ -411,8 +412,8 @@ def natural_params(opts: ObserverOptions, params: ObserverParams, *, robot=None)
 
     Returns:
       ``{field: value}`` of the formulation, ``"q_diag"`` (the diagonal of ``Q`` on
-      ``[qd; q]``), ``"r_diag"``, and for an augmented observer ``"q_aug"`` (the rest of the
-      diagonal of ``Q``; ``robot`` is needed to split it for ``augment="force"``).
+      ``[qd; q]``, a rigid platform's tangent space: :func:`q_base_size`), ``"r_diag"``, and
+      for an augmented observer ``"q_aug"`` (the rest; ``robot`` needed to split it).
     """
     return {
         k: np.asarray(v).tolist() for k, v in natural_history(opts, params, robot=robot).items()
@@ -436,6 +437,13 @@ def natural_history(
     return out
 
 
+def q_base_size(robot: Robot) -> int:
+    """The size of the block of ``Q`` a parameters file holds (``q_diag``): ``2 (d + n)`` on
+    ``[qd; q]`` of a point mass, ``2 num_velocities`` on a rigid platform's tangent space
+    ``[twist; thetad; dp; dphi; theta]`` (:func:`jaxcdpr.rigid_observer.tangent_size`)."""
+    return 2 * (robot.num_velocities if robot.rigid else robot.num_coordinates)
+
+
 class ParamsFileError(ValueError):
     """A tuned-parameters file that cannot be used."""
 
@@ -451,10 +459,14 @@ def save_params(path, params_by_name: Mapping[str, ObserverParams], robot: Robot
     Format: ``{"format": "jaxcdpr-params/1", "EKF-P": {"alpha", "xi", "omega", "q_diag",
     "r_diag"}, "EKF-UK": {"chi", "phi", "q_diag", "r_diag"}}``; ``q_diag`` is the diagonal of
     ``Q`` per step on ``x = [qd; q]`` of ``robot`` (an augmented block is not saved),
-    ``r_diag`` that of ``R`` over the encoders.
+    ``r_diag`` that of ``R`` over the encoders. A rigid platform's file adds ``"platform":
+    "rigid"`` and its ``q_diag`` is on the error-state filter's tangent space ``[twist; thetad;
+    dp; dphi; theta]`` (:func:`q_base_size`), so that a point mass's file is not read as one.
     """
-    base = 2 * robot.num_coordinates
+    base = q_base_size(robot)
     payload = {"format": _FORMAT}
+    if robot.rigid:
+        payload["platform"] = "rigid"
     for name, params in params_by_name.items():
         if name not in _KEYS:
             raise ValueError(
@@ -496,10 +508,29 @@ def _read(path) -> dict:
         raise ParamsFileError(f"{src}: not valid JSON ({err})") from None
     if not isinstance(data, dict) or data.get("format") != _FORMAT:
         raise ParamsFileError(f'{src}: format: expected "{_FORMAT}"')
-    unknown = set(data) - {"format", *OBSERVER_NAMES}
+    unknown = set(data) - {"format", "platform", *OBSERVER_NAMES}
     if unknown:
         raise ParamsFileError(f"{src}: unknown keys {sorted(unknown)}; expected {OBSERVER_NAMES}")
+    if "platform" in data and data["platform"] != "rigid":
+        raise ParamsFileError(f'{src}: platform: expected "rigid", got {data["platform"]!r}')
     return data
+
+
+def _check_platform(src: str, data: dict, robot: Robot) -> None:
+    """A rigid platform's file for a rigid robot, a point mass's for a point mass."""
+    rigid = data.get("platform") == "rigid"
+    if rigid == robot.rigid:
+        return
+    if robot.rigid:
+        raise ParamsFileError(
+            f'{src}: platform: expected "rigid" ({robot.name} has a rigid platform, whose Q is '
+            f"on the tangent space [twist; thetad; dp; dphi; theta]); the file has a point "
+            f"mass's parameters"
+        )
+    raise ParamsFileError(
+        f'{src}: platform: the file has a rigid platform\'s parameters ("platform": "rigid"), '
+        f"{robot.name} is a point mass"
+    )
 
 
 def _entry(src: str, name: str, entry, robot: Robot, encoders: int | None):
@@ -511,9 +542,10 @@ def _entry(src: str, name: str, entry, robot: Robot, encoders: int | None):
     scalars = [float(_positive(src, name, k, entry[k])) for k in _KEYS[name]]
     q = [float(v) for v in _positive(src, name, "q_diag", entry["q_diag"])]
     r = [float(v) for v in _positive(src, name, "r_diag", entry["r_diag"])]
-    base = 2 * robot.num_coordinates
+    base = q_base_size(robot)
+    where = " (its tangent space)" if robot.rigid else ""
     for key, values, size, what in (
-        ("q_diag", q, base, "for this robot"),
+        ("q_diag", q, base, f"for this robot{where}"),
         ("r_diag", r, encoders, "(one per encoder)"),
     ):
         if size is not None and len(values) != size:
@@ -533,14 +565,17 @@ def load_params(
     block is kept) and ``R`` replaced; ``P0`` and ``dt`` stay. Observers absent from the file
     are absent from the result (they keep their defaults). Every entry of the file is checked
     (keys, positive values, ``q_diag`` of ``2 (d + n)`` values for ``robot``, ``r_diag`` of one
-    per encoder of ``defaults[name]``).
+    per encoder of ``defaults[name]``). A rigid platform: ``q_diag`` of ``2 num_velocities``
+    values on its tangent space (:func:`q_base_size`), from a file with ``"platform": "rigid"``
+    (a point mass's file for a rigid robot, or the reverse, is refused).
 
     Raises:
       ParamsFileError: naming the file, the observer, the key and what was expected.
     """
     src = str(path)
     data = _read(path)
-    base = 2 * robot.num_coordinates
+    _check_platform(src, data, robot)
+    base = q_base_size(robot)
     out = {}
     for name in OBSERVER_NAMES:
         if name not in data:

@@ -351,15 +351,14 @@ def test_simulate_refuses_bad_rotations(tmp_path, capsys):
 
 
 def test_observer_commands_refuse_a_platform_for_now(tmp_path, capsys):
-    """Observers on rigid platforms come later: estimate --smooth, tune --log and identify
-    say so (exit status 2) instead of failing on forward kinematics (sweep runs them:
-    tests/test_rigid_sweep.py)."""
+    """Observers on rigid platforms come later: estimate --smooth and identify say so (exit
+    status 2) instead of failing on forward kinematics (sweep and tune --log run them:
+    tests/test_rigid_sweep.py, tests/test_rigid_tune.py)."""
     log = tmp_path / "L.csv"
     log.write_text("t\n")
     robot = ["--robot", "spatial_8cable_rigid"]
     for argv in (
         ["estimate", *robot, "--log", str(log), "--out", str(tmp_path / "E.csv"), "--smooth"],
-        ["tune", *robot, "--log", str(log)],
         ["identify", *robot, "--log", str(log), "--save", str(tmp_path / "R.toml")],
     ):
         assert main(argv) == 2, argv

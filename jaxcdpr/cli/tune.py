@@ -97,12 +97,23 @@ def run(args, console: common.Console) -> int:
     return 0
 
 
-def _print_rms(res, heads, d, extra=None, loss="rms") -> None:
-    """The table of one observer: held-out and in-sample, before and after (and ``extra``)."""
+def _unit(key: str) -> str:
+    """The unit of an RMS key: ``m``, ``m/s``, a rigid platform's ``rad`` and ``rad/s``."""
+    if key.startswith("v"):
+        return "m/s"
+    if key.startswith("w"):
+        return "rad/s"
+    return "rad" if key in ("rx", "ry", "rz", "phi") else "m"
+
+
+def _print_rms(res, heads, d, extra=None, loss="rms", names=None) -> None:
+    """The table of one observer: held-out and in-sample, before and after (and ``extra``);
+    ``names``: the RMS keys (default those of a point mass in ``d`` dimensions)."""
     from jaxcdpr.metrics import coordinate_names
 
     print(f"{'':<9}" + "".join(f"{h:>11}" for h in heads))
-    for k in coordinate_names(d) if loss == "rms" else ("nll",):
+    names = coordinate_names(d) if names is None else names
+    for k in names if loss == "rms" else ("nll",):
         row = [
             res["before"]["validation"][k],
             res["after"]["validation"][k],
@@ -113,7 +124,7 @@ def _print_rms(res, heads, d, extra=None, loss="rms") -> None:
             unit = "m/s" if k.startswith("v") else "m"
             print(common.rms_line(f"{k} [{unit}]", [*row, extra[k]]))
             continue
-        unit = "" if k == "nll" else (" [m/s]" if k.startswith("v") else " [m]")
+        unit = "" if k == "nll" else f" [{_unit(k)}]"
         print(common.rms_line(f"{k}{unit}", row))
 
 
@@ -137,6 +148,7 @@ def print_consistency(consistency: dict) -> None:
 def run_log(args, console: common.Console) -> int:
     """``tune --robot R.toml --log L.csv [--truth T.csv]``: tuning on a user's own log."""
     from jaxcdpr.log_studies import log_tuning_study
+    from jaxcdpr.rms_runs import rms_names
     from jaxcdpr.robot_files import load_robot
     from jaxcdpr.tuning import save_params
 
@@ -149,7 +161,6 @@ def run_log(args, console: common.Console) -> int:
             f"--validation: expected a fraction in (0, 1), got {args.validation}"
         )
     robot = load_robot(args.robot)
-    common.point_mass_only(robot, args.robot, "tune")
     names = common.observer_names(args.filter)
     with common.fit_errors(args.log):
         out = log_tuning_study(
@@ -172,7 +183,7 @@ def run_log(args, console: common.Console) -> int:
             f"{rows['train']} rows; in-sample for reference"
         )
         heads = ("held-out", "-> after", "in-sample", "-> after")
-        _print_rms(out[name], heads, robot.d, loss=out["loss"])
+        _print_rms(out[name], heads, robot.d, loss=out["loss"], names=rms_names(robot))
         print_consistency(out[name]["consistency"])
     what = "RMS error against --truth" if out["loss"] == "rms" else "innovations NLL"
     print(f"\nDone in {console.elapsed():.1f} s (the tuning {out['seconds']:.1f} s; loss: {what}).")

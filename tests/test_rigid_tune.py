@@ -100,8 +100,9 @@ def test_params_file_of_the_other_kind_of_robot_is_refused(tmp_path, capsys):
 
 
 def test_tune_on_a_rigid_log_cli(bar_log, tmp_path, capsys):
-    """The rigid CLI path, cheaply: 2 Adam steps of EKF-P on 40 rows, --save read by estimate
-    --params; a point mass's truth file is refused naming its missing column."""
+    """The rigid CLI path, cheaply (~40 s on 2 busy cores, the compilation of the rigid filter
+    and its gradient): 2 Adam steps of EKF-P on 40 rows, --save; a point mass's truth file is
+    refused naming its missing column (estimate --params: the slow test below)."""
     log, truth = bar_log
     save, js = tmp_path / "P.json", tmp_path / "J.json"
     argv = ["tune", "--robot", BAR, "--log", str(log), "--truth", str(truth), "--steps", "2",
@@ -118,10 +119,6 @@ def test_tune_on_a_rigid_log_cli(bar_log, tmp_path, capsys):
     assert (
         len(entry["params"]["q_diag"]) == 14 == len(json.loads(save.read_text())["EKF-P"]["q_diag"])
     )
-    est = tmp_path / "E.csv"
-    argv = ["estimate", "--robot", BAR, "--log", str(log), "--params", str(save),
-            "--out", str(est)]  # fmt: skip
-    assert main(argv) == 0 and est.exists()
     # the truth of another robot: exit 2 naming the file and the column, nothing written
     point_truth = tmp_path / "T.csv"
     point_truth.write_text("t,x,y,vx,vy\n0,1,1,0,0\n")
@@ -156,5 +153,24 @@ def test_tuning_on_a_rigid_log_lowers_the_held_out_loss(tmp_path):
         before = _held_out_loss(robot, entry["before"]["validation"], out["dt"])
         after = _held_out_loss(robot, entry["after"]["validation"], out["dt"])
         print(name, "held-out loss", before, "->", after, entry["consistency"]["after"])
-        assert after < 0.9 * before, (name, before, after)
+        assert after < 0.7 * before, (name, before, after)  # achieved 2.07 -> 1.13, 1.16
         assert entry["losses"][-1] < entry["losses"][0]
+    # the saved file feeds estimate --params on the rigid robot (which also fuses the log's
+    # platform sensors): the tuned parameters are used, the estimate stays near the truth
+    save = tmp_path / "P.json"
+    save_params(save, {name: out[name]["tuned"] for name in ("EKF-P", "EKF-UK")}, robot)
+    true = np.loadtxt(truth, delimiter=",", skiprows=1, usecols=range(7))
+    runs = {}
+    for label, extra in (("default", []), ("tuned", ["--params", str(save)])):
+        est = tmp_path / f"E_{label}.csv"
+        argv = ["-q", "estimate", "--robot", BAR, "--log", str(log), "--out", str(est), *extra]
+        assert main(argv) == 0
+        assert est.read_text().split("\n", 1)[0].startswith("t,x,y,phi,vx,vy,wz,")
+        runs[label] = np.loadtxt(est, delimiter=",", skiprows=1, usecols=range(7))
+    assert not np.array_equal(runs["default"], runs["tuned"])
+    rms = {k: np.sqrt(np.mean((r - true) ** 2, axis=0)) for k, r in runs.items()}
+    print("estimate RMS t x y phi vx vy wz, default / tuned", rms)
+    # achieved x 2.6e-5 m, phi 3.4e-4 rad (default 7.9e-5: the tuning did not see the tracker
+    # and gyroscope that estimate fuses), vx, vy 0.78, 0.76 mm/s (default 0.96, 1.02)
+    assert rms["tuned"][1] < 5e-5 and rms["tuned"][3] < 1e-3
+    assert np.all(rms["tuned"][4:6] < 0.9 * rms["default"][4:6])

@@ -30,17 +30,22 @@ import optax
 from jax import Array
 
 from jaxcdpr.estimation import locate_start
-from jaxcdpr.filtering import run_from_rest
+from jaxcdpr.filtering import filter_init, filter_run, run_from_rest
+from jaxcdpr.inertia_tensor import realisable
 from jaxcdpr.kinematics import forward_kinematics
 from jaxcdpr.logs import Log
 from jaxcdpr.metrics import coordinate_names, rms
 from jaxcdpr.model import split_estimate
 from jaxcdpr.options import ObserverOptions, ObserverParams, default_params
+from jaxcdpr.platforms import pose_forward_kinematics
+from jaxcdpr.rigid_observer import rigid_state, split_rigid_state
 from jaxcdpr.robot import Robot
 from jaxcdpr.robot_parameters import (
+    ATTACHMENT_SCALE,
     EXIT_POINT_SCALE,
     FRICTION_CORNER,
     IDENTIFIABLE,
+    RIGID_ONLY,
     check_what,
     kind_values,
     make_transform,
@@ -53,8 +58,10 @@ from jaxcdpr.tuning import ValidationSplitError, loss_scales
 
 __all__ = [
     "IDENTIFIABLE",
+    "RIGID_ONLY",
     "MIN_CURVATURE",
     "EXIT_POINT_SCALE",
+    "ATTACHMENT_SCALE",
     "FRICTION_CORNER",
     "Q_SCALES",
     "ParameterEstimate",
@@ -189,22 +196,44 @@ class FitData(NamedTuple):
 def _start(spec: FitSpec, model: Robot, data: FitData) -> Array:
     if not spec.relocate:
         return data.p_located
+    if model.rigid:  # the pose (NaN marks the motors without an encoder)
+        enc = spec.opts.encoders
+        theta = data.theta_first
+        if enc != tuple(range(model.n)):
+            theta = jnp.full((model.n,), jnp.nan, theta.dtype).at[jnp.asarray(enc)].set(theta)
+        return pose_forward_kinematics(model, theta, data.p_located, iterations=_FK_STEPS).pose
     return forward_kinematics(
         model, data.theta_first, data.p_located, iterations=_FK_STEPS, encoders=spec.opts.encoders
     )
+
+
+def _run_observer(model: Robot, opts, params, start, thetas, taus, *, checkpoint=False):
+    """The observer's run from rest at ``start`` (a position; a rigid platform's pose: the
+    error-state filter of :mod:`jaxcdpr.rigid_observer` from :func:`rigid_state`)."""
+    if not model.rigid:
+        return run_from_rest(model, opts, params, start, thetas, taus, checkpoint=checkpoint)
+    state = filter_init(model, opts, params, rigid_state(model, start))
+    return filter_run(model, opts, params, state, thetas, taus, checkpoint=checkpoint)[1]
+
+
+def _split(model: Robot, means: Array):
+    """``(qd, q)`` of stacked means: the velocities (a platform's ``[twist; thetad]``) and the
+    coordinates (``[pose; theta]``); both start with the position's ``d`` entries."""
+    parts = split_rigid_state(model, means) if model.rigid else split_estimate(model, means)
+    return parts[0], parts[1]
 
 
 def total_loss(z: Array, spec: FitSpec, robot: Robot, params, data: FitData) -> Array:
     """The total train loss at parameters ``z`` (natural units): the NLL of the innovations,
     or the sum of squares of the normalised position and velocity errors."""
     model = with_values(robot, spec.what, z)
-    run = run_from_rest(
+    run = _run_observer(
         model, spec.opts, params, _start(spec, model, data), data.thetas, data.taus, checkpoint=True
     )
     if spec.loss == "nll":
         return -jnp.sum(run.log_likelihood)
     d = robot.d
-    qd, q, _ = split_estimate(model, run.means)
+    qd, q = _split(model, run.means)
     e_p = (q[:, :d] - data.p_ref) / data.units[0]
     e_v = (qd[:, :d] - data.v_ref) / data.units[1]
     return jnp.sum(e_p**2) + jnp.sum(e_v**2)
@@ -246,7 +275,7 @@ def _lbfgs() -> optax.GradientTransformationExtraArgs:
 
 @functools.partial(jax.jit, static_argnums=1)
 def _run(model: Robot, opts: ObserverOptions, params, p_start, thetas, taus):
-    return run_from_rest(model, opts, params, p_start, thetas, taus)
+    return _run_observer(model, opts, params, p_start, thetas, taus)
 
 
 def _split_metrics(spec, model, params, p_start, thetas, taus, reference, split):
@@ -257,7 +286,7 @@ def _split_metrics(spec, model, params, p_start, thetas, taus, reference, split)
     out = {}
     for part, rows in (("train", slice(0, split)), ("validation", slice(split, None))):
         if spec.loss == "rms":
-            qd, q, _ = split_estimate(model, run.means)
+            qd, q = _split(model, run.means)
             values = jnp.concatenate(
                 [rms(q[rows, :d] - reference[0][rows]), rms(qd[rows, :d] - reference[1][rows])]
             )
@@ -280,9 +309,15 @@ def _whitening(h, scales, free, tr, u) -> np.ndarray | None:
     keep = eig > MIN_CURVATURE
     if not keep.any():
         return None
-    dz = np.asarray(jax.jvp(tr.to_natural, (u,), (jnp.ones_like(u),))[1])[free]
     out = np.zeros((len(scales), len(scales)))
-    out[np.ix_(free, np.flatnonzero(keep))] = (scales[free] / dz)[:, None] * vec[:, keep]
+    if tr.elementwise:
+        dz = np.asarray(jax.jvp(tr.to_natural, (u,), (jnp.ones_like(u),))[1])[free]
+        out[np.ix_(free, np.flatnonzero(keep))] = (scales[free] / dz)[:, None] * vec[:, keep]
+    else:  # an inertia tensor's block: du = (dz/du)^-1 dz (block diagonal, invertible)
+        dz_du = np.asarray(jax.jacfwd(tr.to_natural)(u))
+        directions = np.zeros((len(scales), int(keep.sum())))
+        directions[free] = scales[free][:, None] * vec[:, keep]
+        out[:, np.flatnonzero(keep)] = np.linalg.solve(dz_du, directions)
     out[:, np.flatnonzero(keep)] /= np.sqrt(eig[keep])
     return out
 
@@ -302,7 +337,7 @@ def _checked_inputs(robot: Robot, thetas, taus, what, validation, steps, encoder
     """:func:`identify`'s arguments checked: ``(what, encoders, thetas, taus, split)`` with
     ``thetas``, ``taus`` as float NumPy arrays and ``split`` the number of train rows; raises
     ValueError as :func:`identify` documents."""
-    what = check_what(what)
+    what = check_what(what, robot)
     if not 0.0 < validation < 1.0:
         raise ValueError(f"validation: expected a fraction in (0, 1), got {validation}")
     if steps < 0:
@@ -330,6 +365,14 @@ def _checked_inputs(robot: Robot, thetas, taus, what, validation, steps, encoder
                 f"{kind}: expected positive values to identify (fitted through "
                 f"their logarithms), got {value.tolist()}"
             )
+    if "inertia-tensor" in what and not (
+        float(robot.inertia) > 0 if robot.d == 2 else realisable(robot.inertia)
+    ):
+        raise ValueError(
+            "inertia-tensor: expected a realisable inertia tensor to identify (symmetric, "
+            "positive definite, its principal moments obeying the triangle inequality "
+            f"strictly), got {np.asarray(robot.inertia).tolist()}"
+        )
     return what, enc, thetas, taus, split
 
 
@@ -340,7 +383,7 @@ def _torque_and_speed_scales(robot: Robot, taus: np.ndarray, run0, split: int):
     torque_scale = np.sqrt(np.mean(taus[:split] ** 2, axis=0))
     weight = float(robot.mass) * float(jnp.linalg.norm(robot.gravity)) / robot.n
     torque_scale = np.where(torque_scale > 0, torque_scale, weight * np.asarray(robot.winch_radius))
-    omega = np.asarray(split_estimate(robot, run0.means)[0])[:split, robot.d :]
+    omega = np.asarray(_split(robot, run0.means)[0])[:split, robot.twist_size :]
     speed_scale = np.maximum(np.sqrt(np.mean(omega**2, axis=0)), np.asarray(robot.friction_speed))
     return torque_scale, speed_scale
 
@@ -381,7 +424,12 @@ def identify(
     log-likelihood) runs on unconstrained values: logs of ``m``, ``Jm_i``, ``r_i`` (``z = z0
     e^u``); for friction ``z = s eps softplus(u / eps)`` (:data:`FRICTION_CORNER`: linear
     above a small corner, zero reachable); exit points additive, ``z = z0 + s u`` (their
-    ``l0`` moving with them, as :func:`jaxcdpr.sweeps.perturb_geometry`). It moves only the
+    ``l0`` moving with them, as :func:`jaxcdpr.sweeps.perturb_geometry`; a rigid platform's
+    attachments too); a spatial platform's inertia tensor through the Cholesky factor of its
+    second moment of mass (:mod:`jaxcdpr.inertia_tensor`: it stays realisable; its entries
+    informed together). A rigid robot runs the error-state EKF-P of
+    :mod:`jaxcdpr.rigid_observer` from rest at the located pose; ``truth`` is then its
+    position and velocity, and ``mass`` scales its inertia tensor with it. It moves only the
     combinations the log informs (eigenvectors of the scaled curvature ``H_ij s_i s_j`` above
     :data:`MIN_CURVATURE`), each whitened by its curvature.
 
@@ -488,6 +536,9 @@ def identify(
     stages = [dataclasses.replace(params, Q=params.Q * f) for f in q_scales]
     h = curvature(tr.to_natural(u), stages[0])[2]
     informed = np.diag(h) * scales**2 > MIN_CURVATURE
+    if not tr.elementwise:  # the inertia tensor moves as one (it stays realisable)
+        block = np.asarray(tr.tensor)
+        informed[block] = informed[block].any()
     free = np.flatnonzero(informed)
     per_row = split if loss == "nll" else count
     opt = optax.with_extra_args_support(_lbfgs() if optimizer is None else optimizer)

@@ -15,7 +15,7 @@ import pytest
 import jaxcdpr as cd
 import jaxcdpr.identification as identify_module
 from jaxcdpr.cli import main
-from jaxcdpr.identification import IDENTIFIABLE, parameter_names
+from jaxcdpr.identification import IDENTIFIABLE, RIGID_ONLY, parameter_names
 from jaxcdpr.log_writers import write_log
 from jaxcdpr.options import ObserverOptions, default_params
 from jaxcdpr.robot import make_robot, paper_robot
@@ -192,7 +192,8 @@ def test_parameter_names_and_bad_arguments(logs):
     assert names[:5] == ("mass", "winch_radius_1", "winch_radius_2", "winch_radius_3",
                          "winch_radius_4")  # fmt: skip
     assert names[5:8] == ("exit_point_1_x", "exit_point_1_y", "exit_point_1_z")
-    assert len(parameter_names(robot, IDENTIFIABLE)) == 8 + 1 + 4 + 4 + 12
+    point_mass = [w for w in IDENTIFIABLE if w not in RIGID_ONLY]  # the rest: rigid platforms
+    assert len(parameter_names(robot, point_mass)) == 8 + 1 + 4 + 4 + 12
     run = runs["clean"]
     with pytest.raises(ValueError, match="what: expected entries"):
         cd.identify(robot, run.theta_measured, run.tau, DT, what=("friction", "payload"))

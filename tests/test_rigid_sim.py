@@ -351,7 +351,7 @@ def test_simulate_refuses_bad_rotations(tmp_path, capsys):
 
 
 def test_observer_commands_refuse_a_platform_for_now(tmp_path, capsys):
-    """Observers on rigid platforms come later: estimate --smooth, tune --log and identify
+    """Observers on rigid platforms come later: estimate --smooth and tune --log
     say so (exit status 2) instead of failing on forward kinematics (sweep runs them:
     tests/test_rigid_sweep.py)."""
     log = tmp_path / "L.csv"
@@ -360,8 +360,7 @@ def test_observer_commands_refuse_a_platform_for_now(tmp_path, capsys):
     for argv in (
         ["estimate", *robot, "--log", str(log), "--out", str(tmp_path / "E.csv"), "--smooth"],
         ["tune", *robot, "--log", str(log)],
-        ["identify", *robot, "--log", str(log), "--save", str(tmp_path / "R.toml")],
-    ):
+    ):  # identify takes rigid platforms: tests/test_rigid_identify.py
         assert main(argv) == 2, argv
         assert "has a rigid platform" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["L.csv"]

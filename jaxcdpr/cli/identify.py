@@ -14,13 +14,15 @@ def add_parser(sub) -> None:
     idn = sub.add_parser(
         "identify",
         help="fit the robot's physical parameters to a log "
-        "(friction, mass, inertia, radius, exit points)",
+        "(friction, mass, inertia, radius, exit points; a rigid platform's inertia "
+        "tensor and attachment points)",
         description="Fits physical parameters of the robot file to a log by "
         "gradient through the whole filter (EKF-P, default parameters): the "
         "innovations' negative log-likelihood, or the RMS error against "
         "--truth. The log's tail is held out; each parameter is reported with "
         "an approximate standard deviation, and one the log does not inform "
-        "is kept.",
+        "is kept. Rigid platforms too (the error-state observer; the loss against "
+        "--truth on the position and velocity).",
     )
     common.add_robot(idn, required=True)
     common.add_log(idn, "the measurement log", required=True)
@@ -29,7 +31,10 @@ def add_parser(sub) -> None:
         "--what",
         default="friction",
         metavar="LIST",
-        help="what to fit, comma-separated: friction, mass, inertia, radius, exit-points",
+        help="what to fit, comma-separated: friction, mass (on a rigid platform the inertia "
+        "tensor scales with it), inertia (the motors'), radius, exit-points; on a rigid "
+        "platform also inertia-tensor (about the centre of mass, platform frame) and "
+        "attachments",
     )
     common.add_validation(idn, "fraction of the log held out at its end")
     idn.add_argument(
@@ -59,6 +64,26 @@ def _what(args) -> list[str]:
     return what
 
 
+def _check_rigid_only(what, robot, source) -> None:
+    """Exit 2 for ``--what`` entries a point-mass robot does not have."""
+    from jaxcdpr.identification import RIGID_ONLY
+
+    bad = [w for w in what if w in RIGID_ONLY]
+    if bad and not robot.rigid:
+        raise common.UsageError(
+            f"--what: {', '.join(bad)} need a rigid platform (a [platform] table); {source} "
+            f"has a point-mass end-effector"
+        )
+    if "inertia-tensor" in what and robot.d == 3:
+        from jaxcdpr.inertia_tensor import realisable
+
+        if not realisable(robot.inertia):
+            raise common.UsageError(
+                f"{source}: platform.inertia: --what inertia-tensor needs a realisable tensor "
+                f"to start from (positive definite, the triangle inequality strict)"
+            )
+
+
 def run(args, console: common.Console) -> int:
     """``identify --robot R.toml --log L.csv [--truth T.csv] --save OUT.toml``: fits the
     robot's physical parameters to a log (:func:`jaxcdpr.identification.identify`)."""
@@ -75,7 +100,7 @@ def run(args, console: common.Console) -> int:
             f"--validation: expected a fraction in (0, 1), got {args.validation}"
         )
     robot = load_robot(args.robot)
-    common.point_mass_only(robot, args.robot, "identify")
+    _check_rigid_only(what, robot, args.robot)
     log = read_log(args.log, robot)
     truth = None if args.truth is None else read_truth(args.truth, robot, np.asarray(log.t))
     loss = "innovations' NLL" if truth is None else "RMS error against --truth"

@@ -27,8 +27,9 @@ KEYS = {"planar_3cable": {"x", "y", "vx", "vy"},
               for r in sorted(ENDS)]
 )  # fmt: skip
 def test_sweep_cli_runs_every_perturbation_on_any_robot(robot, tmp_path, capsys):
-    """Each --perturb prints its table (planar: x, y, vx, vy) and writes SPEC's JSON."""
-    for perturb in PERTURBATIONS:
+    """Each --perturb of a point mass prints its table (planar: x, y, vx, vy) and writes
+    SPEC's JSON (attachments: rigid platforms only, tests/test_rigid_sweep.py)."""
+    for perturb in (p for p in PERTURBATIONS if p != "attachments"):
         spread = "0.003" if perturb == "exit-points" else "0.05"
         out = tmp_path / f"{perturb}.json"
         argv = ["sweep", "--robot", robot, "--to", *ENDS[robot], "--duration", "0.3",

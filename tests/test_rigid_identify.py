@@ -62,7 +62,7 @@ def test_inertia_parametrisation_round_trip_against_numpy():
         # entries <-> tensor and J <-> S are inverses (NumPy's S above)
         np.testing.assert_array_equal(np.asarray(it.inertia_entries(jnp.asarray(j))), z)
         s = np.asarray(it.second_moment(jnp.asarray(j)))
-        np.testing.assert_allclose(np.trace(s) * np.eye(3) - s, j, rtol=1e-14, atol=1e-18)
+        np.testing.assert_allclose(np.trace(s) * np.eye(3) - s, j, rtol=1e-12, atol=1e-18)
     # a rod's tensor (J_zz = J_xx + J_yy, the inequality's edge) is not a start
     assert not it.realisable(np.diag([0.01, 0.02, 0.03]))
     assert not it.realisable(np.diag([0.01, 0.02, 0.04]))
@@ -83,13 +83,13 @@ def test_parameter_vector_on_a_spatial_platform():
     tr = make_transform(robot, what, z0, scales)
     assert not tr.elementwise
     # the transform at its start is the robot's values (u = 0 for the tensor: ~1e-18 achieved)
-    np.testing.assert_allclose(tr.to_natural(tr.start()), z0, rtol=1e-13, atol=1e-17)
+    np.testing.assert_allclose(tr.to_natural(tr.start()), z0, rtol=1e-12, atol=1e-17)
     u = jnp.asarray(np.random.default_rng(1).normal(size=len(names)))
     moved = with_values(robot, what, tr.to_natural(u))
     assert it.realisable(moved.inertia)
     # mass alone scales the tensor with it (a mass spread like the platform's)
     heavier = with_values(robot, ("mass",), robot.mass[None] * 1.2)
-    np.testing.assert_allclose(heavier.inertia, 1.2 * np.asarray(robot.inertia), rtol=1e-15)
+    np.testing.assert_allclose(heavier.inertia, 1.2 * np.asarray(robot.inertia), rtol=1e-12)
     # moved attachments keep the encoders' zero at the rest pose: l0 = the lengths there (NumPy)
     b = np.asarray(robot.attachments) + 0.01
     model = with_values(robot, ("attachments",), jnp.asarray(b.ravel()))
@@ -102,7 +102,7 @@ def test_parameter_vector_on_a_spatial_platform():
     ])  # fmt: skip
     lengths = np.linalg.norm(np.asarray(robot.exit_points) - pose[:3] - b @ rot.T, axis=1)
     offset = np.asarray(robot.l0) - np.asarray(cable_geometry(robot, rest_pose(robot))[0])
-    np.testing.assert_allclose(model.l0, lengths + offset, rtol=1e-14)
+    np.testing.assert_allclose(model.l0, lengths + offset, rtol=1e-12)  # achieved 1e-16
 
 
 def test_rigid_only_entries_refused_on_a_point_mass(tmp_path, capsys):

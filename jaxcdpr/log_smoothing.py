@@ -1,7 +1,8 @@
 """Smoothing a log (fixed-interval and fixed-lag), in bounded memory (``jaxcdpr estimate
 --smooth``): the log's rows in compiled blocks of :data:`SMOOTH_BLOCK_ROWS`, each smoothed with
 the Rauch-Tung-Striebel or fixed-lag recursions of :mod:`jaxcdpr.smoothing` after the forward
-pass of :mod:`jaxcdpr.filtering`, with the warnings of :func:`jaxcdpr.estimation.estimate_log`.
+pass of :mod:`jaxcdpr.filtering` (a rigid platform: those of :mod:`jaxcdpr.rigid_smoothing`),
+with the warnings of :func:`jaxcdpr.estimation.estimate_log`.
 """
 
 from __future__ import annotations
@@ -20,10 +21,12 @@ from jaxcdpr.estimation import (
     EstimationReport,
     check_finite,
     chunk_inputs,
+    estimate_rows,
     filter_chunk,
     locate_start,
     log_readings,
     sensor_counts,
+    start_state,
 )
 from jaxcdpr.filtering import filter_init, forward_pass
 from jaxcdpr.hints import inconsistency_hint, residual_evidence
@@ -37,7 +40,6 @@ from jaxcdpr.log_warnings import (
 )
 from jaxcdpr.log_writers import EstimateWriter
 from jaxcdpr.logs import Log
-from jaxcdpr.model import rest_state, split_estimate
 from jaxcdpr.options import (
     ObserverOptions,
     ObserverParams,
@@ -154,6 +156,16 @@ class _Monitor:
         return sorted(events, key=lambda e: e["t_start"])
 
 
+def _forward(robot, opts, params, state, thetas, taus, sensors, dts):
+    # the forward pass with its linearisation (a rigid platform's: its own, static)
+    if robot.rigid:
+        from jaxcdpr.rigid_smoothing import rigid_forward_pass
+
+        return rigid_forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors,
+                                  dts=dts)  # fmt: skip
+    return forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors, dts=dts)
+
+
 @functools.partial(jax.jit, static_argnames="opts")
 def _smooth_block(robot, opts, params, state, thetas, taus, sensors, terminal, dts):
     # Forward pass of one block from its stored prior (recomputed, so nothing per step is kept
@@ -162,19 +174,22 @@ def _smooth_block(robot, opts, params, state, thetas, taus, sensors, terminal, d
     # pass and on each other: they never run side by side.
     from jaxcdpr.smoothing import dense_jacobians, rts_backward, smoothed_tensions
 
-    _, run, lin = forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors, dts=dts)
-    F = dense_jacobians(lin, params.dt, dts)
-    means, variances, first = rts_backward(
-        lin.filtered_mean, lin.filtered_cov, lin.predicted_mean, lin.predicted_cov, F, terminal
-    )
+    _, run, lin = _forward(robot, opts, params, state, thetas, taus, sensors, dts)
+    if robot.rigid:  # the manifold RTS (jaxcdpr.rigid_smoothing)
+        from jaxcdpr.rigid_smoothing import rigid_rts_backward
+
+        means, variances, first = rigid_rts_backward(robot, *lin, terminal)
+    else:
+        F = dense_jacobians(lin, params.dt, dts)
+        means, variances, first = rts_backward(
+            lin.filtered_mean, lin.filtered_cov, lin.predicted_mean, lin.predicted_cov, F, terminal
+        )
     return means, variances, smoothed_tensions(robot, opts, params, means, taus), run.nis, first
 
 
 @functools.partial(jax.jit, static_argnames="opts")
 def _forward_moments(robot, opts, params, state, thetas, taus, sensors, dts):
-    state, run, lin = forward_pass(
-        robot, opts, params, state, thetas, taus, sensors=sensors, dts=dts
-    )
+    state, run, lin = _forward(robot, opts, params, state, thetas, taus, sensors, dts)
     return state, run.nis, lin
 
 
@@ -184,10 +199,15 @@ def _lag_block(robot, opts, params, lin, taus, dts, lag, rows):
     # log ends there); dts: the buffer's rows' intervals.
     from jaxcdpr.smoothing import dense_jacobians, fixed_lag_backward, smoothed_tensions
 
-    F = dense_jacobians(lin, params.dt, dts)
-    means, variances = fixed_lag_backward(
-        lin.filtered_mean, lin.filtered_cov, lin.predicted_mean, lin.predicted_cov, F, lag
-    )
+    if robot.rigid:  # the tangent-space fixed lag (jaxcdpr.rigid_smoothing)
+        from jaxcdpr.rigid_smoothing import rigid_fixed_lag_backward
+
+        means, variances = rigid_fixed_lag_backward(robot, *lin, lag)
+    else:
+        F = dense_jacobians(lin, params.dt, dts)
+        means, variances = fixed_lag_backward(
+            lin.filtered_mean, lin.filtered_cov, lin.predicted_mean, lin.predicted_cov, F, lag
+        )
     means, variances = means[:rows], variances[:rows]
     return means, variances, smoothed_tensions(robot, opts, params, means, taus[:rows])
 
@@ -237,8 +257,6 @@ def smooth_log(
     """
     import tempfile
 
-    if robot.rigid:
-        raise ValueError("smooth_log: not yet on a rigid platform (filter it: estimate_log)")
     if lag is not None and not (math.isfinite(lag) and lag >= 0):
         raise ValueError(f"lag: expected a time >= 0 in s, got {lag}")
     blocks = _blocks(chunks, block_rows)
@@ -249,31 +267,17 @@ def smooth_log(
     opts = dataclasses.replace(opts, encoders=enc)
     if params is None:
         params = default_params(robot, opts, dt, sensor_noise=sensor_noise)
-    state = filter_init(robot, opts, params, rest_state(robot, locate_start(robot, first)))
+    state = filter_init(robot, opts, params, start_state(robot, locate_start(robot, first)))
     monitor = _Monitor(robot, opts, dt, slack_threshold, nis_window, nis_factor, merge_gap)
     monitor.params = params
     blocks = itertools.chain([first], blocks)
     report = functools.partial(_smooth_report, robot, opts, params, enc, monitor, first)
-    d = robot.d
 
     def write(t, means, variances, tensions, nis):
         monitor.tensions(t, tensions)
-        if writer is not None:
-            qd, q, extra = split_estimate(robot, means)
-            vqd, vq, vextra = split_estimate(robot, variances)
-            writer.write(
-                t,
-                q[:, :d],
-                qd[:, :d],
-                q[:, d:],
-                qd[:, d:],
-                tensions,
-                np.sqrt(vq[:, :d]),
-                np.sqrt(vqd[:, :d]),
-                nis,
-                extra,
-                np.sqrt(vextra),
-            )
+        if writer is not None:  # the columns of estimate_log (pose, twist, motors, sd_*, extra)
+            columns = estimate_rows(robot, means, variances)
+            writer.write(t, *columns[:4], tensions, *columns[4:6], nis, *columns[6:])
         return means[-1], variances[-1]
 
     if lag is not None:
@@ -332,10 +336,11 @@ def smooth_log(
                 rows += len(log.t)
                 if progress is not None:
                     progress("forward", rows)
-        n_enc, nx = len(enc), int(params.Q.shape[-1])
+        # the mean's size and the covariance's (a rigid platform: the tangent space's)
+        n_enc, nx, nt = len(enc), int(state.mean.shape[-1]), int(params.Q.shape[-1])
         width_in = 1 + n_enc + robot.n + sum(widths)
         data = np.memmap(f"{tmp}/rows.bin", np.float64, "r", shape=(rows, width_in))
-        width = 2 * nx + robot.n + 1
+        width = nx + nt + robot.n + 1
         out = np.memmap(f"{tmp}/smoothed.bin", np.float64, "w+", shape=(rows, width))
         # pass 2: backwards, block by block
         # from the last row's own prediction (so its smoothed moments are its filtered ones)
@@ -377,7 +382,7 @@ def smooth_log(
         for start in range(0, rows, block_rows):
             part = np.asarray(out[start : start + block_rows])
             t = np.asarray(data[start : start + block_rows, 0])
-            last = write(t, part[:, :nx], part[:, nx : 2 * nx], part[:, 2 * nx : -1], part[:, -1])
+            last = write(t, part[:, :nx], part[:, nx : nx + nt], part[:, nx + nt : -1], part[:, -1])
             if progress is not None:
                 progress("writing", min(start + block_rows, rows))
         t_last = float(data[-1, 0])
@@ -408,8 +413,7 @@ def _emit_lag(robot, opts, params, buffer, steps, rows, write):
 
 def _smooth_report(robot, opts, params, enc, monitor, first, rows, t_last, last):
     means, variances = last
-    _, _, extra = split_estimate(robot, means)
-    _, _, vextra = split_estimate(robot, variances)
+    *_, extra, sd_extra = estimate_rows(robot, means[None], variances[None])
     return EstimationReport(
         rows,
         t_last - float(first.t[0]),
@@ -420,7 +424,7 @@ def _smooth_report(robot, opts, params, enc, monitor, first, rows, t_last, last)
         monitor.nis_sum / max(monitor.nis_count, 1),
         opts,
         params,
-        extra.tolist(),
-        np.sqrt(vextra).tolist(),
+        extra[0].tolist(),
+        sd_extra[0].tolist(),
         tuple(s for s in opts.sensors if s in monitor.fused),
     )

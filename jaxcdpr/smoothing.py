@@ -63,11 +63,13 @@ class SmootherRun(NamedTuple):
 
     Attributes:
       means: ``(T, nx)`` smoothed ``x_{k|T}`` (fixed-lag: ``x_{k|k+L}``), ``[qd; q; a]``.
-      variances: ``(T, nx)`` diagonals of the smoothed covariances.
+      variances: ``(T, nx)`` diagonals of the smoothed covariances (a rigid platform: ``(T,
+        nt)``, on the tangent space of :mod:`jaxcdpr.rigid_observer`).
       tensions: ``(T, n)`` the model's cable tensions at the smoothed states under ``tau_k``, N.
       filtered: the forward pass, a :class:`~jaxcdpr.filtering.FilterRun` (its ``nis`` and
         ``log_likelihood`` are those of the innovations).
-      covariances: ``(T, nx, nx)`` smoothed covariances if asked for, else ``None``.
+      covariances: ``(T, nx, nx)`` smoothed covariances if asked for, else ``None`` (rigid:
+        ``(T, nt, nt)``).
     """
 
     means: Array
@@ -88,7 +90,7 @@ def _times_f(F: Array | EulerJacobian, P: Array) -> Array:
     return P + F.dt * jnp.concatenate([a @ P, P[..., :k, :], rest], axis=-2)
 
 
-def _gains(filtered_cov: Array, predicted_cov: Array, F) -> Array:
+def smoother_gains(filtered_cov: Array, predicted_cov: Array, F) -> Array:
     """``G_k = P_{k|k} F_k^T P_{k+1|k}^-1`` for every ``k`` at once, by Cholesky solves:
     ``G^T = P_{k+1|k}^-1 (F P_{k|k})``. The gains do not depend on the backward recursion, so
     they are one batched LAPACK factorisation and solve over the run (a third of the cost of
@@ -129,7 +131,7 @@ def rts_backward(
     """
     if terminal is None:
         terminal = (predicted_mean[-1], predicted_cov[-1])
-    gains = _gains(filtered_cov, predicted_cov, F)
+    gains = smoother_gains(filtered_cov, predicted_cov, F)
 
     def body(carry, row):
         mean_next, cov_next = carry
@@ -181,7 +183,7 @@ def fixed_lag_backward(
     T, nx = filtered_mean.shape
     if lag == 0:
         return filtered_mean, jnp.diagonal(filtered_cov, axis1=-2, axis2=-1)
-    gains = _gains(filtered_cov, predicted_cov, F)
+    gains = smoother_gains(filtered_cov, predicted_cov, F)
     c = filtered_mean - jnp.einsum("kij,kj->ki", gains, predicted_mean)
     D = filtered_cov - gains @ predicted_cov @ jnp.swapaxes(gains, -1, -2)
     # Row T-1 and the padding are identities: blocks of L rows, plus one block of identities.
@@ -239,7 +241,12 @@ def dense_jacobians(lin: Linearisation, dt, dts=None) -> EulerJacobian | Array:
 
 def smoothed_tensions(robot, opts, params, means, taus):
     """The cable tensions ``(T, m)`` at the smoothed ``means`` under ``taus``; an inertial
-    observer's from the differences of the smoothed velocities."""
+    observer's from the differences of the smoothed velocities; a rigid platform's
+    :func:`jaxcdpr.rigid_smoothing.rigid_smoothed_tensions`."""
+    if robot.rigid:  # static
+        from jaxcdpr.rigid_smoothing import rigid_smoothed_tensions
+
+        return rigid_smoothed_tensions(robot, opts, params, means, taus)
     if opts.motion == "inertial":  # the acceleration: differences of the smoothed velocities
         from jaxcdpr.inertial import inertial_tensions
 
@@ -286,8 +293,17 @@ def smoother_run(
         chunk of a longer log, see :func:`rts_backward`).
 
     Returns:
-      :class:`SmootherRun`.
+      :class:`SmootherRun`. A rigid platform (``robot.rigid``, static): the error-state
+      smoothers of :func:`jaxcdpr.rigid_smoothing.rigid_smoother_run`, means ``(T, nx)`` and
+      variances ``(T, nt)`` on the tangent space.
     """
+    if robot.rigid:
+        from jaxcdpr.rigid_smoothing import rigid_smoother_run
+
+        return rigid_smoother_run(
+            robot, opts, params, state, thetas, taus, sensors=sensors, dts=dts, lag=lag,
+            covariances=covariances, terminal=terminal,
+        )  # fmt: skip
     taus = jnp.asarray(taus, params.R.dtype)
     _, run, lin = forward_pass(robot, opts, params, state, thetas, taus, sensors=sensors, dts=dts)
     F = dense_jacobians(lin, params.dt, dts)

@@ -80,18 +80,19 @@ def _log_at_rest(path, robot, theta, sensors=None):
     write_log(path, robot, t, np.tile(theta, (10, 1)), np.zeros((10, robot.n)), sensors=sensors)
 
 
-def test_estimate_refuses_smoothing_on_a_rigid_platform(tmp_path, capsys):
-    """``--smooth``, ``--lag``, ``--estimate``, ``--motion inertial`` (point-mass only so far):
-    exit 2 naming them, nothing written."""
+def test_estimate_refuses_what_the_rigid_observer_lacks(tmp_path, capsys):
+    """``--estimate`` and ``--motion inertial`` (point-mass only so far): exit 2 naming them,
+    nothing written; ``--lag`` beside them is not named (the smoothers run on a rigid
+    platform, tests/test_rigid_smoother.py)."""
     robot = load_robot(ROBOT)
     log, out = tmp_path / "L.csv", tmp_path / "E.csv"
     _log_at_rest(log, robot, np.zeros(robot.n))
     base = ["estimate", "--robot", ROBOT, "--log", str(log), "--out", str(out)]
-    for flags in (["--smooth"], ["--lag", "0.1", "--estimate", "payload"],
+    for flags in (["--estimate", "payload", "--lag", "0.1"],
                   ["--motion", "inertial"]):  # fmt: skip
         assert main([*base, *flags]) == 2
         err = capsys.readouterr().err
-        assert "rigid platform" in err and flags[0] in err, err
+        assert "rigid platform" in err and flags[0] in err and "--lag" not in err, err
         assert not out.exists()
 
 

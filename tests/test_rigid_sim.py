@@ -351,13 +351,14 @@ def test_simulate_refuses_bad_rotations(tmp_path, capsys):
 
 
 def test_observer_commands_refuse_a_platform_for_now(tmp_path, capsys):
-    """Observers on rigid platforms come later: estimate --smooth, sweep, tune --log and
+    """Observers on rigid platforms come later: estimate --estimate, sweep, tune --log and
     identify say so (exit status 2) instead of failing on forward kinematics."""
     log = tmp_path / "L.csv"
     log.write_text("t\n")
     robot = ["--robot", "spatial_8cable_rigid"]
+    estimate = ["estimate", *robot, "--log", str(log), "--out", str(tmp_path / "E.csv")]
     for argv in (
-        ["estimate", *robot, "--log", str(log), "--out", str(tmp_path / "E.csv"), "--smooth"],
+        [*estimate, "--estimate", "payload"],
         ["sweep", *robot, "--to", "1.1", "1.0", "1.0", "--draws", "1"],
         ["tune", *robot, "--log", str(log)],
         ["identify", *robot, "--log", str(log), "--save", str(tmp_path / "R.toml")],

@@ -155,14 +155,13 @@ class _Watchdog:
 
 
 def _rigid_estimate_only(args, robot) -> None:
-    """``estimate`` on a rigid platform: refuse what its observer lacks yet (exit status 2)."""
+    """``estimate`` on a rigid platform: refuse what its observer lacks yet (exit status 2;
+    ``--smooth`` and ``--lag`` it has, :mod:`jaxcdpr.rigid_smoothing`)."""
     if not robot.rigid:
         return
     lacking = [
         flag
         for flag, used in (
-            ("--smooth", args.smooth),
-            ("--lag", args.lag is not None),
             (f"--estimate {args.estimate}", args.estimate != "none"),
             ("--motion inertial", args.motion == "inertial"),
         )

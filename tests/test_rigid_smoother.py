@@ -183,7 +183,7 @@ def _errors(case, means):
 # --- the smoothers on their own ---------------------------------------------------------------
 
 
-@pytest.mark.slow  # ~13 s CPU: the simulation, the rigid filter's and the smoothers' programs
+@pytest.mark.slow  # ~10 s CPU: the simulation, the rigid filter's and the smoothers' programs
 def test_planar_rts_equals_the_textbook_rts_on_the_filters_moments():
     """Planar 4-cable bar (the tangent space is the state), 120 rows: the stored predictions
     are the filter's (``P_p = F P_f F^T + Q`` in NumPy); the smoother equals a textbook RTS
@@ -328,7 +328,7 @@ def test_spatial_smoothers_equal_the_textbook_ones_on_a_linear_in_tangent_proble
 # --- on a spatial run (slow: the spatial filter's compilation) --------------------------------
 
 
-@pytest.mark.slow  # ~35 s CPU: the simulation and the spatial filter's and smoothers' programs
+@pytest.mark.slow  # ~30 s CPU: the simulation and the spatial filter's and smoothers' programs
 def test_spatial_smoother_on_a_simulated_log():
     """The 8-cable platform moving 7 cm and turning 8 degrees, 150 rows at 2 ms (EKF-P, the
     robot's defaults): the smoother equals the manifold RTS written here on the filter's
@@ -422,7 +422,7 @@ def _estimate(tmp_path, name, flags, rows=30, sensors=False):
     return robot, home, main(argv), out, summary
 
 
-@pytest.mark.slow  # ~15 s CPU: the spatial filter's and the smoother's programs
+@pytest.mark.slow  # ~25 s CPU: the spatial filter's and the smoother's programs
 def test_cli_estimate_smooth_on_a_rigid_platform(tmp_path, capsys):
     """``estimate --smooth`` on a 30-row log of the 8-cable platform held at home, with its
     orientation tracker and gyroscope (fused in both passes): exit 0, the SPEC section 6
@@ -459,7 +459,7 @@ def test_cli_estimate_smooth_on_a_rigid_platform(tmp_path, capsys):
                                rtol=1e-9, atol=1e-12)  # fmt: skip  # achieved 3.5e-18 abs
 
 
-@pytest.mark.slow  # ~15 s CPU: the fixed lag's forward and backward programs
+@pytest.mark.slow  # ~30 s CPU: the three runs' spatial programs
 def test_cli_estimate_lag_on_a_rigid_platform(tmp_path, capsys):
     """``estimate --lag 0.04`` (20 samples at 2 ms) on the same log: the section 6 columns,
     unit quaternions, the JSON's lag; its sd between the fixed-interval ones and the filter's
@@ -487,7 +487,7 @@ def test_cli_estimate_lag_on_a_rigid_platform(tmp_path, capsys):
         np.testing.assert_allclose(lagged[c][-20:], runs[True][c][-20:], rtol=1e-12)  # 8e-15
 
 
-@pytest.mark.slow  # ~30 s CPU: smooth_log's block programs on the spatial platform
+@pytest.mark.slow  # ~60 s CPU each: smooth_log's block programs on the spatial platform
 @pytest.mark.parametrize("lag", [None, 0.012])
 def test_smooth_log_in_blocks_equals_one_shot_on_a_rigid_platform(lag):
     """:func:`jaxcdpr.log_smoothing.smooth_log` over blocks of 64 rows (chunks of 77; the
@@ -536,27 +536,42 @@ def test_smooth_log_in_blocks_equals_one_shot_on_a_rigid_platform(lag):
     np.testing.assert_allclose(got[:, -1], ref.filtered.nis, rtol=1e-9, atol=1e-10)
 
 
-@pytest.mark.slow  # ~40 s CPU: the gradient of the whole smoother
-def test_smoother_gradient_matches_central_differences():
-    """``grad`` of a loss of the smoothed twist and variances over 20 rows of the planar bar
-    with respect to a scale of ``Q``: finite, equal to central differences."""
+@pytest.mark.slow  # ~20 s (planar), ~90 s (spatial) CPU: the gradient of the whole smoother
+@pytest.mark.parametrize("name, lag", [(PLANAR, None), (SPATIAL, 4)])
+def test_smoother_gradient_matches_central_differences(name, lag):
+    """``grad`` of a loss of the smoothed twist, orientation and variances over the first rows
+    of the simulated log with respect to a scale of ``Q``: finite, equal to central
+    differences; the planar bar's fixed interval and the spatial platform's fixed lag (the
+    chart's ``jacfwd`` of the quaternion's exponential and logarithm under ``grad``), which
+    also ``vmap``s over the scale."""
     import dataclasses
 
-    robot, thetas, taus, _, twists = _truth(PLANAR, 0.3, 20)
+    robot, thetas, taus, _, twists = _truth(name, 0.3, 20 if lag is None else 15)
     opts = options_for("EKF-P")
     params = cd.default_params(robot, opts, DT)
-    start = pf.pose_forward_kinematics(robot, jnp.asarray(thetas[0]), pf.rest_pose(robot))
-    state = cd.filter_init(robot, opts, params, ro.rigid_state(robot, start.pose))
+    x0 = ro.rigid_state(robot, _start(robot, jnp.asarray(thetas[0])))
+    state = cd.filter_init(robot, opts, params, x0)
+    nv, t = robot.num_velocities, robot.twist_size
+
+    def smoothed(s):
+        p = dataclasses.replace(params, Q=params.Q * jnp.exp(s))
+        return cd.smoother_run(robot, opts, p, state, thetas, taus, lag=lag)
 
     @jax.jit
     def loss(s):
-        p = dataclasses.replace(params, Q=params.Q * jnp.exp(s))
-        sm = cd.smoother_run(robot, opts, p, state, thetas, taus)
-        t = robot.twist_size
-        return jnp.mean((sm.means[:, :t] - twists) ** 2) * 1e6 + jnp.mean(sm.variances) * 1e6
+        sm = smoothed(s)
+        turn = jnp.sum(sm.means[:, nv + robot.d : nv + robot.pose_size])
+        return jnp.mean((sm.means[:, :t] - twists) ** 2) * 1e6 + jnp.mean(sm.variances) * 1e6 + turn
 
-    g = float(jax.grad(loss)(0.2))
+    g = float(jax.jit(jax.grad(loss))(0.2))
     h = 1e-5
     central = (float(loss(0.2 + h)) - float(loss(0.2 - h))) / (2 * h)
     assert np.isfinite(g)
-    np.testing.assert_allclose(g, central, rtol=1e-7)  # achieved 1.1e-9
+    # achieved 1.1e-9 (planar, fixed interval), 1.5e-7 (spatial, lag 4: the central
+    # difference's own error on a larger loss)
+    np.testing.assert_allclose(g, central, rtol=1e-6)
+    if lag is not None:
+        batch = jax.jit(jax.vmap(lambda s: smoothed(s).means))(jnp.asarray([0.0, 0.5]))
+        one = jax.jit(lambda: smoothed(0.0).means)()
+        np.testing.assert_allclose(batch[0], one, rtol=1e-12, atol=1e-12)  # achieved 2e-16
+        assert np.abs(np.asarray(batch[1] - batch[0])).max() > 1e-4  # achieved 6e-3

@@ -155,23 +155,13 @@ class _Watchdog:
 
 
 def _rigid_estimate_only(args, robot) -> None:
-    """``estimate`` on a rigid platform: refuse what its observer lacks yet (exit status 2)."""
-    if not robot.rigid:
-        return
-    lacking = [
-        flag
-        for flag, used in (
-            ("--smooth", args.smooth),
-            ("--lag", args.lag is not None),
-            ("--motion inertial", args.motion == "inertial"),
-        )
-        if used
-    ]
-    if lacking:
+    """``estimate`` on a rigid platform: refuse what its observer lacks yet (exit status 2):
+    ``--motion inertial`` (the smoothers, :mod:`jaxcdpr.rigid_smoothing`, and the
+    augmentations it has)."""
+    if robot.rigid and args.motion == "inertial":
         raise common.UsageError(
-            f"estimate: {args.robot} has a rigid platform ([platform] "
-            f"table), whose observer (filtering) does not "
-            f"take {', '.join(lacking)} yet"
+            f"estimate: {args.robot} has a rigid platform ([platform] table), whose observer "
+            f"(filtering) does not take --motion inertial yet"
         )
 
 

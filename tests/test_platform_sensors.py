@@ -48,7 +48,7 @@ def _state(robot, rng):
 
 def _readings(robot, opts, params, x, u, rng):
     """Readings near what the state predicts, stacked as the filter stacks them."""
-    h = np.asarray(ps.platform_measurement(robot, opts, params, x, u))
+    h = np.asarray(jax.jit(lambda x: ps.platform_measurement(robot, opts, params, x, u))(x))
     y = h + rng.normal(size=h.shape) * 1e-2
     if "orientation" in opts.sensors and robot.d == 3:
         sizes = ps.reading_sizes(robot)
@@ -135,12 +135,12 @@ def test_sensor_update_equals_textbook_kalman_update():
     P = a @ a.T + np.diag(np.asarray(jnp.diagonal(params.P0)))
     update = jax.jit(lambda x, P, y: ro.rigid_sensor_update(robot, opts, params, x, P, y, u))
     mean, up = update(x, jnp.asarray(P), jnp.asarray(y))
-    e = np.asarray(_residual_here(robot, opts, params, x, jnp.asarray(y), u))
-
     def moved(delta):
         return _residual_here(robot, opts, params, ro.retract(robot, x, delta), jnp.asarray(y), u)
 
-    H = -np.asarray(jax.jacfwd(moved)(jnp.zeros((nt,))))
+    # compiled, not eager: one program instead of one per operation (CI time)
+    e = np.asarray(jax.jit(moved)(jnp.zeros((nt,))))
+    H = -np.asarray(jax.jit(jax.jacfwd(moved))(jnp.zeros((nt,))))
     seen = np.isfinite(e)
     noises = (params.R_acceleration, params.R_position, params.R_orientation, params.R_gyroscope)
     R = np.diag(np.concatenate([np.diag(r) for r in noises]))

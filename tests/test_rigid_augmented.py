@@ -143,7 +143,7 @@ def test_cable_length_start_covariance_is_the_forward_kinematics_sensitivity():
         pose = pf.pose_forward_kinematics(model, theta, home, iterations=30).pose
         return pf.pose_error(robot, pose, home)
 
-    J = np.asarray(jax.jacfwd(located)(jnp.zeros(robot.n)))  # (t, n)
+    J = np.asarray(jax.jit(jax.jacfwd(located))(jnp.zeros(robot.n)))  # (t, n), compiled once
     cross = P0[nv : nv + t, k:]
     np.testing.assert_allclose(cross, J * prior, rtol=1e-9, atol=1e-12 * np.abs(cross).max())
     fk = np.asarray(ro.forward_kinematics_covariance(robot))

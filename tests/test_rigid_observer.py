@@ -462,7 +462,7 @@ def test_initial_pose_covariance_is_least_squares_forward_kinematics(make):
         pose = ro.retract(robot, x0, delta)[nv : nv + robot.pose_size]
         return robot.l0 + robot.winch_radius * pf.pose_inverse_kinematics(robot, pose)
 
-    J = np.asarray(jax.jacfwd(lengths)(jnp.zeros((t,))))
+    J = np.asarray(jax.jit(jax.jacfwd(lengths))(jnp.zeros((t,))))  # compiled once (CI time)
     sigma_l = np.asarray(robot.winch_radius) * 2 * np.pi / np.asarray(robot.counts_per_rev)
     ref = np.linalg.inv(J.T @ np.diag(12.0 / sigma_l**2) @ J)
     P0 = np.asarray(ro.rigid_initial_covariance(robot))

@@ -99,6 +99,7 @@ def test_params_file_of_the_other_kind_of_robot_is_refused(tmp_path, capsys):
     assert code == 2 and "point.json" in err and not out.exists(), err
 
 
+@pytest.mark.slow  # CI time (~21 s: the rigid filter's gradient compiles); run with --slow
 def test_tune_on_a_rigid_log_cli(bar_log, tmp_path, capsys):
     """The rigid CLI path, cheaply (~40 s on 2 busy cores, the compilation of the rigid filter
     and its gradient): 2 Adam steps of EKF-P on 40 rows, --save; a point mass's truth file is

@@ -135,6 +135,7 @@ def test_sensor_update_equals_textbook_kalman_update():
     P = a @ a.T + np.diag(np.asarray(jnp.diagonal(params.P0)))
     update = jax.jit(lambda x, P, y: ro.rigid_sensor_update(robot, opts, params, x, P, y, u))
     mean, up = update(x, jnp.asarray(P), jnp.asarray(y))
+
     def moved(delta):
         return _residual_here(robot, opts, params, ro.retract(robot, x, delta), jnp.asarray(y), u)
 

@@ -184,6 +184,23 @@ def test_cli_rigid_sweep_writes_the_new_keys(tmp_path, capsys):
     assert res["EKF-P"]["mean"]["wz"] > res["nominal"]["EKF-P"]["wz"]
 
 
+@pytest.mark.slow  # CI time (~25 s: the plain and the augmented rigid sweeps compile)
+def test_cli_rigid_sweep_with_payload_estimation(tmp_path, capsys):
+    """``--estimate payload`` on a rigid robot: the augmented observers on the same draws
+    (mass errors up to 10 %) under ``"augmented"``; measured on the planar bar (0.3 s, 2
+    draws): EKF-UK ``vy`` mean 9.1e-3 -> 1.6e-3 m/s with the payload estimated."""
+    out = tmp_path / "s.json"
+    argv = ["sweep", "--robot", "planar_4cable_bar", "--to", "1.05", "1.02", "--rotate", "10",
+            "--duration", "0.3", "--draws", "2", "--perturb", "mass", "--spread", "0.1",
+            "--estimate", "payload", "--json", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    res = json.loads(out.read_text())
+    aug = res["augmented"]
+    assert aug["estimate"] == "payload"
+    assert list(aug["EKF-UK"]["mean"]) == ["x", "y", "vx", "vy", "phi", "wz"]
+    assert aug["EKF-UK"]["mean"]["vy"] < 0.5 * res["EKF-UK"]["mean"]["vy"]  # 1.6e-3 / 9.1e-3
+
+
 @pytest.mark.parametrize(
     "extra, needle",
     [
@@ -193,8 +210,6 @@ def test_cli_rigid_sweep_writes_the_new_keys(tmp_path, capsys):
         (["--robot", "planar_3cable", "--to", "1.1", "0.6", "--rotate", "10"], "--rotate"),
         (["--robot", "planar_4cable_bar", "--to", "1.1", "1.0", "--rotate", "1", "0", "0", "5"],
          "--rotate"),
-        (["--robot", "planar_4cable_bar", "--to", "1.1", "1.0", "--estimate", "payload"],
-         "--estimate"),
         (["--robot", "planar_4cable_bar", "--to", "1.1", "1.0", "--encoders", "1", "2"],
          "--encoders"),
     ],

@@ -113,11 +113,6 @@ def _check_platform_flags(args, robot) -> None:
                 f"which cannot rotate; drop --rotate"
             )
         return
-    if args.estimate != "none":
-        raise common.UsageError(
-            f"--estimate {args.estimate}: the observers of a rigid platform ({args.robot}) have "
-            f"no augmented states yet; drop --estimate"
-        )
     if args.encoders and len(args.encoders) < robot.twist_size:
         raise common.UsageError(
             f"--encoders: a {robot.d}D platform needs at least {robot.twist_size} motors with "

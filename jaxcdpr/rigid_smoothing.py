@@ -64,7 +64,7 @@ from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.options import ObserverOptions, ObserverParams
 from jaxcdpr.rigid_observer import retract, rigid_filter_run, rigid_transition, state_difference
 from jaxcdpr.robot import Robot
-from jaxcdpr.smoothing import SmootherRun, smoother_gains
+from jaxcdpr.smoothing import SmootherRun, lag_windows, smoother_gains
 
 __all__ = [
     "rigid_forward_pass",
@@ -224,40 +224,10 @@ def rigid_fixed_lag_backward(
         return filtered_mean, jnp.diagonal(filtered_cov, axis1=-2, axis2=-1)
     gains = smoother_gains(filtered_cov, predicted_cov, F)
     steps = _steps(robot, filtered_mean, filtered_cov, predicted_mean, predicted_cov, gains)
-    # Row T-1 and the padding are identities: blocks of L rows, plus one block of identities.
-    nb = -(-T // lag)
-    size = (nb + 1) * lag
-    valid = jnp.arange(size) < T - 1
     eye = jnp.eye(nt, dtype=filtered_cov.dtype)
     zeros = jnp.zeros((nt, nt), filtered_cov.dtype)
-
-    def pad(a, fill):
-        a = jnp.concatenate([a, jnp.zeros((size - T,) + a.shape[1:], a.dtype)])
-        return jnp.where(valid.reshape((size,) + (1,) * (a.ndim - 1)), a, fill)
-
-    padded = _TangentMap(pad(steps.J, eye), pad(steps.c, 0.0), pad(steps.G, eye),
-                         pad(steps.D, 0.0))  # fmt: skip
-    blocks = jax.tree.map(lambda a: a.reshape((nb + 1, lag) + a.shape[1:]), padded)
     ident = _TangentMap(eye, jnp.zeros((nt,), eye.dtype), eye, zeros)
-
-    def suffix(block):  # S_j = e_j o ... o e_{L-1}
-        def body(acc, e):
-            out = _compose(e, acc)
-            return out, out
-
-        return jax.lax.scan(body, ident, block, reverse=True)[1]
-
-    def prefix(block):  # P_j = e_0 o ... o e_{j-1} (P_0 = identity)
-        def body(acc, e):
-            return _compose(acc, e), acc
-
-        return jax.lax.scan(body, ident, block)[1]
-
-    suffixes = jax.vmap(suffix)(blocks)
-    prefixes = jax.vmap(prefix)(blocks)
-    window = _compose(jax.tree.map(lambda a: a[:-1], suffixes),
-                      jax.tree.map(lambda a: a[1:], prefixes))  # fmt: skip
-    window = jax.tree.map(lambda a: a.reshape((nb * lag,) + a.shape[2:])[:T], window)
+    window = lag_windows(steps, ident, _compose, lag)
     base = jnp.minimum(jnp.arange(T) + lag, T - 1)
     pb = filtered_cov[base]
     # the window's start is the filtered mean of its base row: e = 0 there, so e_k = c

@@ -35,6 +35,7 @@ paper scenario and the shipped robots it changes the velocity RMS by less than 0
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -54,6 +55,7 @@ __all__ = [
     "SmootherRun",
     "rts_backward",
     "fixed_lag_backward",
+    "lag_windows",
     "smoother_run",
 ]
 
@@ -160,6 +162,54 @@ def _compose(outer: _Affine, inner: _Affine) -> _Affine:
     return _Affine(g, c, d)
 
 
+def lag_windows(steps, ident, compose: Callable, lag: int):
+    """Every fixed-lag window's composed backward map, stacked over the ``T`` rows: row ``k``'s
+    ``e_k o e_{k+1} o ... o e_{b-1}`` with ``b = min(k + L, T - 1)`` (the identity at ``b = k``).
+
+    In blocks of ``L = lag`` rows, each window is a suffix of its block composed with a prefix
+    of the next (both by one ``lax.scan`` per block, the blocks ``vmap``-ed): the cost per row is
+    independent of ``L``. Row ``T - 1`` and the padding are identities.
+
+    Args:
+      steps: the per-row maps ``e_k``, a NamedTuple of arrays stacked over ``T`` (row ``T - 1``
+        not used).
+      ident: the identity map, the same NamedTuple unstacked (also the padding's fill).
+      compose: ``compose(outer, inner)``, the map ``outer o inner`` (``inner`` first), on
+        stacked maps too.
+      lag: ``L >= 1`` (static).
+    """
+    T = jax.tree.leaves(steps)[0].shape[0]
+    nb = -(-T // lag)
+    size = (nb + 1) * lag
+    valid = jnp.arange(size) < T - 1
+
+    def pad(a, fill):
+        a = jnp.concatenate([a, jnp.zeros((size - T,) + a.shape[1:], a.dtype)])
+        return jnp.where(valid.reshape((size,) + (1,) * (a.ndim - 1)), a, fill)
+
+    padded = jax.tree.map(pad, steps, ident)
+    blocks = jax.tree.map(lambda a: a.reshape((nb + 1, lag) + a.shape[1:]), padded)
+
+    def suffix(block):  # S_j = e_j o ... o e_{L-1}
+        def body(acc, e):
+            out = compose(e, acc)
+            return out, out
+
+        return jax.lax.scan(body, ident, block, reverse=True)[1]
+
+    def prefix(block):  # P_j = e_0 o ... o e_{j-1} (P_0 = identity)
+        def body(acc, e):
+            return compose(acc, e), acc
+
+        return jax.lax.scan(body, ident, block)[1]
+
+    suffixes = jax.vmap(suffix)(blocks)
+    prefixes = jax.vmap(prefix)(blocks)
+    shift = jax.tree.map(lambda a: a[1:], prefixes)
+    window = compose(jax.tree.map(lambda a: a[:-1], suffixes), shift)
+    return jax.tree.map(lambda a: a.reshape((nb * lag,) + a.shape[2:])[:T], window)
+
+
 def fixed_lag_backward(
     filtered_mean: Array,
     filtered_cov: Array,
@@ -186,39 +236,9 @@ def fixed_lag_backward(
     gains = smoother_gains(filtered_cov, predicted_cov, F)
     c = filtered_mean - jnp.einsum("kij,kj->ki", gains, predicted_mean)
     D = filtered_cov - gains @ predicted_cov @ jnp.swapaxes(gains, -1, -2)
-    # Row T-1 and the padding are identities: blocks of L rows, plus one block of identities.
-    nb = -(-T // lag)
-    size = (nb + 1) * lag
-    valid = jnp.arange(size) < T - 1
     eye = jnp.eye(nx, dtype=c.dtype)
-
-    def pad(a, fill):
-        a = jnp.concatenate([a, jnp.zeros((size - T,) + a.shape[1:], a.dtype)])
-        mask = valid.reshape((size,) + (1,) * (a.ndim - 1))
-        return jnp.where(mask, a, fill)
-
-    padded = _Affine(pad(gains, eye), pad(c, 0.0), pad(D, 0.0))
-    blocks = jax.tree.map(lambda a: a.reshape((nb + 1, lag) + a.shape[1:]), padded)
     ident = _Affine(eye, jnp.zeros((nx,), c.dtype), jnp.zeros((nx, nx), c.dtype))
-
-    def suffix(block):  # S_j = e_j o ... o e_{L-1}
-        def body(acc, e):
-            out = _compose(e, acc)
-            return out, out
-
-        return jax.lax.scan(body, ident, block, reverse=True)[1]
-
-    def prefix(block):  # P_j = e_0 o ... o e_{j-1} (P_0 = identity)
-        def body(acc, e):
-            return _compose(acc, e), acc
-
-        return jax.lax.scan(body, ident, block)[1]
-
-    suffixes = jax.vmap(suffix)(blocks)
-    prefixes = jax.vmap(prefix)(blocks)
-    shift = jax.tree.map(lambda a: a[1:], prefixes)
-    window = _compose(jax.tree.map(lambda a: a[:-1], suffixes), shift)
-    window = jax.tree.map(lambda a: a.reshape((nb * lag,) + a.shape[2:])[:T], window)
+    window = lag_windows(_Affine(gains, c, D), ident, _compose, lag)
     base = jnp.minimum(jnp.arange(T) + lag, T - 1)
     xb, pb = filtered_mean[base], filtered_cov[base]
     means = window.c + jnp.einsum("kij,kj->ki", window.G, xb)

@@ -59,12 +59,12 @@ from jax import Array
 
 from jaxcdpr.ekf import symmetrize
 from jaxcdpr.filtering import FilterState, Linearisation, process_noise
-from jaxcdpr.linalg import small_matmul, small_matvec
+from jaxcdpr.linalg import small_matmul
 from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.options import ObserverOptions, ObserverParams
 from jaxcdpr.rigid_observer import retract, rigid_filter_run, rigid_transition, state_difference
 from jaxcdpr.robot import Robot
-from jaxcdpr.smoothing import SmootherRun, lag_windows, smoother_gains
+from jaxcdpr.smoothing import SmootherRun, lag_windows, rts_backward, smoother_gains
 
 __all__ = [
     "rigid_forward_pass",
@@ -144,20 +144,17 @@ def rigid_rts_backward(
       ``(means (T, nx), variances (T, nt) or covariances, (x_{0|T}, P_{0|T}))``, the means with
       unit quaternions; the last item is the terminal of the chunk before this one.
     """
-    if terminal is None:
-        terminal = (predicted_mean[-1], predicted_cov[-1])
-    gains = smoother_gains(filtered_cov, predicted_cov, F)
-
-    def body(carry, row):
-        mean_next, cov_next = carry
-        xf, cf, xp, cp, gain = row
-        mean = retract(robot, xf, small_matvec(gain, state_difference(robot, mean_next, xp)))
-        cov = symmetrize(cf + small_matmul(small_matmul(gain, cov_next - cp), gain.T))
-        return (mean, cov), (mean, cov if covariances else jnp.diagonal(cov))
-
-    rows = (filtered_mean, filtered_cov, predicted_mean, predicted_cov, gains)
-    first, (means, second) = jax.lax.scan(body, tuple(terminal), rows, reverse=True)
-    return means, second, first
+    return rts_backward(
+        filtered_mean,
+        filtered_cov,
+        predicted_mean,
+        predicted_cov,
+        F,
+        terminal,
+        covariances=covariances,
+        plus=lambda x, delta: retract(robot, x, delta),
+        minus=lambda x, y: state_difference(robot, x, y),
+    )
 
 
 class _TangentMap(NamedTuple):

@@ -114,8 +114,15 @@ def rts_backward(
     terminal: tuple[Array, Array] | None = None,
     *,
     covariances: bool = False,
+    plus: Callable | None = None,
+    minus: Callable | None = None,
 ) -> tuple[Array, Array, tuple[Array, Array]]:
     """The Rauch-Tung-Striebel backward pass over stored filter moments (any linear(ised) model).
+
+    ``x_{k|T} = x_{k|k} (+) G_k (x_{k+1|T} (-) x_{k+1|k})`` with ``G_k = P_{k|k} F_k^T
+    P_{k+1|k}^-1``: ``+`` and ``-``, or on a manifold its retraction ``plus(x, delta)`` and
+    difference ``minus(x, y)`` (the covariances on its tangent space, e.g.
+    :func:`jaxcdpr.rigid_smoothing.rigid_rts_backward`).
 
     Args:
       filtered_mean, filtered_cov: ``(T, nx)``, ``(T, nx, nx)`` ``x_{k|k}``, ``P_{k|k}``.
@@ -134,11 +141,13 @@ def rts_backward(
     if terminal is None:
         terminal = (predicted_mean[-1], predicted_cov[-1])
     gains = smoother_gains(filtered_cov, predicted_cov, F)
+    plus = jnp.add if plus is None else plus
+    minus = jnp.subtract if minus is None else minus
 
     def body(carry, row):
         mean_next, cov_next = carry
         xf, pf, xp, pp, gain = row
-        mean = xf + small_matvec(gain, mean_next - xp)
+        mean = plus(xf, small_matvec(gain, minus(mean_next, xp)))
         cov = symmetrize(pf + small_matmul(small_matmul(gain, cov_next - pp), gain.T))
         return (mean, cov), (mean, cov if covariances else jnp.diagonal(cov))
 

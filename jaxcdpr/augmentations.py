@@ -20,6 +20,7 @@ from jax import Array
 
 from jaxcdpr.kinematics import unit_vectors
 from jaxcdpr.linalg import spd_solve
+from jaxcdpr.platforms import platform_span
 from jaxcdpr.robot import Robot
 
 __all__ = [
@@ -156,16 +157,11 @@ def _moment_axes(robot: Robot) -> str:
     return "xyz" if robot.d == 3 else "z"
 
 
-def _lever_arm(robot: Robot) -> Array:
-    # RMS distance of the attachments from the centre of mass, m (the platform's size)
-    return jnp.sqrt(jnp.mean(jnp.sum(robot.attachments**2, axis=-1)))
-
-
 def _force_variances(robot: Robot, dt):
     dtype = robot.mass.dtype
     q, p0 = jnp.full((robot.d,), Q_FORCE, dtype), jnp.full((robot.d,), P0_FORCE, dtype)
     if robot.rigid:  # a moment: the force's variances at the platform's lever arm
-        arm2 = jnp.ones((len(_moment_axes(robot)),), dtype) * _lever_arm(robot) ** 2
+        arm2 = jnp.ones((len(_moment_axes(robot)),), dtype) * platform_span(robot) ** 2
         q, p0 = jnp.concatenate([q, Q_FORCE * arm2]), jnp.concatenate([p0, P0_FORCE * arm2])
     return q, p0
 

@@ -52,6 +52,7 @@ __all__ = [
     "platform_mass_matrix",
     "platform_mass_inverse",
     "platform_bias",
+    "platform_span",
     "applied_wrench",
     "rigid_minimal_accel",
     "rigid_winch_speeds",
@@ -304,6 +305,13 @@ def platform_bias(robot: Robot, pose: Array, twist: Array) -> Array:
     w = twist[3:]
     gyro = jnp.cross(w, _world_inertia(robot, pose) @ w)
     return jnp.concatenate([jnp.zeros_like(w), gyro])
+
+
+def platform_span(robot: Robot) -> Array:
+    """RMS distance of the attachments from the centre of mass, ``sqrt(mean |b_i|^2)``, m: the
+    lever arm of the cables on the platform (the scale of the rigid observers' angular
+    defaults and of a moment's)."""
+    return jnp.sqrt(jnp.mean(jnp.sum(robot.attachments**2, axis=-1)))
 
 
 def applied_wrench(robot: Robot) -> Array:

@@ -106,6 +106,7 @@ from jaxcdpr.options import (
     unmodelled_acceleration,
     workspace_length,
 )
+from jaxcdpr.platforms import platform_span
 from jaxcdpr.robot import Robot
 from jaxcdpr.robot_files import SensorNoise
 
@@ -202,12 +203,6 @@ def state_difference(robot: Robot, x: Array, y: Array) -> Array:
     nv, k = robot.num_velocities, robot.pose_size
     pose = pf.pose_error(robot, x[nv : nv + k], y[nv : nv + k])
     return jnp.concatenate([x[:nv] - y[:nv], pose, x[nv + k :] - y[nv + k :]])
-
-
-def platform_span(robot: Robot) -> Array:
-    """RMS distance of the attachments from the centre of mass, ``sqrt(mean |b_i|^2)``, m: the
-    lever arm of the cables on the platform."""
-    return jnp.sqrt(jnp.mean(jnp.sum(robot.attachments**2, axis=-1)))
 
 
 def angular_acceleration_noise(robot: Robot, dt) -> Array:

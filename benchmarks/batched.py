@@ -57,6 +57,19 @@ SPREAD = 0.1
 DTYPES = ("float64", "float32")
 
 
+def sharded_over_draws(per_draw):
+    """``per_draw(model, ys, us)`` vmapped over the models' leading axis and sharded over
+    every device (``shard_map``), jitted."""
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("draws",))
+    specs = (PartitionSpec("draws"), PartitionSpec(), PartitionSpec())
+    return jax.jit(
+        jax.shard_map(
+            jax.vmap(per_draw, in_axes=(0, None, None)),
+            mesh=mesh, in_specs=specs, out_specs=PartitionSpec("draws"), check_vma=False,
+        )
+    )  # fmt: skip
+
+
 def per_draw_program(sc: Scenario, means_fn, params, dtype=None):
     """Jitted ``models -> (draws, 2 d)`` RMS of ``p`` and ``pd``: ``vmap`` and ``shard_map``.
 
@@ -71,14 +84,7 @@ def per_draw_program(sc: Scenario, means_fn, params, dtype=None):
         means = means_fn(model, params, ys, us)
         return jnp.concatenate([rms(means[:, k : k + d] - p_true), rms(means[:, :d] - v_true)])
 
-    mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("draws",))
-    specs = (PartitionSpec("draws"), PartitionSpec(), PartitionSpec())
-    return jax.jit(
-        jax.shard_map(
-            jax.vmap(per_draw, in_axes=(0, None, None)),
-            mesh=mesh, in_specs=specs, out_specs=PartitionSpec("draws"), check_vma=False,
-        )
-    )  # fmt: skip
+    return sharded_over_draws(per_draw)
 
 
 def sweep_program(sc: Scenario, opts, params, dtype=None):
@@ -93,14 +99,7 @@ def sweep_program(sc: Scenario, opts, params, dtype=None):
     def per_draw(model, ys, us):
         return rms_from_rest(model, opts, params, p_start, ys, us, p_true, v_true)
 
-    mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("draws",))
-    specs = (PartitionSpec("draws"), PartitionSpec(), PartitionSpec())
-    return jax.jit(
-        jax.shard_map(
-            jax.vmap(per_draw, in_axes=(0, None, None)),
-            mesh=mesh, in_specs=specs, out_specs=PartitionSpec("draws"), check_vma=False,
-        )
-    )  # fmt: skip
+    return sharded_over_draws(per_draw)
 
 
 def _pad(models, size: int):

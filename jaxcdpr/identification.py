@@ -33,6 +33,7 @@ from jaxcdpr.estimation import locate_start
 from jaxcdpr.filtering import filter_init, filter_run, run_from_rest
 from jaxcdpr.inertia_tensor import realisable
 from jaxcdpr.kinematics import forward_kinematics
+from jaxcdpr.log_studies import training_rows
 from jaxcdpr.logs import Log
 from jaxcdpr.metrics import coordinate_names, rms
 from jaxcdpr.model import split_estimate
@@ -54,7 +55,7 @@ from jaxcdpr.robot_parameters import (
     parameter_values,
     with_values,
 )
-from jaxcdpr.tuning import ValidationSplitError, loss_scales
+from jaxcdpr.tuning import loss_scales
 
 __all__ = [
     "IDENTIFIABLE",
@@ -351,13 +352,7 @@ def _checked_inputs(robot: Robot, thetas, taus, what, validation, steps, encoder
             f"thetas, taus: expected ({rows}, {len(enc)}) and ({rows}, {robot.n}), "
             f"got {thetas.shape} and {taus.shape}"
         )
-    split = int(round((1.0 - validation) * rows))
-    if split < 2 or rows - split < 2:
-        raise ValidationSplitError(
-            f"validation {validation}: the log's {rows} rows leave {split} to "
-            f"train on and {rows - split} to hold out; expected at least 2 "
-            f"each"
-        )
+    split = training_rows(rows, validation)
     for kind in set(what) & {"mass", "inertia", "radius"}:
         value = np.asarray(kind_values(robot, kind))
         if not np.all(value > 0):

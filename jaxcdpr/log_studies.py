@@ -89,6 +89,7 @@ __all__ = [
     "read_truth",
     "check_truth_rows",
     "consistency",
+    "training_rows",
     "log_tuning_study",
     "rigid_tracking_errors",
 ]
@@ -196,6 +197,23 @@ def _log_metrics(model, opts, params, data: Motion, split: int, loss: str) -> di
     return out
 
 
+def training_rows(rows: int, validation: float) -> int:
+    """How many of a log's first ``rows`` a study fits on when it holds out the last
+    ``validation`` fraction: ``round((1 - validation) rows)``.
+
+    Raises:
+      ValidationSplitError: fewer than 2 rows left to fit on or to hold out.
+    """
+    split = int(round((1.0 - validation) * rows))
+    if split < 2 or rows - split < 2:
+        raise ValidationSplitError(
+            f"validation {validation}: the log's {rows} rows leave {split} to "
+            f"train on and {rows - split} to hold out; expected at least 2 "
+            f"each"
+        )
+    return split
+
+
 def log_tuning_study(
     robot: Robot,
     log,
@@ -245,13 +263,7 @@ def log_tuning_study(
     if not isinstance(log, Log):
         log = read_log(log, robot)
     rows = len(log.t)
-    split = int(round((1.0 - validation) * rows))
-    if split < 2 or rows - split < 2:
-        raise ValidationSplitError(
-            f"validation {validation}: the log's {rows} rows leave {split} to "
-            f"train on and {rows - split} to hold out; expected at least 2 "
-            f"each"
-        )
+    split = training_rows(rows, validation)
     if isinstance(truth, (str, bytes)) or hasattr(truth, "__fspath__"):
         truth = read_truth(truth, robot, np.asarray(log.t))
     loss = "nll" if truth is None else "rms"

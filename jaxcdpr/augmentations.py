@@ -20,7 +20,7 @@ from jax import Array
 
 from jaxcdpr.kinematics import unit_vectors
 from jaxcdpr.linalg import spd_solve
-from jaxcdpr.platforms import platform_span
+from jaxcdpr.platforms import platform_span, point_payload
 from jaxcdpr.robot import Robot
 
 __all__ = [
@@ -36,6 +36,7 @@ __all__ = [
     "augmented_model",
     "holding_torques",
     "workspace_length",
+    "PAYLOAD_POSITION_DRIFT_TIME",
 ]
 
 # Random-walk variance per step and prior variance of the augmented entries.
@@ -150,6 +151,57 @@ PAYLOAD = Augmentation(
 )
 
 
+#: The payload's position (``"payload-com"``): a random walk whose variance grows by its prior
+#: over this time (a payload bolted on: a constant to the model, as the calibration offsets).
+PAYLOAD_POSITION_DRIFT_TIME = 100.0  # s
+
+
+def _rigid_only(robot: Robot, what: str) -> None:
+    if not robot.rigid:
+        raise ValueError(
+            f"augment: {what!r} needs a rigid platform (a point mass has no centre-of-mass "
+            "offset; use 'payload')"
+        )
+
+
+def _payload_com_size(robot: Robot) -> int:
+    _rigid_only(robot, "payload-com")
+    return 1 + robot.d
+
+
+def _payload_com_variances(robot: Robot, dt):
+    """The payload's (kg^2, as ``"payload"``) then its position's: prior sd the platform's
+    lever arm (:func:`jaxcdpr.platforms.platform_span`: the payload sits on the platform),
+    a random walk over :data:`PAYLOAD_POSITION_DRIFT_TIME`."""
+    _rigid_only(robot, "payload-com")
+    dtype = robot.mass.dtype
+    position = jnp.full((robot.d,), platform_span(robot) ** 2, dtype)
+    q = jnp.concatenate(
+        [jnp.full((1,), Q_PAYLOAD, dtype), position * dt / PAYLOAD_POSITION_DRIFT_TIME]
+    )
+    p0 = jnp.concatenate([jnp.full((1,), P0_PAYLOAD, dtype), position])
+    return q, p0
+
+
+#: A point payload on a rigid platform (``1 + d`` entries): its mass ``m_p`` (kg) and its
+#: position ``c_p`` (m, platform frame, from the frame's origin, the unloaded platform's centre
+#: of mass): the model's mass becomes ``m + m_p``, its first moment ``s + m_p c_p`` and its
+#: inertia about the origin ``I_O + m_p (|c_p|^2 I - c_p c_p^T)``
+#: (:func:`jaxcdpr.platforms.point_payload`). Refused on a point mass; exclusive with
+#: ``"payload"``. The position is unobservable while ``m_p`` is zero (its variance then only
+#: grows by its random walk).
+PAYLOAD_COM = Augmentation(
+    "payload-com",
+    size=_payload_com_size,
+    names=lambda robot: (
+        ["payload"] + [f"payload_pos_{a}" for a in "xyz"[: _payload_com_size(robot) - 1]]
+    ),
+    units=lambda robot: ["kg"] + ["m"] * (_payload_com_size(robot) - 1),
+    variances=_payload_com_variances,
+    apply=lambda robot, tau, e: (point_payload(robot, e[..., 0], e[..., 1:]), tau),
+)
+
+
 def _moment_axes(robot: Robot) -> str:
     # the moment's components on a rigid platform: 3 spatial, the plane's normal planar
     if not robot.rigid:
@@ -228,7 +280,7 @@ CABLE_LENGTH = Augmentation(
 )
 
 #: Every augmentation by name, in the canonical order of the state (the one place to add one).
-REGISTRY = {a.name: a for a in (PAYLOAD, FORCE, TORQUE_BIAS, FRICTION, CABLE_LENGTH)}
+REGISTRY = {a.name: a for a in (PAYLOAD, PAYLOAD_COM, FORCE, TORQUE_BIAS, FRICTION, CABLE_LENGTH)}
 #: What ``ObserverOptions(augment=...)`` accepts: ``"none"`` or parts of these joined by commas
 #: (``"payload,friction"``), kept in this order in the state.
 AUGMENTATIONS = ("none", *REGISTRY)
@@ -255,6 +307,11 @@ def augmentation_parts(augment) -> tuple[str, ...]:
             f"augment: expected 'none' or distinct parts of {known} joined by commas, got "
             f"{augment!r}"
         )
+    if "payload" in parts and "payload-com" in parts:
+        raise ValueError(
+            f"augment: 'payload' and 'payload-com' are exclusive (both estimate the payload's "
+            f"mass; 'payload-com' also its position), got {augment!r}"
+        )
     return tuple(p for p in known if p in parts)
 
 
@@ -264,7 +321,8 @@ def part_size(robot: Robot, part: str) -> int:
 
 
 def augmentation_size(robot: Robot, augment: str) -> int:
-    """Extra state entries: 1 for ``"payload"`` (kg), ``d`` for ``"force"`` (N; a rigid
+    """Extra state entries: 1 for ``"payload"`` (kg), ``1 + d`` for ``"payload-com"`` (kg, m;
+    rigid platforms only), ``d`` for ``"force"`` (N; a rigid
     platform's ``twist_size``: force and moment), ``n`` for
     ``"torque-bias"`` (N m), ``2 n`` for ``"friction"``, ``n`` for ``"cable-length"`` (m),
     summed over the parts; 0 for ``"none"``."""
@@ -273,7 +331,8 @@ def augmentation_size(robot: Robot, augment: str) -> int:
 
 def augmentation_names(robot: Robot, augment: str) -> tuple[str, ...]:
     """Names of the augmented entries, in state order (the estimate file's columns):
-    ``payload``; ``force_x ..``; ``torque_bias_1 ..``; ``dfriction_coulomb_1 ..,
+    ``payload``; ``payload, payload_pos_x ..`` (``"payload-com"``: kg, then m in the platform
+    frame); ``force_x ..``; ``torque_bias_1 ..``; ``dfriction_coulomb_1 ..,
     dfriction_viscous_1 ..`` (corrections to the robot's coefficients, as ``payload`` is one
     to its mass); ``dl0_1 ..`` (corrections to ``l0``, m)."""
     return tuple(n for p in augmentation_parts(augment) for n in REGISTRY[p].names(robot))
@@ -299,6 +358,8 @@ def augmented_model(robot: Robot, augment: str, a: Array, tau: Array) -> tuple[R
     the state's order (:attr:`Augmentation.apply`; the formulations are reused unchanged).
 
     ``"payload"``: the end-effector mass becomes ``m + a_0`` (inertia and weight);
+    ``"payload-com"``: a point payload of ``a_0`` kg at ``a_1..`` (m, platform frame)
+    (:func:`jaxcdpr.platforms.point_payload`: mass, first moment, inertia about the origin);
     ``"force"``: ``a`` (N) is added to ``robot.external_force`` (a rigid platform: then to
     ``robot.external_moment``, N m); ``"torque-bias"``: ``a`` (N m)
     is added to the torques; ``"friction"``: ``a = [dc; db]`` is added to the winches'

@@ -36,6 +36,7 @@ from jaxcdpr.platforms import (
     rest_pose,
     rigid_winch_accel,
     rigid_winch_speeds,
+    weight_moment,
     wrench_matrix,
 )
 from jaxcdpr.robot import Robot, winch_friction
@@ -411,11 +412,17 @@ def platform_wrench(robot: Robot, pose: Array, twist: Array, twistdot: Array) ->
     ``M twistdot + bias - [m g + f_ext; 0]`` (:func:`jaxcdpr.platforms.platform_mass_matrix`,
     :func:`~jaxcdpr.platforms.platform_bias`), i.e. ``[m (pdd - g) - f_ext; I_w wd + w x I_w w]``
     with ``I_w = R I_b R^T`` (planar ``[m (pdd - g) - f_ext; I wz']``): force in N, moment about
-    the centre of mass in N m, world frame, ``(twist_size,)``.
+    the centre of mass in N m, world frame, ``(twist_size,)``. With ``robot.first_moment`` (an
+    off-centre centre of mass) the mass matrix couples translation and rotation, the bias has
+    the centripetal ``w x (w x r)`` and the weight's moment ``r x g`` is taken off too (moments
+    about the frame's origin).
     """
     d = robot.d
     inertial = platform_mass_matrix(robot, pose) @ twistdot + platform_bias(robot, pose, twist)
-    return inertial.at[:d].add(-(robot.mass * robot.gravity + robot.external_force))
+    wrench = inertial.at[:d].add(-(robot.mass * robot.gravity + robot.external_force))
+    if robot.first_moment is not None:  # the weight acts at the centre of mass
+        wrench = wrench.at[d:].add(-weight_moment(robot, pose))
+    return wrench
 
 
 def pose_inverse_dynamics(robot: Robot, traj: PoseTrajectory, t_min=5.0, t_max=200.0) -> TorquePlan:

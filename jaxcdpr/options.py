@@ -111,7 +111,8 @@ class ObserverOptions:
       uk_method: EKF-UK's ``B^+``: ``"cholesky"`` (``B^T (B B^T)^-1``, equal while every cable
         is taut, analytic Jacobian) or ``"pinv"`` (the paper's SVD pseudoinverse).
       encoders: ``None`` (every motor) or a tuple of the 0-based motors that carry an encoder.
-      augment: ``"none"`` or one or more of ``"payload"``, ``"force"``, ``"torque-bias"``,
+      augment: ``"none"`` or one or more of ``"payload"``, ``"payload-com"`` (rigid
+        platforms; not with ``"payload"``), ``"force"``, ``"torque-bias"``,
         ``"friction"``, ``"cable-length"`` joined by commas (:data:`AUGMENTATIONS`), or a
         sequence of those names or :class:`~jaxcdpr.augmentations.Augmentation` values; kept
         as the comma-joined string in canonical order (:mod:`jaxcdpr.augmentations`).

@@ -25,6 +25,7 @@ All functions are pure, for one configuration, and safe under ``jit``, ``vmap`` 
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -54,6 +55,8 @@ __all__ = [
     "platform_bias",
     "platform_span",
     "applied_wrench",
+    "weight_moment",
+    "point_payload",
     "rigid_minimal_accel",
     "rigid_winch_speeds",
     "rigid_winch_accel",
@@ -266,45 +269,100 @@ def _world_inertia(robot: Robot, pose: Array) -> Array:
     return jnp.reshape(robot.inertia, (1, 1))
 
 
+def _moment_map(robot: Robot, pose: Array) -> Array:
+    """``C`` with ``C f = r x f`` for the world first moment ``r = R s`` (kg m) and a force or
+    acceleration ``f``: ``[r]x (3, 3)`` spatial, ``[[-r_y, r_x]] (1, 2)`` planar."""
+    r = pose_rotation(robot, pose) @ robot.first_moment
+    if robot.d == 3:
+        return rot.skew(r)
+    return jnp.stack([-r[1], r[0]])[None, :]
+
+
+def _body_inertia_about_centre(robot: Robot) -> Array:
+    """The body's inertia about its centre of mass, platform frame, by the parallel-axis
+    theorem: ``I_O - (|s|^2 I - s s^T) / m`` (planar ``I_O - |s|^2 / m``)."""
+    s = robot.first_moment
+    if robot.d == 3:
+        shift = (jnp.dot(s, s) * jnp.eye(3, dtype=s.dtype) - jnp.outer(s, s)) / robot.mass
+        return robot.inertia - shift
+    return robot.inertia - jnp.dot(s, s) / robot.mass
+
+
 def platform_mass_matrix(robot: Robot, pose: Array) -> Array:
     """The platform's mass matrix ``diag(m I_d, I_w)``, ``(twist_size, twist_size)``, with
-    ``I_w = R I_b R^T`` (planar the moment about the normal axis); ``m I_d`` on a point mass."""
+    ``I_w = R I_b R^T`` (planar the moment about the normal axis); ``m I_d`` on a point mass.
+
+    With ``robot.first_moment`` ``s`` (an off-centre centre of mass, world ``r = R s``) it is
+    ``[[m I, -[r]x], [[r]x, I_w]]`` (Newton-Euler about the frame's origin ``O``: ``m pdd -
+    r x wd ... = F``, ``r x pdd + I_w wd ... = M_O``; ``I_w`` about ``O``), symmetric; planar
+    the off-diagonal column ``[-r_y, r_x]``.
+    """
     d = robot.d
     mass = robot.mass * jnp.eye(d, dtype=pose.dtype)
     if not robot.rigid:
         return mass
     inertia = _world_inertia(robot, pose)
     k = inertia.shape[0]
-    top = jnp.concatenate([mass, jnp.zeros((d, k), pose.dtype)], axis=1)
-    bottom = jnp.concatenate([jnp.zeros((k, d), pose.dtype), inertia], axis=1)
+    if robot.first_moment is None:
+        coupling = jnp.zeros((k, d), pose.dtype)
+    else:
+        coupling = _moment_map(robot, pose)
+    top = jnp.concatenate([mass, coupling.T], axis=1)
+    bottom = jnp.concatenate([coupling, inertia], axis=1)
     return jnp.concatenate([top, bottom], axis=0)
 
 
 def platform_mass_inverse(robot: Robot, pose: Array) -> Array:
-    """The inverse mass matrix ``diag(I_d / m, R I_b^-1 R^T)``, ``(twist_size, twist_size)``."""
+    """The inverse mass matrix ``diag(I_d / m, R I_b^-1 R^T)``, ``(twist_size, twist_size)``.
+
+    With ``robot.first_moment`` the block inverse of ``[[m I, C^T], [C, I_w]]`` (``C f = r x
+    f``) through its Schur complement ``S = I_w - C C^T / m = R I_C R^T``, ``I_C`` the body's
+    inertia about its centre of mass (parallel-axis theorem): ``[[I / m + C^T S^-1 C / m^2,
+    -C^T S^-1 / m], [-S^-1 C / m, S^-1]]``.
+    """
     d = robot.d
     inv_m = jnp.eye(d, dtype=pose.dtype) / robot.mass
     if not robot.rigid:
         return inv_m
+    centre = robot.inertia if robot.first_moment is None else _body_inertia_about_centre(robot)
     if d == 3:
         r = pose_rotation(robot, pose)
-        inv_i = r @ jnp.linalg.inv(robot.inertia) @ r.T
+        inv_i = r @ jnp.linalg.inv(centre) @ r.T
     else:
-        inv_i = jnp.reshape(1.0 / robot.inertia, (1, 1))
+        inv_i = jnp.reshape(1.0 / centre, (1, 1))
     k = inv_i.shape[0]
-    top = jnp.concatenate([inv_m, jnp.zeros((d, k), pose.dtype)], axis=1)
-    bottom = jnp.concatenate([jnp.zeros((k, d), pose.dtype), inv_i], axis=1)
+    if robot.first_moment is None:
+        top = jnp.concatenate([inv_m, jnp.zeros((d, k), pose.dtype)], axis=1)
+        bottom = jnp.concatenate([jnp.zeros((k, d), pose.dtype), inv_i], axis=1)
+        return jnp.concatenate([top, bottom], axis=0)
+    c = _moment_map(robot, pose)
+    lower = -(inv_i @ c) / robot.mass  # -S^-1 C / m, (k, d)
+    upper = inv_m + c.T @ inv_i @ c / robot.mass**2
+    top = jnp.concatenate([upper, lower.T], axis=1)
+    bottom = jnp.concatenate([lower, inv_i], axis=1)
     return jnp.concatenate([top, bottom], axis=0)
 
 
 def platform_bias(robot: Robot, pose: Array, twist: Array) -> Array:
     """The velocity terms of the Newton-Euler equations, ``(twist_size,)``: the gyroscopic
-    ``[0; w x I_w w]`` (zero on a planar platform and a point mass)."""
-    if not (robot.rigid and robot.d == 3):
+    ``[0; w x I_w w]`` (zero on a planar platform and a point mass).
+
+    With ``robot.first_moment`` (world ``r = R s``) also the centripetal force ``w x (w x r)``
+    (planar ``-w^2 r``): ``[w x (w x r); w x I_w w]``, ``I_w`` about the frame's origin.
+    """
+    if not robot.rigid:
         return jnp.zeros_like(twist)
-    w = twist[3:]
-    gyro = jnp.cross(w, _world_inertia(robot, pose) @ w)
-    return jnp.concatenate([jnp.zeros_like(w), gyro])
+    d = robot.d
+    w = twist[d:]
+    if robot.first_moment is None:
+        if d != 3:
+            return jnp.zeros_like(twist)
+        force = jnp.zeros_like(w)
+    else:
+        r = pose_rotation(robot, pose) @ robot.first_moment
+        force = _angular_cross(robot, w, _angular_cross(robot, w, r))
+    gyro = jnp.cross(w, _world_inertia(robot, pose) @ w) if d == 3 else jnp.zeros_like(w)
+    return jnp.concatenate([force, gyro])
 
 
 def platform_span(robot: Robot) -> Array:
@@ -314,16 +372,54 @@ def platform_span(robot: Robot) -> Array:
     return jnp.sqrt(jnp.mean(jnp.sum(robot.attachments**2, axis=-1)))
 
 
-def applied_wrench(robot: Robot) -> Array:
+def applied_wrench(robot: Robot, pose: Array | None = None) -> Array:
     """The wrench on a platform besides the cables', ``[m g + f_ext; m_ext]``
-    (``(twist_size,)``, N and N m, world frame, about the centre of mass): weight, external force
-    and ``robot.external_moment`` (zero where ``None``)."""
+    (``(twist_size,)``, N and N m, world frame, about the frame's origin): weight, external
+    force and ``robot.external_moment`` (zero where ``None``).
+
+    With ``robot.first_moment`` the weight acts at the centre of mass: its moment ``r x g``
+    (world ``r = R s``) is added, which needs the ``pose`` (not read otherwise).
+    """
     force = robot.mass * robot.gravity + robot.external_force
     nr = robot.twist_size - robot.d
     moment = jnp.zeros((nr,), force.dtype)
     if robot.external_moment is not None:
         moment = moment + robot.external_moment
+    if robot.rigid and robot.first_moment is not None:
+        if pose is None:
+            raise ValueError("applied_wrench: a robot with a first_moment needs the pose")
+        moment = moment + weight_moment(robot, pose)
     return jnp.concatenate([force, moment])
+
+
+def weight_moment(robot: Robot, pose: Array) -> Array:
+    """The weight's moment about the frame's origin, ``r x g`` with ``r = R s`` the world first
+    moment (``robot.first_moment``; zero where ``None``), N m, ``(3,)`` spatial, ``(1,)``
+    planar."""
+    if robot.first_moment is None:
+        return jnp.zeros((robot.twist_size - robot.d,), pose.dtype)
+    return _moment_map(robot, pose) @ robot.gravity
+
+
+def point_payload(robot: Robot, mass, position) -> Robot:
+    """A rigid platform carrying a point payload of ``mass`` (kg) at ``position`` (``(d,)``, m,
+    platform frame, from the frame's origin): the mass ``m + m_p``, the first moment ``s +
+    m_p c_p`` (:attr:`jaxcdpr.Robot.first_moment`) and the inertia about the origin ``I_O +
+    m_p (|c_p|^2 I - c_p c_p^T)`` (planar ``I_O + m_p |c_p|^2``). The frame, its origin (the
+    pose) and the attachments stay; jit-, vmap- and grad-safe in ``mass`` and ``position``."""
+    if not robot.rigid:
+        raise ValueError("point_payload: a payload's position needs a rigid platform")
+    position = jnp.asarray(position, robot.inertia.dtype)
+    dist2 = jnp.dot(position, position)
+    if robot.d == 3:
+        shift = dist2 * jnp.eye(3, dtype=position.dtype) - jnp.outer(position, position)
+    else:
+        shift = dist2
+    moment = mass * position
+    first = moment if robot.first_moment is None else robot.first_moment + moment
+    return dataclasses.replace(
+        robot, mass=robot.mass + mass, first_moment=first, inertia=robot.inertia + mass * shift
+    )
 
 
 def rigid_winch_speeds(robot: Robot, pose: Array, twist: Array) -> Array:
@@ -359,7 +455,7 @@ def rigid_minimal_accel(robot: Robot, pose: Array, twist: Array, tau: Array) -> 
     reflected = (a * (jm / r**2)) @ a.T
     lhs = platform_mass_matrix(robot, pose) + reflected
     winch = (winch_friction(robot, thetad) - tau) / r + jm * bias_l / r**2
-    rhs = applied_wrench(robot) - platform_bias(robot, pose, twist) + a @ winch
+    rhs = applied_wrench(robot, pose) - platform_bias(robot, pose, twist) + a @ winch
     return jnp.linalg.solve(lhs, rhs)
 
 

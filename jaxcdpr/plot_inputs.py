@@ -34,6 +34,7 @@ XYZ = ("x", "y", "z")
 # (what it is, unit). A family not listed is plotted with its name and "unit not known".
 COLUMN_FAMILIES = {
     "payload": ("payload mass offset", "kg"),
+    "payload_pos": ("payload position (platform frame)", "m"),
     "force": ("external force", "N"),
     "torque_bias": ("torque bias", "N m"),
     "dfriction_coulomb": ("Coulomb friction correction", "N m"),

@@ -72,7 +72,7 @@ class Robot:
         the platform frame (origin at the centre of mass); ``None`` for a point mass.
       inertia: the platform's inertia about its centre of mass in the platform frame, kg m^2:
         ``(3, 3)`` spatial, ``()`` planar (about the axis normal to the plane); ``None`` for a
-        point mass.
+        point mass. About the frame's origin instead where ``first_moment`` is set.
       home_orientation: the platform's orientation at ``home`` (where the encoders read zero
         unless ``l0`` was given): a unit quaternion ``(4,)`` ``[qw, qx, qy, qz]`` spatial, an
         angle ``()`` (rad) planar; ``None`` for a point mass.
@@ -84,6 +84,13 @@ class Robot:
       tension_min, tension_max: the lowest and highest cable tension the motion planner keeps
         (N, static metadata: a planner's setting, not swept); ``None``: derived from the
         weight (:func:`jaxcdpr.motion.tension_limits`).
+      first_moment: the first moment ``s = m c`` of a rigid platform's body about the platform
+        frame's origin ``O`` (``c`` its centre of mass, platform frame), ``(d,)``, kg m; ``None``
+        (a point mass, a robot from a file): ``O`` is the centre of mass. With it (a platform
+        carrying an off-centre payload, the ``"payload-com"`` augmentation) the pose, twist
+        and accelerometer still refer to ``O``, ``inertia`` is the body's inertia about ``O``
+        (not its centre of mass), the weight acts at ``O + R c`` and translation and rotation
+        couple (:func:`jaxcdpr.platforms.platform_mass_matrix`).
     """
 
     exit_points: Array
@@ -105,6 +112,7 @@ class Robot:
     tension_min: float | None = None
     tension_max: float | None = None
     external_moment: Array | None = None
+    first_moment: Array | None = None
 
     @property
     def n(self) -> int:
@@ -168,6 +176,7 @@ jax.tree_util.register_dataclass(
         "inertia",
         "home_orientation",
         "external_moment",
+        "first_moment",
     ],
     meta_fields=["name", "tension_min", "tension_max"],
 )

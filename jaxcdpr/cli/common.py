@@ -48,7 +48,7 @@ POSITIVE = number(float, "a positive number")
 NON_NEGATIVE = number(float, "a non-negative number", zero_ok=True)
 #: The parts ``--estimate`` accepts (as jaxcdpr.options.AUGMENTATIONS, which imports JAX:
 #: ``--help`` must not); tests/test_cli.py checks that the two agree.
-ESTIMATE_PARTS = ("payload", "force", "torque-bias", "friction", "cable-length")
+ESTIMATE_PARTS = ("payload", "payload-com", "force", "torque-bias", "friction", "cable-length")
 
 
 def estimate_parts(text: str) -> str:
@@ -61,7 +61,22 @@ def estimate_parts(text: str) -> str:
             f"expected none or distinct parts of {', '.join(ESTIMATE_PARTS)} joined by commas "
             f"(e.g. payload,friction), got {text!r}"
         )
+    if "payload" in parts and "payload-com" in parts:
+        raise argparse.ArgumentTypeError(
+            f"payload and payload-com are exclusive (payload-com also estimates the payload's "
+            f"position), got {text!r}"
+        )
     return ",".join(p for p in ESTIMATE_PARTS if p in parts) or "none"
+
+
+def rigid_estimate_parts(estimate: str, robot, source) -> None:
+    """Exit 2 (:class:`UsageError`) for ``--estimate`` parts that need a rigid platform
+    (``payload-com``, a payload's position) on a point-mass robot."""
+    if "payload-com" in estimate.split(",") and not robot.rigid:
+        raise UsageError(
+            f"--estimate payload-com: {source} is a point mass (no [platform] table), which has "
+            "no centre-of-mass offset; use --estimate payload"
+        )
 
 
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")  # as jaxcdpr.plot_inputs.FIGURE_SUFFIXES (no import)
@@ -226,6 +241,11 @@ def study_config(args, robot=None, **overrides):
 
     paper = robot is None
     robot = paper_robot() if paper else robot
+    rigid_estimate_parts(
+        getattr(args, "estimate", "none"),
+        robot,
+        "the paper robot" if paper else getattr(args, "robot", "the robot"),
+    )
     chosen = None
     if getattr(args, "encoders", None):
         chosen = encoders(args.encoders, robot)
@@ -349,7 +369,9 @@ def add_augmentation(p) -> None:
         type=estimate_parts,
         default="none",
         metavar="WHAT",
-        help="also estimate: none, payload (mass offset), force (external force), "
+        help="also estimate: none, payload (mass offset), payload-com (a rigid platform's "
+        "payload: its mass and position on the platform, exclusive with payload), force "
+        "(external force), "
         "torque-bias (a torque offset per winch), friction (Coulomb and viscous "
         "coefficients per winch), cable-length (an offset of each cable's l0: calibration); "
         "combine with commas, e.g. payload,friction",

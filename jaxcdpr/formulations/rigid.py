@@ -109,7 +109,7 @@ def _free_accel(robot: Robot, q: Array, qd: Array, tau: Array):
     """``M^-1 (f - bias)`` and the blocks of ``M^-1`` (platform matrix, winch diagonal)."""
     pose, _, twist, thetad = split_rigid(robot, q, qd)
     minv = pf.platform_mass_inverse(robot, pose)
-    wrench = pf.applied_wrench(robot) - pf.platform_bias(robot, pose, twist)
+    wrench = pf.applied_wrench(robot, pose) - pf.platform_bias(robot, pose, twist)
     inv_jm = 1.0 / robot.motor_inertia
     winch = tau - winch_friction(robot, thetad)
     return jnp.concatenate([minv @ wrench, inv_jm * winch]), minv, inv_jm

@@ -59,7 +59,8 @@ def robot_to_toml(
         ``robot`` came from; a robot does not hold it); none if ``None`` or empty.
 
     Raises:
-      ValueError: for a batched robot, an external force, non-integer counts per revolution
+      ValueError: for a batched robot, an external force, a ``first_moment`` (not a file
+        key), non-integer counts per revolution
         or a non-finite number.
     """
     if np.ndim(robot.mass) != 0:
@@ -68,6 +69,11 @@ def robot_to_toml(
         raise ValueError(
             "external_force: a robot file has no external force (expected zero, got "
             f"{np.asarray(robot.external_force).tolist()})"
+        )
+    if robot.first_moment is not None:
+        raise ValueError(
+            "first_moment: a robot file has no off-centre centre of mass (a payload's model: "
+            "jaxcdpr.platforms.point_payload), expected None"
         )
     lines = [f"# {line}".rstrip() for line in (comment or "").splitlines()]
     lines += [

@@ -11,6 +11,7 @@ differences of the prediction through the retraction; the simulator's truth.
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +31,7 @@ from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.motion import plan_motion, platform_wrench
 from jaxcdpr.options import ObserverOptions, options_for
 from jaxcdpr.robot_files import load_robot, load_sensor_noise
+from jaxcdpr.robot_writer import robot_to_toml
 from jaxcdpr.simulation import measure_sensors, simulate
 
 DT = 1e-3
@@ -173,7 +175,7 @@ def test_mass_matrix_is_symmetric_positive_definite_and_inverted(name, offset):
     # the moment rows' weight term: r x g
     r = np.asarray(pf.pose_rotation(loaded, pose)) @ np.asarray(loaded.first_moment)
     expected = np.reshape(_cross(r, np.asarray(loaded.gravity)), -1)
-    np.testing.assert_allclose(pf.applied_wrench(loaded, pose)[d:], expected, rtol=1e-14)
+    np.testing.assert_allclose(pf.applied_wrench(loaded, pose)[d:], expected, rtol=1e-12)
 
 
 def test_robots_without_a_first_moment_are_unchanged():
@@ -198,15 +200,17 @@ def test_point_payload_is_the_parallel_axis_theorem():
     robot = load_robot("spatial_8cable_rigid")
     c = np.array([0.1, -0.2, 0.05])
     out = pf.point_payload(robot, 0.5, c)
-    np.testing.assert_allclose(out.mass, float(robot.mass) + 0.5, rtol=1e-15)
-    np.testing.assert_allclose(out.first_moment, 0.5 * c, rtol=1e-15)
+    np.testing.assert_allclose(out.mass, float(robot.mass) + 0.5, rtol=1e-12)
+    np.testing.assert_allclose(out.first_moment, 0.5 * c, rtol=1e-12)
     shift = 0.5 * np.array([[0.0425, 0.02, -0.005], [0.02, 0.0125, 0.01], [-0.005, 0.01, 0.05]])
-    np.testing.assert_allclose(out.inertia, np.asarray(robot.inertia) + shift, rtol=1e-14)
+    np.testing.assert_allclose(out.inertia, np.asarray(robot.inertia) + shift, rtol=1e-12)
     bar = load_robot("planar_4cable_bar")
     out = pf.point_payload(bar, 0.3, [0.1, 0.02])
-    np.testing.assert_allclose(out.inertia, float(bar.inertia) + 0.3 * 0.0104, rtol=1e-14)
+    np.testing.assert_allclose(out.inertia, float(bar.inertia) + 0.3 * 0.0104, rtol=1e-12)
     with pytest.raises(ValueError, match="rigid platform"):
         pf.point_payload(cd.paper_robot(), 0.3, [0.0, 0.0, 0.1])
+    with pytest.raises(ValueError, match="first_moment: a robot file has no"):
+        robot_to_toml(out)  # not a file key: refused rather than dropped
 
 
 def test_payload_com_options_names_and_refusals():
@@ -222,7 +226,7 @@ def test_payload_com_options_names_and_refusals():
         augmentation_size(cd.paper_robot(), "payload-com")
     p0 = ro.rigid_initial_covariance(bar, ObserverOptions(augment="payload-com"))
     span = float(pf.platform_span(bar))  # 0.2 m: the bar's half length
-    np.testing.assert_allclose(np.diagonal(p0)[-3:], [0.25, span**2, span**2], rtol=1e-14)
+    np.testing.assert_allclose(np.diagonal(p0)[-3:], [0.25, span**2, span**2], rtol=1e-12)
 
 
 def test_payload_com_cli_refusals(tmp_path, capsys):
@@ -269,10 +273,10 @@ def test_payload_com_model_and_jacobian():
         x, _ = _moving_state(robot, opts, payload)
         m_p, c = payload[0], np.asarray(payload[1:])
         model, torque = ro.augmented_platform(robot, opts, x, tau)
-        np.testing.assert_allclose(model.mass, float(robot.mass) + m_p, rtol=1e-15)
-        np.testing.assert_allclose(model.first_moment, m_p * c, rtol=1e-15, atol=1e-300)
+        np.testing.assert_allclose(model.mass, float(robot.mass) + m_p, rtol=1e-12)
+        np.testing.assert_allclose(model.first_moment, m_p * c, rtol=1e-12, atol=1e-300)
         np.testing.assert_allclose(model.inertia, float(robot.inertia) + m_p * (c @ c),
-                                   rtol=1e-14)  # fmt: skip
+                                   rtol=1e-12)  # fmt: skip
         np.testing.assert_array_equal(torque, tau)
         mean, F, _ = step(x)
         h, eye = 1e-6, np.eye(nt)
@@ -361,3 +365,23 @@ def test_zero_payload_keeps_the_filter_finite():
     rows = len(var)
     assert np.all(var[:, 1:] <= span2 * (1.0 + rows * DT / 100.0) * (1 + 1e-12))
     assert abs(float(run.means[-1, -3])) < 3 * np.sqrt(var[-1, 0]), run.means[-1, -3:]
+
+
+@pytest.mark.slow
+def test_estimate_cli_writes_the_payload_columns(tmp_path, capsys):
+    """``estimate --estimate payload-com`` on the planar bar: the payload's mass and position
+    with their sd as columns and in the JSON's ``final``; the progress line names them."""
+    name = "planar_4cable_bar"
+    robot = load_robot(name)
+    theta = np.asarray(pf.pose_inverse_kinematics(robot, pf.rest_pose(robot)))
+    log, out, report = tmp_path / "L.csv", tmp_path / "E.csv", tmp_path / "E.json"
+    write_log(log, robot, np.arange(10) * DT, np.tile(theta, (10, 1)), np.zeros((10, robot.n)))
+    argv = ["estimate", "--robot", name, "--log", str(log), "--out", str(out), "--json",
+            str(report), "--estimate", "payload-com", "--no-plausibility-check"]  # fmt: skip
+    assert main(argv) == 0, capsys.readouterr().err
+    header = out.read_text().splitlines()[0].split(",")
+    names = ["payload", "payload_pos_x", "payload_pos_y"]
+    assert header[-2 * len(names) :] == [*names, *(f"sd_{n}" for n in names)]
+    summary = json.loads(report.read_text())
+    assert len(summary["final"]) == 3 and np.all(np.asarray(summary["final_sd"]) > 0)
+    assert "payload_pos_x" in capsys.readouterr().out

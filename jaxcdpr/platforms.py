@@ -18,6 +18,11 @@ rates are ``ldot = -A^T twist``. The platform's Newton-Euler equations are
     M = diag(m I, I_w),  I_w = R I_b R^T,  bias = [0; w x I_w w]   (planar: no gyroscopic term),
 
 and each winch ``Jm_i thetadd_i = tau_i + r_i T_i - friction_i(thetad_i)`` (SPEC section 1).
+A body whose centre of mass is off the frame's origin (``robot.first_moment`` ``s``, world ``r =
+R s``: an off-centre payload, :func:`point_payload`) has, about the origin, ``M = [[m I,
+-[r]x], [[r]x, I_w]]`` (``I_w`` about the origin), ``bias = [w x (w x r); w x I_w w]`` and the
+weight's moment ``r x g`` (:func:`weight_moment`); ``robot.first_moment = None`` is the
+centre-of-mass form above, decided statically.
 :func:`rigid_minimal_accel` eliminates the tensions: the "real system" in minimal coordinates.
 
 All functions are pure, for one configuration, and safe under ``jit``, ``vmap`` and ``grad``.

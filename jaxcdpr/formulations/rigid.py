@@ -9,7 +9,10 @@ w] (x) quaternion``), not ``qdot = qd``.
 The model is ``M(q) qdd + J^T lambda = f - bias`` with
 
 - ``M = diag(m I, I_w, Jm)``, ``I_w = R I_b R^T`` (planar the moment), ``bias = [0; w x I_w w;
-  0]`` (the gyroscopic term), ``f = [m g + f_ext; 0; tau - friction(thetad)]``;
+  0]`` (the gyroscopic term), ``f = [m g + f_ext; 0; tau - friction(thetad)]``; with
+  ``robot.first_moment`` the platform block couples translation and rotation and ``f`` has the
+  weight's moment (:func:`jaxcdpr.platforms.platform_mass_matrix`,
+  :func:`~jaxcdpr.platforms.platform_bias`, :func:`~jaxcdpr.platforms.applied_wrench`);
 - the cable constraints ``Phi_i = ||a_i - p - R b_i||^2 - (l0_i + r_i theta_i)^2`` with the
   velocity Jacobian ``J = [-2 l_i A_i^T, -2 diag(r (l0 + r theta))]`` (``Phi_dot = J qd``; ``A``
   the wrench matrix, ``l_i`` the geometric lengths) and ``Jdot qd = 2 ldot^2 - 2 l Adot^T twist

@@ -16,6 +16,7 @@ __all__ = [
     "counts_to_angles",
     "encoder_quantize",
     "quantization_variance",
+    "dwell_samples",
     "lowpass_coefficient",
     "lowpass_difference_step",
     "lowpass_difference",
@@ -48,6 +49,27 @@ def encoder_quantize(robot: Robot, theta: Array) -> Array:
 def quantization_variance(robot: Robot) -> Array:
     """Variance ``Delta^2 / 12`` of uniform quantization per encoder, ``(n,)``, rad^2."""
     return encoder_quantum(robot) ** 2 / 12.0
+
+
+def dwell_samples(robot: Robot, thetad: Array, dt, accel) -> Array:
+    """How many samples an encoder's quantization error lasts, ``(n,)`` (at least 1): the
+    ``Delta_i / (|thetad_i| dt)`` samples the winch takes to turn one count, at most
+    ``sqrt(2 r_i Delta_i / accel) / dt``, the time in which an acceleration ``accel`` (m/s^2, the
+    model's unmodelled acceleration) moves the cable by one count.
+
+    A reading keeps its error ``theta - round(theta)`` until the angle leaves its count: at
+    1 kHz and slow speeds, tens of readings share one error, so they carry the information of
+    about one reading, not of tens (``Delta^2 / 12`` is the variance of one error, not of their
+    mean). The cap: past it, the motion the model cannot predict has moved the cable by a count
+    and the error is new to the model (a platform at rest never leaves its count).
+
+    Args:
+      thetad: ``(n,)`` winch speeds, rad/s (the prior's); dt: sample time, s; accel: m/s^2.
+    """
+    quantum = encoder_quantum(robot)
+    longest = jnp.sqrt(2.0 * robot.winch_radius * quantum / accel) / dt
+    speed = jnp.maximum(jnp.abs(thetad), quantum / (longest * dt))
+    return jnp.maximum(1.0, quantum / (speed * dt))
 
 
 def lowpass_coefficient(dt, cutoff_hz) -> float | Array:

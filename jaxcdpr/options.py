@@ -29,7 +29,7 @@ from jaxcdpr.augmentations import (
     holding_torques,
     workspace_length,
 )
-from jaxcdpr.encoders import encoder_quantum, quantization_variance
+from jaxcdpr.encoders import dwell_samples, encoder_quantum, quantization_variance
 from jaxcdpr.formulations import (
     PENALTY,
     UDWADIA_KALABA,
@@ -65,6 +65,8 @@ __all__ = [
     "sensor_sizes",
     "refuse_platform_sensors",
     "MOTIONS",
+    "QUANTIZATIONS",
+    "encoder_noise",
     "model_error_variance",
 ]
 
@@ -83,6 +85,10 @@ PLATFORM_SENSORS = SENSORS + ("orientation", "gyroscope")
 #: What predicts the motion: the formulation under the torques, or the accelerometer
 #: (:mod:`jaxcdpr.inertial`).
 MOTIONS = ("dynamic", "inertial")
+#: How the encoders' quantization error is modelled (``ObserverOptions(quantization=...)``):
+#: ``"white"`` (independent from sample to sample, ``R`` per reading) or ``"dwell"`` (``R``
+#: times the samples a reading keeps its error: :func:`encoder_noise`).
+QUANTIZATIONS = ("white", "dwell")
 
 # The SPEC's starting Q for the paper robot at dt = 1 ms, written as dimensionless design numbers
 # so that it carries over to any robot and sample time (see unmodelled_acceleration):
@@ -128,6 +134,10 @@ class ObserverOptions:
         ``"inertial"`` (the accelerometer drives the prediction of position and velocity, with
         a bias state per axis at the end of the state; needs ``"acceleration"`` in
         ``sensors``, no load cells and no augmentation: :mod:`jaxcdpr.inertial`).
+      quantization: ``"white"`` (each reading's error independent: ``params.R`` per reading,
+        the paper's), ``"dwell"`` (``params.R`` times the samples the reading keeps its error,
+        :func:`encoder_noise`) or ``None``: ``"dwell"`` on a rigid platform, ``"white"`` on a
+        point mass (SPEC section 2's scenario).
     """
 
     formulation: str | Formulation = "penalty"
@@ -138,6 +148,7 @@ class ObserverOptions:
     gate: float | None = None
     sensors: tuple[str, ...] = ()
     motion: str = "dynamic"
+    quantization: str | None = None
 
     def __post_init__(self):
         if not isinstance(self.formulation, Formulation) and self.formulation not in FORMULATIONS:
@@ -163,6 +174,10 @@ class ObserverOptions:
                 raise ValueError(f"encoders: expected distinct 0-based motors, got {enc}")
             object.__setattr__(self, "encoders", enc)
         object.__setattr__(self, "sensors", _canonical_sensors(self.sensors))
+        if self.quantization is not None and self.quantization not in QUANTIZATIONS:
+            raise ValueError(
+                f"quantization: expected one of {QUANTIZATIONS} or None, got {self.quantization!r}"
+            )
         if self.motion not in MOTIONS:
             raise ValueError(f"motion: expected one of {MOTIONS}, got {self.motion!r}")
         if self.motion == "inertial" and (
@@ -191,6 +206,13 @@ class ObserverOptions:
         if isinstance(self.formulation, Formulation):
             return self.formulation.name
         return "EKF-P" if self.formulation == "penalty" else "EKF-UK"
+
+    def quantization_for(self, robot: Robot) -> str:
+        """``quantization`` on ``robot``: ``None`` is ``"dwell"`` on a rigid platform and
+        ``"white"`` on a point mass."""
+        if self.quantization is not None:
+            return self.quantization
+        return "dwell" if robot.rigid else "white"
 
     def encoder_indices(self, robot: Robot) -> tuple[int, ...]:
         """The motors read, checked against ``robot`` (fewer than ``d`` encoders are allowed:
@@ -323,6 +345,33 @@ def default_process_noise(robot: Robot, dt) -> Array:
             2.0 * (ANGLE_RATIO * sigma_a * dt**2 / r) ** 2,
         ]
     )
+
+
+def encoder_noise(
+    robot: Robot, opts: ObserverOptions, params: ObserverParams, x: Array, dt=None
+) -> Array:
+    """The encoders' noise covariance for the update of the prior mean ``x``, ``(ne, ne)``.
+
+    ``"white"`` quantization (:meth:`ObserverOptions.quantization_for`): ``params.R``.
+    ``"dwell"``: ``D params.R D`` with ``D = diag(sqrt(N_i))``, ``N_i`` the samples encoder
+    ``i``'s reading keeps its error at the prior's winch speed
+    (:func:`jaxcdpr.encoders.dwell_samples`, capped by :func:`unmodelled_acceleration`): the
+    information of a count spread over the readings that share it. The gate still judges a
+    reading against ``params.R`` (the size of one error).
+
+    Args:
+      x: the prior mean (its winch speeds: ``x[num_velocities - n : num_velocities]``);
+      dt: the sample time, s (``None``: ``params.dt``).
+    """
+    if opts.quantization_for(robot) == "white":
+        return params.R
+    dt = params.dt if dt is None else dt
+    nv = robot.num_velocities
+    thetad = x[nv - robot.n : nv]
+    accel = unmodelled_acceleration(robot, dt)
+    n = dwell_samples(robot, thetad, dt, accel)[jnp.asarray(opts.encoder_indices(robot))]
+    scale = jnp.sqrt(n).astype(params.R.dtype)
+    return params.R * scale[:, None] * scale[None, :]
 
 
 def initial_covariance(robot: Robot) -> Array:

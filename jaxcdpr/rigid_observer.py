@@ -101,6 +101,7 @@ from jaxcdpr.options import (
     MOTOR_RATIO,
     ObserverOptions,
     ObserverParams,
+    encoder_noise,
     model_error_variance,
     sensor_sizes,
     unmodelled_acceleration,
@@ -483,10 +484,18 @@ class RigidUpdate(NamedTuple):
 
 
 def rigid_update(
-    robot: Robot, opts: ObserverOptions, params: ObserverParams, x: Array, cov: Array, theta: Array
+    robot: Robot,
+    opts: ObserverOptions,
+    params: ObserverParams,
+    x: Array,
+    cov: Array,
+    theta: Array,
+    dt=None,
 ):
     """The encoders' update of a prior ``(x (nx,), cov (nt, nt))``: ``theta (ne,)`` (rad, NaN:
-    missing, gated by ``opts.gate`` as :func:`jaxcdpr.filtering.gate_readings`).
+    missing, gated by ``opts.gate`` as :func:`jaxcdpr.filtering.gate_readings`), with the
+    noise of :func:`jaxcdpr.options.encoder_noise` (``dt``: the sample time, ``None``:
+    ``params.dt``).
 
     Returns:
       ``(mean, update)``: the filtered mean ``x (+) delta`` and the :class:`RigidUpdate` of
@@ -499,7 +508,8 @@ def rigid_update(
     if opts.gate is not None:
         variance = jnp.diagonal(cov)[jnp.asarray(idx_t)] + jnp.diagonal(params.R)
         residual = jnp.where(residual**2 <= opts.gate**2 * variance, residual, jnp.nan)
-    up = update_selection(jnp.zeros((cov.shape[-1],), x.dtype), cov, residual, idx_t, params.R)
+    R = encoder_noise(robot, opts, params, x, dt)
+    up = update_selection(jnp.zeros((cov.shape[-1],), x.dtype), cov, residual, idx_t, R)
     return retract(robot, x, up.mean), RigidUpdate(*up, jnp.isfinite(residual).astype(cov.dtype))
 
 
@@ -566,7 +576,7 @@ def rigid_filter_init(
 
 
 def _step(robot, opts, params, state: FilterState, theta, tau, y=None, dt=None):
-    mean, up = rigid_update(robot, opts, params, state.mean, state.covariance, theta)
+    mean, up = rigid_update(robot, opts, params, state.mean, state.covariance, theta, dt)
     used, torque = up.used, state.torque
     if opts.sensors:
         # the sensors read under the previous sample's torques (the first sample: its own)

@@ -23,6 +23,7 @@ from jaxcdpr.measurements import (
 from jaxcdpr.model import measurement_indices
 from jaxcdpr.options import (
     ObserverOptions,
+    encoder_noise,
     sensor_sizes,
 )
 from jaxcdpr.robot import Robot
@@ -110,17 +111,19 @@ def encoder_update(robot, opts, params, state, theta, y=None) -> tuple[Update, A
        ``params.P0``'s (the observer re-locates: the start's tolerance).
 
     Returns ``(update, readings used (NaN: missing or rejected), rejected times (ne,) or
-    None)``. Without a gate, one update with every reading.
+    None)``. Without a gate, one update with every reading. The update's encoder noise is
+    :func:`jaxcdpr.options.encoder_noise` (``params.R`` but with ``"dwell"`` quantization), the
+    gate's ``params.R``.
     """
     idx = measurement_indices(robot, opts)
     slices = sensor_slices(robot, opts)
     joined = opts.sensors and update_plan(robot, opts)[0]
-    R = params.R
+    R = encoder_noise(robot, opts, params, state.mean)  # params.R unless "dwell"
     extra = ()
     if joined:
         k = robot.num_coordinates
         extra = tuple(range(k, k + robot.d))
-        R = jax.scipy.linalg.block_diag(params.R, params.R_position)
+        R = jax.scipy.linalg.block_diag(R, params.R_position)
 
     def update(mean, cov, readings):
         full = jnp.concatenate([readings, y[slices["position"]]]) if joined else readings

@@ -23,7 +23,7 @@ from jaxcdpr import platforms as pf
 from jaxcdpr import rigid_observer as ro
 from jaxcdpr import rotations as rot
 from jaxcdpr.encoders import encoder_quantize
-from jaxcdpr.options import options_for
+from jaxcdpr.options import options_for, unmodelled_acceleration
 from jaxcdpr.robot_files import robot_from_dict
 
 DT = 1e-3
@@ -268,13 +268,26 @@ def _expected_mean(x, delta, nv):
     return expected
 
 
-def test_update_equals_textbook_kalman_update_and_exponential_retraction():
+def _dwell_noise(robot, R, thetad):
+    """``R`` with each encoder's variance times the samples its reading keeps its error,
+    written here: ``N = Delta / (|thetad| dt)``, between 1 and ``sqrt(2 r Delta / sigma_a) /
+    dt``."""
+    quantum = 2.0 * np.pi / np.asarray(robot.counts_per_rev)
+    sigma_a = float(unmodelled_acceleration(robot, DT))
+    longest = np.sqrt(2.0 * np.asarray(robot.winch_radius) * quantum / sigma_a) / DT
+    n = np.clip(quantum / (np.abs(thetad) * DT), 1.0, longest)
+    return R * np.sqrt(np.outer(n, n))
+
+
+@pytest.mark.parametrize("quantization", ["white", "dwell"])
+def test_update_equals_textbook_kalman_update_and_exponential_retraction(quantization):
     """The error-state update against a textbook Kalman update written in NumPy (``K = P H^T
     (H P H^T + R)^-1`` with ``H`` the selection of the angles in the tangent space, Joseph
     covariance) and the mean moved by ``exp(dphi) (x) q``, on the spatial frame with a full,
-    correlated prior and one encoder missing."""
+    correlated prior and one encoder missing; ``"dwell"``: ``R`` scaled by the readings'
+    dwell at the prior's winch speeds (:func:`_dwell_noise`)."""
     robot = _frame8()
-    opts = options_for("EKF-P")
+    opts = options_for("EKF-P", quantization=quantization)
     params = cd.default_params(robot, opts, DT)
     rng = np.random.default_rng(3)
     pose = pf.rest_pose(robot).at[3:7].set(jnp.asarray(_quat(np.array([0.1, -0.2, 0.3]))))
@@ -290,7 +303,10 @@ def test_update_equals_textbook_kalman_update_and_exponential_retraction():
     seen = [i for i in range(8) if i != 5]
     H = np.zeros((7, nt))
     H[np.arange(7), nv + robot.twist_size + np.asarray(seen)] = 1.0
-    R = np.asarray(params.R)[np.ix_(seen, seen)]
+    R = np.asarray(params.R)
+    if quantization == "dwell":
+        R = _dwell_noise(robot, R, x[robot.twist_size : nv])
+    R = R[np.ix_(seen, seen)]
     K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
     delta = K @ (theta[seen] - x[nv + k :][seen])
     eye_kh = np.eye(nt) - K @ H

@@ -99,6 +99,14 @@ def _add_filter_options(est) -> None:
         "docs/inertial.md)",
     )
     est.add_argument(
+        "--quantization",
+        choices=("auto", "white", "dwell"),
+        default="auto",
+        help="the encoders' quantization error: independent per reading (white), or a "
+        "reading's variance times the samples it keeps its error (dwell); auto: dwell on a "
+        "rigid platform, white on a point mass (docs/rigid-observers.md)",
+    )
+    est.add_argument(
         "--stall-timeout",
         type=common.NON_NEGATIVE,
         default=300.0,
@@ -229,6 +237,7 @@ def run(args, console: common.Console) -> int:
         gate=args.gate or None,
         sensors=sensors,
         motion=args.motion,
+        quantization=None if args.quantization == "auto" else args.quantization,
     )
     params = default_params(robot, opts, first.dt, sensor_noise=noise)
     if args.params:

@@ -20,7 +20,7 @@ from jax import Array
 
 from jaxcdpr.kinematics import unit_vectors
 from jaxcdpr.linalg import spd_solve
-from jaxcdpr.platforms import platform_span
+from jaxcdpr.platforms import platform_span, rezeroed
 from jaxcdpr.robot import Robot
 
 __all__ = [
@@ -58,6 +58,13 @@ VISCOUS_SPEED_RATIO = 0.1
 # constant to the model (random walk over CALIBRATION_DRIFT_TIME).
 LENGTH_PRIOR_RATIO = 0.01
 CALIBRATION_DRIFT_TIME = 100.0  # s
+# Exit-point and attachment corrections: prior sd per coordinate as a fraction of the robot's
+# size (workspace_length: 8.7 mm on the crossed 8-cable frame, 7.1 mm on the planar bar) and
+# of the platform's span (platform_span: 9.4 mm on the shipped 8-cable platforms, 8 mm on the
+# bar): the corner of a 5 mm survey error's box. Constants to the model like the offsets
+# (random walk over CALIBRATION_DRIFT_TIME). Not tuned.
+EXIT_POINT_PRIOR_RATIO = 0.005
+ATTACHMENT_PRIOR_RATIO = 0.04
 
 
 def workspace_length(robot: Robot) -> Array:
@@ -122,6 +129,49 @@ def _friction_variances(robot: Robot, dt):
 def _length_variances(robot: Robot, dt):
     length = jnp.full((robot.n,), LENGTH_PRIOR_RATIO * workspace_length(robot), robot.mass.dtype)
     return length**2 * dt / CALIBRATION_DRIFT_TIME, length**2
+
+
+def _point_variances(sd, robot: Robot, dt):
+    prior = jnp.full((robot.n * robot.d,), sd**2, robot.mass.dtype)
+    return prior * dt / CALIBRATION_DRIFT_TIME, prior
+
+
+def _exit_point_variances(robot: Robot, dt):
+    return _point_variances(EXIT_POINT_PRIOR_RATIO * workspace_length(robot), robot, dt)
+
+
+def _platform_only(robot: Robot) -> None:
+    if not robot.rigid:
+        raise ValueError(
+            "augment: 'attachments' needs a rigid platform (attachment points, a [platform] "
+            "table); this robot has a point-mass end-effector"
+        )
+
+
+def _attachment_variances(robot: Robot, dt):
+    _platform_only(robot)
+    return _point_variances(ATTACHMENT_PRIOR_RATIO * platform_span(robot), robot, dt)
+
+
+def _point_names(robot: Robot, prefix: str, rigid_only: bool = False) -> list:
+    if rigid_only:
+        _platform_only(robot)
+    return [f"{prefix}_{i}_{a}" for i in _cables(robot) for a in "xyz"[: robot.d]]
+
+
+def _as_points(robot: Robot, e: Array) -> Array:
+    return jnp.reshape(e, (*e.shape[:-1], robot.n, robot.d))
+
+
+def _with_exit_points(robot: Robot, tau: Array, e: Array):
+    moved = dataclasses.replace(robot, exit_points=robot.exit_points + _as_points(robot, e))
+    return rezeroed(robot, moved), tau
+
+
+def _with_attachments(robot: Robot, tau: Array, e: Array):
+    _platform_only(robot)
+    moved = dataclasses.replace(robot, attachments=robot.attachments + _as_points(robot, e))
+    return rezeroed(robot, moved), tau
 
 
 def _with_friction(robot: Robot, tau: Array, e: Array):
@@ -226,9 +276,46 @@ CABLE_LENGTH = Augmentation(
     variances=_length_variances,
     apply=lambda robot, tau, e: (dataclasses.replace(robot, l0=robot.l0 + e), tau),
 )
+#: Corrections to every exit point ``a_i`` (``n d`` entries, m, world frame, cable by cable:
+#: ``da_1_x, da_1_y, .., da_n_z``): the model's exit points are ``exit_points + e.reshape(n,
+#: d)``. The lengths at zero reading follow them (:func:`jaxcdpr.platforms.rezeroed`: ``l0``
+#: changes by the change of each cable's length at the rest pose, where the encoders were
+#: zeroed), so a file whose exit points were surveyed wrong and whose ``l0`` is the default
+#: (the wrong geometry's length at home) becomes the true robot at ``e = a_true - a``; an
+#: ``l0`` measured independently is recovered with ``"cable-length"`` besides (its ``dl0``
+#: then cancels the change at home).
+EXIT_POINTS = Augmentation(
+    "exit-points",
+    size=lambda robot: robot.n * robot.d,
+    names=lambda robot: _point_names(robot, "da"),
+    units=lambda robot: ["m"] * (robot.n * robot.d),
+    variances=_exit_point_variances,
+    apply=_with_exit_points,
+)
+
+
+def _attachments_size(robot: Robot) -> int:
+    _platform_only(robot)
+    return robot.n * robot.d
+
+
+#: Corrections to every attachment ``b_i`` of a rigid platform (``n d`` entries, m, platform
+#: frame: ``db_1_x .. db_n_z``), added to ``robot.attachments``, ``l0`` following as for
+#: :data:`EXIT_POINTS`. ValueError on a point mass.
+ATTACHMENTS = Augmentation(
+    "attachments",
+    size=_attachments_size,
+    names=lambda robot: _point_names(robot, "db", rigid_only=True),
+    units=lambda robot: ["m"] * _attachments_size(robot),
+    variances=_attachment_variances,
+    apply=_with_attachments,
+)
 
 #: Every augmentation by name, in the canonical order of the state (the one place to add one).
-REGISTRY = {a.name: a for a in (PAYLOAD, FORCE, TORQUE_BIAS, FRICTION, CABLE_LENGTH)}
+REGISTRY = {
+    a.name: a
+    for a in (PAYLOAD, FORCE, TORQUE_BIAS, FRICTION, CABLE_LENGTH, EXIT_POINTS, ATTACHMENTS)
+}
 #: What ``ObserverOptions(augment=...)`` accepts: ``"none"`` or parts of these joined by commas
 #: (``"payload,friction"``), kept in this order in the state.
 AUGMENTATIONS = ("none", *REGISTRY)
@@ -267,7 +354,8 @@ def augmentation_size(robot: Robot, augment: str) -> int:
     """Extra state entries: 1 for ``"payload"`` (kg), ``d`` for ``"force"`` (N; a rigid
     platform's ``twist_size``: force and moment), ``n`` for
     ``"torque-bias"`` (N m), ``2 n`` for ``"friction"``, ``n`` for ``"cable-length"`` (m),
-    summed over the parts; 0 for ``"none"``."""
+    ``n d`` for ``"exit-points"`` and ``"attachments"`` (m), summed over the parts; 0 for
+    ``"none"``."""
     return sum(part_size(robot, p) for p in augmentation_parts(augment))
 
 
@@ -275,7 +363,8 @@ def augmentation_names(robot: Robot, augment: str) -> tuple[str, ...]:
     """Names of the augmented entries, in state order (the estimate file's columns):
     ``payload``; ``force_x ..``; ``torque_bias_1 ..``; ``dfriction_coulomb_1 ..,
     dfriction_viscous_1 ..`` (corrections to the robot's coefficients, as ``payload`` is one
-    to its mass); ``dl0_1 ..`` (corrections to ``l0``, m)."""
+    to its mass); ``dl0_1 ..`` (corrections to ``l0``, m); ``da_1_x ..`` and ``db_1_x ..``
+    (corrections to the exit points and the attachments, m)."""
     return tuple(n for p in augmentation_parts(augment) for n in REGISTRY[p].names(robot))
 
 
@@ -303,7 +392,9 @@ def augmented_model(robot: Robot, augment: str, a: Array, tau: Array) -> tuple[R
     ``robot.external_moment``, N m); ``"torque-bias"``: ``a`` (N m)
     is added to the torques; ``"friction"``: ``a = [dc; db]`` is added to the winches'
     ``friction_coulomb`` (N m) and ``friction_viscous`` (N m s/rad); ``"cable-length"``: ``a``
-    (m) is added to ``robot.l0``; ``"none"``: unchanged.
+    (m) is added to ``robot.l0``; ``"exit-points"``, ``"attachments"``: ``a`` (m, ``(n, d)``
+    cable by cable) is added to the exit points or the attachments, ``l0`` following
+    (:func:`jaxcdpr.platforms.rezeroed`); ``"none"``: unchanged.
     """
     start = 0
     for part in augmentation_parts(augment):

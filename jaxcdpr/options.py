@@ -112,7 +112,8 @@ class ObserverOptions:
         is taut, analytic Jacobian) or ``"pinv"`` (the paper's SVD pseudoinverse).
       encoders: ``None`` (every motor) or a tuple of the 0-based motors that carry an encoder.
       augment: ``"none"`` or one or more of ``"payload"``, ``"force"``, ``"torque-bias"``,
-        ``"friction"``, ``"cable-length"`` joined by commas (:data:`AUGMENTATIONS`), or a
+        ``"friction"``, ``"cable-length"``, ``"exit-points"``, ``"attachments"`` (a rigid
+        platform's) joined by commas (:data:`AUGMENTATIONS`), or a
         sequence of those names or :class:`~jaxcdpr.augmentations.Augmentation` values; kept
         as the comma-joined string in canonical order (:mod:`jaxcdpr.augmentations`).
       gate: innovation gate in standard deviations per encoder (``None``: every reading is
@@ -372,7 +373,9 @@ def default_params(
     prior sd of a quarter of the robot's :func:`holding_torques` that a torque offset may move
     in 3 s (``TORQUE_BIAS_TIME``) and a friction coefficient in 100 s
     (``FRICTION_DRIFT_TIME``), the viscous coefficients that over a fast winch speed; for
-    cable-length offsets a prior sd of 1 % of :func:`workspace_length`, drifting over 100 s.
+    cable-length offsets a prior sd of 1 % of :func:`workspace_length`, drifting over 100 s;
+    for exit-point corrections 0.5 % of it per coordinate and for a platform's attachment
+    corrections 4 % of its :func:`~jaxcdpr.platforms.platform_span`, drifting as the offsets.
 
     Args:
       formulation, q_diag, r_diag, P0: given values instead of the defaults (``q_diag`` on

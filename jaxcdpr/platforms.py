@@ -25,6 +25,7 @@ All functions are pure, for one configuration, and safe under ``jit``, ``vmap`` 
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -53,6 +54,7 @@ __all__ = [
     "platform_mass_inverse",
     "platform_bias",
     "platform_span",
+    "rezeroed",
     "applied_wrench",
     "rigid_minimal_accel",
     "rigid_winch_speeds",
@@ -312,6 +314,16 @@ def platform_span(robot: Robot) -> Array:
     lever arm of the cables on the platform (the scale of the rigid observers' angular
     defaults and of a moment's)."""
     return jnp.sqrt(jnp.mean(jnp.sum(robot.attachments**2, axis=-1)))
+
+
+def rezeroed(robot: Robot, moved: Robot) -> Robot:
+    """``moved`` (``robot`` with its exit or attachment points moved) with ``l0`` changed by
+    its change of the cable lengths at the rest pose: the encoders were zeroed there, so the
+    zero-reading length follows the geometry (a robot file's default ``l0_i = ||a_i - home -
+    R_home b_i||``), each cable's offset from it (an ``l0`` given per cable) kept."""
+    old = cable_geometry(robot, rest_pose(robot))[0]
+    new = cable_geometry(moved, rest_pose(moved))[0]
+    return dataclasses.replace(moved, l0=robot.l0 - old + new)
 
 
 def applied_wrench(robot: Robot) -> Array:

@@ -39,6 +39,8 @@ COLUMN_FAMILIES = {
     "dfriction_coulomb": ("Coulomb friction correction", "N m"),
     "dfriction_viscous": ("viscous friction correction", "N m s/rad"),
     "dl0": ("cable length offset", "m"),
+    "da": ("exit point correction", "m"),
+    "db": ("attachment correction", "m"),
 }
 WARNING_STYLE = {  # kind: (colour, what the legend says)
     "slack": ("tab:red", "slack risk"),

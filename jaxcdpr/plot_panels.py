@@ -46,12 +46,12 @@ def what_entries(what, src: str) -> list[str] | None:
 
 def extra_families(extras: list[str]) -> dict[str, list[str]]:
     """The augmented columns grouped by family: ``force_x`` -> ``force``, ``dl0_3`` ->
-    ``dl0``, ``payload`` -> ``payload``."""
+    ``dl0``, ``da_2_y`` -> ``da``, ``payload`` -> ``payload``."""
     import re
 
     groups: dict[str, list[str]] = {}
     for name in extras:
-        family = re.sub(r"_(\d+|[xyz])$", "", name)
+        family = re.sub(r"_(\d+_[xyz]|\d+|[xyz])$", "", name)
         groups.setdefault(family, []).append(name)
     return groups
 

@@ -51,10 +51,11 @@ sizes above: ``mean (nx,)`` with ``nx = num_velocities + num_coordinates``, ``co
 it (:func:`rigid_step_with_covariance`).
 
 **Augmentations** (``ObserverOptions.augment``, :mod:`jaxcdpr.augmentations`: payload, force
-and moment, torque-bias, friction, cable-length) append their entries ``a`` to both the mean
-and the tangent (Euclidean: ``(+)`` adds them), after ``theta``; the prediction runs the
-formulation on the model robot with ``a`` applied and keeps ``a`` (a random walk through
-``Q``), and ``F``'s columns for ``a`` come with the same ``jax.jacfwd``.
+and moment, torque-bias, friction, cable-length, exit-points, attachments) append their
+entries ``a`` to both the mean and the tangent (Euclidean: ``(+)`` adds them), after
+``theta``; the prediction runs the formulation on the model robot with ``a`` applied and keeps
+``a`` (a random walk through ``Q``), and ``F``'s columns for ``a`` come with the same
+``jax.jacfwd``.
 
 **The platform's sensors** (``ObserverOptions.sensors``: pose tracker ``"position"`` and
 ``"orientation"``, ``"gyroscope"``, body-frame ``"acceleration"``, ``"tension"``; the models and
@@ -300,7 +301,11 @@ def rigid_initial_covariance(robot: Robot, opts: ObserverOptions | None = None) 
     ``spatial_8cable_rigid``: 0.063 mm without, 0.070 with). With this block: 0.062 mm with
     it; on a motion not used to choose (seed 5), tracker runs 0.076 / 0.071 / 0.057 -> 0.071 /
     0.064 / 0.048 mm (crossed / suspended / ``planar_4cable_bar``), encoders-only runs within
-    1 % (``docs/rigid-observers.md``)."""
+    1 % (``docs/rigid-observers.md``).
+
+    Augmented entries: their priors (diagonal), the cable-length offsets' correlation with the
+    pose (:func:`cable_length_start_covariance`); exit-point and attachment corrections none
+    (``l0`` follows them: the rest pose's readings locate it on any corrected model)."""
     quantum = encoder_quantum(robot)
     r = robot.winch_radius
     s_p = 2.0 * jnp.max(r * quantum)

@@ -16,7 +16,7 @@ from jax import Array
 
 from jaxcdpr import inertia_tensor as it
 from jaxcdpr.options import workspace_length
-from jaxcdpr.platforms import cable_geometry, rest_pose
+from jaxcdpr.platforms import rezeroed
 from jaxcdpr.robot import Robot
 
 __all__ = [
@@ -155,15 +155,6 @@ def _put(robot: Robot, kind: str, z: Array) -> Robot:
     old = jnp.linalg.norm(robot.home - robot.exit_points, axis=-1)
     new = jnp.linalg.norm(robot.home - moved, axis=-1)
     return dataclasses.replace(robot, exit_points=moved, l0=robot.l0 - old + new)
-
-
-def rezeroed(robot: Robot, moved: Robot) -> Robot:
-    """``moved`` (a rigid platform's exit or attachment points moved) with ``l0`` changed by
-    its change of the cable lengths at the rest pose (the encoders were zeroed there), as
-    :func:`jaxcdpr.sweeps.perturb_geometry` does."""
-    old = cable_geometry(robot, rest_pose(robot))[0]
-    new = cable_geometry(moved, rest_pose(moved))[0]
-    return dataclasses.replace(moved, l0=robot.l0 - old + new)
 
 
 def parameter_values(robot: Robot, what: tuple[str, ...]) -> Array:

@@ -42,7 +42,7 @@ from jax.sharding import PartitionSpec
 
 from jaxcdpr.metrics import coordinate_names
 from jaxcdpr.options import ObserverOptions, ObserverParams
-from jaxcdpr.platforms import cable_geometry, rest_pose
+from jaxcdpr.platforms import rezeroed
 from jaxcdpr.rms_runs import rigid_rms_from_start, rms_from_rest
 from jaxcdpr.robot import Robot, scale_masses
 from jaxcdpr.simulation import SimulationResult
@@ -124,7 +124,7 @@ def perturb_geometry(robot: Robot, key: Array, spread, *, perturb: str = "radius
                                minval=-1.0, maxval=1.0)  # fmt: skip
         moved = robot.exit_points + spread * u
         if robot.rigid:
-            return _rezeroed(robot, dataclasses.replace(robot, exit_points=moved))
+            return rezeroed(robot, dataclasses.replace(robot, exit_points=moved))
         old = jnp.linalg.norm(robot.home - robot.exit_points, axis=-1)
         new = jnp.linalg.norm(robot.home - moved, axis=-1)
         return dataclasses.replace(robot, exit_points=moved, l0=robot.l0 - old + new)
@@ -135,15 +135,8 @@ def perturb_geometry(robot: Robot, key: Array, spread, *, perturb: str = "radius
         u = jax.random.uniform(key, robot.attachments.shape, dtype=robot.mass.dtype,
                                minval=-1.0, maxval=1.0)  # fmt: skip
         moved = dataclasses.replace(robot, attachments=robot.attachments + spread * u)
-        return _rezeroed(robot, moved)
+        return rezeroed(robot, moved)
     raise ValueError(f"perturb: expected 'radius', 'exit-points' or 'attachments', got {perturb!r}")
-
-
-def _rezeroed(robot: Robot, moved: Robot) -> Robot:
-    """``moved`` with ``l0`` changed by its change of the cable lengths at the rest pose."""
-    old = cable_geometry(robot, rest_pose(robot))[0]
-    new = cable_geometry(moved, rest_pose(moved))[0]
-    return dataclasses.replace(moved, l0=robot.l0 - old + new)
 
 
 def perturb_model(

@@ -48,7 +48,8 @@ POSITIVE = number(float, "a positive number")
 NON_NEGATIVE = number(float, "a non-negative number", zero_ok=True)
 #: The parts ``--estimate`` accepts (as jaxcdpr.options.AUGMENTATIONS, which imports JAX:
 #: ``--help`` must not); tests/test_cli.py checks that the two agree.
-ESTIMATE_PARTS = ("payload", "force", "torque-bias", "friction", "cable-length")
+ESTIMATE_PARTS = ("payload", "force", "torque-bias", "friction", "cable-length", "exit-points",
+                  "attachments")  # fmt: skip
 
 
 def estimate_parts(text: str) -> str:
@@ -184,6 +185,16 @@ def encoders(chosen, robot) -> tuple[int, ...]:
     if len(chosen) < robot.d:
         raise UsageError(f"--encoders: expected at least {robot.d} motors, got {chosen}")
     return tuple(sorted(i - 1 for i in chosen))
+
+
+def platform_estimate_only(estimate: str, robot, source) -> None:
+    """Refuse ``--estimate attachments`` on a point-mass robot (exit status 2)."""
+    if "attachments" in estimate.split(",") and (robot is None or not robot.rigid):
+        what = "the paper's robot" if robot is None else source
+        raise UsageError(
+            f"--estimate attachments: {what} has a point-mass end-effector (no [platform] "
+            f"table, no attachment points); use exit-points or cable-length"
+        )
 
 
 def point_mass_only(robot, source, command) -> None:
@@ -351,8 +362,10 @@ def add_augmentation(p) -> None:
         metavar="WHAT",
         help="also estimate: none, payload (mass offset), force (external force), "
         "torque-bias (a torque offset per winch), friction (Coulomb and viscous "
-        "coefficients per winch), cable-length (an offset of each cable's l0: calibration); "
-        "combine with commas, e.g. payload,friction",
+        "coefficients per winch), cable-length (an offset of each cable's l0: calibration), "
+        "exit-points (a correction to every exit point, m, l0 following), attachments (to "
+        "every attachment point of a rigid platform); combine with commas, e.g. "
+        "payload,friction",
     )
 
 

@@ -210,6 +210,7 @@ def run(args, console: common.Console) -> int:
 
     robot = load_robot(args.robot)
     _rigid_estimate_only(args, robot)
+    common.platform_estimate_only(args.estimate, robot, args.robot)
     noise = load_sensor_noise(args.robot)
     require_winch_inertias(robot, args.robot)
     name = args.filter.upper()

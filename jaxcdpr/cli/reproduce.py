@@ -53,6 +53,7 @@ def run(args, console: common.Console) -> int:
     from jaxcdpr.paper import format_tables, reproduce
     from jaxcdpr.plotting import plot_study
 
+    common.platform_estimate_only(args.estimate, None, None)
     config = common.study_config(args, seed=args.seed, spread=args.spread, perturb=args.perturb)
     untuned = [name for name in OBSERVER_NAMES if args.params and name not in config.tuned]
     if untuned:

@@ -126,6 +126,7 @@ def run(args, console: common.Console) -> int:
 
     names = common.observer_names(args.filter)
     robot, motion = _motion(args)
+    common.platform_estimate_only(args.estimate, robot, args.robot)
     if args.perturb in ("exit-points", "attachments") and args.spread > 0.05:
         what = args.perturb.replace("-", " ").replace("attachments", "attachment points")
         console.progress(

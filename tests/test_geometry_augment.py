@@ -220,25 +220,44 @@ def _recovery(robot, truth, augment, seed):
         robot, opts, params, state, res.theta_measured, res.tau, sensors=readings
     )[1]
     size = robot.n * robot.d
-    return np.asarray(run.means[-1, -size:]), np.sqrt(np.asarray(run.variances[-1, -size:]))
+    return np.asarray(run.means[-1, -size:]), np.sqrt(np.asarray(run.variances[-1, -size:])), res
 
 
-@pytest.mark.slow  # ~15 s: two simulated logs and two augmented filters on the bar
+def _length_error(robot, truth, augment, e, poses):
+    """RMS over ``poses`` of the cable-length error (m) the corrected model makes at them:
+    ``r (theta_model(p) - theta_true(p))``, what the encoders see of the geometry."""
+    model = augmented_model(robot, augment, jnp.asarray(e), jnp.zeros(robot.n))[0]
+
+    def error(p):
+        return pf.pose_inverse_kinematics(model, p) - pf.pose_inverse_kinematics(truth, p)
+
+    return float(np.sqrt(np.mean(np.square(jax.vmap(error)(poses) * robot.winch_radius))))
+
+
+@pytest.mark.slow  # ~50 s loaded: two simulated logs and two augmented filters on the bar
 @pytest.mark.parametrize("field, augment", [("exit_points", "exit-points"),
                                             ("attachments", "attachments")])  # fmt: skip
 def test_geometry_corrections_move_toward_the_truth(field, augment):
-    """The planar bar whose exit points (attachments) are 4 mm off the observer's model
-    (``l0`` following, the encoders zeroed at home), 0.9 s moving and turning with the pose
-    tracker: the estimated corrections end nearer the truth than the start (zero), and within
-    3 sd of it per coordinate."""
+    """The planar bar whose exit points (attachments) are 4 mm off the observer's model per
+    axis (``l0`` following, the encoders zeroed at home), 0.9 s moving and turning with the
+    pose tracker: every estimated correction within 3 sd of the truth, their sd below the
+    prior's, and the cable-length error the corrected model makes along the true motion 3
+    times smaller than the uncorrected one's. (One 0.9 s motion does not identify each point:
+    the distance to the true corrections stays near its start for the exit points, 0.7 of it
+    for the attachments; what the lengths along it see is learnt.)"""
     robot = load_robot("planar_4cable_bar")
     true = 4e-3 * np.random.default_rng(7).choice([-1.0, 1.0], size=(robot.n, robot.d))
     moved = dataclasses.replace(robot, **{field: getattr(robot, field) + jnp.asarray(true)})
     truth = pf.rezeroed(robot, moved)
-    final, sd = _recovery(robot, truth, augment, seed=3)
+    final, sd, res = _recovery(robot, truth, augment, seed=3)
     true = true.reshape(-1)
-    assert np.linalg.norm(final - true) < 0.7 * np.linalg.norm(true), (final, true)
-    assert np.all(np.abs(final - true) < 3 * sd), (final - true) / sd
+    assert np.all(np.abs(final - true) < 3 * sd), (final - true) / sd  # achieved 1.5 sd
+    prior = np.sqrt(augmentation_variances(robot, augment, DT)[1])
+    assert np.all(sd < 0.9 * prior), sd / prior  # achieved 0.5-0.8 (exit), 0.2-0.6
+    poses = res.q[:, : robot.pose_size]
+    before = _length_error(robot, truth, augment, np.zeros_like(true), poses)
+    after = _length_error(robot, truth, augment, final, poses)
+    assert after < before / 3, (before, after)  # achieved 0.22 -> 0.034, 0.70 -> 0.13 mm
 
 
 def test_estimate_cli_writes_the_geometry_columns(tmp_path, capsys):

@@ -142,6 +142,7 @@ def test_point_mass_prediction_is_the_model_with_the_exit_points_moved():
     assert np.all(cols[k // 2 : k] == 0.0)
 
 
+@pytest.mark.slow  # ~6.5 s CPU: F's jacfwd and a vmapped prediction on the augmented bar
 def test_rigid_jacobian_matches_central_differences_on_the_new_columns():
     """``F`` (jacfwd in tangent coordinates) against central differences through the
     retraction, on the planar bar with ``cable-length,exit-points,attachments``: every
@@ -260,7 +261,26 @@ def test_geometry_corrections_move_toward_the_truth(field, augment):
     assert after < before / 3, (before, after)  # achieved 0.22 -> 0.034, 0.70 -> 0.13 mm
 
 
-def test_estimate_cli_writes_the_geometry_columns(tmp_path, capsys):
+def test_estimate_cli_writes_the_exit_point_columns(tmp_path, capsys):
+    """``estimate --estimate exit-points`` on a point mass (``planar_3cable``): the corrections
+    ``da_i_x, da_i_y`` and their sd as the last columns, in state order, finite, sd > 0."""
+    name = "planar_3cable"
+    robot = load_robot(name)
+    theta = np.asarray(cd.rest_state(robot, robot.home)[-robot.n :])
+    log, out = tmp_path / "L.csv", tmp_path / "E.csv"
+    write_log(log, robot, np.arange(10) * DT, np.tile(theta, (10, 1)), np.zeros((10, robot.n)))
+    argv = ["estimate", "--robot", name, "--log", str(log), "--out", str(out),
+            "--estimate", "exit-points", "--no-plausibility-check"]  # fmt: skip
+    assert main(argv) == 0, capsys.readouterr().err
+    lines = out.read_text().splitlines()
+    names = [f"da_{i}_{a}" for i in range(1, robot.n + 1) for a in "xy"]
+    assert lines[0].split(",")[-2 * len(names) :] == [*names, *(f"sd_{n}" for n in names)]
+    last = np.asarray(lines[-1].split(",")[-2 * len(names) :], float)
+    assert np.all(np.isfinite(last)) and np.all(last[len(names) :] > 0)
+
+
+@pytest.mark.slow  # ~6.5 s CPU: the rigid observer's compile with 16 corrections
+def test_estimate_cli_writes_the_geometry_columns_on_a_platform(tmp_path, capsys):
     """``estimate --estimate exit-points,attachments`` on the planar bar: the corrections and
     their sd as the last columns, in state order."""
     name = "planar_4cable_bar"

@@ -35,6 +35,7 @@ from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.model import transition
 from jaxcdpr.motion import plan_motion
 from jaxcdpr.options import ObserverOptions, options_for
+from jaxcdpr.plot_panels import extra_families
 from jaxcdpr.robot_files import load_robot, load_sensor_noise
 from jaxcdpr.simulation import measure_sensors, simulate
 
@@ -88,6 +89,9 @@ def test_names_sizes_and_priors():
     np.testing.assert_allclose(p0[:8], (EXIT_POINT_PRIOR_RATIO * size) ** 2, rtol=1e-12)
     np.testing.assert_allclose(p0[8:], (ATTACHMENT_PRIOR_RATIO * span) ** 2, rtol=1e-12)
     np.testing.assert_allclose(q, p0 * DT / 100.0, rtol=1e-12)
+    # jaxcdpr plot draws each kind in one panel
+    assert extra_families(["dl0_1", "da_1_x", "da_4_y", "db_2_x"]) == {
+        "dl0": ["dl0_1"], "da": ["da_1_x", "da_4_y"], "db": ["db_2_x"]}  # fmt: skip
 
 
 def test_rigid_prediction_is_the_model_with_the_points_moved():

@@ -48,7 +48,8 @@ POSITIVE = number(float, "a positive number")
 NON_NEGATIVE = number(float, "a non-negative number", zero_ok=True)
 #: The parts ``--estimate`` accepts (as jaxcdpr.options.AUGMENTATIONS, which imports JAX:
 #: ``--help`` must not); tests/test_cli.py checks that the two agree.
-ESTIMATE_PARTS = ("payload", "payload-com", "force", "torque-bias", "friction", "cable-length")
+ESTIMATE_PARTS = ("payload", "payload-com", "force", "torque-bias", "friction", "cable-length",
+                  "exit-points", "attachments")  # fmt: skip
 
 
 def estimate_parts(text: str) -> str:
@@ -67,16 +68,6 @@ def estimate_parts(text: str) -> str:
             f"position), got {text!r}"
         )
     return ",".join(p for p in ESTIMATE_PARTS if p in parts) or "none"
-
-
-def rigid_estimate_parts(estimate: str, robot, source) -> None:
-    """Exit 2 (:class:`UsageError`) for ``--estimate`` parts that need a rigid platform
-    (``payload-com``, a payload's position) on a point-mass robot."""
-    if "payload-com" in estimate.split(",") and not robot.rigid:
-        raise UsageError(
-            f"--estimate payload-com: {source} is a point mass (no [platform] table), which has "
-            "no centre-of-mass offset; use --estimate payload"
-        )
 
 
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")  # as jaxcdpr.plot_inputs.FIGURE_SUFFIXES (no import)
@@ -201,6 +192,26 @@ def encoders(chosen, robot) -> tuple[int, ...]:
     return tuple(sorted(i - 1 for i in chosen))
 
 
+def platform_estimate_only(estimate: str, robot, source) -> None:
+    """Exit 2 (:class:`UsageError`) for ``--estimate`` parts that need a rigid platform on a
+    point-mass robot (``robot`` ``None``: the paper's): ``payload-com`` (a payload's position
+    on the platform) and ``attachments``."""
+    if robot is not None and robot.rigid:
+        return
+    what = "the paper's robot" if robot is None else source
+    parts = estimate.split(",")
+    if "payload-com" in parts:
+        raise UsageError(
+            f"--estimate payload-com: {what} is a point mass (no [platform] table), which has "
+            "no centre-of-mass offset; use --estimate payload"
+        )
+    if "attachments" in parts:
+        raise UsageError(
+            f"--estimate attachments: {what} has a point-mass end-effector (no [platform] "
+            f"table, no attachment points); use exit-points or cable-length"
+        )
+
+
 def point_mass_only(robot, source, command) -> None:
     """Refuse a rigid platform where only point-mass observers exist yet (exit status 2)."""
     if robot.rigid:
@@ -241,10 +252,8 @@ def study_config(args, robot=None, **overrides):
 
     paper = robot is None
     robot = paper_robot() if paper else robot
-    rigid_estimate_parts(
-        getattr(args, "estimate", "none"),
-        robot,
-        "the paper robot" if paper else getattr(args, "robot", "the robot"),
+    platform_estimate_only(
+        getattr(args, "estimate", "none"), None if paper else robot, getattr(args, "robot", None)
     )
     chosen = None
     if getattr(args, "encoders", None):
@@ -373,8 +382,10 @@ def add_augmentation(p) -> None:
         "payload: its mass and position on the platform, exclusive with payload), force "
         "(external force), "
         "torque-bias (a torque offset per winch), friction (Coulomb and viscous "
-        "coefficients per winch), cable-length (an offset of each cable's l0: calibration); "
-        "combine with commas, e.g. payload,friction",
+        "coefficients per winch), cable-length (an offset of each cable's l0: calibration), "
+        "exit-points (a correction to every exit point, m, l0 following), attachments (to "
+        "every attachment point of a rigid platform); combine with commas, e.g. "
+        "payload,friction",
     )
 
 

@@ -17,6 +17,10 @@ held out: the tests use others), the tracker at 100 Hz. Every observer runs with
 Baseline: :func:`jaxcdpr.baselines.pose_kinematics_baseline` (Gauss-Newton poses, backward
 differences low-passed at 15 Hz). RMS over the whole log.
 
+The observers' encoders have the rigid default ``quantization="dwell"``
+(:func:`jaxcdpr.options.encoder_noise`); ``EKF-P white`` and ``EKF-P+pose white`` are the same
+runs with ``"white"`` (every reading's error independent, ``R = Delta^2 / 12``), side by side.
+
 Targets: velocity and angular-velocity RMS at least 5x better than forward kinematics,
 orientation RMS no worse, tension relative RMS (``rms(T - T_true) / rms(T_true)``) under 2 %;
 with the pose tracker under 5 mm exit-point errors and ``--estimate cable-length``, position
@@ -102,10 +106,10 @@ def errors(robot, res, pose, twist):
             "position_rms": rms(e[:, :d]), "orientation_rms": rms(e[:, d:])}  # fmt: skip
 
 
-def observe(model, noise, res, sens, observer, sensors, augment="none"):
+def observe(model, noise, res, sens, observer, sensors, augment="none", quantization=None):
     """One observer on the log (``model``: the observer's robot): its errors, the tension
     relative RMS, the largest quaternion norm error, the seconds it took (compile included)."""
-    opts = options_for(observer, sensors=sensors, augment=augment)
+    opts = options_for(observer, sensors=sensors, augment=augment, quantization=quantization)
     params = cd.default_params(model, opts, DT, sensor_noise=noise)
     start = pf.pose_forward_kinematics(model, res.theta_measured[0], pf.rest_pose(model)).pose
     state = cd.filter_init(model, opts, params, ro.rigid_state(model, start))
@@ -133,9 +137,12 @@ def accuracy(name, duration, hold):
     row = {"fk": fk, "samples": int(res.t.shape[0]), "min_true_tension": float(
         np.min(np.asarray(res.tensions)))}  # fmt: skip
     pose_tracker = ("position", "orientation")
-    for label, observer, sensors in (("EKF-P", "EKF-P", ()), ("EKF-UK", "EKF-UK", ()),
-                                     ("EKF-P+pose", "EKF-P", pose_tracker)):  # fmt: skip
-        out = observe(robot, noise, res, sens, observer, sensors)
+    for label, observer, sensors, quantization in (
+        ("EKF-P", "EKF-P", (), None), ("EKF-UK", "EKF-UK", (), None),
+        ("EKF-P+pose", "EKF-P", pose_tracker, None),
+        ("EKF-P white", "EKF-P", (), "white"), ("EKF-P+pose white", "EKF-P", pose_tracker, "white"),
+    ):  # fmt: skip
+        out = observe(robot, noise, res, sens, observer, sensors, quantization=quantization)
         out["velocity_gain"] = fk["velocity_rms"] / out["velocity_rms"]
         out["angular_velocity_gain"] = fk["angular_velocity_rms"] / out["angular_velocity_rms"]
         out["orientation_ratio"] = out["orientation_rms"] / fk["orientation_rms"]

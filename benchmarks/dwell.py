@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 import jaxcdpr as cd  # noqa: E402
 from benchmarks import rigid as br  # noqa: E402
+from benchmarks.harness import write_result  # noqa: E402
 from jaxcdpr import paper  # noqa: E402
 from jaxcdpr import platforms as pf  # noqa: E402
 from jaxcdpr import rigid_observer as ro  # noqa: E402
@@ -116,16 +117,7 @@ def main(argv=None):
     for name in args.robots.split(","):
         result[name] = rigid_row(name)
     result["paper"] = paper_row()
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print("wrote", out)
-    if args.results:
-        path = Path(args.results)
-        whole = json.loads(path.read_text())
-        whole["dwell"] = result
-        path.write_text(json.dumps(whole, indent=2) + "\n")
-        print("wrote the 'dwell' key of", path)
+    write_result(result, args.out, args.results, "dwell")
 
 
 if __name__ == "__main__":

@@ -39,6 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.harness import write_result  # noqa: E402
 from benchmarks.rigid import ROBOTS, SEED, errors, observe, simulated_log  # noqa: E402
 from jaxcdpr.baselines import pose_kinematics_baseline  # noqa: E402
 from jaxcdpr.platforms import rezeroed  # noqa: E402
@@ -114,16 +115,7 @@ def main(argv=None):
     for name in args.robots.split(","):
         result[name] = geometry(name, duration, hold, args.kinds.split(","))
     result["seconds"] = time.perf_counter() - t0
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print("wrote", out)
-    if args.results:
-        path = Path(args.results)
-        whole = json.loads(path.read_text())
-        whole["rigid_geometry"] = result
-        path.write_text(json.dumps(whole, indent=2) + "\n")
-        print("wrote the 'rigid_geometry' key of", path)
+    write_result(result, args.out, args.results, "rigid_geometry")
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ configuration: :func:`benchmarks.run.main` sets the device count and float64.
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import sys
@@ -17,7 +18,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-__all__ = ["log", "machine", "block", "wall", "race", "aot"]
+__all__ = ["log", "machine", "block", "wall", "race", "aot", "write_result"]
 
 
 def log(msg: str) -> None:
@@ -88,3 +89,18 @@ def aot(jitted, *args):
     t0 = time.perf_counter()
     compiled = jitted.lower(*args).compile()
     return compiled, time.perf_counter() - t0
+
+
+def write_result(result: dict, out, results=None, key: str | None = None) -> None:
+    """Write a standalone benchmark's ``result`` to ``out`` (JSON) and, with ``results`` (a
+    results.json path), replace that file's ``key`` with it, its other keys unchanged."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print("wrote", out)
+    if results:
+        path = Path(results)
+        whole = json.loads(path.read_text())
+        whole[key] = result
+        path.write_text(json.dumps(whole, indent=2) + "\n")
+        print(f"wrote the {key!r} key of", path)

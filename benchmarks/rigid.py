@@ -45,6 +45,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 import jaxcdpr as cd  # noqa: E402
+from benchmarks.harness import write_result  # noqa: E402
 from jaxcdpr import platforms as pf  # noqa: E402
 from jaxcdpr import rigid_observer as ro  # noqa: E402
 from jaxcdpr.baselines import pose_kinematics_baseline  # noqa: E402
@@ -237,16 +238,7 @@ def main(argv=None):
     if all(name in result for name in ROBOTS):
         result["targets"] = targets(result)
     result["seconds"] = time.perf_counter() - t0
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print("wrote", out)
-    if args.results:
-        path = Path(args.results)
-        whole = json.loads(path.read_text())
-        whole["rigid"] = result
-        path.write_text(json.dumps(whole, indent=2) + "\n")
-        print("wrote the 'rigid' key of", path)
+    write_result(result, args.out, args.results, "rigid")
 
 
 if __name__ == "__main__":

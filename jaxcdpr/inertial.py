@@ -60,8 +60,12 @@ BIAS_DRIFT_TIME = 1000.0
 
 def bias_names(robot: Robot) -> tuple[str, ...]:
     """Names of the bias entries at the end of an inertial state: ``accel_bias_x ..``
-    (m/s^2)."""
-    return tuple(f"accel_bias_{a}" for a in "xyz"[: robot.d])
+    (m/s^2); a rigid platform's then ``gyro_bias_x ..`` (rad/s; planar ``gyro_bias_z``,
+    :mod:`jaxcdpr.rigid_inertial`)."""
+    names = tuple(f"accel_bias_{a}" for a in "xyz"[: robot.d])
+    if robot.rigid:
+        names += tuple(f"gyro_bias_{a}" for a in ("xyz" if robot.d == 3 else "z"))
+    return names
 
 
 def accel_input(carry: Array, a: Array) -> tuple[Array, Array]:

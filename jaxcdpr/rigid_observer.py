@@ -139,15 +139,21 @@ __all__ = [
 def mean_size(robot: Robot, opts: ObserverOptions | None = None) -> int:
     """Size of the mean ``[twist; thetad; pose; theta; a]``: ``num_velocities +
     num_coordinates``, plus ``opts``'s augmentation (``None``: none)."""
-    extra = 0 if opts is None else augmentation_size(robot, opts.augment)
-    return robot.num_velocities + robot.num_coordinates + extra
+    return robot.num_velocities + robot.num_coordinates + _extra_size(robot, opts)
 
 
 def tangent_size(robot: Robot, opts: ObserverOptions | None = None) -> int:
     """Size of the covariance's space ``[twist; thetad; dp; dphi; theta; a]``: ``2
     num_velocities``, plus ``opts``'s augmentation (``None``: none)."""
-    extra = 0 if opts is None else augmentation_size(robot, opts.augment)
-    return 2 * robot.num_velocities + extra
+    return 2 * robot.num_velocities + _extra_size(robot, opts)
+
+
+def _extra_size(robot: Robot, opts: ObserverOptions | None) -> int:
+    # the augmented entries, or an inertial observer's biases (jaxcdpr.rigid_inertial)
+    if opts is None:
+        return 0
+    inertial = robot.twist_size if opts.motion == "inertial" else 0  # d + rotational axes
+    return augmentation_size(robot, opts.augment) + inertial
 
 
 def _theta_tangent(robot: Robot, enc) -> tuple[int, ...]:
@@ -337,9 +343,10 @@ def _check(robot: Robot, opts: ObserverOptions, params: ObserverParams | None = 
     """Static checks: a rigid robot, options this observer has, shapes of ``params``."""
     if not robot.rigid:
         raise ValueError("robot: the rigid observer needs a rigid platform (attachments, inertia)")
-    if opts.motion != "dynamic":
-        raise ValueError(f"motion: not yet on a rigid platform (got {opts.motion!r}); use "
-                         f"'dynamic'")  # fmt: skip
+    if opts.motion == "inertial":  # the strapdown needs both inertial sensors
+        from jaxcdpr.rigid_inertial import check_rigid_inertial
+
+        check_rigid_inertial(robot, opts)
     if params is None:
         return
     nt, ne = tangent_size(robot, opts), len(opts.encoder_indices(robot))
@@ -388,6 +395,11 @@ def rigid_default_params(
       ValueError: a sensor of ``opts.sensors`` without its noise, naming the key.
     """
     _check(robot, opts)
+    if opts.motion == "inertial":  # Q and P0 from the inertial sensors' noise
+        from jaxcdpr.rigid_inertial import rigid_inertial_params
+
+        return rigid_inertial_params(robot, opts, dt, formulation=formulation, q_diag=q_diag,
+                                     r_diag=r_diag, P0=P0, sensor_noise=sensor_noise)  # fmt: skip
     dtype = robot.mass.dtype
     dt = jnp.asarray(dt, dtype)
     if formulation is None:
@@ -561,11 +573,14 @@ def rigid_filter_init(
             f"with the augmented ones, got {x0.shape}"
         )
     x0 = jnp.concatenate([x0, jnp.zeros((nx - x0.shape[-1],), x0.dtype)])
-    torque = jnp.full((robot.n,), jnp.nan, x0.dtype) if opts.sensors else None
-    return FilterState(x0, params.P0, torque)
+    return _with_torque(robot, opts, FilterState(x0, params.P0))
 
 
 def _step(robot, opts, params, state: FilterState, theta, tau, y=None, dt=None):
+    if opts.motion == "inertial":  # the strapdown (jaxcdpr.rigid_inertial)
+        from jaxcdpr.rigid_inertial import rigid_inertial_step
+
+        return rigid_inertial_step(robot, opts, params, state, theta, tau, y, dt)
     mean, up = rigid_update(robot, opts, params, state.mean, state.covariance, theta)
     used, torque = up.used, state.torque
     if opts.sensors:
@@ -628,9 +643,13 @@ def rigid_filter_step(
 
 
 def _with_torque(robot: Robot, opts: ObserverOptions, state: FilterState) -> FilterState:
-    # a state built by hand (no torque) for an observer with sensors: none yet (NaN)
+    # a state built by hand (no torque) for an observer with sensors: none yet (NaN); an
+    # inertial one's last inertial samples (none yet)
     if opts.sensors and state.torque is None:
-        return state._replace(torque=jnp.full((robot.n,), jnp.nan, state.mean.dtype))
+        state = state._replace(torque=jnp.full((robot.n,), jnp.nan, state.mean.dtype))
+    if opts.motion == "inertial" and state.accel is None:
+        size = robot.twist_size  # d accelerometer axes, then the gyroscope's
+        state = state._replace(accel=jnp.full((2, size), jnp.nan, state.mean.dtype))
     return state
 
 

@@ -95,8 +95,12 @@ def rigid_forward_pass(
     with ``filtered_mean (T, nx)`` on the manifold, ``filtered_cov (T, nt, nt)``,
     ``predicted_mean (T, nx)`` (``x_{k+1|k}``), ``predicted_cov (T, nt, nt)`` and, as
     ``accel_jacobian``, the dense tangent Jacobians ``F_k (T, nt, nt)`` of the predictions.
-    Arguments as :func:`~jaxcdpr.rigid_observer.rigid_filter_run`.
+    Arguments as :func:`~jaxcdpr.rigid_observer.rigid_filter_run`; not ``motion="inertial"``
+    (ValueError: its prediction reads the inertial samples, not kept here).
     """
+    if opts.motion != "dynamic":
+        raise ValueError(f"motion: the rigid smoothers run the dynamic prediction only (got "
+                         f"{opts.motion!r}; filter it with jaxcdpr.filter_run)")  # fmt: skip
     state, run = rigid_filter_run(robot, opts, params, state, thetas, taus, checkpoint=checkpoint,
                                   covariances=True, dts=dts, sensors=sensors)  # fmt: skip
     dtype = params.R.dtype

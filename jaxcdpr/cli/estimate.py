@@ -156,12 +156,12 @@ class _Watchdog:
 
 def _rigid_estimate_only(args, robot) -> None:
     """``estimate`` on a rigid platform: refuse what its observer lacks yet (exit status 2):
-    ``--motion inertial`` (the smoothers, :mod:`jaxcdpr.rigid_smoothing`, and the
-    augmentations it has)."""
-    if robot.rigid and args.motion == "inertial":
+    ``--motion inertial`` with ``--smooth`` or ``--lag`` (the rigid smoothers,
+    :mod:`jaxcdpr.rigid_smoothing`, run the dynamic prediction only)."""
+    if robot.rigid and args.motion == "inertial" and (args.smooth or args.lag is not None):
         raise common.UsageError(
-            f"estimate: {args.robot} has a rigid platform ([platform] table), whose observer "
-            f"(filtering) does not take --motion inertial yet"
+            f"estimate: {args.robot} has a rigid platform ([platform] table), whose smoothers "
+            f"(--smooth, --lag) do not take --motion inertial yet; filter without them"
         )
 
 
@@ -188,6 +188,14 @@ def _fused_sensors(args, console, robot, noise, first) -> tuple[str, ...]:
             problem = (
                 "needs accelerometer columns (acc_x ..) in the log and "
                 "sensors.acceleration_sd in the robot file"
+            )
+        elif robot.rigid and "gyroscope" not in sensors:  # the strapdown's body rate
+            from jaxcdpr.logs import sensor_columns
+
+            columns = ", ".join(sensor_columns(robot, "gyroscope"))
+            problem = (
+                f"on a rigid platform needs gyroscope columns ({columns}) in the log and "
+                f"sensors.gyro_sd in the robot file"
             )
         elif args.estimate != "none":
             problem = f"takes no --estimate (got {args.estimate})"
@@ -398,12 +406,13 @@ def _print_summary(args, console, robot, sensors, report) -> None:
         from jaxcdpr.inertial import bias_names
 
         values = ", ".join(
-            f"{n} {v:.4g} +- {sd:.2g} m/s^2"
+            f"{n} {v:.4g} +- {sd:.2g} {'rad/s' if n.startswith('gyro') else 'm/s^2'}"
             for n, v, sd in zip(
                 bias_names(robot), report.final_extra, report.final_extra_sd, strict=True
             )
         )
-        print(f"accelerometer bias at the end of the log: {values}")
+        what = "accelerometer and gyroscope biases" if robot.rigid else "accelerometer bias"
+        print(f"{what} at the end of the log: {values}")
 
 
 def _estimate_figure(args, name: str, report) -> None:

@@ -127,7 +127,8 @@ class ObserverOptions:
       motion: ``"dynamic"`` (the formulation under the torques predicts the motion) or
         ``"inertial"`` (the accelerometer drives the prediction of position and velocity, with
         a bias state per axis at the end of the state; needs ``"acceleration"`` in
-        ``sensors``, no load cells and no augmentation: :mod:`jaxcdpr.inertial`).
+        ``sensors``, no load cells and no augmentation: :mod:`jaxcdpr.inertial`; a rigid
+        platform also needs ``"gyroscope"``, a strapdown: :mod:`jaxcdpr.rigid_inertial`).
     """
 
     formulation: str | Formulation = "penalty"

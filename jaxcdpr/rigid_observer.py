@@ -61,6 +61,11 @@ formulation on the model robot with ``a`` applied and keeps ``a`` (a random walk
 Jacobians in :mod:`jaxcdpr.platform_sensors`) update after the encoders, linearised at the
 encoders' posterior (:func:`rigid_sensor_update`), read under the previous sample's torques
 (``FilterState.torque``).
+
+**Inertial motion** (``ObserverOptions(motion="inertial")``): the accelerometer and the
+gyroscope drive the prediction instead of the formulation, a strapdown with their biases after
+``theta`` (:mod:`jaxcdpr.rigid_inertial`, which ``_step`` and ``rigid_default_params`` hand it
+to).
 """
 
 from __future__ import annotations

@@ -81,17 +81,17 @@ def _log_at_rest(path, robot, theta, sensors=None):
 
 
 def test_estimate_refuses_what_the_rigid_observer_lacks(tmp_path, capsys):
-    """``--motion inertial`` (point-mass only so far): exit 2 naming it, nothing written;
-    ``--lag`` and ``--estimate`` beside it are not named (the smoothers and the augmentations
-    run on a rigid platform: tests/test_rigid_smoother.py, tests/test_rigid_augmented.py)."""
+    """``--motion inertial`` with ``--lag`` (the rigid smoothers run the dynamic prediction
+    only): exit 2 naming both, nothing written (the inertial filter itself runs:
+    tests/test_rigid_inertial.py; the smoothers and the augmentations with the dynamic
+    motion: tests/test_rigid_smoother.py, tests/test_rigid_augmented.py)."""
     robot = load_robot(ROBOT)
     log, out = tmp_path / "L.csv", tmp_path / "E.csv"
     _log_at_rest(log, robot, np.zeros(robot.n))
     base = ["estimate", "--robot", ROBOT, "--log", str(log), "--out", str(out)]
     assert main([*base, "--motion", "inertial", "--lag", "0.1", "--estimate", "payload"]) == 2
     err = capsys.readouterr().err
-    assert "rigid platform" in err and "--motion inertial" in err, err
-    assert "--lag" not in err and "--estimate" not in err, err
+    assert "rigid platform" in err and "--motion inertial" in err and "--lag" in err, err
     assert not out.exists()
 
 

@@ -86,7 +86,7 @@ def _state(robot, seed):
 def test_prediction_is_the_textbook_strapdown():
     """Three steps of :func:`~jaxcdpr.rigid_inertial.strapdown` on the spatial platform
     (turned, moving, biased sensors, body rates of 1-2 rad/s) against the NumPy strapdown
-    above: every entry within 1e-11 of it."""
+    above: every entry within 1e-12 of it."""
     robot = load_robot("spatial_8cable_rigid")
     x, rng = _state(robot, 3)
     step = jax.jit(lambda x, u, e: ri.strapdown(robot, x, u, e, 2e-3))
@@ -97,7 +97,9 @@ def test_prediction_is_the_textbook_strapdown():
             np.asarray(step(x, jnp.asarray(u), jnp.asarray(end))),
             _textbook(robot, x, u, end, 2e-3),
         )
-        np.testing.assert_allclose(ours, ref, rtol=1e-11, atol=1e-11)  # achieved 2.2e-15 abs
+        np.testing.assert_allclose(
+            ours, ref, rtol=1e-12, atol=1e-12
+        )  # achieved 7.1e-15 abs, 1.5e-14 rel
         x = jnp.asarray(ref)
 
 
@@ -117,7 +119,7 @@ def test_planar_prediction_and_the_first_samples():
     mid = phi + rate * dt / 2
     rot = np.array([[np.cos(mid), -np.sin(mid)], [np.sin(mid), np.cos(mid)]])
     acc = rot @ (u[:2] - b[:2]) + np.asarray(robot.gravity)
-    np.testing.assert_allclose(ours[:2], pd + acc * dt, rtol=1e-12, atol=1e-14)  # achieved 0
+    np.testing.assert_allclose(ours[:2], pd + acc * dt, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(ours[2], end[2] - b[2], rtol=1e-12)
     np.testing.assert_allclose(ours[3 + n + 2], phi + rate * dt, rtol=1e-12)
     nan = jnp.full((3,), jnp.nan)
@@ -129,7 +131,7 @@ def test_planar_prediction_and_the_first_samples():
 @pytest.mark.parametrize("name", ["spatial_8cable_rigid", "planar_4cable_bar"])
 def test_transition_jacobian_matches_central_differences(name):
     """``F`` (one ``jax.jacfwd`` on the tangent) against central differences of
-    ``f(x (+) delta) (-) f(x)``, step 1e-6: within 1e-6 of ``max |F|``."""
+    ``f(x (+) delta) (-) f(x)``, step 1e-6: within 1e-8 of ``max |F|``."""
     robot = load_robot(name)
     x, rng = _state(robot, 7)
     k = robot.twist_size
@@ -148,7 +150,7 @@ def test_transition_jacobian_matches_central_differences(name):
     eye = np.eye(nt) * h
     numeric = np.stack([(moved(eye[i]) - moved(-eye[i])) / (2 * h) for i in range(nt)], axis=1)
     scale = np.abs(np.asarray(F)).max()
-    assert np.abs(np.asarray(F) - numeric).max() < 1e-6 * scale  # achieved 5e-9 relative
+    assert np.abs(np.asarray(F) - numeric).max() < 1e-8 * scale  # achieved 2.6e-10 (both robots)
 
 
 def test_gyro_reset_sets_the_angular_velocity_and_carries_the_covariance():
@@ -178,7 +180,9 @@ def test_gyro_reset_sets_the_angular_velocity_and_carries_the_covariance():
     j[:, 6 + n + 3 : 6 + n + 6] = -np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
     j[:, 2 * robot.num_velocities + 3 :] = -rot
     expected = j @ c @ j.T + rot @ np.asarray(noise) @ rot.T
-    np.testing.assert_allclose(np.asarray(newcov)[3:6, 3:6], expected, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(
+        np.asarray(newcov)[3:6, 3:6], expected, rtol=1e-12, atol=1e-18
+    )  # achieved 1.8e-16 rel
     same = reset(x, cov, jnp.asarray([0.3, jnp.nan, 0.5]))
     np.testing.assert_array_equal(np.asarray(same[0]), xs)
     np.testing.assert_array_equal(np.asarray(same[1]), c)
@@ -212,7 +216,8 @@ def test_options_and_params():
 def test_a_run_keeps_the_quaternion_unit_and_learns_the_biases():
     """300 rows at rest (the platform held at home, encoders constant) with biased, noisy
     inertial sensors and the gyroscope at a third of the rate: the quaternion stays unit to
-    1e-12 at every row; the biases are learned (within 3 sd of the truth); float32 runs."""
+    1e-12 at every row; the biases are learned (within 3 sd of the truth); float32 runs (unit
+    to 1e-6, the same biases within 5e-4); the gradient through a run is finite."""
     robot = load_robot("spatial_8cable_rigid")
     noise = load_sensor_noise("spatial_8cable_rigid")
     params = cd.default_params(robot, INERTIAL, 1e-3, sensor_noise=noise)
@@ -226,16 +231,42 @@ def test_a_run_keeps_the_quaternion_unit_and_learns_the_biases():
     gyro = b_g + 5e-3 * rng.normal(size=(T, 3))
     gyro[1::3] = gyro[2::3] = np.nan
     state = cd.filter_init(robot, INERTIAL, params, ro.rigid_state(robot, home))
-    run = jax.jit(lambda s, th, ta, y: cd.filter_run(robot, INERTIAL, params, s, th, ta, sensors=y))
+    run_any = jax.jit(
+        lambda r, p, s, th, ta, y: cd.filter_run(r, INERTIAL, p, s, th, ta, sensors=y)
+    )
     readings = SensorReadings(acceleration=jnp.asarray(acc), gyroscope=jnp.asarray(gyro))
-    _, out = run(state, theta, np.zeros((T, robot.n)), readings)
+    _, out = run_any(robot, params, state, theta, np.zeros((T, robot.n)), readings)
     nv, nc = robot.num_velocities, robot.num_coordinates
     means = np.asarray(out.means)
     norm = np.linalg.norm(means[:, nv + 3 : nv + 7], axis=1)
     assert np.abs(norm - 1).max() < 1e-12  # achieved 2.2e-16
     sd = np.sqrt(np.asarray(out.variances)[-1, -6:])
-    assert np.all(np.abs(means[-1, nv + nc :] - np.concatenate([b_a, b_g])) < 3 * sd)
+    assert np.all(
+        np.abs(means[-1, nv + nc :] - np.concatenate([b_a, b_g])) < 3 * sd
+    )  # achieved 1.9 sd
     assert out.used.shape == (T, robot.n + 6)
+    # float32: finite, unit quaternion, the same biases within 5e-4
+    inputs = (robot, params, state, jnp.asarray(theta), jnp.zeros((T, robot.n)), readings)
+    f32 = jax.tree.map(lambda a: a.astype(jnp.float32) if a.dtype == jnp.float64 else a, inputs)
+    low = run_any(*f32)[1]
+    assert low.means.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(low.means)))
+    norm32 = np.linalg.norm(np.asarray(low.means, float)[:, nv + 3 : nv + 7], axis=1)
+    assert np.abs(norm32 - 1).max() < 1e-6  # achieved 5.4e-9
+    biases32 = np.asarray(low.means[-1, nv + nc :], float)
+    np.testing.assert_allclose(biases32, means[-1, nv + nc :], atol=5e-4)  # achieved 4.6e-5
+    # grad-safe: d (final twist) / d (a scale of the accelerometer's noise), 20 rows, finite
+    short = SensorReadings(
+        acceleration=readings.acceleration[:20], gyroscope=readings.gyroscope[:20]
+    )
+
+    def loss(scale):
+        p = dataclasses.replace(params, R_acceleration=params.R_acceleration * scale)
+        out = cd.filter_run(
+            robot, INERTIAL, p, state, theta[:20], np.zeros((20, robot.n)), sensors=short
+        )
+        return jnp.sum(out[1].means[-1, :6])
+
+    assert np.isfinite(float(jax.jit(jax.grad(loss))(1.0)))
 
 
 @pytest.mark.slow  # ~60 s CPU: the simulation and three observers' compilations

@@ -384,3 +384,51 @@ def test_cli_estimate_writes_the_bias_columns(tmp_path, capsys):
     assert np.abs(error[:, :2]).max() < 1e-3 and np.abs(error[:, 2]).max() < 5e-3
     table = np.genfromtxt(out, delimiter=",", names=True)
     assert np.all(np.isfinite(table["sd_gyro_bias_z"]))
+
+
+@pytest.mark.slow  # ~40 s CPU: four compilations (step, run, Estimator, vmap)
+def test_contract_step_equals_run_estimator_and_vmap():
+    """SPEC section 5 on the planar bar's inertial observer (40 rows at rest, the gyroscope at
+    half the rate): stepping ``filter_step`` and :class:`jaxcdpr.Estimator` equal the scan of
+    ``filter_run``; ``jax.vmap`` over two ``Q`` scales equals the two runs."""
+    name = "planar_4cable_bar"
+    robot, noise = load_robot(name), load_sensor_noise(name)
+    params = cd.default_params(robot, INERTIAL, 1e-3, sensor_noise=noise)
+    home = pf.rest_pose(robot)
+    T, rng = 40, np.random.default_rng(4)
+    thetas = np.tile(np.asarray(pf.pose_inverse_kinematics(robot, home)), (T, 1))
+    taus = np.zeros((T, robot.n))
+    rot = np.asarray(pf.pose_rotation(robot, home))
+    acc = -rot.T @ np.asarray(robot.gravity) + 0.05 * rng.normal(size=(T, 2))
+    gyro = 0.01 + 5e-3 * rng.normal(size=(T, 1))
+    gyro[1::2] = np.nan
+    readings = SensorReadings(acceleration=jnp.asarray(acc), gyroscope=jnp.asarray(gyro))
+    x0 = ro.rigid_state(robot, home)
+    state = cd.filter_init(robot, INERTIAL, params, x0)
+
+    def run(p):
+        return cd.filter_run(robot, INERTIAL, p, state, thetas, taus, sensors=readings)[1]
+
+    ref = jax.jit(run)(params)
+    step = jax.jit(
+        lambda s, th, ta, y: cd.filter_step(robot, INERTIAL, params, s, th, ta, sensors=y)
+    )
+    est = cd.Estimator(robot, INERTIAL, params, x0)
+    s, stepped, online = state, [], []
+    for k in range(T):
+        row = SensorReadings(acceleration=readings.acceleration[k], gyroscope=readings.gyroscope[k])
+        s, e = step(s, thetas[k], taus[k], row)
+        stepped.append(np.asarray(e.mean))
+        online.append(est.update(thetas[k], taus[k], row).mean)
+    scale = np.abs(np.asarray(ref.means)) + 1e-3
+    assert np.max(np.abs(np.asarray(stepped) - ref.means) / scale) < 1e-12  # achieved 1.1e-15
+    assert np.max(np.abs(np.asarray(online) - ref.means) / scale) < 1e-12  # achieved 1.1e-15
+    scales = jnp.asarray([1.0, 4.0])
+    batch = jax.jit(jax.vmap(lambda c: run(dataclasses.replace(params, Q=params.Q * c))))(scales)
+    other = jax.jit(run)(dataclasses.replace(params, Q=params.Q * 4.0))
+    np.testing.assert_allclose(
+        batch.means[0], ref.means, rtol=1e-12, atol=1e-12
+    )  # achieved 1.4e-15
+    np.testing.assert_allclose(
+        batch.means[1], other.means, rtol=1e-12, atol=1e-12
+    )  # achieved 8.9e-16

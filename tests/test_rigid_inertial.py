@@ -110,9 +110,8 @@ def test_planar_prediction_and_the_first_samples():
     x, _ = _state(robot, 5)
     n, dt = robot.n, 2e-3
     u, end = np.array([0.4, 9.0, 1.5]), np.array([0.4, 9.0, 1.6])
-    ours = np.asarray(
-        jax.jit(lambda x: ri.strapdown(robot, x, jnp.asarray(u), jnp.asarray(end), dt))(x)
-    )
+    step = jax.jit(lambda x, u, e: ri.strapdown(robot, x, u, e, dt))
+    ours = np.asarray(step(x, jnp.asarray(u), jnp.asarray(end)))
     xs = np.asarray(x)
     pd, phi, b = xs[0:2], xs[3 + n + 2], xs[6 + 2 * n :]
     rate = u[2] - b[2]
@@ -123,12 +122,18 @@ def test_planar_prediction_and_the_first_samples():
     np.testing.assert_allclose(ours[2], end[2] - b[2], rtol=1e-12)
     np.testing.assert_allclose(ours[3 + n + 2], phi + rate * dt, rtol=1e-12)
     nan = jnp.full((3,), jnp.nan)
-    coast = np.asarray(ri.strapdown(robot, x, nan, nan, dt))
+    coast = np.asarray(step(x, nan, nan))
     np.testing.assert_allclose(coast[3 + n : 5 + n], xs[3 + n : 5 + n] + pd * dt, rtol=1e-12)
     assert coast[2] == 0.0 and coast[3 + n + 2] == phi
 
 
-@pytest.mark.parametrize("name", ["spatial_8cable_rigid", "planar_4cable_bar"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param("spatial_8cable_rigid", marks=pytest.mark.slow),  # ~10 s CPU: compilation
+        "planar_4cable_bar",
+    ],
+)
 def test_transition_jacobian_matches_central_differences(name):
     """``F`` (one ``jax.jacfwd`` on the tangent) against central differences of
     ``f(x (+) delta) (-) f(x)``, step 1e-6: within 1e-8 of ``max |F|``."""
@@ -190,26 +195,29 @@ def test_gyro_reset_sets_the_angular_velocity_and_carries_the_covariance():
 
 def test_options_and_params():
     """Both inertial sensors are required (ValueError naming the gyroscope); ``Q`` and ``P0``
-    grow by the biases (accelerometer ``d``, gyroscope 3), with the bias priors."""
-    robot = load_robot("spatial_8cable_rigid")
-    noise = load_sensor_noise("spatial_8cable_rigid")
+    grow by the biases (accelerometer ``d``, gyroscope 1 on the planar bar), with the bias
+    priors; the accelerometer's noise without the model's error."""
+    robot = load_robot("planar_4cable_bar")
+    noise = load_sensor_noise("planar_4cable_bar")
     with pytest.raises(ValueError, match="gyroscope"):
         cd.default_params(robot, ObserverOptions(sensors=("acceleration",), motion="inertial"),
                           1e-3, sensor_noise=noise)  # fmt: skip
     params = cd.default_params(robot, INERTIAL, 1e-3, sensor_noise=noise)
-    nt = 2 * robot.num_velocities + 6
+    nt = 2 * robot.num_velocities + 3
     assert params.Q.shape == params.P0.shape == (nt, nt)
-    np.testing.assert_allclose(np.diagonal(params.P0)[-6:], [0.04] * 3 + [0.0025] * 3)
+    np.testing.assert_allclose(np.diagonal(params.P0)[-3:], [0.04] * 2 + [0.0025])
     # the accelerometer's noise integrated on (pd, p): s^2 dt^2 and s^2 dt^4 / 4
     s2 = 0.05**2
     np.testing.assert_allclose(params.Q[0, 0], s2 * 1e-6, rtol=1e-12)
     k = robot.num_velocities
     np.testing.assert_allclose(params.Q[k, k], s2 * 1e-12 / 4, rtol=1e-12)
-    np.testing.assert_allclose(params.R_acceleration, np.eye(3) * s2, rtol=1e-12)  # no model error
+    np.testing.assert_allclose(params.Q[k + 2, k + 2], 5e-3**2 * 1e-6, rtol=1e-12)  # dphi
+    np.testing.assert_allclose(params.R_acceleration, np.eye(2) * s2, rtol=1e-12)  # no model error
+    spatial = load_robot("spatial_8cable_rigid")
     from jaxcdpr.inertial import bias_names
 
-    assert bias_names(robot)[3:] == ("gyro_bias_x", "gyro_bias_y", "gyro_bias_z")
-    assert bias_names(load_robot("planar_4cable_bar"))[2:] == ("gyro_bias_z",)
+    assert bias_names(spatial)[3:] == ("gyro_bias_x", "gyro_bias_y", "gyro_bias_z")
+    assert bias_names(robot) == ("accel_bias_x", "accel_bias_y", "gyro_bias_z")
 
 
 @pytest.mark.slow  # ~15 s CPU: the filter's compilation

@@ -53,7 +53,7 @@ from jaxcdpr.formulations import cable_tensions
 from jaxcdpr.inertial import BIAS_DRIFT_TIME, BIAS_PRIOR_SD, accel_input
 from jaxcdpr.linalg import small_matmul as _matmul
 from jaxcdpr.measurements import sensor_variances
-from jaxcdpr.options import ObserverOptions, ObserverParams
+from jaxcdpr.options import ObserverOptions, ObserverParams, sensor_sizes
 from jaxcdpr.robot import Robot
 
 __all__ = [
@@ -97,9 +97,15 @@ def check_rigid_inertial(robot: Robot, opts: ObserverOptions) -> None:
         )
 
 
-def _split(robot: Robot, x: Array):
-    nv, nc, t, d = robot.num_velocities, robot.num_coordinates, robot.twist_size, robot.d
-    return x[:t], x[nv : nv + robot.pose_size], x[nv + nc : nv + nc + d], x[nv + nc + d :], t
+def _split(robot: Robot, x: Array) -> tuple[Array, Array, Array, Array]:
+    # (twist, pose, b_a, b_g) of a rigid inertial mean
+    nv, nc, d = robot.num_velocities, robot.num_coordinates, robot.d
+    return (
+        x[: robot.twist_size],
+        x[nv : nv + robot.pose_size],
+        x[nv + nc : nv + nc + d],
+        x[nv + nc + d :],
+    )
 
 
 def _rotate(robot: Robot, pose: Array, v: Array) -> Array:
@@ -131,7 +137,7 @@ def strapdown(robot: Robot, x: Array, u: Array, end: Array, dt) -> Array:
         :func:`inertial_inputs` (NaN: no sample yet, at rest); dt: the interval, s.
     """
     d = robot.d
-    twist, pose, b_a, b_g, _ = _split(robot, x)
+    twist, pose, b_a, b_g = _split(robot, x)
     f, wb = u[:d], u[d:]
     have_f, have_w = jnp.all(jnp.isfinite(f)), jnp.all(jnp.isfinite(wb))
     # where before arithmetic: no NaN reaches a product, or a gradient
@@ -186,7 +192,7 @@ def gyro_reset(robot: Robot, x: Array, cov: Array, reading: Array, R_gyro: Array
     safe = jnp.where(have, reading, 0.0)
 
     def reset(z, wb):
-        twist, pose, _, b_g, _ = _split(robot, z)
+        twist, pose, _, b_g = _split(robot, z)
         twist = twist.at[robot.d :].set(_rotate(robot, pose, wb - b_g))
         thetad = pf.rigid_winch_speeds(robot, pose, twist)
         return jnp.concatenate([twist, thetad, z[robot.num_velocities :]])
@@ -264,7 +270,7 @@ def _rest_update(robot: Robot, params: ObserverParams, x: Array, cov: Array, y: 
     nt = cov.shape[-1]
 
     def h(delta):
-        _, pose, b_a, b_g, _ = _split(robot, retract(robot, x, delta))
+        _, pose, b_a, b_g = _split(robot, retract(robot, x, delta))
         return jnp.concatenate([b_a - pf.pose_rotation(robot, pose).T @ robot.gravity, b_g])
 
     zero = jnp.zeros((nt,), x.dtype)
@@ -313,7 +319,7 @@ def rigid_inertial_step(robot, opts, params, state: FilterState, theta, tau, y, 
         )
         x, ups = rigid_sensor_update(robot, sub, params, x, cov, track, u_prev)
         cov, nis, ll = ups.covariance, nis + ups.nis, ll + ups.log_likelihood
-        start, sizes = 0, ps.sensor_sizes(robot)
+        start, sizes = 0, sensor_sizes(robot)
         for s in sub.sensors:
             seen[s] = ups.used[start : start + sizes[s]]
             start += sizes[s]

@@ -440,3 +440,17 @@ def test_contract_step_equals_run_estimator_and_vmap():
     np.testing.assert_allclose(
         batch.means[1], other.means, rtol=1e-12, atol=1e-12
     )  # achieved 8.9e-16
+
+
+def test_the_rigid_smoothers_refuse_the_inertial_motion():
+    """``rigid_forward_pass`` (the smoothers' forward pass) runs the dynamic prediction only:
+    ValueError naming ``motion``, before anything is compiled."""
+    from jaxcdpr.rigid_smoothing import rigid_forward_pass
+
+    robot = load_robot("planar_4cable_bar")
+    params = cd.default_params(
+        robot, INERTIAL, 1e-3, sensor_noise=load_sensor_noise("planar_4cable_bar")
+    )
+    state = cd.filter_init(robot, INERTIAL, params, ro.rigid_state(robot, pf.rest_pose(robot)))
+    with pytest.raises(ValueError, match="motion"):
+        rigid_forward_pass(robot, INERTIAL, params, state, jnp.zeros((3, 4)), jnp.zeros((3, 4)))

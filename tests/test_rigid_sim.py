@@ -412,5 +412,5 @@ def test_platform_integration_converges_at_fourth_order():
     poses = {s: np.asarray(run(robot, plan, dt=DT, substeps=s, controller=off).q[:, :7])
              for s in (1, 2, 40)}  # fmt: skip
     err = {s: np.abs(poses[s] - poses[40]).max() for s in (1, 2)}
-    assert 10 < err[1] / err[2] < 22, err  # achieved 16.0 (errors 2.8e-9 and 1.8e-10 m)
-    assert err[1] < 1e-8
+    assert 10 < err[1] / err[2] < 22, err  # achieved 15.8 (errors 3.1e-8 and 1.9e-9 m)
+    assert err[1] < 6e-8  # 3.1e-8 since the planned motions changed (2.8e-9 when written)

@@ -228,7 +228,7 @@ def locate_pose(robot, theta, *, iterations, encoders):
 
 def start_state(robot: Robot, start: jnp.ndarray) -> jnp.ndarray:
     """The observer's first mean, at rest at ``start`` (:func:`locate_start`): ``rest_state``
-    on a point mass, :func:`jaxcdpr.rigid_observer.rigid_state` on a rigid platform."""
+    on a point mass, :func:`jaxcdpr.rigid_state.rigid_state` on a rigid platform."""
     if robot.rigid:
         from jaxcdpr.rigid_observer import rigid_state
 

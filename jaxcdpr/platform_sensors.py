@@ -6,7 +6,7 @@ mean, ``u`` the torques of the previous sample (the sensors are read at ``t_k`` 
 encoders, before ``tau_k`` acts: SPEC section 3) and ``v`` Gaussian noise. The filter uses the
 *residual* ``e = y (-) h(x)`` and its Jacobian ``H = -d (y (-) h(x (+) delta)) / d delta`` at
 ``delta = 0`` on the tangent ``delta = [twist; thetad; dp; dphi; theta]`` (``dphi`` a world-frame
-rotation vector, :func:`jaxcdpr.rigid_observer.retract`), so one update is the textbook
+rotation vector, :func:`jaxcdpr.rigid_state.retract`), so one update is the textbook
 ``delta = K e`` with ``K = P H^T (H P H^T + R)^-1``, then ``x (+) delta``.
 
 - ``"position"`` (``d``, m): the centre of mass, world frame; ``e = y - p``, ``H`` a selection.

@@ -54,6 +54,8 @@ from jaxcdpr.inertial import BIAS_DRIFT_TIME, BIAS_PRIOR_SD, accel_input
 from jaxcdpr.linalg import small_matmul as _matmul
 from jaxcdpr.measurements import sensor_variances
 from jaxcdpr.options import ObserverOptions, ObserverParams, sensor_sizes
+from jaxcdpr.rigid_defaults import rigid_default_params, rigid_process_noise
+from jaxcdpr.rigid_state import retract, state_difference
 from jaxcdpr.robot import Robot
 
 __all__ = [
@@ -160,7 +162,6 @@ def strapdown(robot: Robot, x: Array, u: Array, end: Array, dt) -> Array:
 
 def _tangent_map(robot: Robot, fn, x: Array, extra: Array):
     # fn(x) and the tangent Jacobians of fn(x (+) delta, extra + e) (-) fn(x, extra)
-    from jaxcdpr.rigid_observer import retract, state_difference
 
     nt = ps.tangent_of(robot, x)
     value = fn(x, extra)
@@ -217,19 +218,18 @@ def rigid_inertial_params(robot: Robot, opts: ObserverOptions, dt, **given) -> O
     """Parameters of a rigid inertial observer (:func:`jaxcdpr.default_params` comes here).
 
     ``R`` (encoders), the formulation's parameters and ``P0``'s base block as
-    :func:`jaxcdpr.rigid_observer.rigid_default_params` (``given``: its keywords), the
+    :func:`jaxcdpr.rigid_defaults.rigid_default_params` (``given``: its keywords), the
     sensors' noises without the model's error (they read no model). ``Q`` per step, with
     ``s_a^2`` the accelerometer's and ``s_g^2`` the gyroscope's variances per axis (world
     axes: exact for the equal sds of the shipped files): on ``(pd, p)`` the integrated white
     noise ``s_a^2 [[dt^2, dt^3 / 2], [dt^3 / 2, dt^4 / 4]]``; on ``dphi`` ``s_g^2 dt^2``; on
     the predicted ``w`` the extrapolated reading's ``5 s_g^2`` plus the dynamic default's
     angular random walk (a slower gyroscope's held rate); on ``thetad, theta`` the dynamic
-    defaults (:func:`~jaxcdpr.rigid_observer.rigid_process_noise`); on each bias its prior
+    defaults (:func:`~jaxcdpr.rigid_defaults.rigid_process_noise`); on each bias its prior
     variance over :data:`~jaxcdpr.inertial.BIAS_DRIFT_TIME`. ``q_diag`` (on the base tangent)
     replaces the first block by its diagonal. ``P0``: the base one with the bias priors
     (``BIAS_PRIOR_SD``, :data:`GYRO_BIAS_PRIOR_SD`), or a whole one as given.
     """
-    from jaxcdpr.rigid_observer import rigid_default_params, rigid_process_noise
 
     check_rigid_inertial(robot, opts)
     dtype = robot.mass.dtype
@@ -265,7 +265,6 @@ def rigid_inertial_params(robot: Robot, opts: ObserverOptions, dt, **given) -> O
 def _rest_update(robot: Robot, params: ObserverParams, x: Array, cov: Array, y: Array, first):
     """The biases' update on each inertial sensor's first sample, as at rest: the
     accelerometer reads ``b_a - R^T g``, the gyroscope ``b_g``."""
-    from jaxcdpr.rigid_observer import retract
 
     nt = cov.shape[-1]
 

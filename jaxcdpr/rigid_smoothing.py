@@ -6,8 +6,8 @@ theta]`` ``(nx,)`` (spatial ``pose = [p; unit quaternion]``; any Euclidean entri
 ``theta``, e.g. augmentations, ride along). The covariances, the gains ``G_k`` and the
 transition Jacobians ``F_k`` are on the tangent space ``[twist; thetad; dp; dphi; theta]``
 ``(nt,)`` at the mean they belong to, ``dphi`` a world-frame rotation vector. ``x (+) delta`` is
-:func:`~jaxcdpr.rigid_observer.retract`, ``x (-) y``
-:func:`~jaxcdpr.rigid_observer.state_difference`; nothing else here knows the manifold, and the
+:func:`~jaxcdpr.rigid_state.retract`, ``x (-) y``
+:func:`~jaxcdpr.rigid_state.state_difference`; nothing else here knows the manifold, and the
 sizes are read off the arrays. On a planar platform the tangent space is the state and
 ``(+)``, ``(-)`` are ``+``, ``-``: both smoothers are then the textbook ones.
 
@@ -44,7 +44,7 @@ on the velocities, through the gains (``tests/test_rigid_smoother.py``, 150 rows
 8-cable platform turning 8 degrees).
 
 Everything is pure JAX (``lax.scan``; ``jit``, ``vmap``, ``grad``) and the means come out with
-unit quaternions (:func:`~jaxcdpr.rigid_observer.retract` normalises).
+unit quaternions (:func:`~jaxcdpr.rigid_state.retract` normalises).
 :func:`jaxcdpr.smoothing.smoother_run` and :func:`jaxcdpr.log_smoothing.smooth_log` (``jaxcdpr
 estimate --smooth / --lag``) hand a rigid robot here.
 """

@@ -109,7 +109,7 @@ def rigid_rms_from_start(
     keys of :func:`rms_names`).
 
     The same run as :func:`jaxcdpr.filter_run` from :func:`jaxcdpr.filter_init` at
-    :func:`jaxcdpr.rigid_observer.rigid_state` of ``pose_start`` (consistent winch angles of
+    :func:`jaxcdpr.rigid_state.rigid_state` of ``pose_start`` (consistent winch angles of
     ``model``, at rest), reduced per coordinate to ``sqrt(mean_t e_t^2)``, ``e`` the pose error
     :func:`jaxcdpr.platforms.pose_error` (``p_true - p_est``; the rotation vector of ``R_true
     R_est^T``, world frame, planar the wrapped angle difference) and the twist error (world

@@ -440,7 +440,7 @@ def natural_history(
 def q_base_size(robot: Robot) -> int:
     """The size of the block of ``Q`` a parameters file holds (``q_diag``): ``2 (d + n)`` on
     ``[qd; q]`` of a point mass, ``2 num_velocities`` on a rigid platform's tangent space
-    ``[twist; thetad; dp; dphi; theta]`` (:func:`jaxcdpr.rigid_observer.tangent_size`)."""
+    ``[twist; thetad; dp; dphi; theta]`` (:func:`jaxcdpr.rigid_state.tangent_size`)."""
     return 2 * (robot.num_velocities if robot.rigid else robot.num_coordinates)
 
 

@@ -9,8 +9,9 @@ Rigid robots: the "other motion" of ``docs/rigid-observers.md`` (spatial: home t
 1.04, 0.93)`` turning 10 degrees about ``(2, -1, 1)``; planar: to ``(1.06, 0.92)`` turning 9
 degrees; 1.5 s and 0.5 s of hold), simulated as :mod:`benchmarks.rigid` does (the encoders
 only: no noise draw); EKF-P with ``default_params`` from the forward kinematics of the first
-reading; the model nominal or with its mass, winch inertias and inertia tensor 10 % high, the
-weight nominal (``scale_masses(..., keep_weight=True)``). Point mass: the paper scenario (SPEC
+reading; the model nominal, with its mass, winch inertias and inertia tensor 10 % high and the
+weight nominal (``scale_masses(..., keep_weight=True)``: "inertia+10%"), or with the weight
+10 % high too (an unmodelled payload: "weight+10%"). Point mass: the paper scenario (SPEC
 section 2, ``jaxcdpr.paper``), EKF-P with its parameters, nominal and the same 10 % error.
 RMS over the whole log; the forward kinematics' RMS for the gains.
 """
@@ -60,8 +61,8 @@ def other_motion(name):
     return robot, load_sensor_noise(name), res
 
 
-def mismatched(robot, scale):
-    model = scale_masses(robot, scale, scale, keep_weight=True)
+def mismatched(robot, scale, keep_weight=True):
+    model = scale_masses(robot, scale, scale, keep_weight=keep_weight)
     if robot.rigid:
         model = dataclasses.replace(model, inertia=robot.inertia * scale)
     return model
@@ -72,8 +73,10 @@ def rigid_row(name):
     base = pose_kinematics_baseline(robot, res.theta_measured, DT, 15.0)
     fk = br.errors(robot, res, base.pose, base.twist)
     row = {"fk": fk}
-    for scale in (1.0, MISMATCH):
-        model = mismatched(robot, scale)
+    cases = (("nominal", 1.0, True), ("inertia+10%", MISMATCH, True),
+             ("weight+10%", MISMATCH, False))  # fmt: skip
+    for label, scale, keep_weight in cases:
+        model = mismatched(robot, scale, keep_weight)
         for q in QUANTIZATIONS:
             opts = options_for("EKF-P", quantization=q)
             params = cd.default_params(model, opts, DT, sensor_noise=noise)
@@ -84,8 +87,8 @@ def rigid_row(name):
             out = br.errors(model, res, run.means[:, nv : nv + k], run.means[:, : model.twist_size])
             out["velocity_gain"] = fk["velocity_rms"] / out["velocity_rms"]
             out["angular_velocity_gain"] = fk["angular_velocity_rms"] / out["angular_velocity_rms"]
-            row[f"{'nominal' if scale == 1.0 else 'inertia+10%'} {q}"] = out
-            print(name, scale, q, json.dumps(out), flush=True)
+            row[f"{label} {q}"] = out
+            print(name, label, q, json.dumps(out), flush=True)
     return row
 
 

@@ -141,22 +141,26 @@ def _exit_point_variances(robot: Robot, dt):
     return _point_variances(EXIT_POINT_PRIOR_RATIO * workspace_length(robot), robot, dt)
 
 
-def _platform_only(robot: Robot) -> None:
+def _rigid_only(robot: Robot, what: str) -> None:
+    """ValueError naming ``what`` (a part of ``augment``) on a point-mass robot."""
     if not robot.rigid:
+        hint = {
+            "payload-com": "a point mass has no centre-of-mass offset; use 'payload'",
+            "attachments": "a point mass has no attachment points; use 'exit-points'",
+        }
         raise ValueError(
-            "augment: 'attachments' needs a rigid platform (attachment points, a [platform] "
-            "table); this robot has a point-mass end-effector"
+            f"augment: {what!r} needs a rigid platform (a [platform] table): {hint[what]}"
         )
 
 
 def _attachment_variances(robot: Robot, dt):
-    _platform_only(robot)
+    _rigid_only(robot, "attachments")
     return _point_variances(ATTACHMENT_PRIOR_RATIO * platform_span(robot), robot, dt)
 
 
 def _point_names(robot: Robot, prefix: str, rigid_only: bool = False) -> list:
     if rigid_only:
-        _platform_only(robot)
+        _rigid_only(robot, "attachments")
     return [f"{prefix}_{i}_{a}" for i in _cables(robot) for a in "xyz"[: robot.d]]
 
 
@@ -170,7 +174,7 @@ def _with_exit_points(robot: Robot, tau: Array, e: Array):
 
 
 def _with_attachments(robot: Robot, tau: Array, e: Array):
-    _platform_only(robot)
+    _rigid_only(robot, "attachments")
     moved = dataclasses.replace(robot, attachments=robot.attachments + _as_points(robot, e))
     return rezeroed(robot, moved), tau
 
@@ -204,14 +208,6 @@ PAYLOAD = Augmentation(
 #: The payload's position (``"payload-com"``): a random walk whose variance grows by its prior
 #: over this time (a payload bolted on: a constant to the model, as the calibration offsets).
 PAYLOAD_POSITION_DRIFT_TIME = 100.0  # s
-
-
-def _rigid_only(robot: Robot, what: str) -> None:
-    if not robot.rigid:
-        raise ValueError(
-            f"augment: {what!r} needs a rigid platform (a point mass has no centre-of-mass "
-            "offset; use 'payload')"
-        )
 
 
 def _payload_com_size(robot: Robot) -> int:
@@ -347,7 +343,7 @@ EXIT_POINTS = Augmentation(
 
 
 def _attachments_size(robot: Robot) -> int:
-    _platform_only(robot)
+    _rigid_only(robot, "attachments")
     return robot.n * robot.d
 
 

@@ -224,6 +224,7 @@ def log_tuning_study(
     steps: int = 60,
     learning_rate: float = 0.05,
     uk_method: str = "cholesky",
+    quantization: str | None = None,
     trainable: Sequence[str] | None = None,
     reference=None,
     progress: Callable[[str], None] = lambda _: None,
@@ -244,6 +245,9 @@ def log_tuning_study(
 
     Args:
       log: a path (read with :func:`jaxcdpr.logs.read_log`) or a :class:`~jaxcdpr.logs.Log`.
+      quantization: the observers' ``ObserverOptions.quantization`` (``None``: white on a
+        point mass, dwell on a platform); the tuned ``R`` is the one it scales, so estimate
+        with the same (a parameters file does not record it).
       reference: ``(p, v)`` used only to report (RMS and NEES, under ``"reference"``), e.g. a
         simulator's truth when tuning without ``truth``.
 
@@ -294,7 +298,9 @@ def log_tuning_study(
         "dt": float(log.dt),
     }
     for name in observers:
-        opts = options_for(name, uk_method=uk_method, encoders=tuple(log.encoders))
+        opts = options_for(
+            name, uk_method=uk_method, encoders=tuple(log.encoders), quantization=quantization
+        )
         p_init = default_params(robot, opts, log.dt)
         before = _log_metrics(robot, opts, p_init, data, split, loss)
         cons_before = consistency(robot, opts, p_init, data, held_out, truth=ref is not None)

@@ -148,6 +148,9 @@ class StudyConfig:
       perturb: ``"inertia"`` (the paper: weight stays nominal) or ``"mass"`` (weight too).
       seed: PRNG seed of the Table 3 draw (and of torque noise).
       torque_noise: standard deviation of noise added to the torques the observers get, N m.
+      quantization: the encoders' quantization model of the observers
+        (:attr:`ObserverOptions.quantization <jaxcdpr.options.ObserverOptions>`; ``None``:
+        white on a point mass, the paper's ``R``).
     """
 
     dt: float = 1e-3
@@ -163,6 +166,7 @@ class StudyConfig:
     perturb: str = "inertia"
     seed: int = 0
     torque_noise: float = 0.0
+    quantization: str | None = None
 
     def __post_init__(self):
         # a mapping or ``((name, params), ...)`` pairs
@@ -176,6 +180,7 @@ class StudyConfig:
             linearization=self.linearization,
             encoders=self.encoders,
             augment=self.augment,
+            quantization=self.quantization,
         )
         return options_for(name, **{**fields, **overrides})
 

@@ -113,3 +113,19 @@ def test_dwell_gradient_from_rest_is_finite():
 
     g = jax.jit(jax.grad(loss))(1.0)
     assert np.isfinite(float(g))
+
+
+def test_cli_quantization_reaches_the_studies_observers():
+    """``--quantization`` of ``sweep``, ``tune`` and ``reproduce`` sets the observers' option
+    (``auto``: the robot's default), as ``estimate``'s does."""
+    from jaxcdpr import cli
+    from jaxcdpr.cli import common
+
+    for command in ("sweep", "tune", "reproduce"):
+        for flag, expected in (("dwell", "dwell"), ("white", "white"), ("auto", None)):
+            args = cli.build_parser().parse_args([command, "--quantization", flag])
+            assert common.quantization(args) == expected
+            config = common.study_config(args)
+            assert config.options("EKF-P").quantization == expected
+    args = cli.build_parser().parse_args(["estimate", "--robot", "r", "--log", "l", "--out", "o"])
+    assert common.quantization(args) is None

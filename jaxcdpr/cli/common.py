@@ -267,6 +267,7 @@ def study_config(args, robot=None, **overrides):
         uk_method=args.uk_method,
         encoders=chosen,
         augment="none" if args.command == "sweep" else getattr(args, "estimate", "none"),
+        quantization=quantization(args),
         **overrides,
     )
     if getattr(args, "params", None):
@@ -311,6 +312,7 @@ def add_study_options(p, uk_default: str, perturbations=("inertia", "mass")) -> 
         help="EKF-UK: SVD pseudoinverse (paper) or Cholesky solve (equal here)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the mass draws")
+    add_quantization(p)
     geometry = "radius" in perturbations
     attachments = (
         ", attachments (a rigid platform's, moved by U[-s, s] m per axis; on a rigid "
@@ -329,6 +331,24 @@ def add_study_options(p, uk_default: str, perturbations=("inertia", "mass")) -> 
             else "perturb the inertia only (the paper's Table 3) or the weight too"
         ),
     )
+
+
+def add_quantization(p) -> None:
+    """``--quantization auto|white|dwell`` (:func:`quantization` reads it)."""
+    p.add_argument(
+        "--quantization",
+        choices=("auto", "white", "dwell"),
+        default="auto",
+        help="the encoders' quantization error: independent per reading (white), or a "
+        "reading's variance times the samples it keeps its error (dwell); auto: dwell on a "
+        "rigid platform, white on a point mass (docs/rigid-observers.md)",
+    )
+
+
+def quantization(args) -> str | None:
+    """``ObserverOptions.quantization`` from ``--quantization`` (``auto``: ``None``)."""
+    value = getattr(args, "quantization", "auto")
+    return None if value == "auto" else value
 
 
 def add_json(p, help: str = "write machine-readable results here", metavar: str = "FILE") -> None:

@@ -98,14 +98,7 @@ def _add_filter_options(est) -> None:
         "the accelerometer (acc_* columns; a bias state per axis; "
         "docs/inertial.md)",
     )
-    est.add_argument(
-        "--quantization",
-        choices=("auto", "white", "dwell"),
-        default="auto",
-        help="the encoders' quantization error: independent per reading (white), or a "
-        "reading's variance times the samples it keeps its error (dwell); auto: dwell on a "
-        "rigid platform, white on a point mass (docs/rigid-observers.md)",
-    )
+    common.add_quantization(est)
     est.add_argument(
         "--stall-timeout",
         type=common.NON_NEGATIVE,
@@ -246,7 +239,7 @@ def run(args, console: common.Console) -> int:
         gate=args.gate or None,
         sensors=sensors,
         motion=args.motion,
-        quantization=None if args.quantization == "auto" else args.quantization,
+        quantization=common.quantization(args),
     )
     params = default_params(robot, opts, first.dt, sensor_noise=noise)
     if args.params:

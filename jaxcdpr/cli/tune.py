@@ -172,6 +172,7 @@ def run_log(args, console: common.Console) -> int:
             steps=args.steps,
             learning_rate=args.learning_rate,
             uk_method=args.uk_method,
+            quantization=common.quantization(args),
             progress=console.progress,
             step_progress=lambda name: console.bar(f"tune {name}"),
         )

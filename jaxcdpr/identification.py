@@ -399,6 +399,7 @@ def identify(
     q_scales: Sequence[float] = Q_SCALES,
     optimizer: optax.GradientTransformation | None = None,
     progress: Callable[[int, int, float], None] | None = None,
+    quantization: str | None = None,
 ) -> IdentifyResult:
     """Fit physical parameters of the robot to a log by gradient through the whole filter.
 
@@ -465,6 +466,8 @@ def identify(
       optimizer: another optax transformation (e.g. ``optax.adam(0.05)``; then ``steps`` all
         run).
       progress: called as ``progress(iteration, iterations at most, objective per row)``.
+      quantization: the observer's :attr:`jaxcdpr.ObserverOptions.quantization`
+        (``"white"``, ``"dwell"``; ``None``: dwell on a rigid platform, white on a point mass).
 
     Returns:
       :class:`IdentifyResult`.
@@ -488,7 +491,7 @@ def identify(
         reference = tuple(jnp.asarray(np.asarray(a, float), dtype) for a in truth)
         if len(reference) != 2 or any(a.shape != (rows, robot.d) for a in reference):
             raise ValueError(f"truth: expected (p, v), each ({rows}, {robot.d})")
-    opts = ObserverOptions(formulation="penalty", encoders=enc)
+    opts = ObserverOptions(formulation="penalty", encoders=enc, quantization=quantization)
     spec = FitSpec(what, loss, opts, p_start is None)
     params = default_params(robot, opts, dt) if params is None else params
     if p_start is None:

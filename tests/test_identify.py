@@ -286,3 +286,27 @@ def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, logs, change
     err = capsys.readouterr().err
     assert needle in err, err
     assert not out.exists() and not report.exists()
+
+
+def test_quantization_reaches_the_observer(logs, capsys):
+    robot, _, runs = logs
+    run = runs["clean"]
+    with pytest.raises(ValueError, match="quantization"):  # ObserverOptions' own check
+        cd.identify(robot, run.theta_measured, run.tau, DT, quantization="coarse")
+    args = ["identify", "--robot", "paper", "--log", "x.csv", "--save", "r.toml"]
+    with pytest.raises(SystemExit) as exit_:
+        main([*args, "--quantization", "coarse"])
+    assert exit_.value.code == 2 and "--quantization" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # CI time (~10 s: two more compiled identifications); run with --slow
+def test_dwell_quantization_changes_the_likelihood(logs):
+    robot, _, runs = logs
+    run = runs["clean"]
+    kwargs = dict(what=("mass",), steps=0)
+    white = cd.identify(robot, run.theta_measured, run.tau, DT, quantization="white", **kwargs)
+    dwell = cd.identify(robot, run.theta_measured, run.tau, DT, quantization="dwell", **kwargs)
+    nll = [r.before["train"]["nll"] for r in (white, dwell)]
+    # the two noise models of the same readings differ (achieved: -17.40 white, -15.70 dwell
+    # per train row, 9.8 % apart)
+    assert abs(nll[0] - nll[1]) > 0.05 * abs(nll[0]), nll

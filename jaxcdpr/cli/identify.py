@@ -46,6 +46,7 @@ def add_parser(sub) -> None:
     idn.add_argument(
         "--save", required=True, metavar="OUT.toml", help="where the identified robot file goes"
     )
+    common.add_quantization(idn)
     common.add_json(idn)
     idn.set_defaults(run=run)
 
@@ -120,6 +121,7 @@ def run(args, console: common.Console) -> int:
             steps=args.steps,
             encoders=log.encoders,
             progress=console.bar("identify"),
+            quantization=common.quantization(args),
         )
     values = [p.after for p in res.parameters.values()]
     losses = [v for part in res.after.values() for v in part.values()]

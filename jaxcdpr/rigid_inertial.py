@@ -70,6 +70,7 @@ __all__ = [
     "rigid_inertial_params",
     "rigid_inertial_tensions",
     "rigid_inertial_step",
+    "rigid_inertial_predictions",
 ]
 
 #: Prior sd of each axis's gyroscope bias, rad/s: 0.05 rad/s (about 3 deg/s), the zero-rate
@@ -334,3 +335,55 @@ def rigid_inertial_step(robot, opts, params, state: FilterState, theta, tau, y, 
     est = Estimate(x, jnp.diagonal(cov), nis, tensions, ll, used)
     torque = tau if state.torque is not None else None
     return FilterState(mean, nxt, torque, carry, state.rejected), est, cov
+
+
+def rigid_inertial_predictions(
+    robot: Robot,
+    opts: ObserverOptions,
+    params: ObserverParams,
+    accel: Array,
+    means: Array,
+    covariances: Array,
+    ys: Array,
+    dts: Array | None = None,
+) -> tuple[Array, Array, Array]:
+    """Each row's prediction, recomputed from a run's filtered moments (what a smoother needs):
+    ``(predicted_mean (T, nx), predicted_cov (T, nt, nt), F (T, nt, nt))``.
+
+    The filtered moments of :func:`rigid_inertial_step` are those after :func:`gyro_reset`
+    (the reset is part of the row's update), so ``x_{k+1|k} =`` :func:`strapdown` of them
+    with the row's inertial inputs, which a scan of :func:`inertial_inputs` over the stacked
+    readings ``ys (T, ...)`` rebuilds from the run's first carry ``accel`` (the
+    ``FilterState.accel`` it started with); ``P_{k+1|k} = F P_{k|k} F^T + Q``. ``dts``: the
+    rows' intervals (``None``: ``params.dt``).
+    """
+    readings = jax.vmap(lambda y: _inertial_reading(robot, opts, y)[0])(ys)
+
+    def inputs(carry, reading):
+        u, end, carry = inertial_inputs(carry, reading)
+        return carry, (u, end)
+
+    _, (us, ends) = jax.lax.scan(inputs, accel, readings)
+
+    def predict(x, cov, u, end, dt):
+        mean, F = rigid_inertial_transition(robot, x, u, end, params.dt if dt is None else dt)
+        return mean, symmetrize(_matmul(_matmul(F, cov), F.T) + process_noise(params, dt)), F
+
+    if dts is None:
+        return jax.vmap(lambda *a: predict(*a, None))(means, covariances, us, ends)
+    return jax.vmap(predict)(means, covariances, us, ends, dts)
+
+
+def rigid_inertial_smoothed_tensions(
+    robot: Robot, means: Array, taus: Array, dt, dts: Array | None = None
+) -> Array:
+    """The cable tensions ``(T, n)``, N, at smoothed means ``(T, nx)`` of an inertial run:
+    :func:`rigid_inertial_tensions` with the twist's rate from the differences of the
+    smoothed twists over the rows' intervals (``dts``, else ``dt``; the last row's that of
+    the row before, as :func:`jaxcdpr.smoothing.smoothed_tensions` on a point mass)."""
+    twist = means[:, : robot.twist_size]
+    step = dt if dts is None else jnp.asarray(dts, means.dtype)[:, None]
+    rate = jnp.diff(twist, axis=0, append=twist[-1:]) / step
+    rate = rate.at[-1].set(rate[-2]) if twist.shape[0] > 1 else rate
+    tensions = jax.vmap(lambda x, a, tau: rigid_inertial_tensions(robot, x, a, tau))
+    return tensions(means, rate, jnp.asarray(taus, means.dtype))

@@ -140,6 +140,7 @@ __all__ = [
     "rigid_step_with_covariance",
     "rigid_filter_step",
     "rigid_filter_run",
+    "with_carries",
 ]
 
 
@@ -298,7 +299,7 @@ def rigid_filter_init(
             f"with the augmented ones, got {x0.shape}"
         )
     x0 = jnp.concatenate([x0, jnp.zeros((nx - x0.shape[-1],), x0.dtype)])
-    return _with_torque(robot, opts, FilterState(x0, params.P0))
+    return with_carries(robot, opts, FilterState(x0, params.P0))
 
 
 def _step(robot, opts, params, state: FilterState, theta, tau, y=None, dt=None):
@@ -328,7 +329,7 @@ def rigid_step_with_covariance(robot, opts, params, state, theta, tau, y=None, d
     (:func:`jaxcdpr.platform_sensors.stack_platform_readings`; ``None`` without sensors),
     ``dt`` this row's interval (``None``: ``params.dt``); the covariance after the update
     ``(nt, nt)``."""
-    return _step(robot, opts, params, _with_torque(robot, opts, state), theta, tau, y, dt)
+    return _step(robot, opts, params, with_carries(robot, opts, state), theta, tau, y, dt)
 
 
 def rigid_filter_step(
@@ -362,14 +363,15 @@ def rigid_filter_step(
     dtype = params.R.dtype
     theta = encoder_readings(robot, opts, jnp.asarray(theta, dtype))
     y = ps.stack_platform_readings(robot, opts, sensors, dtype)
-    state = _with_torque(robot, opts, state)
+    state = with_carries(robot, opts, state)
     dt = None if dt is None else jnp.asarray(dt, dtype)
     return _step(robot, opts, params, state, theta, jnp.asarray(tau, dtype), y, dt)[:2]
 
 
-def _with_torque(robot: Robot, opts: ObserverOptions, state: FilterState) -> FilterState:
-    # a state built by hand (no torque) for an observer with sensors: none yet (NaN); an
-    # inertial one's last inertial samples (none yet)
+def with_carries(robot: Robot, opts: ObserverOptions, state: FilterState) -> FilterState:
+    """``state`` with what the step carries from row to row filled in where a state built by
+    hand lacks it: the previous torques for an observer with sensors, an inertial one's last
+    inertial samples (NaN: none yet)."""
     if opts.sensors and state.torque is None:
         state = state._replace(torque=jnp.full((robot.n,), jnp.nan, state.mean.dtype))
     if opts.motion == "inertial" and state.accel is None:
@@ -410,7 +412,7 @@ def rigid_filter_run(
     taus = jnp.asarray(taus, dtype)
     dts = row_intervals(dts, thetas, params)
     ys = ps.stack_platform_readings(robot, opts, sensors, dtype, batch=thetas.shape[:1])
-    state = _with_torque(robot, opts, state)
+    state = with_carries(robot, opts, state)
 
     def body(carry, inputs):
         theta, tau, y, dt = inputs

@@ -16,7 +16,9 @@ sizes are read off the arrays. On a planar platform the tangent space is the sta
 prediction each row made, recomputed from its filtered moments by
 :func:`~jaxcdpr.rigid_observer.rigid_transition` (the filter's own prediction: ``x_{k+1|k} =
 f(x_{k|k})``, its tangent Jacobian ``F_k``, ``P_{k+1|k} = F_k P_{k|k} F_k^T + Q``), batched over
-the rows: one transition per row more than the filter.
+the rows: one transition per row more than the filter. An inertial observer's
+(``motion="inertial"``): the strapdown's from the moments after the gyroscope's reset
+(:func:`jaxcdpr.rigid_inertial.rigid_inertial_predictions`).
 
 **Fixed interval** (:func:`rigid_rts_backward`), the manifold RTS::
 
@@ -62,7 +64,14 @@ from jaxcdpr.filtering import FilterState, Linearisation, process_noise
 from jaxcdpr.linalg import small_matmul
 from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.options import ObserverOptions, ObserverParams
-from jaxcdpr.rigid_observer import retract, rigid_filter_run, rigid_transition, state_difference
+from jaxcdpr.platform_sensors import stack_platform_readings
+from jaxcdpr.rigid_observer import (
+    retract,
+    rigid_filter_run,
+    rigid_transition,
+    state_difference,
+    with_carries,
+)
 from jaxcdpr.robot import Robot
 from jaxcdpr.smoothing import SmootherRun, lag_windows, rts_backward, smoother_gains
 
@@ -95,16 +104,25 @@ def rigid_forward_pass(
     with ``filtered_mean (T, nx)`` on the manifold, ``filtered_cov (T, nt, nt)``,
     ``predicted_mean (T, nx)`` (``x_{k+1|k}``), ``predicted_cov (T, nt, nt)`` and, as
     ``accel_jacobian``, the dense tangent Jacobians ``F_k (T, nt, nt)`` of the predictions.
-    Arguments as :func:`~jaxcdpr.rigid_observer.rigid_filter_run`; not ``motion="inertial"``
-    (ValueError: its prediction reads the inertial samples, not kept here).
+    Arguments as :func:`~jaxcdpr.rigid_observer.rigid_filter_run`. With
+    ``motion="inertial"`` the predictions are the strapdown's from the filtered moments after
+    the gyroscope's reset (:func:`jaxcdpr.rigid_inertial.rigid_inertial_predictions`).
     """
-    if opts.motion != "dynamic":
-        raise ValueError(f"motion: the rigid smoothers run the dynamic prediction only (got "
-                         f"{opts.motion!r}; filter it with jaxcdpr.filter_run)")  # fmt: skip
-    state, run = rigid_filter_run(robot, opts, params, state, thetas, taus, checkpoint=checkpoint,
+    start = with_carries(robot, opts, state)
+    state, run = rigid_filter_run(robot, opts, params, start, thetas, taus, checkpoint=checkpoint,
                                   covariances=True, dts=dts, sensors=sensors)  # fmt: skip
     dtype = params.R.dtype
     taus = jnp.asarray(taus, dtype)
+    if opts.motion == "inertial":
+        from jaxcdpr.rigid_inertial import rigid_inertial_predictions
+
+        ys = stack_platform_readings(robot, opts, sensors, dtype, batch=taus.shape[:1])
+        dts = None if dts is None else jnp.asarray(dts, dtype)
+        mean, cov, F = rigid_inertial_predictions(
+            robot, opts, params, start.accel, run.means, run.covariances, ys, dts
+        )
+        lin = Linearisation(run.means, run.covariances, mean, cov, F)
+        return state, run._replace(covariances=None), lin
 
     def predict(x, cov, tau, dt):
         mean, F, _ = rigid_transition(robot, opts, params, x, tau, dt)
@@ -242,7 +260,13 @@ def rigid_smoothed_tensions(
 ) -> Array:
     """The model's cable tensions ``(T, n)``, N, at the smoothed means ``(T, nx)`` under
     ``taus (T, n)`` (those of :func:`~jaxcdpr.rigid_observer.rigid_transition`; its Jacobian
-    is not used, and under ``jit`` not computed)."""
+    is not used, and under ``jit`` not computed); an inertial observer's
+    (``opts.motion``) from the smoothed twists' differences
+    (:func:`jaxcdpr.rigid_inertial.rigid_inertial_smoothed_tensions`, at ``params.dt``)."""
+    if opts.motion == "inertial":
+        from jaxcdpr.rigid_inertial import rigid_inertial_smoothed_tensions
+
+        return rigid_inertial_smoothed_tensions(robot, means, taus, params.dt)
 
     def one(x, tau):
         return rigid_transition(robot, opts, params, x, tau)[2]

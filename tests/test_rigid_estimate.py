@@ -80,21 +80,6 @@ def _log_at_rest(path, robot, theta, sensors=None):
     write_log(path, robot, t, np.tile(theta, (10, 1)), np.zeros((10, robot.n)), sensors=sensors)
 
 
-def test_estimate_refuses_what_the_rigid_observer_lacks(tmp_path, capsys):
-    """``--motion inertial`` with ``--lag`` (the rigid smoothers run the dynamic prediction
-    only): exit 2 naming both, nothing written (the inertial filter itself runs:
-    tests/test_rigid_inertial.py; the smoothers and the augmentations with the dynamic
-    motion: tests/test_rigid_smoother.py, tests/test_rigid_augmented.py)."""
-    robot = load_robot(ROBOT)
-    log, out = tmp_path / "L.csv", tmp_path / "E.csv"
-    _log_at_rest(log, robot, np.zeros(robot.n))
-    base = ["estimate", "--robot", ROBOT, "--log", str(log), "--out", str(out)]
-    assert main([*base, "--motion", "inertial", "--lag", "0.1", "--estimate", "payload"]) == 2
-    err = capsys.readouterr().err
-    assert "rigid platform" in err and "--motion inertial" in err and "--lag" in err, err
-    assert not out.exists()
-
-
 def test_estimate_refuses_a_rigid_start_it_cannot_locate(tmp_path, capsys):
     """Angles that fit no pose (cable 1 paid out by 0.2 m, the others at home): exit 2 naming
     the log's first data line, from the pose forward kinematics' residual (the platform's

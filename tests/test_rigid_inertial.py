@@ -394,6 +394,31 @@ def test_cli_estimate_writes_the_bias_columns(tmp_path, capsys):
     assert np.all(np.isfinite(table["sd_gyro_bias_z"]))
 
 
+@pytest.mark.slow  # ~30 s CPU: two smoothers' compilations
+@pytest.mark.parametrize("smoother", [["--smooth"], ["--lag", "0.02"]])
+def test_cli_estimate_smooths_an_inertial_rigid_log(tmp_path, capsys, smoother):
+    """``estimate --motion inertial --smooth`` (and ``--lag``) on the planar bar's log at
+    rest: exit 0, the same columns as the filter's, the platform at home within 1 mm and 5
+    mrad."""
+    from jaxcdpr.logs import estimate_columns, read_pose_truth
+
+    name = "planar_4cable_bar"
+    robot = load_robot(name)
+    log, out = tmp_path / "L.csv", tmp_path / "E.csv"
+    _rest_log(log, robot, 60)
+    argv = ["estimate", "--robot", name, "--log", str(log), "--out", str(out), "--motion",
+            "inertial", "--no-plausibility-check", *smoother]  # fmt: skip
+    assert main(argv) == 0, capsys.readouterr().err
+    names = ("accel_bias_x", "accel_bias_y", "gyro_bias_z")
+    header = out.read_text().splitlines()[0].split(",")
+    assert header[: len(estimate_columns(robot, ()))] == estimate_columns(robot, ())
+    assert all(n in header for n in names), header
+    est = read_pose_truth(out, robot)
+    home = np.asarray(pf.rest_pose(robot))
+    error = np.array([np.asarray(pf.pose_error(robot, home, p)) for p in est.pose])
+    assert np.abs(error[:, :2]).max() < 1e-3 and np.abs(error[:, 2]).max() < 5e-3
+
+
 @pytest.mark.slow  # ~40 s CPU: four compilations (step, run, Estimator, vmap)
 def test_contract_step_equals_run_estimator_and_vmap():
     """SPEC section 5 on the planar bar's inertial observer (40 rows at rest, the gyroscope at
@@ -442,15 +467,63 @@ def test_contract_step_equals_run_estimator_and_vmap():
     )  # achieved 8.9e-16
 
 
-def test_the_rigid_smoothers_refuse_the_inertial_motion():
-    """``rigid_forward_pass`` (the smoothers' forward pass) runs the dynamic prediction only:
-    ValueError naming ``motion``, before anything is compiled."""
+def _rest_run(robot, rows, rng):
+    # encoders at home, a noisy accelerometer at rest, the gyroscope at half the rate
+    home = pf.rest_pose(robot)
+    theta = np.tile(np.asarray(pf.pose_inverse_kinematics(robot, home)), (rows, 1))
+    rot = np.asarray(pf.pose_rotation(robot, home))
+    acc = -rot.T @ np.asarray(robot.gravity) + 0.05 * rng.normal(size=(rows, robot.d))
+    gyro = 5e-3 * rng.normal(size=(rows, robot.twist_size - robot.d))
+    gyro[1::2] = np.nan
+    readings = SensorReadings(acceleration=jnp.asarray(acc), gyroscope=jnp.asarray(gyro))
+    return home, jnp.asarray(theta), readings
+
+
+def test_the_rigid_smoothers_take_the_inertial_motion():
+    """The smoothers on the planar bar's inertial observer (80 rows at rest, noisy sensors,
+    the gyroscope at half the rate). The forward pass's predictions, recomputed from the
+    filtered moments (after the gyroscope's reset), equal the filter's own priors of the next
+    row (``filter_step`` stepped); at rest the fixed-interval and fixed-lag smoothers'
+    velocity and angular-velocity errors are below the filter's; the tensions are finite."""
     from jaxcdpr.rigid_smoothing import rigid_forward_pass
 
     robot = load_robot("planar_4cable_bar")
-    params = cd.default_params(
-        robot, INERTIAL, 1e-3, sensor_noise=load_sensor_noise("planar_4cable_bar")
-    )
-    state = cd.filter_init(robot, INERTIAL, params, ro.rigid_state(robot, pf.rest_pose(robot)))
-    with pytest.raises(ValueError, match="motion"):
-        rigid_forward_pass(robot, INERTIAL, params, state, jnp.zeros((3, 4)), jnp.zeros((3, 4)))
+    noise = load_sensor_noise("planar_4cable_bar")
+    params = cd.default_params(robot, INERTIAL, 1e-3, sensor_noise=noise)
+    rows = 80
+    home, theta, readings = _rest_run(robot, rows, np.random.default_rng(5))
+    taus = jnp.zeros((rows, robot.n))
+    state = cd.filter_init(robot, INERTIAL, params, ro.rigid_state(robot, home))
+    _, _, lin = jax.jit(
+        lambda s, y: rigid_forward_pass(robot, INERTIAL, params, s, theta, taus, sensors=y)
+    )(state, readings)
+    step = jax.jit(lambda s, th, y: cd.filter_step(robot, INERTIAL, params, s, th, taus[0], y))
+    priors, s = [], state
+    for k in range(rows):
+        row = SensorReadings(acceleration=readings.acceleration[k], gyroscope=readings.gyroscope[k])
+        s = step(s, theta[k], row)[0]
+        priors.append((s.mean, s.covariance))
+    means = np.stack([np.asarray(m) for m, _ in priors])
+    covs = np.stack([np.asarray(c) for _, c in priors])
+    # two programs (vmapped recomputation, stepped filter): achieved 3.3e-16 / 2.4e-16 relative
+    scale = np.abs(means).max()
+    np.testing.assert_allclose(lin.predicted_mean, means, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(lin.predicted_cov, covs, rtol=0, atol=1e-12 * np.abs(covs).max())
+    smooth = jax.jit(
+        lambda s, y, lag: cd.smoother_run(robot, INERTIAL, params, s, theta, taus, sensors=y,
+                                          lag=lag),
+        static_argnums=2,
+    )  # fmt: skip
+    fixed, lagged = smooth(state, readings, None), smooth(state, readings, 20)
+    filtered = np.asarray(fixed.filtered.means)
+
+    def rms(m):  # velocity (vx, vy) and wz at rest: the errors themselves
+        m = np.asarray(m)
+        return np.sqrt(np.mean(m[:, :2] ** 2)), np.sqrt(np.mean(m[:, 2] ** 2))
+
+    f, i, l = rms(filtered), rms(fixed.means), rms(lagged.means)
+    # achieved (m/s, rad/s): filter 1.31e-3, 5.5e-3; fixed interval 0.80e-3, 2.0e-3 (0.61x,
+    # 0.36x); lag 20 rows 0.95e-3, 4.6e-3 (0.73x, 0.83x)
+    assert i[0] < 0.7 * f[0] and i[1] < 0.45 * f[1], (f, i)
+    assert l[0] < 0.85 * f[0] and l[1] < 0.93 * f[1], (f, l)
+    assert bool(jnp.all(jnp.isfinite(fixed.tensions))) and fixed.tensions.shape == (rows, robot.n)

@@ -350,22 +350,6 @@ def test_simulate_refuses_bad_rotations(tmp_path, capsys):
         assert not log.exists()
 
 
-def test_observer_commands_refuse_a_platform_for_now(tmp_path, capsys):
-    """What the rigid observer lacks yet, estimate --motion inertial --smooth, says so (exit
-    status 2) instead of failing on forward kinematics (sweep, tune --log, identify,
-    --estimate, --smooth and --motion inertial run on platforms: tests/test_rigid_sweep.py,
-    tests/test_rigid_tune.py, tests/test_rigid_identify.py, tests/test_rigid_augmented.py,
-    tests/test_rigid_smoother.py, tests/test_rigid_inertial.py)."""
-    log = tmp_path / "L.csv"
-    log.write_text("t\n")
-    robot = ["--robot", "spatial_8cable_rigid"]
-    estimate = ["estimate", *robot, "--log", str(log), "--out", str(tmp_path / "E.csv")]
-    for argv in ([*estimate, "--motion", "inertial", "--smooth"],):
-        assert main(argv) == 2, argv
-        assert "has a rigid platform" in capsys.readouterr().err
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["L.csv"]
-
-
 def test_platform_sensor_keys_are_validated():
     """``orientation_sd``, ``angle_sd`` and ``gyro_sd`` belong to platforms of their kind, with
     one value or one per axis; else the file's key is named."""

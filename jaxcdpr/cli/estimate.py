@@ -155,17 +155,6 @@ class _Watchdog:
         return False
 
 
-def _rigid_estimate_only(args, robot) -> None:
-    """``estimate`` on a rigid platform: refuse what its observer lacks yet (exit status 2):
-    ``--motion inertial`` with ``--smooth`` or ``--lag`` (the rigid smoothers,
-    :mod:`jaxcdpr.rigid_smoothing`, run the dynamic prediction only)."""
-    if robot.rigid and args.motion == "inertial" and (args.smooth or args.lag is not None):
-        raise common.UsageError(
-            f"estimate: {args.robot} has a rigid platform ([platform] table), whose smoothers "
-            f"(--smooth, --lag) do not take --motion inertial yet; filter without them"
-        )
-
-
 def _described(robot, names) -> str:
     """The sensors ``names`` and their columns, as the progress lines name them."""
     from jaxcdpr.logs import sensor_columns
@@ -218,7 +207,6 @@ def run(args, console: common.Console) -> int:
     from jaxcdpr.tuning import ParamsFileError, load_params
 
     robot = load_robot(args.robot)
-    _rigid_estimate_only(args, robot)
     common.platform_estimate_only(args.estimate, robot, args.robot)
     noise = load_sensor_noise(args.robot)
     require_winch_inertias(robot, args.robot)

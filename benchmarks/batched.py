@@ -39,6 +39,7 @@ from benchmarks.scenario import (
     fast_program,
     generic_program,
     observer,
+    scenario_from,
     structured_program,
 )
 from jaxcdpr.formulations import PenaltyParams
@@ -130,44 +131,60 @@ def _key(dtype: str) -> str:
     return "" if dtype == "float64" else f"_{dtype}"
 
 
+#: Above this many draws the rates are timed over the scenario's first ``large_steps`` samples
+#: (``--large-steps``): a draw-step costs the same at any horizon (the scan's body does not
+#: depend on it), and the whole motion would take an hour at 65536 draws.
+LARGE = 4096
+
+
 def batched(
-    sc: Scenario, sizes: tuple[int, ...], repeats: int, variants=None, dtypes=DTYPES
+    sc: Scenario,
+    sizes: tuple[int, ...],
+    repeats: int,
+    variants=None,
+    dtypes=DTYPES,
+    large_steps: int | None = None,
 ) -> dict:
     """Filter-steps per second of the fast per-draw program for each number of draws, each of
     ``dtypes`` timed in the same rounds; the largest size's RMS errors in each dtype against
     float64's; and the generic and structured programs against the fast one at one chunk of
     256 draws (or the largest of ``sizes``), float64; ``variants``: the names of those to run
-    (None: all)."""
-    out = {}
+    (None: all); ``large_steps``: the horizon above :data:`LARGE` draws (None: the whole
+    scenario), recorded in ``batched_steps``."""
+    short = sc if large_steps is None else scenario_from(sc.robot, sc.truth, sc.dt, large_steps)
+    out = {"batched_steps": {}}
     for dt in dtypes:
         out[f"batched_filter_steps_per_s{_key(dt)}"] = {}
         out[f"batched_seconds{_key(dt)}"] = {}
     out["batched_dtype_rms_diff"] = {}
     for name in OBSERVERS:
         opts, params = observer(sc, name)
-        programs = {dt: sweep_program(sc, opts, cast_floating(params, dt), dt)
-                    for dt in dtypes}  # fmt: skip
+        horizons = {sc.steps: sc, short.steps: short}.values()
+        programs = {(dt, s.steps): sweep_program(s, opts, cast_floating(params, dt), dt)
+                    for dt in dtypes for s in horizons}  # fmt: skip
         for dt in dtypes:
             out[f"batched_filter_steps_per_s{_key(dt)}"][name] = {}
             out[f"batched_seconds{_key(dt)}"][name] = {}
         for size in sizes:
+            here = short if size > LARGE else sc
+            out["batched_steps"][str(size)] = here.steps
             models = draw_models(sc.robot, jax.random.PRNGKey(0), size, SPREAD)
-            cast = {dt: cast_floating((models, sc.ys, sc.us), dt) for dt in dtypes}
-            runs = {dt: functools.partial(_run_chunked, programs[dt], m, size, ys, us)
+            cast = {dt: cast_floating((models, here.ys, here.us), dt) for dt in dtypes}
+            runs = {dt: functools.partial(_run_chunked, programs[dt, here.steps], m, size, ys, us)
                     for dt, (m, ys, us) in cast.items()}  # fmt: skip
             if size <= CHUNK:
                 t = race(runs, repeats)
                 best = {dt: t[dt]["min"] for dt in dtypes}
             else:  # many chunks of one compiled shape: compiled first, then timed once each
                 for dt, (m, ys, us) in cast.items():
-                    _run_chunked(programs[dt], m, CHUNK, ys, us)
+                    _run_chunked(programs[dt, here.steps], m, CHUNK, ys, us)
                 best = {}
                 for dt in dtypes:
                     t0 = time.perf_counter()
                     runs[dt]()
                     best[dt] = time.perf_counter() - t0
             for dt in dtypes:
-                rate = size * sc.steps / best[dt]
+                rate = size * here.steps / best[dt]
                 out[f"batched_filter_steps_per_s{_key(dt)}"][name][str(size)] = rate
                 out[f"batched_seconds{_key(dt)}"][name][str(size)] = best[dt]
                 load = os.getloadavg()[0]
@@ -175,12 +192,13 @@ def batched(
                     f"filter-steps/s ({best[dt]:.2f} s, load {load:.1f})")  # fmt: skip
         size = min(CHUNK, max(sizes))
         models = draw_models(sc.robot, jax.random.PRNGKey(0), size, SPREAD)
-        ref = _chunks(programs["float64"], models, sc, "float64", size) if "float64" in dtypes \
-            else None  # fmt: skip
+        ref = None
+        if "float64" in dtypes:
+            ref = _chunks(programs["float64", sc.steps], models, sc, "float64", size)
         for dt in dtypes:
             if ref is None or dt == "float64":
                 continue
-            got = _chunks(programs[dt], models, sc, dt, size).astype(np.float64)
+            got = _chunks(programs[dt, sc.steps], models, sc, dt, size).astype(np.float64)
             diff = np.abs(got - ref)
             out["batched_dtype_rms_diff"].setdefault(dt, {})[name] = {
                 "draws": size, "max_abs": float(diff.max()),
@@ -306,6 +324,9 @@ def main(argv=None) -> None:
     parser.add_argument("--merge", default=str(Path(__file__).resolve().parent / "results.json"),
                         help="results.json to update (its results.md is rewritten)")  # fmt: skip
     parser.add_argument("--note", default="", help="a line on the run, kept in batched_run")
+    parser.add_argument("--large-steps", type=int, default=None,
+                        help=f"the horizon (samples) timed above {LARGE} draws (default: the "
+                        "whole motion)")  # fmt: skip
     parser.add_argument("--rates-only", action="store_true",
                         help="only the rates by size and dtype: the generic/fast comparison and "
                         "the gradient's timings are kept from the file")  # fmt: skip
@@ -319,7 +340,8 @@ def main(argv=None) -> None:
     results = json.loads(path.read_text())
     sc = paper_scenario()
     sizes = tuple(int(x) for x in args.sizes.split(","))
-    part = batched(sc, sizes, args.repeats, variants=() if args.rates_only else None)
+    part = batched(sc, sizes, args.repeats, variants=() if args.rates_only else None,
+                   large_steps=args.large_steps)  # fmt: skip
     if args.rates_only:
         del part["batched_before_after_256"]
     results.update(part)

@@ -30,6 +30,7 @@ attachment points.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 from collections.abc import Callable, Mapping, Sequence
@@ -332,22 +333,43 @@ def sweep(
     data = cast_floating(tuple(jnp.asarray(x) for x in data), dtype)
     models = cast_floating(models, dtype)
 
-    results = {}
-    done = 0
-    for label, (opts, params) in observers.items():
-        params = cast_floating(params, dtype)
+    host = jax.tree.map(np.asarray, models)  # cut into chunks on the host: copies, no JAX op
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("draws",))
+    split = jax.sharding.NamedSharding(mesh, PartitionSpec("draws"))
+    cast = {label: cast_floating(params, dtype) for label, (_, params) in observers.items()}
+    parts = {label: [] for label in observers}
+    in_flight = collections.deque()
+
+    def read_oldest():
+        label, c, out = in_flight.popleft()
+        parts[label].append(_gather(out)[: min(chunk, total - c * chunk)])
+        if progress is not None:
+            progress(sum(map(len, parts.values())), n_chunks * len(observers))
+
+    # Up to IN_FLIGHT chunks (of every observer, in turn) are dispatched before the oldest is
+    # read: the devices run them back to back while the host cuts the next chunks and traces
+    # the next observer's program.
+    for label, (opts, _) in observers.items():
         run = _program(opts, tuple(devices))
-        parts = []
         for c in range(n_chunks):
-            lo, hi = c * chunk, min((c + 1) * chunk, total)
-            idx = np.minimum(np.arange(lo, lo + chunk), hi - 1)  # pad with the last draw
-            batch = jax.tree.map(lambda x, i=idx: x[i], models)
-            parts.append(_gather(run(batch, params, *data))[: hi - lo])
-            done += 1
-            if progress is not None:
-                progress(done, n_chunks * len(observers))
-        results[label] = np.concatenate(parts)
-    return results
+            batch = jax.device_put(_chunk(host, c, chunk, total), split)
+            in_flight.append((label, c, run(batch, cast[label], *data)))
+            if len(in_flight) > IN_FLIGHT:
+                read_oldest()
+    while in_flight:
+        read_oldest()
+    return {label: np.concatenate(p) for label, p in parts.items()}
+
+
+#: Chunks a sweep dispatches ahead of the one it reads (bounds the memory held in flight).
+IN_FLIGHT = 1
+
+
+def _chunk(host: Robot, c: int, chunk: int, total: int) -> Robot:
+    """Chunk ``c`` (``chunk`` draws) of the ``total`` host (NumPy) models, padded with the last
+    draw: a NumPy copy, the same numbers."""
+    idx = np.minimum(np.arange(c * chunk, (c + 1) * chunk), total - 1)
+    return jax.tree.map(lambda x: x[idx], host)
 
 
 def summarize(

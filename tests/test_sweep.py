@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxcdpr import sweeps
 from jaxcdpr.filtering import filter_init, filter_run
 from jaxcdpr.metrics import rms
 from jaxcdpr.model import rest_state, split_estimate
@@ -76,6 +77,32 @@ def test_chunking_and_padding_do_not_change_results(short):
     chunked = run_sweep(models, truth, obs, chunk_size=2)
     assert chunked["EKF-P"].shape == (5, 6)
     np.testing.assert_allclose(chunked["EKF-P"], whole["EKF-P"], rtol=1e-12)
+
+
+def test_chunks_in_flight_and_a_padded_last_chunk_change_nothing(short, monkeypatch):
+    """Chunks dispatched ahead of the one read (``sweeps.IN_FLIGHT``) give the numbers of
+    reading each chunk at once, the progress counts every chunk of every observer in order,
+    and a draw in the padded last chunk (padded with copies of the last draw) gives what it
+    gives in a full chunk of other draws."""
+    robot, truth, dt = short
+    models = draw_models(robot, jax.random.PRNGKey(6), 5, 0.2)
+    obs = observers(robot, dt)
+    runs = {}
+    for ahead in (0, 1, 3):
+        monkeypatch.setattr(sweeps, "IN_FLIGHT", ahead)
+        calls = []
+        runs[ahead] = run_sweep(
+            models, truth, obs, chunk_size=2, progress=lambda *a, calls=calls: calls.append(a)
+        )
+        assert calls == [(k, 6) for k in range(1, 7)]  # 3 chunks x 2 observers
+    for name in obs:
+        assert runs[0][name].shape == (5, 6)
+        for ahead in (1, 3):  # the same program on the same inputs: bit-for-bit
+            np.testing.assert_array_equal(runs[ahead][name], runs[0][name])
+    # draw 4 alone in the last chunk (padded) against draw 4 beside draw 3 (no padding)
+    tail = run_sweep(jax.tree.map(lambda x: x[3:], models), truth, obs, chunk_size=2)
+    for name in obs:  # the same compiled chunk (2 draws): bit-for-bit
+        np.testing.assert_array_equal(tail[name], runs[0][name][3:])
 
 
 def _dtypes(jaxpr, out=None) -> set[str]:

@@ -3,7 +3,8 @@ without a pose tracker, and the cost of one step against the point-mass 8-cable 
 
 Standalone, from the repository root: ``python benchmarks/rigid.py [--quick] [--out FILE]
 [--results benchmarks/results.json]`` writes ``benchmarks/out/rigid.json`` (and, with
-``--results``, that file's ``"rigid"`` key, its other keys unchanged).
+``--results``, that file's ``"rigid"`` key, its other keys unchanged); ``--only step-cost``
+times only the step, merged into the result already there.
 
 The logs come from the library alone: the shipped robots (``spatial_8cable_rigid``, crossed;
 ``spatial_8cable_suspended_rigid``; ``planar_4cable_bar``), a rest-to-rest motion planned by
@@ -35,6 +36,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 
@@ -49,9 +51,10 @@ from benchmarks.harness import write_result  # noqa: E402
 from jaxcdpr import platforms as pf  # noqa: E402
 from jaxcdpr import rigid_observer as ro  # noqa: E402
 from jaxcdpr.baselines import pose_kinematics_baseline  # noqa: E402
+from jaxcdpr.formulations import PENALTY, Formulation  # noqa: E402
 from jaxcdpr.measurements import SensorReadings  # noqa: E402
 from jaxcdpr.motion import plan_motion  # noqa: E402
-from jaxcdpr.options import options_for  # noqa: E402
+from jaxcdpr.options import ObserverOptions, options_for  # noqa: E402
 from jaxcdpr.robot_files import load_robot, load_sensor_noise  # noqa: E402
 from jaxcdpr.simulation import measure_sensors, simulate  # noqa: E402
 
@@ -165,10 +168,18 @@ def accuracy(name, duration, hold):
 
 def step_cost(rounds, calls):
     """Median time per jitted ``filter_step`` call, rigid ``spatial_8cable_rigid`` EKF-P vs
-    point-mass ``spatial_8cable`` EKF-P, interleaved (minimum over rounds)."""
+    point-mass ``spatial_8cable`` EKF-P, interleaved (minimum over rounds); beside them the
+    rigid step with ``F`` by one ``jax.jacfwd`` of the whole prediction (the penalty
+    accelerations as a :class:`~jaxcdpr.formulations.Formulation` without an analytic
+    Jacobian: the rigid observer before its analytic one), in the same rounds."""
     opts = options_for("EKF-P")
+    jacfwd = ObserverOptions(formulation=Formulation("penalty (jacfwd)", PENALTY.accel))
     setups = {}
-    for key, name in (("rigid", "spatial_8cable_rigid"), ("point", "spatial_8cable")):
+    for key, name, options in (
+        ("rigid", "spatial_8cable_rigid", opts),
+        ("rigid_jacfwd", "spatial_8cable_rigid", jacfwd),
+        ("point", "spatial_8cable", opts),
+    ):
         robot = load_robot(name)
         params = cd.default_params(robot, opts, DT)
         if robot.rigid:
@@ -177,8 +188,10 @@ def step_cost(rounds, calls):
         else:
             x0 = cd.rest_state(robot, robot.home)
             theta = x0[robot.num_coordinates + robot.d :]
-        state = cd.filter_init(robot, opts, params, x0)
-        step = jax.jit(lambda s, th, ta, r=robot, p=params: cd.filter_step(r, opts, p, s, th, ta))
+        state = cd.filter_init(robot, options, params, x0)
+        step = jax.jit(
+            lambda s, th, ta, r=robot, o=options, p=params: cd.filter_step(r, o, p, s, th, ta)
+        )
         tau = jnp.zeros((robot.n,))
         jax.block_until_ready(step(state, theta, tau))
         setups[key] = (step, state, theta, tau)
@@ -192,7 +205,25 @@ def step_cost(rounds, calls):
                 times.append(time.perf_counter() - t0)
             best[key] = min(best[key], float(np.median(times)))
     return {"rigid_step_s": best["rigid"], "point_step_s": best["point"],
-            "ratio": best["rigid"] / best["point"]}  # fmt: skip
+            "ratio": best["rigid"] / best["point"],
+            "rigid_jacfwd_step_s": best["rigid_jacfwd"],
+            "jacfwd_ratio": best["rigid_jacfwd"] / best["point"],
+            "analytic_speedup": best["rigid_jacfwd"] / best["rigid"],
+            "load_average": os.getloadavg()[0]}  # fmt: skip
+
+
+def step_cost_only(args):
+    """``--only step-cost``: the step cost alone, merged into the existing result (the ``"rigid"``
+    key of ``--results``, else ``--out``), its other keys unchanged."""
+    source = Path(args.results) if args.results else Path(args.out)
+    whole = json.loads(source.read_text()) if source.exists() else {}
+    result = whole.get("rigid", {}) if args.results else whole
+    result["step_cost"] = step_cost(3 if args.quick else 7, 100 if args.quick else 300)
+    print("step cost", json.dumps(result["step_cost"]), flush=True)
+    if "targets" in result:
+        cost = result["step_cost"]["ratio"]
+        result["targets"]["step_cost_ratio<=3"] = [cost, cost <= 3]
+    write_result(result, args.out, args.results, "rigid")
 
 
 def targets(result):
@@ -224,8 +255,13 @@ def main(argv=None):
     ap.add_argument("--results", default=None,
                     help="also write the 'rigid' key of this results.json")  # fmt: skip
     ap.add_argument("--robots", default=",".join(ROBOTS), help="comma-separated robot names")
+    ap.add_argument("--only", choices=("step-cost",), default=None,
+                    help="run only this part, merged into the existing result")  # fmt: skip
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
+    if args.only == "step-cost":
+        step_cost_only(args)
+        return
     duration, hold = (0.5, 0.1) if args.quick else (1.5, 0.5)
     result = {"command": "python benchmarks/rigid.py" + (" --quick" if args.quick else ""),
               "dt": DT, "seed": SEED, "tracker_hz": TRACKER_HZ,

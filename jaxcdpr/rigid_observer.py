@@ -93,6 +93,7 @@ from jaxcdpr.filtering import (
 )
 from jaxcdpr.formulations import cable_tensions
 from jaxcdpr.formulations.rigid import rigid_integrate_coordinates
+from jaxcdpr.formulations.rigid_jacobian import rigid_tangent_linearizer
 from jaxcdpr.linalg import small_matmul as _matmul
 from jaxcdpr.linalg import small_matvec as _matvec
 from jaxcdpr.measurements import SensorReadings
@@ -177,12 +178,33 @@ def rigid_transition(
 ) -> tuple[Array, Array, Array]:
     """One prediction step from ``x`` under ``tau``, of ``dt`` s (``None``: ``params.dt``).
 
+    ``F``'s velocity rows are ``[I, 0] + dt d qdd / d delta``: for the penalty and
+    Udwadia-Kalaba (Cholesky) models their analytic tangent Jacobian
+    (:func:`jaxcdpr.formulations.rigid_jacobian.rigid_multiplier_accel_and_jacobian`), the
+    augmented entries' columns by one ``jax.jacfwd`` of the accelerations over them, the
+    kinematic rows (the exponential map) by one ``jax.jacfwd`` at frozen accelerations; other
+    formulations (the pseudoinverse, the projection model, your own) one ``jax.jacfwd`` of the
+    whole prediction.
+
     Returns:
       ``(mean, F, tensions)``: ``f(x, tau) (nx,)``, the tangent Jacobian ``F = d (f(x (+)
-      delta) (-) f(x)) / d delta`` at ``delta = 0`` ``(nt, nt)`` (one ``jax.jacfwd``), and the
-      model's cable tensions at ``x`` under ``tau`` ``(n,)``, N.
+      delta) (-) f(x)) / d delta`` at ``delta = 0`` ``(nt, nt)``, and the model's cable
+      tensions at ``x`` under ``tau`` ``(n,)``, N.
     """
-    nt, nv = tangent_size(robot, opts), robot.num_velocities
+    linearize = rigid_tangent_linearizer(opts.model)
+    if linearize is None:
+        mean, F, tensions = _transition_jacfwd(robot, opts, params, x, tau, dt)
+    else:
+        mean, F, tensions = _transition_analytic(linearize, robot, opts, params, x, tau, dt)
+    if opts.linearization == "approximate":  # eq. 21: the accelerations' q columns dropped
+        nv = robot.num_velocities
+        F = F.at[:nv, nv : tangent_size(robot)].set(0.0)
+    return mean, F, tensions
+
+
+def _transition_jacfwd(robot, opts, params, x, tau, dt):
+    # F by one jax.jacfwd of the whole prediction over the tangent
+    nt = tangent_size(robot, opts)
     mean, tensions = _predict(robot, opts, params, x, tau, dt)
     fixed = jax.lax.stop_gradient(mean)
 
@@ -191,10 +213,35 @@ def rigid_transition(
             robot, _predict(robot, opts, params, retract(robot, x, delta), tau, dt)[0], fixed
         )
 
-    F = jax.jacfwd(moved)(jnp.zeros((nt,), x.dtype))
-    if opts.linearization == "approximate":  # eq. 21: the accelerations' q columns dropped
-        F = F.at[:nv, nv : tangent_size(robot)].set(0.0)
-    return mean, F, tensions
+    return mean, jax.jacfwd(moved)(jnp.zeros((nt,), x.dtype)), tensions
+
+
+def _transition_analytic(linearize, robot, opts, params, x, tau, dt):
+    # the accelerations' tangent Jacobian analytic, the rest by small jacfwds
+    dt = params.dt if dt is None else dt
+    nt, nv = tangent_size(robot, opts), robot.num_velocities
+    qd, q, a = split_rigid_state(robot, x)
+    model, torque = augmented_platform(robot, opts, x, tau)
+    qdd, jac = linearize(model, params.formulation, q, qd, torque)
+    mean = jnp.concatenate([qd + dt * qdd, rigid_integrate_coordinates(model, q, qd, dt), a])
+    fixed = jax.lax.stop_gradient(mean)
+    frozen = jax.lax.stop_gradient(qdd)
+
+    def kinematic(delta):  # f(x (+) delta) (-) f(x) with the accelerations frozen
+        qd_, q_, a_ = split_rigid_state(robot, retract(robot, x, delta))
+        step = jnp.concatenate([qd_ + dt * frozen, rigid_integrate_coordinates(model, q_, qd_, dt)])
+        return state_difference(robot, jnp.concatenate([step, a_]), fixed)
+
+    F = jax.jacfwd(kinematic)(jnp.zeros((nt,), x.dtype))
+    if a.shape[-1]:  # the augmented entries' columns of the accelerations
+
+        def accel(entries):
+            m, u = augmented_model(robot, opts.augment, entries, tau)
+            return opts.model.accel(m, params.formulation, q, qd, u)
+
+        jac = jnp.concatenate([jac, jax.jacfwd(accel)(a)], axis=1)
+    F = F.at[:nv].add(dt * jac)
+    return mean, F, cable_tensions(model, q, qd, qdd, torque)
 
 
 class RigidUpdate(NamedTuple):

@@ -1,0 +1,191 @@
+"""The analytic linearisation of the rigid multiplier models (penalty, Udwadia-Kalaba Cholesky).
+
+The rigid observers' prediction needs ``qdd`` and its Jacobian in TANGENT coordinates, ``d qdd
+/ d [twist; thetad; dp; dphi; theta]`` (``dphi`` the world-frame rotation vector of
+``exp(dphi) (x) quaternion``, as :func:`jaxcdpr.rigid_state.retract`; planar the angle itself).
+The models are ``qdd = free - G lambda`` (:mod:`jaxcdpr.formulations.rigid`), ``G = M^-1 J^T``,
+``S lambda = rhs`` with ``S = J G + c I`` and ``rhs = J (free + b qd) + Jdot qd + k Phi``.
+Differentiating the system at a fixed factor of ``S``,
+
+    d lambda = S^-1 (d rhs - dS lambda),      d qdd = d free - dG lambda - G d lambda,
+
+one ``n x n`` inverse (:func:`jaxcdpr.linalg.spd_inverse`) for the value and all ``2 (t + n)``
+columns (``t`` the twist size). The columns split in two kinds:
+
+- the winch directions ``theta`` and ``thetad`` (``2 n`` columns) are diagonal and in closed
+  form: ``J``'s winch block is ``-2 diag(r w)`` (``w = l0 + r theta``), ``Jdot qd`` has ``-2 r^2
+  thetad^2``, ``Phi`` has ``-w^2`` and the winch accelerations ``(tau - friction(thetad)) /
+  Jm``;
+- the platform directions (the twist and the pose tangent, ``2 t`` columns) go through the
+  pose's geometry (``J_p = -2 [V, S x V]`` with ``V`` the cable vectors, ``M^-1(pose)``, the
+  weight's moment, the gyroscopic and centripetal terms, ``Jdot qd``): one ``jax.jacfwd`` over
+  those ``2 t`` directions of the two platform-dependent pieces at a fixed ``lambda``,
+  ``M^-1 (f - bias - J_p^T lambda)`` and ``rhs - S lambda``, which keeps ``first_moment`` and
+  planar platforms general. (``d Phi / d pose`` along the tangent is ``J_p`` itself, as
+  ``Phi_dot = J qd`` with the world-frame ``dphi`` matching ``w``.)
+
+Against one ``jax.jacfwd`` of the accelerations over all ``2 (t + n)`` directions (through the
+solve) it is about 3x less work on the 8-cable platform (``benchmarks/rigid.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from jaxcdpr import platforms as pf
+from jaxcdpr import rotations as rot
+from jaxcdpr.formulations.base import Formulation
+from jaxcdpr.formulations.penalty import penalty_accel_and_jacobian
+from jaxcdpr.formulations.udwadia_kalaba import udwadia_kalaba_accel_and_jacobian
+from jaxcdpr.linalg import spd_inverse
+from jaxcdpr.robot import Robot, winch_friction, winch_friction_slope
+
+__all__ = [
+    "moved_pose",
+    "rigid_multiplier_accel_and_jacobian",
+    "rigid_penalty_tangent_jacobian",
+    "rigid_udwadia_kalaba_tangent_jacobian",
+    "rigid_tangent_linearizer",
+]
+
+
+def moved_pose(robot: Robot, pose: Array, delta: Array) -> Array:
+    """The pose moved by a tangent ``delta = [dp; dphi]`` (``(twist_size,)``): ``p + dp`` and
+    ``exp(dphi) (x) quaternion`` (world frame, not normalised: the rotation matrix is
+    homogeneous in the quaternion); planar ``pose + delta``."""
+    if robot.d == 3:
+        quat = rot.quat_multiply(rot.quat_from_rotvec(delta[3:]), pose[3:7])
+        return jnp.concatenate([pose[:3] + delta[:3], quat])
+    return pose + delta
+
+
+def _spin(robot: Robot, w: Array, s: Array) -> Array:
+    """``w x s_i`` for the rows ``s_i`` of ``s`` (``(n, d)``); planar ``w`` is ``(1,)``."""
+    if robot.d == 3:
+        return jnp.cross(w[None, :], s)
+    return w[0] * jnp.stack([-s[:, 1], s[:, 0]], axis=-1)
+
+
+def _platform_geometry(robot: Robot, pose: Array, twist: Array):
+    """``(M^-1, f - bias, J_p, Jdot qd's platform part, Phi's platform part)`` at a pose and
+    twist: ``J_p = -2 [V, S x V]`` (``V`` rows ``v_i = a_i - p - s_i``, ``s_i = R b_i``), ``2
+    |c_i|^2 - 2 v_i . (w x (w x s_i))`` with ``c_i = v + w x s_i``, and ``|v_i|^2``. All
+    polynomial in the pose but ``M^-1``."""
+    d = robot.d
+    vec = pf.platform_cable_vectors(robot, pose)
+    s = robot.attachments @ pf.pose_rotation(robot, pose).T
+    moments = rot.cross(s, vec)
+    jp = -2.0 * jnp.concatenate([vec, moments if d == 3 else moments[:, None]], axis=1)
+    v, w = twist[:d], twist[d:]
+    c = v[None, :] + _spin(robot, w, s)
+    centripetal = jnp.sum(vec * _spin(robot, w, _spin(robot, w, s)), axis=-1)
+    jd = 2.0 * jnp.sum(c * c, axis=-1) - 2.0 * centripetal
+    minv = pf.platform_mass_inverse(robot, pose)
+    force = pf.applied_wrench(robot, pose) - pf.platform_bias(robot, pose, twist)
+    return minv, force, jp, jd, jnp.sum(vec * vec, axis=-1)
+
+
+def rigid_multiplier_accel_and_jacobian(
+    robot: Robot, q: Array, qd: Array, tau: Array, damping, stiffness, compliance
+) -> tuple[Array, Array]:
+    """The rigid multiplier model's accelerations and their tangent Jacobian.
+
+    ``qdd = M^-1 (f - bias - J^T lambda)``, ``(J M^-1 J^T + c I) lambda = J (M^-1 (f - bias) +
+    b qd) + Jdot qd + k Phi`` (as :mod:`jaxcdpr.formulations.rigid`; penalty ``(b, k, c) = (2
+    xi omega, omega^2, 1 / alpha)``, Udwadia-Kalaba ``(2 chi, phi^2, 0)``), differentiated as
+    the module explains.
+
+    Args:
+      q: ``(pose_size + n,)`` ``[pose; theta]``; qd: ``(twist_size + n,)`` ``[twist; thetad]``;
+      tau: ``(n,)`` N m.
+
+    Returns:
+      ``qdd (t + n,)`` and ``d qdd / d [twist; thetad; dp; dphi; theta]``, ``(t + n, 2 (t +
+      n))`` (``t = twist_size``; the tangent of :func:`jaxcdpr.rigid_state.retract`). Needs
+      positive inertias and, for ``c = 0``, every cable of positive length.
+    """
+    t, n, k = robot.twist_size, robot.n, robot.pose_size
+    pose, theta, twist, thetad = q[:k], q[k:], qd[:t], qd[t:]
+    r = robot.winch_radius
+    inv_jm = 1.0 / robot.motor_inertia
+    w = robot.l0 + r * theta
+    jw = -2.0 * r * w  # J's winch block, diagonal
+    slope = winch_friction_slope(robot, thetad) * inv_jm
+    free_w = (tau - winch_friction(robot, thetad)) * inv_jm
+    minv, force, jp, jd, phi_p = _platform_geometry(robot, pose, twist)
+    free_p = minv @ force
+    lhs = jp @ minv @ jp.T + jnp.diag(jw * jw * inv_jm + compliance)
+    rhs = (
+        jp @ (free_p + damping * twist)
+        + jw * (free_w + damping * thetad)
+        + jd
+        - 2.0 * (r * thetad) ** 2
+        + stiffness * (phi_p - w * w)
+    )
+    s_inv, _ = spd_inverse(lhs)
+    lam = s_inv @ rhs
+    qdd_p = minv @ (force - jp.T @ lam)
+    qdd_w = free_w - jw * lam * inv_jm
+
+    def platform(z):  # the platform-dependent pieces at a fixed lambda
+        mi, f, j, jdq, ph = _platform_geometry(robot, moved_pose(robot, pose, z[t:]), twist + z[:t])
+        fp = mi @ f
+        residual = (
+            j @ (fp + damping * (twist + z[:t])) + jdq + stiffness * ph - j @ (mi @ (j.T @ lam))
+        )
+        return mi @ (f - j.T @ lam), residual
+
+    dq_p, dres = jax.jacfwd(platform)(jnp.zeros((2 * t,), q.dtype))  # (t, 2t), (n, 2t)
+    eye = jnp.eye(n, dtype=q.dtype)
+    res_thetad = eye * (jw * (damping - slope) - 4.0 * r * r * thetad)
+    res_theta = eye * (
+        -2.0 * r * r * (free_w + damping * thetad)
+        - 2.0 * stiffness * r * w
+        - 8.0 * r**3 * w * lam * inv_jm
+    )
+    columns = jnp.concatenate([dres[:, :t], res_thetad, dres[:, t:], res_theta], axis=1)
+    dlam = s_inv @ columns  # (n, 2 (t + n))
+    zeros = jnp.zeros((t, n), q.dtype)
+    jac_p = jnp.concatenate([dq_p[:, :t], zeros, dq_p[:, t:], zeros], axis=1)
+    jac_p = jac_p - minv @ (jp.T @ dlam)
+    zeros = jnp.zeros((n, t), q.dtype)
+    jac_w = jnp.concatenate(
+        [zeros, -eye * slope, zeros, eye * (2.0 * r * r * lam * inv_jm)], axis=1
+    )
+    jac_w = jac_w - (jw * inv_jm)[:, None] * dlam
+    return jnp.concatenate([qdd_p, qdd_w]), jnp.concatenate([jac_p, jac_w], axis=0)
+
+
+def rigid_penalty_tangent_jacobian(robot: Robot, params, q: Array, qd: Array, tau: Array):
+    """:func:`jaxcdpr.formulations.rigid.rigid_penalty_accel` and its tangent Jacobian
+    (:func:`rigid_multiplier_accel_and_jacobian`), ``params`` a
+    :class:`~jaxcdpr.formulations.PenaltyParams`."""
+    alpha, xi, omega = params
+    return rigid_multiplier_accel_and_jacobian(
+        robot, q, qd, tau, 2.0 * xi * omega, omega**2, 1.0 / alpha
+    )
+
+
+def rigid_udwadia_kalaba_tangent_jacobian(robot: Robot, params, q: Array, qd: Array, tau: Array):
+    """:func:`jaxcdpr.formulations.rigid.rigid_udwadia_kalaba_accel` (``method="cholesky"``)
+    and its tangent Jacobian, ``params`` a :class:`~jaxcdpr.formulations.BaumgarteParams`."""
+    chi, phi = params
+    return rigid_multiplier_accel_and_jacobian(robot, q, qd, tau, 2.0 * chi, phi**2, 0.0)
+
+
+def rigid_tangent_linearizer(formulation: Formulation) -> Callable | None:
+    """The analytic tangent linearisation ``(robot, params, q, qd, tau) -> (qdd, d qdd / d
+    [qd; tangent of q])`` of a formulation on a rigid platform, or ``None`` where there is none
+    (the projection model, Udwadia-Kalaba with the pseudoinverse, one of your own: the
+    observers then take one ``jax.jacfwd``). Recognised by the formulation's
+    ``accel_and_jacobian``: :data:`jaxcdpr.formulations.PENALTY`'s and
+    :data:`~jaxcdpr.formulations.UDWADIA_KALABA`'s."""
+    if formulation.accel_and_jacobian is penalty_accel_and_jacobian:
+        return rigid_penalty_tangent_jacobian
+    if formulation.accel_and_jacobian is udwadia_kalaba_accel_and_jacobian:
+        return rigid_udwadia_kalaba_tangent_jacobian
+    return None

@@ -4,7 +4,9 @@ The observers' formulations as :class:`Formulation` values (accelerations with t
 Jacobians): :data:`PENALTY` (EKF-P), :data:`UDWADIA_KALABA` (EKF-UK, Cholesky form) and
 :data:`UDWADIA_KALABA_PINV` (EKF-UK with the paper's SVD pseudoinverse, linearised by
 ``jax.jacfwd``). Each takes a point-mass robot or a rigid platform (SPEC section 6): the
-latter is handed once, at the top of each function, to :mod:`jaxcdpr.formulations.rigid`.
+latter is handed once, at the top of each function, to :mod:`jaxcdpr.formulations.rigid`;
+the rigid observers linearise the penalty and Udwadia-Kalaba (Cholesky) models there by
+:mod:`jaxcdpr.formulations.rigid_jacobian` (analytic, in tangent coordinates).
 """
 
 import functools
@@ -45,6 +47,12 @@ from jaxcdpr.formulations.rigid import (
     rigid_udwadia_kalaba_accel,
     rigid_vector_field,
     split_rigid,
+)
+from jaxcdpr.formulations.rigid_jacobian import (
+    rigid_multiplier_accel_and_jacobian,
+    rigid_penalty_tangent_jacobian,
+    rigid_tangent_linearizer,
+    rigid_udwadia_kalaba_tangent_jacobian,
 )
 from jaxcdpr.formulations.udwadia_kalaba import (
     baumgarte_rhs,
@@ -90,10 +98,14 @@ __all__ = [
     "rigid_coordinate_rates",
     "rigid_integrate_coordinates",
     "rigid_linearize",
+    "rigid_multiplier_accel_and_jacobian",
     "rigid_multipliers",
     "rigid_penalty_accel",
+    "rigid_penalty_tangent_jacobian",
     "rigid_projection_accel",
+    "rigid_tangent_linearizer",
     "rigid_udwadia_kalaba_accel",
+    "rigid_udwadia_kalaba_tangent_jacobian",
     "rigid_vector_field",
     "split_rigid",
     "split_state",

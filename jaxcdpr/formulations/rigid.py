@@ -38,8 +38,14 @@ kinematics (norm drift of the integrator's order only).
 Dispatch: the point-mass functions (``projection_accel``, ``penalty_accel``,
 ``udwadia_kalaba_accel``, their ``*_and_jacobian``, ``multipliers``, ``cable_tensions``,
 ``vector_field``) hand a rigid robot to this module once, at their top (``robot.rigid`` is
-static), so every path that takes a :class:`jaxcdpr.Formulation` takes a rigid robot too. The
-Jacobians here are ``jax.jacfwd`` of the accelerations (no analytic fast path yet).
+static), so every path that takes a :class:`jaxcdpr.Formulation` takes a rigid robot too.
+The Jacobians in the redundant coordinates (:func:`rigid_linearize`, what
+``Formulation.linearize`` returns) are ``jax.jacfwd`` of the accelerations. The rigid
+observers need them in tangent coordinates (``dphi`` for the quaternion): for the penalty and
+Udwadia-Kalaba (Cholesky) models that Jacobian is analytic,
+:func:`jaxcdpr.formulations.rigid_jacobian.rigid_multiplier_accel_and_jacobian` (the
+multipliers differentiated through the same ``n x n`` solve, the winch columns in closed form,
+one ``jax.jacfwd`` over the ``2 twist_size`` platform directions of the pose's geometry only).
 """
 
 from __future__ import annotations

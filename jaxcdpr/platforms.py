@@ -56,6 +56,7 @@ __all__ = [
     "PoseFKSolution",
     "pose_forward_kinematics",
     "platform_mass_matrix",
+    "centre_inertia",
     "platform_mass_inverse",
     "platform_bias",
     "platform_span",
@@ -318,22 +319,35 @@ def platform_mass_matrix(robot: Robot, pose: Array) -> Array:
     return jnp.concatenate([top, bottom], axis=0)
 
 
-def platform_mass_inverse(robot: Robot, pose: Array) -> Array:
+def centre_inertia(robot: Robot) -> Array:
+    """The body's inertia about its centre of mass, platform frame: ``robot.inertia``, or with
+    ``robot.first_moment`` that about the origin moved by the parallel-axis theorem (``(3,
+    3)``; planar ``()``)."""
+    return robot.inertia if robot.first_moment is None else _body_inertia_about_centre(robot)
+
+
+def platform_mass_inverse(robot: Robot, pose: Array, *, body_inverse: Array | None = None) -> Array:
     """The inverse mass matrix ``diag(I_d / m, R I_b^-1 R^T)``, ``(twist_size, twist_size)``.
 
     With ``robot.first_moment`` the block inverse of ``[[m I, C^T], [C, I_w]]`` (``C f = r x
     f``) through its Schur complement ``S = I_w - C C^T / m = R I_C R^T``, ``I_C`` the body's
     inertia about its centre of mass (parallel-axis theorem): ``[[I / m + C^T S^-1 C / m^2,
     -C^T S^-1 / m], [-S^-1 C / m, S^-1]]``.
+
+    Args:
+      body_inverse: the inverse of :func:`centre_inertia` (spatial ``(3, 3)``) if the caller
+        has it (e.g. from :func:`jaxcdpr.linalg.spd_inverse`, no LAPACK call); ``None``:
+        ``jnp.linalg.inv`` of it here.
     """
     d = robot.d
     inv_m = jnp.eye(d, dtype=pose.dtype) / robot.mass
     if not robot.rigid:
         return inv_m
-    centre = robot.inertia if robot.first_moment is None else _body_inertia_about_centre(robot)
+    centre = centre_inertia(robot)
     if d == 3:
         r = pose_rotation(robot, pose)
-        inv_i = r @ jnp.linalg.inv(centre) @ r.T
+        body = jnp.linalg.inv(centre) if body_inverse is None else body_inverse
+        inv_i = r @ body @ r.T
     else:
         inv_i = jnp.reshape(1.0 / centre, (1, 1))
     k = inv_i.shape[0]

@@ -31,7 +31,6 @@ from jaxcdpr.formulations.rigid_jacobian import (
 from jaxcdpr.options import options_for
 from jaxcdpr.robot_files import load_robot
 
-RIGID = ("spatial_8cable_rigid", "spatial_8cable_suspended_rigid", "planar_4cable_bar")
 MODELS = (
     (rigid_penalty_accel, rigid_penalty_tangent_jacobian, PenaltyParams()),
     (rigid_udwadia_kalaba_accel, rigid_udwadia_kalaba_tangent_jacobian, BaumgarteParams()),
@@ -60,8 +59,20 @@ def _with_friction(robot):
     )
 
 
-@pytest.mark.parametrize("name", RIGID)
-@pytest.mark.parametrize("payload", [False, True])
+SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize(
+    ("name", "payload"),
+    [
+        ("spatial_8cable_rigid", True),
+        ("planar_4cable_bar", False),
+        pytest.param("spatial_8cable_rigid", False, marks=SLOW),
+        pytest.param("spatial_8cable_suspended_rigid", False, marks=SLOW),
+        pytest.param("spatial_8cable_suspended_rigid", True, marks=SLOW),
+        pytest.param("planar_4cable_bar", True, marks=SLOW),
+    ],
+)
 def test_tangent_jacobian_matches_jacfwd(name, payload):
     robot = _with_friction(load_robot(name))
     if payload:  # first_moment set: the coupled mass matrix, the weight's moment
@@ -104,11 +115,11 @@ def _jacfwd_options(opts):
     ("name", "observer", "augment", "linearization"),
     [
         ("spatial_8cable_rigid", "EKF-P", "none", "exact"),
-        ("spatial_8cable_rigid", "EKF-UK", "payload-com", "exact"),
         ("spatial_8cable_suspended_rigid", "EKF-P", "friction,cable-length", "exact"),
-        ("spatial_8cable_rigid", "EKF-P", "payload", "approximate"),
-        ("planar_4cable_bar", "EKF-P", "torque-bias", "exact"),
         ("planar_4cable_bar", "EKF-UK", "none", "approximate"),
+        pytest.param("spatial_8cable_rigid", "EKF-UK", "payload-com", "exact", marks=SLOW),
+        pytest.param("spatial_8cable_rigid", "EKF-P", "payload", "approximate", marks=SLOW),
+        pytest.param("planar_4cable_bar", "EKF-P", "torque-bias", "exact", marks=SLOW),
     ],
 )
 def test_transition_matches_jacfwd(name, observer, augment, linearization):
@@ -167,7 +178,7 @@ def test_vmap():
         np.testing.assert_allclose(Fs[i], F, rtol=0, atol=1e-12 * np.max(np.abs(F)))
 
 
-@pytest.mark.slow
+@SLOW
 def test_grad_through_a_short_run():
     robot = load_robot("spatial_8cable_rigid")
     opts = options_for("EKF-P")

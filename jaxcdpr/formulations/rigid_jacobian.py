@@ -70,7 +70,7 @@ def _spin(robot: Robot, w: Array, s: Array) -> Array:
     return w[0] * jnp.stack([-s[:, 1], s[:, 0]], axis=-1)
 
 
-def _platform_geometry(robot: Robot, pose: Array, twist: Array):
+def _platform_geometry(robot: Robot, pose: Array, twist: Array, body_inverse: Array):
     """``(M^-1, f - bias, J_p, Jdot qd's platform part, Phi's platform part)`` at a pose and
     twist: ``J_p = -2 [V, S x V]`` (``V`` rows ``v_i = a_i - p - s_i``, ``s_i = R b_i``), ``2
     |c_i|^2 - 2 v_i . (w x (w x s_i))`` with ``c_i = v + w x s_i``, and ``|v_i|^2``. All
@@ -84,7 +84,7 @@ def _platform_geometry(robot: Robot, pose: Array, twist: Array):
     c = v[None, :] + _spin(robot, w, s)
     centripetal = jnp.sum(vec * _spin(robot, w, _spin(robot, w, s)), axis=-1)
     jd = 2.0 * jnp.sum(c * c, axis=-1) - 2.0 * centripetal
-    minv = pf.platform_mass_inverse(robot, pose)
+    minv = pf.platform_mass_inverse(robot, pose, body_inverse=body_inverse)
     force = pf.applied_wrench(robot, pose) - pf.platform_bias(robot, pose, twist)
     return minv, force, jp, jd, jnp.sum(vec * vec, axis=-1)
 
@@ -116,7 +116,8 @@ def rigid_multiplier_accel_and_jacobian(
     jw = -2.0 * r * w  # J's winch block, diagonal
     slope = winch_friction_slope(robot, thetad) * inv_jm
     free_w = (tau - winch_friction(robot, thetad)) * inv_jm
-    minv, force, jp, jd, phi_p = _platform_geometry(robot, pose, twist)
+    body_inverse = spd_inverse(pf.centre_inertia(robot))[0] if robot.d == 3 else None
+    minv, force, jp, jd, phi_p = _platform_geometry(robot, pose, twist, body_inverse)
     free_p = minv @ force
     lhs = jp @ minv @ jp.T + jnp.diag(jw * jw * inv_jm + compliance)
     rhs = (
@@ -132,12 +133,10 @@ def rigid_multiplier_accel_and_jacobian(
     qdd_w = free_w - jw * lam * inv_jm
 
     def platform(z):  # the platform-dependent pieces at a fixed lambda
-        mi, f, j, jdq, ph = _platform_geometry(robot, moved_pose(robot, pose, z[t:]), twist + z[:t])
-        fp = mi @ f
-        residual = (
-            j @ (fp + damping * (twist + z[:t])) + jdq + stiffness * ph - j @ (mi @ (j.T @ lam))
-        )
-        return mi @ (f - j.T @ lam), residual
+        moved = moved_pose(robot, pose, z[t:])
+        mi, f, j, jdq, ph = _platform_geometry(robot, moved, twist + z[:t], body_inverse)
+        accel = mi @ (f - j.T @ lam)  # rhs - S lambda = J (qdd + b qd) + Jdot qd + k Phi
+        return accel, j @ (accel + damping * (twist + z[:t])) + jdq + stiffness * ph
 
     dq_p, dres = jax.jacfwd(platform)(jnp.zeros((2 * t,), q.dtype))  # (t, 2t), (n, 2t)
     eye = jnp.eye(n, dtype=q.dtype)

@@ -219,6 +219,9 @@ def step_cost_only(args):
     whole = json.loads(source.read_text()) if source.exists() else {}
     result = whole.get("rigid", {}) if args.results else whole
     result["step_cost"] = step_cost(3 if args.quick else 7, 100 if args.quick else 300)
+    result["step_cost"]["command"] = "python benchmarks/rigid.py --only step-cost" + (
+        " --quick" if args.quick else ""
+    )
     print("step cost", json.dumps(result["step_cost"]), flush=True)
     if "targets" in result:
         cost = result["step_cost"]["ratio"]

@@ -33,8 +33,9 @@ acceleration, no rotation). Its first sample updates its bias as at rest (``pdd 
 0``: the accelerometer reads ``b_a - R^T g``, the gyroscope ``b_g``, with their noise): the
 filter starts at rest, as :func:`jaxcdpr.estimation.estimate_log` assumes.
 
-``F`` is one ``jax.jacfwd`` on the tangent, as :func:`jaxcdpr.rigid_observer.rigid_transition`
-takes it; ``Q`` and ``P0`` come from the sensors' noises (:func:`rigid_inertial_params`).
+``F`` is one ``jax.jacfwd`` on the tangent (as
+:func:`jaxcdpr.rigid_observer.rigid_transition` takes it for a formulation without an analytic
+Jacobian); ``Q`` and ``P0`` come from the sensors' noises (:func:`rigid_inertial_params`).
 """
 
 from __future__ import annotations

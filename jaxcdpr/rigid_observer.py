@@ -27,9 +27,12 @@ SPEC section 6), so the ``sd_rx..`` of a log are the errors users compare.
 on the twist and the winch speeds, the pose by the exponential map at the sample time with the
 twist of the sample (:func:`jaxcdpr.formulations.rigid.rigid_integrate_coordinates`; as the
 point-mass model's ``q + dt qd``). Its Jacobian is taken in tangent coordinates, ``F = d
-(f(x (+) delta) (-) f(x)) / d delta`` at ``delta = 0``, by one ``jax.jacfwd``; the covariance
-``F P F^T + Q``. ``opts.linearization="approximate"`` drops the accelerations' dependence on
-the coordinates (the paper's eq. 21), as on a point mass.
+(f(x (+) delta) (-) f(x)) / d delta`` at ``delta = 0``: for the penalty and Udwadia-Kalaba
+(Cholesky) models with the accelerations' analytic tangent Jacobian
+(:mod:`jaxcdpr.formulations.rigid_jacobian`), for the others by one ``jax.jacfwd``
+(:func:`rigid_transition`); the covariance ``F P F^T + Q``.
+``opts.linearization="approximate"`` drops the accelerations' dependence on the coordinates
+(the paper's eq. 21), as on a point mass.
 
 **Update**: the encoders select ``theta`` (linear, Euclidean: ``H`` is a selection of the
 tangent space, :func:`jaxcdpr.ekf.update_selection` on ``delta`` with the prior's error
@@ -54,8 +57,8 @@ it (:func:`rigid_step_with_covariance`).
 and moment, torque-bias, friction, cable-length, exit-points, attachments) append their
 entries ``a`` to both the mean and the tangent (Euclidean: ``(+)`` adds them), after
 ``theta``; the prediction runs the formulation on the model robot with ``a`` applied and keeps
-``a`` (a random walk through ``Q``), and ``F``'s columns for ``a`` come with the same
-``jax.jacfwd``.
+``a`` (a random walk through ``Q``), and ``F``'s columns for ``a`` come from one
+``jax.jacfwd`` of the accelerations over ``a``.
 
 **The platform's sensors** (``ObserverOptions.sensors``: pose tracker ``"position"`` and
 ``"orientation"``, ``"gyroscope"``, body-frame ``"acceleration"``, ``"tension"``; the models and

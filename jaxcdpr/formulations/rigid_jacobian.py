@@ -24,8 +24,11 @@ columns (``t`` the twist size). The columns split in two kinds:
   planar platforms general. (``d Phi / d pose`` along the tangent is ``J_p`` itself, as
   ``Phi_dot = J qd`` with the world-frame ``dphi`` matching ``w``.)
 
-Against one ``jax.jacfwd`` of the accelerations over all ``2 (t + n)`` directions (through the
-solve) it is about 3x less work on the 8-cable platform (``benchmarks/rigid.py``).
+(``rhs - S lambda`` is ``J_p (qdd_p + b twist) + Jdot qd + k Phi`` there, ``qdd_p`` the
+first piece.) ``M^-1`` takes the body's inverse inertia from the unrolled
+:func:`~jaxcdpr.linalg.spd_inverse` (no LAPACK call). Against one ``jax.jacfwd`` of the whole
+prediction, the rigid EKF-P step on the 8-cable platform is 1.1x-1.55x faster
+(``benchmarks/rigid.py --only step-cost``, interleaved, on a loaded machine).
 """
 
 from __future__ import annotations

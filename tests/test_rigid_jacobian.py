@@ -65,12 +65,12 @@ SLOW = pytest.mark.slow
 @pytest.mark.parametrize(
     ("name", "payload"),
     [
-        ("spatial_8cable_rigid", True),
-        ("planar_4cable_bar", False),
+        ("planar_4cable_bar", True),  # CI time: the spatial robots in the transition's test
+        pytest.param("spatial_8cable_rigid", True, marks=SLOW),
+        pytest.param("planar_4cable_bar", False, marks=SLOW),
         pytest.param("spatial_8cable_rigid", False, marks=SLOW),
         pytest.param("spatial_8cable_suspended_rigid", False, marks=SLOW),
         pytest.param("spatial_8cable_suspended_rigid", True, marks=SLOW),
-        pytest.param("planar_4cable_bar", True, marks=SLOW),
     ],
 )
 def test_tangent_jacobian_matches_jacfwd(name, payload):
@@ -115,7 +115,9 @@ def _jacfwd_options(opts):
     ("name", "observer", "augment", "linearization"),
     [
         ("spatial_8cable_rigid", "EKF-P", "none", "exact"),
-        ("spatial_8cable_suspended_rigid", "EKF-P", "friction,cable-length", "exact"),
+        pytest.param(
+            "spatial_8cable_suspended_rigid", "EKF-P", "friction,cable-length", "exact", marks=SLOW
+        ),  # fmt: skip
         ("planar_4cable_bar", "EKF-UK", "none", "approximate"),
         pytest.param("spatial_8cable_rigid", "EKF-UK", "payload-com", "exact", marks=SLOW),
         pytest.param("spatial_8cable_rigid", "EKF-P", "payload", "approximate", marks=SLOW),

@@ -167,8 +167,11 @@ def accuracy(name, duration, hold):
 
 
 def step_cost(rounds, calls):
-    """Median time per jitted ``filter_step`` call, rigid ``spatial_8cable_rigid`` EKF-P vs
-    point-mass ``spatial_8cable`` EKF-P, interleaved (minimum over rounds); beside them the
+    """Time per jitted ``filter_step`` call, rigid ``spatial_8cable_rigid`` EKF-P vs
+    point-mass ``spatial_8cable`` EKF-P, ``calls`` back to back (as a stream runs them) in
+    each of ``rounds`` interleaved rounds: ``ratio`` the median over rounds of each round's
+    ratio of medians (``round_ratios``; ``*_step_s`` the minimum over
+    rounds of the median per call, ``ratio_of_minimums`` theirs); beside them the
     rigid step with ``F`` by one ``jax.jacfwd`` of the whole prediction (the penalty
     accelerations as a :class:`~jaxcdpr.formulations.Formulation` without an analytic
     Jacobian: the rigid observer before its analytic one), in the same rounds."""
@@ -195,20 +198,24 @@ def step_cost(rounds, calls):
         tau = jnp.zeros((robot.n,))
         jax.block_until_ready(step(state, theta, tau))
         setups[key] = (step, state, theta, tau)
-    best = {key: np.inf for key in setups}
-    for _ in range(rounds):
+    medians = {key: [] for key in setups}
+    for _ in range(rounds):  # each step called back to back as a stream would; rounds interleaved
         for key, (step, state, theta, tau) in setups.items():
             times = []
             for _ in range(calls):
                 t0 = time.perf_counter()
                 jax.block_until_ready(step(state, theta, tau))
                 times.append(time.perf_counter() - t0)
-            best[key] = min(best[key], float(np.median(times)))
+            medians[key].append(float(np.median(times)))
+    m = {key: np.asarray(v) for key, v in medians.items()}
+    best = {key: float(v.min()) for key, v in m.items()}
+    ratio = float(np.median(m["rigid"] / m["point"]))
+    jacfwd_ratio = float(np.median(m["rigid_jacfwd"] / m["point"]))
     return {"rigid_step_s": best["rigid"], "point_step_s": best["point"],
-            "ratio": best["rigid"] / best["point"],
-            "rigid_jacfwd_step_s": best["rigid_jacfwd"],
-            "jacfwd_ratio": best["rigid_jacfwd"] / best["point"],
-            "analytic_speedup": best["rigid_jacfwd"] / best["rigid"],
+            "ratio": ratio, "ratio_of_minimums": best["rigid"] / best["point"],
+            "round_ratios": (m["rigid"] / m["point"]).tolist(),
+            "rigid_jacfwd_step_s": best["rigid_jacfwd"], "jacfwd_ratio": jacfwd_ratio,
+            "analytic_speedup": float(np.median(m["rigid_jacfwd"] / m["rigid"])),
             "load_average": os.getloadavg()[0]}  # fmt: skip
 
 
@@ -218,7 +225,7 @@ def step_cost_only(args):
     source = Path(args.results) if args.results else Path(args.out)
     whole = json.loads(source.read_text()) if source.exists() else {}
     result = whole.get("rigid", {}) if args.results else whole
-    result["step_cost"] = step_cost(3 if args.quick else 7, 100 if args.quick else 300)
+    result["step_cost"] = step_cost(3 if args.quick else 11, 100 if args.quick else 300)
     result["step_cost"]["command"] = "python benchmarks/rigid.py --only step-cost" + (
         " --quick" if args.quick else ""
     )
@@ -272,7 +279,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     for name in args.robots.split(","):
         result[name] = accuracy(name, duration, hold)
-    result["step_cost"] = step_cost(3 if args.quick else 7, 100 if args.quick else 300)
+    result["step_cost"] = step_cost(3 if args.quick else 11, 100 if args.quick else 300)
     print("step cost", json.dumps(result["step_cost"]), flush=True)
     if all(name in result for name in ROBOTS):
         result["targets"] = targets(result)

@@ -5,9 +5,11 @@ and two 4 x 4 inverses. On XLA:CPU every ``dot`` and every LAPACK call is its ow
 fixed cost larger than the arithmetic, so the best form depends on whether the code runs for one
 trajectory or under ``vmap``:
 
-- :func:`small_matmul`: one product with a short contraction is a broadcast product summed over
-  the contraction (``sum(a[:, :, None] * b[None], 1)``): XLA fuses the product into the
-  reduction and its neighbours' elementwise work into it, and materialises the result once.
+- :func:`small_matmul`: one product with a short contraction and few multiply-adds is a
+  broadcast product summed over the contraction (``sum(a[:, :, None] * b[None], 1)``): XLA
+  fuses the product into the reduction and its neighbours' elementwise work into it, and
+  materialises the result once. Past ``UNROLL_WORK`` multiply-adds a dot is faster (a rigid
+  platform's 28 x 28 covariance: measured below).
   (Written as a sum of outer products it would be plain elementwise work, which XLA fuses into
   every consumer, recomputing each entry once per consumer element that reads it: on the EKF's
   update and predict about 1.5x slower.) Batched (``custom_vmap``), it is one batched dot of
@@ -31,6 +33,7 @@ from jax import Array
 
 __all__ = [
     "UNROLL",
+    "UNROLL_WORK",
     "UNROLL_SOLVE",
     "UNROLL_COFACTOR",
     "small_matmul",
@@ -41,6 +44,14 @@ __all__ = [
 
 #: Longest contraction written as a fused broadcast product and reduction rather than a dot.
 UNROLL = 32
+#: Most multiply-adds ``m n p`` of one product written as a fused broadcast product (larger:
+#: a dot). On a 2-core AMD EPYC the fused form was the faster up to about 22^3 and 2x slower
+#: at 28^3 (``P P P^T``, 28 x 28, in isolation); 2^14 keeps every product of the point-mass
+#: filters on the shipped robots fused (their programs unchanged; of the augmented ones,
+#: only ``spatial_8cable`` with friction, 38 states, changes) and turns the rigid 8-cable
+#: platform's covariance products into dots: its EKF step 1.2-1.3x faster (races of
+#: ``jaxcdpr.filter_step``, docs/rigid-observers.md).
+UNROLL_WORK = 16384
 #: Largest symmetric positive-definite matrix inverted by unrolled Cholesky (else LAPACK).
 UNROLL_SOLVE = 8
 #: Largest one inverted by its cofactors (one division, fewer kernels than the Cholesky form).
@@ -49,7 +60,7 @@ UNROLL_COFACTOR = 4
 
 @jax.custom_batching.custom_vmap
 def _product_sum(a: Array, b: Array) -> Array:
-    if a.shape[-1] > UNROLL:
+    if a.shape[-1] > UNROLL or a.shape[0] * a.shape[1] * b.shape[-1] > UNROLL_WORK:
         return a @ b
     # A reduction, not a chain of outer-product additions: XLA:CPU keeps a reduction's result
     # in its own buffer, where a loop fusion would be duplicated into each consumer.
@@ -73,7 +84,8 @@ def _product_sum_vmap(axis_size, in_batched, a, b):
 
 @jax.custom_jvp
 def small_matmul(a: Array, b: Array) -> Array:
-    """``a @ b`` for ``(m, n) @ (n, p)``, as a fused product and reduction when ``n <= UNROLL``.
+    """``a @ b`` for ``(m, n) @ (n, p)``, as a fused product and reduction when ``n <= UNROLL``
+    and ``m n p <= UNROLL_WORK``.
 
     Equal to ``a @ b`` to rounding. Under ``vmap`` it is a batched dot.
     """

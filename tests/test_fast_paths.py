@@ -37,7 +37,15 @@ from jaxcdpr.formulations import (
     join_state,
 )
 from jaxcdpr.kinematics import lift
-from jaxcdpr.linalg import UNROLL_SOLVE, small_matmul, small_matvec, spd_inverse, spd_solve
+from jaxcdpr.linalg import (
+    UNROLL,
+    UNROLL_SOLVE,
+    UNROLL_WORK,
+    small_matmul,
+    small_matvec,
+    spd_inverse,
+    spd_solve,
+)
 from jaxcdpr.model import augmented_model, rest_state, split_estimate, transition
 from jaxcdpr.options import ObserverOptions, augmentation_size, default_params, options_for
 from jaxcdpr.robot import PAPER_START
@@ -137,7 +145,7 @@ def test_spd_inverse_and_solve_jvp_equal_jacfwd_of_plain(n):
     np.testing.assert_allclose(jnp.sum(grad * da), jnp.sum(w * want[0]) + want[1], rtol=1e-10)
 
 
-@pytest.mark.parametrize("shape", [(3, 4, 5), (7, 14, 14), (14, 4, 1), (2, 40, 3)])
+@pytest.mark.parametrize("shape", [(3, 4, 5), (7, 14, 14), (14, 4, 1), (2, 40, 3), (28, 28, 28)])
 def test_small_matmul_equals_matmul_batched_and_differentiated(shape):
     m, n, p = shape
     rng = np.random.default_rng(m * n * p)
@@ -158,6 +166,9 @@ def test_small_matmul_equals_matmul_batched_and_differentiated(shape):
         np.testing.assert_allclose(g, w, **tol)
     ga = jax.grad(lambda a: jnp.sum(jnp.sin(small_matmul(a, b))))(a)
     np.testing.assert_allclose(ga, jax.grad(lambda a: jnp.sum(jnp.sin(a @ b)))(a), **tol)
+    # the form: a fused reduction for a short contraction and few multiply-adds, else a dot
+    dot = "dot_general" in str(jax.make_jaxpr(small_matmul)(a, b))
+    assert dot == (n > UNROLL or m * n * p > UNROLL_WORK), (shape, dot)
 
 
 # --------------------------------------------------------------------------------------------

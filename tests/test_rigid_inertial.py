@@ -330,6 +330,22 @@ def _rest_log(path, robot, rows, gyro=True):
     )
 
 
+def _inertial_argv(name, log, out):
+    # estimate --motion inertial of a planar log at rest (no plausibility check: no torques)
+    return ["estimate", "--robot", name, "--log", str(log), "--out", str(out), "--motion",
+            "inertial", "--no-plausibility-check"]  # fmt: skip
+
+
+def _assert_at_home(out, robot):
+    # every estimated pose of the file within 1 mm and 5 mrad of home
+    from jaxcdpr.logs import read_pose_truth
+
+    est = read_pose_truth(out, robot)
+    home = np.asarray(pf.rest_pose(robot))
+    error = np.array([np.asarray(pf.pose_error(robot, home, p)) for p in est.pose])
+    assert np.abs(error[:, :2]).max() < 1e-3 and np.abs(error[:, 2]).max() < 5e-3
+
+
 def test_cli_refuses_an_inertial_rigid_log_without_gyroscope(tmp_path, capsys):
     """``estimate --motion inertial`` on a rigid log with ``acc_*`` but no ``gyro_*``: exit 2
     naming the gyroscope's columns and key, nothing written; with ``--smooth``: exit 2."""
@@ -337,18 +353,7 @@ def test_cli_refuses_an_inertial_rigid_log_without_gyroscope(tmp_path, capsys):
     robot = load_robot(name)
     log, out = tmp_path / "L.csv", tmp_path / "E.csv"
     _rest_log(log, robot, 10, gyro=False)
-    base = [
-        "estimate",
-        "--robot",
-        name,
-        "--log",
-        str(log),
-        "--out",
-        str(out),
-        "--motion",
-        "inertial",
-        "--no-plausibility-check",
-    ]
+    base = _inertial_argv(name, log, out)
     assert main(base) == 2
     err = capsys.readouterr().err
     assert "gyro_z" in err and "sensors.gyro_sd" in err and "--motion inertial" in err, err
@@ -362,34 +367,20 @@ def test_cli_estimate_writes_the_bias_columns(tmp_path, capsys):
     """``estimate --motion inertial`` on a planar rigid log at rest with ``acc_*`` and
     ``gyro_*``: exit 0, section 6's columns then ``nis`` and the biases with their sds, the
     platform at home within 1 mm and 5 mrad, the summary naming the biases in their units."""
-    from jaxcdpr.logs import estimate_columns, read_pose_truth
+    from jaxcdpr.logs import estimate_columns
 
     name = "planar_4cable_bar"
     robot = load_robot(name)
     log, out = tmp_path / "L.csv", tmp_path / "E.csv"
     _rest_log(log, robot, 60)
-    argv = [
-        "estimate",
-        "--robot",
-        name,
-        "--log",
-        str(log),
-        "--out",
-        str(out),
-        "--motion",
-        "inertial",
-        "--no-plausibility-check",
-    ]
+    argv = _inertial_argv(name, log, out)
     assert main(argv) == 0, capsys.readouterr().err
     printed = capsys.readouterr().out
     assert "gyro_bias_z" in printed and "rad/s" in printed, printed
     names = ("accel_bias_x", "accel_bias_y", "gyro_bias_z")
     header = out.read_text().splitlines()[0].split(",")
     assert header == estimate_columns(robot, ("nis", *names, *(f"sd_{n}" for n in names)))
-    est = read_pose_truth(out, robot)
-    home = np.asarray(pf.rest_pose(robot))
-    error = np.array([np.asarray(pf.pose_error(robot, home, p)) for p in est.pose])
-    assert np.abs(error[:, :2]).max() < 1e-3 and np.abs(error[:, 2]).max() < 5e-3
+    _assert_at_home(out, robot)
     table = np.genfromtxt(out, delimiter=",", names=True)
     assert np.all(np.isfinite(table["sd_gyro_bias_z"]))
 
@@ -400,23 +391,19 @@ def test_cli_estimate_smooths_an_inertial_rigid_log(tmp_path, capsys, smoother):
     """``estimate --motion inertial --smooth`` (and ``--lag``) on the planar bar's log at
     rest: exit 0, the same columns as the filter's, the platform at home within 1 mm and 5
     mrad."""
-    from jaxcdpr.logs import estimate_columns, read_pose_truth
+    from jaxcdpr.logs import estimate_columns
 
     name = "planar_4cable_bar"
     robot = load_robot(name)
     log, out = tmp_path / "L.csv", tmp_path / "E.csv"
     _rest_log(log, robot, 60)
-    argv = ["estimate", "--robot", name, "--log", str(log), "--out", str(out), "--motion",
-            "inertial", "--no-plausibility-check", *smoother]  # fmt: skip
+    argv = [*_inertial_argv(name, log, out), *smoother]
     assert main(argv) == 0, capsys.readouterr().err
     names = ("accel_bias_x", "accel_bias_y", "gyro_bias_z")
     header = out.read_text().splitlines()[0].split(",")
     assert header[: len(estimate_columns(robot, ()))] == estimate_columns(robot, ())
     assert all(n in header for n in names), header
-    est = read_pose_truth(out, robot)
-    home = np.asarray(pf.rest_pose(robot))
-    error = np.array([np.asarray(pf.pose_error(robot, home, p)) for p in est.pose])
-    assert np.abs(error[:, :2]).max() < 1e-3 and np.abs(error[:, 2]).max() < 5e-3
+    _assert_at_home(out, robot)
 
 
 @pytest.mark.slow  # ~40 s CPU: four compilations (step, run, Estimator, vmap)

@@ -13,6 +13,7 @@ import os
 import pathlib
 import sys
 
+import jax.numpy as jnp
 import numpy as np
 
 from jaxcdpr.robot import FRICTION_SPEED, PlatformError, Robot, make_robot
@@ -29,6 +30,7 @@ __all__ = [
     "sensor_noise_from_dict",
     "load_robot",
     "load_sensor_noise",
+    "offset_centre_of_mass",
 ]
 
 
@@ -56,7 +58,10 @@ _CABLE_KEYS = (
     "attachment",
 )
 #: Keys of the ``[platform]`` table of a rigid platform (SPEC section 6), spatial and planar.
-_PLATFORM_KEYS = {3: ("inertia", "home_orientation"), 2: ("inertia", "home_angle")}
+_PLATFORM_KEYS = {
+    3: ("inertia", "home_orientation", "centre_of_mass"),
+    2: ("inertia", "home_angle", "centre_of_mass"),
+}
 #: Keys of the ``[sensors]`` table: the noise of each sensor besides the encoders, with its unit
 #: and what its list runs over (SPEC section 3).
 SENSOR_KEYS = {
@@ -142,9 +147,11 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
         the other sensors (validated here, read by :func:`sensor_noise_from_dict`). A rigid
         platform (SPEC section 6) adds a ``platform`` table (``inertia``: a 3x3 list or 3
         principal moments, planar one number, kg m^2; optional ``home_orientation``, a unit
-        quaternion ``[qw, qx, qy, qz]``, planar ``home_angle``, rad) and an ``attachment``
-        (``d`` numbers, m, platform frame) in every cable; without ``platform`` no cable may
-        give one. See :func:`make_robot` for what the values must satisfy.
+        quaternion ``[qw, qx, qy, qz]``, planar ``home_angle``, rad; optional
+        ``centre_of_mass``, ``d`` numbers, m, platform frame: the frame's origin is then not
+        the centre of mass, see :func:`offset_centre_of_mass`) and an ``attachment`` (``d``
+        numbers, m, platform frame) in every cable; without ``platform`` no cable may give one.
+        See :func:`make_robot` for what the values must satisfy.
       source: the file name used in error messages.
 
     Raises:
@@ -190,6 +197,17 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
     if not isinstance(data, dict):
         raise RobotFileError(
             f"{source}: expected a table of keys, got {type(data).__name__}", source
+        )
+    if "centre_of_mass" in data:  # a [platform] key written at the top level
+        fail(
+            "centre_of_mass",
+            "a key of the [platform] table (platform.centre_of_mass)"
+            + (
+                ": move it under [platform]"
+                if "platform" in data
+                else "; only a rigid platform has a centre of mass off its frame's origin, "
+                "and this robot has no [platform] table (a point-mass end-effector)"
+            ),
         )
     check_keys(data, _TOP_KEYS, "", "at the top level")
     for key in ("mass", "home", "cables"):
@@ -278,8 +296,9 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
     l0 = None if all(math.isnan(x) for x in cols["l0"]) else cols["l0"]
     _sensor_table(data.get("sensors", {}), len(cables), d, source, "platform" in data)
     platform = _platform_table(data, cables, d, fail, vector, check_keys)
+    centre = platform.pop("centre_of_mass", None)
     try:
-        return make_robot(
+        robot = make_robot(
             a,
             cols["winch_radius"],
             cols["motor_inertia"],
@@ -304,6 +323,37 @@ def robot_from_dict(data: dict, source: str = "<dict>") -> Robot:
         raise RobotFileError(f"{source}: {key}: {e.detail}", source, key) from e
     except ValueError as e:
         raise RobotFileError(f"{source}: {e}", source) from e
+    return robot if centre is None else offset_centre_of_mass(robot, centre)
+
+
+def offset_centre_of_mass(robot: Robot, centre_of_mass) -> Robot:
+    """``robot`` (a rigid platform whose ``inertia`` is about its centre of mass, ``first_moment
+    = None``) with its centre of mass at ``c = centre_of_mass`` (``(d,)``, m, platform frame)
+    instead of the frame's origin ``O``: what a robot file's ``platform.centre_of_mass`` means.
+
+    The frame, its origin (the pose, ``home``) and the attachments stay; the returned robot has
+    :attr:`~jaxcdpr.robot.Robot.first_moment` ``s = m c`` and, as that field requires, the
+    inertia about ``O`` by the parallel-axis theorem, ``I_O = I_C + m (|c|^2 I - c c^T)``
+    (planar ``I_C + m |c|^2``). :func:`jaxcdpr.platforms.centre_inertia` gives ``I_C`` back.
+    Plain numbers (numpy, float64), for building a robot, not for tracing.
+    """
+    if not robot.rigid or robot.first_moment is not None:
+        raise ValueError(
+            "offset_centre_of_mass: expected a rigid platform whose inertia is about its "
+            "centre of mass (first_moment None)"
+        )
+    c = np.asarray(centre_of_mass, dtype=float)
+    m, inertia = float(robot.mass), np.asarray(robot.inertia, dtype=float)
+    dtype = robot.inertia.dtype
+    if robot.d == 3:
+        about_origin = inertia + m * (np.dot(c, c) * np.eye(3) - np.outer(c, c))
+    else:
+        about_origin = inertia + m * np.dot(c, c)
+    return dataclasses.replace(
+        robot,
+        inertia=jnp.asarray(about_origin, dtype),
+        first_moment=jnp.asarray(m * c, dtype),
+    )
 
 
 def _platform_table(data: dict, cables: list, d: int, fail, vector, check_keys) -> dict:
@@ -361,7 +411,12 @@ def _platform_table(data: dict, cables: list, d: int, fail, vector, check_keys) 
             orientation = vector(orientation, "platform.home_orientation", 4, "[qw, qx, qy, qz]")
         elif not (_is_number(orientation) and math.isfinite(orientation)):
             fail("platform.home_angle", f"expected one angle (rad), got {orientation!r}")
-    return {"attachments": attachments, "inertia": inertia, "home_orientation": orientation}
+    out = {"attachments": attachments, "inertia": inertia, "home_orientation": orientation}
+    if "centre_of_mass" in table:
+        out["centre_of_mass"] = vector(
+            table["centre_of_mass"], "platform.centre_of_mass", d, "m, platform frame"
+        )
+    return out
 
 
 def _sensor_table(table, n: int, d: int, source: str, rigid: bool = False) -> SensorNoise:

@@ -135,8 +135,11 @@ def _put(robot: Robot, kind: str, z: Array) -> Robot:
         return dataclasses.replace(robot, friction_coulomb=z[:n], friction_viscous=z[n:])
     if kind == "mass":
         if robot.rigid:  # the inertia tensor scales with the mass (a mass spread like it)
-            inertia = robot.inertia * (z[0] / robot.mass)
-            return dataclasses.replace(robot, mass=z[0], inertia=inertia)
+            scale = z[0] / robot.mass
+            first = None if robot.first_moment is None else robot.first_moment * scale
+            return dataclasses.replace(
+                robot, mass=z[0], inertia=robot.inertia * scale, first_moment=first
+            )  # a first moment too: the centre of mass stays where it was
         return dataclasses.replace(robot, mass=z[0])
     if kind == "inertia":
         return dataclasses.replace(robot, motor_inertia=z)

@@ -21,6 +21,7 @@ else:  # pragma: no cover
     pass
 
 __all__ = [
+    "centre_inertia_numbers",
     "robot_to_toml",
     "save_robot",
 ]
@@ -37,6 +38,22 @@ def _toml_list(values, key: str) -> str:
     return "[" + ", ".join(_toml_float(v, key) for v in np.asarray(values).ravel()) + "]"
 
 
+def centre_inertia_numbers(robot: Robot) -> tuple[np.ndarray, np.ndarray | None]:
+    """A rigid platform's inertia about its centre of mass (platform frame, float64) and that
+    centre ``c = s / m`` (``None`` where ``robot.first_moment`` is: the frame's origin), as a
+    robot file gives them: the inverse of
+    :func:`jaxcdpr.robot_files.offset_centre_of_mass`, ``I_C = I_O - m (|c|^2 I - c c^T)``
+    (planar ``I_O - m |c|^2``)."""
+    inertia = np.asarray(robot.inertia, dtype=float)
+    if robot.first_moment is None:
+        return inertia, None
+    m = float(robot.mass)
+    c = np.asarray(robot.first_moment, dtype=float) / m
+    if robot.d == 3:
+        return inertia - m * (np.dot(c, c) * np.eye(3) - np.outer(c, c)), c
+    return inertia - m * np.dot(c, c), c
+
+
 def robot_to_toml(
     robot: Robot, *, comment: str | None = None, sensors: SensorNoise | None = None
 ) -> str:
@@ -47,9 +64,13 @@ def robot_to_toml(
     points or radii) and its ``friction_coulomb``, ``friction_viscous`` and
     ``friction_speed``; a rigid platform its ``[platform]`` table (the inertia as a 3x3 list,
     ``home_orientation`` or planar ``home_angle``) and every cable's ``attachment``; the
-    planner's ``tension_min`` / ``tension_max`` where the robot has them. Encoder counts per
-    revolution ``N`` are written as ``encoder_ppr = N / 4`` in 4x mode where ``N`` is a
-    multiple of 4, else as ``encoder_ppr = N`` and ``encoder_mult = 1``.
+    planner's ``tension_min`` / ``tension_max`` where the robot has them. A platform with a
+    ``first_moment`` ``s`` (its centre of mass off the frame's origin, e.g. a file's
+    ``centre_of_mass``, or :func:`jaxcdpr.platforms.point_payload`) gets ``centre_of_mass = s /
+    m`` and the inertia about that centre (:func:`jaxcdpr.platforms.centre_inertia`), as the
+    file means them; those read back equal to rounding (a few ulp), not bit for bit. Encoder
+    counts per revolution ``N`` are written as ``encoder_ppr = N / 4`` in 4x mode where ``N``
+    is a multiple of 4, else as ``encoder_ppr = N`` and ``encoder_mult = 1``.
 
     Args:
       robot: one robot (not a batch), with no ``external_force`` (a robot file cannot hold
@@ -59,8 +80,7 @@ def robot_to_toml(
         ``robot`` came from; a robot does not hold it); none if ``None`` or empty.
 
     Raises:
-      ValueError: for a batched robot, an external force, a ``first_moment`` (not a file
-        key), non-integer counts per revolution
+      ValueError: for a batched robot, an external force, non-integer counts per revolution
         or a non-finite number.
     """
     if np.ndim(robot.mass) != 0:
@@ -69,11 +89,6 @@ def robot_to_toml(
         raise ValueError(
             "external_force: a robot file has no external force (expected zero, got "
             f"{np.asarray(robot.external_force).tolist()})"
-        )
-    if robot.first_moment is not None:
-        raise ValueError(
-            "first_moment: a robot file has no off-centre centre of mass (a payload's model: "
-            "jaxcdpr.platforms.point_payload), expected None"
         )
     lines = [f"# {line}".rstrip() for line in (comment or "").splitlines()]
     lines += [
@@ -109,8 +124,11 @@ def robot_to_toml(
         lines += ["", "[[cables]]"]
         lines += [f"{k} = {v}" + (f"  # {unit}" if unit else "") for k, v, unit in cable]
     if robot.rigid:
-        inertia = np.asarray(robot.inertia)
+        inertia, centre = centre_inertia_numbers(robot)
         lines += ["", "[platform]"]
+        if centre is not None:
+            com = _toml_list(centre, "platform.centre_of_mass")
+            lines.append(f"centre_of_mass = {com}  # m, platform frame (not the frame's origin)")
         if robot.d == 3:
             rows = ", ".join(_toml_list(row, "platform.inertia") for row in inertia)
             lines.append(f"inertia = [{rows}]  # kg m^2, about the centre of mass")

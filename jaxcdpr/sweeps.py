@@ -82,7 +82,10 @@ def perturb_masses(
 
     A rigid platform's inertia tensor is scaled by the mass's factor (a positive scalar: it
     stays symmetric positive definite), in both cases: its entries are entries of ``M`` too,
-    and a payload spread like the platform adds inertia in proportion.
+    and a payload spread like the platform adds inertia in proportion. So is its
+    ``first_moment`` where it has one (a file's ``centre_of_mass``: the centre stays put);
+    ``"inertia"`` then keeps the weight's force nominal, not its moment about the frame's
+    origin (scaled with the mass).
     """
     if law not in ("uniform", "symmetric"):
         raise ValueError(f"law: expected 'uniform' or 'symmetric', got {law!r}")
@@ -93,8 +96,9 @@ def perturb_masses(
         u = 2.0 * u - 1.0
     scales = 1.0 + spread * u
     model = scale_masses(robot, scales[0], scales[1:], keep_weight=perturb == "inertia")
-    if robot.rigid:
-        model = dataclasses.replace(model, inertia=robot.inertia * scales[0])
+    if robot.rigid:  # a first moment scales too: the centre of mass stays where it was
+        first = None if robot.first_moment is None else robot.first_moment * scales[0]
+        model = dataclasses.replace(model, inertia=robot.inertia * scales[0], first_moment=first)
     return model
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -30,9 +31,14 @@ from jaxcdpr.log_writers import write_log
 from jaxcdpr.measurements import SensorReadings
 from jaxcdpr.motion import plan_motion, platform_wrench
 from jaxcdpr.options import ObserverOptions, options_for
-from jaxcdpr.robot_files import load_robot, load_sensor_noise
+from jaxcdpr.robot_files import load_robot, load_sensor_noise, robot_from_dict
 from jaxcdpr.robot_writer import robot_to_toml
 from jaxcdpr.simulation import measure_sensors, simulate
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 DT = 1e-3
 
@@ -204,13 +210,19 @@ def test_point_payload_is_the_parallel_axis_theorem():
     np.testing.assert_allclose(out.first_moment, 0.5 * c, rtol=1e-12)
     shift = 0.5 * np.array([[0.0425, 0.02, -0.005], [0.02, 0.0125, 0.01], [-0.005, 0.01, 0.05]])
     np.testing.assert_allclose(out.inertia, np.asarray(robot.inertia) + shift, rtol=1e-12)
+    # A robot file says it as platform.centre_of_mass (c = s / m) and the centre's inertia.
+    data = tomllib.loads(robot_to_toml(out))
+    np.testing.assert_allclose(data["platform"]["centre_of_mass"], 0.5 * c / data["mass"],
+                               rtol=1e-12)  # fmt: skip  # achieved: equal
+    back = robot_from_dict(data)
+    for key in ("mass", "first_moment", "inertia"):
+        np.testing.assert_allclose(getattr(back, key), getattr(out, key), rtol=1e-12,
+                                   atol=0)  # fmt: skip  # achieved 1.4e-17 (first moment, kg m)
     bar = load_robot("planar_4cable_bar")
     out = pf.point_payload(bar, 0.3, [0.1, 0.02])
     np.testing.assert_allclose(out.inertia, float(bar.inertia) + 0.3 * 0.0104, rtol=1e-12)
     with pytest.raises(ValueError, match="rigid platform"):
         pf.point_payload(cd.paper_robot(), 0.3, [0.0, 0.0, 0.1])
-    with pytest.raises(ValueError, match="first_moment: a robot file has no"):
-        robot_to_toml(out)  # not a file key: refused rather than dropped
 
 
 def test_payload_com_options_names_and_refusals():

@@ -38,7 +38,7 @@ from jaxcdpr.logs import Log
 from jaxcdpr.metrics import coordinate_names, rms
 from jaxcdpr.model import split_estimate
 from jaxcdpr.options import ObserverOptions, ObserverParams, default_params
-from jaxcdpr.platforms import pose_forward_kinematics
+from jaxcdpr.platforms import centre_inertia, pose_forward_kinematics
 from jaxcdpr.rigid_observer import rigid_state, split_rigid_state
 from jaxcdpr.robot import Robot
 from jaxcdpr.robot_parameters import (
@@ -360,13 +360,14 @@ def _checked_inputs(robot: Robot, thetas, taus, what, validation, steps, encoder
                 f"{kind}: expected positive values to identify (fitted through "
                 f"their logarithms), got {value.tolist()}"
             )
+    inertia = None if not robot.rigid else centre_inertia(robot)  # about the centre of mass
     if "inertia-tensor" in what and not (
-        float(robot.inertia) > 0 if robot.d == 2 else realisable(robot.inertia)
+        float(inertia) > 0 if robot.d == 2 else realisable(inertia)
     ):
         raise ValueError(
             "inertia-tensor: expected a realisable inertia tensor to identify (symmetric, "
             "positive definite, its principal moments obeying the triangle inequality "
-            f"strictly), got {np.asarray(robot.inertia).tolist()}"
+            f"strictly), got {np.asarray(inertia).tolist()}"
         )
     return what, enc, thetas, taus, split
 

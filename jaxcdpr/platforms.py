@@ -57,6 +57,7 @@ __all__ = [
     "pose_forward_kinematics",
     "platform_mass_matrix",
     "centre_inertia",
+    "origin_inertia",
     "platform_mass_inverse",
     "platform_bias",
     "platform_span",
@@ -324,6 +325,18 @@ def centre_inertia(robot: Robot) -> Array:
     ``robot.first_moment`` that about the origin moved by the parallel-axis theorem (``(3,
     3)``; planar ``()``)."""
     return robot.inertia if robot.first_moment is None else _body_inertia_about_centre(robot)
+
+
+def origin_inertia(robot: Robot, centre: Array) -> Array:
+    """The inverse of :func:`centre_inertia`: ``robot.inertia`` for a body whose inertia about
+    its centre of mass is ``centre`` (platform frame), ``centre`` itself without a
+    ``robot.first_moment``, else ``centre + (|s|^2 I - s s^T) / m`` (planar ``+ |s|^2 / m``)."""
+    s = robot.first_moment
+    if s is None:
+        return centre
+    if robot.d == 3:
+        return centre + (jnp.dot(s, s) * jnp.eye(3, dtype=s.dtype) - jnp.outer(s, s)) / robot.mass
+    return centre + jnp.dot(s, s) / robot.mass
 
 
 def platform_mass_inverse(robot: Robot, pose: Array, *, body_inverse: Array | None = None) -> Array:

@@ -16,7 +16,7 @@ from jax import Array
 
 from jaxcdpr import inertia_tensor as it
 from jaxcdpr.options import workspace_length
-from jaxcdpr.platforms import rezeroed
+from jaxcdpr.platforms import centre_inertia, origin_inertia, rezeroed
 from jaxcdpr.robot import Robot
 
 __all__ = [
@@ -39,7 +39,8 @@ __all__ = [
 #: coefficients of every winch, the end-effector mass (inertia and weight; on a rigid platform
 #: with its inertia tensor scaled by the same factor), the motor inertias, the winch radii, the
 #: exit points (every coordinate); on a rigid platform also its inertia tensor about the
-#: centre of mass (platform frame; :mod:`jaxcdpr.inertia_tensor`) and the attachment points.
+#: centre of mass (platform frame; :mod:`jaxcdpr.inertia_tensor`; also with a robot file's
+#: ``centre_of_mass``, :func:`jaxcdpr.platforms.centre_inertia`) and the attachment points.
 IDENTIFIABLE = ("friction", "mass", "inertia", "radius", "exit-points", "inertia-tensor",
                 "attachments")  # fmt: skip
 
@@ -122,8 +123,9 @@ def kind_values(robot: Robot, kind: str) -> Array:
         return robot.motor_inertia
     if kind == "radius":
         return robot.winch_radius
-    if kind == "inertia-tensor":
-        return robot.inertia[None] if robot.d == 2 else it.inertia_entries(robot.inertia)
+    if kind == "inertia-tensor":  # about the centre of mass, as a robot file gives it
+        inertia = centre_inertia(robot)
+        return inertia[None] if robot.d == 2 else it.inertia_entries(inertia)
     if kind == "attachments":
         return robot.attachments.reshape(-1)
     return robot.exit_points.reshape(-1)
@@ -147,7 +149,7 @@ def _put(robot: Robot, kind: str, z: Array) -> Robot:
         return dataclasses.replace(robot, winch_radius=z)
     if kind == "inertia-tensor":
         inertia = z[0] if d == 2 else it.inertia_from_entries(z)
-        return dataclasses.replace(robot, inertia=inertia)
+        return dataclasses.replace(robot, inertia=origin_inertia(robot, inertia))
     if kind == "attachments":
         return rezeroed(robot, dataclasses.replace(robot, attachments=z.reshape(n, d)))
     if robot.rigid:
@@ -193,7 +195,7 @@ def natural_scales(
             out.append(np.full(robot.n * robot.d, ATTACHMENT_SCALE * span))
         elif kind == "inertia-tensor" and robot.d == 3:
             # diagonal: its value; off the diagonal: sqrt(J_ii J_jj), its bound
-            j = np.asarray(robot.inertia, dtype=float)
+            j = np.asarray(centre_inertia(robot), dtype=float)
             out.append(np.array([np.sqrt(j[a, a] * j[b, b]) for a, b in it.INERTIA_ENTRIES]))
         else:
             out.append(np.asarray(kind_values(robot, kind), dtype=float))
@@ -252,7 +254,7 @@ def make_transform(robot: Robot, what, z0: Array, scale: np.ndarray) -> Transfor
     tensor = np.flatnonzero(kind == 3)
     factor0 = np.eye(3)
     if tensor.size:
-        s0 = np.asarray(it.second_moment(jnp.asarray(robot.inertia, float)))
+        s0 = np.asarray(it.second_moment(jnp.asarray(centre_inertia(robot), float)))
         factor0 = np.linalg.cholesky(0.5 * (s0 + s0.T))
     return Transform(
         jnp.asarray(kind),

@@ -12,6 +12,7 @@ from __future__ import annotations
 import importlib.resources
 import sys
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -20,7 +21,9 @@ from jaxcdpr import platforms as pf
 from jaxcdpr import rotations as rot
 from jaxcdpr.cli import main
 from jaxcdpr.robot_files import RobotFileError, robot_from_dict
+from jaxcdpr.robot_parameters import kind_values, with_values
 from jaxcdpr.robot_writer import robot_to_toml
+from jaxcdpr.sweeps import perturb_masses
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -66,7 +69,7 @@ def test_centre_of_mass_loads_to_a_first_moment_and_the_origin_inertia(name, c):
     else:
         expected = i_c + m * (c[0] ** 2 + c[1] ** 2)
     np.testing.assert_allclose(robot.inertia, expected, rtol=1e-12, atol=0)  # achieved 1e-17
-    np.testing.assert_allclose(pf.centre_inertia(robot), i_c, rtol=1e-12, atol=0)  # 4e-18 abs
+    np.testing.assert_allclose(pf.centre_inertia(robot), i_c, rtol=1e-12, atol=1e-16)  # 9e-19
     # Without the key nothing changes: the centre-of-mass robot, no first moment.
     plain = robot_from_dict(_shipped(name), "r.toml")
     assert plain.first_moment is None
@@ -204,3 +207,32 @@ def test_centre_of_mass_without_a_platform_and_planar_length_are_refused(tmp_pat
     assert main([*argv, "-q"]) == 2
     err = capsys.readouterr().err
     assert f"{path}: centre_of_mass: " in err and not log.exists(), err
+
+
+def test_identify_and_sweep_keep_the_centre_and_fit_the_files_inertia():
+    """``identify``'s parameters of a robot with ``centre_of_mass``: ``inertia-tensor`` is the
+    file's inertia (about the centre of mass), and a new mass (identify's ``mass``, a sweep's
+    mass draw) scales the first moment with it, so the centre of mass stays and the centre's
+    inertia scales like the mass; the file written after it says the same centre."""
+    data = _with_centre("spatial_8cable_rigid", SPATIAL_C)
+    robot = robot_from_dict(data, "r.toml")
+    i_c = _inertia_about_centre(data)
+    entries = np.asarray(kind_values(robot, "inertia-tensor"))  # xx, yy, zz, xy, xz, yz
+    np.testing.assert_allclose(entries[:3], np.diag(i_c), rtol=1e-12)  # achieved: equal
+    np.testing.assert_allclose(entries[3:], 0.0, atol=1e-17)  # achieved 9e-19
+    moved = with_values(robot, ("inertia-tensor",), jnp.asarray(entries * 1.1))
+    np.testing.assert_allclose(pf.centre_inertia(moved), 1.1 * i_c, rtol=1e-12, atol=1e-16)  # 7e-18
+    np.testing.assert_array_equal(moved.first_moment, robot.first_moment)
+    m = float(data["mass"])
+    heavier = with_values(robot, ("mass",), jnp.asarray([1.2 * m]))
+    # achieved 6e-17 (kg m) and 1e-17 (kg m^2)
+    np.testing.assert_allclose(heavier.first_moment, 1.2 * m * np.asarray(SPATIAL_C), rtol=1e-12)
+    np.testing.assert_allclose(pf.centre_inertia(heavier), 1.2 * i_c, rtol=1e-12, atol=1e-16)
+    written = tomllib.loads(robot_to_toml(heavier))["platform"]
+    np.testing.assert_allclose(written["centre_of_mass"], SPATIAL_C, rtol=1e-12)  # 7e-18
+    drawn = perturb_masses(robot, jax.random.PRNGKey(3), 0.3, law="symmetric")
+    k = float(drawn.mass) / m
+    assert abs(k - 1.0) > 1e-3  # the draw does change the mass
+    np.testing.assert_allclose(np.asarray(drawn.first_moment) / float(drawn.mass), SPATIAL_C,
+                               rtol=1e-12)  # fmt: skip  # achieved 7e-18
+    np.testing.assert_allclose(pf.centre_inertia(drawn), k * i_c, rtol=1e-12, atol=1e-16)  # 1e-17

@@ -77,8 +77,9 @@ def _check_rigid_only(what, robot, source) -> None:
         )
     if "inertia-tensor" in what and robot.d == 3:
         from jaxcdpr.inertia_tensor import realisable
+        from jaxcdpr.platforms import centre_inertia
 
-        if not realisable(robot.inertia):
+        if not realisable(centre_inertia(robot)):  # about the centre of mass, as the file
             raise common.UsageError(
                 f"{source}: platform.inertia: --what inertia-tensor needs a realisable tensor "
                 f"to start from (positive definite, the triangle inequality strict)"

@@ -75,8 +75,8 @@ class SensorReadings(NamedTuple):
         quaternions ``[qw, qx, qy, qz]`` (either sign), planar ``(1,)`` angle, rad.
       gyroscope: a rigid platform's gyroscope, ``(3,)`` body-frame angular velocity, rad/s
         (planar ``(1,)``). On a rigid platform ``acceleration`` is in the body frame too,
-        ``R^T (pdd - g)``, and ``position`` is the centre of mass
-        (:mod:`jaxcdpr.platform_sensors`).
+        ``R^T (pdd - g)``, and ``position`` is the centre of mass (the frame's origin where
+        ``robot.first_moment`` is set; :mod:`jaxcdpr.platform_sensors`).
     """
 
     tension: Array | None = None

@@ -9,7 +9,8 @@ encoders, before ``tau_k`` acts: SPEC section 3) and ``v`` Gaussian noise. The f
 rotation vector, :func:`jaxcdpr.rigid_state.retract`), so one update is the textbook
 ``delta = K e`` with ``K = P H^T (H P H^T + R)^-1``, then ``x (+) delta``.
 
-- ``"position"`` (``d``, m): the centre of mass, world frame; ``e = y - p``, ``H`` a selection.
+- ``"position"`` (``d``, m): the pose's position, world frame: the centre of mass, or the frame's
+  origin where ``robot.first_moment`` is set; ``e = y - p``, ``H`` a selection.
 - ``"orientation"`` (a reading of 4: a unit quaternion ``[qw, qx, qy, qz]``, either sign; the
   residual 3, rad): ``e = log(y (x) q^-1)``, the world-frame rotation vector that turns the
   estimate onto the reading (the simulator's noise, ``y = exp(v) (x) q_true``, and SPEC
@@ -21,9 +22,10 @@ rotation vector, :func:`jaxcdpr.rigid_state.retract`), so one update is the text
 - ``"gyroscope"`` (3, rad/s): the body-frame angular velocity ``R^T w``; with ``w + dw`` and
   ``R`` turned to ``exp(dphi) R``, ``h = R^T w + R^T dw + R^T [w]x dphi``: ``H = [R^T`` on
   ``dw``, ``R^T [w]x`` on ``dphi]``. Planar: ``wz``, a selection.
-- ``"acceleration"`` (``d``, m/s^2): the body-frame specific force at the centre of mass
-  ``R^T (pdd - g)`` with ``pdd`` the formulation's acceleration at ``x`` under ``u``, as the
-  simulator's accelerometer (:func:`jaxcdpr.simulation.simulate`).
+- ``"acceleration"`` (``d``, m/s^2): the body-frame specific force at the centre of mass (the
+  frame's origin with a ``first_moment``) ``R^T (pdd - g)`` with ``pdd`` the formulation's
+  acceleration at ``x`` under ``u``, as the simulator's accelerometer
+  (:func:`jaxcdpr.simulation.simulate`).
 - ``"tension"`` (``n``, N): the formulation's cable tensions at ``x`` under ``u``
   (:func:`jaxcdpr.formulations.cable_tensions`).
 

@@ -69,7 +69,8 @@ class Robot:
       friction_viscous: ``(n,)`` viscous friction of each winch, N m s/rad.
       friction_speed: ``(n,)`` speed ``omega_s`` of the smooth Coulomb law, rad/s.
       attachments: ``(n, d)`` attachment points ``b_i`` of the cables on a rigid platform, m, in
-        the platform frame (origin at the centre of mass); ``None`` for a point mass.
+        the platform frame (origin at the centre of mass unless ``first_moment`` is set);
+        ``None`` for a point mass.
       inertia: the platform's inertia about its centre of mass in the platform frame, kg m^2:
         ``(3, 3)`` spatial, ``()`` planar (about the axis normal to the plane); ``None`` for a
         point mass. About the frame's origin instead where ``first_moment`` is set.
@@ -86,11 +87,12 @@ class Robot:
         weight (:func:`jaxcdpr.motion.tension_limits`).
       first_moment: the first moment ``s = m c`` of a rigid platform's body about the platform
         frame's origin ``O`` (``c`` its centre of mass, platform frame), ``(d,)``, kg m; ``None``
-        (a point mass, a robot from a file): ``O`` is the centre of mass. With it (a platform
-        carrying an off-centre payload, the ``"payload-com"`` augmentation) the pose, twist
-        and accelerometer still refer to ``O``, ``inertia`` is the body's inertia about ``O``
-        (not its centre of mass), the weight acts at ``O + R c`` and translation and rotation
-        couple (:func:`jaxcdpr.platforms.platform_mass_matrix`).
+        (a point mass, a robot file without ``platform.centre_of_mass``): ``O`` is the centre of
+        mass. With it (a file's ``centre_of_mass``, a platform carrying an off-centre payload,
+        the ``"payload-com"`` augmentation) the attachments, ``home``, the pose, twist,
+        position tracker and accelerometer still refer to ``O``, ``inertia`` is the body's
+        inertia about ``O`` (not its centre of mass), the weight acts at ``O + R c`` and
+        translation and rotation couple (:func:`jaxcdpr.platforms.platform_mass_matrix`).
     """
 
     exit_points: Array

@@ -12,12 +12,20 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxcdpr import platforms as pf
-from jaxcdpr.augmentations import augmentation_parts, augmentation_variances, part_size
+from jaxcdpr import rotations as rot
+from jaxcdpr.augmentations import (
+    LENGTH_PRIOR_RATIO,
+    VISCOUS_SPEED_RATIO,
+    augmentation_parts,
+    augmentation_variances,
+    part_size,
+)
 from jaxcdpr.ekf import symmetrize
 from jaxcdpr.encoders import encoder_quantum, quantization_variance
 from jaxcdpr.formulations import BaumgarteParams, PenaltyParams
 from jaxcdpr.linalg import small_matmul as _matmul
 from jaxcdpr.measurements import sensor_variances
+from jaxcdpr.motion import STANDARD_GRAVITY, TENSION_MAX_WEIGHTS, TENSION_MIN_SHARE, platform_wrench
 from jaxcdpr.options import (
     ANGLE_RATIO,
     MOTOR_RATIO,
@@ -36,6 +44,10 @@ from jaxcdpr.robot_files import SensorNoise
 __all__ = [
     "angular_acceleration_noise",
     "rigid_process_noise",
+    "home_tensions",
+    "direction_error_acceleration_variance",
+    "cable_length_walk",
+    "cable_length_process_noise",
     "forward_kinematics_covariance",
     "cable_length_start_covariance",
     "rigid_initial_covariance",
@@ -83,6 +95,106 @@ def rigid_process_noise(robot: Robot, dt) -> Array:
         lin * 2.0 * (sigma_a * dt**2) ** 2, ang * 2.0 * (sigma_w * dt**2) ** 2,
         2.0 * (ANGLE_RATIO * sigma_a * dt**2 / r) ** 2,
     ])  # fmt: skip
+
+
+def home_tensions(robot: Robot) -> Array:
+    """The cable tensions that hold the platform at rest at :func:`jaxcdpr.platforms.rest_pose`
+    under the planner's distribution, ``(n,)``, N: ``T = T_m + A^+ (w - A T_m)``, the tensions
+    closest to the middle ``T_m = (T_min + T_max) / 2`` of the planner's limits that balance the
+    static wrench ``w`` (:func:`jaxcdpr.motion.platform_wrench` at rest; ``A`` the wrench
+    matrix), clipped to the limits.
+
+    The limits are the robot file's ``tension_min`` / ``tension_max``, else the planner's
+    defaults from the weight (:func:`jaxcdpr.motion.tension_limits`: ``0.5 m g / n`` and ``10 m
+    g``, standard gravity where ``g`` is 0), here with array arithmetic (jit-safe). Where that
+    closest point is within the limits (the shipped robots at home) it is what
+    :func:`jaxcdpr.motion.distribute_tensions` returns: the preload the planned motions hold,
+    80-120 N (about 5 weights) on ``planar_4cable_bar``, 8.5 N on the suspended 8-cable frame.
+    """
+    pose = pf.rest_pose(robot)
+    dtype = robot.mass.dtype
+    g = jnp.linalg.norm(robot.gravity)
+    weight = robot.mass * jnp.where(g > 0, g, STANDARD_GRAVITY)
+    low = TENSION_MIN_SHARE * weight / robot.n if robot.tension_min is None else robot.tension_min
+    high = TENSION_MAX_WEIGHTS * weight if robot.tension_max is None else robot.tension_max
+    low, high = jnp.asarray(low, dtype), jnp.asarray(high, dtype)
+    a = pf.wrench_matrix(robot, pose)
+    zero = jnp.zeros((robot.twist_size,), dtype)
+    middle = jnp.full((robot.n,), 0.5, dtype) * (low + high)
+    residual = platform_wrench(robot, pose, zero, zero) - a @ middle
+    tensions = middle + a.T @ jnp.linalg.solve(a @ a.T, residual)
+    return jnp.clip(tensions, low, high)
+
+
+def _moment_arms(robot: Robot, arms: Array) -> Array:
+    """``(n, twist_size - d, d)``: the map of a force at each attachment ``s_i`` to its moment
+    ``s_i x f`` (spatial ``[s_i]x``, planar the row ``[-s_y, s_x]``)."""
+    if robot.d == 3:
+        return jax.vmap(rot.skew)(arms)
+    return jnp.stack([-arms[:, 1], arms[:, 0]], axis=-1)[:, None, :]
+
+
+def direction_error_acceleration_variance(robot: Robot) -> Array:
+    """The variance of the linear acceleration error that a geometry error of the size of the
+    ``"cable-length"`` prior makes through the cables' directions, ``(d,)``, (m/s^2)^2.
+
+    An error of ``sigma_l = LENGTH_PRIOR_RATIO * workspace_length`` (the offsets' own prior sd:
+    what the user declares uncertain) in an exit point moves cable ``i``'s length by its part
+    along the cable (what the offset estimates) and turns its direction by its part across,
+    ``delta u_i`` with covariance ``(sigma_l / L_i)^2 (I - u_i u_i^T)``; under the tension
+    ``T_i`` (:func:`home_tensions`) that is the wrench error ``T_i [I; [s_i]x] delta u_i``,
+    which the offsets cannot represent. Summed over the cables (independent) and mapped through
+    the inverse mass matrix at rest (:func:`jaxcdpr.platforms.platform_mass_inverse`), this is
+    the diagonal of its linear block: 0.86^2 / 0.69^2 on ``planar_4cable_bar`` (``sigma_a``
+    0.55), about 1.2^2 on the crossed 8-cable frame, 0.04^2 on the suspended one (its cables
+    carry 8.5 N). The angular block (10 rad/s^2 on the bar against ``sigma_alpha`` 2.7) is not
+    used: ``docs/rigid-observers.md``, "Why the bar missed", for what it cost."""
+    pose = pf.rest_pose(robot)
+    lengths, units, arms = pf.cable_geometry(robot, pose)
+    d = robot.d
+    force = home_tensions(robot) * LENGTH_PRIOR_RATIO * workspace_length(robot) / lengths
+    across = jnp.eye(d, dtype=units.dtype) - units[:, :, None] * units[:, None, :]  # (n, d, d)
+    eye = jnp.broadcast_to(jnp.eye(d, dtype=units.dtype), (robot.n, d, d))
+    wrench = jnp.concatenate([eye, _moment_arms(robot, arms)], axis=1)  # (n, t, d)
+    cov = jnp.einsum("i,iad,ide,ibe->ab", force**2, wrench, across, wrench)
+    inv = pf.platform_mass_inverse(robot, pose)
+    return jnp.diagonal(inv @ cov @ inv.T)[:d]
+
+
+def cable_length_walk(robot: Robot, dt) -> Array:
+    """Per-step random-walk variance of the cable-length offsets on a rigid platform, ``(n,)``,
+    m^2: ``(sigma_l v dt / L_i)^2``, the step by which a geometry error of the offsets' prior
+    sd ``sigma_l`` moves cable ``i``'s length error as the cable turns at ``v / L_i`` (``v =
+    VISCOUS_SPEED_RATIO sqrt(g L)``, the robot's fast moves, as the friction prior's winch
+    speed; ``L`` :func:`~jaxcdpr.augmentations.workspace_length`, ``L_i`` the cable at rest).
+    The offsets' point-mass default (their prior over ``CALIBRATION_DRIFT_TIME = 100`` s) is
+    ``sigma_l^2 dt / 100``; this one is ``sigma_l^2 dt / (L_i^2 / (v^2 dt))``: over 1.2e4 s on
+    ``planar_4cable_bar`` at 1 kHz, 1.7e4 s on the crossed 8-cable frame."""
+    dtype = robot.mass.dtype
+    dt = jnp.asarray(dt, dtype)
+    lengths = pf.cable_geometry(robot, pf.rest_pose(robot))[0]
+    size = workspace_length(robot)
+    g = jnp.linalg.norm(robot.gravity)
+    speed = VISCOUS_SPEED_RATIO * jnp.sqrt(jnp.where(g > 0, g, STANDARD_GRAVITY) * size)
+    return (LENGTH_PRIOR_RATIO * size * speed * dt / lengths) ** 2
+
+
+def cable_length_process_noise(robot: Robot, dt) -> Array:
+    """What ``"cable-length"`` adds to the diagonal of a rigid platform's ``Q`` on the tangent
+    space (:func:`rigid_process_noise`), ``(nt,)``: the direction errors' acceleration variance
+    (:func:`direction_error_acceleration_variance`) as ``sigma_a^2`` enters, ``var dt^2`` on
+    the velocity and ``2 var dt^4`` on the position; zero elsewhere."""
+    var = direction_error_acceleration_variance(robot)
+    dt = jnp.asarray(dt, var.dtype)
+    nv, d = robot.num_velocities, robot.d
+    q = jnp.zeros((tangent_size(robot),), var.dtype)
+    return q.at[:d].set(var * dt**2).at[nv : nv + d].set(2.0 * var * dt**4)
+
+
+#: Both, compiled once per robot structure (op by op they cost seconds of dispatch).
+_cable_length_noise = jax.jit(
+    lambda robot, dt: (cable_length_process_noise(robot, dt), cable_length_walk(robot, dt))
+)
 
 
 def forward_kinematics_covariance(robot: Robot) -> Array:
@@ -215,7 +327,9 @@ def rigid_default_params(
     """Parameters of a rigid-platform observer at sample time ``dt``, derived from the robot
     (:func:`jaxcdpr.default_params` on a rigid robot comes here).
 
-    ``Q`` from :func:`rigid_process_noise`, ``R = Delta_i^2 / 12`` per encoder read, ``P0`` from
+    ``Q`` from :func:`rigid_process_noise` (with ``"cable-length"`` in ``opts.augment`` plus
+    :func:`cable_length_process_noise`, unless ``q_diag`` is given, and the offsets' walk
+    :func:`cable_length_walk`), ``R = Delta_i^2 / 12`` per encoder read, ``P0`` from
     :func:`rigid_initial_covariance`, the formulation's defaults (``alpha = 1e5, xi = 1, omega =
     50``; ``chi = phi = 50``). The platform's sensors (``opts.sensors``,
     :mod:`jaxcdpr.platform_sensors`) get the squares of ``sensor_noise``'s standard deviations
@@ -253,6 +367,13 @@ def rigid_default_params(
     if r.shape != (len(enc),):
         raise ValueError(f"r_diag: expected {len(enc)} values (one per encoder), got {r.shape}")
     q_aug, p_aug = augmentation_variances(robot, opts.augment, dt)
+    parts = augmentation_parts(opts.augment)
+    if "cable-length" in parts:  # the geometry the user declares uncertain (its docstrings)
+        k = sum(part_size(robot, p) for p in parts[: parts.index("cable-length")])
+        gain, walk = _cable_length_noise(robot, dt)
+        q_aug = q_aug.at[k : k + robot.n].set(walk)
+        if q_diag is None:
+            q = q + gain
     P0 = rigid_initial_covariance(robot, opts) if P0 is None else jnp.asarray(P0, dtype)
     if P0.shape == (base, base) and nt > base:
         P0 = jax.scipy.linalg.block_diag(P0, jnp.diag(p_aug))

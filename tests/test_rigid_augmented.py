@@ -25,7 +25,7 @@ from jaxcdpr import rigid_observer as ro
 from jaxcdpr.cli import main
 from jaxcdpr.log_writers import write_log
 from jaxcdpr.measurements import SensorReadings
-from jaxcdpr.motion import plan_motion
+from jaxcdpr.motion import distribute_tensions, plan_motion
 from jaxcdpr.options import ObserverOptions, options_for
 from jaxcdpr.robot_files import load_robot, load_sensor_noise
 from jaxcdpr.simulation import measure_sensors, simulate
@@ -192,9 +192,10 @@ def test_cable_length_offsets_are_recovered_with_a_pose_tracker(longer_cables):
                 np.sqrt(run.variances[-1, -robot.n :]),
             )
     # the model's l0 + a matches the truth's l0: a = offset
-    assert np.max(np.abs(final - offset)) < 5e-4, (final, offset)  # achieved 0.07 mm
+    # achieved 0.04 mm (0.35 mm before the offsets' rigid walk, cable_length_walk)
+    assert np.max(np.abs(final - offset)) < 5e-4, (final, offset)
     assert np.all(np.abs(final - offset) < 3 * sd), (final - offset, sd)
-    assert errors["cable-length"] < 0.5 * errors["none"], errors  # achieved 0.14 / 1.9 mm
+    assert errors["cable-length"] < 0.5 * errors["none"], errors  # achieved 0.17 / 0.67 mm
 
 
 def test_estimate_cli_writes_the_augmented_columns_on_a_rigid_platform(tmp_path, capsys):
@@ -242,3 +243,84 @@ def test_estimator_on_a_rigid_platform_equals_filter_run(longer_cables):
         np.testing.assert_allclose(est.variance, run.variances[k], rtol=1e-9)  # achieved 1e-14
         np.testing.assert_allclose(est.tensions, run.tensions[k], rtol=1e-10)
     assert live._step._cache_size() == 1  # one compiled step for tracker rows and the others
+
+
+def _direction_error_reference(robot):
+    """numpy: the linear acceleration variance of the direction errors at rest (the planner's
+    Dykstra tensions, ``(sigma_l / L_i)^2 (I - u u^T)`` per cable, ``diag(m, I_w)^-1``) and the
+    offsets' per-step walk ``(sigma_l v dt / L_i)^2``, ``v = 0.1 sqrt(g L)``."""
+    d, n = robot.d, robot.n
+    if d == 3:
+        w, x, y, z = np.asarray(robot.home_orientation, float)
+        rot = np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ])  # fmt: skip
+    else:
+        c, s = np.cos(float(robot.home_orientation)), np.sin(float(robot.home_orientation))
+        rot = np.array([[c, -s], [s, c]])
+    arms = np.asarray(robot.attachments) @ rot.T
+    vec = np.asarray(robot.exit_points) - np.asarray(robot.home) - arms
+    lengths = np.linalg.norm(vec, axis=1)
+    units = vec / lengths[:, None]
+    if d == 3:
+        moments = np.cross(arms, units)
+        inertia = rot @ np.asarray(robot.inertia) @ rot.T
+    else:
+        moments = (arms[:, 0] * units[:, 1] - arms[:, 1] * units[:, 0])[:, None]
+        inertia = np.asarray(robot.inertia).reshape(1, 1)
+    a = np.concatenate([units, moments], axis=1).T
+    g = np.linalg.norm(np.asarray(robot.gravity))
+    weight = float(robot.mass) * g
+    static = np.concatenate(
+        [-float(robot.mass) * np.asarray(robot.gravity), np.zeros(a.shape[0] - d)]
+    )
+    tensions = np.asarray(distribute_tensions(jnp.asarray(a), jnp.asarray(static),
+                                              0.5 * weight / n, 10.0 * weight))  # fmt: skip
+    size = np.sqrt(
+        np.mean(np.sum((np.asarray(robot.home) - np.asarray(robot.exit_points)) ** 2, 1))
+    )
+    sigma = 0.01 * size
+    cov = np.zeros((a.shape[0],) * 2)
+    for i in range(n):
+        if d == 3:
+            sx = np.array([[0, -arms[i, 2], arms[i, 1]], [arms[i, 2], 0, -arms[i, 0]],
+                           [-arms[i, 1], arms[i, 0], 0]])  # fmt: skip
+        else:
+            sx = np.array([[-arms[i, 1], arms[i, 0]]])
+        wrench = np.vstack([np.eye(d), sx])
+        across = np.eye(d) - np.outer(units[i], units[i])
+        cov += (tensions[i] * sigma / lengths[i]) ** 2 * wrench @ across @ wrench.T
+    inv = np.linalg.inv(np.block([[float(robot.mass) * np.eye(d), np.zeros((d, len(inertia)))],
+                                  [np.zeros((len(inertia), d)), inertia]]))  # fmt: skip
+    var = np.diag(inv @ cov @ inv.T)[:d]
+    walk = (sigma * 0.1 * np.sqrt(g * size) * DT / lengths) ** 2
+    return var, walk
+
+
+@pytest.mark.parametrize(
+    "name", ["planar_4cable_bar", pytest.param("spatial_8cable_rigid", marks=pytest.mark.slow)]
+)
+def test_cable_length_default_q_is_the_direction_errors_wrench(name):
+    """With ``"cable-length"`` on a rigid platform the default ``Q`` gains, on the velocity, the
+    variance of the linear acceleration error that a geometry error of the offsets' prior sd
+    makes through the cables' directions under the planner's tensions at rest (``2 dt^4`` times
+    it on the position), and the offsets walk by ``(sigma_l v dt / L_i)^2`` (a numpy
+    re-derivation with the planner's own tension distribution); nothing without it."""
+    robot = load_robot(name)
+    var, walk = _direction_error_reference(robot)
+    nv, d, k = robot.num_velocities, robot.d, ro.tangent_size(robot)
+    base = np.asarray(ro.rigid_process_noise(robot, DT))
+    for augment in ("none", "force"):  # zero without cable-length: the default of before
+        q = np.diagonal(cd.default_params(robot, ObserverOptions(augment=augment), DT).Q)[:k]
+        np.testing.assert_array_equal(q, base)  # same program
+    params = cd.default_params(robot, ObserverOptions(augment="force,cable-length"), DT)
+    q = np.diagonal(np.asarray(params.Q))
+    gain = np.zeros(k)
+    gain[:d], gain[nv : nv + d] = var * DT**2, 2.0 * var * DT**4
+    np.testing.assert_allclose(q[:k], base + gain, rtol=1e-12)  # achieved 4e-16
+    np.testing.assert_allclose(q[-robot.n :], walk, rtol=1e-12)  # achieved 2e-16
+    force = np.diagonal(cd.default_params(robot, ObserverOptions(augment="force"), DT).Q)[k:]
+    np.testing.assert_array_equal(q[k : k + robot.twist_size], force)  # same program
+    assert np.count_nonzero(np.asarray(params.Q) - np.diag(q)) == 0  # still diagonal

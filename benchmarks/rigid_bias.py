@@ -1,4 +1,4 @@
-"""Why ``planar_4cable_bar`` misses the 0.3 mm target of ``exit_error_pose_cable_length``
+"""Why ``planar_4cable_bar`` missed the 0.3 mm target of ``exit_error_pose_cable_length``
 (``docs/rigid-observers.md``, "Measured"): the wrench bias that wrong exit points put in the
 observer's model, and the runs with and without ``force`` estimated beside the offsets.
 
@@ -19,9 +19,10 @@ The logs and the wrong model are :mod:`benchmarks.rigid`'s (seed 11, 5 mm exit-p
   (``augment="force,cable-length"``): position (mm), velocity (mm/s), angular velocity
   (mrad/s), RMS over the log.
 
-The default changes tried against this bias (a slower random walk of the offsets, ``Q``
-inflated by the wrench of a direction error) are in the docs' table, run on these functions
-with the defaults patched; none was kept.
+The default changes tried against this bias are in the docs' table, run on these functions
+with the defaults patched; the rigid ``cable-length`` default kept
+(:func:`jaxcdpr.rigid_defaults.cable_length_process_noise`, ``cable_length_walk``) is in the
+runs here.
 """
 
 from __future__ import annotations

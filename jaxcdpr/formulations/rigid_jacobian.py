@@ -92,6 +92,72 @@ def _platform_geometry(robot: Robot, pose: Array, twist: Array, body_inverse: Ar
     return minv, force, jp, jd, jnp.sum(vec * vec, axis=-1)
 
 
+def _spatial_platform_jacobian(robot, pose, twist, lam, pieces, damping, stiffness):
+    """The closed-form ``(d accel, d res)`` (``(6, 12)``, ``(n, 12)``, columns ``[du; dw; dp;
+    dphi]``) of :func:`rigid_multiplier_accel_and_jacobian`'s platform pieces at a fixed
+    ``lambda`` on a spatial platform without a ``first_moment`` (``pieces`` its ``(M^-1, f -
+    bias, J_p, accel)``), batched over the cables as the module explains."""
+    minv, force, jp, accel = pieces
+    rmat = pf.pose_rotation(robot, pose)
+    s = robot.attachments @ rmat.T
+    e = robot.exit_points - pose[None, :3]  # a_i - p; s_i x v_i = s_i x e_i
+    vec = e - s
+    u, w = twist[:3], twist[3:]
+    inertia = rmat @ robot.inertia @ rmat.T  # I_w
+    inv_i, h = minv[3:, 3:], inertia @ w
+    sigma = lam @ s
+    sk, eye, zero = rot.skew, jnp.eye(3, dtype=pose.dtype), jnp.zeros((3, 3), pose.dtype)
+    lam_es = jnp.einsum("i,ij,ik->jk", lam, s, e) - jnp.dot(lam, jnp.sum(s * e, -1)) * eye
+    g_m = (force - jp.T @ lam)[3:]
+    ang_phi = inv_i @ (sk(g_m) + 2.0 * lam_es + sk(w) @ (sk(h) - inertia @ sk(w)))
+    lin = [zero, zero, (-2.0 * jnp.sum(lam) / robot.mass) * eye, (2.0 / robot.mass) * sk(sigma)]
+    ang = [zero, inv_i @ (sk(h) - sk(w) @ inertia), -2.0 * inv_i @ sk(sigma)]
+    dq_p = jnp.block([lin, ang + [ang_phi - sk(accel[3:])]])
+    y = accel + damping * twist
+    c = u[None, :] + jnp.cross(w[None, :], s)
+    q = jnp.cross(w[None, :], jnp.cross(w[None, :], s))
+    jd_w = 4.0 * jnp.cross(s, c) - 2.0 * (
+        vec * (s @ w)[:, None] + s * (vec @ w)[:, None] - 2.0 * jnp.sum(s * vec, -1)[:, None] * w
+    )
+    grad_p = 2.0 * (y[:3] + jnp.cross(y[None, 3:], s) + q - stiffness * vec)
+    arm = 2.0 * (y[:3] + jnp.cross(y[None, 3:], e) + q - stiffness * vec)
+    arm = arm + 4.0 * jnp.cross(c, w[None, :]) - 2.0 * jnp.cross(jnp.cross(vec, w[None, :]), w)
+    extra = jnp.concatenate([4.0 * c, jd_w, grad_p, jnp.cross(s, arm)], axis=1)
+    twist_cols = damping * jnp.eye(6, 12, dtype=pose.dtype)  # d (b twist)
+    return dq_p, jp @ (dq_p + twist_cols) + extra
+
+
+def _planar_platform_jacobian(robot, pose, twist, lam, pieces, damping, stiffness):
+    """:func:`_spatial_platform_jacobian` on a planar platform (``(3, 6)``, ``(n, 6)``): ``M^-1``
+    constant, no bias; ``perp(x) = [-x_y, x_x]`` (``d s_i = perp(s_i) dphi``)."""
+    minv, _, jp, accel = pieces
+    s = robot.attachments @ pf.pose_rotation(robot, pose).T
+    e = robot.exit_points - pose[None, :2]
+    vec = e - s
+    u, w = twist[:2], twist[2]
+
+    def perp(x):
+        return jnp.stack([-x[..., 1], x[..., 0]], axis=-1)
+
+    sigma, se = lam @ s, jnp.sum(s * e, -1)
+    lin = jnp.concatenate([-jnp.sum(lam) * jnp.eye(2, dtype=pose.dtype), -perp(sigma)[:, None]], 1)
+    ang = jnp.concatenate([-perp(sigma), jnp.dot(-lam, se)[None]])[None, :]
+    dq_p = jnp.concatenate(
+        [jnp.zeros((3, 3), pose.dtype), 2.0 * minv @ jnp.concatenate([lin, ang])], 1
+    )
+    y = accel + damping * twist
+    ps = perp(s)
+    c = u[None, :] + w * ps
+    sv, cs = jnp.sum(s * vec, -1), jnp.sum(c * s, -1)
+    jd_w = 4.0 * jnp.sum(c * ps, -1) + 4.0 * w * sv
+    grad_p = 2.0 * (y[:2] + y[2] * ps - w * w * s - stiffness * vec)
+    grad_phi = 2.0 * (ps @ y[:2] + y[2] * se) - 4.0 * w * cs
+    grad_phi = grad_phi + 2.0 * (w * w - stiffness) * jnp.sum(vec * ps, -1)
+    extra = jnp.concatenate([4.0 * c, jd_w[:, None], grad_p, grad_phi[:, None]], axis=1)
+    twist_cols = damping * jnp.eye(3, 6, dtype=pose.dtype)  # d (b twist)
+    return dq_p, jp @ (dq_p + twist_cols) + extra
+
+
 def rigid_multiplier_accel_and_jacobian(
     robot: Robot, q: Array, qd: Array, tau: Array, damping, stiffness, compliance
 ) -> tuple[Array, Array]:
@@ -141,7 +207,12 @@ def rigid_multiplier_accel_and_jacobian(
         accel = mi @ (f - j.T @ lam)  # rhs - S lambda = J (qdd + b qd) + Jdot qd + k Phi
         return accel, j @ (accel + damping * (twist + z[:t])) + jdq + stiffness * ph
 
-    dq_p, dres = jax.jacfwd(platform)(jnp.zeros((2 * t,), q.dtype))  # (t, 2t), (n, 2t)
+    if robot.first_moment is None:  # closed form (static check)
+        closed = _spatial_platform_jacobian if robot.d == 3 else _planar_platform_jacobian
+        pieces = (minv, force, jp, qdd_p)
+        dq_p, dres = closed(robot, pose, twist, lam, pieces, damping, stiffness)
+    else:
+        dq_p, dres = jax.jacfwd(platform)(jnp.zeros((2 * t,), q.dtype))  # (t, 2t), (n, 2t)
     eye = jnp.eye(n, dtype=q.dtype)
     res_thetad = eye * (jw * (damping - slope) - 4.0 * r * r * thetad)
     res_theta = eye * (

@@ -103,25 +103,41 @@ def _spatial_platform_jacobian(robot, pose, twist, lam, pieces, damping, stiffne
     e = robot.exit_points - pose[None, :3]  # a_i - p; s_i x v_i = s_i x e_i
     vec = e - s
     u, w = twist[:3], twist[3:]
+    y = accel + damping * twist
+    eye = jnp.eye(3, dtype=pose.dtype)
     inertia = rmat @ robot.inertia @ rmat.T  # I_w
     inv_i, h = minv[3:, 3:], inertia @ w
     sigma = lam @ s
-    sk, eye, zero = rot.skew, jnp.eye(3, dtype=pose.dtype), jnp.zeros((3, 3), pose.dtype)
-    lam_es = jnp.einsum("i,ij,ik->jk", lam, s, e) - jnp.dot(lam, jnp.sum(s * e, -1)) * eye
     g_m = (force - jp.T @ lam)[3:]
-    ang_phi = inv_i @ (sk(g_m) + 2.0 * lam_es + sk(w) @ (sk(h) - inertia @ sk(w)))
-    lin = [zero, zero, (-2.0 * jnp.sum(lam) / robot.mass) * eye, (2.0 / robot.mass) * sk(sigma)]
-    ang = [zero, inv_i @ (sk(h) - sk(w) @ inertia), -2.0 * inv_i @ sk(sigma)]
-    dq_p = jnp.block([lin, ang + [ang_phi - sk(accel[3:])]])
-    y = accel + damping * twist
-    c = u[None, :] + jnp.cross(w[None, :], s)
-    q = jnp.cross(w[None, :], jnp.cross(w[None, :], s))
-    jd_w = 4.0 * jnp.cross(s, c) - 2.0 * (
-        vec * (s @ w)[:, None] + s * (vec @ w)[:, None] - 2.0 * jnp.sum(s * vec, -1)[:, None] * w
+    # one batch of skew matrices: [w]x, [y_a]x, [u]x, [h]x, [sigma]x, [g_m]x, [accel_a]x
+    sk = rot.skew(jnp.stack([w, y[3:], u, h, sigma, g_m, accel[3:]]))
+    # the crosses with one vector as products: [w x s_i, y_a x s_i, u x s_i], [.. e_i ..]
+    spins = jnp.einsum("nk,mjk->nmj", jnp.concatenate([s, e]), sk[:3])
+    ws, ys, us, ye = (
+        spins[: robot.n, 0],
+        spins[: robot.n, 1],
+        spins[: robot.n, 2],
+        spins[robot.n :, 1],
     )
-    grad_p = 2.0 * (y[:3] + jnp.cross(y[None, 3:], s) + q - stiffness * vec)
-    arm = 2.0 * (y[:3] + jnp.cross(y[None, 3:], e) + q - stiffness * vec)
-    arm = arm + 4.0 * jnp.cross(c, w[None, :]) - 2.0 * jnp.cross(jnp.cross(vec, w[None, :]), w)
+    iw = inertia @ sk[0]  # I_w [w]x; [w]x I_w = -iw^T
+    lam_es = (s * lam[:, None]).T @ e - jnp.dot(lam, jnp.sum(s * e, -1)) * eye
+    # [w]x [h]x = h w^T - (w . h) I
+    gyro = jnp.outer(h, w) - jnp.dot(w, h) * eye - sk[0] @ iw
+    ang = inv_i @ jnp.concatenate([sk[3] + iw.T, -2.0 * sk[4], sk[5] + 2.0 * lam_es + gyro], axis=1)
+    lin = jnp.concatenate([(-2.0 * jnp.sum(lam)) * eye, 2.0 * sk[4]], axis=1) / robot.mass
+    zero = jnp.zeros((3, 3), pose.dtype)
+    dq_p = jnp.block([[zero, zero, lin], [zero, ang[:, :6], ang[:, 6:] - sk[6]]])
+    c = u[None, :] + ws
+    w2, ds, dv, sv = jnp.dot(w, w), s @ w, vec @ w, jnp.sum(s * vec, -1)
+    q = w[None, :] * ds[:, None] - w2 * s  # w x (w x s_i)
+    # s_i x c_i = -u x s_i + |s_i|^2 w - (s_i . w) s_i
+    s_c = -us + jnp.sum(s * s, -1)[:, None] * w - ds[:, None] * s
+    jd_w = 4.0 * s_c - 2.0 * (vec * ds[:, None] + s * dv[:, None] - 2.0 * sv[:, None] * w)
+    grad_p = 2.0 * (y[:3] + ys + q - stiffness * vec)
+    # c_i x w = u x w + |w|^2 s_i - (s_i . w) w;  (v_i x w) x w = (v_i . w) w - |w|^2 v_i
+    c_w = jnp.cross(u, w) + w2 * s - ds[:, None] * w
+    v_w_w = dv[:, None] * w - w2 * vec
+    arm = 2.0 * (y[:3] + ye + q - stiffness * vec) + 4.0 * c_w - 2.0 * v_w_w
     extra = jnp.concatenate([4.0 * c, jd_w, grad_p, jnp.cross(s, arm)], axis=1)
     twist_cols = damping * jnp.eye(6, 12, dtype=pose.dtype)  # d (b twist)
     return dq_p, jp @ (dq_p + twist_cols) + extra

@@ -18,17 +18,29 @@ columns (``t`` the twist size). The columns split in two kinds:
   Jm``;
 - the platform directions (the twist and the pose tangent, ``2 t`` columns) go through the
   pose's geometry (``J_p = -2 [V, S x V]`` with ``V`` the cable vectors, ``M^-1(pose)``, the
-  weight's moment, the gyroscopic and centripetal terms, ``Jdot qd``): one ``jax.jacfwd`` over
-  those ``2 t`` directions of the two platform-dependent pieces at a fixed ``lambda``,
-  ``M^-1 (f - bias - J_p^T lambda)`` and ``rhs - S lambda``, which keeps ``first_moment`` and
-  planar platforms general. (``d Phi / d pose`` along the tangent is ``J_p`` itself, as
-  ``Phi_dot = J qd`` with the world-frame ``dphi`` matching ``w``.)
+  gyroscopic term, ``Jdot qd``) of the two platform-dependent pieces at a fixed ``lambda``,
+  ``accel = M^-1 (f - bias - J_p^T lambda)`` and ``res = rhs - S lambda``. Without a
+  ``first_moment`` (a static check) they are in closed form, batched over the cables: with
+  ``d s_i = dphi x s_i``, ``d v_i = -dp - dphi x s_i``, ``d R = [dphi]x R`` (so ``d I_w =
+  [dphi]x I_w - I_w [dphi]x`` and the same for ``M^-1``'s block), ``f`` constant and the bias
+  ``[0; w x I_w w]`` (planar zero, ``M^-1`` constant); ``d res = J_p (d accel + b d twist) +
+  dJ_p (accel + b twist) + d Jdot qd + k d Phi``, whose pose columns are
+  ``2 (y_l + y_a x s_i + w x (w x s_i) - k v_i)`` (``dp``; ``y = accel + b twist``, ``u`` and
+  ``w`` the linear and angular velocity) and ``s_i x (2 (y_l + y_a x e_i + w x (w x s_i) -
+  k v_i) + 4 c_i x w - 2 (v_i x w) x w)`` (``dphi``; ``e_i = a_i - p``, ``c_i = u + w x
+  s_i``).
+  With a ``first_moment`` (the coupled mass matrix, the weight's moment, the centripetal
+  force) one ``jax.jacfwd`` over those ``2 t`` directions. (``d Phi / d pose`` along the
+  tangent is ``J_p`` itself, as ``Phi_dot = J qd`` with the world-frame ``dphi`` matching
+  ``w``.)
 
 (``rhs - S lambda`` is ``J_p (qdd_p + b twist) + Jdot qd + k Phi`` there, ``qdd_p`` the
 first piece.) ``M^-1`` takes the body's inverse inertia from the unrolled
 :func:`~jaxcdpr.linalg.spd_inverse` (no LAPACK call). Against one ``jax.jacfwd`` of the whole
 prediction, the rigid EKF-P step on the 8-cable platform is 1.1x-1.55x faster
-(``benchmarks/rigid.py --only step-cost``, interleaved, on a loaded machine).
+(``benchmarks/rigid.py --only step-cost``, interleaved, on a loaded machine); the closed-form
+platform columns take that step from 225 kernels to 194 and the jitted linearisation alone 2x
+faster; the step's cost moves within the shared machine's noise (``docs/rigid-observers.md``).
 """
 
 from __future__ import annotations

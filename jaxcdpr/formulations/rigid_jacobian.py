@@ -18,17 +18,29 @@ columns (``t`` the twist size). The columns split in two kinds:
   Jm``;
 - the platform directions (the twist and the pose tangent, ``2 t`` columns) go through the
   pose's geometry (``J_p = -2 [V, S x V]`` with ``V`` the cable vectors, ``M^-1(pose)``, the
-  weight's moment, the gyroscopic and centripetal terms, ``Jdot qd``): one ``jax.jacfwd`` over
-  those ``2 t`` directions of the two platform-dependent pieces at a fixed ``lambda``,
-  ``M^-1 (f - bias - J_p^T lambda)`` and ``rhs - S lambda``, which keeps ``first_moment`` and
-  planar platforms general. (``d Phi / d pose`` along the tangent is ``J_p`` itself, as
-  ``Phi_dot = J qd`` with the world-frame ``dphi`` matching ``w``.)
+  gyroscopic term, ``Jdot qd``) of the two platform-dependent pieces at a fixed ``lambda``,
+  ``accel = M^-1 (f - bias - J_p^T lambda)`` and ``res = rhs - S lambda``. Without a
+  ``first_moment`` (a static check) they are in closed form, batched over the cables: with
+  ``d s_i = dphi x s_i``, ``d v_i = -dp - dphi x s_i``, ``d R = [dphi]x R`` (so ``d I_w =
+  [dphi]x I_w - I_w [dphi]x`` and the same for ``M^-1``'s block), ``f`` constant and the bias
+  ``[0; w x I_w w]`` (planar zero, ``M^-1`` constant); ``d res = J_p (d accel + b d twist) +
+  dJ_p (accel + b twist) + d Jdot qd + k d Phi``, whose pose columns are
+  ``2 (y_l + y_a x s_i + w x (w x s_i) - k v_i)`` (``dp``; ``y = accel + b twist``, ``u`` and
+  ``w`` the linear and angular velocity) and ``s_i x (2 (y_l + y_a x e_i + w x (w x s_i) -
+  k v_i) + 4 c_i x w - 2 (v_i x w) x w)`` (``dphi``; ``e_i = a_i - p``, ``c_i = u + w x
+  s_i``).
+  With a ``first_moment`` (the coupled mass matrix, the weight's moment, the centripetal
+  force) one ``jax.jacfwd`` over those ``2 t`` directions. (``d Phi / d pose`` along the
+  tangent is ``J_p`` itself, as ``Phi_dot = J qd`` with the world-frame ``dphi`` matching
+  ``w``.)
 
 (``rhs - S lambda`` is ``J_p (qdd_p + b twist) + Jdot qd + k Phi`` there, ``qdd_p`` the
 first piece.) ``M^-1`` takes the body's inverse inertia from the unrolled
 :func:`~jaxcdpr.linalg.spd_inverse` (no LAPACK call). Against one ``jax.jacfwd`` of the whole
 prediction, the rigid EKF-P step on the 8-cable platform is 1.1x-1.55x faster
-(``benchmarks/rigid.py --only step-cost``, interleaved, on a loaded machine).
+(``benchmarks/rigid.py --only step-cost``, interleaved, on a loaded machine); the closed-form
+platform columns take that step from 225 kernels to 194 and the jitted linearisation alone 2x
+faster; the step's cost moves within the shared machine's noise (``docs/rigid-observers.md``).
 """
 
 from __future__ import annotations
@@ -92,6 +104,88 @@ def _platform_geometry(robot: Robot, pose: Array, twist: Array, body_inverse: Ar
     return minv, force, jp, jd, jnp.sum(vec * vec, axis=-1)
 
 
+def _spatial_platform_jacobian(robot, pose, twist, lam, pieces, damping, stiffness):
+    """The closed-form ``(d accel, d res)`` (``(6, 12)``, ``(n, 12)``, columns ``[du; dw; dp;
+    dphi]``) of :func:`rigid_multiplier_accel_and_jacobian`'s platform pieces at a fixed
+    ``lambda`` on a spatial platform without a ``first_moment`` (``pieces`` its ``(M^-1, f -
+    bias, J_p, accel)``), batched over the cables as the module explains."""
+    minv, force, jp, accel = pieces
+    rmat = pf.pose_rotation(robot, pose)
+    s = robot.attachments @ rmat.T
+    e = robot.exit_points - pose[None, :3]  # a_i - p; s_i x v_i = s_i x e_i
+    vec = e - s
+    u, w = twist[:3], twist[3:]
+    y = accel + damping * twist
+    eye = jnp.eye(3, dtype=pose.dtype)
+    inertia = rmat @ robot.inertia @ rmat.T  # I_w
+    inv_i, h = minv[3:, 3:], inertia @ w
+    sigma = lam @ s
+    g_m = (force - jp.T @ lam)[3:]
+    # one batch of skew matrices: [w]x, [y_a]x, [u]x, [h]x, [sigma]x, [g_m]x, [accel_a]x
+    sk = rot.skew(jnp.stack([w, y[3:], u, h, sigma, g_m, accel[3:]]))
+    # the crosses with one vector as products: [w x s_i, y_a x s_i, u x s_i], [.. e_i ..]
+    spins = jnp.einsum("nk,mjk->nmj", jnp.concatenate([s, e]), sk[:3])
+    ws, ys, us, ye = (
+        spins[: robot.n, 0],
+        spins[: robot.n, 1],
+        spins[: robot.n, 2],
+        spins[robot.n :, 1],
+    )
+    iw = inertia @ sk[0]  # I_w [w]x; [w]x I_w = -iw^T
+    lam_es = (s * lam[:, None]).T @ e - jnp.dot(lam, jnp.sum(s * e, -1)) * eye
+    # [w]x [h]x = h w^T - (w . h) I
+    gyro = jnp.outer(h, w) - jnp.dot(w, h) * eye - sk[0] @ iw
+    ang = inv_i @ jnp.concatenate([sk[3] + iw.T, -2.0 * sk[4], sk[5] + 2.0 * lam_es + gyro], axis=1)
+    lin = jnp.concatenate([(-2.0 * jnp.sum(lam)) * eye, 2.0 * sk[4]], axis=1) / robot.mass
+    zero = jnp.zeros((3, 3), pose.dtype)
+    dq_p = jnp.block([[zero, zero, lin], [zero, ang[:, :6], ang[:, 6:] - sk[6]]])
+    c = u[None, :] + ws
+    w2, ds, dv, sv = jnp.dot(w, w), s @ w, vec @ w, jnp.sum(s * vec, -1)
+    q = w[None, :] * ds[:, None] - w2 * s  # w x (w x s_i)
+    # s_i x c_i = -u x s_i + |s_i|^2 w - (s_i . w) s_i
+    s_c = -us + jnp.sum(s * s, -1)[:, None] * w - ds[:, None] * s
+    jd_w = 4.0 * s_c - 2.0 * (vec * ds[:, None] + s * dv[:, None] - 2.0 * sv[:, None] * w)
+    grad_p = 2.0 * (y[:3] + ys + q - stiffness * vec)
+    # c_i x w = u x w + |w|^2 s_i - (s_i . w) w;  (v_i x w) x w = (v_i . w) w - |w|^2 v_i
+    c_w = jnp.cross(u, w) + w2 * s - ds[:, None] * w
+    v_w_w = dv[:, None] * w - w2 * vec
+    arm = 2.0 * (y[:3] + ye + q - stiffness * vec) + 4.0 * c_w - 2.0 * v_w_w
+    extra = jnp.concatenate([4.0 * c, jd_w, grad_p, jnp.cross(s, arm)], axis=1)
+    twist_cols = damping * jnp.eye(6, 12, dtype=pose.dtype)  # d (b twist)
+    return dq_p, jp @ (dq_p + twist_cols) + extra
+
+
+def _planar_platform_jacobian(robot, pose, twist, lam, pieces, damping, stiffness):
+    """:func:`_spatial_platform_jacobian` on a planar platform (``(3, 6)``, ``(n, 6)``): ``M^-1``
+    constant, no bias; ``perp(x) = [-x_y, x_x]`` (``d s_i = perp(s_i) dphi``)."""
+    minv, _, jp, accel = pieces
+    s = robot.attachments @ pf.pose_rotation(robot, pose).T
+    e = robot.exit_points - pose[None, :2]
+    vec = e - s
+    u, w = twist[:2], twist[2]
+
+    def perp(x):
+        return jnp.stack([-x[..., 1], x[..., 0]], axis=-1)
+
+    sigma, se = lam @ s, jnp.sum(s * e, -1)
+    lin = jnp.concatenate([-jnp.sum(lam) * jnp.eye(2, dtype=pose.dtype), -perp(sigma)[:, None]], 1)
+    ang = jnp.concatenate([-perp(sigma), jnp.dot(-lam, se)[None]])[None, :]
+    dq_p = jnp.concatenate(
+        [jnp.zeros((3, 3), pose.dtype), 2.0 * minv @ jnp.concatenate([lin, ang])], 1
+    )
+    y = accel + damping * twist
+    ps = perp(s)
+    c = u[None, :] + w * ps
+    sv, cs = jnp.sum(s * vec, -1), jnp.sum(c * s, -1)
+    jd_w = 4.0 * jnp.sum(c * ps, -1) + 4.0 * w * sv
+    grad_p = 2.0 * (y[:2] + y[2] * ps - w * w * s - stiffness * vec)
+    grad_phi = 2.0 * (ps @ y[:2] + y[2] * se) - 4.0 * w * cs
+    grad_phi = grad_phi + 2.0 * (w * w - stiffness) * jnp.sum(vec * ps, -1)
+    extra = jnp.concatenate([4.0 * c, jd_w[:, None], grad_p, grad_phi[:, None]], axis=1)
+    twist_cols = damping * jnp.eye(3, 6, dtype=pose.dtype)  # d (b twist)
+    return dq_p, jp @ (dq_p + twist_cols) + extra
+
+
 def rigid_multiplier_accel_and_jacobian(
     robot: Robot, q: Array, qd: Array, tau: Array, damping, stiffness, compliance
 ) -> tuple[Array, Array]:
@@ -141,7 +235,12 @@ def rigid_multiplier_accel_and_jacobian(
         accel = mi @ (f - j.T @ lam)  # rhs - S lambda = J (qdd + b qd) + Jdot qd + k Phi
         return accel, j @ (accel + damping * (twist + z[:t])) + jdq + stiffness * ph
 
-    dq_p, dres = jax.jacfwd(platform)(jnp.zeros((2 * t,), q.dtype))  # (t, 2t), (n, 2t)
+    if robot.first_moment is None:  # closed form (static check)
+        closed = _spatial_platform_jacobian if robot.d == 3 else _planar_platform_jacobian
+        pieces = (minv, force, jp, qdd_p)
+        dq_p, dres = closed(robot, pose, twist, lam, pieces, damping, stiffness)
+    else:
+        dq_p, dres = jax.jacfwd(platform)(jnp.zeros((2 * t,), q.dtype))  # (t, 2t), (n, 2t)
     eye = jnp.eye(n, dtype=q.dtype)
     res_thetad = eye * (jw * (damping - slope) - 4.0 * r * r * thetad)
     res_theta = eye * (

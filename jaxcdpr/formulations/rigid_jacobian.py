@@ -229,17 +229,18 @@ def rigid_multiplier_accel_and_jacobian(
     qdd_p = minv @ (force - jp.T @ lam)
     qdd_w = free_w - jw * lam * inv_jm
 
-    def platform(z):  # the platform-dependent pieces at a fixed lambda
-        moved = moved_pose(robot, pose, z[t:])
-        mi, f, j, jdq, ph = _platform_geometry(robot, moved, twist + z[:t], body_inverse)
-        accel = mi @ (f - j.T @ lam)  # rhs - S lambda = J (qdd + b qd) + Jdot qd + k Phi
-        return accel, j @ (accel + damping * (twist + z[:t])) + jdq + stiffness * ph
-
     if robot.first_moment is None:  # closed form (static check)
         closed = _spatial_platform_jacobian if robot.d == 3 else _planar_platform_jacobian
         pieces = (minv, force, jp, qdd_p)
         dq_p, dres = closed(robot, pose, twist, lam, pieces, damping, stiffness)
     else:
+
+        def platform(z):  # the platform-dependent pieces at a fixed lambda
+            moved = moved_pose(robot, pose, z[t:])
+            mi, f, j, jdq, ph = _platform_geometry(robot, moved, twist + z[:t], body_inverse)
+            accel = mi @ (f - j.T @ lam)  # rhs - S lambda = J (qdd + b qd) + Jdot qd + k Phi
+            return accel, j @ (accel + damping * (twist + z[:t])) + jdq + stiffness * ph
+
         dq_p, dres = jax.jacfwd(platform)(jnp.zeros((2 * t,), q.dtype))  # (t, 2t), (n, 2t)
     eye = jnp.eye(n, dtype=q.dtype)
     res_thetad = eye * (jw * (damping - slope) - 4.0 * r * r * thetad)
